@@ -1,0 +1,39 @@
+"""Values shared by every layer: radios produce them, agents exchange them, estimators consume them."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+NODE_ID_PATTERN = re.compile(r"[A-Za-z0-9_.-]{1,32}")
+"""Valid node ids (formats.md): 1 to 32 characters of letters, digits, ``_``, ``.`` and ``-``."""
+
+MAX_RANGE_M = 1000.0
+"""Ranges above this are physically absurd for UWB two-way ranging and rejected as bad input."""
+
+
+def is_valid_node_id(value: object) -> bool:
+    """True when ``value`` is a string that matches :data:`NODE_ID_PATTERN`."""
+    return isinstance(value, str) and NODE_ID_PATTERN.fullmatch(value) is not None
+
+
+@dataclass(frozen=True, slots=True)
+class RangeMeasurement:
+    """One two-way-ranging result between two nodes.
+
+    Both directions of a pair measure the same distance; ``src`` is the initiator.
+    """
+
+    t: float
+    """Time of the measurement in seconds (any epoch; only differences matter)."""
+    src: str
+    """Id of the node that initiated the exchange."""
+    dst: str
+    """Id of the responding node."""
+    range_m: float
+    """Measured distance in metres."""
+
+    @property
+    def pair(self) -> tuple[str, str]:
+        """The unordered pair as a sorted tuple."""
+        return (self.src, self.dst) if self.src <= self.dst else (self.dst, self.src)
