@@ -1,0 +1,122 @@
+"""Anomaly scores for nodes: the paper's dispersion test and the likelihood-ratio test of a node bias.
+
+Both are pure functions of a distance matrix and estimates derived from it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .layouts import Alignment, Layouts, align_layouts
+from .refine import Fit, _extra_columns, _unit_vectors, normal_equations
+
+
+@dataclass(frozen=True)
+class DispersionScores:
+    """Algorithm 2 of the paper, per node."""
+
+    layout_error: np.ndarray
+    """(N,) sum of the per-layout errors of the layouts the node is a base of, in m^2."""
+    dispersion_drop: np.ndarray
+    """(N,) total dispersion of node positions over layouts minus the same without the node's layouts (m)."""
+
+
+def total_dispersion(aligned: np.ndarray, keep: np.ndarray) -> float:
+    """Sum over nodes of the RMS distance of a node's aligned positions to their mean (the paper's sd)."""
+    pts = aligned[keep]
+    if len(pts) < 2:
+        return 0.0
+    ok = ~np.isnan(pts[..., 0])
+    count = ok.sum(0)
+    mean = np.where(ok[..., None], pts, 0.0).sum(0) / np.maximum(count, 1)[:, None]
+    sq = np.where(ok, np.sum((pts - mean) ** 2, axis=-1), 0.0).sum(0)
+    per_node = np.sqrt(sq / np.maximum(count, 1))
+    return float(per_node[count > 1].sum())
+
+
+def dispersion_scores(alignment: Alignment, n: int) -> DispersionScores:
+    """The paper's Algorithm 2 evidence for every node at once.
+
+    For each node i: ``e_i`` = sum of the least-squares errors of the layouts that use i as a base, and the
+    drop of the total dispersion (:func:`total_dispersion`) when those layouts are removed.
+    """
+    bases = alignment.layouts.bases
+    errors = alignment.errors
+    aligned = alignment.layouts.points
+    layout_error = np.zeros(n)
+    np.add.at(layout_error, bases[:, 0], errors)
+    np.add.at(layout_error, bases[:, 1], errors)
+    everything = np.ones(len(bases), bool)
+    sd = total_dispersion(aligned, everything)
+    drop = np.zeros(n)
+    for i in range(n):
+        keep = (bases[:, 0] != i) & (bases[:, 1] != i)
+        drop[i] = sd - total_dispersion(aligned, keep) if keep.any() else 0.0
+    return DispersionScores(layout_error, drop)
+
+
+def realign_without(layouts: Layouts, excluded: set[int], robust: bool = False) -> Alignment:
+    """Align again the layouts whose base avoids every excluded node."""
+    bases = layouts.bases
+    keep = ~np.isin(bases, list(excluded)).any(1) if excluded else np.ones(len(bases), bool)
+    return align_layouts(Layouts(bases[keep], layouts.points[keep]), robust=robust)
+
+
+@dataclass(frozen=True)
+class BiasTest:
+    """Linearised likelihood-ratio (score) test of "all links of node j share one bias", per node."""
+
+    z: np.ndarray
+    """(N,) estimated bias over its standard error (signed; NaN for nodes outside the fit)."""
+    bias: np.ndarray
+    """(N,) estimated bias in metres (positive: the node's ranges read long)."""
+
+
+def node_bias_test(result: Fit, sigma: float, estimated_offset: bool) -> BiasTest:
+    """Score every node's common-bias hypothesis against the fault-free fit ``result``.
+
+    At the weighted least-squares optimum ``J^T W r = 0``, so adding a bias column ``a_j`` (1 on the links of
+    node j) reduces the weighted residual sum of squares, to first order, by
+    ``(a^T W r)^2 / (a^T W a - a^T W J (J^T W J)^+ J^T W a)``. Divided by sigma^2 this is the
+    generalised likelihood-ratio statistic, chi-square with one degree of freedom under no fault; its signed
+    square root is returned as ``z`` together with the bias estimate. All nodes are tested with one
+    assembled normal matrix, never by refitting.
+    """
+    n = result.positions.shape[0]
+    pairs = result.pairs
+    z = np.full(n, np.nan)
+    bias = np.full(n, np.nan)
+    if len(pairs) == 0:
+        return BiasTest(z, bias)
+    nodes = np.unique(pairs)
+    local = np.full(n, -1)
+    local[nodes] = np.arange(len(nodes))
+    lp = local[pairs]
+    pos = result.positions[nodes]
+    _, unit = _unit_vectors(pos, lp)
+    indicator = _extra_columns(lp, len(nodes), np.arange(len(nodes)), estimated_offset)
+    normal, grad = normal_equations(pos, lp, unit, indicator, result.weights, result.residuals)
+    k0 = 2 * len(nodes) + int(estimated_offset)
+    h = normal[:k0, :k0].copy()
+    h[np.diag_indices_from(h)] += 1e-9 * np.trace(h) / k0 + 1e-12
+    cross = normal[:k0, k0:]
+    explained = np.einsum("ij,ij->j", cross, np.linalg.solve(h, cross))
+    info = np.diag(normal[k0:, k0:]) - explained
+    score = grad[k0:]
+    ok = info > 1e-9 * np.max(np.diag(normal[k0:, k0:]), initial=1.0)
+    b = np.where(ok, score / np.where(ok, info, 1.0), 0.0)
+    zz = np.where(ok, b * np.sqrt(np.where(ok, info, 0.0)) / sigma, 0.0)
+    z[nodes] = zz
+    bias[nodes] = b
+    return BiasTest(z, bias)
+
+
+def robust_sigma(residuals: np.ndarray, parameters: int, floor: float = 0.01) -> float:
+    """Noise estimate from fit residuals: normalised median absolute deviation, corrected for dof."""
+    m = len(residuals)
+    if m <= parameters or m == 0:
+        return floor
+    mad = 1.4826 * float(np.median(np.abs(residuals)))
+    return max(floor, mad * float(np.sqrt(m / (m - parameters))))

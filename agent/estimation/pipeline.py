@@ -1,0 +1,435 @@
+"""One estimation frame: ranges in, relative positions, anomaly scores and exclusions out.
+
+Methods (:class:`Method`):
+
+- ``mlat``: the paper's method as published. Layouts of all base pairs (Algorithm 1), aligned to their mean,
+  then Algorithm 2: a node whose layouts carry a large error and whose removal shrinks the dispersion of
+  the rest is excluded; positions are the mean of the layouts that do not rest on excluded nodes.
+- ``mlat+refine`` (default): layouts only start the solution (robust median consensus); a least-squares fit
+  over all ranges is tested node by node for one common bias (likelihood ratio, :func:`node_bias_test`),
+  the most significant node is excluded, unless its evidence lives on one or two links only (then those
+  links are reported instead), and the test is repeated. The remaining ranges are refined with a robust
+  loss; excluded nodes are placed afterwards with a free bias of their own, so they cannot pull anyone.
+- ``gd``: the paper's gradient-descent baseline: stress-loss gradient descent from the multilateration
+  start, then a per-node residual test.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from enum import Enum, unique
+from functools import lru_cache
+
+import numpy as np
+from scipy.stats import norm
+
+from .detect import dispersion_scores, node_bias_test, realign_without, robust_sigma
+from .errors import EstimationError
+from .layouts import align_layouts, build_layouts
+from .refine import Fit, Loss, Solver, fit
+
+
+@unique
+class Method(Enum):
+    """Estimation and detection method."""
+
+    MLAT = "mlat"
+    MLAT_REFINE = "mlat+refine"
+    GD = "gd"
+
+
+AUTO = "auto"
+"""Value of ``range_offset`` that asks for the common offset to be estimated."""
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """How a frame is estimated. Thresholds are in units of the range noise sigma."""
+
+    method: Method = Method.MLAT_REFINE
+    """Estimation and detection method."""
+    sigma: float | None = None
+    """Range noise standard deviation in metres; None estimates it from each frame's residuals."""
+    range_offset: float | str = 0.0
+    """Common range offset subtracted from every range (metres), or ``"auto"`` to estimate it."""
+    false_alarm: float = 1e-3
+    """Per-frame probability of excluding a node of a fault-free swarm (``mlat+refine``)."""
+    max_exclusions: int | None = None
+    """Most nodes excluded per frame; None allows floor((N - 1) / 3), keeping at least 5 nodes."""
+    link_tolerance: int = 2
+    """A node is not excluded when dropping this many of its worst links explains its evidence."""
+    link_margin: float = 4.0
+    """A node is excluded only when one bias on all its links fits at most this much worse (in sigma^2 of
+    residual sum of squares) than dropping its ``link_tolerance`` worst links."""
+    uniform_threshold: float = 3.5
+    """A node whose single bias leaves no link residual above this many sigma is a node fault."""
+    link_threshold: float = 5.0
+    """A link whose robust-fit residual exceeds this many sigma is reported as anomalous."""
+    loss: Loss = Loss.HUBER
+    """Loss of the final refinement."""
+    loss_scale: float = 1.5
+    """Scale of the robust loss, in sigma."""
+    solver: Solver = Solver.NUMPY
+    """Least-squares implementation."""
+    min_baseline: float = 0.5
+    """Shortest base pair used for layouts (metres)."""
+    max_bases: int | None = None
+    """Layouts used to start ``mlat+refine`` (None: 3 N best-conditioned bases)."""
+    mlat_error_threshold: float = 3.0
+    """``mlat``: per-node layout error threshold, as a mean per-layout error in sigma^2."""
+    mlat_dispersion_threshold: float = 0.4
+    """``mlat``: threshold on the per-node dispersion drop, in sigma per node."""
+    gd_threshold: float = 2.5
+    """``gd``: threshold on a node's RMS residual, in sigma."""
+    gd_iterations: int = 200
+    """``gd``: gradient-descent iterations."""
+    gd_step: float = 0.02
+    """``gd``: gradient-descent step size."""
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The result of one frame."""
+
+    ids: tuple[str, ...]
+    """Node ids, in the order of the arrays."""
+    positions: np.ndarray
+    """(N, 2) positions in one relative frame; NaN for nodes that could not be placed."""
+    excluded: tuple[str, ...]
+    """Nodes judged anomalous, in the order they were excluded."""
+    scores: np.ndarray
+    """(N,) anomaly score per node (higher is more suspicious; |z| of the node-bias test for mlat+refine)."""
+    sigma: float
+    """Range noise used (given or estimated), metres."""
+    offset: float
+    """Common range offset in use, metres."""
+    links: tuple[tuple[str, str], ...] = ()
+    """Anomalous links judged apart from node faults."""
+    biases: dict[str, float] = field(default_factory=dict)
+    """Estimated range bias of excluded nodes (metres)."""
+    method: Method = Method.MLAT_REFINE
+    """Method that produced the estimate."""
+
+    def position_map(self) -> dict[str, tuple[float, float]]:
+        """Placed nodes only, as plain tuples."""
+        return {
+            node: (float(p[0]), float(p[1]))
+            for node, p in zip(self.ids, self.positions, strict=True)
+            if np.isfinite(p).all()
+        }
+
+    def score_map(self) -> dict[str, float]:
+        """Finite scores by node id."""
+        return {node: float(s) for node, s in zip(self.ids, self.scores, strict=True) if np.isfinite(s)}
+
+
+def check_distances(dist: np.ndarray, ids: Sequence[str]) -> np.ndarray:
+    """Validate and symmetrise a distance matrix (N, N); NaN marks a missing range.
+
+    Raises:
+        EstimationError: wrong shape, duplicate ids, negative or infinite ranges.
+    """
+    dist = np.array(dist, dtype=float)
+    n = len(ids)
+    if dist.shape != (n, n):
+        raise EstimationError(f"distance matrix has shape {dist.shape}, expected ({n}, {n}) for {n} ids")
+    if len(set(ids)) != n:
+        raise EstimationError("node ids must be unique")
+    if np.isinf(dist).any():
+        raise EstimationError("distance matrix contains infinite ranges")
+    if (dist < 0).any():
+        raise EstimationError("distance matrix contains negative ranges")
+    both = np.stack([dist, dist.T])
+    ok = ~np.isnan(both)
+    sym = np.where(ok.any(0), np.where(ok, both, 0.0).sum(0) / np.maximum(ok.sum(0), 1), np.nan)
+    np.fill_diagonal(sym, 0.0)
+    return sym
+
+
+def estimate(
+    dist: np.ndarray,
+    ids: Sequence[str],
+    config: EstimatorConfig = EstimatorConfig(),
+    init: np.ndarray | None = None,
+) -> Estimate:
+    """Estimate one frame.
+
+    Args:
+        dist: (N, N) measured ranges in metres, NaN where missing (symmetrised here).
+        ids: N node ids.
+        config: method and thresholds.
+        init: optional (N, 2) start positions (e.g. the previous frame's), used by ``mlat+refine`` when
+            finite for every node; otherwise the start comes from layouts.
+    """
+    ids = tuple(ids)
+    dist = check_distances(dist, ids)
+    n = len(ids)
+    offset = 0.0 if config.range_offset == AUTO else float(config.range_offset)
+    if config.range_offset != AUTO and not np.isfinite(offset):
+        raise EstimationError(f"range offset must be finite or 'auto', got {config.range_offset!r}")
+    if n < 3:
+        return _trivial(dist, ids, config, offset)
+    if config.method is Method.MLAT:
+        return _estimate_mlat(dist - offset, ids, config, offset)
+    if config.method is Method.GD:
+        return _estimate_gd(dist - offset, ids, config, offset)
+    return _estimate_refine(dist, ids, config, init)
+
+
+def _trivial(dist, ids, config, offset) -> Estimate:
+    n = len(ids)
+    pos = np.full((n, 2), np.nan)
+    if n >= 1:
+        pos[0] = 0.0
+    if n == 2 and np.isfinite(dist[0, 1]):
+        pos[1] = (max(dist[0, 1] - offset, 0.0), 0.0)
+    sigma = config.sigma or 0.0
+    return Estimate(ids, pos, (), np.zeros(n), sigma, offset, method=config.method)
+
+
+def _default_max_exclusions(n: int, config: EstimatorConfig) -> int:
+    limit = (n - 1) // 3 if config.max_exclusions is None else config.max_exclusions
+    return max(0, min(limit, n - 5))
+
+
+# ----------------------------------------------------------------------------------------------- mlat
+
+
+def _estimate_mlat(dist, ids, config, offset) -> Estimate:
+    n = len(ids)
+    layouts = build_layouts(dist, min_baseline=config.min_baseline)
+    alignment = align_layouts(layouts)
+    sigma = config.sigma if config.sigma is not None else _mlat_sigma(alignment)
+    excluded: list[int] = []
+    current = alignment
+    scores = np.zeros(n)
+    for _ in range(_default_max_exclusions(n, config)):
+        if len(current.layouts.bases) < 2:
+            break
+        ev = dispersion_scores(current, n)
+        per_layout = ev.layout_error / max(n - 1, 1) / sigma**2
+        drop = ev.dispersion_drop / n / sigma
+        candidate = (per_layout > config.mlat_error_threshold) & (drop > config.mlat_dispersion_threshold)
+        candidate[excluded] = False
+        if not excluded:
+            scores = drop
+        if not candidate.any():
+            break
+        worst = int(np.argmax(np.where(candidate, drop, -np.inf)))
+        excluded.append(worst)
+        current = realign_without(layouts, set(excluded))
+    positions = current.consensus
+    return Estimate(
+        ids, positions, tuple(ids[k] for k in excluded), scores, sigma, offset, method=Method.MLAT
+    )
+
+
+def _mlat_sigma(alignment) -> float:
+    if len(alignment.errors) == 0:
+        return 0.05
+    return max(0.01, float(np.sqrt(np.median(alignment.errors))))
+
+
+# ------------------------------------------------------------------------------------------------- gd
+
+
+def gradient_descent(dist: np.ndarray, start: np.ndarray, step: float, iterations: int) -> np.ndarray:
+    """Plain gradient descent on the stress loss ``sum (d_ij - |p_i - p_j|)^2`` (the paper's baseline)."""
+    pos = start.copy()
+    known = np.isfinite(dist) & ~np.eye(len(dist), dtype=bool)
+    target = np.where(known, dist, 0.0)
+    for _ in range(iterations):
+        diff = pos[:, None, :] - pos[None, :, :]
+        d = np.linalg.norm(diff, axis=-1)
+        safe = np.where(d > 1e-9, d, 1.0)
+        coef = np.where(known, (d - target) / safe, 0.0)
+        grad = 2.0 * np.einsum("ij,ijk->ik", coef, diff)
+        pos = pos - step * grad / max(known.sum(1).max(), 1)
+    return pos
+
+
+def _estimate_gd(dist, ids, config, offset) -> Estimate:
+    n = len(ids)
+    alignment = align_layouts(build_layouts(dist, min_baseline=config.min_baseline))
+    start = alignment.consensus
+    placed = np.isfinite(start).all(1)
+    pos = np.full((n, 2), np.nan)
+    if placed.sum() >= 2:
+        sub = dist[np.ix_(placed, placed)]
+        pos[placed] = gradient_descent(sub, start[placed], config.gd_step, config.gd_iterations)
+    diff = pos[:, None, :] - pos[None, :, :]
+    resid = dist - np.linalg.norm(diff, axis=-1)
+    known = np.isfinite(resid) & ~np.eye(n, dtype=bool)
+    sq = np.where(known, resid**2, 0.0)
+    rms = np.sqrt(sq.sum(1) / np.maximum(known.sum(1), 1))
+    iu = np.triu_indices(n, 1)
+    all_resid = resid[iu][np.isfinite(resid[iu])]
+    sigma = config.sigma if config.sigma is not None else robust_sigma(all_resid, 2 * int(placed.sum()) - 3)
+    scores = np.where(placed, rms / sigma, np.nan)
+    excluded = ()
+    if _default_max_exclusions(n, config) > 0 and np.nanmax(scores, initial=0.0) > config.gd_threshold:
+        excluded = (ids[int(np.nanargmax(scores))],)
+    return Estimate(ids, pos, excluded, np.nan_to_num(scores), sigma, offset, method=Method.GD)
+
+
+# -------------------------------------------------------------------------------------------- refine
+
+
+@lru_cache(maxsize=256)
+def node_threshold(n: int, false_alarm: float) -> float:
+    """Two-sided z threshold of the node-bias test with a Bonferroni correction over ``n`` nodes."""
+    return float(norm.isf(false_alarm / (2 * max(n, 1))))
+
+
+def _start_positions(dist, config, init):
+    n = dist.shape[0]
+    if init is not None:
+        init = np.asarray(init, dtype=float)
+        if init.shape == (n, 2) and np.isfinite(init).all():
+            return init
+    max_bases = config.max_bases if config.max_bases is not None else 3 * n
+    layouts = build_layouts(dist, min_baseline=config.min_baseline, max_bases=max_bases)
+    if len(layouts.bases) == 0:
+        layouts = build_layouts(dist, min_baseline=0.0, min_height=0.0)
+    return align_layouts(layouts, robust=True).consensus
+
+
+def _estimate_refine(dist, ids, config, init) -> Estimate:
+    n = len(ids)
+    auto = config.range_offset == AUTO
+    offset_arg = None if auto else float(config.range_offset)
+    start = _start_positions(dist, config, init)
+    active = [k for k in range(n) if np.isfinite(start[k]).all()]
+    if len(active) < 3:
+        return _trivial(dist, ids, config, 0.0 if auto else float(config.range_offset))
+    scale_sigma = config.sigma if config.sigma is not None else 0.05
+
+    def fault_free(nodes, drop=None, loss=Loss.LINEAR, sigma=scale_sigma, x0=start):
+        return fit(
+            dist,
+            x0,
+            nodes=np.array(nodes),
+            scale=config.loss_scale * sigma,
+            loss=loss,
+            offset=offset_arg,
+            drop=drop,
+            solver=config.solver,
+        )
+
+    def fault_free_bias(nodes, node, x0):
+        return fit(
+            dist,
+            x0,
+            nodes=np.array(nodes),
+            scale=config.loss_scale * scale_sigma,
+            loss=Loss.LINEAR,
+            offset=offset_arg,
+            bias_nodes=(node,),
+            solver=config.solver,
+        )
+
+    result = fault_free(active)
+    params = 2 * len(active) - 3 + int(auto)
+    sigma = config.sigma if config.sigma is not None else robust_sigma(result.residuals, params)
+    threshold = node_threshold(len(active), config.false_alarm)
+    scores = np.zeros(n)
+    excluded: list[int] = []
+    flagged: set[tuple[int, int]] = set()
+    guesses: dict[int, np.ndarray] = {}
+    for round_ in range(_default_max_exclusions(n, config) + 1):
+        test = node_bias_test(result, sigma, auto)
+        z = np.abs(np.nan_to_num(test.z))
+        z[excluded] = 0.0
+        if round_ == 0:
+            scores = z.copy()
+        else:
+            scores = np.where(np.isin(np.arange(n), excluded), scores, z)
+        if len(excluded) >= _default_max_exclusions(n, config) or z.max(initial=0.0) <= threshold:
+            break
+        worst, node_fit = _best_node_hypothesis(z, threshold, result, fault_free_bias)
+        worst_links = _worst_links(result, worst, config.link_tolerance)
+        link_fit = fault_free(result_nodes(result), drop=flagged | worst_links, x0=result.positions)
+        mine = (node_fit.pairs == worst).any(1)
+        uniform = np.max(np.abs(node_fit.residuals[mine]), initial=0.0) <= config.uniform_threshold * sigma
+        if not uniform and node_fit.rss - link_fit.rss > config.link_margin * sigma**2:
+            # A few links explain the evidence better than one bias on all of the node's links:
+            # a link fault (e.g. NLOS), not a node fault.
+            flagged |= worst_links
+            result = link_fit
+            continue
+        excluded.append(worst)
+        guesses[worst] = result.positions[worst].copy()
+        remaining = [k for k in result_nodes(result) if k != worst]
+        result = fault_free(remaining, drop=flagged, x0=result.positions)
+    # Final refinement over the remaining ranges with a robust loss.
+    honest = result_nodes(result)
+    final = fault_free(honest, drop=flagged, loss=config.loss, sigma=sigma, x0=result.positions)
+    links = set(flagged)
+    z_links = final.residuals / sigma
+    for (a, b), zl in zip(final.pairs, z_links, strict=True):
+        if abs(zl) > config.link_threshold:
+            links.add((int(a), int(b)))
+    positions = final.positions.copy()
+    biases: dict[str, float] = {}
+    for k in excluded:
+        placed, bias = _place_with_bias(dist, positions, k, final.offset, guesses[k])
+        positions[k] = placed
+        if bias is not None:
+            biases[ids[k]] = bias
+    return Estimate(
+        ids,
+        positions,
+        tuple(ids[k] for k in excluded),
+        scores,
+        sigma,
+        final.offset,
+        links=tuple(sorted((ids[a], ids[b]) for a, b in links)),
+        biases=biases,
+        method=Method.MLAT_REFINE,
+    )
+
+
+def _best_node_hypothesis(z, threshold, result, fault_free_bias, candidates=3):
+    """Among the nodes above threshold, the one whose own bias explains the most (exact refits)."""
+    order = [int(k) for k in np.argsort(-z)[:candidates] if z[k] > threshold]
+    best = None
+    for k in order:
+        trial = fault_free_bias(result_nodes(result), k, result.positions)
+        if best is None or trial.rss < best[1].rss:
+            best = (k, trial)
+    return best
+
+
+def result_nodes(result: Fit) -> list[int]:
+    """Indices of the nodes a fit placed."""
+    return [k for k in range(result.positions.shape[0]) if np.isfinite(result.positions[k]).all()]
+
+
+def _worst_links(result: Fit, node: int, count: int) -> set[tuple[int, int]]:
+    mine = np.nonzero((result.pairs == node).any(1))[0]
+    order = mine[np.argsort(-np.abs(result.residuals[mine]))][:count]
+    return {(int(result.pairs[k, 0]), int(result.pairs[k, 1])) for k in order}
+
+
+def _place_with_bias(dist, positions, node, offset, guess):
+    """Place one excluded node against fixed honest positions, with a free range bias of its own."""
+    others = np.isfinite(positions).all(1)
+    others[node] = False
+    peers = np.nonzero(others & np.isfinite(dist[node]))[0]
+    if len(peers) < 3 or not np.isfinite(guess).all():
+        return guess, None
+    measured = dist[node, peers] - offset
+    anchors = positions[peers]
+    x = np.array([guess[0], guess[1], 0.0])
+    for _ in range(20):
+        diff = x[:2] - anchors
+        d = np.linalg.norm(diff, axis=1)
+        unit = diff / np.maximum(d, 1e-9)[:, None]
+        jac = np.hstack([unit, np.ones((len(peers), 1))])
+        resid = measured - (d + x[2])
+        step, *_ = np.linalg.lstsq(jac, resid, rcond=None)
+        x = x + step
+        if np.max(np.abs(step)) < 1e-6:
+            break
+    return x[:2], float(x[2])

@@ -1,0 +1,297 @@
+"""Nonlinear least squares over ranges: positions, a common range offset and per-node biases.
+
+The measurement model for a link (i, j) is::
+
+    d_ij = |x_i - x_j| + c + b_i + b_j + noise
+
+with ``c`` the common offset (uncalibrated antenna delay; optional) and ``b_k`` a per-node bias, used only for
+the nodes listed in ``bias_nodes`` (fault repair and likelihood-ratio tests). Two solvers share one model and
+one analytic Jacobian: a damped Gauss-Newton with iteratively reweighted robust losses in plain numpy (fast,
+the default), and :func:`scipy.optimize.least_squares` (reference, and for users who want its options).
+Ranges fix the layout only up to a rigid motion; the damping keeps those gauge directions at the start value.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum, unique
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .errors import EstimationError
+from .geometry import range_jacobian
+
+
+@unique
+class Loss(Enum):
+    """Loss applied to range residuals in units of the scale (``k`` times sigma)."""
+
+    LINEAR = "linear"
+    HUBER = "huber"
+    CAUCHY = "cauchy"
+
+
+@unique
+class Solver(Enum):
+    """Which implementation solves the least-squares problem."""
+
+    NUMPY = "numpy"
+    SCIPY = "scipy"
+
+
+@dataclass(frozen=True)
+class Fit:
+    """Result of a least-squares fit."""
+
+    positions: np.ndarray
+    """(N, 2) fitted positions; NaN for nodes outside the fit."""
+    offset: float
+    """Common range offset in metres (0 when not estimated and not given)."""
+    biases: dict[int, float]
+    """Fitted bias per node index listed in ``bias_nodes``, in metres."""
+    pairs: np.ndarray
+    """(M, 2) node indices of the links used."""
+    residuals: np.ndarray
+    """(M,) measured minus modelled range, in metres."""
+    weights: np.ndarray
+    """(M,) final robust weights (1 for the linear loss)."""
+    iterations: int
+    """Solver iterations used."""
+
+    @property
+    def rss(self) -> float:
+        """Plain sum of squared residuals."""
+        return float(np.sum(self.residuals**2))
+
+
+def links_of(dist: np.ndarray, nodes: np.ndarray | None = None, drop: set[tuple[int, int]] | None = None):
+    """(M, 2) index pairs i < j with a finite range, both ends in ``nodes`` (all when None), minus ``drop``."""
+    n = dist.shape[0]
+    iu, ju = np.triu_indices(n, 1)
+    ok = np.isfinite(dist[iu, ju])
+    if nodes is not None:
+        member = np.zeros(n, bool)
+        member[nodes] = True
+        ok &= member[iu] & member[ju]
+    pairs = np.stack([iu[ok], ju[ok]], axis=1)
+    if drop:
+        keep = np.array([(int(a), int(b)) not in drop for a, b in pairs], bool)
+        pairs = pairs[keep] if len(pairs) else pairs
+    return pairs
+
+
+def robust_weights(z: np.ndarray, loss: Loss) -> np.ndarray:
+    """IRLS weights for standardised residuals ``z`` (residual / scale)."""
+    if loss is Loss.LINEAR:
+        return np.ones_like(z)
+    az = np.abs(z)
+    if loss is Loss.HUBER:
+        return np.where(az <= 1.0, 1.0, 1.0 / np.maximum(az, 1e-12))
+    return 1.0 / (1.0 + z**2)
+
+
+def _extra_columns(pairs, n_bias, bias_index, with_offset):
+    """(M, k) Jacobian columns of the offset and bias parameters (constant in the positions)."""
+    cols = []
+    if with_offset:
+        cols.append(np.ones((len(pairs), 1)))
+    if n_bias:
+        block = np.zeros((len(pairs), n_bias))
+        rows = np.arange(len(pairs))
+        for side in (0, 1):
+            k = bias_index[pairs[:, side]]
+            has = k >= 0
+            block[rows[has], k[has]] += 1.0
+        cols.append(block)
+    return np.hstack(cols) if cols else np.zeros((len(pairs), 0))
+
+
+def _unit_vectors(pos, pairs):
+    diff = pos[pairs[:, 0]] - pos[pairs[:, 1]]
+    dist = np.linalg.norm(diff, axis=1)
+    return dist, diff / np.where(dist > 1e-12, dist, 1.0)[:, None]
+
+
+def normal_equations(pos, pairs, unit, extra, weights, resid):
+    """``J^T W J`` and ``J^T W r`` assembled link by link (the Jacobian is never formed densely).
+
+    Each link touches two nodes: its block of ``J^T W J`` is ``+w u u^T`` on both diagonal blocks and
+    ``-w u u^T`` off the diagonal; ``extra`` (M, k) holds the offset/bias columns.
+    """
+    n2 = pos.size
+    size = n2 + extra.shape[1]
+    i2 = 2 * pairs[:, 0]
+    j2 = 2 * pairs[:, 1]
+    outer = (weights[:, None, None] * unit[:, :, None] * unit[:, None, :]).reshape(-1, 4)
+    r_idx = np.array([0, 0, 1, 1])
+    c_idx = np.array([0, 1, 0, 1])
+    ii = (i2[:, None] + r_idx) * size + (i2[:, None] + c_idx)
+    jj = (j2[:, None] + r_idx) * size + (j2[:, None] + c_idx)
+    ij = (i2[:, None] + r_idx) * size + (j2[:, None] + c_idx)
+    ji = (j2[:, None] + r_idx) * size + (i2[:, None] + c_idx)
+    index = np.concatenate([ii, jj, ij, ji]).ravel()
+    values = np.concatenate([outer, outer, -outer, -outer]).ravel()
+    normal = np.bincount(index, values, minlength=size * size).reshape(size, size)
+    wr = weights * resid
+    gvals = np.concatenate([wr[:, None] * unit, -wr[:, None] * unit])
+    gidx = np.concatenate([i2[:, None] + np.arange(2), j2[:, None] + np.arange(2)])
+    grad = np.zeros(size)
+    grad[:n2] = np.bincount(gidx.ravel(), gvals.ravel(), minlength=n2)
+    if extra.shape[1]:
+        we = weights[:, None] * extra
+        cross_vals = np.concatenate([we[:, None, :] * unit[:, :, None], -we[:, None, :] * unit[:, :, None]])
+        cross_rows = np.concatenate([i2[:, None] + np.arange(2), j2[:, None] + np.arange(2)])
+        cross = np.zeros((n2, extra.shape[1]))
+        for c in range(extra.shape[1]):
+            cross[:, c] = np.bincount(cross_rows.ravel(), cross_vals[..., c].ravel(), minlength=n2)
+        normal[:n2, n2:] = cross
+        normal[n2:, :n2] = cross.T
+        normal[n2:, n2:] = we.T @ extra
+        grad[n2:] = we.T @ resid
+    return normal, grad
+
+
+def fit(
+    dist: np.ndarray,
+    init: np.ndarray,
+    *,
+    nodes: np.ndarray | None = None,
+    scale: float = 0.1,
+    loss: Loss = Loss.LINEAR,
+    offset: float | None = 0.0,
+    bias_nodes: tuple[int, ...] = (),
+    drop: set[tuple[int, int]] | None = None,
+    max_iterations: int = 30,
+    tolerance: float = 1e-5,
+    solver: Solver = Solver.NUMPY,
+) -> Fit:
+    """Fit positions (and optionally a common offset and per-node biases) to measured ranges.
+
+    Args:
+        dist: (N, N) measured ranges, NaN where missing.
+        init: (N, 2) starting positions (finite for every node in ``nodes``).
+        nodes: indices of the nodes to fit (default all); other nodes and their links are ignored.
+        scale: residual scale of the robust loss in metres (typically 1.5-3 sigma).
+        loss: robust loss.
+        offset: a known common range offset (subtracted), or None to estimate it.
+        bias_nodes: node indices that get a free range bias each.
+        drop: links (i, j), i < j, to leave out.
+        max_iterations, tolerance: stopping rule on the step norm (metres).
+        solver: numpy Gauss-Newton/IRLS or scipy.optimize.least_squares (trust region reflective).
+
+    Raises:
+        EstimationError: a fitted node has a non-finite start position.
+    """
+    n = dist.shape[0]
+    nodes = np.arange(n) if nodes is None else np.asarray(nodes, int)
+    pairs = links_of(dist, nodes, drop)
+    x0 = np.asarray(init, dtype=float)[nodes]
+    if not np.isfinite(x0).all():
+        raise EstimationError("every fitted node needs a finite start position")
+    local = np.full(n, -1)
+    local[nodes] = np.arange(len(nodes))
+    lp = local[pairs]
+    bias_index = np.full(len(nodes), -1)
+    for k, node in enumerate(bias_nodes):
+        bias_index[local[node]] = k
+    estimate_offset = offset is None
+    fixed_offset = 0.0 if offset is None else float(offset)
+    measured = dist[pairs[:, 0], pairs[:, 1]] - fixed_offset
+    n_extra = int(estimate_offset) + len(bias_nodes)
+    theta = np.concatenate([x0.ravel(), np.zeros(n_extra)])
+    n_pos = x0.size
+
+    extra = _extra_columns(lp, len(bias_nodes), bias_index, estimate_offset)
+
+    def predict(params):
+        pos = params[:n_pos].reshape(-1, 2)
+        d, unit = _unit_vectors(pos, lp)
+        return d + extra @ params[n_pos:], pos, unit
+
+    iterations = 0
+    if solver is Solver.SCIPY:
+
+        def jacobian(params):
+            return np.hstack([range_jacobian(params[:n_pos].reshape(-1, 2), lp)[1], extra])
+
+        result = least_squares(
+            lambda p: predict(p)[0] - measured,
+            theta,
+            jac=jacobian,
+            loss=loss.value,
+            f_scale=scale,
+            xtol=1e-10,
+            method="trf",
+        )
+        theta = result.x
+        iterations = int(result.nfev)
+        pred = predict(theta)[0]
+        weights = robust_weights((measured - pred) / scale, loss)
+    else:
+        theta, weights, iterations = _gauss_newton(
+            predict, lp, extra, theta, measured, scale, loss, max_iterations, tolerance
+        )
+        pred = predict(theta)[0]
+    positions = np.full((n, 2), np.nan)
+    positions[nodes] = theta[:n_pos].reshape(-1, 2)
+    params = theta[n_pos:]
+    fitted_offset = fixed_offset + (float(params[0]) if estimate_offset else 0.0)
+    biases = {int(node): float(params[int(estimate_offset) + k]) for k, node in enumerate(bias_nodes)}
+    return Fit(positions, fitted_offset, biases, pairs, measured - pred, weights, iterations)
+
+
+def _robust_cost(resid, scale, loss):
+    z = resid / scale
+    if loss is Loss.LINEAR:
+        return float(np.sum(z**2))
+    if loss is Loss.HUBER:
+        az = np.abs(z)
+        return float(np.sum(np.where(az <= 1, z**2, 2 * az - 1)))
+    return float(np.sum(np.log1p(z**2)))
+
+
+def _gauss_newton(predict, pairs, extra, theta, measured, scale, loss, max_iterations, tolerance):
+    """Damped Gauss-Newton with IRLS weights and step halving on the robust cost."""
+    pred, pos, unit = predict(theta)
+    resid = measured - pred
+    current = _robust_cost(resid, scale, loss)
+    weights = robust_weights(resid / scale, loss)
+    it = 0
+    for it in range(1, max_iterations + 1):  # noqa: B007
+        normal, grad = normal_equations(pos, pairs, unit, extra, weights, resid)
+        normal[np.diag_indices_from(normal)] += 1e-9 * np.trace(normal) / len(theta) + 1e-12
+        step = np.linalg.solve(normal, grad)
+        for _ in range(6):
+            trial = theta + step
+            pred_t, pos_t, unit_t = predict(trial)
+            resid_t = measured - pred_t
+            c = _robust_cost(resid_t, scale, loss)
+            if c <= current * (1 + 1e-12):
+                break
+            step = step * 0.5
+        else:
+            break
+        theta, pos, unit, resid, current = trial, pos_t, unit_t, resid_t, c
+        weights = robust_weights(resid / scale, loss)
+        if np.max(np.abs(step)) < tolerance:
+            break
+    return theta, weights, it
+
+
+def fault_observability(positions: np.ndarray, ranges: np.ndarray, sigma: float) -> float:
+    """Residual, in sigma, that a fault-free least-squares fit leaves on a range matrix.
+
+    Used on the noise-free biased ranges of a fault frame: near 0 when some fault-free geometry explains
+    them (the fault cannot be seen from ranges alone), large when it cannot.
+
+    Args:
+        positions: (N, 2) starting positions (the truth).
+        ranges: (N, N) ranges to explain.
+        sigma: range noise in metres.
+
+    Returns:
+        ``|r| / sigma``, the L2 norm of the residual vector over sigma.
+    """
+    result = fit(ranges, positions, loss=Loss.LINEAR, offset=0.0, max_iterations=50, tolerance=1e-10)
+    return float(np.sqrt(result.rss) / sigma)
