@@ -113,43 +113,58 @@ def _unit_vectors(pos, pairs):
     return dist, diff / np.where(dist > 1e-12, dist, 1.0)[:, None]
 
 
-def normal_equations(pos, pairs, unit, extra, weights, resid):
-    """``J^T W J`` and ``J^T W r`` assembled link by link (the Jacobian is never formed densely).
+class NormalAssembler:
+    """Assembles ``J^T W J`` and ``J^T W r`` link by link (the Jacobian is never formed densely).
 
     Each link touches two nodes: its block of ``J^T W J`` is ``+w u u^T`` on both diagonal blocks and
-    ``-w u u^T`` off the diagonal; ``extra`` (M, k) holds the offset/bias columns.
+    ``-w u u^T`` off the diagonal. The scatter indices depend only on the links, so they are computed once
+    per fit; ``extra`` (M, k) holds the offset and bias columns.
     """
-    n2 = pos.size
-    size = n2 + extra.shape[1]
-    i2 = 2 * pairs[:, 0]
-    j2 = 2 * pairs[:, 1]
-    outer = (weights[:, None, None] * unit[:, :, None] * unit[:, None, :]).reshape(-1, 4)
-    r_idx = np.array([0, 0, 1, 1])
-    c_idx = np.array([0, 1, 0, 1])
-    ii = (i2[:, None] + r_idx) * size + (i2[:, None] + c_idx)
-    jj = (j2[:, None] + r_idx) * size + (j2[:, None] + c_idx)
-    ij = (i2[:, None] + r_idx) * size + (j2[:, None] + c_idx)
-    ji = (j2[:, None] + r_idx) * size + (i2[:, None] + c_idx)
-    index = np.concatenate([ii, jj, ij, ji]).ravel()
-    values = np.concatenate([outer, outer, -outer, -outer]).ravel()
-    normal = np.bincount(index, values, minlength=size * size).reshape(size, size)
-    wr = weights * resid
-    gvals = np.concatenate([wr[:, None] * unit, -wr[:, None] * unit])
-    gidx = np.concatenate([i2[:, None] + np.arange(2), j2[:, None] + np.arange(2)])
-    grad = np.zeros(size)
-    grad[:n2] = np.bincount(gidx.ravel(), gvals.ravel(), minlength=n2)
-    if extra.shape[1]:
-        we = weights[:, None] * extra
-        cross_vals = np.concatenate([we[:, None, :] * unit[:, :, None], -we[:, None, :] * unit[:, :, None]])
-        cross_rows = np.concatenate([i2[:, None] + np.arange(2), j2[:, None] + np.arange(2)])
-        cross = np.zeros((n2, extra.shape[1]))
-        for c in range(extra.shape[1]):
-            cross[:, c] = np.bincount(cross_rows.ravel(), cross_vals[..., c].ravel(), minlength=n2)
-        normal[:n2, n2:] = cross
-        normal[n2:, :n2] = cross.T
-        normal[n2:, n2:] = we.T @ extra
-        grad[n2:] = we.T @ resid
-    return normal, grad
+
+    def __init__(self, n_nodes: int, pairs: np.ndarray, extra: np.ndarray) -> None:
+        self.n2 = 2 * n_nodes
+        self.extra = extra
+        self.size = self.n2 + extra.shape[1]
+        i2 = 2 * pairs[:, :1]
+        j2 = 2 * pairs[:, 1:]
+        r_idx = np.array([0, 0, 1, 1])
+        c_idx = np.array([0, 1, 0, 1])
+        size = self.size
+        blocks = [
+            (i2 + r_idx) * size + (i2 + c_idx),
+            (j2 + r_idx) * size + (j2 + c_idx),
+            (i2 + r_idx) * size + (j2 + c_idx),
+            (j2 + r_idx) * size + (i2 + c_idx),
+        ]
+        self.index = np.concatenate(blocks).ravel()
+        self.grad_index = np.concatenate([i2 + np.arange(2), j2 + np.arange(2)]).ravel()
+
+    def __call__(self, unit: np.ndarray, weights: np.ndarray, resid: np.ndarray):
+        n2, size, extra = self.n2, self.size, self.extra
+        outer = (weights[:, None, None] * unit[:, :, None] * unit[:, None, :]).reshape(-1, 4)
+        values = np.concatenate([outer, outer, -outer, -outer]).ravel()
+        normal = np.bincount(self.index, values, minlength=size * size).reshape(size, size)
+        wu = (weights * resid)[:, None] * unit
+        grad = np.zeros(size)
+        grad[:n2] = np.bincount(self.grad_index, np.concatenate([wu, -wu]).ravel(), minlength=n2)
+        if extra.shape[1]:
+            we = weights[:, None] * extra
+            cross_vals = np.concatenate([we[:, None, :] * unit[:, :, None], -we[:, None, :] * unit[:, :, None]])
+            cross_vals = cross_vals.reshape(-1, extra.shape[1])
+            cross = np.stack(
+                [np.bincount(self.grad_index, cross_vals[:, c], minlength=n2) for c in range(extra.shape[1])],
+                axis=1,
+            )
+            normal[:n2, n2:] = cross
+            normal[n2:, :n2] = cross.T
+            normal[n2:, n2:] = we.T @ extra
+            grad[n2:] = we.T @ resid
+        return normal, grad
+
+
+def normal_equations(pos, pairs, unit, extra, weights, resid):
+    """``J^T W J`` and ``J^T W r`` for one linearisation point (see :class:`NormalAssembler`)."""
+    return NormalAssembler(len(pos), pairs, extra)(unit, weights, resid)
 
 
 def fit(
@@ -163,7 +178,7 @@ def fit(
     bias_nodes: tuple[int, ...] = (),
     drop: set[tuple[int, int]] | None = None,
     max_iterations: int = 30,
-    tolerance: float = 1e-5,
+    tolerance: float = 1e-4,
     solver: Solver = Solver.NUMPY,
 ) -> Fit:
     """Fit positions (and optionally a common offset and per-node biases) to measured ranges.
@@ -230,7 +245,8 @@ def fit(
         weights = robust_weights((measured - pred) / scale, loss)
     else:
         theta, weights, iterations = _gauss_newton(
-            predict, lp, extra, theta, measured, scale, loss, max_iterations, tolerance
+            predict, NormalAssembler(len(nodes), lp, extra), theta, measured, scale, loss, max_iterations,
+            tolerance,
         )
         pred = predict(theta)[0]
     positions = np.full((n, 2), np.nan)
@@ -251,7 +267,7 @@ def _robust_cost(resid, scale, loss):
     return float(np.sum(np.log1p(z**2)))
 
 
-def _gauss_newton(predict, pairs, extra, theta, measured, scale, loss, max_iterations, tolerance):
+def _gauss_newton(predict, assemble, theta, measured, scale, loss, max_iterations, tolerance):
     """Damped Gauss-Newton with IRLS weights and step halving on the robust cost."""
     pred, pos, unit = predict(theta)
     resid = measured - pred
@@ -259,8 +275,8 @@ def _gauss_newton(predict, pairs, extra, theta, measured, scale, loss, max_itera
     weights = robust_weights(resid / scale, loss)
     it = 0
     for it in range(1, max_iterations + 1):  # noqa: B007
-        normal, grad = normal_equations(pos, pairs, unit, extra, weights, resid)
-        normal[np.diag_indices_from(normal)] += 1e-9 * np.trace(normal) / len(theta) + 1e-12
+        normal, grad = assemble(unit, weights, resid)
+        normal.flat[:: len(theta) + 1] += 1e-9 * np.trace(normal) / len(theta) + 1e-12
         step = np.linalg.solve(normal, grad)
         for _ in range(6):
             trial = theta + step

@@ -1,0 +1,285 @@
+"""The ``uwb-swarm`` command line: one parser per subcommand, thin runners over the library.
+
+Known errors (bad input files, bad options) become one line on stderr and exit code 2; nothing here
+does estimation work itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from importlib import resources
+from pathlib import Path
+
+from agent.estimation import AUTO, EstimationError, EstimatorConfig, Loss, Method
+
+log = logging.getLogger("uwb_swarm")
+
+BUNDLED_LOG = "tiers-uwb-relloc-case4"
+"""Folder of the bundled real recording (TIERS UWB dataset, case 4 test1, MIT licence)."""
+
+
+def bundled_path(*parts: str) -> Path:
+    """Path of a file shipped with the package (the bundled real recording)."""
+    return Path(str(resources.files("sim_harness").joinpath("data", *parts)))
+
+
+class CliError(Exception):
+    """A problem the user can fix: printed as one line, exit code 2."""
+
+
+def _offset(value: str) -> float | str:
+    if value == AUTO:
+        return AUTO
+    try:
+        return float(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected metres or 'auto', got {value!r}") from exc
+
+
+def _positive(value: str) -> float:
+    try:
+        number = float(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected a number, got {value!r}") from exc
+    if not number > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {value!r}")
+    return number
+
+
+def add_estimator_options(parser: argparse.ArgumentParser) -> None:
+    """Options shared by every command that estimates frames."""
+    group = parser.add_argument_group("estimation")
+    group.add_argument(
+        "--method", choices=[m.value for m in Method], default=Method.MLAT_REFINE.value,
+        help="mlat: the paper's multilateration and dispersion test; mlat+refine (default): least squares "
+        "with a per-node bias test; gd: the paper's gradient-descent baseline",
+    )
+    group.add_argument("--period", type=_positive, default=0.1, help="frame period in seconds (default 0.1)")
+    group.add_argument(
+        "--max-age", type=_positive, default=0.5,
+        help="use a pair's latest range while it is at most this old, seconds (default 0.5)",
+    )
+    group.add_argument(
+        "--sigma", type=_positive, default=None,
+        help="range noise standard deviation in metres (default: estimated from each frame)",
+    )
+    group.add_argument(
+        "--range-offset", type=_offset, default=0.0,
+        help="common range offset in metres subtracted from every range, or 'auto' to estimate it "
+        "(uncalibrated antenna delays read long on every pair); default 0",
+    )
+    group.add_argument(
+        "--loss", choices=[x.value for x in Loss], default=Loss.HUBER.value,
+        help="robust loss of the final refinement (default huber)",
+    )
+    group.add_argument(
+        "--false-alarm", type=_positive, default=1e-3,
+        help="per-frame false-exclusion probability of the node-bias test (default 0.001)",
+    )
+
+
+def estimator_config(args: argparse.Namespace) -> EstimatorConfig:
+    """The estimator configuration the shared options describe."""
+    return EstimatorConfig(
+        method=Method(args.method), sigma=args.sigma, range_offset=args.range_offset,
+        loss=Loss(args.loss), false_alarm=args.false_alarm,
+    )
+
+
+def frame_config(args: argparse.Namespace):
+    """Frame timing and estimator configuration from the shared options."""
+    from agent.tracker import FrameConfig
+
+    return FrameConfig(period_s=args.period, max_age_s=args.max_age, estimator=estimator_config(args))
+
+
+# ----------------------------------------------------------------------------------------------- replay
+
+
+def _progress(total_label: str, enabled: bool):
+    if not enabled:
+        return None, lambda: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=0, unit="frame", desc=total_label, leave=False, file=sys.stderr)
+
+    def update(done: int, total: int) -> None:
+        if bar.total != total:
+            bar.total = total
+        bar.n = done
+        bar.refresh() if done % 50 == 0 or done == total else None
+
+    return update, bar.close
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    from agent.replay import ReplaySummary, replay
+    from protocol.logs import FrameWriter, LogError, read_ranges
+
+    source = Path(args.input) if args.input else bundled_path(BUNDLED_LOG, "test1")
+    try:
+        rlog = read_ranges(source, topic_pattern=args.topic) if args.topic else read_ranges(source)
+    except LogError as exc:
+        raise CliError(str(exc)) from exc
+    summary = ReplaySummary(str(source), nodes=rlog.ids, bad_rows=dict(rlog.bad))
+    update, close = _progress("replay", not args.quiet and sys.stderr.isatty())
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with FrameWriter(out) as writer:
+            for record in replay(rlog, frame_config(args), progress=update):
+                writer.write(record)
+                summary.add(record)
+    finally:
+        close()
+    print(summary.format())
+    print(f"wrote {summary.frames} frames to {out}")
+    return 0
+
+
+def add_replay(sub) -> None:
+    p = sub.add_parser(
+        "replay", help="estimate frames over a recorded range log",
+        description="Replay a range log (CSV per formats.md, or a ROS 2 bag directory whose sensor_msgs/Range "
+        "topics carry pairwise ranges) and write one estimate per frame as JSON lines. Without INPUT, the "
+        "bundled real recording (8 static TurtleBots, TIERS dataset) is replayed.",
+    )
+    p.add_argument("input", nargs="?", help="ranges.csv, a ROS 2 bag directory or .db3 file")
+    p.add_argument("--out", default="frames.jsonl", help="output JSON-lines file (default frames.jsonl)")
+    p.add_argument(
+        "--topic", default=None,
+        help="regular expression with named groups src and dst selecting range topics in a bag "
+        r"(default ^/uwb/tof/n_(?P<src>[^/]+)/n_(?P<dst>[^/]+)/distance$)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_estimator_options(p)
+    p.set_defaults(run=run_replay)
+
+
+# ------------------------------------------------------------------------------------------- simulate
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    from sim_harness.scenarios import get_scenario
+    from sim_harness.simulate import simulate, write_run
+
+    try:
+        scenario = get_scenario(args.scenario)
+    except (KeyError, ValueError) as exc:
+        raise CliError(str(exc.args[0] if exc.args else exc)) from exc
+    if args.duration is not None:
+        import dataclasses
+
+        scenario = dataclasses.replace(scenario, duration_s=args.duration)
+    result = simulate(scenario, args.seed)
+    out = write_run(result, Path(args.out))
+    print(f"scenario {scenario.name} (seed {args.seed}): wrote {out}")
+    return 0
+
+
+def add_simulate(sub) -> None:
+    p = sub.add_parser(
+        "simulate", help="simulate a named scenario and write its range log, truth and labels",
+        description="Simulate robots in an arena ranging over a DW1000-style radio model with injected "
+        "faults, and write ranges.csv, truth.csv, labels.csv (formats.md) plus observability.csv, "
+        "links.csv and meta.json to DIR.",
+    )
+    p.add_argument("--scenario", default="paper-like", help="scenario name (default paper-like)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--duration", type=_positive, default=None, help="override the scenario's duration (s)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(run=run_simulate)
+
+
+# ---------------------------------------------------------------------------------------------- score
+
+
+def run_score(args: argparse.Namespace) -> int:
+    import json
+
+    from protocol.logs import LogError
+    from sim_harness.score import ScoreError, format_table, score_run
+
+    try:
+        score = score_run(Path(args.dir), Path(args.frames), sigma=args.sigma)
+    except (LogError, ScoreError, FileNotFoundError) as exc:
+        raise CliError(str(exc)) from exc
+    if args.json:
+        print(json.dumps(score.to_dict(), indent=2))
+    else:
+        print(format_table(score))
+    return 0
+
+
+def add_score(sub) -> None:
+    p = sub.add_parser(
+        "score", help="score estimated frames against a simulated or recorded run",
+        description="Score frames.jsonl against DIR/truth.csv and DIR/labels.csv: the paper's classes on "
+        "fault frames, false alarms, detection latency, honest nodes' position error after rigid alignment "
+        "(and over the Cramer-Rao bound), ROC AUC, and detection by observability of the fault.",
+    )
+    p.add_argument("dir", help="run directory with truth.csv and labels.csv")
+    p.add_argument("frames", help="frames.jsonl to score")
+    p.add_argument("--sigma", type=_positive, default=None, help="range noise for the CRB (default meta.json)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(run=run_score)
+
+
+# ---------------------------------------------------------------------------------------------- bench
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    from agent import bench
+
+    return bench.main(args)
+
+
+def add_bench(sub) -> None:
+    p = sub.add_parser(
+        "bench", help="benchmarks that print a table",
+        description="estimation: median per-frame time per method for N = 4..64 nodes, and the speed-up over "
+        "a straightforward implementation (Python loops over layouts, scipy least squares with numeric "
+        "derivatives) measured in the same run.",
+    )
+    p.add_argument("what", nargs="?", default="estimation", choices=["estimation"], help="what to benchmark")
+    p.add_argument("--sizes", default="4,8,16,32,64", help="comma-separated node counts")
+    p.add_argument("--frames", type=int, default=30, help="frames per size and method (default 30)")
+    p.set_defaults(run=run_bench)
+
+
+# ----------------------------------------------------------------------------------------------- main
+
+COMMANDS: tuple[Callable, ...] = (add_replay, add_simulate, add_score, add_bench)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="uwb-swarm",
+        description="Infrastructure-free UWB relative localization for robot swarms, with detection and "
+        "exclusion of nodes whose ranging has gone wrong.",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in COMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
+    try:
+        return int(args.run(args) or 0)
+    except (CliError, EstimationError) as exc:
+        print(f"uwb-swarm {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,508 @@
+"""A simulated UWB transceiver network that turns true distances into measured ranges.
+
+:class:`SimulatedRadio` is sans-IO: it owns no clock and no sockets. The caller passes the true time and
+the true positions; the radio runs one TDMA ranging round over every unordered pair and returns
+:class:`protocol.types.RangeMeasurement` values. Each range is produced the way hardware produces it:
+the six DW1000 timestamps of the exchange are synthesised from the true distance, each node's clock
+(counter offset, crystal drift), its physical antenna delays, receive-timestamp noise, non-line-of-sight
+detours and injected faults (:mod:`firmware.faults`), then the range is computed from those timestamps
+with the TWR formula and the antenna delays the firmware believes (:mod:`firmware.twr`). Noise is never
+added to the distance directly.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from firmware.faults import (
+    Fault,
+    GarbageOutput,
+    LinkFault,
+    ReplyTimingFault,
+    SilentNode,
+    fault_labels,
+    fault_nodes,
+)
+from firmware.twr import (
+    METRES_PER_TICK,
+    SPEED_OF_LIGHT,
+    SS_NOISE_GAIN,
+    AntennaDelay,
+    FirmwareError,
+    NodeClock,
+    TwrScheme,
+    ds_noise_gain,
+    synthesize_exchange,
+    twr_distance,
+)
+from protocol.types import MAX_RANGE_M, RangeMeasurement, is_valid_node_id
+
+
+class RadioConfigError(FirmwareError, ValueError):
+    """A radio configuration, node list or fault list is invalid."""
+
+
+class RadioError(FirmwareError, ValueError):
+    """A radio call got bad input (e.g. a missing or non-finite position)."""
+
+
+@dataclass(frozen=True)
+class RadioConfig:
+    """How the simulated radios behave. Defaults model calibrated DWM1001-class modules in line of sight."""
+
+    scheme: TwrScheme = TwrScheme.DS_TWR
+    """Two-way-ranging exchange every pair uses."""
+    round_rate_hz: float = 10.0
+    """Ranging rounds per second; the measurements of one round are spread evenly over its period."""
+    reply_delay_s: float = 300e-6
+    """Responder turnaround, poll reception to response transmission, in the responder's own time."""
+    final_delay_s: float = 300e-6
+    """Initiator turnaround, response reception to final transmission (double-sided only)."""
+    range_noise_m: float = 0.07
+    """Standard deviation of the line-of-sight range error in metres. The receive-timestamp noise is
+    derived from it for the scheme and delays in use (:attr:`rx_noise_ticks`)."""
+    clock_drift_ppm: float = 10.0
+    """Each node's crystal error is drawn uniformly from ``[-clock_drift_ppm, +clock_drift_ppm]``."""
+    antenna_delay_ticks: float = 16436.0
+    """Nominal antenna delay of each path (transmit and receive), ticks: the DW1000 default value."""
+    antenna_delay_spread_ticks: float = 20.0
+    """Unit-to-unit standard deviation of each physical path delay around its mean, ticks (one tick of
+    delay on one path is ``METRES_PER_TICK / 2``, about 2.3 mm of range)."""
+    uncalibrated_offset_m: float = 0.5
+    """Mean range offset when the firmware corrects with the nominal delay: the physical delays exceed
+    the nominal one by ``uncalibrated_offset_m / (2 * METRES_PER_TICK)`` ticks per path on average."""
+    antenna_delays_calibrated: bool = True
+    """True: each node's firmware knows its own delays up to :attr:`calibration_residual_ticks`.
+    False: every node corrects with the nominal delay, leaving a common offset of about
+    :attr:`uncalibrated_offset_m` plus a per-pair spread."""
+    calibration_residual_ticks: float = 1.0
+    """Standard deviation of the calibrated delay's error per path, ticks."""
+    nlos_rate_hz: float = 0.0
+    """Rate at which an eligible line-of-sight link enters non-line-of-sight (per link per second);
+    0 disables NLOS. Initial states are drawn from the stationary distribution."""
+    nlos_mean_duration_s: float = 3.0
+    """Mean time a link stays in NLOS once entered (exponential dwell); ``math.inf`` for permanently."""
+    nlos_bias_mean_m: float = 0.3
+    """Mean of the positive range bias of one NLOS episode, metres (gamma distributed)."""
+    nlos_bias_std_m: float = 0.1
+    """Standard deviation of the NLOS bias across episodes, metres; the bias is fixed within one."""
+    nlos_nodes: frozenset[str] | None = None
+    """Links eligible for NLOS: ``None`` for every link, else only links touching one of these nodes."""
+    dropout_probability: float = 0.0
+    """Probability that one exchange fails and yields no measurement."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.scheme, TwrScheme):
+            raise RadioConfigError(f"RadioConfig.scheme must be a TwrScheme, got {self.scheme!r}")
+        positive = {
+            "round_rate_hz": self.round_rate_hz,
+            "reply_delay_s": self.reply_delay_s,
+            "final_delay_s": self.final_delay_s,
+            "nlos_mean_duration_s": self.nlos_mean_duration_s,
+        }
+        for name, value in positive.items():
+            if not value > 0:
+                raise RadioConfigError(f"RadioConfig.{name} must be positive, got {value}")
+        for name in ("reply_delay_s", "final_delay_s"):
+            if getattr(self, name) > 0.1:
+                raise RadioConfigError(f"RadioConfig.{name} must be at most 0.1 s, got {getattr(self, name)}")
+        non_negative = {
+            "range_noise_m": self.range_noise_m,
+            "clock_drift_ppm": self.clock_drift_ppm,
+            "antenna_delay_ticks": self.antenna_delay_ticks,
+            "antenna_delay_spread_ticks": self.antenna_delay_spread_ticks,
+            "calibration_residual_ticks": self.calibration_residual_ticks,
+            "nlos_rate_hz": self.nlos_rate_hz,
+            "nlos_bias_mean_m": self.nlos_bias_mean_m,
+            "nlos_bias_std_m": self.nlos_bias_std_m,
+        }
+        for name, value in non_negative.items():
+            if not (value >= 0 and math.isfinite(value)):
+                raise RadioConfigError(f"RadioConfig.{name} must be finite and >= 0, got {value}")
+        if not math.isfinite(self.uncalibrated_offset_m):
+            raise RadioConfigError(
+                f"RadioConfig.uncalibrated_offset_m must be finite, got {self.uncalibrated_offset_m}"
+            )
+        if self.clock_drift_ppm > 1000:
+            raise RadioConfigError(
+                f"RadioConfig.clock_drift_ppm must be at most 1000, got {self.clock_drift_ppm}"
+            )
+        if not 0.0 <= self.dropout_probability <= 1.0:
+            raise RadioConfigError(
+                f"RadioConfig.dropout_probability must be in [0, 1], got {self.dropout_probability}"
+            )
+        if self.nlos_nodes is not None:
+            if isinstance(self.nlos_nodes, str):
+                raise RadioConfigError(
+                    "RadioConfig.nlos_nodes must be a set of node ids, got a single string"
+                )
+            nodes = frozenset(self.nlos_nodes)
+            bad = sorted(repr(n) for n in nodes if not is_valid_node_id(n))
+            if bad:
+                raise RadioConfigError(f"RadioConfig.nlos_nodes has invalid node ids: {', '.join(bad)}")
+            object.__setattr__(self, "nlos_nodes", nodes)
+
+    @property
+    def round_period_s(self) -> float:
+        """Seconds per ranging round."""
+        return 1.0 / self.round_rate_hz
+
+    @property
+    def rx_noise_ticks(self) -> float:
+        """Standard deviation of each receive timestamp's noise, ticks, giving :attr:`range_noise_m`."""
+        gain = (
+            SS_NOISE_GAIN
+            if self.scheme is TwrScheme.SS_TWR
+            else ds_noise_gain(self.reply_delay_s, self.final_delay_s)
+        )
+        return self.range_noise_m / METRES_PER_TICK / gain
+
+    @property
+    def antenna_delay_bias_ticks(self) -> float:
+        """Mean excess of each physical path delay over the nominal one, ticks."""
+        return self.uncalibrated_offset_m / (2.0 * METRES_PER_TICK)
+
+
+@dataclass
+class _NlosState:
+    """Per-pair non-line-of-sight state, arrays of shape ``(P,)`` over the radio's pair list."""
+
+    eligible: NDArray[np.bool_]
+    active: NDArray[np.bool_]
+    bias_m: NDArray[np.float64]
+    last_t: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
+
+
+class SimulatedRadio:
+    """The transceivers of a set of nodes, ranging pairwise over a shared simulated channel.
+
+    Node properties (clock offset and drift, physical and configured antenna delays) are drawn once from
+    ``seed``; each call draws its noise from the same generator, so equal seeds and equal call sequences
+    give equal output.
+    """
+
+    def __init__(
+        self,
+        ids: Sequence[str],
+        config: RadioConfig | None = None,
+        faults: Iterable[Fault] = (),
+        seed: int = 0,
+    ) -> None:
+        self._ids: tuple[str, ...] = tuple(ids)
+        if len(self._ids) < 2:
+            raise RadioConfigError(f"a radio network needs at least two nodes, got {len(self._ids)}")
+        bad = [repr(i) for i in self._ids if not is_valid_node_id(i)]
+        if bad:
+            raise RadioConfigError(f"invalid node ids: {', '.join(bad)}")
+        if len(set(self._ids)) != len(self._ids):
+            raise RadioConfigError(f"duplicate node ids in {self._ids}")
+        self._config = config if config is not None else RadioConfig()
+        if not isinstance(self._config, RadioConfig):
+            raise RadioConfigError(f"config must be a RadioConfig, got {type(self._config).__name__}")
+        self._index = {node: k for k, node in enumerate(self._ids)}
+        self._faults: tuple[Fault, ...] = tuple(faults)
+        for fault in self._faults:
+            if not isinstance(fault, ReplyTimingFault | LinkFault | SilentNode | GarbageOutput):
+                raise RadioConfigError(f"unknown fault type {type(fault).__name__}")
+            missing = [n for n in fault_nodes(fault) if n not in self._index]
+            if missing:
+                raise RadioConfigError(f"{fault!r} names nodes not in the network: {missing}")
+        cfg = self._config
+        if cfg.nlos_nodes is not None:
+            missing = sorted(n for n in cfg.nlos_nodes if n not in self._index)
+            if missing:
+                raise RadioConfigError(f"RadioConfig.nlos_nodes names nodes not in the network: {missing}")
+
+        n = len(self._ids)
+        self._rng = np.random.default_rng(seed)
+        rng = self._rng
+        self._clock_offset = rng.uniform(0.0, float(1 << 40), n)
+        self._drift_ppm = rng.uniform(-cfg.clock_drift_ppm, cfg.clock_drift_ppm, n)
+        mean_delay = cfg.antenna_delay_ticks + cfg.antenna_delay_bias_ticks
+        self._true_tx = mean_delay + cfg.antenna_delay_spread_ticks * rng.standard_normal(n)
+        self._true_rx = mean_delay + cfg.antenna_delay_spread_ticks * rng.standard_normal(n)
+        residual_tx = cfg.calibration_residual_ticks * rng.standard_normal(n)
+        residual_rx = cfg.calibration_residual_ticks * rng.standard_normal(n)
+        if cfg.antenna_delays_calibrated:
+            self._cfg_tx = self._true_tx + residual_tx
+            self._cfg_rx = self._true_rx + residual_rx
+        else:
+            self._cfg_tx = np.full(n, cfg.antenna_delay_ticks)
+            self._cfg_rx = np.full(n, cfg.antenna_delay_ticks)
+
+        iu, ju = np.triu_indices(n, k=1)
+        self._pair_i = iu.astype(np.int64)
+        self._pair_j = ju.astype(np.int64)
+        self._pair_index = np.full((n, n), -1, dtype=np.int64)
+        self._pair_index[iu, ju] = np.arange(iu.size)
+        self._pair_index[ju, iu] = np.arange(iu.size)
+        if cfg.nlos_nodes is None:
+            eligible = np.ones(iu.size, dtype=bool)
+        else:
+            marked = np.zeros(n, dtype=bool)
+            marked[[self._index[x] for x in cfg.nlos_nodes]] = True
+            eligible = marked[iu] | marked[ju]
+        self._nlos = _NlosState(
+            eligible=eligible & (cfg.nlos_rate_hz > 0),
+            active=np.zeros(iu.size, dtype=bool),
+            bias_m=np.zeros(iu.size),
+            last_t=np.full(iu.size, np.nan),
+        )
+        self._round_index = 0
+
+        self._reply_faults = [
+            (self._index[f.node], f) for f in self._faults if isinstance(f, ReplyTimingFault)
+        ]
+        self._link_faults = [
+            (int(self._pair_index[self._index[f.a], self._index[f.b]]), f)
+            for f in self._faults
+            if isinstance(f, LinkFault)
+        ]
+        self._silent = [(self._index[f.node], f) for f in self._faults if isinstance(f, SilentNode)]
+        self._garbage = [(self._index[f.node], f) for f in self._faults if isinstance(f, GarbageOutput)]
+
+    @property
+    def ids(self) -> tuple[str, ...]:
+        """The node ids, in the order pairs are scheduled."""
+        return self._ids
+
+    @property
+    def config(self) -> RadioConfig:
+        """The configuration in use."""
+        return self._config
+
+    @property
+    def faults(self) -> tuple[Fault, ...]:
+        """The injected faults."""
+        return self._faults
+
+    @property
+    def pairs(self) -> tuple[tuple[str, str], ...]:
+        """Every unordered pair ``(ids[i], ids[j])`` with ``i < j``, in TDMA order."""
+        return tuple((self._ids[i], self._ids[j]) for i, j in zip(self._pair_i, self._pair_j, strict=True))
+
+    def clock_drift_ppm(self) -> dict[str, float]:
+        """Each node's crystal error in ppm (truth, for diagnostics)."""
+        return {node: float(d) for node, d in zip(self._ids, self._drift_ppm, strict=True)}
+
+    def antenna_offset_m(self, a: str, b: str) -> float:
+        """The range offset the antenna-delay miscalibration of ``a`` and ``b`` adds to their link, metres."""
+        ia, ib = self._node(a), self._node(b)
+        excess = (
+            self._true_tx[ia] + self._true_rx[ia] - self._cfg_tx[ia] - self._cfg_rx[ia]
+            + self._true_tx[ib] + self._true_rx[ib] - self._cfg_tx[ib] - self._cfg_rx[ib]
+        )  # fmt: skip
+        return float(excess * METRES_PER_TICK / 2.0)
+
+    def nlos_links(self) -> frozenset[tuple[str, str]]:
+        """Links in non-line-of-sight as of their latest measurement, as sorted id pairs (truth)."""
+        return frozenset(self._sorted_pair(int(p)) for p in np.flatnonzero(self._nlos.active))
+
+    def nlos_bias_m(self) -> dict[tuple[str, str], float]:
+        """The current NLOS bias of every link in NLOS, metres, keyed by sorted id pair (truth)."""
+        return {
+            self._sorted_pair(int(p)): float(self._nlos.bias_m[p]) for p in np.flatnonzero(self._nlos.active)
+        }
+
+    def fault_labels(self, t: float) -> frozenset[str]:
+        """:func:`firmware.faults.fault_labels` over this radio's faults."""
+        return fault_labels(self._faults, t)
+
+    def ranging_round(self, t: float, positions: Mapping[str, NDArray[np.float64]]) -> list[RangeMeasurement]:
+        """Run one TDMA round over every unordered pair and return the measurements that succeeded.
+
+        Args:
+            t: true start time of the round, seconds. Pair ``k`` (in :attr:`pairs` order) is measured at
+                ``t + k * round_period_s / len(pairs)``, which is the measurement's ``t``.
+            positions: true position of every node, each a ``(2,)`` or ``(3,)`` array (one dimension for
+                all), metres; extra entries are ignored. Positions are taken as constant over the round.
+
+        The lower-index node of a pair initiates in even rounds and the higher-index one in odd rounds.
+        Dropped exchanges and exchanges with a silent node are absent from the list.
+        """
+        if not math.isfinite(t):
+            raise RadioError(f"round time must be finite, got {t}")
+        xyz = self._positions_array(positions)
+        n_pairs = self._pair_i.size
+        times = t + np.arange(n_pairs) * (self._config.round_period_s / n_pairs)
+        if self._round_index % 2 == 0:
+            init, resp = self._pair_i, self._pair_j
+        else:
+            init, resp = self._pair_j, self._pair_i
+        self._round_index += 1
+        distance = np.linalg.norm(xyz[self._pair_i] - xyz[self._pair_j], axis=1)
+        pair = np.arange(n_pairs)
+        ranges, keep = self._exchange(times, init, resp, pair, distance)
+        ids = self._ids
+        return [
+            RangeMeasurement(tk, ids[i], ids[j], r)
+            for tk, i, j, r, k in zip(
+                times.tolist(), init.tolist(), resp.tolist(), ranges.tolist(), keep.tolist(), strict=True
+            )
+            if k
+        ]
+
+    def measure(self, t: float, src: str, dst: str, distance_m: float) -> RangeMeasurement | None:
+        """One exchange initiated by ``src`` towards ``dst`` at true time ``t`` over ``distance_m``.
+
+        Returns ``None`` when the exchange drops out or a silent node takes part.
+        """
+        i, j = self._node(src), self._node(dst)
+        if i == j:
+            raise RadioError(f"a node cannot range to itself: {src!r}")
+        if not (math.isfinite(t) and math.isfinite(distance_m) and distance_m >= 0):
+            raise RadioError(
+                f"measure needs a finite time and a finite distance >= 0, got t={t}, d={distance_m}"
+            )
+        ranges, keep = self._exchange(
+            np.array([float(t)]),
+            np.array([i]),
+            np.array([j]),
+            np.array([self._pair_index[i, j]]),
+            np.array([float(distance_m)]),
+        )
+        return RangeMeasurement(float(t), src, dst, float(ranges[0])) if keep[0] else None
+
+    # -- internals ---------------------------------------------------------------------------------------
+
+    def _node(self, node: str) -> int:
+        try:
+            return self._index[node]
+        except KeyError:
+            raise RadioError(f"unknown node id {node!r}; the network has {list(self._ids)}") from None
+
+    def _sorted_pair(self, p: int) -> tuple[str, str]:
+        a, b = self._ids[self._pair_i[p]], self._ids[self._pair_j[p]]
+        return (a, b) if a <= b else (b, a)
+
+    def _positions_array(self, positions: Mapping[str, NDArray[np.float64]]) -> NDArray[np.float64]:
+        rows = []
+        for node in self._ids:
+            if node not in positions:
+                raise RadioError(f"no position given for node {node!r}")
+            try:
+                row = np.asarray(positions[node], dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise RadioError(f"position of node {node!r} is not numeric: {positions[node]!r}") from exc
+            if row.shape not in ((2,), (3,)) or not np.all(np.isfinite(row)):
+                raise RadioError(
+                    f"position of node {node!r} must be a finite (2,) or (3,) vector, got {row!r}"
+                )
+            rows.append(row)
+        dims = {r.shape for r in rows}
+        if len(dims) != 1:
+            raise RadioError("positions mix 2-D and 3-D vectors")
+        return np.stack(rows)
+
+    def _update_nlos(self, times: NDArray[np.float64], pair: NDArray[np.int64]) -> NDArray[np.float64]:
+        """Advance the NLOS chain of each pair to its measurement time; returns ``(M,)`` biases, metres."""
+        cfg, st = self._config, self._nlos
+        eligible = st.eligible[pair]
+        if not eligible.any():
+            return np.zeros(times.size)
+        rng = self._rng
+        u = rng.random(times.size)
+        new_bias = self._draw_nlos_bias(times.size)
+        last = st.last_t[pair]
+        first = np.isnan(last)
+        dt = np.where(first, 0.0, np.maximum(times - np.where(first, 0.0, last), 0.0))
+        rate_in = cfg.nlos_rate_hz
+        rate_out = 0.0 if math.isinf(cfg.nlos_mean_duration_s) else 1.0 / cfg.nlos_mean_duration_s
+        p_enter = 1.0 - np.exp(-rate_in * dt)
+        p_leave = 1.0 - np.exp(-rate_out * dt)
+        stationary = 1.0 if rate_out == 0.0 else rate_in / (rate_in + rate_out)
+        was = st.active[pair]
+        now = np.where(first, u < stationary, np.where(was, u >= p_leave, u < p_enter)) & eligible
+        entered = now & ~(was & ~first)
+        bias = np.where(entered, new_bias, st.bias_m[pair])
+        st.active[pair] = now
+        st.bias_m[pair] = np.where(now, bias, 0.0)
+        st.last_t[pair] = times
+        return st.bias_m[pair]
+
+    def _draw_nlos_bias(self, size: int) -> NDArray[np.float64]:
+        cfg = self._config
+        mean, std = cfg.nlos_bias_mean_m, cfg.nlos_bias_std_m
+        if mean == 0.0 or std == 0.0:
+            return np.full(size, mean)
+        shape = (mean / std) ** 2
+        return self._rng.gamma(shape, std * std / mean, size)
+
+    def _exchange(
+        self,
+        times: NDArray[np.float64],
+        init: NDArray[np.int64],
+        resp: NDArray[np.int64],
+        pair: NDArray[np.int64],
+        distance: NDArray[np.float64],
+    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """Simulate ``M`` exchanges; returns ``(M,)`` ranges in metres and a ``(M,)`` mask of successes."""
+        cfg, rng = self._config, self._rng
+        m = times.size
+
+        extra_m = self._update_nlos(times, pair)
+        for p, lf in self._link_faults:
+            sel = pair == p
+            if sel.any():
+                extra_m = extra_m + np.where(sel, lf.bias_at_times(times), 0.0)
+
+        err_init = np.zeros(m)
+        err_resp = np.zeros(m)
+        for node, rf in self._reply_faults:
+            as_init, as_resp = init == node, resp == node
+            if as_init.any() or as_resp.any():
+                ticks = rf.bias_at_times(times) * (2.0 / METRES_PER_TICK)  # 2 * bias / c, in ticks
+                err_init = err_init + np.where(as_init, ticks, 0.0)
+                err_resp = err_resp + np.where(as_resp, ticks, 0.0)
+
+        noise = rng.normal(0.0, cfg.rx_noise_ticks, (m, 3))
+        stamps = synthesize_exchange(
+            distance,
+            initiator_clock=NodeClock(self._clock_offset[init], self._drift_ppm[init]),
+            responder_clock=NodeClock(self._clock_offset[resp], self._drift_ppm[resp]),
+            start_s=times,
+            reply_delay_s=cfg.reply_delay_s,
+            final_delay_s=cfg.final_delay_s,
+            initiator_antenna=AntennaDelay(self._true_tx[init], self._true_rx[init]),
+            responder_antenna=AntennaDelay(self._true_tx[resp], self._true_rx[resp]),
+            extra_tof_s=extra_m / SPEED_OF_LIGHT,
+            rx_noise_ticks=noise,
+            initiator_rx_error_ticks=err_init,
+            responder_rx_error_ticks=err_resp,
+        )
+        ranges = np.asarray(
+            twr_distance(
+                stamps,
+                cfg.scheme,
+                initiator_antenna=AntennaDelay(self._cfg_tx[init], self._cfg_rx[init]),
+                responder_antenna=AntennaDelay(self._cfg_tx[resp], self._cfg_rx[resp]),
+            ),
+            dtype=np.float64,
+        ).reshape(m)
+
+        keep = rng.random(m) >= cfg.dropout_probability
+        for node, sf in self._silent:
+            keep &= ~(((init == node) | (resp == node)) & sf.active_at_times(times))
+
+        for node, gf in self._garbage:
+            hit = (
+                ((init == node) | (resp == node))
+                & gf.active_at_times(times)
+                & (rng.random(m) < gf.probability)
+            )
+            if hit.any():
+                ranges = np.where(hit, self._garbage_values(m), ranges)
+        return ranges, keep
+
+    def _garbage_values(self, size: int) -> NDArray[np.float64]:
+        """``(size,)`` garbage ranges: NaN, negative, or huge (above ``MAX_RANGE_M``), equally likely."""
+        rng = self._rng
+        kind = rng.integers(0, 3, size)
+        negative = -rng.uniform(0.01, 100.0, size)
+        huge = MAX_RANGE_M * 10.0 ** rng.uniform(0.5, 6.0, size)
+        return np.where(kind == 0, np.nan, np.where(kind == 1, negative, huge))
