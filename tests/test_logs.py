@@ -282,7 +282,7 @@ def test_read_rosbag_ranges_with_pattern_matching_nothing_should_raise_listing_t
 
 def test_bundled_bag_truth_should_match_the_derived_gt_csv():
     bag_truth = read_rosbag_truth(BAG)
-    csv_truth = read_truth(DATA / "gt.csv")
+    csv_truth = read_truth(DATA / "truth.csv")
     assert bag_truth.ids == csv_truth.ids == tuple(str(k) for k in range(1, 8))
     assert bag_truth.dims == csv_truth.dims == 3
     for node in csv_truth.ids:
