@@ -22,7 +22,7 @@ from enum import Enum, unique
 from functools import lru_cache
 
 import numpy as np
-from scipy.stats import norm
+from scipy.stats import chi2, norm
 
 from .detect import dispersion_scores, node_bias_test, realign_without, robust_sigma
 from .errors import EstimationError
@@ -74,6 +74,8 @@ class EstimatorConfig:
     """Least-squares implementation."""
     min_baseline: float = 0.5
     """Shortest base pair used for layouts (metres)."""
+    candidates: int = 8
+    """``mlat+refine``: nodes tested with an exact refit when a frame looks anomalous."""
     max_bases: int | None = None
     """Layouts used to start ``mlat+refine`` (None: 3 N best-conditioned bases)."""
     mlat_error_threshold: float = 3.0
@@ -317,7 +319,12 @@ def _estimate_refine(dist, ids, config, init) -> Estimate:
             solver=config.solver,
         )
 
-    def fault_free_bias(nodes, node, x0):
+    def fault_free_bias(nodes, node, x0, offset_now):
+        # Re-place the candidate against the others with a free bias first: the fault-free fit has
+        # moved it to absorb its bias, and a joint fit from there can stall in a local minimum.
+        x0 = x0.copy()
+        placed, bias = _place_with_bias(dist, x0, node, offset_now, x0[node])
+        x0[node] = placed
         return fit(
             dist,
             x0,
@@ -326,6 +333,7 @@ def _estimate_refine(dist, ids, config, init) -> Estimate:
             loss=Loss.LINEAR,
             offset=offset_arg,
             bias_nodes=(node,),
+            bias_init=None if bias is None else (bias,),
             solver=config.solver,
         )
 
@@ -337,17 +345,21 @@ def _estimate_refine(dist, ids, config, init) -> Estimate:
     excluded: list[int] = []
     flagged: set[tuple[int, int]] = set()
     guesses: dict[int, np.ndarray] = {}
-    for round_ in range(_default_max_exclusions(n, config) + 1):
-        test = node_bias_test(result, sigma, auto)
-        z = np.abs(np.nan_to_num(test.z))
+    limit = _default_max_exclusions(n, config)
+    for _ in range(limit + 1):
+        z = np.abs(np.nan_to_num(node_bias_test(result, sigma, auto).z))
         z[excluded] = 0.0
-        if round_ == 0:
-            scores = z.copy()
-        else:
+        dof = len(result.pairs) - (2 * len(result_nodes(result)) - 3) - int(auto)
+        suspicious = dof > 0 and result.rss / sigma**2 > rss_threshold(dof, config.false_alarm)
+        if len(excluded) >= limit or not (suspicious or z.max(initial=0.0) > threshold):
             scores = np.where(np.isin(np.arange(n), excluded), scores, z)
-        if len(excluded) >= _default_max_exclusions(n, config) or z.max(initial=0.0) <= threshold:
             break
-        worst, node_fit = _best_node_hypothesis(z, threshold, result, fault_free_bias)
+        # The linearised test ranks the candidates; exact refits with each candidate's own bias decide,
+        # since a node at the edge can hide its bias from the linearisation by moving outward.
+        worst, node_fit, z = _best_node_hypothesis(z, result, fault_free_bias, sigma, config.candidates)
+        scores = np.where(np.isin(np.arange(n), excluded), scores, z)
+        if worst is None or z[worst] <= threshold:
+            break
         worst_links = _worst_links(result, worst, config.link_tolerance)
         link_fit = fault_free(result_nodes(result), drop=flagged | worst_links, x0=result.positions)
         mine = (node_fit.pairs == worst).any(1)
@@ -390,15 +402,27 @@ def _estimate_refine(dist, ids, config, init) -> Estimate:
     )
 
 
-def _best_node_hypothesis(z, threshold, result, fault_free_bias, candidates=3):
-    """Among the nodes above threshold, the one whose own bias explains the most (exact refits)."""
-    order = [int(k) for k in np.argsort(-z)[:candidates] if z[k] > threshold]
-    best = None
-    for k in order:
-        trial = fault_free_bias(result_nodes(result), k, result.positions)
-        if best is None or trial.rss < best[1].rss:
+def _best_node_hypothesis(z, result, fault_free_bias, sigma, candidates):
+    """Exact likelihood-ratio test of the ``candidates`` nodes ranked highest by the linearised test.
+
+    Returns the node whose own bias explains the most, its fit, and ``z`` with the exact signed-root
+    likelihood ratios filled in for the candidates.
+    """
+    z = z.copy()
+    best = (None, None)
+    nodes = result_nodes(result)
+    for k in [int(k) for k in np.argsort(-z)[:candidates] if z[k] > 0]:
+        trial = fault_free_bias(nodes, k, result.positions, result.offset)
+        z[k] = float(np.sqrt(max(result.rss - trial.rss, 0.0)) / sigma)
+        if best[1] is None or trial.rss < best[1].rss:
             best = (k, trial)
-    return best
+    return best[0], best[1], z
+
+
+@lru_cache(maxsize=1024)
+def rss_threshold(dof: int, false_alarm: float) -> float:
+    """Chi-square quantile that a fault-free frame's residual sum of squares (in sigma^2) exceeds rarely."""
+    return float(chi2.isf(false_alarm, dof))
 
 
 def result_nodes(result: Fit) -> list[int]:
@@ -412,24 +436,51 @@ def _worst_links(result: Fit, node: int, count: int) -> set[tuple[int, int]]:
     return {(int(result.pairs[k, 0]), int(result.pairs[k, 1])) for k in order}
 
 
+BIAS_GRID_M = np.linspace(-3.0, 3.0, 31)
+"""Range biases tried when placing one node with a bias of its own (metres)."""
+
+
 def _place_with_bias(dist, positions, node, offset, guess):
-    """Place one excluded node against fixed honest positions, with a free range bias of its own."""
+    """Place one node against fixed positions of the others, with a free range bias of its own.
+
+    The cost has local minima (a node can trade its bias for a position farther out), so every bias on
+    :data:`BIAS_GRID_M` is tried with a closed-form linear trilateration, and the best is refined by
+    Gauss-Newton over position and bias. Returns ``(position, bias)``; ``bias`` is None when the node
+    ranges to fewer than 3 placed nodes.
+    """
     others = np.isfinite(positions).all(1)
     others[node] = False
     peers = np.nonzero(others & np.isfinite(dist[node]))[0]
-    if len(peers) < 3 or not np.isfinite(guess).all():
+    if len(peers) < 3:
         return guess, None
     measured = dist[node, peers] - offset
     anchors = positions[peers]
-    x = np.array([guess[0], guess[1], 0.0])
-    for _ in range(20):
-        diff = x[:2] - anchors
-        d = np.linalg.norm(diff, axis=1)
-        unit = diff / np.maximum(d, 1e-9)[:, None]
-        jac = np.hstack([unit, np.ones((len(peers), 1))])
-        resid = measured - (d + x[2])
-        step, *_ = np.linalg.lstsq(jac, resid, rcond=None)
-        x = x + step
-        if np.max(np.abs(step)) < 1e-6:
-            break
+    # Linear trilateration for every bias at once: |x - a_i|^2 = r_i^2, differenced against anchor 0.
+    radii = np.clip(measured[None, :] - BIAS_GRID_M[:, None], 0.0, None)
+    lhs = 2.0 * (anchors[1:] - anchors[0])
+    rhs = (radii[:, :1] ** 2 - radii[:, 1:] ** 2) + (np.sum(anchors[1:] ** 2, 1) - np.sum(anchors[0] ** 2))
+    sol, *_ = np.linalg.lstsq(lhs, rhs.T, rcond=None)
+    cand = sol.T
+    resid = (
+        measured[None, :] - BIAS_GRID_M[:, None] - np.linalg.norm(cand[:, None, :] - anchors[None], axis=-1)
+    )
+    best = int(np.argmin(np.sum(resid**2, 1)))
+    starts = [np.array([*cand[best], BIAS_GRID_M[best]])]
+    if np.isfinite(guess).all():
+        starts.append(np.array([guess[0], guess[1], 0.0]))
+    results = []
+    for x in starts:
+        for _ in range(20):
+            diff = x[:2] - anchors
+            d = np.linalg.norm(diff, axis=1)
+            unit = diff / np.maximum(d, 1e-9)[:, None]
+            jac = np.hstack([unit, np.ones((len(peers), 1))])
+            r = measured - (d + x[2])
+            step, *_ = np.linalg.lstsq(jac, r, rcond=None)
+            x = x + step
+            if np.max(np.abs(step)) < 1e-6:
+                break
+        cost = float(np.sum((measured - np.linalg.norm(x[:2] - anchors, axis=1) - x[2]) ** 2))
+        results.append((cost, x))
+    cost, x = min(results, key=lambda item: item[0])
     return x[:2], float(x[2])

@@ -149,7 +149,9 @@ class NormalAssembler:
         grad[:n2] = np.bincount(self.grad_index, np.concatenate([wu, -wu]).ravel(), minlength=n2)
         if extra.shape[1]:
             we = weights[:, None] * extra
-            cross_vals = np.concatenate([we[:, None, :] * unit[:, :, None], -we[:, None, :] * unit[:, :, None]])
+            cross_vals = np.concatenate(
+                [we[:, None, :] * unit[:, :, None], -we[:, None, :] * unit[:, :, None]]
+            )
             cross_vals = cross_vals.reshape(-1, extra.shape[1])
             cross = np.stack(
                 [np.bincount(self.grad_index, cross_vals[:, c], minlength=n2) for c in range(extra.shape[1])],
@@ -177,6 +179,7 @@ def fit(
     offset: float | None = 0.0,
     bias_nodes: tuple[int, ...] = (),
     drop: set[tuple[int, int]] | None = None,
+    bias_init: tuple[float, ...] | None = None,
     max_iterations: int = 30,
     tolerance: float = 1e-4,
     solver: Solver = Solver.NUMPY,
@@ -192,6 +195,7 @@ def fit(
         offset: a known common range offset (subtracted), or None to estimate it.
         bias_nodes: node indices that get a free range bias each.
         drop: links (i, j), i < j, to leave out.
+        bias_init: start values of the biases of ``bias_nodes`` (default zeros).
         max_iterations, tolerance: stopping rule on the step norm (metres).
         solver: numpy Gauss-Newton/IRLS or scipy.optimize.least_squares (trust region reflective).
 
@@ -215,6 +219,8 @@ def fit(
     measured = dist[pairs[:, 0], pairs[:, 1]] - fixed_offset
     n_extra = int(estimate_offset) + len(bias_nodes)
     theta = np.concatenate([x0.ravel(), np.zeros(n_extra)])
+    if bias_init is not None:
+        theta[x0.size + int(estimate_offset) :] = bias_init
     n_pos = x0.size
 
     extra = _extra_columns(lp, len(bias_nodes), bias_index, estimate_offset)
@@ -245,7 +251,13 @@ def fit(
         weights = robust_weights((measured - pred) / scale, loss)
     else:
         theta, weights, iterations = _gauss_newton(
-            predict, NormalAssembler(len(nodes), lp, extra), theta, measured, scale, loss, max_iterations,
+            predict,
+            NormalAssembler(len(nodes), lp, extra),
+            theta,
+            measured,
+            scale,
+            loss,
+            max_iterations,
             tolerance,
         )
         pred = predict(theta)[0]
