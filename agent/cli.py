@@ -175,8 +175,8 @@ def run_simulate(args: argparse.Namespace) -> int:
 
         scenario = dataclasses.replace(scenario, duration_s=args.duration)
     result = simulate(scenario, args.seed)
-    out = write_run(result, Path(args.out))
-    print(f"scenario {scenario.name} (seed {args.seed}): wrote {out}")
+    files = write_run(result, Path(args.out))
+    print(f"scenario {scenario.name} (seed {args.seed}): wrote {files.directory}")
     return 0
 
 

@@ -59,10 +59,10 @@ class EstimatorConfig:
     """Most nodes excluded per frame; None allows floor((N - 1) / 3), keeping at least 5 nodes."""
     link_tolerance: int = 2
     """A node is not excluded when dropping this many of its worst links explains its evidence."""
-    link_margin: float = 4.0
+    link_margin: float = 2.0
     """A node is excluded only when one bias on all its links fits at most this much worse (in sigma^2 of
     residual sum of squares) than dropping its ``link_tolerance`` worst links."""
-    uniform_threshold: float = 3.5
+    uniform_threshold: float = 2.5
     """A node whose single bias leaves no link residual above this many sigma is a node fault."""
     link_threshold: float = 5.0
     """A link whose robust-fit residual exceeds this many sigma is reported as anomalous."""
@@ -360,15 +360,22 @@ def _estimate_refine(dist, ids, config, init) -> Estimate:
         scores = np.where(np.isin(np.arange(n), excluded), scores, z)
         if worst is None or z[worst] <= threshold:
             break
-        worst_links = _worst_links(result, worst, config.link_tolerance)
-        link_fit = fault_free(result_nodes(result), drop=flagged | worst_links, x0=result.positions)
-        mine = (node_fit.pairs == worst).any(1)
-        uniform = np.max(np.abs(node_fit.residuals[mine]), initial=0.0) <= config.uniform_threshold * sigma
-        if not uniform and node_fit.rss - link_fit.rss > config.link_margin * sigma**2:
-            # A few links explain the evidence better than one bias on all of the node's links:
+        link_explains = None
+        for count in range(1, config.link_tolerance + 1):
+            worst_links = _worst_links(result, worst, count)
+            link_fit = fault_free(result_nodes(result), drop=flagged | worst_links, x0=result.positions)
+            # Dropping k links costs k parameters, the node's bias one: the links win unless the bias
+            # fits clearly better, since one frame cannot tell a peripheral node's bias from k bad links.
+            if link_fit.rss + (count - 1) * config.link_margin * sigma**2 <= node_fit.rss + (
+                config.link_margin * sigma**2
+            ):
+                link_explains = (worst_links, link_fit)
+                break
+        if link_explains is not None:
+            # A few links explain the evidence as well as one bias on all of the node's links:
             # a link fault (e.g. NLOS), not a node fault.
-            flagged |= worst_links
-            result = link_fit
+            flagged |= link_explains[0]
+            result = link_explains[1]
             continue
         excluded.append(worst)
         guesses[worst] = result.positions[worst].copy()

@@ -1,0 +1,293 @@
+"""The estimation core: exact recovery, detection in observable frames, false alarms, edge cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agent.estimation import (
+    EstimationError,
+    EstimatorConfig,
+    Loss,
+    Method,
+    RangeTable,
+    Solver,
+    align_layouts,
+    aligned_errors,
+    build_layouts,
+    crb_position_rmse,
+    estimate,
+    fault_observability,
+    fit,
+    pairwise_distances,
+)
+from protocol.types import RangeMeasurement
+
+SIGMA = 0.07
+ARENA = np.array([8.0, 9.0])
+
+
+def random_layout(rng: np.random.Generator, n: int, min_sep: float = 0.5) -> np.ndarray:
+    """Points in the 8 m x 9 m arena at least ``min_sep`` apart and not all collinear."""
+    pts: list[np.ndarray] = []
+    while len(pts) < n:
+        p = rng.uniform(0, 1, 2) * ARENA
+        if all(np.linalg.norm(p - q) >= min_sep for q in pts):
+            pts.append(p)
+    return np.array(pts)
+
+
+def noisy(dist: np.ndarray, rng: np.random.Generator, sigma: float = SIGMA) -> np.ndarray:
+    noise = np.triu(rng.normal(0.0, sigma, dist.shape), 1)
+    out = np.abs(dist + noise + noise.T)
+    np.fill_diagonal(out, 0.0)
+    return out
+
+
+def biased(dist: np.ndarray, node: int, bias: float) -> np.ndarray:
+    out = dist.copy()
+    out[node, :] += bias
+    out[:, node] += bias
+    np.fill_diagonal(out, 0.0)
+    return out
+
+
+def ids_for(n: int) -> list[str]:
+    return [str(k + 1) for k in range(n)]
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(4, 24))
+def test_noise_free_layouts_should_match_truth_up_to_a_rigid_motion(seed, n):
+    truth = random_layout(np.random.default_rng(seed), n)
+    layouts = build_layouts(pairwise_distances(truth))
+    assert len(layouts.bases) > 0
+    for points in layouts.points:
+        assert np.nanmax(aligned_errors(points, truth)) < 1e-6  # mirror signs resolved in every layout
+    consensus = align_layouts(layouts).consensus
+    assert np.max(aligned_errors(consensus, truth)) < 1e-6
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(4, 24), method=st.sampled_from(list(Method)))
+def test_noise_free_estimate_should_be_exact_for_every_method(seed, n, method):
+    truth = random_layout(np.random.default_rng(seed), n)
+    result = estimate(pairwise_distances(truth), ids_for(n), EstimatorConfig(method=method, sigma=SIGMA))
+    tolerance = 1e-3 if method is Method.GD else 1e-6
+    assert np.max(aligned_errors(result.positions, truth)) < tolerance
+    assert result.excluded == ()
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(5, 12))
+def test_result_should_not_depend_on_node_order_or_names(seed, n):
+    rng = np.random.default_rng(seed)
+    truth = random_layout(rng, n)
+    dist = biased(noisy(pairwise_distances(truth), rng), 2, 1.2)
+    config = EstimatorConfig(sigma=SIGMA)
+    base = estimate(dist, ids_for(n), config)
+    perm = rng.permutation(n)
+    names = [f"robot-{chr(97 + k)}" for k in range(n)]
+    shuffled = estimate(dist[np.ix_(perm, perm)], [names[k] for k in perm], config)
+    rename = dict(zip(ids_for(n), names, strict=True))
+    assert sorted(shuffled.excluded) == sorted(rename[x] for x in base.excluded)
+    back = np.empty_like(shuffled.positions)
+    back[perm] = shuffled.positions
+    assert np.max(aligned_errors(back, base.positions)) < 1e-4
+
+
+def detection_trials(seed: int, frames: int):
+    """Fault frames: one node with a 0.3-1.5 m bias on all its ranges, with observability of each frame."""
+    rng = np.random.default_rng(seed)
+    ids = ids_for(8)
+    for _ in range(frames):
+        truth = random_layout(rng, 8)
+        clean = pairwise_distances(truth)
+        node = int(rng.integers(8))
+        bias = float(rng.uniform(0.3, 1.5))
+        faulty = biased(clean, node, bias)
+        result = estimate(noisy(faulty, rng), ids, EstimatorConfig(sigma=SIGMA))
+        yield ids[node], result, fault_observability(truth, faulty, SIGMA), truth
+
+
+def test_biased_node_should_be_flagged_in_clearly_observable_frames():
+    outcomes = [
+        (result.excluded[:1] == (node,), obs)
+        for node, result, obs, _ in detection_trials(seed=11, frames=500)
+    ]
+    observable = [hit for hit, obs in outcomes if obs >= 10.0]
+    assert len(observable) >= 100
+    # One frame cannot tell a peripheral node's bias from one or two bad links; the default resolves that
+    # ambiguity in favour of the links (an honest node with NLOS links must not be excluded), which costs
+    # about a tenth of the clearly observable node faults (measured: 0.875 on this seed).
+    assert np.mean(observable) >= 0.85
+
+
+def test_nominal_frames_should_rarely_exclude_anyone():
+    rng = np.random.default_rng(12)
+    false_exclusions = 0
+    frames = 400
+    for _ in range(frames):
+        truth = random_layout(rng, 8)
+        result = estimate(noisy(pairwise_distances(truth), rng), ids_for(8), EstimatorConfig(sigma=SIGMA))
+        false_exclusions += bool(result.excluded)
+    assert false_exclusions / frames <= 0.005
+
+
+def test_nlos_on_one_or_two_links_should_not_exclude_the_node():
+    rng = np.random.default_rng(13)
+    excluded = 0
+    reported = 0
+    frames = 300
+    for k in range(frames):
+        truth = random_layout(rng, 8)
+        dist = noisy(pairwise_distances(truth), rng)
+        node = int(rng.integers(8))
+        peers = rng.choice([p for p in range(8) if p != node], size=1 + k % 2, replace=False)
+        for p in peers:
+            extra = rng.uniform(0.3, 0.8)
+            dist[node, p] += extra
+            dist[p, node] += extra
+        result = estimate(dist, ids_for(8), EstimatorConfig(sigma=SIGMA))
+        excluded += str(node + 1) in result.excluded
+        reported += any(str(node + 1) in link for link in result.links)
+    assert excluded / frames <= 0.01
+    assert reported / frames >= 0.5  # the bad links are reported instead
+
+
+def test_honest_error_should_stay_close_to_the_cramer_rao_bound():
+    rng = np.random.default_rng(14)
+    ratios = []
+    for _ in range(150):
+        truth = random_layout(rng, 8)
+        result = estimate(noisy(pairwise_distances(truth), rng), ids_for(8), EstimatorConfig(sigma=SIGMA))
+        rmse = np.sqrt(np.mean(aligned_errors(result.positions, truth) ** 2))
+        ratios.append((rmse**2, crb_position_rmse(truth, SIGMA) ** 2))
+    mse, bound = np.sum(ratios, axis=0)
+    assert np.sqrt(mse / bound) <= 1.1
+
+
+def test_common_offset_should_be_estimated_with_auto():
+    rng = np.random.default_rng(15)
+    truth = random_layout(rng, 8)
+    dist = noisy(pairwise_distances(truth), rng) + 0.35
+    np.fill_diagonal(dist, 0.0)
+    result = estimate(dist, ids_for(8), EstimatorConfig(sigma=SIGMA, range_offset="auto"))
+    assert abs(result.offset - 0.35) < 0.05
+    assert np.max(aligned_errors(result.positions, truth)) < 0.25
+
+
+def test_numpy_and_scipy_solvers_should_agree():
+    rng = np.random.default_rng(16)
+    truth = random_layout(rng, 10)
+    dist = noisy(pairwise_distances(truth), rng)
+    start = truth + rng.normal(0, 0.2, truth.shape)
+    for loss in Loss:
+        ours = fit(dist, start, loss=loss, scale=0.1, offset=None, solver=Solver.NUMPY, tolerance=1e-8)
+        ref = fit(dist, start, loss=loss, scale=0.1, offset=None, solver=Solver.SCIPY)
+        assert np.max(aligned_errors(ours.positions, ref.positions)) < 1e-4
+        assert abs(ours.offset - ref.offset) < 1e-5
+
+
+def test_observability_should_separate_visible_and_absorbable_faults():
+    truth = np.array([[0, 0], [6, 0], [6, 6], [0, 6], [3, 3]], float)
+    clean = pairwise_distances(truth)
+    assert fault_observability(truth, clean, SIGMA) < 1e-6
+    assert fault_observability(truth, biased(clean, 4, 0.5), SIGMA) > 10  # centre node cannot hide
+
+
+def test_crb_should_shrink_with_more_nodes_and_scale_with_sigma():
+    rng = np.random.default_rng(17)
+    small = random_layout(rng, 6)
+    assert crb_position_rmse(small, 0.14) == pytest.approx(2 * crb_position_rmse(small, 0.07))
+    assert crb_position_rmse(random_layout(rng, 24), 0.07) < crb_position_rmse(small, 0.07)
+
+
+# ------------------------------------------------------------------------------------------ edge cases
+
+
+def test_missing_ranges_should_leave_nodes_placed_from_the_rest():
+    rng = np.random.default_rng(18)
+    truth = random_layout(rng, 8)
+    dist = pairwise_distances(truth)
+    dist[0, 5] = dist[5, 0] = np.nan
+    dist[2, 7] = dist[7, 2] = np.nan
+    for method in Method:
+        result = estimate(dist, ids_for(8), EstimatorConfig(method=method, sigma=SIGMA))
+        assert np.isfinite(result.positions).all()
+        assert np.max(aligned_errors(result.positions, truth)) < 1e-3
+
+
+def test_node_without_ranges_should_be_unplaced_not_fatal():
+    truth = random_layout(np.random.default_rng(19), 6)
+    dist = pairwise_distances(truth)
+    dist[4, :] = dist[:, 4] = np.nan
+    dist[4, 4] = 0.0
+    for method in Method:
+        result = estimate(dist, ids_for(6), EstimatorConfig(method=method, sigma=SIGMA))
+        assert np.isnan(result.positions[4]).all()
+        others = [0, 1, 2, 3, 5]
+        assert np.max(aligned_errors(result.positions[others], truth[others])) < 1e-3
+
+
+def test_collinear_nodes_should_give_a_result_not_a_crash():
+    truth = np.array([[0, 0], [1, 0], [2, 0], [3, 0], [4, 0]], float)
+    for method in Method:
+        result = estimate(pairwise_distances(truth), ids_for(5), EstimatorConfig(method=method, sigma=SIGMA))
+        assert result.positions.shape == (5, 2)
+        assert result.excluded == ()
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_tiny_swarms_should_be_placed_without_detection(n):
+    truth = np.array([[0, 0], [3, 0], [1, 2]], float)[:n]
+    result = estimate(pairwise_distances(truth), ids_for(n), EstimatorConfig(sigma=SIGMA))
+    assert result.excluded == ()
+    assert np.isfinite(result.positions).all()
+    if n >= 2:
+        assert np.max(aligned_errors(result.positions, truth)) < 1e-6
+
+
+def test_bad_inputs_should_raise_a_clear_error():
+    dist = pairwise_distances(random_layout(np.random.default_rng(20), 4))
+    with pytest.raises(EstimationError, match="unique"):
+        estimate(dist, ["1", "2", "2", "3"])
+    with pytest.raises(EstimationError, match="shape"):
+        estimate(dist, ["1", "2", "3"])
+    bad = dist.copy()
+    bad[0, 1] = -1.0
+    with pytest.raises(EstimationError, match="negative"):
+        estimate(bad, ids_for(4))
+    bad[0, 1] = np.inf
+    with pytest.raises(EstimationError, match="infinite"):
+        estimate(bad, ids_for(4))
+
+
+def test_all_missing_should_place_nothing():
+    dist = np.full((5, 5), np.nan)
+    np.fill_diagonal(dist, 0.0)
+    result = estimate(dist, ids_for(5), EstimatorConfig(sigma=SIGMA))
+    assert result.excluded == ()
+    assert not np.isfinite(result.positions).all()
+
+
+# ----------------------------------------------------------------------------------------- range table
+
+
+def test_range_table_should_combine_directions_and_drop_old_values():
+    table = RangeTable()
+    table.extend(
+        [
+            RangeMeasurement(0.0, "a", "b", 9.0),
+            RangeMeasurement(1.0, "a", "b", 2.0),
+            RangeMeasurement(1.1, "b", "a", 2.2),
+            RangeMeasurement(0.9, "a", "b", 7.0),  # reordered and older: ignored
+            RangeMeasurement(0.2, "a", "c", 3.0),
+        ]
+    )
+    dist = table.snapshot(1.2, max_age=0.5, ids=["a", "b", "c"])
+    assert dist[0, 1] == pytest.approx(2.1) and dist[1, 0] == pytest.approx(2.1)
+    assert np.isnan(dist[0, 2])
+    assert np.all(np.diag(dist) == 0)
