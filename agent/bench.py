@@ -105,6 +105,8 @@ def main(args: argparse.Namespace) -> int:
         else:
             base_text, ratio = f"{'-':>10}", f"{'-':>9}"
         print(f"{n:>4} " + " ".join(f"{v:12.2f}" for v in row) + f" {base_text} {ratio}")
-    print("baseline: per-layout Python loops, per-layout SVD alignment, scipy least_squares with numeric "
-          "derivatives; speed-up = baseline / mlat+refine, same frames, same run")
+    print(
+        "baseline: per-layout Python loops, per-layout SVD alignment, scipy least_squares with numeric "
+        "derivatives; speed-up = baseline / mlat+refine, same frames, same run"
+    )
     return 0

@@ -53,30 +53,42 @@ def add_estimator_options(parser: argparse.ArgumentParser) -> None:
     """Options shared by every command that estimates frames."""
     group = parser.add_argument_group("estimation")
     group.add_argument(
-        "--method", choices=[m.value for m in Method], default=Method.MLAT_REFINE.value,
+        "--method",
+        choices=[m.value for m in Method],
+        default=Method.MLAT_REFINE.value,
         help="mlat: the paper's multilateration and dispersion test; mlat+refine (default): least squares "
         "with a per-node bias test; gd: the paper's gradient-descent baseline",
     )
     group.add_argument("--period", type=_positive, default=0.1, help="frame period in seconds (default 0.1)")
     group.add_argument(
-        "--max-age", type=_positive, default=0.5,
+        "--max-age",
+        type=_positive,
+        default=0.5,
         help="use a pair's latest range while it is at most this old, seconds (default 0.5)",
     )
     group.add_argument(
-        "--sigma", type=_positive, default=None,
+        "--sigma",
+        type=_positive,
+        default=None,
         help="range noise standard deviation in metres (default: estimated from each frame)",
     )
     group.add_argument(
-        "--range-offset", type=_offset, default=0.0,
+        "--range-offset",
+        type=_offset,
+        default=0.0,
         help="common range offset in metres subtracted from every range, or 'auto' to estimate it "
         "(uncalibrated antenna delays read long on every pair); default 0",
     )
     group.add_argument(
-        "--loss", choices=[x.value for x in Loss], default=Loss.HUBER.value,
+        "--loss",
+        choices=[x.value for x in Loss],
+        default=Loss.HUBER.value,
         help="robust loss of the final refinement (default huber)",
     )
     group.add_argument(
-        "--false-alarm", type=_positive, default=1e-3,
+        "--false-alarm",
+        type=_positive,
+        default=1e-3,
         help="per-frame false-exclusion probability of the node-bias test (default 0.001)",
     )
 
@@ -84,8 +96,11 @@ def add_estimator_options(parser: argparse.ArgumentParser) -> None:
 def estimator_config(args: argparse.Namespace) -> EstimatorConfig:
     """The estimator configuration the shared options describe."""
     return EstimatorConfig(
-        method=Method(args.method), sigma=args.sigma, range_offset=args.range_offset,
-        loss=Loss(args.loss), false_alarm=args.false_alarm,
+        method=Method(args.method),
+        sigma=args.sigma,
+        range_offset=args.range_offset,
+        loss=Loss(args.loss),
+        false_alarm=args.false_alarm,
     )
 
 
@@ -142,7 +157,8 @@ def run_replay(args: argparse.Namespace) -> int:
 
 def add_replay(sub) -> None:
     p = sub.add_parser(
-        "replay", help="estimate frames over a recorded range log",
+        "replay",
+        help="estimate frames over a recorded range log",
         description="Replay a range log (CSV per formats.md, or a ROS 2 bag directory whose sensor_msgs/Range "
         "topics carry pairwise ranges) and write one estimate per frame as JSON lines. Without INPUT, the "
         "bundled real recording (8 static TurtleBots, TIERS dataset) is replayed.",
@@ -150,7 +166,8 @@ def add_replay(sub) -> None:
     p.add_argument("input", nargs="?", help="ranges.csv, a ROS 2 bag directory or .db3 file")
     p.add_argument("--out", default="frames.jsonl", help="output JSON-lines file (default frames.jsonl)")
     p.add_argument(
-        "--topic", default=None,
+        "--topic",
+        default=None,
         help="regular expression with named groups src and dst selecting range topics in a bag "
         r"(default ^/uwb/tof/n_(?P<src>[^/]+)/n_(?P<dst>[^/]+)/distance$)",
     )
@@ -182,7 +199,8 @@ def run_simulate(args: argparse.Namespace) -> int:
 
 def add_simulate(sub) -> None:
     p = sub.add_parser(
-        "simulate", help="simulate a named scenario and write its range log, truth and labels",
+        "simulate",
+        help="simulate a named scenario and write its range log, truth and labels",
         description="Simulate robots in an arena ranging over a DW1000-style radio model with injected "
         "faults, and write ranges.csv, truth.csv, labels.csv (formats.md) plus observability.csv, "
         "links.csv and meta.json to DIR.",
@@ -216,14 +234,17 @@ def run_score(args: argparse.Namespace) -> int:
 
 def add_score(sub) -> None:
     p = sub.add_parser(
-        "score", help="score estimated frames against a simulated or recorded run",
+        "score",
+        help="score estimated frames against a simulated or recorded run",
         description="Score frames.jsonl against DIR/truth.csv and DIR/labels.csv: the paper's classes on "
         "fault frames, false alarms, detection latency, honest nodes' position error after rigid alignment "
         "(and over the Cramer-Rao bound), ROC AUC, and detection by observability of the fault.",
     )
     p.add_argument("dir", help="run directory with truth.csv and labels.csv")
     p.add_argument("frames", help="frames.jsonl to score")
-    p.add_argument("--sigma", type=_positive, default=None, help="range noise for the CRB (default meta.json)")
+    p.add_argument(
+        "--sigma", type=_positive, default=None, help="range noise for the CRB (default meta.json)"
+    )
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(run=run_score)
 
@@ -239,7 +260,8 @@ def run_bench(args: argparse.Namespace) -> int:
 
 def add_bench(sub) -> None:
     p = sub.add_parser(
-        "bench", help="benchmarks that print a table",
+        "bench",
+        help="benchmarks that print a table",
         description="estimation: median per-frame time per method for N = 4..64 nodes, and the speed-up over "
         "a straightforward implementation (Python loops over layouts, scipy least squares with numeric "
         "derivatives) measured in the same run.",
@@ -252,7 +274,20 @@ def add_bench(sub) -> None:
 
 # ----------------------------------------------------------------------------------------------- main
 
-COMMANDS: tuple[Callable, ...] = (add_replay, add_simulate, add_score, add_bench)
+
+def add_report(sub) -> None:
+    from sim_harness.report import add_report as add
+
+    add(sub)
+
+
+def add_experiment(sub) -> None:
+    from sim_harness.experiment import add_experiment as add
+
+    add(sub)
+
+
+COMMANDS: tuple[Callable, ...] = (add_replay, add_simulate, add_score, add_report, add_experiment, add_bench)
 
 
 def build_parser() -> argparse.ArgumentParser:

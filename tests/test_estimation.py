@@ -291,3 +291,25 @@ def test_range_table_should_combine_directions_and_drop_old_values():
     assert dist[0, 1] == pytest.approx(2.1) and dist[1, 0] == pytest.approx(2.1)
     assert np.isnan(dist[0, 2])
     assert np.all(np.diag(dist) == 0)
+
+
+def test_excluded_nodes_should_not_move_the_others_and_get_a_bias():
+    rng = np.random.default_rng(21)
+    truth = random_layout(rng, 8)
+    dist = biased(noisy(pairwise_distances(truth), rng, sigma=0.01), 3, 2.0)
+    result = estimate(dist, ids_for(8), EstimatorConfig(sigma=0.01), exclude=["4"])
+    honest = [k for k in range(8) if k != 3]
+    assert result.excluded[0] == "4"
+    assert np.max(aligned_errors(result.positions[honest], truth[honest])) < 0.05
+    assert result.biases["4"] == pytest.approx(2.0, abs=0.05)
+    with pytest.raises(EstimationError, match="unknown"):
+        estimate(dist, ids_for(8), exclude=["nobody"])
+
+
+def test_glrt_method_should_flag_the_biased_node_without_the_link_check():
+    rng = np.random.default_rng(22)
+    truth = np.array([[0, 0], [6, 0], [6, 6], [0, 6], [3, 3], [1, 4], [5, 2], [2, 1]], float)
+    dist = biased(noisy(pairwise_distances(truth), rng), 4, 0.8)
+    result = estimate(dist, ids_for(8), EstimatorConfig(method=Method.GLRT, sigma=SIGMA))
+    assert result.excluded == ("5",)
+    assert result.method is Method.GLRT

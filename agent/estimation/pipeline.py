@@ -10,6 +10,8 @@ Methods (:class:`Method`):
   the most significant node is excluded, unless its evidence lives on one or two links only (then those
   links are reported instead), and the test is repeated. The remaining ranges are refined with a robust
   loss; excluded nodes are placed afterwards with a free bias of their own, so they cannot pull anyone.
+- ``glrt``: the per-frame likelihood-ratio test alone: as ``mlat+refine`` without the link check, the
+  reference every other detector is compared with.
 - ``gd``: the paper's gradient-descent baseline: stress-loss gradient descent from the multilateration
   start, then a per-node residual test.
 """
@@ -36,6 +38,7 @@ class Method(Enum):
 
     MLAT = "mlat"
     MLAT_REFINE = "mlat+refine"
+    GLRT = "glrt"
     GD = "gd"
 
 
@@ -154,6 +157,7 @@ def estimate(
     ids: Sequence[str],
     config: EstimatorConfig = EstimatorConfig(),
     init: np.ndarray | None = None,
+    exclude: Sequence[str] = (),
 ) -> Estimate:
     """Estimate one frame.
 
@@ -163,6 +167,9 @@ def estimate(
         config: method and thresholds.
         init: optional (N, 2) start positions (e.g. the previous frame's), used by ``mlat+refine`` when
             finite for every node; otherwise the start comes from layouts.
+        exclude: nodes already judged anomalous (e.g. by the swarm's vote or accumulated evidence): their
+            ranges do not enter the others' positions. ``mlat+refine`` and ``glrt`` still place them with
+            a bias of their own; ``mlat`` and ``gd`` leave them unplaced.
     """
     ids = tuple(ids)
     dist = check_distances(dist, ids)
@@ -170,13 +177,22 @@ def estimate(
     offset = 0.0 if config.range_offset == AUTO else float(config.range_offset)
     if config.range_offset != AUTO and not np.isfinite(offset):
         raise EstimationError(f"range offset must be finite or 'auto', got {config.range_offset!r}")
+    unknown = set(exclude) - set(ids)
+    if unknown:
+        raise EstimationError(f"cannot exclude unknown nodes {sorted(unknown)}")
+    forced = [ids.index(node) for node in dict.fromkeys(exclude)]
     if n < 3:
         return _trivial(dist, ids, config, offset)
+    if forced and config.method in (Method.MLAT, Method.GD):
+        dist = dist.copy()
+        dist[forced, :] = np.nan
+        dist[:, forced] = np.nan
+        np.fill_diagonal(dist, 0.0)
     if config.method is Method.MLAT:
         return _estimate_mlat(dist - offset, ids, config, offset)
     if config.method is Method.GD:
         return _estimate_gd(dist - offset, ids, config, offset)
-    return _estimate_refine(dist, ids, config, init)
+    return _estimate_refine(dist, ids, config, init, forced)
 
 
 def _trivial(dist, ids, config, offset) -> Estimate:
@@ -297,7 +313,7 @@ def _start_positions(dist, config, init):
     return align_layouts(layouts, robust=True).consensus
 
 
-def _estimate_refine(dist, ids, config, init) -> Estimate:
+def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
     n = len(ids)
     auto = config.range_offset == AUTO
     offset_arg = None if auto else float(config.range_offset)
@@ -337,15 +353,18 @@ def _estimate_refine(dist, ids, config, init) -> Estimate:
             solver=config.solver,
         )
 
-    result = fault_free(active)
-    params = 2 * len(active) - 3 + int(auto)
+    excluded: list[int] = [k for k in forced if k in active]
+    guesses: dict[int, np.ndarray] = {k: start[k].copy() for k in excluded}
+    remaining = [k for k in active if k not in excluded]
+    if len(remaining) < 3:
+        return _trivial(dist, ids, config, 0.0 if auto else float(config.range_offset))
+    result = fault_free(remaining)
+    params = 2 * len(remaining) - 3 + int(auto)
     sigma = config.sigma if config.sigma is not None else robust_sigma(result.residuals, params)
     threshold = node_threshold(len(active), config.false_alarm)
     scores = np.zeros(n)
-    excluded: list[int] = []
     flagged: set[tuple[int, int]] = set()
-    guesses: dict[int, np.ndarray] = {}
-    limit = _default_max_exclusions(n, config)
+    limit = min(_default_max_exclusions(n, config) + len(excluded), max(0, len(active) - 5))
     for _ in range(limit + 1):
         z = np.abs(np.nan_to_num(node_bias_test(result, sigma, auto).z))
         z[excluded] = 0.0
@@ -361,7 +380,8 @@ def _estimate_refine(dist, ids, config, init) -> Estimate:
         if worst is None or z[worst] <= threshold:
             break
         link_explains = None
-        for count in range(1, config.link_tolerance + 1):
+        tolerance = 0 if config.method is Method.GLRT else config.link_tolerance
+        for count in range(1, tolerance + 1):
             worst_links = _worst_links(result, worst, count)
             link_fit = fault_free(result_nodes(result), drop=flagged | worst_links, x0=result.positions)
             # Dropping k links costs k parameters, the node's bias one: the links win unless the bias
@@ -405,7 +425,7 @@ def _estimate_refine(dist, ids, config, init) -> Estimate:
         final.offset,
         links=tuple(sorted((ids[a], ids[b]) for a, b in links)),
         biases=biases,
-        method=Method.MLAT_REFINE,
+        method=config.method,
     )
 
 
