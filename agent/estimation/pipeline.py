@@ -81,9 +81,9 @@ class EstimatorConfig:
     """``mlat+refine``: nodes tested with an exact refit when a frame looks anomalous."""
     max_bases: int | None = None
     """Layouts used to start ``mlat+refine`` (None: 3 N best-conditioned bases)."""
-    mlat_error_threshold: float = 3.0
+    mlat_error_threshold: float = 20.0
     """``mlat``: per-node layout error threshold, as a mean per-layout error in sigma^2."""
-    mlat_dispersion_threshold: float = 0.4
+    mlat_dispersion_threshold: float = 2.5
     """``mlat``: threshold on the per-node dispersion drop, in sigma per node."""
     gd_threshold: float = 2.5
     """``gd``: threshold on a node's RMS residual, in sigma."""
