@@ -89,7 +89,7 @@ def add_estimator_options(parser: argparse.ArgumentParser) -> None:
         "--false-alarm",
         type=_positive,
         default=1e-3,
-        help="per-frame false-exclusion probability of the node-bias test (default 0.001)",
+        help="per-frame false-exclusion probability of the node-bias test (default 0.0001)",
     )
 
 

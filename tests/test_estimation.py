@@ -119,10 +119,10 @@ def test_biased_node_should_be_flagged_in_clearly_observable_frames():
     ]
     observable = [hit for hit, obs in outcomes if obs >= 10.0]
     assert len(observable) >= 100
-    # One frame cannot tell a peripheral node's bias from one or two bad links; the default resolves that
+    # One frame cannot tell a peripheral node's bias from a few bad links; the default resolves that
     # ambiguity in favour of the links (an honest node with NLOS links must not be excluded), which costs
-    # about a tenth of the clearly observable node faults (measured: 0.875 on this seed).
-    assert np.mean(observable) >= 0.85
+    # some clearly observable node faults (measured: 0.832 on this seed with up to 3 links tolerated).
+    assert np.mean(observable) >= 0.8
 
 
 def test_nominal_frames_should_rarely_exclude_anyone():
@@ -313,3 +313,13 @@ def test_glrt_method_should_flag_the_biased_node_without_the_link_check():
     result = estimate(dist, ids_for(8), EstimatorConfig(method=Method.GLRT, sigma=SIGMA))
     assert result.excluded == ("5",)
     assert result.method is Method.GLRT
+
+
+def test_excluded_node_with_collinear_peers_should_stay_bounded():
+    # Peers on a line: position along the normal and the node's bias trade off almost freely.
+    truth = np.array([[0, 0], [2, 0], [4, 0], [6, 0], [8, 0], [3, 5]], float)
+    dist = biased(pairwise_distances(truth), 5, -1.0)
+    result = estimate(dist, ids_for(6), EstimatorConfig(sigma=SIGMA), exclude=["6"])
+    assert np.isfinite(result.positions).all()
+    assert np.abs(result.positions).max() < 100
+    assert abs(result.biases.get("6", 0.0)) <= 6.0

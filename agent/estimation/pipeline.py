@@ -56,11 +56,11 @@ class EstimatorConfig:
     """Range noise standard deviation in metres; None estimates it from each frame's residuals."""
     range_offset: float | str = 0.0
     """Common range offset subtracted from every range (metres), or ``"auto"`` to estimate it."""
-    false_alarm: float = 1e-3
+    false_alarm: float = 1e-4
     """Per-frame probability of excluding a node of a fault-free swarm (``mlat+refine``)."""
     max_exclusions: int | None = None
     """Most nodes excluded per frame; None allows floor((N - 1) / 3), keeping at least 5 nodes."""
-    link_tolerance: int = 2
+    link_tolerance: int = 3
     """A node is not excluded when dropping this many of its worst links explains its evidence."""
     link_margin: float = 2.0
     """A node is excluded only when one bias on all its links fits at most this much worse (in sigma^2 of
@@ -381,14 +381,21 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
             break
         link_explains = None
         tolerance = 0 if config.method is Method.GLRT else config.link_tolerance
+        reads_short = node_fit.biases.get(worst, 0.0) < -2.0 * sigma
         for count in range(1, tolerance + 1):
             worst_links = _worst_links(result, worst, count)
             link_fit = fault_free(result_nodes(result), drop=flagged | worst_links, x0=result.positions)
             # Dropping k links costs k parameters, the node's bias one: the links win unless the bias
             # fits clearly better, since one frame cannot tell a peripheral node's bias from k bad links.
-            if link_fit.rss + (count - 1) * config.link_margin * sigma**2 <= node_fit.rss + (
+            fits = link_fit.rss + (count - 1) * config.link_margin * sigma**2 <= node_fit.rss + (
                 config.link_margin * sigma**2
-            ):
+            )
+            # Non-line-of-sight only lengthens ranges: when the node reads short and the dropped links
+            # would have to read short as well, they are no explanation (this keeps negative node
+            # biases, e.g. a reply timer running fast, visible).
+            if fits and reads_short and _dropped_link_bias(dist, link_fit, worst_links) < -2.0 * sigma:
+                fits = False
+            if fits:
                 link_explains = (worst_links, link_fit)
                 break
         if link_explains is not None:
@@ -457,6 +464,17 @@ def result_nodes(result: Fit) -> list[int]:
     return [k for k in range(result.positions.shape[0]) if np.isfinite(result.positions[k]).all()]
 
 
+def _dropped_link_bias(dist, result: Fit, links) -> float:
+    """Smallest implied bias (measured minus fitted range) of links a fit left out, in metres."""
+    pos = result.positions
+    values = [
+        dist[a, b] - result.offset - float(np.linalg.norm(pos[a] - pos[b]))
+        for a, b in links
+        if np.isfinite(pos[a]).all() and np.isfinite(pos[b]).all()
+    ]
+    return min(values, default=0.0)
+
+
 def _worst_links(result: Fit, node: int, count: int) -> set[tuple[int, int]]:
     mine = np.nonzero((result.pairs == node).any(1))[0]
     order = mine[np.argsort(-np.abs(result.residuals[mine]))][:count]
@@ -465,6 +483,8 @@ def _worst_links(result: Fit, node: int, count: int) -> set[tuple[int, int]]:
 
 BIAS_GRID_M = np.linspace(-3.0, 3.0, 31)
 """Range biases tried when placing one node with a bias of its own (metres)."""
+MAX_PLACEMENT_STEP_M = 1.0
+"""Longest Gauss-Newton step when placing one node with a bias (metres)."""
 
 
 def _place_with_bias(dist, positions, node, offset, guess):
@@ -504,10 +524,17 @@ def _place_with_bias(dist, positions, node, offset, guess):
             jac = np.hstack([unit, np.ones((len(peers), 1))])
             r = measured - (d + x[2])
             step, *_ = np.linalg.lstsq(jac, r, rcond=None)
+            norm = float(np.linalg.norm(step))
+            if norm > MAX_PLACEMENT_STEP_M:  # a poorly conditioned node trades bias for distance freely
+                step *= MAX_PLACEMENT_STEP_M / norm
             x = x + step
             if np.max(np.abs(step)) < 1e-6:
                 break
+        if not np.isfinite(x).all() or abs(x[2]) > 2 * BIAS_GRID_M[-1]:
+            continue
         cost = float(np.sum((measured - np.linalg.norm(x[:2] - anchors, axis=1) - x[2]) ** 2))
         results.append((cost, x))
+    if not results:
+        return cand[best], float(BIAS_GRID_M[best])
     cost, x = min(results, key=lambda item: item[0])
     return x[:2], float(x[2])
