@@ -1,0 +1,94 @@
+"""The uwb-swarm command line on real files: replay, simulate, score, and clear errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from agent.cli import bundled_path, main
+from protocol.logs import read_frames, read_truth
+
+
+def test_replay_of_the_bundled_real_log_should_place_every_node_in_every_frame(tmp_path, capsys):
+    out = tmp_path / "frames.jsonl"
+    assert main(["replay", "--out", str(out), "--range-offset", "auto", "--quiet"]) == 0
+    frames = read_frames(out)
+    assert len(frames) > 300
+    assert all(len(frame.positions) == 8 for frame in frames)
+    offsets = [frame.offset for frame in frames]
+    assert 0.2 < float(np.median(offsets)) < 0.5  # uncalibrated antenna delay reads long on every pair
+    printed = capsys.readouterr().out
+    assert "8 nodes" in printed and "bad rows: none" in printed
+
+
+def test_replay_of_the_real_log_should_beat_fifteen_centimetres_median_error(tmp_path):
+    from sim_harness.score import score_frames
+
+    out = tmp_path / "frames.jsonl"
+    assert main(["replay", "--out", str(out), "--range-offset", "auto", "--quiet"]) == 0
+    truth = read_truth(bundled_path("tiers-uwb-relloc-case4", "truth.csv"))
+
+    class NoFaults:
+        def faulty_at(self, t):
+            return frozenset()
+
+    score = score_frames(read_frames(out), truth, NoFaults(), sigma=0.07)
+    assert score.position.nominal.median_m < 0.15
+
+
+def test_replay_should_fail_clearly_when_nothing_valid_was_read(tmp_path, capsys):
+    bad = tmp_path / "ranges.csv"
+    bad.write_text("t,src,dst,range_m\n1.0,a,a,3.0\nx,a,b,2.0\n1.2,a,b,nan\n")
+    assert main(["replay", str(bad), "--out", str(tmp_path / "f.jsonl"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "ranges.csv" in err and "no valid" in err
+
+
+def test_replay_should_skip_and_count_bad_rows(tmp_path, capsys):
+    rows = ["t,src,dst,range_m"]
+    rng = np.random.default_rng(3)
+    points = {"a": (0, 0), "b": (4, 0), "c": (4, 3), "d": (0, 3), "e": (2, 1.5)}
+    for k in range(40):
+        for i, p in enumerate(points):
+            for q in list(points)[i + 1 :]:
+                d = float(np.hypot(*np.subtract(points[p], points[q])))
+                rows.append(f"{k * 0.1:.2f},{p},{q},{d + rng.normal(0, 0.02):.4f}")
+    rows += ["1.0,a,a,3.0", "1.1,a,b,-2", "oops", "1.3,a,b,inf"]
+    log = tmp_path / "ranges.csv"
+    log.write_text("\n".join(rows) + "\n")
+    out = tmp_path / "f.jsonl"
+    assert main(["replay", str(log), "--out", str(out), "--sigma", "0.02", "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "self range" in printed and "negative range" in printed
+    assert len(read_frames(out)) >= 30
+
+
+def test_simulate_then_score_should_report_the_paper_classes(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert (
+        main(["simulate", "--scenario", "paper-like", "--seed", "3", "--duration", "12", "--out", str(run)])
+        == 0
+    )
+    frames = run / "frames.jsonl"
+    assert main(["replay", str(run / "ranges.csv"), "--out", str(frames), "--sigma", "0.07", "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["score", str(run), str(frames), "--json"]) == 0
+    score = json.loads(capsys.readouterr().out)
+    assert score["frames"] >= 110
+    assert score["nominal"]["false_alarm_pct"] <= 10.0
+    assert score["position"]["nominal"]["median_m"] < 0.15
+
+
+def test_unknown_scenario_should_name_the_valid_ones(tmp_path, capsys):
+    assert main(["simulate", "--scenario", "nope", "--out", str(tmp_path)]) == 2
+    assert "paper-like" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["replay", "simulate", "score", "bench", "report", "experiment"])
+def test_every_subcommand_should_explain_itself(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    assert len(capsys.readouterr().out) > 200
