@@ -323,3 +323,16 @@ def test_excluded_node_with_collinear_peers_should_stay_bounded():
     assert np.isfinite(result.positions).all()
     assert np.abs(result.positions).max() < 100
     assert abs(result.biases.get("6", 0.0)) <= 6.0
+
+
+def test_node_that_went_silent_should_not_keep_its_old_position():
+    rng = np.random.default_rng(23)
+    truth = random_layout(rng, 6)
+    dist = noisy(pairwise_distances(truth), rng)
+    first = estimate(dist, ids_for(6), EstimatorConfig(sigma=SIGMA))
+    silent = dist.copy()
+    silent[5, :5] = silent[:5, 5] = np.nan
+    silent[5, 0] = silent[0, 5] = dist[5, 0]  # one lingering range is not enough to place it
+    second = estimate(silent, ids_for(6), EstimatorConfig(sigma=SIGMA), init=first.positions)
+    assert np.isnan(second.positions[5]).all()
+    assert np.isfinite(second.positions[:5]).all()

@@ -206,6 +206,24 @@ def _trivial(dist, ids, config, offset) -> Estimate:
     return Estimate(ids, pos, (), np.zeros(n), sigma, offset, method=config.method)
 
 
+MIN_LINKS = 3
+"""Ranges a node needs to other placed nodes to be placed itself (two leave a mirror ambiguity, except
+in a swarm of three)."""
+
+
+def _placeable(dist: np.ndarray, nodes: list[int]) -> list[int]:
+    """The nodes that keep at least :data:`MIN_LINKS` ranges among themselves (pruned repeatedly)."""
+    keep = list(nodes)
+    while keep:
+        sub = np.isfinite(dist[np.ix_(keep, keep)])
+        degree = sub.sum(1) - 1
+        need = min(MIN_LINKS, len(keep) - 1)  # a triangle has no mirror ambiguity to resolve
+        if (degree >= need).all():
+            break
+        keep = [k for k, d in zip(keep, degree, strict=True) if d >= need]
+    return keep
+
+
 def _default_max_exclusions(n: int, config: EstimatorConfig) -> int:
     limit = (n - 1) // 3 if config.max_exclusions is None else config.max_exclusions
     return max(0, min(limit, n - 5))
@@ -318,7 +336,7 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
     auto = config.range_offset == AUTO
     offset_arg = None if auto else float(config.range_offset)
     start = _start_positions(dist, config, init)
-    active = [k for k in range(n) if np.isfinite(start[k]).all()]
+    active = _placeable(dist, [k for k in range(n) if np.isfinite(start[k]).all()])
     if len(active) < 3:
         return _trivial(dist, ids, config, 0.0 if auto else float(config.range_offset))
     scale_sigma = config.sigma if config.sigma is not None else 0.05
