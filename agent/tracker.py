@@ -3,18 +3,33 @@
 :class:`FrameEstimator` holds a :class:`~agent.estimation.RangeTable` and the previous frame's solution,
 which starts the next frame's fit (robots move a few centimetres per frame, so one or two Gauss-Newton steps
 suffice and the relative frame stays put from frame to frame). Time is passed in.
+
+With :attr:`FrameConfig.evidence` set, detection accumulates evidence over frames
+(:mod:`agent.estimation.temporal`): each frame is estimated with the alarmed nodes excluded (their ranges
+do not bend the others; they are placed with a bias of their own), the frame's evidence is computed
+without them, and the detector decides which nodes are alarmed for the next frame. The per-frame
+pipeline's own exclusions are then switched off (``max_exclusions=0``), so a node is excluded only on
+accumulated evidence; a fault that one frame shows clearly is alarmed by the one-frame window at once.
+With :attr:`FrameConfig.repair`, alarmed nodes are not excluded but kept with their ranges corrected by
+their tracked bias; they are still reported as ``excluded`` (judged anomalous) with their ``biases``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from agent.estimation import Estimate, EstimatorConfig, RangeTable, estimate
+from agent.estimation import AUTO, Estimate, EstimatorConfig, RangeTable, estimate
+from agent.estimation.pipeline import check_distances
+from agent.estimation.temporal import EvidenceConfig, EvidenceDetector, frame_evidence
 from protocol.logs import FrameRecord
 from protocol.types import RangeMeasurement
+
+
+MAX_COORDINATE_M = 1e4
+"""Previous positions farther than this from the origin are not used to start a frame."""
 
 
 @dataclass(frozen=True)
@@ -27,6 +42,11 @@ class FrameConfig:
     """A pair's latest range is used while it is at most this old (seconds)."""
     estimator: EstimatorConfig = EstimatorConfig()
     """Estimation method and thresholds."""
+    evidence: EvidenceConfig | None = None
+    """Accumulate detection evidence over frames (None: every frame decides on its own)."""
+    repair: bool = False
+    """With ``evidence``: keep alarmed nodes in the fit with their ranges corrected by their tracked bias,
+    instead of excluding them."""
 
 
 class FrameEstimator:
@@ -36,13 +56,18 @@ class FrameEstimator:
         self.config = config
         self.table = RangeTable()
         self._previous: dict[str, np.ndarray] = {}
+        self.detector = EvidenceDetector(config.evidence) if config.evidence is not None else None
 
     def add(self, measurements: Iterable[RangeMeasurement]) -> None:
         """Record measurements (validated by the caller)."""
         self.table.extend(measurements)
 
-    def frame(self, now: float, ids: Sequence[str] | None = None) -> Estimate:
-        """Estimate the frame ending at ``now`` for ``ids`` (default: every node seen so far)."""
+    def frame(self, now: float, ids: Sequence[str] | None = None, exclude: Sequence[str] = ()) -> Estimate:
+        """Estimate the frame ending at ``now`` for ``ids`` (default: every node seen so far).
+
+        ``exclude`` names nodes excluded from outside (e.g. by the swarm's vote), passed to
+        :func:`~agent.estimation.estimate` together with the nodes the evidence detector has alarmed.
+        """
         if ids is None:
             ids = sorted(self.table.nodes, key=_natural)
         ids = tuple(ids)
@@ -50,11 +75,59 @@ class FrameEstimator:
         init = None
         if ids and all(node in self._previous for node in ids):
             init = np.array([self._previous[node] for node in ids])
-        result = estimate(dist, ids, self.config.estimator, init=init)
+            if np.abs(init).max() > MAX_COORDINATE_M:  # a diverged frame must not seed the next one
+                init = None
+        if self.detector is None:
+            result = estimate(dist, ids, self.config.estimator, init=init, exclude=exclude)
+        else:
+            result = self._frame_with_evidence(now, dist, ids, init, exclude)
         placed = np.isfinite(result.positions).all(1)
         self._previous = {node: result.positions[k] for k, node in enumerate(ids) if placed[k]}
         self.table.prune(now, self.config.max_age_s)
         return result
+
+    def _frame_with_evidence(self, now, dist, ids, init, exclude) -> Estimate:
+        detector = self.detector
+        assert detector is not None
+        config = replace(self.config.estimator, max_exclusions=0)
+        alarmed = [node for node in detector.alarmed if node in ids]
+        outside = [node for node in dict.fromkeys(exclude) if node not in alarmed]
+        if self.config.repair and alarmed and len(ids) >= 3:
+            corrected = check_distances(dist, ids).copy()
+            for node in alarmed:
+                k = ids.index(node)
+                bias = detector.bias(node) or 0.0
+                corrected[k, :] -= bias
+                corrected[:, k] -= bias
+                corrected[k, k] = 0.0
+            result = estimate(corrected, ids, config, init=init, exclude=outside)
+        else:
+            result = estimate(dist, ids, config, init=init, exclude=[*alarmed, *outside])
+        sigma = self.config.estimator.sigma or result.sigma
+        if len(ids) < 3 or not sigma > 0:
+            return result
+        evidence = frame_evidence(
+            check_distances(dist, ids),
+            ids,
+            result.positions,
+            result.offset,
+            sigma,
+            alarmed=[*alarmed, *outside],
+            bias_start={node: detector.bias(node) or result.biases.get(node, 0.0) for node in alarmed},
+            estimate_offset=self.config.estimator.range_offset == AUTO,
+        )
+        out = detector.update(now, evidence, n_nodes=len(ids))
+        # The nodes alarmed now are excluded from the next frame on; this frame reports what it used.
+        used = [node for node in alarmed if node not in out.released]
+        excluded = tuple(dict.fromkeys([*used, *out.new, *outside]))
+        biases = {node: b for node, b in result.biases.items() if node in excluded}
+        for node in used:
+            if self.config.repair or node not in biases:
+                biases[node] = out.biases.get(node, detector.bias(node) or 0.0)
+        links = tuple(sorted({*result.links, *out.links}))
+        links = tuple(link for link in links if not set(link) & set(excluded))
+        scores = np.array([out.scores.get(node, float(s)) for node, s in zip(ids, result.scores, strict=True)])
+        return replace(result, excluded=excluded, biases=biases, links=links, scores=scores)
 
 
 def to_record(t: float, result: Estimate) -> FrameRecord:

@@ -48,13 +48,44 @@ def dispersion_scores(alignment: Alignment, n: int) -> DispersionScores:
     layout_error = np.zeros(n)
     np.add.at(layout_error, bases[:, 0], errors)
     np.add.at(layout_error, bases[:, 1], errors)
-    everything = np.ones(len(bases), bool)
-    sd = total_dispersion(aligned, everything)
     drop = np.zeros(n)
-    for i in range(n):
-        keep = (bases[:, 0] != i) & (bases[:, 1] != i)
-        drop[i] = sd - total_dispersion(aligned, keep) if keep.any() else 0.0
+    if len(bases) == 0:
+        return DispersionScores(layout_error, drop)
+    sd = _dispersion_without(aligned, bases, n)
+    without = sd[1:]
+    usable = (bases[:, 0, None] != np.arange(n)) & (bases[:, 1, None] != np.arange(n))
+    kept = usable.sum(0)
+    drop = np.where(kept > 0, sd[0] - np.where(kept >= 2, without, 0.0), 0.0)
     return DispersionScores(layout_error, drop)
+
+
+def _dispersion_without(aligned: np.ndarray, bases: np.ndarray, n: int) -> np.ndarray:
+    """(1 + n,) :func:`total_dispersion` of all layouts, then of the layouts that avoid each node as a base.
+
+    Sums of counts, coordinates and squared coordinates over the layouts a node is a base of are subtracted
+    from the sums over all layouts, so every leave-one-node-out dispersion costs O(N) instead of a pass over
+    all layouts. Coordinates are centred on the mean over all layouts first to keep the one-pass variance
+    accurate.
+    """
+    b = len(bases)
+    ok = ~np.isnan(aligned[..., 0])
+    okf = ok.astype(float)
+    count = okf.sum(0)
+    centre = np.where(ok[..., None], aligned, 0.0).sum(0) / np.maximum(count, 1)[:, None]
+    pts = np.where(ok[..., None], aligned - centre, 0.0)
+    sq = np.einsum("bnk,bnk->bn", pts, pts)
+    member = np.zeros((n, b))
+    member[bases[:, 0], np.arange(b)] = 1.0
+    member[bases[:, 1], np.arange(b)] = 1.0
+    # Row 0: every layout; row 1 + i: every layout minus those with node i in the base.
+    counts = np.vstack([count, count - member @ okf])
+    s1 = np.concatenate([pts.sum(0)[None], pts.sum(0)[None] - np.einsum("ib,bnk->ink", member, pts)])
+    s2 = np.vstack([sq.sum(0), sq.sum(0) - member @ sq])
+    safe = np.maximum(counts, 1)
+    var = np.maximum(s2 - np.einsum("ink,ink->in", s1, s1) / safe, 0.0) / safe
+    per_node = np.where(counts > 1.5, np.sqrt(var), 0.0)
+    layouts_kept = np.concatenate([[b], b - member.sum(1)])
+    return np.where(layouts_kept >= 2, per_node.sum(1), 0.0)
 
 
 def realign_without(layouts: Layouts, excluded: set[int], robust: bool = False) -> Alignment:

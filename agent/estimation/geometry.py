@@ -40,16 +40,20 @@ def align_rigid_batch(
     target = np.broadcast_to(np.asarray(target, dtype=float), source.shape)
     dim = source.shape[-1]
     valid = ~(np.isnan(source).any(-1) | np.isnan(target).any(-1))
-    w = (
-        np.ones(source.shape[:2])
-        if weights is None
-        else np.broadcast_to(weights, source.shape[:2]).astype(float)
-    )
-    w = np.where(valid, w, 0.0)
+    w = valid.astype(float) if weights is None else np.where(valid, weights, 0.0)
     wsum = w.sum(-1)
     safe = np.where(wsum > 0, wsum, 1.0)
     src = np.where(valid[..., None], source, 0.0)
     tgt = np.where(valid[..., None], target, 0.0)
+    few = (valid.sum(-1) < 2) | (wsum <= 0)
+    if dim == 2:
+        return _align_rigid_2d(src, tgt, w, safe, few, reflection)
+    return _align_rigid_svd(src, tgt, w, safe, few, reflection)
+
+
+def _align_rigid_svd(src, tgt, w, safe, few, reflection):
+    """:func:`align_rigid_batch` by the SVD of the cross-covariance, in any dimension."""
+    dim = src.shape[-1]
     mu_s = np.einsum("bn,bnd->bd", w, src) / safe[:, None]
     mu_t = np.einsum("bn,bnd->bd", w, tgt) / safe[:, None]
     cov = np.einsum("bn,bni,bnj->bij", w, tgt - mu_t[:, None], src - mu_s[:, None])
@@ -58,9 +62,56 @@ def align_rigid_batch(
         sign = np.sign(np.linalg.det(u @ vt))
         u[..., :, -1] *= np.where(sign == 0, 1.0, sign)[:, None]
     rot = u @ vt
-    few = (valid.sum(-1) < 2) | (wsum <= 0)
     rot[few] = np.eye(dim)
     trans = mu_t - np.einsum("bij,bj->bi", rot, mu_s)
+    return rot, trans
+
+
+_NEAR_SINGULAR = 1e-9
+"""Relative determinant of the 2x2 cross-covariance below which the planar closed form defers to the SVD."""
+
+
+def _align_rigid_2d(src, tgt, w, safe, few, reflection):
+    """Planar case of :func:`align_rigid_batch` in closed form (no SVD).
+
+    The orthogonal matrix maximising ``trace(R^T C)`` for the 2x2 cross-covariance ``C = [[a, b], [c, d]]``
+    is the rotation with ``(cos, sin)`` along ``(a + d, c - b)`` or the reflection with ``(cos, sin)`` along
+    ``(a - d, b + c)``, whichever is longer (the reflection exactly when ``det C < 0``).
+    """
+    sx, sy, tx, ty = src[..., 0], src[..., 1], tgt[..., 0], tgt[..., 1]
+    msx = (w * sx).sum(-1) / safe
+    msy = (w * sy).sum(-1) / safe
+    mtx = (w * tx).sum(-1) / safe
+    mty = (w * ty).sum(-1) / safe
+    ux, uy = sx - msx[:, None], sy - msy[:, None]
+    vx, vy = w * (tx - mtx[:, None]), w * (ty - mty[:, None])
+    a = (vx * ux).sum(-1)
+    b = (vx * uy).sum(-1)
+    c = (vy * ux).sum(-1)
+    d = (vy * uy).sum(-1)
+    p_rot, q_rot = a + d, c - b
+    p_ref, q_ref = a - d, b + c
+    n_rot = np.hypot(p_rot, q_rot)
+    n_ref = np.hypot(p_ref, q_ref)
+    use_ref = (n_ref > n_rot) if reflection else np.zeros(len(a), bool)
+    norm = np.where(use_ref, n_ref, n_rot)
+    safe_norm = np.where(norm > 0, norm, 1.0)
+    cos = np.where(few, 1.0, np.where(use_ref, p_ref, p_rot) / safe_norm)
+    sin = np.where(few, 0.0, np.where(use_ref, q_ref, q_rot) / safe_norm)
+    mirror = np.where(~few & use_ref, -1.0, 1.0)
+    rot = np.empty((len(a), 2, 2))
+    rot[:, 0, 0] = cos
+    rot[:, 1, 0] = sin
+    rot[:, 0, 1] = -mirror * sin
+    rot[:, 1, 1] = mirror * cos
+    trans = np.stack([mtx - (cos * msx + rot[:, 0, 1] * msy), mty - (sin * msx + rot[:, 1, 1] * msy)], axis=1)
+    # Rank-deficient cross-covariances (e.g. two common points) leave the mirror choice to rounding:
+    # these take the SVD, so they resolve exactly as the general path does.
+    vague = ~few & (np.abs(a * d - b * c) <= _NEAR_SINGULAR * (a * a + b * b + c * c + d * d))
+    if vague.any():
+        rot[vague], trans[vague] = _align_rigid_svd(
+            src[vague], tgt[vague], w[vague], safe[vague], few[vague], reflection
+        )
     return rot, trans
 
 
@@ -94,6 +145,12 @@ def align_rigid(
 
 def apply_rigid(points: np.ndarray, rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
     """Apply ``x -> R x + t`` to (..., N, d) points with (..., d, d) and (..., d) transforms."""
+    if points.shape[-1] == 2 and rot.shape[-2:] == (2, 2):
+        x, y = points[..., 0], points[..., 1]
+        out = np.empty(np.broadcast_shapes(points.shape, (*rot.shape[:-2], 1, 2), (*trans.shape[:-1], 1, 2)))
+        out[..., 0] = rot[..., 0, 0, None] * x + rot[..., 0, 1, None] * y + trans[..., 0, None]
+        out[..., 1] = rot[..., 1, 0, None] * x + rot[..., 1, 1, None] * y + trans[..., 1, None]
+        return out
     return np.einsum("...ij,...nj->...ni", rot, points) + trans[..., None, :]
 
 

@@ -120,30 +120,65 @@ def build_layouts(
     height = np.where(np.isnan(y_abs), -1.0, y_abs)
     ref = np.argmax(height, axis=1)
     usable = height[rows, ref] >= min_height
-    sign = np.ones_like(x)
+    # Layouts without a usable third node are dropped below, so their signs are never resolved.
+    bases, x, y_abs, ref = bases[usable], x[usable], y_abs[usable], ref[usable]
+    rows = np.arange(len(bases))
     x_r, y_r = x[rows, ref][:, None], y_abs[rows, ref][:, None]
     d_ir = dist[ref]
-    cost_pos = (np.hypot(x - x_r, y_abs - y_r) - d_ir) ** 2
-    cost_neg = (np.hypot(x - x_r, -y_abs - y_r) - d_ir) ** 2
+    dx_r = (x - x_r) ** 2
+    cost_pos = (np.sqrt(dx_r + (y_abs - y_r) ** 2) - d_ir) ** 2
+    cost_neg = (np.sqrt(dx_r + (y_abs + y_r) ** 2) - d_ir) ** 2
     sign = np.where(cost_neg < cost_pos, -1.0, 1.0)
     sign[rows, ref] = 1.0
-
-    # Refine each sign against the ranges to every other placed node (Jacobi sweeps).
-    d_known = np.isfinite(dist)
-    for _ in range(sign_sweeps):
-        y = sign * y_abs
-        dx = x[:, :, None] - x[:, None, :]
-        resid_pos = np.hypot(dx, y_abs[:, :, None] - y[:, None, :]) - dist
-        resid_neg = np.hypot(dx, -y_abs[:, :, None] - y[:, None, :]) - dist
-        ok = d_known & ~np.eye(n, dtype=bool)
-        c_pos = np.nansum(np.where(ok, resid_pos**2, 0.0), axis=2)
-        c_neg = np.nansum(np.where(ok, resid_neg**2, 0.0), axis=2)
-        sign = np.where(c_neg < c_pos, -1.0, 1.0)
-        sign[rows, ref] = 1.0
+    sign = _refine_signs(dist, x, y_abs, sign, ref, sign_sweeps)
     points = np.stack([x, sign * y_abs], axis=-1)
-    points[~usable] = np.nan
-    keep = usable
-    return Layouts(bases[keep], points[keep])
+    return Layouts(bases, points)
+
+
+_SWEEP_CHUNK_ELEMENTS = 1 << 17
+"""Layouts per block of the sign sweep are chosen so one (b, N, N) temporary holds about this many values."""
+
+
+def _refine_signs(dist, x, y_abs, sign, ref, sweeps):
+    """Jacobi sweeps of the mirror signs (B, N) against the ranges to every other placed node.
+
+    Each node's sign is set to the one whose ranges to all other nodes (at their current signs) fit best.
+    A layout whose signs did not change in a sweep would give the same signs again, so later sweeps only
+    revisit the layouts that changed. Missing ranges, unplaced nodes and the diagonal are left out.
+    """
+    n = dist.shape[0]
+    target = np.where(np.eye(n, dtype=bool), np.nan, dist)
+    todo = np.arange(len(x))
+    chunk = max(1, _SWEEP_CHUNK_ELEMENTS // max(n * n, 1))
+    for _ in range(sweeps):
+        if len(todo) == 0:
+            break
+        changed = np.zeros(len(todo), bool)
+        for start in range(0, len(todo), chunk):
+            sel = todo[start : start + chunk]
+            xs, ya = x[sel], y_abs[sel]
+            y = sign[sel] * ya
+            dx2 = xs[:, :, None] - xs[:, None, :]
+            np.multiply(dx2, dx2, out=dx2)
+            c_pos = _sign_cost(dx2, ya[:, :, None] - y[:, None, :], target)
+            c_neg = _sign_cost(dx2, ya[:, :, None] + y[:, None, :], target)
+            new = np.where(c_neg < c_pos, -1.0, 1.0)
+            new[np.arange(len(sel)), ref[sel]] = 1.0
+            changed[start : start + chunk] = (new != sign[sel]).any(1)
+            sign[sel] = new
+        todo = todo[changed]
+    return sign
+
+
+def _sign_cost(dx2, dy, target):
+    """(b, N) sum over j of (|(dx, dy)_ij| - target_ij)^2, leaving out NaN terms; ``dy`` is overwritten."""
+    np.multiply(dy, dy, out=dy)
+    dy += dx2
+    np.sqrt(dy, out=dy)
+    dy -= target
+    np.multiply(dy, dy, out=dy)
+    np.fmax(dy, 0.0, out=dy)  # NaN (missing range, unplaced node, diagonal) -> 0
+    return dy.sum(axis=2)
 
 
 def align_layouts(layouts: Layouts, *, iterations: int = 4, robust: bool = False) -> Alignment:
@@ -168,8 +203,7 @@ def align_layouts(layouts: Layouts, *, iterations: int = 4, robust: bool = False
     for _ in range(iterations):
         rot, trans = align_rigid_batch(pts, consensus)
         aligned = apply_rigid(pts, rot, trans)
-        with np.errstate(invalid="ignore"):
-            new = np.nanmedian(aligned, axis=0) if robust else _nanmean(aligned)
+        new = _nanmedian(aligned) if robust else _nanmean(aligned)
         # Nodes the first layout missed enter the consensus as soon as another layout places them.
         consensus = np.where(np.isnan(new), consensus, new)
     sq = np.sum((aligned - consensus) ** 2, axis=-1)
@@ -184,3 +218,12 @@ def _nanmean(values: np.ndarray) -> np.ndarray:
     count = ok.sum(0)
     total = np.where(ok, values, 0.0).sum(0)
     return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+
+def _nanmedian(values: np.ndarray) -> np.ndarray:
+    """Median over axis 0 ignoring NaN, NaN where every value is NaN (without a RuntimeWarning)."""
+    ordered = np.sort(values, axis=0)  # NaN sorts last
+    count = (~np.isnan(ordered)).sum(0)
+    lo = np.take_along_axis(ordered, np.maximum(count - 1, 0)[None] // 2, axis=0)[0]
+    hi = np.take_along_axis(ordered, count[None] // 2 - (count[None] == 0), axis=0)[0]
+    return np.where(count > 0, (lo + hi) / 2.0, np.nan)

@@ -400,9 +400,19 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
         link_explains = None
         tolerance = 0 if config.method is Method.GLRT else config.link_tolerance
         reads_short = node_fit.biases.get(worst, 0.0) < -2.0 * sigma
+        nodes_now = result_nodes(result)
         for count in range(1, tolerance + 1):
-            worst_links = _worst_links(result, worst, count)
-            link_fit = fault_free(result_nodes(result), drop=flagged | worst_links, x0=result.positions)
+            if count == 1:
+                # Any single link, not only the node's own: one bad link elsewhere also bends the fit.
+                singles = {frozenset(_worst_links(result, worst, 1))}
+                singles |= {frozenset({link}) for link in _global_worst_links(result, flagged, 3)}
+                trials = [
+                    (set(c), fault_free(nodes_now, drop=flagged | c, x0=result.positions)) for c in singles
+                ]
+                worst_links, link_fit = min(trials, key=lambda item: item[1].rss)
+            else:
+                worst_links = _worst_links(result, worst, count)
+                link_fit = fault_free(nodes_now, drop=flagged | worst_links, x0=result.positions)
             # Dropping k links costs k parameters, the node's bias one: the links win unless the bias
             # fits clearly better, since one frame cannot tell a peripheral node's bias from k bad links.
             fits = link_fit.rss + (count - 1) * config.link_margin * sigma**2 <= node_fit.rss + (
@@ -491,6 +501,19 @@ def _dropped_link_bias(dist, result: Fit, links) -> float:
         if np.isfinite(pos[a]).all() and np.isfinite(pos[b]).all()
     ]
     return min(values, default=0.0)
+
+
+def _global_worst_links(result: Fit, flagged, count: int) -> list[tuple[int, int]]:
+    """The ``count`` links with the largest residuals of a fit, among those not yet flagged."""
+    order = np.argsort(-np.abs(result.residuals))
+    out = []
+    for k in order:
+        link = (int(result.pairs[k, 0]), int(result.pairs[k, 1]))
+        if link not in flagged:
+            out.append(link)
+        if len(out) == count:
+            break
+    return out
 
 
 def _worst_links(result: Fit, node: int, count: int) -> set[tuple[int, int]]:

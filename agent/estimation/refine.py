@@ -15,8 +15,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum, unique
+from functools import lru_cache
 
 import numpy as np
+from scipy.linalg import lapack
 from scipy.optimize import least_squares
 
 from .errors import EstimationError
@@ -65,20 +67,30 @@ class Fit:
         return float(np.sum(self.residuals**2))
 
 
+@lru_cache(maxsize=64)
+def _upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices i < j of an n x n matrix, read-only and shared between calls."""
+    iu, ju = np.triu_indices(n, 1)
+    iu.setflags(write=False)
+    ju.setflags(write=False)
+    return iu, ju
+
+
 def links_of(dist: np.ndarray, nodes: np.ndarray | None = None, drop: set[tuple[int, int]] | None = None):
     """(M, 2) index pairs i < j with a finite range, both ends in ``nodes`` (all when None), minus ``drop``."""
     n = dist.shape[0]
-    iu, ju = np.triu_indices(n, 1)
+    iu, ju = _upper_pairs(n)
     ok = np.isfinite(dist[iu, ju])
     if nodes is not None:
         member = np.zeros(n, bool)
         member[nodes] = True
         ok &= member[iu] & member[ju]
-    pairs = np.stack([iu[ok], ju[ok]], axis=1)
     if drop:
-        keep = np.array([(int(a), int(b)) not in drop for a, b in pairs], bool)
-        pairs = pairs[keep] if len(pairs) else pairs
-    return pairs
+        dropped = np.array([(int(a), int(b)) for a, b in drop], dtype=np.int64).reshape(-1, 2)
+        inside = ((dropped >= 0) & (dropped < n)).all(1)
+        codes = dropped[inside, 0] * n + dropped[inside, 1]
+        ok &= ~np.isin(iu * n + ju, codes)
+    return np.stack([iu[ok], ju[ok]], axis=1)
 
 
 def robust_weights(z: np.ndarray, loss: Loss) -> np.ndarray:
@@ -108,28 +120,46 @@ def _extra_columns(pairs, n_bias, bias_index, with_offset):
 
 
 def _unit_vectors(pos, pairs):
-    diff = pos[pairs[:, 0]] - pos[pairs[:, 1]]
-    dist = np.linalg.norm(diff, axis=1)
-    return dist, diff / np.where(dist > 1e-12, dist, 1.0)[:, None]
+    """Lengths (M,) and unit vectors (M, 2) from ``pos[j]`` to ``pos[i]`` for the (M, 2) ``pairs`` (i, j)."""
+    diff = pos.take(pairs[:, 0], axis=0)
+    diff -= pos.take(pairs[:, 1], axis=0)
+    dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+    diff /= np.where(dist > 1e-12, dist, 1.0)[:, None]
+    return dist, diff
+
+
+_DENSE_MAX_SIZE = 48
+"""Normal matrices up to this size are assembled from a dense Jacobian (one matrix product); larger ones
+by scattering the 2x2 blocks of each link (cost linear in the number of links)."""
 
 
 class NormalAssembler:
-    """Assembles ``J^T W J`` and ``J^T W r`` link by link (the Jacobian is never formed densely).
+    """Assembles ``J^T W J`` and ``J^T W r`` link by link.
 
     Each link touches two nodes: its block of ``J^T W J`` is ``+w u u^T`` on both diagonal blocks and
     ``-w u u^T`` off the diagonal. The scatter indices depend only on the links, so they are computed once
-    per fit; ``extra`` (M, k) holds the offset and bias columns.
+    per fit; ``extra`` (M, k) holds the offset and bias columns. Small systems are assembled from a dense
+    Jacobian whose constant columns are filled once; large ones never form the Jacobian.
     """
 
     def __init__(self, n_nodes: int, pairs: np.ndarray, extra: np.ndarray) -> None:
         self.n2 = 2 * n_nodes
         self.extra = extra
         self.size = self.n2 + extra.shape[1]
+        m = len(pairs)
+        size = self.size
+        self.dense = size <= _DENSE_MAX_SIZE
+        if self.dense:
+            self.jac = np.zeros((m, size))
+            self.jac[:, self.n2 :] = extra
+            rows = np.arange(m) * size
+            i2, j2 = 2 * pairs[:, 0], 2 * pairs[:, 1]
+            self.jac_index = np.concatenate([rows + i2, rows + i2 + 1, rows + j2, rows + j2 + 1])
+            return
         i2 = 2 * pairs[:, :1]
         j2 = 2 * pairs[:, 1:]
         r_idx = np.array([0, 0, 1, 1])
         c_idx = np.array([0, 1, 0, 1])
-        size = self.size
         blocks = [
             (i2 + r_idx) * size + (i2 + c_idx),
             (j2 + r_idx) * size + (j2 + c_idx),
@@ -138,8 +168,17 @@ class NormalAssembler:
         ]
         self.index = np.concatenate(blocks).ravel()
         self.grad_index = np.concatenate([i2 + np.arange(2), j2 + np.arange(2)]).ravel()
+        k = extra.shape[1]
+        if k:
+            self.cross_index = (self.grad_index[:, None] * k + np.arange(k)).ravel()
 
     def __call__(self, unit: np.ndarray, weights: np.ndarray, resid: np.ndarray):
+        if self.dense:
+            jac = self.jac
+            ux, uy = unit[:, 0], unit[:, 1]
+            jac.flat[self.jac_index] = np.concatenate([ux, uy, -ux, -uy])
+            weighted = jac.T * weights
+            return weighted @ jac, weighted @ resid
         n2, size, extra = self.n2, self.size, self.extra
         outer = (weights[:, None, None] * unit[:, :, None] * unit[:, None, :]).reshape(-1, 4)
         values = np.concatenate([outer, outer, -outer, -outer]).ravel()
@@ -147,16 +186,12 @@ class NormalAssembler:
         wu = (weights * resid)[:, None] * unit
         grad = np.zeros(size)
         grad[:n2] = np.bincount(self.grad_index, np.concatenate([wu, -wu]).ravel(), minlength=n2)
-        if extra.shape[1]:
+        k = extra.shape[1]
+        if k:
             we = weights[:, None] * extra
-            cross_vals = np.concatenate(
-                [we[:, None, :] * unit[:, :, None], -we[:, None, :] * unit[:, :, None]]
-            )
-            cross_vals = cross_vals.reshape(-1, extra.shape[1])
-            cross = np.stack(
-                [np.bincount(self.grad_index, cross_vals[:, c], minlength=n2) for c in range(extra.shape[1])],
-                axis=1,
-            )
+            cross_vals = we[:, None, :] * unit[:, :, None]
+            cross_vals = np.concatenate([cross_vals, -cross_vals]).ravel()
+            cross = np.bincount(self.cross_index, cross_vals, minlength=n2 * k).reshape(n2, k)
             normal[:n2, n2:] = cross
             normal[n2:, :n2] = cross.T
             normal[n2:, n2:] = we.T @ extra
@@ -225,10 +260,16 @@ def fit(
 
     extra = _extra_columns(lp, len(bias_nodes), bias_index, estimate_offset)
 
+    pair_i, pair_j = lp[:, 0], lp[:, 1]
+    has_extra = extra.shape[1] > 0
+
     def predict(params):
         pos = params[:n_pos].reshape(-1, 2)
-        d, unit = _unit_vectors(pos, lp)
-        return d + extra @ params[n_pos:], pos, unit
+        diff = pos.take(pair_i, axis=0)
+        diff -= pos.take(pair_j, axis=0)
+        d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        diff /= np.where(d > 1e-12, d, 1.0)[:, None]
+        return (d + extra @ params[n_pos:] if has_extra else d), pos, diff
 
     iterations = 0
     if solver is Solver.SCIPY:
@@ -249,8 +290,9 @@ def fit(
         iterations = int(result.nfev)
         pred = predict(theta)[0]
         weights = robust_weights((measured - pred) / scale, loss)
+        resid = measured - pred
     else:
-        theta, weights, iterations = _gauss_newton(
+        theta, weights, iterations, resid = _gauss_newton(
             predict,
             NormalAssembler(len(nodes), lp, extra),
             theta,
@@ -260,39 +302,52 @@ def fit(
             max_iterations,
             tolerance,
         )
-        pred = predict(theta)[0]
     positions = np.full((n, 2), np.nan)
     positions[nodes] = theta[:n_pos].reshape(-1, 2)
     params = theta[n_pos:]
     fitted_offset = fixed_offset + (float(params[0]) if estimate_offset else 0.0)
     biases = {int(node): float(params[int(estimate_offset) + k]) for k, node in enumerate(bias_nodes)}
-    return Fit(positions, fitted_offset, biases, pairs, measured - pred, weights, iterations)
+    return Fit(positions, fitted_offset, biases, pairs, resid, weights, iterations)
 
 
 def _robust_cost(resid, scale, loss):
     z = resid / scale
     if loss is Loss.LINEAR:
-        return float(np.sum(z**2))
+        return float(np.dot(z, z))
     if loss is Loss.HUBER:
         az = np.abs(z)
-        return float(np.sum(np.where(az <= 1, z**2, 2 * az - 1)))
-    return float(np.sum(np.log1p(z**2)))
+        return float(np.sum(np.where(az <= 1, z * z, 2 * az - 1)))
+    return float(np.sum(np.log1p(z * z)))
+
+
+def _solve_normal(normal: np.ndarray, grad: np.ndarray) -> np.ndarray:
+    """Solve the regularised (symmetric positive definite) normal equations: Cholesky, LU as fallback."""
+    chol, info = lapack.dpotrf(normal, lower=False, clean=False, overwrite_a=False)
+    if info == 0:
+        step, info = lapack.dpotrs(chol, grad, lower=False, overwrite_b=False)
+        if info == 0:
+            return step
+    return np.linalg.solve(normal, grad)
 
 
 def _gauss_newton(predict, assemble, theta, measured, scale, loss, max_iterations, tolerance):
-    """Damped Gauss-Newton with IRLS weights and step halving on the robust cost."""
-    pred, pos, unit = predict(theta)
+    """Damped Gauss-Newton with IRLS weights and step halving on the robust cost.
+
+    Returns the parameters, the final weights, the iterations used and the residuals at the parameters.
+    """
+    pred, _, unit = predict(theta)
     resid = measured - pred
     current = _robust_cost(resid, scale, loss)
     weights = robust_weights(resid / scale, loss)
+    size = len(theta)
     it = 0
     for it in range(1, max_iterations + 1):  # noqa: B007
         normal, grad = assemble(unit, weights, resid)
-        normal.flat[:: len(theta) + 1] += 1e-9 * np.trace(normal) / len(theta) + 1e-12
-        step = np.linalg.solve(normal, grad)
+        normal.flat[:: size + 1] += 1e-9 * np.trace(normal) / size + 1e-12
+        step = _solve_normal(normal, grad)
         for _ in range(6):
             trial = theta + step
-            pred_t, pos_t, unit_t = predict(trial)
+            pred_t, _, unit_t = predict(trial)
             resid_t = measured - pred_t
             c = _robust_cost(resid_t, scale, loss)
             if c <= current * (1 + 1e-12):
@@ -300,11 +355,11 @@ def _gauss_newton(predict, assemble, theta, measured, scale, loss, max_iteration
             step = step * 0.5
         else:
             break
-        theta, pos, unit, resid, current = trial, pos_t, unit_t, resid_t, c
+        theta, unit, resid, current = trial, unit_t, resid_t, c
         weights = robust_weights(resid / scale, loss)
         if np.max(np.abs(step)) < tolerance:
             break
-    return theta, weights, it
+    return theta, weights, it, resid
 
 
 def fault_observability(positions: np.ndarray, ranges: np.ndarray, sigma: float) -> float:
