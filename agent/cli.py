@@ -221,8 +221,14 @@ def run_score(args: argparse.Namespace) -> int:
     from protocol.logs import LogError
     from sim_harness.score import ScoreError, format_table, score_run
 
+    from sim_harness.simulate import LINKS_FILE, read_links
+
+    run_dir = Path(args.dir)
+    bad_links = None
+    if (run_dir / LINKS_FILE).exists():  # simulated runs record their true bad links (NLOS and faults)
+        bad_links = read_links(run_dir / LINKS_FILE).at
     try:
-        score = score_run(Path(args.dir), Path(args.frames), sigma=args.sigma)
+        score = score_run(run_dir, Path(args.frames), sigma=args.sigma, bad_links=bad_links)
     except (LogError, ScoreError, FileNotFoundError) as exc:
         raise CliError(str(exc)) from exc
     if args.json:
