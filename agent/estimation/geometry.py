@@ -211,10 +211,7 @@ def crb_position_rmse(positions: np.ndarray, sigma: float, links: np.ndarray | N
     n, dim = pts.shape
     if n < dim + 1:
         raise DegenerateGeometryError(f"the Cramer-Rao bound needs at least {dim + 1} nodes, got {n}")
-    if links is None:
-        mask = np.ones((n, n), bool)
-    else:
-        mask = np.asarray(links, bool)[np.ix_(keep, keep)]
+    mask = np.ones((n, n), bool) if links is None else np.asarray(links, bool)[np.ix_(keep, keep)]
     iu, ju = np.triu_indices(n, 1)
     sel = mask[iu, ju]
     pairs = np.stack([iu[sel], ju[sel]], axis=1)

@@ -77,7 +77,7 @@ def _upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def links_of(dist: np.ndarray, nodes: np.ndarray | None = None, drop: set[tuple[int, int]] | None = None):
-    """(M, 2) index pairs i < j with a finite range, both ends in ``nodes`` (all when None), minus ``drop``."""
+    """(M, 2) pairs i < j with a finite range, both ends in ``nodes`` (all when None), minus ``drop``."""
     n = dist.shape[0]
     iu, ju = _upper_pairs(n)
     ok = np.isfinite(dist[iu, ju])
