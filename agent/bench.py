@@ -74,6 +74,36 @@ def _frames(n: int, count: int, seed: int):
         yield dist
 
 
+def _moving_frames(n: int, count: int, seed: int):
+    """Consecutive 10 Hz frames of a swarm moving at up to 0.3 m/s, one node biased by 1 m in the middle
+    third (the realistic case: each frame starts from the previous one)."""
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(0, 1, (n, 2)) * [8.0, 9.0]
+    heading = rng.uniform(0, 2 * np.pi, n)
+    for k in range(count):
+        heading += rng.normal(0, 0.2, n)
+        pos = np.clip(pos + 0.03 * np.stack([np.cos(heading), np.sin(heading)], 1), 0, [8.0, 9.0])
+        dist = pairwise_distances(pos)
+        noise = np.triu(rng.normal(0, 0.07, dist.shape), 1)
+        dist = np.abs(dist + noise + noise.T)
+        if count // 3 <= k < 2 * count // 3:
+            dist[0, :] += 1.0
+            dist[:, 0] += 1.0
+        np.fill_diagonal(dist, 0.0)
+        yield dist
+
+
+def _warm_median_ms(frames, ids, config) -> float:
+    times = []
+    previous = None
+    for dist in frames:
+        start = time.perf_counter()
+        result = estimate(dist, ids, config, init=previous)
+        times.append(time.perf_counter() - start)
+        previous = result.positions if np.isfinite(result.positions).all() else None
+    return float(np.median(times) * 1e3)
+
+
 def _median_ms(fn, frames) -> float:
     times = []
     for dist in frames:
@@ -88,7 +118,11 @@ def main(args: argparse.Namespace) -> int:
     count = int(args.frames)
     print(f"median per-frame time in ms over {count} frames (sigma 7 cm; a 1 m fault in every other frame)")
     methods = [Method.MLAT_REFINE, Method.MLAT, Method.GD]
-    header = f"{'N':>4} " + " ".join(f"{m.value:>12}" for m in methods) + f" {'baseline':>10} {'speed-up':>9}"
+    header = (
+        f"{'N':>4} "
+        + " ".join(f"{m.value:>12}" for m in methods)
+        + f" {'baseline':>10} {'speed-up':>9} {'tracking':>9}"
+    )
     print(header)
     print("-" * len(header))
     for n in sizes:
@@ -104,9 +138,13 @@ def main(args: argparse.Namespace) -> int:
             base_text = f"{base:10.2f}"
         else:
             base_text, ratio = f"{'-':>10}", f"{'-':>9}"
-        print(f"{n:>4} " + " ".join(f"{v:12.2f}" for v in row) + f" {base_text} {ratio}")
+        moving = list(_moving_frames(n, max(count, 30), seed=n))
+        tracking = _warm_median_ms(moving, ids, EstimatorConfig(sigma=0.07))
+        print(f"{n:>4} " + " ".join(f"{v:12.2f}" for v in row) + f" {base_text} {ratio} {tracking:9.2f}")
     print(
-        "baseline: per-layout Python loops, per-layout SVD alignment, scipy least_squares with numeric "
-        "derivatives; speed-up = baseline / mlat+refine, same frames, same run"
+        "columns 2-4: independent frames (cold start); baseline: per-layout Python loops, per-layout SVD "
+        "alignment, scipy least_squares with numeric derivatives; speed-up = baseline / mlat+refine on the "
+        "same frames in the same run; tracking: mlat+refine on consecutive frames of a moving swarm, each "
+        "started from the previous one (how replay and the agents run it)"
     )
     return 0

@@ -309,7 +309,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def limit_blas_threads() -> None:
+    """Run BLAS on one thread (``UWB_SWARM_BLAS_THREADS`` overrides).
+
+    Every matrix of a frame is small (a few hundred rows at most); a multi-threaded BLAS spends more on
+    waking threads than on arithmetic and, with one agent per core, competes with the other agents.
+    """
+    import os
+
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=int(os.environ.get("UWB_SWARM_BLAS_THREADS", "1")), user_api="blas")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    limit_blas_threads()
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")

@@ -564,8 +564,10 @@ def _place_with_bias(dist, positions, node, offset, guess):
             unit = diff / np.maximum(d, 1e-9)[:, None]
             jac = np.hstack([unit, np.ones((len(peers), 1))])
             r = measured - (d + x[2])
-            step, *_ = np.linalg.lstsq(jac, r, rcond=None)
-            norm = float(np.linalg.norm(step))
+            normal = jac.T @ jac
+            normal.flat[::4] += 1e-9 * (normal[0, 0] + normal[1, 1] + normal[2, 2]) + 1e-12
+            step = np.linalg.solve(normal, jac.T @ r)
+            norm = float(np.sqrt(step @ step))
             if norm > MAX_PLACEMENT_STEP_M:  # a poorly conditioned node trades bias for distance freely
                 step *= MAX_PLACEMENT_STEP_M / norm
             x = x + step
