@@ -131,7 +131,7 @@ def main(args: argparse.Namespace) -> int:
         row = []
         for method in methods:
             config = EstimatorConfig(method=method, sigma=0.07)
-            row.append(_median_ms(lambda d, c=config: estimate(d, ids, c), frames))
+            row.append(_median_ms(lambda d, c=config, names=ids: estimate(d, names, c), frames))
         if n <= 32:
             base = _median_ms(straightforward_estimate, frames[: max(3, count // 5)])
             ratio = f"{base / row[0]:8.1f}x"

@@ -159,7 +159,8 @@ def add_replay(sub) -> None:
     p = sub.add_parser(
         "replay",
         help="estimate frames over a recorded range log",
-        description="Replay a range log (CSV per formats.md, or a ROS 2 bag directory whose sensor_msgs/Range "
+        description="Replay a range log (CSV per formats.md, or a ROS 2 bag directory whose "
+        "sensor_msgs/Range "
         "topics carry pairwise ranges) and write one estimate per frame as JSON lines. Without INPUT, the "
         "bundled real recording (8 static TurtleBots, TIERS dataset) is replayed.",
     )
@@ -220,7 +221,6 @@ def run_score(args: argparse.Namespace) -> int:
 
     from protocol.logs import LogError
     from sim_harness.score import ScoreError, format_table, score_run
-
     from sim_harness.simulate import LINKS_FILE, read_links
 
     run_dir = Path(args.dir)
