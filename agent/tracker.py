@@ -17,7 +17,7 @@ their tracked bias; they are still reported as ``excluded`` (judged anomalous) w
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -26,7 +26,6 @@ from agent.estimation.pipeline import check_distances
 from agent.estimation.temporal import EvidenceConfig, EvidenceDetector, frame_evidence
 from protocol.logs import FrameRecord
 from protocol.types import RangeMeasurement
-
 
 MAX_COORDINATE_M = 1e4
 """Previous positions farther than this from the origin are not used to start a frame."""
@@ -40,7 +39,7 @@ class FrameConfig:
     """Time between frames (seconds)."""
     max_age_s: float = 0.5
     """A pair's latest range is used while it is at most this old (seconds)."""
-    estimator: EstimatorConfig = EstimatorConfig()
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     """Estimation method and thresholds."""
     evidence: EvidenceConfig | None = None
     """Accumulate detection evidence over frames (None: every frame decides on its own)."""
@@ -52,7 +51,7 @@ class FrameConfig:
 class FrameEstimator:
     """Turns measurements into estimates, one frame at a time."""
 
-    def __init__(self, config: FrameConfig = FrameConfig()) -> None:  # noqa: B008 (frozen value)
+    def __init__(self, config: FrameConfig = FrameConfig()) -> None:
         self.config = config
         self.table = RangeTable()
         self._previous: dict[str, np.ndarray] = {}
@@ -126,7 +125,9 @@ class FrameEstimator:
                 biases[node] = out.biases.get(node, detector.bias(node) or 0.0)
         links = tuple(sorted({*result.links, *out.links}))
         links = tuple(link for link in links if not set(link) & set(excluded))
-        scores = np.array([out.scores.get(node, float(s)) for node, s in zip(ids, result.scores, strict=True)])
+        scores = np.array(
+            [out.scores.get(node, float(s)) for node, s in zip(ids, result.scores, strict=True)]
+        )
         return replace(result, excluded=excluded, biases=biases, links=links, scores=scores)
 
 

@@ -1,0 +1,698 @@
+"""Detection beyond one frame: per-node evidence accumulated over time (pure, sans-IO).
+
+One frame cannot always tell a faulty node from an honest one: a node at the edge of the swarm hides most
+of a common range bias ``b`` by appearing farther out, and non-line-of-sight (NLOS) on a few of a node's
+links looks like a small node fault. Over time the two differ in two ways, and :class:`EvidenceDetector`
+uses both.
+
+Steps. A node fault (a broken reply timer, a wrong antenna delay) starts and ends as one step of ``b`` on
+*all* links of the node at once, while NLOS comes and goes link by link. Each link's measured range is
+predicted from a line fitted to its last :attr:`EvidenceConfig.jump_history` frames, ending
+:attr:`EvidenceConfig.jump_lag` frames back (a range averages both directions of a pair, which may fall
+into consecutive frames); the median of a node's innovations, in units of its standard error, is the
+node's step statistic. Ranges cannot hide a step by geometry, so this sees peripheral faults that no
+single frame shows; the median ignores NLOS switching on a minority of the links. A step above
+:attr:`EvidenceConfig.jump_threshold` alarms the node; for :attr:`EvidenceConfig.jump_lag` + 1 frames its
+links' histories stay frozen so the step, and the tracked bias, grow to the full size; then they restart.
+A step of the opposite sign of at least half the tracked bias releases an alarmed node.
+
+Windowed likelihood ratio (optional, :attr:`EvidenceConfig.onset`). Per frame (:func:`frame_evidence`) the
+nodes that are not alarmed are fitted by linear least squares, and each node keeps, for its links, the
+residuals ``r`` and the block ``P`` of the residual projection ``I - J J^+``. A bias on a set of links with
+indicator columns ``C``, shared by the frames of a window (positions free per frame), reduces the residual
+sum of squares by ``(sum C^T r)^T (sum C^T P C)^{-1} (sum C^T r)`` to first order. The node statistic
+(:func:`node_link_llr`) is ``max_S LLR(node + S) - max_S LLR(S)`` over sets ``S`` of at most ``k`` =
+:attr:`EvidenceConfig.link_tolerance` of its links, maximised over the window lengths
+:attr:`EvidenceConfig.windows`: "one bias on all links" against "a few biased links". It catches slowly
+growing faults that make no step, but NLOS on more than ``k`` links of one node reaches it too, so it is off
+by default; its values are reported as scores either way. With it on, a node whose per-frame evidence rate
+is ``e`` is alarmed within ``ceil(onset / e)`` frames when that fits in the longest window.
+
+Release. An alarmed node leaves the fit and each frame is placed against the others three times: with a
+free bias, with its tracked bias and with bias 0 (position refitted each time). ``(RSS(b_ref) - RSS(0)) /
+(2 sigma^2)`` feeds a CUSUM that releases the node above :attr:`EvidenceConfig.release`; frames whose
+information on the bias (:attr:`AlarmedEvidence.information`) is below
+:attr:`EvidenceConfig.min_release_information` are skipped, since there the node trades bias for position
+and only a step back can release it. Onset and release on separate statistics give the hysteresis.
+
+Links apart from nodes: every link of the fit keeps its own windowed likelihood ratio for a link bias,
+``(sum r_l)^2 / (2 sigma^2 sum P_ll)``; links above :attr:`EvidenceConfig.link_threshold` are reported.
+A node is never alarmed for a step on one or two of its links.
+
+Several faults: up to ``f`` nodes may be alarmed at once, several in one frame when they step together.
+The redundancy limit is ``f <= min(floor((N - 1) / 3), N - 5)`` for N nodes (:func:`max_alarms`): the
+honest nodes must stay a clear majority (the median of a node's innovations must come from honest links),
+and at least 5 of them must remain so that their fit keeps redundant links (``(N - f)(N - f - 1) / 2``
+ranges against ``2 (N - f) - 3`` coordinates) and each placed node has at least 4 ranges to them.
+
+A gap longer than :attr:`EvidenceConfig.max_gap_s` between frames (or in a link's or node's history) clears
+the accumulated evidence and the release CUSUMs: windows and predictions never span a gap. Alarms are kept.
+
+Limits: a fault that grows slowly (a ramp over seconds) makes no step and is found only by the windowed
+likelihood ratio; the end of such a fault is a step down, which alarms the then healthy node until the
+release test clears it.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections import deque
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from .errors import EstimationError
+from .refine import Loss, fit
+
+__all__ = [
+    "AlarmedEvidence",
+    "DetectorOutput",
+    "EvidenceConfig",
+    "EvidenceDetector",
+    "FrameEvidence",
+    "NodeEvidence",
+    "frame_evidence",
+    "max_alarms",
+    "node_link_llr",
+]
+
+
+@dataclass(frozen=True)
+class EvidenceConfig:
+    """How evidence is accumulated. Log-likelihood ratios (LLR) are in natural units (``z^2 / 2``)."""
+
+    windows: tuple[int, ...] = (1, 2, 4, 8, 16)
+    """Window lengths in frames over which a shared bias is tested; the longest bounds the onset latency."""
+    onset: float | None = None
+    """LLR of a node fault over link faults, in some window, that alarms a node (e.g. 40); None leaves
+    onsets to steps alone. Off by default: NLOS on more than ``link_tolerance`` links of one node (4-5 of
+    7 links at times in the NLOS scenarios) reaches any useful level within seconds."""
+    release: float = 3.0
+    """CUSUM level of the LLR of "bias 0" against the tracked bias at which an alarmed node is released."""
+    link_tolerance: int = 2
+    """``k``: links of a node that may be individually biased (NLOS) without making it a node fault."""
+    link_threshold: float = 12.5
+    """LLR of a bias on one link, in some window, above which the link is reported."""
+    max_gap_s: float = 1.0
+    """Evidence older than this before a frame, or across a gap between frames, is discarded (seconds)."""
+    max_alarms: int | None = None
+    """Most nodes alarmed at once; None allows :func:`max_alarms` of the swarm size."""
+    bias_tracking: float = 0.2
+    """Weight of a new frame in the tracked bias of an alarmed node while its bias grows (0-1)."""
+    jump_threshold: float = 6.0
+    """z of a step shared by a node's links (median innovation) that alarms or releases the node."""
+    jump_lag: int = 2
+    """Frames between the end of a link's range history and the range tested for a step (a step can
+    reach a node's links in two consecutive frames)."""
+    jump_history: int = 8
+    """Frames of a link's range history fitted by a line to predict its range."""
+    jump_min_history: int = 4
+    """Fewest history frames for a prediction."""
+    min_release_information: float = 0.5
+    """Information on an alarmed node's bias (:attr:`AlarmedEvidence.information`) below which a frame's
+    release evidence is ignored: where the node can trade its bias for position, only a step back shared
+    by its links releases it."""
+
+    def __post_init__(self) -> None:
+        windows = tuple(int(w) for w in self.windows)
+        if not windows or min(windows) < 1:
+            raise EstimationError(f"EvidenceConfig.windows must be positive frame counts, got {self.windows}")
+        object.__setattr__(self, "windows", tuple(sorted(set(windows))))
+        if self.onset is not None and not (math.isfinite(self.onset) and self.onset > 0):
+            raise EstimationError(
+                f"EvidenceConfig.onset must be positive and finite or None, got {self.onset!r}"
+            )
+        for name in ("release", "link_threshold", "max_gap_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise EstimationError(f"EvidenceConfig.{name} must be positive and finite, got {value!r}")
+        if self.link_tolerance < 0:
+            raise EstimationError(f"EvidenceConfig.link_tolerance must be >= 0, got {self.link_tolerance}")
+        if self.jump_lag < 1 or self.jump_min_history < 2 or self.jump_history < self.jump_min_history:
+            raise EstimationError(
+                "EvidenceConfig: need jump_lag >= 1 and 2 <= jump_min_history <= jump_history, got "
+                f"{self.jump_lag}, {self.jump_min_history}, {self.jump_history}"
+            )
+        if not 0.0 < self.bias_tracking <= 1.0:
+            raise EstimationError(f"EvidenceConfig.bias_tracking must be in (0, 1], got {self.bias_tracking}")
+        if self.max_alarms is not None and self.max_alarms < 0:
+            raise EstimationError(f"EvidenceConfig.max_alarms must be >= 0 or None, got {self.max_alarms}")
+
+
+def max_alarms(n: int) -> int:
+    """Most simultaneously faulty nodes a swarm of ``n`` can isolate: ``min(floor((n-1)/3), n-5)``, >= 0."""
+    return max(0, min((n - 1) // 3, n - 5))
+
+
+# ------------------------------------------------------------------------------------------ per frame
+
+
+@dataclass(frozen=True)
+class NodeEvidence:
+    """One frame's evidence on the links of one fitted node."""
+
+    peers: tuple[str, ...]
+    """The other end of each of the node's links in the fit."""
+    residuals: np.ndarray
+    """(m,) measured minus fitted range of each link, metres."""
+    projection: np.ndarray
+    """(m, m) block of the residual projection ``I - J J^+`` for these links (dimensionless)."""
+
+
+@dataclass(frozen=True)
+class AlarmedEvidence:
+    """One frame's evidence on an alarmed node, placed against the fitted nodes with a bias of its own."""
+
+    bias: float
+    """Fitted range bias of the node, metres."""
+    information: float
+    """Information on that bias with the node's position free, ``1^T (I - U U^+) 1`` (dimensionless)."""
+    position: np.ndarray
+    """(2,) the node's fitted position."""
+    release_llr: float = 0.0
+    """Log-likelihood ratio of "bias 0" against "the tracked bias" (each with the position refitted)."""
+
+
+@dataclass(frozen=True)
+class FrameEvidence:
+    """Everything the detector keeps from one frame."""
+
+    nodes: dict[str, NodeEvidence]
+    """Evidence on the links of every node of the fit, by node id."""
+    links: dict[tuple[str, str], tuple[float, float]]
+    """``(residual, projection diagonal)`` of every link of the fit, keyed by the ordered id pair."""
+    alarmed: dict[str, AlarmedEvidence]
+    """Evidence on every alarmed node that could be placed."""
+    sigma: float
+    """Range noise in metres."""
+    ranges: dict[tuple[str, str], float] = field(default_factory=dict)
+    """Measured range of every link of the frame (alarmed nodes' too), metres, keyed by ordered id pair."""
+
+
+def _pair_key(a: str, b: str) -> tuple[str, str]:
+    from protocol.logs import natural_key
+
+    return (a, b) if natural_key(a) <= natural_key(b) else (b, a)
+
+
+def frame_evidence(
+    dist: np.ndarray,
+    ids: Sequence[str],
+    positions: np.ndarray,
+    offset: float,
+    sigma: float,
+    alarmed: Iterable[str] = (),
+    bias_start: Mapping[str, float] | None = None,
+    estimate_offset: bool = False,
+) -> FrameEvidence:
+    """One frame's evidence.
+
+    Args:
+        dist: (N, N) measured ranges in metres, symmetric, NaN where missing.
+        ids: N node ids.
+        positions: (N, 2) positions to start from (e.g. the frame's estimate); NaN for unplaced nodes.
+        offset: common range offset in metres (subtracted; re-estimated when ``estimate_offset``).
+        sigma: range noise in metres.
+        alarmed: nodes left out of the fit; each is placed against the others with a bias of its own.
+        bias_start: each alarmed node's tracked bias (default 0): the start of its free-bias placement and
+            the alternative of its release test.
+        estimate_offset: whether the offset is a free parameter of the fit (the projection then also
+            removes the offset direction).
+
+    Raises:
+        EstimationError: shapes do not match or sigma is not positive.
+    """
+    ids = tuple(ids)
+    n = len(ids)
+    dist = np.asarray(dist, dtype=float)
+    positions = np.asarray(positions, dtype=float)
+    if dist.shape != (n, n) or positions.shape != (n, 2):
+        raise EstimationError(
+            f"frame_evidence: dist {dist.shape} and positions {positions.shape} for {n} ids"
+        )
+    if not (math.isfinite(sigma) and sigma > 0):
+        raise EstimationError(f"frame_evidence: sigma must be positive, got {sigma!r}")
+    alarmed = set(alarmed)
+    bias_start = dict(bias_start or {})
+    placed = np.isfinite(positions).all(1)
+    nodes = [k for k in range(n) if placed[k] and ids[k] not in alarmed]
+    iu, ju = np.triu_indices(n, 1)
+    ok = np.isfinite(dist[iu, ju])
+    ranges = {_pair_key(ids[a], ids[b]): float(dist[a, b]) for a, b in zip(iu[ok], ju[ok], strict=True)}
+    empty = FrameEvidence({}, {}, {}, float(sigma), ranges)
+    if len(nodes) < 4:
+        return empty
+    result = fit(
+        dist,
+        positions,
+        nodes=np.array(nodes),
+        loss=Loss.LINEAR,
+        offset=None if estimate_offset else float(offset),
+        max_iterations=10,
+    )
+    pairs = result.pairs
+    if len(pairs) == 0:
+        return empty
+    pos = result.positions
+    local = {k: i for i, k in enumerate(nodes)}
+    diff = pos[pairs[:, 0]] - pos[pairs[:, 1]]
+    unit = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-9)[:, None]
+    m = len(pairs)
+    jac = np.zeros((m, 2 * len(nodes) + int(estimate_offset)))
+    rows = np.arange(m)
+    for side, sign in ((0, 1.0), (1, -1.0)):
+        cols = np.array([2 * local[int(k)] for k in pairs[:, side]])
+        jac[rows, cols] = sign * unit[:, 0]
+        jac[rows, cols + 1] = sign * unit[:, 1]
+    if estimate_offset:
+        jac[:, -1] = 1.0
+    u, s, _ = np.linalg.svd(jac, full_matrices=False)
+    rank = int(np.sum(s > 1e-8 * max(s[0], 1e-12)))
+    basis = u[:, :rank]
+    proj = np.eye(m) - basis @ basis.T
+    resid = result.residuals
+    node_ev: dict[str, NodeEvidence] = {}
+    for k in nodes:
+        mine = np.nonzero((pairs == k).any(1))[0]
+        if len(mine) == 0:
+            continue
+        peers = tuple(ids[int(a if a != k else b)] for a, b in pairs[mine])
+        node_ev[ids[k]] = NodeEvidence(peers, resid[mine].copy(), proj[np.ix_(mine, mine)].copy())
+    link_ev = {
+        _pair_key(ids[int(a)], ids[int(b)]): (float(resid[q]), float(proj[q, q]))
+        for q, (a, b) in enumerate(pairs)
+    }
+    alarmed_ev: dict[str, AlarmedEvidence] = {}
+    fitted_offset = result.offset
+    for node in sorted(alarmed):
+        if node not in ids:
+            continue
+        k = ids.index(node)
+        start = positions[k] if placed[k] else np.nanmean(pos[nodes], axis=0)
+        placed_node = _place_with_bias(
+            dist[k], pos, np.array(nodes), fitted_offset, start, bias_start.get(node, 0.0), sigma
+        )
+        if placed_node is not None:
+            alarmed_ev[node] = placed_node
+    return FrameEvidence(node_ev, link_ev, alarmed_ev, float(sigma), ranges)
+
+
+def _gauss_newton_place(measured, anchors, x, free_bias):
+    """Gauss-Newton over the position (and the bias when ``free_bias``) of one node; ``x`` = (x, y, b)."""
+    x = x.copy()
+    for _ in range(25):
+        d_vec = x[:2] - anchors
+        d = np.maximum(np.linalg.norm(d_vec, axis=1), 1e-9)
+        jac = d_vec / d[:, None]
+        if free_bias:
+            jac = np.hstack([jac, np.ones((len(anchors), 1))])
+        r = measured - d - x[2]
+        step, *_ = np.linalg.lstsq(jac, r, rcond=None)
+        x[: len(step)] += step
+        if np.max(np.abs(step)) < 1e-6:
+            break
+    d_vec = x[:2] - anchors
+    d = np.maximum(np.linalg.norm(d_vec, axis=1), 1e-9)
+    return float(np.sum((measured - d - x[2]) ** 2)), x, d_vec / d[:, None]
+
+
+def _place_with_bias(row, pos, nodes, offset, start, bias_ref, sigma) -> AlarmedEvidence | None:
+    """Place one node against fixed others with a free bias, and with the bias fixed at 0 and at
+    ``bias_ref``; None with fewer than 4 ranges."""
+    peers = np.array([k for k in nodes if np.isfinite(row[k])])
+    if len(peers) < 4:
+        return None
+    measured = row[peers] - offset
+    anchors = pos[peers]
+    free = min(
+        (_gauss_newton_place(measured, anchors, np.array([*start, b], float), True) for b in {bias_ref, 0.0}),
+        key=lambda item: item[0],
+    )
+    _, x, unit = free
+    if not np.isfinite(x).all():
+        return None
+    starts = [np.asarray(start, float), x[:2]]
+
+    def fixed(bias):
+        return min(
+            _gauss_newton_place(measured, anchors, np.array([*p, bias], float), False)[0] for p in starts
+        )
+
+    release = (fixed(bias_ref) - fixed(0.0)) / (2.0 * sigma**2)
+    q, _ = np.linalg.qr(unit)
+    ones = np.ones(len(peers))
+    info = float(ones @ ones - np.sum((q.T @ ones) ** 2))
+    return AlarmedEvidence(float(x[2]), max(info, 0.0), x[:2].copy(), float(release))
+
+
+# ------------------------------------------------------------------------------------- the statistics
+
+
+@lru_cache(maxsize=64)
+def _subsets(m: int, k: int) -> tuple[np.ndarray, ...]:
+    """Index arrays of every subset of ``range(m)`` of size 0..k, one (count, size) array per size."""
+    out = []
+    for size in range(k + 1):
+        combos = list(itertools.combinations(range(m), size))
+        out.append(np.array(combos, int).reshape(len(combos), size))
+    return tuple(out)
+
+
+def _quadratic(score: np.ndarray, info: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batched ``s^T F^{-1} s`` and ``F^{-1} s`` for score (B, p) and information (B, p, p)."""
+    p = info.shape[-1]
+    ridge = 1e-9 * (np.trace(info, axis1=1, axis2=2)[:, None, None] / max(p, 1) + 1e-12) * np.eye(p)
+    sol = np.linalg.solve(info + ridge, score[..., None])[..., 0]
+    return np.einsum("bp,bp->b", score, sol), sol
+
+
+def node_link_llr(
+    score: np.ndarray, info: np.ndarray, sigma: float, link_tolerance: int
+) -> tuple[float, float, tuple[int, ...]]:
+    """Evidence for one bias on all of a node's links over up to ``link_tolerance`` biased links.
+
+    Args:
+        score: (m,) summed residuals of the node's links, metres.
+        info: (m, m) summed projection block of those links.
+        sigma: range noise, metres.
+        link_tolerance: ``k``, the most links that may be biased on their own.
+
+    Returns:
+        ``(llr, bias, links)``: ``max_S LLR(node + S) - max_S LLR(S)`` over ``|S| <= k`` (natural units),
+        the node's bias in the best node-plus-links model (metres), and the best link-only set ``S``
+        (indices into the links).
+    """
+    m = len(score)
+    k = max(0, min(link_tolerance, m - 3))
+    if m < 3:
+        return 0.0, 0.0, ()
+    best_links, best_set = 0.0, ()
+    best_node, best_bias = -np.inf, 0.0
+    ones = np.ones(m)
+    for subset in _subsets(m, k):
+        count, size = subset.shape
+        if count == 0:
+            continue
+        onehot = np.zeros((count, m, size + 1))
+        onehot[:, :, 0] = ones
+        if size:
+            onehot[np.arange(count)[:, None], subset, np.arange(1, size + 1)[None, :]] = 1.0
+        s_all = np.einsum("bmp,m->bp", onehot, score)
+        f_all = np.einsum("bmp,mn,bnq->bpq", onehot, info, onehot)
+        value, sol = _quadratic(s_all, f_all)
+        q = int(np.argmax(value))
+        if value[q] > best_node:
+            best_node, best_bias = float(value[q]), float(sol[q, 0])
+        if size:
+            lv, _ = _quadratic(s_all[:, 1:], f_all[:, 1:, 1:])
+            ql = int(np.argmax(lv))
+            if lv[ql] > best_links:
+                best_links, best_set = float(lv[ql]), tuple(int(i) for i in subset[ql])
+    llr = max(0.0, best_node - best_links) / (2.0 * sigma**2)
+    return llr, best_bias, best_set
+
+
+# -------------------------------------------------------------------------------------------- detector
+
+
+@dataclass
+class _Alarm:
+    bias: float
+    """Tracked bias, metres."""
+    weight: float
+    """Information behind the tracked bias."""
+    cusum: float = 0.0
+    since: float = 0.0
+
+
+@dataclass(frozen=True)
+class DetectorOutput:
+    """The detector's state after a frame."""
+
+    alarmed: tuple[str, ...]
+    """Alarmed nodes, in the order they were alarmed."""
+    biases: dict[str, float]
+    """Tracked range bias of each alarmed node, metres."""
+    links: tuple[tuple[str, str], ...]
+    """Links whose windowed evidence exceeds the link threshold (not links of alarmed nodes)."""
+    scores: dict[str, float]
+    """Per node: ``sqrt(2 LLR)`` of its strongest window (z-like; higher is more suspicious)."""
+    new: tuple[str, ...] = ()
+    """Nodes alarmed in this frame."""
+    released: tuple[str, ...] = ()
+    """Nodes released in this frame."""
+
+
+@dataclass
+class EvidenceDetector:
+    """Stateful per-node detector over :class:`FrameEvidence`; one :meth:`update` per frame, time given."""
+
+    config: EvidenceConfig = field(default_factory=EvidenceConfig)
+    """Thresholds and windows."""
+    _history: dict[str, deque] = field(default_factory=dict, init=False, repr=False)
+    _links: dict[tuple[str, str], deque] = field(default_factory=dict, init=False, repr=False)
+    _ranges: dict[tuple[str, str], deque] = field(default_factory=dict, init=False, repr=False)
+    _settling: dict[str, int] = field(default_factory=dict, init=False, repr=False)
+    _alarms: dict[str, _Alarm] = field(default_factory=dict, init=False, repr=False)
+    _last_t: float | None = field(default=None, init=False, repr=False)
+
+    @property
+    def alarmed(self) -> tuple[str, ...]:
+        """Currently alarmed nodes, in the order they were alarmed."""
+        return tuple(self._alarms)
+
+    def bias(self, node: str) -> float | None:
+        """Tracked bias of an alarmed node (metres), None when it is not alarmed."""
+        alarm = self._alarms.get(node)
+        return None if alarm is None else alarm.bias
+
+    def reset(self) -> None:
+        """Forget all evidence and alarms."""
+        self._history.clear()
+        self._links.clear()
+        self._ranges.clear()
+        self._settling.clear()
+        self._alarms.clear()
+        self._last_t = None
+
+    def update(self, t: float, evidence: FrameEvidence, n_nodes: int | None = None) -> DetectorOutput:
+        """Add one frame's evidence at time ``t`` (seconds) and return the state after it.
+
+        Args:
+            t: frame time; must not decrease.
+            evidence: the frame's evidence (:func:`frame_evidence`, computed with the current alarms
+                left out of the fit).
+            n_nodes: swarm size for the alarm limit (default: the nodes named in the evidence).
+
+        Raises:
+            EstimationError: time went backwards.
+        """
+        cfg = self.config
+        if not math.isfinite(t):
+            raise EstimationError(f"EvidenceDetector.update: time must be finite, got {t!r}")
+        if self._last_t is not None and t < self._last_t:
+            raise EstimationError(f"EvidenceDetector.update: time went back from {self._last_t} to {t}")
+        if self._last_t is not None and t - self._last_t > cfg.max_gap_s:
+            self._history.clear()
+            self._links.clear()
+            self._ranges.clear()
+            self._settling.clear()
+            for alarm in self._alarms.values():
+                alarm.cusum = 0.0
+        self._last_t = t
+        sigma = evidence.sigma
+        longest = max(cfg.windows)
+
+        frozen = {node for node, left in self._settling.items() if left > 0}
+        jumps = self._jumps(t, evidence, frozen)
+        # Just after a step alarm the node's link histories are frozen at their pre-step values, so the
+        # step measured against them grows to the full bias (a range averages both directions, which can
+        # fall into two frames); then the histories restart.
+        for node in frozen:
+            self._settling[node] -= 1
+            alarm = self._alarms.get(node)
+            if alarm is not None and node in jumps and abs(jumps[node][1]) > abs(alarm.bias):
+                alarm.bias = jumps[node][1]
+            if self._settling[node] <= 0:
+                del self._settling[node]
+                self._forget_ranges(node)
+
+        # Release: a step back shared by the node's links, or a CUSUM of "bias 0" against the tracked bias.
+        released = []
+        for node, alarm in list(self._alarms.items()):
+            z_jump, step = (0.0, 0.0) if node in frozen else jumps.get(node, (0.0, 0.0))
+            if z_jump * math.copysign(1.0, alarm.bias) < -cfg.jump_threshold and abs(step) > 0.5 * abs(
+                alarm.bias
+            ):
+                self._release(node)
+                released.append(node)
+                continue
+            ev = evidence.alarmed.get(node)
+            if ev is None or ev.information < cfg.min_release_information:
+                continue
+            b_t, info = ev.bias, ev.information
+            alarm.cusum = max(0.0, alarm.cusum + ev.release_llr)
+            if alarm.cusum > cfg.release:
+                self._release(node)
+                released.append(node)
+                continue
+            if info >= 1.0 and abs(b_t) > abs(alarm.bias) and b_t * alarm.bias > 0:
+                alarm.bias += cfg.bias_tracking * (b_t - alarm.bias)
+            alarm.weight += info
+
+        # Onset: windowed evidence of every fitted node.
+        scores: dict[str, float] = {}
+        best: tuple[float, str, float] | None = None
+        for node, ev in evidence.nodes.items():
+            hist = self._history.setdefault(node, deque(maxlen=longest))
+            if hist and t - hist[-1][0] > cfg.max_gap_s:
+                hist.clear()
+            hist.append((t, ev))
+            llr, bias = self._node_llr(hist, sigma)
+            scores[node] = max(math.sqrt(2.0 * llr), abs(jumps.get(node, (0.0, 0.0))[0]))
+            if node in self._alarms:
+                continue
+            if cfg.onset is not None and llr > cfg.onset and (best is None or llr > best[0]):
+                best = (llr, node, bias)
+        for node, alarm in self._alarms.items():
+            scores[node] = max(scores.get(node, 0.0), cfg.jump_threshold, abs(alarm.bias) / sigma)
+        for node in [k for k in self._history if k not in evidence.nodes]:
+            if self._history[node] and t - self._history[node][-1][0] > cfg.max_gap_s:
+                del self._history[node]
+        seen = set(evidence.nodes) | set(evidence.alarmed) | {k for pair in evidence.ranges for k in pair}
+        n = n_nodes if n_nodes is not None else len(seen)
+        limit = max_alarms(n) if cfg.max_alarms is None else min(cfg.max_alarms, max_alarms(n))
+        new: list[str] = []
+        # A step shared by most links of a node at once is a node fault starting (NLOS comes link by link).
+        stepped = sorted(
+            (
+                (abs(z), node, step)
+                for node, (z, step) in jumps.items()
+                if abs(z) > cfg.jump_threshold and node not in self._alarms and node not in released
+            ),
+            reverse=True,
+        )
+        for _, node, step in stepped:
+            if len(self._alarms) >= limit:
+                break
+            self._alarm(node, step, t)
+            self._settling[node] = self.config.jump_lag + 1
+            new.append(node)
+        if not new and best is not None and len(self._alarms) < limit and best[1] not in released:
+            llr, node, bias = best
+            self._alarm(node, bias, t)
+            self._forget_ranges(node)
+            new.append(node)
+        if new:
+            # The alarmed nodes' ranges were in the others' fits: their windows restart.
+            self._history.clear()
+
+        links = self._update_links(t, evidence)
+        return DetectorOutput(
+            alarmed=self.alarmed,
+            biases={k: a.bias for k, a in self._alarms.items()},
+            links=links,
+            scores=scores,
+            new=tuple(new),
+            released=tuple(released),
+        )
+
+    def _alarm(self, node: str, bias: float, t: float) -> None:
+        self._alarms[node] = _Alarm(bias=bias, weight=0.0, since=t)
+
+    def _release(self, node: str) -> None:
+        del self._alarms[node]
+        self._history.pop(node, None)
+        self._settling.pop(node, None)
+        self._forget_ranges(node)
+
+    def _forget_ranges(self, node: str) -> None:
+        """Restart the range histories of a node's links (a step inside a history would fake another)."""
+        for key in [k for k in self._ranges if node in k]:
+            del self._ranges[key]
+
+    def _jumps(self, t: float, evidence: FrameEvidence, frozen: set[str]) -> dict[str, tuple[float, float]]:
+        """Per node: z and size of the median step of its links' ranges against their predictions."""
+        cfg = self.config
+        sigma = evidence.sigma
+        keep = cfg.jump_history + cfg.jump_lag
+        innovations: dict[str, list[tuple[float, float]]] = {}
+        for key, value in evidence.ranges.items():
+            hist = self._ranges.setdefault(key, deque(maxlen=keep))
+            if hist and t - hist[-1][0] > cfg.max_gap_s:
+                hist.clear()
+            held = bool(frozen & set(key))
+            past = list(hist) if held else list(hist)[: max(0, len(hist) + 1 - cfg.jump_lag)]
+            if not held:
+                hist.append((t, value))
+            if len(past) < cfg.jump_min_history:
+                continue
+            ts = np.array([p[0] for p in past])
+            ds = np.array([p[1] for p in past])
+            tc = ts - ts.mean()
+            spread = float(np.sum(tc**2))
+            slope = float(np.sum(tc * (ds - ds.mean())) / spread) if spread > 0 else 0.0
+            dt = t - ts.mean()
+            predicted = ds.mean() + slope * dt
+            variance = sigma**2 * (1.0 + 1.0 / len(past) + (dt**2 / spread if spread > 0 else 0.0))
+            for node in key:
+                innovations.setdefault(node, []).append((value - predicted, variance))
+        out = {}
+        for node, items in innovations.items():
+            if len(items) < 4:
+                continue
+            e = np.array([i[0] for i in items])
+            scale = 1.2533 * math.sqrt(float(np.mean([i[1] for i in items])) / len(items))
+            step = float(np.median(e))
+            out[node] = (step / scale, step)
+        return out
+
+    def _node_llr(self, hist: deque, sigma: float) -> tuple[float, float]:
+        """Strongest windowed node-over-links LLR of a node's history, and its bias."""
+        best = (0.0, 0.0)
+        frames = list(hist)
+        for w in self.config.windows:
+            if w > len(frames):
+                break
+            window = frames[-w:]
+            peers = sorted({p for _, ev in window for p in ev.peers})
+            index = {p: i for i, p in enumerate(peers)}
+            m = len(peers)
+            score = np.zeros(m)
+            info = np.zeros((m, m))
+            for _, ev in window:
+                ix = np.array([index[p] for p in ev.peers])
+                score[ix] += ev.residuals
+                info[np.ix_(ix, ix)] += ev.projection
+            llr, bias, _ = node_link_llr(score, info, sigma, self.config.link_tolerance)
+            if llr > best[0]:
+                best = (llr, bias)
+        return best
+
+    def _update_links(self, t: float, evidence: FrameEvidence) -> tuple[tuple[str, str], ...]:
+        cfg = self.config
+        longest = max(cfg.windows)
+        sigma = evidence.sigma
+        reported = []
+        for key, (r, p) in evidence.links.items():
+            hist = self._links.setdefault(key, deque(maxlen=longest))
+            if hist and t - hist[-1][0] > cfg.max_gap_s:
+                hist.clear()
+            hist.append((t, r, p))
+        for key in list(self._links):
+            hist = self._links[key]
+            if key not in evidence.links:
+                if not hist or t - hist[-1][0] > cfg.max_gap_s:
+                    del self._links[key]
+                continue
+            values = np.array([(r, p) for _, r, p in hist])
+            r_cum = np.cumsum(values[::-1, 0])
+            p_cum = np.cumsum(values[::-1, 1])
+            ws = [w for w in cfg.windows if w <= len(values)]
+            llr = max(r_cum[w - 1] ** 2 / max(p_cum[w - 1], 1e-9) / (2.0 * sigma**2) for w in ws)
+            if llr > cfg.link_threshold:
+                reported.append(key)
+        return tuple(sorted(reported))
