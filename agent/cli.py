@@ -26,6 +26,10 @@ def bundled_path(*parts: str) -> Path:
     return Path(str(resources.files("sim_harness").joinpath("data", *parts)))
 
 
+DEFAULT_EVIDENCE = "off"
+"""Whether replay accumulates evidence over frames unless told otherwise."""
+
+
 class CliError(Exception):
     """A problem the user can fix: printed as one line, exit code 2."""
 
@@ -86,6 +90,20 @@ def add_estimator_options(parser: argparse.ArgumentParser) -> None:
         help="robust loss of the final refinement (default huber)",
     )
     group.add_argument(
+        "--evidence",
+        choices=["on", "off"],
+        default=DEFAULT_EVIDENCE,
+        help="on: accumulate evidence over frames (a node whose links all step by one bias at once is "
+        "alarmed; catches faults one frame cannot see); off: every frame decides alone "
+        f"(default {DEFAULT_EVIDENCE})",
+    )
+    group.add_argument(
+        "--repair",
+        action="store_true",
+        help="with --evidence on: keep alarmed nodes localised with their ranges corrected by the "
+        "estimated bias instead of dropping their ranges",
+    )
+    group.add_argument(
         "--false-alarm",
         type=_positive,
         default=1e-3,
@@ -106,9 +124,16 @@ def estimator_config(args: argparse.Namespace) -> EstimatorConfig:
 
 def frame_config(args: argparse.Namespace):
     """Frame timing and estimator configuration from the shared options."""
+    from agent.estimation.temporal import EvidenceConfig
     from agent.tracker import FrameConfig
 
-    return FrameConfig(period_s=args.period, max_age_s=args.max_age, estimator=estimator_config(args))
+    return FrameConfig(
+        period_s=args.period,
+        max_age_s=args.max_age,
+        estimator=estimator_config(args),
+        evidence=EvidenceConfig() if args.evidence == "on" else None,
+        repair=bool(args.repair),
+    )
 
 
 # ----------------------------------------------------------------------------------------------- replay

@@ -92,3 +92,18 @@ def test_every_subcommand_should_explain_itself(command, capsys):
         main([command, "--help"])
     assert exc.value.code == 0
     assert len(capsys.readouterr().out) > 200
+
+
+def test_replay_with_accumulated_evidence_should_catch_a_paper_like_fault(tmp_path, capsys):
+    run = tmp_path / "run"
+    simulate = ["simulate", "--scenario", "paper-like", "--seed", "1", "--duration", "20"]
+    assert main([*simulate, "--out", str(run)]) == 0
+    frames = run / "frames.jsonl"
+    args = ["replay", str(run / "ranges.csv"), "--out", str(frames), "--sigma", "0.07", "--quiet"]
+    assert main([*args, "--evidence", "on"]) == 0
+    capsys.readouterr()
+    assert main(["score", str(run), str(frames), "--json"]) == 0
+    score = json.loads(capsys.readouterr().out)
+    assert score["fault_frames"] > 20
+    assert score["fault"]["right_pct"] >= 80.0
+    assert score["nominal"]["false_alarm_pct"] <= 5.0
