@@ -80,6 +80,10 @@ __all__ = [
 ]
 
 
+UNDO_SPREAD_S = 0.5
+"""A step back may spread over frames this long (seconds) and still count as one."""
+
+
 @dataclass(frozen=True)
 class EvidenceConfig:
     """How evidence is accumulated. Log-likelihood ratios (LLR) are in natural units (``z^2 / 2``)."""
@@ -111,6 +115,11 @@ class EvidenceConfig:
     """Frames of a link's range history fitted by a line to predict its range."""
     jump_min_history: int = 4
     """Fewest history frames for a prediction."""
+    release_step_cap: float = 1.0
+    """Largest contribution of one frame to the release CUSUM."""
+    step_memory_s: float = 30.0
+    """How long a node's last alarmed step is remembered: a step that cancels it within this time ends a
+    fault (whose alarm may have been released early) instead of starting one."""
     min_release_information: float = 0.5
     """Information on an alarmed node's bias (:attr:`AlarmedEvidence.information`) below which a frame's
     release evidence is ignored: where the node can trade its bias for position, only a step back shared
@@ -457,6 +466,8 @@ class EvidenceDetector:
     _ranges: dict[tuple[str, str], deque] = field(default_factory=dict, init=False, repr=False)
     _settling: dict[str, int] = field(default_factory=dict, init=False, repr=False)
     _alarms: dict[str, _Alarm] = field(default_factory=dict, init=False, repr=False)
+    _steps: dict[str, tuple[float, float]] = field(default_factory=dict, init=False, repr=False)
+    _undone: dict[str, tuple[float, float]] = field(default_factory=dict, init=False, repr=False)
     _last_t: float | None = field(default=None, init=False, repr=False)
 
     @property
@@ -476,6 +487,8 @@ class EvidenceDetector:
         self._ranges.clear()
         self._settling.clear()
         self._alarms.clear()
+        self._steps.clear()
+        self._undone.clear()
         self._last_t = None
 
     def update(self, t: float, evidence: FrameEvidence, n_nodes: int | None = None) -> DetectorOutput:
@@ -531,10 +544,12 @@ class EvidenceDetector:
                 released.append(node)
                 continue
             ev = evidence.alarmed.get(node)
-            if ev is None or ev.information < cfg.min_release_information:
+            if node in frozen or ev is None or ev.information < cfg.min_release_information:
                 continue
             b_t, info = ev.bias, ev.information
-            alarm.cusum = max(0.0, alarm.cusum + ev.release_llr)
+            # One frame's release evidence is capped: a single frame (e.g. a few links in NLOS) must not
+            # release a node on its own.
+            alarm.cusum = max(0.0, alarm.cusum + min(ev.release_llr, cfg.release_step_cap))
             if alarm.cusum > cfg.release:
                 self._release(node)
                 released.append(node)
@@ -578,6 +593,9 @@ class EvidenceDetector:
         for _, node, step in stepped:
             if len(self._alarms) >= limit:
                 break
+            if self._undoes_recent_step(node, step, t):
+                # The step back of a fault whose alarm was already released: the node is healthy again.
+                continue
             self._alarm(node, step, t)
             self._settling[node] = self.config.jump_lag + 1
             new.append(node)
@@ -602,6 +620,22 @@ class EvidenceDetector:
 
     def _alarm(self, node: str, bias: float, t: float) -> None:
         self._alarms[node] = _Alarm(bias=bias, weight=0.0, since=t)
+        self._steps[node] = (t, bias)
+
+    def _undoes_recent_step(self, node: str, step: float, t: float) -> bool:
+        """True when ``step`` cancels (sign opposite, at least half the size) the node's last alarmed step
+        of the past :attr:`EvidenceConfig.step_memory_s`; that memory is then cleared."""
+        undone = self._undone.get(node)
+        if undone is not None and t - undone[0] <= UNDO_SPREAD_S and undone[1] * step > 0:
+            return True  # the same step back, spread over the next frame (ranges average two directions)
+        last = self._steps.get(node)
+        if last is None or t - last[0] > self.config.step_memory_s:
+            return False
+        if step * last[1] < 0 and abs(step) > 0.5 * abs(last[1]):
+            del self._steps[node]
+            self._undone[node] = (t, step)
+            return True
+        return False
 
     def _release(self, node: str) -> None:
         del self._alarms[node]
