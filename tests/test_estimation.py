@@ -336,3 +336,17 @@ def test_node_that_went_silent_should_not_keep_its_old_position():
     second = estimate(silent, ids_for(6), EstimatorConfig(sigma=SIGMA), init=first.positions)
     assert np.isnan(second.positions[5]).all()
     assert np.isfinite(second.positions[:5]).all()
+
+
+def test_range_table_should_refuse_unusable_measurements():
+    table = RangeTable()
+    bad = [
+        RangeMeasurement(0.0, "a", "b", -0.3),  # a node reading far too short
+        RangeMeasurement(0.0, "a", "b", float("nan")),
+        RangeMeasurement(0.0, "a", "a", 1.0),
+        RangeMeasurement(float("inf"), "a", "b", 1.0),
+        RangeMeasurement(0.0, "a", "b", 1e9),
+    ]
+    assert not any(table.add(m) for m in bad)
+    assert table.rejected == len(bad) and len(table) == 0
+    assert table.add(RangeMeasurement(0.0, "a", "b", 2.0))

@@ -206,3 +206,26 @@ def test_repair_should_keep_the_faulty_node_placed_with_its_bias_reported():
     assert last is not None and last.excluded == ("7",)
     assert last.biases["7"] == pytest.approx(0.8, abs=0.15)
     assert np.isfinite(last.positions[result.ids.index("7")]).all()
+
+
+def test_end_of_a_negative_fault_on_the_nlos_node_should_not_start_a_new_alarm():
+    # Node 5 (NLOS links) reads 0.5-1.5 m short from 29.4 s to 36.7 s in this run; the step back at the
+    # end of the fault must end it, not be taken for a new positive fault.
+    scenario = replace(get_scenario("negative-bias"), duration_s=45.0)
+    result = simulate(scenario, 0)
+    frames = replay_result(result, frame_config("temporal"))
+    labels = dict(result.label_rows())
+    changes = sorted(labels)
+
+    def faulty_at(t):
+        current = frozenset()
+        for start in changes:
+            if start <= t:
+                current = frozenset(labels[start])
+        return current
+
+    settled = [f for f in frames if all(abs(f.t - c) > 0.25 for c in changes)]
+    nominal = [f for f in settled if not faulty_at(f.t)]
+    fault = [f for f in settled if faulty_at(f.t)]
+    assert np.mean([bool(f.excluded) for f in nominal]) <= 0.01
+    assert np.mean([set(f.excluded) == set(faulty_at(f.t)) for f in fault]) >= 0.9

@@ -5,11 +5,12 @@ Sans-IO: measurements and the current time are passed in.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from protocol.types import RangeMeasurement
+from protocol.types import MAX_RANGE_M, RangeMeasurement
 
 
 class RangeTable:
@@ -24,6 +25,8 @@ class RangeTable:
     def __init__(self) -> None:
         self._latest: dict[tuple[str, str], tuple[float, float]] = {}
         self._nodes: set[str] = set()
+        self.rejected = 0
+        """Measurements refused by :meth:`add` (non-finite, negative or absurd, or a node to itself)."""
 
     def __len__(self) -> int:
         return len(self._latest)
@@ -33,14 +36,20 @@ class RangeTable:
         """Every node id seen so far."""
         return frozenset(self._nodes)
 
-    def add(self, m: RangeMeasurement) -> None:
-        """Record one measurement (the caller has validated it)."""
+    def add(self, m: RangeMeasurement) -> bool:
+        """Record one measurement; returns False (and counts it) when it is not a usable range."""
+        if not (math.isfinite(m.t) and math.isfinite(m.range_m) and 0.0 <= m.range_m <= MAX_RANGE_M) or (
+            m.src == m.dst
+        ):
+            self.rejected += 1
+            return False
         key = (m.src, m.dst)
         held = self._latest.get(key)
         if held is None or m.t >= held[0]:
             self._latest[key] = (m.t, m.range_m)
         self._nodes.add(m.src)
         self._nodes.add(m.dst)
+        return True
 
     def extend(self, measurements: Iterable[RangeMeasurement]) -> None:
         """Record many measurements."""
