@@ -43,6 +43,10 @@ class FrameConfig:
     """Estimation method and thresholds."""
     evidence: EvidenceConfig | None = None
     """Accumulate detection evidence over frames (None: every frame decides on its own)."""
+    strong_false_alarm: float | None = None
+    """With ``evidence``: per-frame false-alarm rate of the one-frame test that still excludes a node by
+    itself (so a fault that grows slowly, which makes no step, is caught once one frame shows it
+    plainly); None leaves every exclusion to the accumulated evidence."""
     repair: bool = False
     """With ``evidence``: keep alarmed nodes in the fit with their ranges corrected by their tracked bias,
     instead of excluding them."""
@@ -88,7 +92,11 @@ class FrameEstimator:
     def _frame_with_evidence(self, now, dist, ids, init, exclude) -> Estimate:
         detector = self.detector
         assert detector is not None
-        config = replace(self.config.estimator, max_exclusions=0)
+        strong = self.config.strong_false_alarm
+        if strong is None:
+            config = replace(self.config.estimator, max_exclusions=0)
+        else:
+            config = replace(self.config.estimator, false_alarm=strong)
         alarmed = [node for node in detector.alarmed if node in ids]
         outside = [node for node in dict.fromkeys(exclude) if node not in alarmed]
         if self.config.repair and alarmed and len(ids) >= 3:
@@ -111,14 +119,18 @@ class FrameEstimator:
             result.positions,
             result.offset,
             sigma,
-            alarmed=[*alarmed, *outside],
+            alarmed=list(dict.fromkeys([*alarmed, *outside, *result.excluded])),
             bias_start={node: detector.bias(node) or result.biases.get(node, 0.0) for node in alarmed},
             estimate_offset=self.config.estimator.range_offset == AUTO,
         )
+        for node in result.excluded:
+            if node not in alarmed and node not in outside and node in result.biases:
+                detector.remember(node, result.biases[node], now)
         out = detector.update(now, evidence, n_nodes=len(ids))
         # The nodes alarmed now are excluded from the next frame on; this frame reports what it used.
         used = [node for node in alarmed if node not in out.released]
-        excluded = tuple(dict.fromkeys([*used, *out.new, *outside]))
+        one_frame = [node for node in result.excluded if node not in alarmed and node not in outside]
+        excluded = tuple(dict.fromkeys([*used, *out.new, *outside, *one_frame]))
         biases = {node: b for node, b in result.biases.items() if node in excluded}
         for node in used:
             if self.config.repair or node not in biases:

@@ -622,6 +622,12 @@ class EvidenceDetector:
         self._alarms[node] = _Alarm(bias=bias, weight=0.0, since=t)
         self._steps[node] = (t, bias)
 
+    def remember(self, node: str, bias: float, t: float) -> None:
+        """Note that ``node`` was judged faulty with ``bias`` at ``t`` outside this detector (e.g. by a
+        plain one-frame test), so that the step back at the end of its fault ends it instead of being
+        taken for a new one."""
+        self._steps[node] = (t, bias)
+
     def _undoes_recent_step(self, node: str, step: float, t: float) -> bool:
         """True when ``step`` cancels (sign opposite, at least half the size) the node's last alarmed step
         of the past :attr:`EvidenceConfig.step_memory_s`; that memory is then cleared."""
