@@ -26,7 +26,7 @@ def bundled_path(*parts: str) -> Path:
     return Path(str(resources.files("sim_harness").joinpath("data", *parts)))
 
 
-DEFAULT_EVIDENCE = "off"
+DEFAULT_EVIDENCE = "on"
 """Whether replay accumulates evidence over frames unless told otherwise."""
 
 
