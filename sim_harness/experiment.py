@@ -726,10 +726,23 @@ def _finite_json(value: Any) -> Any:
 # -- command line --------------------------------------------------------------------------------------------
 
 
+DEFAULT_OUT = "experiment-paper"
+
+
 def run_experiment(args: argparse.Namespace) -> int:
     """Runner of ``uwb-swarm experiment``."""
     from agent.cli import CliError
 
+    if args.what == "evidence":
+        from sim_harness import evidence_study
+
+        out = args.out if args.out != DEFAULT_OUT else "experiment-evidence"
+        argv = [str(out), "--seeds", str(args.seed)] if args.seed else [str(out)]
+        if args.duration is not None:
+            argv += ["--duration", str(args.duration)]
+        if args.quick:
+            argv += ["--duration", "15", "--sweep-repetitions", "1", "--scenarios", "paper-like"]
+        return evidence_study.main(argv)
     try:
         result = run_paper_experiment(
             args.out,
@@ -779,8 +792,17 @@ def add_experiment(sub: Any) -> None:
         "each, write the report figures, a sweep of detection against fault bias (detection_vs_bias.png), "
         "summary.json and summary.md, and print our confusion matrix and errors beside the paper's.",
     )
-    p.add_argument("what", choices=["paper"], help="which experiment")
-    p.add_argument("--out", default="experiment-paper", help="output directory (default experiment-paper)")
+    p.add_argument(
+        "what",
+        choices=["paper", "evidence"],
+        help="paper: the paper's comparison; evidence: one-frame detection against evidence accumulated "
+        "over frames on several scenarios, with detection against bias/sigma (detection_vs_bias.png)",
+    )
+    p.add_argument(
+        "--out",
+        default=DEFAULT_OUT,
+        help="output directory (default experiment-paper or experiment-evidence)",
+    )
     p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     p.add_argument("--duration", type=_duration, default=None, help="length of the main run, s (default 60)")
     p.add_argument("--quick", action="store_true", help="a short run and a small sweep (smoke test)")
