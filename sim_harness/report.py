@@ -38,6 +38,7 @@ from sim_harness.score import (
     PAPER_REFERENCE,
     Score,
     ScoreError,
+    planar,
     score_run,
 )
 
@@ -172,17 +173,6 @@ class _NoLabels:
         return frozenset()
 
 
-def _xy(value: Any) -> np.ndarray | None:
-    """The first two coordinates of a position as a (2,) array, or None if missing or not finite."""
-    if value is None:
-        return None
-    try:
-        x, y = float(value[0]), float(value[1])
-    except (TypeError, ValueError, IndexError, KeyError):
-        return None
-    return np.array([x, y]) if math.isfinite(x) and math.isfinite(y) else None
-
-
 def align_to_truth(frames: Sequence[Any], truth: Any, labels: Any) -> AlignedFrames:
     """Align every frame's estimates to the ground truth (see :class:`AlignedFrames`).
 
@@ -196,8 +186,8 @@ def align_to_truth(frames: Sequence[Any], truth: Any, labels: Any) -> AlignedFra
     for frame in sorted(frames, key=lambda f: float(f.t)):
         t = float(frame.t)
         fset = frozenset(labels.faulty_at(t))
-        true_pos = {n: p for n, p in ((n, _xy(p)) for n, p in truth.at(t).items()) if p is not None}
-        est_pos = {n: p for n, p in ((n, _xy(frame.positions.get(n))) for n in true_pos) if p is not None}
+        true_pos = {n: p for n, p in ((n, planar(p)) for n, p in truth.at(t).items()) if p is not None}
+        est_pos = {n: p for n, p in ((n, planar(frame.positions.get(n))) for n in true_pos) if p is not None}
         nodes = sorted(est_pos, key=logs.natural_key)
         honest = [n for n in nodes if n not in fset]
         if len(honest) < MIN_NODES_FOR_ERROR:

@@ -567,9 +567,9 @@ def _position_stats(
     skipped = 0
     for frame, fset in zip(frames, faulty, strict=True):
         t = float(frame.t)
-        true_pos = {n: _xy(p) for n, p in truth.at(t).items()}
+        true_pos = {n: planar(p) for n, p in truth.at(t).items()}
         honest = sorted((n for n, p in true_pos.items() if n not in fset and p is not None), key=_node_key)
-        estimated = {n: _xy(frame.positions.get(n)) for n in honest}
+        estimated = {n: planar(frame.positions.get(n)) for n in honest}
         placed = [n for n in honest if estimated[n] is not None]
         honest_with_truth += len(honest)
         honest_placed += len(placed)
@@ -754,7 +754,7 @@ def _average_ranks(values: np.ndarray) -> np.ndarray:
     return ranks
 
 
-def _xy(value: Any) -> np.ndarray | None:
+def planar(value: Any) -> np.ndarray | None:
     """The first two coordinates of a position as a (2,) array, or None if missing or not finite."""
     if value is None:
         return None
