@@ -284,6 +284,10 @@ def add_score(sub) -> None:
 
 
 def run_bench(args: argparse.Namespace) -> int:
+    if args.what == "swarm":
+        from agent import bench_swarm
+
+        return bench_swarm.main(args)
     from agent import bench
 
     return bench.main(args)
@@ -297,7 +301,9 @@ def add_bench(sub) -> None:
         "a straightforward implementation (Python loops over layouts, scipy least squares with numeric "
         "derivatives) measured in the same run.",
     )
-    p.add_argument("what", nargs="?", default="estimation", choices=["estimation"], help="what to benchmark")
+    p.add_argument(
+        "what", nargs="?", default="estimation", choices=["estimation", "swarm"], help="what to benchmark"
+    )
     p.add_argument("--sizes", default="4,8,16,32,64", help="comma-separated node counts")
     p.add_argument("--frames", type=int, default=30, help="frames per size and method (default 30)")
     p.set_defaults(run=run_bench)
@@ -318,7 +324,12 @@ def add_experiment(sub) -> None:
     add(sub)
 
 
-COMMANDS: tuple[Callable, ...] = (add_replay, add_simulate, add_score, add_report, add_experiment, add_bench)
+from agent.agent_cli import add_agent, add_demo, add_query, add_sim  # noqa: E402 (the agents' subcommands)
+
+COMMANDS: tuple[Callable, ...] = (
+    add_replay, add_simulate, add_score, add_report, add_experiment, add_bench,
+    add_agent, add_sim, add_query, add_demo,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,812 @@
+"""The agent core, sans-IO: one robot's range table, estimation frames, ballots and tally.
+
+:class:`AgentCore` owns no socket, no clock and no task. The shell (:mod:`agent.node`) hands it raw
+payloads with the key they arrived on, its own radio measurements, membership changes and the current
+time, and performs the :data:`Action` values it gets back (publish a report or a ballot; frames and
+verdicts are handed out for logging and recording). Everything that can be wrong with a received message
+is counted in :attr:`AgentCore.counters` and dropped; nothing a peer sends can raise out of the core.
+
+Schedule
+========
+
+With frame period ``P`` (:attr:`AgentConfig.frame` ``.period_s``, default 0.1 s) and phase ``phi``
+(:attr:`AgentConfig.frame_phase_s`, default 0.02 s), frame slot ``k`` is due at ``k * P + phi``. All
+agents of a swarm share a time base (wall clock, or the simulator's clock), so they run their frames in
+the same slots. The phase keeps frames away from the slot boundaries, where simulated and TDMA radios
+deliver their rounds: a round that ends at ``k * P`` has reached every agent when the frame at
+``k * P + phi`` looks at the range table.
+
+A voting epoch is ``epoch_frames`` consecutive slots (default 1): epoch ``e`` holds slots
+``e * epoch_frames .. (e + 1) * epoch_frames - 1``. At its first frame in an epoch the agent publishes its
+ballot for that epoch — the nodes its own estimator excluded in that frame or in the
+``suspect_hold_frames - 1`` frames before (default 3 frames in all: the estimator sometimes explains a
+large node fault as two or three bad links of that node for a frame or two) — and feeds it into its own
+tally. The epoch is closed as soon as every live, non-excluded member's ballot for it is in, and at the
+latest ``ballot_wait_s`` (default 0.06 s) after the epoch's first frame slot; the tally's verdict becomes
+the agent's excluded set.
+
+One epoch per frame gives decisions right after the evidence: a fault that starts inside round ``k`` is in
+every range of round ``k + 1``; every honest agent names it at the frame after that round, and the epoch
+closes as soon as the ballots are in — two or three frame slots after the onset when that frame's
+estimator sees the fault. Re-admission takes ``suspect_hold_frames`` frames without local exclusion plus
+``voting.readmit_after`` clean epochs (about 0.6 s with the defaults) after the ranges turn clean.
+Ballots that arrive after the close count as late (:class:`agent.voting.BallotDisposition`) and only
+delay a decision.
+
+Estimation
+==========
+
+The range table keeps the latest range of each unordered pair, whoever initiated it
+(:attr:`AgentConfig.latest_per_pair`), so a fault is in full view after one round. Each frame estimates
+every node with at least :attr:`AgentConfig.min_links` fresh ranges (a peer named in a single report
+cannot drag fake nodes into the estimate), warm-started from the previous frame. The swarm's verdict is
+applied in the estimate itself: the excluded nodes are passed to :func:`agent.estimation.estimate` as
+``exclude``, so the others' positions are computed from the others' ranges only, and each excluded node is
+placed afterwards with a free range bias of its own. This agent names (in its ballots) the nodes its
+estimator newly excluded, and keeps naming a swarm-excluded node while its fitted bias is significant
+(``|bias| * sqrt(links - 2) / sigma`` above the estimator's own Bonferroni threshold): re-admission rests
+on each agent's own evidence, not on the verdict feeding itself.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.estimation import Estimate, EstimationError, EstimatorConfig, RangeTable, estimate
+from agent.estimation.pipeline import node_threshold
+from agent.tracker import FrameConfig, FrameEstimator
+from agent.voting import BallotDisposition, Tally, Verdict, VotingConfig
+from protocol.codec import MAX_MEASUREMENTS, SequenceGuard, decode, encode
+from protocol.errors import ProtocolError
+from protocol.keys import Channel, SwarmKeys
+from protocol.logs import FrameRecord, natural_key
+from protocol.messages import AgentState, Ballot, Measurement, RangeReport, Suspect
+from protocol.types import MAX_RANGE_M, RangeMeasurement, is_valid_node_id
+
+
+class AgentConfigError(ValueError):
+    """An agent configuration value is out of its allowed range."""
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Timing, voting and hygiene parameters of one agent."""
+
+    frame: FrameConfig = field(default_factory=FrameConfig)
+    """Frame period, range age limit and estimator configuration."""
+    frame_phase_s: float = 0.02
+    """Offset of the frame slots from multiples of the period, seconds, in ``[0, period)``."""
+    epoch_frames: int = 1
+    """Frame slots per voting epoch (>= 1)."""
+    ballot_wait_s: float = 0.06
+    """How long after an epoch's first frame slot the epoch is closed, seconds; with the phase it must stay
+    below one epoch."""
+    suspect_hold_frames: int | None = None
+    """A node stays in this agent's ballots until its estimator has not excluded it for this many frames
+    (>= 1; 1 names exactly the latest frame's exclusions). Absorbs frames in which a per-frame estimator
+    explains a node's fault as a few bad links of that node instead. None: 3 for per-frame estimation, 1
+    when ``frame.evidence`` accumulates evidence over frames (it has its own hysteresis)."""
+    voting: VotingConfig = field(default_factory=VotingConfig)
+    """The agreement rule's parameters (re-admission hysteresis, ballot buffer)."""
+    latest_per_pair: bool = True
+    """Keep the latest range of each unordered pair, whichever node initiated it (a fault shows in full after
+    one round); False keeps the latest of each direction and averages the two (noise lower by about
+    sqrt(2), but an onset shows in full only after both directions were measured again)."""
+    min_links: int = 2
+    """A node takes part in a frame only with at least this many fresh ranges to distinct peers."""
+    forget_after_s: float = 5.0
+    """A node that is not a live member and has sent or been measured in nothing for this long is
+    forgotten (range table, sequence numbers, warm start)."""
+    max_future_s: float = 1.0
+    """Measurements stamped more than this far ahead of the receiver's clock are dropped, seconds."""
+    restart_after_s: float = 2.0
+    """A sender silent this long may restart its sequence numbers (:class:`protocol.codec.SequenceGuard`)."""
+    frame_stats_window: int = 1000
+    """Frames over which the compute-time statistics are taken."""
+
+    def __post_init__(self) -> None:
+        period = self.frame.period_s
+        if not (math.isfinite(period) and period > 0):
+            raise AgentConfigError(f"frame period must be positive, got {period!r}")
+        if not 0.0 <= self.frame_phase_s < period:
+            raise AgentConfigError(f"frame_phase_s must be in [0, {period}), got {self.frame_phase_s!r}")
+        if (
+            isinstance(self.epoch_frames, bool)
+            or not isinstance(self.epoch_frames, int)
+            or self.epoch_frames < 1
+        ):
+            raise AgentConfigError(f"epoch_frames must be an integer >= 1, got {self.epoch_frames!r}")
+        if not (self.ballot_wait_s >= 0 and self.frame_phase_s + self.ballot_wait_s < self.epoch_s):
+            raise AgentConfigError(
+                f"ballot_wait_s must be >= 0 with frame_phase_s + ballot_wait_s below one epoch "
+                f"({self.epoch_s} s), got {self.ballot_wait_s!r}"
+            )
+        if self.suspect_hold_frames is not None and self.suspect_hold_frames < 1:
+            raise AgentConfigError(f"suspect_hold_frames must be >= 1, got {self.suspect_hold_frames!r}")
+        if self.min_links < 1:
+            raise AgentConfigError(f"min_links must be >= 1, got {self.min_links!r}")
+        for name in ("forget_after_s", "max_future_s", "restart_after_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise AgentConfigError(f"{name} must be positive and finite, got {value!r}")
+        if self.frame_stats_window < 1:
+            raise AgentConfigError(f"frame_stats_window must be >= 1, got {self.frame_stats_window!r}")
+
+    @property
+    def period_s(self) -> float:
+        """Frame period, seconds."""
+        return self.frame.period_s
+
+    @property
+    def hold_frames(self) -> int:
+        """The suspect hold in effect (see :attr:`suspect_hold_frames`)."""
+        if self.suspect_hold_frames is not None:
+            return self.suspect_hold_frames
+        return 1 if getattr(self.frame, "evidence", None) is not None else 3
+
+    @property
+    def epoch_s(self) -> float:
+        """Length of one voting epoch, seconds."""
+        return self.epoch_frames * self.frame.period_s
+
+
+# ------------------------------------------------------------------------------------------------ actions
+
+
+@dataclass(frozen=True, slots=True)
+class PublishRanges:
+    """Publish this agent's range report on its ranges key."""
+
+    report: RangeReport
+    """The report."""
+    payload: bytes
+    """Its wire form."""
+
+
+@dataclass(frozen=True, slots=True)
+class PublishBallot:
+    """Publish this agent's ballot on its ballot key."""
+
+    ballot: Ballot
+    """The ballot."""
+    payload: bytes
+    """Its wire form."""
+
+
+@dataclass(frozen=True)
+class FrameDone:
+    """An estimation frame ran (for logging and recording; nothing to send)."""
+
+    t: float
+    """Time of the frame (its slot's nominal time), in the agent's time base."""
+    epoch: int
+    """Epoch of the frame."""
+    estimate: Estimate
+    """The frame's estimate, with the swarm-excluded nodes passed to the estimator as excluded."""
+    record: FrameRecord
+    """The frame as a ``frames.jsonl`` record: positions after the swarm's exclusions, ``excluded`` the
+    swarm's verdict known at ``t``, this agent's scores (for a swarm-excluded node, the z value of its
+    fitted bias)."""
+    compute_ms: float
+    """Compute time of the frame, milliseconds."""
+
+
+@dataclass(frozen=True)
+class VerdictReached:
+    """An epoch was closed."""
+
+    t: float
+    """Time of the close, in the agent's time base."""
+    verdict: Verdict
+    """The tally's verdict."""
+
+
+Action = PublishRanges | PublishBallot | FrameDone | VerdictReached
+"""Anything :meth:`AgentCore.tick` or :meth:`AgentCore.on_own_measurements` hands back."""
+
+EstimateFn = Callable[
+    [np.ndarray, tuple[str, ...], EstimatorConfig, "np.ndarray | None", tuple[str, ...]], Estimate
+]
+"""``(dist (N, N), ids, config, init (N, 2) or None, exclude) -> Estimate``, as
+:func:`agent.estimation.estimate`."""
+
+
+def _estimate(
+    dist: np.ndarray,
+    ids: tuple[str, ...],
+    config: EstimatorConfig,
+    init: np.ndarray | None,
+    exclude: tuple[str, ...],
+) -> Estimate:
+    return estimate(dist, ids, config, init=init, exclude=exclude)
+
+
+class SharedEstimates:
+    """:func:`agent.estimation.estimate` memoised on its exact inputs, for many agents in one process.
+
+    Honest agents of an in-process swarm hold the same ranges, so most of their frames have bit-identical
+    inputs (distance matrix, ids, warm start, configuration) and therefore identical results; computing
+    each once lets one process simulate many robots in real time. Results are shared read-only values.
+    Agents on separate robots compute every frame themselves: :attr:`misses` counts the estimates actually
+    computed, :attr:`hits` the ones served from memory.
+    """
+
+    def __init__(self, maxsize: int = 256) -> None:
+        self.maxsize = maxsize
+        self._memo: dict[tuple, Estimate] = {}
+        self.hits = 0
+        """Estimates served from memory."""
+        self.misses = 0
+        """Estimates computed."""
+
+    def __call__(
+        self,
+        dist: np.ndarray,
+        ids: tuple[str, ...],
+        config: EstimatorConfig,
+        init: np.ndarray | None,
+        exclude: tuple[str, ...] = (),
+    ) -> Estimate:
+        key = (
+            ids,
+            config,
+            tuple(exclude),
+            np.ascontiguousarray(dist, dtype=float).tobytes(),
+            None if init is None else np.ascontiguousarray(init, dtype=float).tobytes(),
+        )
+        found = self._memo.get(key)
+        if found is not None:
+            self.hits += 1
+            return found
+        self.misses += 1
+        result = estimate(dist, ids, config, init=init, exclude=exclude)
+        if len(self._memo) >= self.maxsize:
+            self._memo.pop(next(iter(self._memo)))
+        self._memo[key] = result
+        return result
+
+
+# --------------------------------------------------------------------------------------------------- core
+
+
+def _percentile(values: np.ndarray, q: float) -> float:
+    return float(np.percentile(values, q)) if values.size else 0.0
+
+
+def _bias_z(
+    result: Estimate, dist: np.ndarray, ids: tuple[str, ...], node: str, forced: set[str], sigma: float
+) -> float | None:
+    """Significance of a swarm-excluded node's fitted range bias, in standard deviations.
+
+    The estimator places an excluded node with a free bias ``b`` against the placed, non-excluded nodes.
+    With unit vectors ``u_j`` from those nodes to it, the Jacobian of its ranges with respect to
+    ``(x, y, b)`` has rows ``[u_j, 1]``; ``var(b) = sigma^2 [(J^T J)^-1]_bb``. The geometry matters: at
+    the edge of the swarm the bias and the distance outward are hard to tell apart, and ``var(b)`` says so.
+
+    Returns:
+        ``|b| / sd(b)``, or None when the node has no bias estimate or too few links (fewer than four).
+    """
+    bias = result.biases.get(node)
+    k = ids.index(node)
+    p = result.positions[k]
+    if bias is None or not (math.isfinite(bias) and np.isfinite(p).all()):
+        return None
+    rows = []
+    for j, other in enumerate(ids):
+        q = result.positions[j]
+        if j == k or other in forced or not np.isfinite(dist[k, j]) or not np.isfinite(q).all():
+            continue
+        d = float(np.hypot(*(p - q)))
+        if d > 1e-6:
+            rows.append(((p[0] - q[0]) / d, (p[1] - q[1]) / d, 1.0))
+    if len(rows) < 4:
+        return None
+    jac = np.asarray(rows)
+    try:
+        var_b = float(np.linalg.inv(jac.T @ jac)[2, 2]) * sigma * sigma
+    except np.linalg.LinAlgError:
+        return None
+    if not (math.isfinite(var_b) and var_b > 0):
+        return None
+    return abs(float(bias)) / math.sqrt(var_b)
+
+
+class AgentCore:
+    """One robot's agent logic, driven by the shell.
+
+    Args:
+        node_id: this robot's node id.
+        config: agent parameters.
+        now: current time, seconds, in the swarm's shared time base.
+        keys: the swarm's key scheme, used to bind every message to the node in its key.
+        timer: monotonic clock for measuring compute time only (never for scheduling).
+        estimator: the estimation function (default :func:`agent.estimation.estimate`; a
+            :class:`SharedEstimates` in an in-process swarm).
+
+    Raises:
+        AgentConfigError: ``node_id`` is not a valid node id.
+    """
+
+    def __init__(
+        self,
+        node_id: str,
+        config: AgentConfig | None = None,
+        now: float = 0.0,
+        *,
+        keys: SwarmKeys,
+        timer: Callable[[], float] = time.perf_counter,
+        estimator: EstimateFn | None = None,
+    ) -> None:
+        if not is_valid_node_id(node_id):
+            raise AgentConfigError(f"invalid node id {node_id!r}")
+        self.node = node_id
+        self.config = config if config is not None else AgentConfig()
+        self.keys = keys
+        self._timer = timer
+        self._estimator: EstimateFn = estimator if estimator is not None else _estimate
+        cfg = self.config
+        evidence = getattr(cfg.frame, "evidence", None)
+        self._tracker = FrameEstimator(cfg.frame) if evidence is not None else None
+        self.table = self._tracker.table if self._tracker is not None else RangeTable()
+        self._guard = SequenceGuard(
+            restart_after_s=cfg.restart_after_s, forget_after_s=max(300.0, cfg.restart_after_s)
+        )
+        self._counters: Counter[str] = Counter()
+        self._members: set[str] = {node_id}
+        self._last_seen: dict[str, float] = {}
+        self._previous: dict[str, np.ndarray] = {}
+        self._frame_ms: deque[float] = deque(maxlen=cfg.frame_stats_window)
+        self._seq = max(0, int(now * 1000.0))
+        slot = self._slot(now)
+        self._next_slot = slot + 1
+        self._epoch = slot // cfg.epoch_frames
+        self.tally = Tally(cfg.voting, first_epoch=max(0, self._epoch + 1))
+        self._ballot_epoch = self._epoch
+        self._pending_close: int | None = None
+        self._ready_at: float | None = None
+        self._last_estimate: Estimate | None = None
+        self._last_record: FrameRecord | None = None
+        self._last_ballots: dict[str, tuple[str, ...]] = {}
+        self._suspects: dict[str, tuple[int, float]] = {}
+        self._state_t = now
+
+    # -- time -------------------------------------------------------------------------------------------
+
+    def _slot(self, t: float) -> int:
+        # the tolerance makes a slot's own start time (k * P + phase, rounded) fall into slot k
+        return math.floor((t - self.config.frame_phase_s) / self.config.period_s + 1e-9)
+
+    def _slot_time(self, slot: int) -> float:
+        return slot * self.config.period_s + self.config.frame_phase_s
+
+    def _close_time(self, epoch: int) -> float:
+        return self._slot_time(epoch * self.config.epoch_frames) + self.config.ballot_wait_s
+
+    def next_deadline(self) -> float:
+        """When :meth:`tick` has something to do next (a frame slot or an epoch close), seconds."""
+        due = self._slot_time(self._next_slot)
+        if self._pending_close is not None:
+            due = min(due, self._close_due())
+        return due
+
+    def _close_due(self) -> float:
+        assert self._pending_close is not None
+        close = self._close_time(self._pending_close)
+        return close if self._ready_at is None else min(close, self._ready_at)
+
+    def _check_ready(self, now: float) -> None:
+        """The open epoch may close early once every live, non-excluded member's ballot is in: nothing that
+        arrives later could change its verdict."""
+        epoch = self._pending_close
+        if epoch is None or self._ready_at is not None:
+            return
+        voters = self._members - self.tally.excluded
+        if voters <= self.tally.ballots(epoch).keys():
+            self._ready_at = now
+
+    # -- views ------------------------------------------------------------------------------------------
+
+    @property
+    def excluded(self) -> frozenset[str]:
+        """The swarm's verdict as this agent tallied it: the nodes it treats as excluded."""
+        return self.tally.excluded
+
+    @property
+    def members(self) -> frozenset[str]:
+        """Live members (liveliness), this node included."""
+        return frozenset(self._members)
+
+    @property
+    def epoch(self) -> int:
+        """The epoch of the latest frame slot."""
+        return self._epoch
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Event counters, including the tally's ballot dispositions as ``ballots.<disposition>``."""
+        merged = dict(self._counters)
+        for disposition, n in self.tally.counters.items():
+            if n:
+                merged[f"ballots.{disposition.value}"] = n
+        return merged
+
+    @property
+    def last_estimate(self) -> Estimate | None:
+        """The estimate of the latest frame (None before the first)."""
+        return self._last_estimate
+
+    @property
+    def last_record(self) -> FrameRecord | None:
+        """The latest frame as a record (None before the first)."""
+        return self._last_record
+
+    def count(self, name: str, n: int = 1) -> None:
+        """Add ``n`` to counter ``name`` (for events the shell sees, e.g. transport drops)."""
+        self._counters[name] += n
+
+    def frame_times_ms(self) -> tuple[float, ...]:
+        """Compute times of the last ``frame_stats_window`` frames, milliseconds, oldest first."""
+        return tuple(self._frame_ms)
+
+    def frame_stats(self) -> dict[str, float]:
+        """Compute time per frame in milliseconds: ``median``, ``p99``, ``max``, ``mean``, ``last``."""
+        values = np.fromiter(self._frame_ms, dtype=float)
+        if values.size == 0:
+            return {}
+        return {
+            "median": _percentile(values, 50),
+            "p99": _percentile(values, 99),
+            "max": float(values.max()),
+            "mean": float(values.mean()),
+            "last": float(values[-1]),
+        }
+
+    def state(self, now: float) -> AgentState:
+        """This agent's view of the swarm, as its state queryable answers."""
+        record = self._last_record
+        members = sorted(self._members, key=natural_key)
+        return AgentState(
+            node=self.node,
+            t=float(now),
+            positions={
+                k: (float(v[0]), float(v[1])) for k, v in (record.positions if record else {}).items()
+            },
+            excluded=tuple(sorted(self.tally.excluded, key=natural_key)),
+            scores=dict(record.scores) if record else {},
+            ballots={
+                voter: tuple(sorted(set(names), key=natural_key))
+                for voter, names in self._last_ballots.items()
+            },
+            members=tuple(members),
+            counters=self.counters,
+            frame_ms=self.frame_stats(),
+            epoch=max(0, self._epoch),
+        )
+
+    # -- inputs -----------------------------------------------------------------------------------------
+
+    def on_member_joined(self, node: str, now: float) -> None:
+        """A liveliness token of ``node`` appeared."""
+        if not is_valid_node_id(node):
+            self._counters["invalid.member"] += 1
+            return
+        if node not in self._members:
+            self._members.add(node)
+            self._counters["members.joined"] += 1
+        self._last_seen[node] = now
+
+    def on_member_left(self, node: str, now: float) -> None:
+        """The liveliness token of ``node`` went away (never removes this node itself)."""
+        if node == self.node or node not in self._members:
+            return
+        self._members.discard(node)
+        self._counters["members.left"] += 1
+        self._last_seen[node] = now
+
+    def on_own_measurements(
+        self, measurements: Iterable[RangeMeasurement], now: float
+    ) -> PublishRanges | None:
+        """Record this node's own radio measurements and build the report to publish.
+
+        Measurements where this node is ``dst`` are turned around (both directions measure the same
+        distance). Invalid ones (NaN, negative or absurd ranges, bad ids, stamped in the future or older than
+        the range age limit) are counted as ``own.rejected`` and left out.
+
+        Returns:
+            The report (with the next sequence number) and its payload, or None when nothing was valid.
+        """
+        cfg = self.config
+        kept: list[Measurement] = []
+        for m in measurements:
+            if m.src == self.node:
+                peer = m.dst
+            elif m.dst == self.node:
+                peer = m.src
+            else:
+                self._counters["own.foreign"] += 1
+                continue
+            r, t = m.range_m, m.t
+            valid = (
+                is_valid_node_id(peer)
+                and peer != self.node
+                and isinstance(r, float | int)
+                and math.isfinite(r)
+                and 0.0 <= r <= MAX_RANGE_M
+                and isinstance(t, float | int)
+                and math.isfinite(t)
+                and now - cfg.frame.max_age_s <= t <= now + cfg.max_future_s
+            )
+            if not valid:
+                self._counters["own.rejected"] += 1
+                continue
+            kept.append(Measurement(peer=peer, range_m=float(r), t=float(t)))
+        if not kept:
+            return None
+        if len(kept) > MAX_MEASUREMENTS:
+            self._counters["own.truncated"] += len(kept) - MAX_MEASUREMENTS
+            kept = sorted(kept, key=lambda x: x.t)[-MAX_MEASUREMENTS:]
+        for m in kept:
+            self._record(m.t, self.node, m.peer, m.range_m)
+            self._last_seen[m.peer] = now
+        self._counters["own.ranges"] += len(kept)
+        self._seq += 1
+        report = RangeReport(node=self.node, seq=self._seq, t=float(now), measurements=tuple(kept))
+        try:
+            payload = encode(report)
+        except ProtocolError as exc:
+            self._counters[f"own.{exc.reason.value}"] += 1
+            return None
+        self._counters["tx.ranges"] += 1
+        self._counters["tx.bytes"] += len(payload)
+        return PublishRanges(report, payload)
+
+    def _record(self, t: float, src: str, dst: str, range_m: float) -> None:
+        if self.config.latest_per_pair and dst < src:
+            src, dst = dst, src
+        self.table.add(RangeMeasurement(t, src, dst, range_m))
+
+    def _sender(self, key: str, channel: Channel) -> str | None:
+        parsed = self.keys.parse(key)
+        if parsed is None or parsed.channel is not channel:
+            self._counters["invalid.bad_key"] += 1
+            return None
+        return parsed.node
+
+    def _rejected(self, exc: ProtocolError) -> None:
+        self._counters[f"invalid.{exc.reason.value}"] += 1
+
+    def on_range_report(self, payload: bytes, key: str, now: float) -> RangeReport | None:
+        """A payload received on a ranges key: validate, bind to the key's node, check freshness, record.
+
+        Returns:
+            The accepted report, or None when it was dropped (the reason is counted).
+        """
+        self._counters["rx.ranges.bytes"] += len(payload) if isinstance(payload, bytes | bytearray) else 0
+        try:
+            report = decode(payload, RangeReport)
+        except ProtocolError as exc:
+            self._rejected(exc)
+            return None
+        sender = self._sender(key, Channel.RANGES)
+        if sender is None:
+            return None
+        if report.node != sender:
+            self._counters["invalid.key_mismatch"] += 1
+            return None
+        if sender == self.node:
+            self._counters["rx.self"] += 1
+            return None
+        try:
+            self._guard.check(sender, report.seq, now)
+        except ProtocolError as exc:
+            self._rejected(exc)
+            return None
+        cfg = self.config
+        oldest = now - cfg.frame.max_age_s
+        newest = now + cfg.max_future_s
+        used = 0
+        for m in report.measurements:
+            if m.t > newest:
+                self._counters["measurements.future"] += 1
+            elif m.t < oldest:
+                self._counters["measurements.old"] += 1
+            else:
+                self._record(m.t, sender, m.peer, m.range_m)
+                self._last_seen[m.peer] = now
+                used += 1
+        self._last_seen[sender] = now
+        self._counters["rx.ranges"] += 1
+        self._counters["rx.measurements"] += used
+        return report
+
+    def on_ballot(self, payload: bytes, key: str, now: float) -> BallotDisposition | None:
+        """A payload received on a ballot key: validate, bind the voter to the key's node, hand to the tally.
+
+        Returns:
+            What the tally did with the ballot, or None when it was dropped before (the reason is counted).
+        """
+        try:
+            ballot = decode(payload, Ballot)
+        except ProtocolError as exc:
+            self._rejected(exc)
+            return None
+        sender = self._sender(key, Channel.BALLOT)
+        if sender is None:
+            return None
+        if ballot.voter != sender:
+            self._counters["invalid.key_mismatch"] += 1
+            return None
+        if sender == self.node:
+            self._counters["rx.self"] += 1
+            return None
+        self._counters["rx.ballots"] += 1
+        disposition = self.tally.add_ballot(ballot)
+        if ballot.epoch == self._pending_close:
+            self._check_ready(now)
+        return disposition
+
+    # -- the clock --------------------------------------------------------------------------------------
+
+    def tick(self, now: float) -> list[Action]:
+        """Do what is due at ``now``: close an epoch whose ballot wait is over, run a due frame (publishing
+        the ballot at an epoch's first frame), forget departed nodes."""
+        actions: list[Action] = []
+        if self._pending_close is not None and now >= self._close_due():
+            actions.append(self._close(now))
+        slot = self._slot(now)
+        if slot >= self._next_slot:
+            missed = slot - self._next_slot
+            if missed > 0:
+                self._counters["frames.missed"] += missed
+            self._next_slot = slot + 1
+            actions.extend(self._frame(now, slot))
+            self._forget_departed(now)
+        return actions
+
+    def _close(self, now: float) -> VerdictReached:
+        epoch = self._pending_close
+        assert epoch is not None
+        if self._ready_at is not None and now < self._close_time(epoch):
+            self._counters["epochs.closed_early"] += 1
+        self._pending_close = None
+        self._ready_at = None
+        self._last_ballots = self.tally.ballots(epoch)
+        verdict = self.tally.close_epoch(epoch, frozenset(self._members))
+        self._counters["epochs.closed"] += 1
+        if verdict.newly_excluded:
+            self._counters["verdict.excluded"] += len(verdict.newly_excluded)
+        if verdict.readmitted:
+            self._counters["verdict.readmitted"] += len(verdict.readmitted)
+        return VerdictReached(now, verdict)
+
+    def _frame(self, now: float, slot: int) -> list[Action]:
+        actions: list[Action] = []
+        cfg = self.config
+        # The frame is taken at its slot's nominal time, not at the (slightly later) moment the tick ran:
+        # agents with the same ranges then estimate from the same matrix, whatever their scheduling.
+        t_frame = min(now, self._slot_time(slot))
+        start = self._timer()
+        try:
+            frame = self._estimate(t_frame)
+        except (EstimationError, np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
+            self._counters["frames.failed"] += 1
+            self._counters[f"frames.failed.{type(exc).__name__}"] += 1
+            frame = None
+        compute_ms = (self._timer() - start) * 1000.0
+        self._frame_ms.append(compute_ms)
+        self._counters["frames"] += 1
+        self._update_suspects(slot, frame[1] if frame is not None else {})
+        epoch = slot // cfg.epoch_frames
+        self._epoch = epoch
+        if epoch > self._ballot_epoch and epoch >= self.tally.open_epoch:
+            if self._pending_close is not None:
+                actions.append(self._close(now))
+            self._ballot_epoch = epoch
+            suspects = tuple(Suspect(n, score) for n, (_, score) in sorted(self._suspects.items()))
+            ballot = Ballot(voter=self.node, epoch=epoch, suspects=suspects)
+            try:
+                payload = encode(ballot)
+            except ProtocolError as exc:
+                self._counters[f"own.{exc.reason.value}"] += 1
+            else:
+                self.tally.add_ballot(ballot)
+                self._counters["tx.ballots"] += 1
+                self._counters["tx.bytes"] += len(payload)
+                actions.append(PublishBallot(ballot, payload))
+            self._pending_close = epoch
+            self._check_ready(now)
+
+        if frame is not None:
+            result, _, scores = frame
+            record = FrameRecord(
+                t=t_frame,
+                positions=result.position_map(),
+                excluded=tuple(sorted(self.tally.excluded, key=natural_key)),
+                scores=scores,
+                links=tuple(result.links),
+                biases=dict(result.biases) or None,
+                offset=float(result.offset),
+            )
+            self._last_estimate = result
+            self._last_record = record
+            actions.append(FrameDone(t_frame, epoch, result, record, compute_ms))
+        return actions
+
+    def _update_suspects(self, slot: int, named: dict[str, float]) -> None:
+        """Keep the nodes this agent judged faulty within the last ``suspect_hold_frames`` slots."""
+        for node, score in named.items():
+            self._suspects[node] = (slot, score)
+        hold = self.config.hold_frames
+        self._suspects = {n: v for n, v in self._suspects.items() if slot - v[0] < hold}
+
+    def _frame_ids(self, now: float) -> tuple[tuple[str, ...], np.ndarray]:
+        everyone = sorted(self.table.nodes, key=natural_key)
+        dist = self.table.snapshot(now, self.config.frame.max_age_s, everyone)
+        links = np.isfinite(dist).sum(axis=1) - 1
+        keep = np.flatnonzero(links >= self.config.min_links)
+        ids = tuple(everyone[k] for k in keep)
+        return ids, dist[np.ix_(keep, keep)]
+
+    def _estimate(self, now: float) -> tuple[Estimate, dict[str, float], dict[str, float]] | None:
+        """One frame: the estimate with the swarm's exclusions applied, the nodes this agent judges faulty
+        (node -> score) and the per-node scores; None with fewer than three nodes."""
+        cfg = self.config.frame
+        ids, dist = self._frame_ids(now)
+        self.table.prune(now, cfg.max_age_s)
+        if len(ids) < 3:
+            return None
+        forced = tuple(node for node in ids if node in self.tally.excluded)
+        if self._tracker is not None:
+            return self._estimate_with_evidence(now, ids, forced)
+        init = None
+        if all(node in self._previous for node in ids):
+            init = np.array([self._previous[node] for node in ids])
+        result = self._estimator(dist, ids, cfg.estimator, init, forced)
+        placed = np.isfinite(result.positions).all(axis=1)
+        self._previous = {node: result.positions[k] for k, node in enumerate(ids) if placed[k]}
+        scores = result.score_map()
+        named = {node: float(scores.get(node, 0.0)) for node in result.excluded if node not in forced}
+        if forced:
+            sigma = result.sigma if result.sigma > 0 else (cfg.estimator.sigma or 0.05)
+            threshold = node_threshold(len(ids), cfg.estimator.false_alarm)
+            for node in forced:
+                z = _bias_z(result, dist, ids, node, set(forced), sigma)
+                if z is None:
+                    continue
+                scores[node] = z
+                if z > threshold:
+                    named[node] = z
+        return result, named, scores
+
+    def _estimate_with_evidence(
+        self, now: float, ids: tuple[str, ...], forced: tuple[str, ...]
+    ) -> tuple[Estimate, dict[str, float], dict[str, float]]:
+        """A frame of :class:`agent.tracker.FrameEstimator` with its evidence accumulated over frames: the
+        swarm's exclusions go in as ``exclude``; this agent names its detector's alarmed nodes (which it
+        keeps tracking while they are excluded) and the nodes the frame excluded on its own."""
+        assert self._tracker is not None
+        result = self._tracker.frame(now, ids, exclude=forced)
+        scores = result.score_map()
+        alarmed = set(getattr(self._tracker.detector, "alarmed", ())) & set(ids)
+        named = {node: float(scores.get(node, 0.0)) for node in result.excluded if node not in forced}
+        for node in alarmed:
+            named[node] = float(scores.get(node, 0.0))
+        return result, named, scores
+
+    def _forget_departed(self, now: float) -> None:
+        limit = now - self.config.forget_after_s
+        stale = [n for n, seen in self._last_seen.items() if seen < limit and n not in self._members]
+        for node in stale:
+            del self._last_seen[node]
+            self.table.forget(node)
+            self._guard.forget(node)
+            if self._tracker is not None:
+                self._tracker._previous.pop(node, None)
+            self._previous.pop(node, None)
+            self._counters["nodes.forgotten"] += 1

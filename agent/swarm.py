@@ -1,0 +1,593 @@
+"""N agents in one process over Zenoh on loopback, fed by one simulated world: the ``sim`` and ``demo`` runs.
+
+:class:`Swarm` builds a scenario's world, radio and faults (:func:`sim_harness.scenarios.build`), opens one
+:class:`agent.node.Agent` per node (the first listens on an ephemeral loopback port read back from its admin
+space, the others connect to it and find each other by gossip; multicast scouting stays off), waits for the
+full mesh, and then steps the world in real time: every round, each agent receives the measurements it
+initiated, publishes them, and the agents estimate, vote and tally on their own.
+
+Frames with bit-identical inputs (honest agents holding the same ranges) are computed once and shared
+(:class:`agent.core.SharedEstimates`), so that one process can keep up with many simulated robots; pass
+``share_estimates=False`` to make every agent compute every frame, as it would on its own robot.
+
+Time: every agent and the world use one :class:`agent.sources.MonotonicClock`. The scenario's time zero is
+the first round boundary after the mesh is up (:attr:`Swarm.t_start`); the recorded files use the clock's
+time base throughout, so ranges, truth, labels and frames line up.
+
+Recording (:meth:`Swarm.write`): ``ranges.csv`` (every measurement of the radio), ``truth.csv`` (true
+positions at each round), ``labels.csv`` (faulty nodes at each round), ``meta.json`` (noise, scenario,
+seed, reference agent) and ``frames.jsonl``: the frames of the *reference agent* — the lowest-id agent
+whose node has no fault in the run — whose ``excluded`` is the swarm's verdict as that agent tallied it at
+the frame's time (honest agents receive the same ballots and reach the same verdict, up to message
+timing). ``frames-<id>.jsonl`` holds every agent's frames when ``all_frames`` is set.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+
+from agent.core import AgentConfig, FrameDone, SharedEstimates, VerdictReached
+from agent.estimation import EstimationError, aligned_errors
+from agent.node import Agent
+from agent.sources import MonotonicClock, SimulatedWorld
+from agent.zenoh_config import ZenohOptions, bound_locators
+from firmware.faults import GarbageOutput, ReplyTimingFault, fault_labels, fault_nodes
+from protocol.logs import FrameRecord, FrameWriter, natural_key, write_labels, write_range_log, write_truth
+from protocol.types import RangeMeasurement
+
+log = logging.getLogger(__name__)
+
+
+class SwarmError(RuntimeError):
+    """The in-process swarm could not be set up (mesh not formed, bad agent list)."""
+
+
+@dataclass(frozen=True)
+class Onset:
+    """A fault starting on a node, in the swarm's clock time."""
+
+    node: str
+    """The faulty node."""
+    t: float
+    """Onset time (clock time base)."""
+    end: float
+    """End of the fault window (clock time base)."""
+    bias_m: float
+    """Bias of the fault, metres (0 for garbage output)."""
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One agent's verdict change."""
+
+    agent: str
+    """The agent that closed the epoch."""
+    t: float
+    """Time of the close (clock time base)."""
+    epoch: int
+    """The epoch closed."""
+    excluded: frozenset[str]
+    """Newly excluded nodes."""
+    readmitted: frozenset[str]
+    """Re-admitted nodes."""
+
+
+@dataclass(frozen=True)
+class OnsetOutcome:
+    """How fast the swarm agreed on one fault."""
+
+    onset: Onset
+    """The fault."""
+    latency_s: float | None
+    """Time from onset until every honest agent excluded the node (None: not within the fault window)."""
+    latency_frames: int | None
+    """Frame slots from the onset up to and including the frame whose epoch made the last honest agent
+    exclude the node: 1 means the first frame after the onset already carried the decision."""
+    readmit_s: float | None
+    """Time from the fault's end until every honest agent re-admitted the node (None: not observed)."""
+
+
+@dataclass
+class _Recording:
+    ranges: list[RangeMeasurement] = field(default_factory=list)
+    truth: list[tuple[float, str, float, float]] = field(default_factory=list)
+    labels: list[tuple[float, frozenset[str]]] = field(default_factory=list)
+    frames: dict[str, list[FrameRecord]] = field(default_factory=dict)
+
+
+class Swarm:
+    """A simulated world and one agent per node (or per chosen node) in this process.
+
+    Args:
+        scenario: a :class:`sim_harness.scenarios.Scenario`.
+        seed: run seed.
+        agent_ids: nodes that run an agent (default: every node); the others only range.
+        swarm: swarm name.
+        prefix: key prefix.
+        config: agent parameters (shared by all agents).
+        drop_probability: share of received range reports each agent drops (loss injection).
+        record: keep ranges, truth, labels and frames for :meth:`write` and scoring.
+        all_frames: record every agent's frames, not only the reference agent's.
+        on_decision: called with each :class:`Decision` (any agent) as it happens.
+        mesh_timeout_s: how long to wait for the full mesh.
+        share_estimates: memoise identical frames across the agents (:class:`agent.core.SharedEstimates`);
+            off, every agent computes every frame as it would on its own robot.
+    """
+
+    def __init__(
+        self,
+        scenario,
+        seed: int = 0,
+        *,
+        agent_ids: Sequence[str] | None = None,
+        swarm: str = "sim",
+        prefix: str = "uwb",
+        config: AgentConfig | None = None,
+        drop_probability: float = 0.0,
+        record: bool = True,
+        all_frames: bool = False,
+        on_decision: Callable[[Decision], None] | None = None,
+        mesh_timeout_s: float = 10.0,
+        share_estimates: bool = True,
+    ) -> None:
+        from sim_harness.scenarios import build
+
+        self.scenario = scenario
+        self.seed = seed
+        self.built = build(scenario, seed)
+        ids = tuple(self.built.world.ids)
+        chosen = tuple(agent_ids) if agent_ids is not None else ids
+        unknown = [a for a in chosen if a not in ids]
+        if unknown or not chosen or len(set(chosen)) != len(chosen):
+            raise SwarmError(
+                f"agent ids must be distinct nodes of the scenario {list(ids)}, got {list(chosen)}"
+            )
+        self.ids = ids
+        self.agent_ids = tuple(sorted(chosen, key=natural_key))
+        self.swarm = swarm
+        self.prefix = prefix
+        self.config = config if config is not None else AgentConfig()
+        self.drop_probability = drop_probability
+        self.record = record
+        self.all_frames = all_frames
+        self.on_decision = on_decision
+        self.mesh_timeout_s = mesh_timeout_s
+        self.clock = MonotonicClock()
+        self.shared = SharedEstimates() if share_estimates else None
+        """The memo shared by the agents' estimators (None when every agent computes its own frames)."""
+        self.faults = tuple(self.built.faults)
+        self.faulty_nodes = frozenset(
+            n for f in self.faults if isinstance(f, ReplyTimingFault | GarbageOutput) for n in fault_nodes(f)
+        )
+        honest = [a for a in self.agent_ids if a not in self.faulty_nodes]
+        self.reference = honest[0] if honest else self.agent_ids[0]
+        """The agent whose frames are the swarm's record (lowest-id agent without a fault)."""
+        self.agents: dict[str, Agent] = {}
+        self.decisions: list[Decision] = []
+        self.endpoint: str | None = None
+        """The first agent's listening endpoint: other sessions (queries, tests) connect here."""
+        self.t_start: float | None = None
+        """Clock time of the scenario's time zero (set when the world starts)."""
+        self.t_end: float | None = None
+        self._rec = _Recording()
+        self._world: SimulatedWorld | None = None
+        self._world_task: asyncio.Task | None = None
+        self._started = False
+        self.cpu_s = 0.0
+        """Process CPU time spent while the world ran, seconds."""
+        self.wall_s = 0.0
+        """Wall time the world ran, seconds."""
+
+    # -- lifecycle --------------------------------------------------------------------------------------
+
+    async def __aenter__(self) -> Swarm:
+        await self.open()
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        await self.close()
+
+    def _world_time(self, t: float) -> float:
+        return t - (self.t_start if self.t_start is not None else 0.0)
+
+    async def open(self) -> None:
+        """Build the world, open every agent and wait for the full mesh (world not yet running).
+
+        Raises:
+            SwarmError: the mesh did not form within ``mesh_timeout_s``.
+        """
+        world = SimulatedWorld(
+            self.built.world,
+            self.built.radio,
+            self.clock,
+            round_rate_hz=self.scenario.round_rate_hz,
+            world_time=self._world_time,
+        )
+        self._world = world
+        if self.record:
+            world.add_observer(self._observe)
+        try:
+            first, *rest = self.agent_ids
+            agent = self._make_agent(first, world, ZenohOptions(adminspace=True))
+            await agent.start()
+            self.agents[first] = agent
+            assert agent.session is not None
+            locators = await asyncio.to_thread(bound_locators, agent.session)
+            tcp = [loc for loc in locators if loc.startswith("tcp/")]
+            if not tcp:
+                raise SwarmError(f"cannot read the first agent's listening port (locators: {locators})")
+            self.endpoint = tcp[0]
+            others = [self._make_agent(a, world, ZenohOptions(connect=(self.endpoint,))) for a in rest]
+            results = await asyncio.gather(*(a.start() for a in others), return_exceptions=True)
+            for a, result in zip(others, results, strict=True):
+                if isinstance(result, BaseException):
+                    raise SwarmError(f"agent {a.node} did not start: {result}") from result
+                self.agents[a.node] = a
+            await self.wait_for_mesh(len(self.agent_ids) - 1)
+        except BaseException:
+            await self.close()
+            raise
+
+    def _make_agent(self, node: str, world: SimulatedWorld, options: ZenohOptions) -> Agent:
+        return Agent(
+            node,
+            self.swarm,
+            source=world.source(node),
+            zenoh_config=options,
+            config=self.config,
+            keys_prefix=self.prefix,
+            clock=self.clock,
+            drop_probability=self.drop_probability,
+            seed=int(
+                np.random.SeedSequence([self.seed, int.from_bytes(node.encode()[:8], "big")]).generate_state(
+                    1
+                )[0]
+            ),
+            on_frame=self._on_frame,
+            on_verdict=self._on_verdict,
+            estimator=self.shared,
+        )
+
+    async def wait_for_mesh(self, peers: int, timeout_s: float | None = None) -> None:
+        """Wait until every agent's session has at least ``peers`` peers and sees every agent as a member.
+
+        Raises:
+            SwarmError: not reached within the timeout.
+        """
+        deadline = time.monotonic() + (timeout_s if timeout_s is not None else self.mesh_timeout_s)
+        want = frozenset(self.agents)
+        while True:
+            ready = all(a.peers() >= peers and want <= a.core.members for a in self.agents.values())
+            if ready:
+                return
+            if time.monotonic() > deadline:
+                counts = {n: (a.peers(), len(a.core.members)) for n, a in self.agents.items()}
+                raise SwarmError(f"the Zenoh mesh did not form in time: (peers, members) per agent {counts}")
+            await asyncio.sleep(0.01)
+
+    def start_world(self) -> None:
+        """Start stepping the world at the next round boundary (scenario time zero)."""
+        if self._world_task is not None:
+            return
+        assert self._world is not None
+        rate = self.scenario.round_rate_hz
+        t0 = math.ceil((self.clock.now() + 0.05) * rate) / rate
+        self.t_start = t0
+        self.t_end = t0 + float(self.scenario.duration_s)
+        self._world.start_at(t0)
+        self._world_task = asyncio.create_task(self._world.run(until=self.t_end), name="swarm-world")
+
+    async def run(
+        self,
+        duration_s: float | None = None,
+        *,
+        on_tick: Callable[[Swarm], None] | None = None,
+        tick_s: float = 1.0,
+    ) -> None:
+        """Run the world for ``duration_s`` seconds of scenario time (default: the scenario's duration).
+
+        ``on_tick`` is called every ``tick_s`` seconds (live tables).
+        """
+        self.start_world()
+        assert self.t_start is not None
+        end = self.t_start + (
+            float(duration_s) if duration_s is not None else float(self.scenario.duration_s)
+        )
+        self.t_end = min(self.t_end or end, end)
+        cpu0, wall0 = time.process_time(), time.monotonic()
+        next_tick = self.clock.now() + tick_s
+        try:
+            while self.clock.now() < end + 0.2:
+                failed = [a for a in self.agents.values() if a.failure is not None]
+                if failed:
+                    raise SwarmError(f"agent {failed[0].node} failed: {failed[0].failure!r}") from failed[
+                        0
+                    ].failure
+                await self.clock.sleep_until(min(end + 0.2, next_tick))
+                if self.clock.now() >= next_tick:
+                    next_tick += tick_s
+                    if on_tick is not None:
+                        on_tick(self)
+        finally:
+            self.cpu_s += time.process_time() - cpu0
+            self.wall_s += time.monotonic() - wall0
+
+    async def close(self) -> None:
+        """Stop the world and every agent; every session is closed."""
+        task, self._world_task = self._world_task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        agents = list(self.agents.values())
+        await asyncio.gather(*(a.close() for a in agents), return_exceptions=True)
+
+    # -- recording --------------------------------------------------------------------------------------
+
+    def _in_run(self, t: float) -> bool:
+        return self.t_start is not None and self.t_start <= t < (
+            self.t_end if self.t_end is not None else math.inf
+        )
+
+    def _observe(self, start: float, positions, measured) -> None:
+        if not self._in_run(start):
+            return
+        rec = self._rec
+        rec.ranges.extend(measured)
+        for node in self.ids:
+            p = positions[node]
+            rec.truth.append((start, node, float(p[0]), float(p[1])))
+        rec.labels.append((start, fault_labels(self.faults, self._world_time(start))))
+
+    def _on_frame(self, agent: Agent, done: FrameDone) -> None:
+        if not self.record or not self._in_run(done.t):
+            return
+        if agent.node == self.reference or self.all_frames:
+            self._rec.frames.setdefault(agent.node, []).append(done.record)
+
+    def _on_verdict(self, agent: Agent, reached: VerdictReached) -> None:
+        v = reached.verdict
+        if not (v.newly_excluded or v.readmitted):
+            return
+        decision = Decision(agent.node, reached.t, v.epoch, v.newly_excluded, v.readmitted)
+        self.decisions.append(decision)
+        if self.on_decision is not None:
+            self.on_decision(decision)
+
+    def frames(self, node: str | None = None) -> list[FrameRecord]:
+        """Recorded frames of ``node`` (default: the reference agent)."""
+        return list(self._rec.frames.get(node or self.reference, []))
+
+    def write(self, out_dir: str | Path) -> Path:
+        """Write ``ranges.csv``, ``truth.csv``, ``labels.csv``, ``frames.jsonl`` and ``meta.json``."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        rec = self._rec
+        write_range_log(out / "ranges.csv", rec.ranges)
+        write_truth(out / "truth.csv", rec.truth)
+        write_labels(out / "labels.csv", rec.labels)
+        with FrameWriter(out / "frames.jsonl") as writer:
+            for record in self.frames():
+                writer.write(record)
+        if self.all_frames:
+            for node, records in rec.frames.items():
+                with FrameWriter(out / f"frames-{node}.jsonl") as writer:
+                    for record in records:
+                        writer.write(record)
+        meta = {
+            "scenario": getattr(self.scenario, "name", "custom"),
+            "seed": self.seed,
+            "sigma": float(self.built.radio.config.range_noise_m),
+            "n_nodes": len(self.ids),
+            "agents": list(self.agent_ids),
+            "reference_agent": self.reference,
+            "frames": "swarm verdict as tallied by the reference agent",
+            "t_start": self.t_start,
+            "duration_s": (self.t_end - self.t_start) if self.t_start is not None and self.t_end else None,
+            "faults": [repr(f) for f in self.faults],
+        }
+        (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
+        return out
+
+    # -- analysis ---------------------------------------------------------------------------------------
+
+    def onsets(self) -> list[Onset]:
+        """Node faults of the run (reply-timing and garbage output) in clock time, by onset."""
+        t0 = self.t_start or 0.0
+        out = []
+        for f in self.faults:
+            if isinstance(f, ReplyTimingFault):
+                out.append(Onset(f.node, t0 + f.start_s, t0 + min(f.end_s, 1e9), float(f.bias_m)))
+            elif isinstance(f, GarbageOutput):
+                out.append(Onset(f.node, t0 + f.start_s, t0 + min(f.end_s, 1e9), 0.0))
+        return sorted(out, key=lambda o: o.t)
+
+    def honest_agents(self, t: float | None = None) -> tuple[str, ...]:
+        """Agents whose node has no fault at ``t`` (or at any time when None) and that are running."""
+        bad = self.faulty_nodes if t is None else fault_labels(self.faults, self._world_time(t))
+        return tuple(a for a in self.agent_ids if a not in bad and a in self.agents)
+
+    def outcomes(self, agents: Sequence[str] | None = None) -> list[OnsetOutcome]:
+        """For every onset, how long until all ``agents`` (default: agents never faulty) excluded the
+        node, and how long after the fault's end until they all re-admitted it."""
+        results = []
+        for onset in self.onsets():
+            if self.t_end is not None and onset.t >= self.t_end:
+                continue
+            voters = tuple(agents) if agents is not None else self.honest_agents(onset.t + 1e-6)
+            first = self._all_by(voters, onset.node, onset.t, onset.end, excluded=True)
+            lat = frames = readmit = None
+            if first is not None:
+                lat = first.t - onset.t
+                cfg = self.config
+                frame_t = first.epoch * cfg.epoch_s + cfg.frame_phase_s
+                frames = max(1, math.floor((frame_t - onset.t) / cfg.period_s + 1e-9) + 1)
+                if self.t_end is not None and onset.end < self.t_end:
+                    back = self._all_by(voters, onset.node, onset.end, self.t_end + 1.0, excluded=False)
+                    readmit = None if back is None else back.t - onset.end
+            results.append(OnsetOutcome(onset, lat, frames, readmit))
+        return results
+
+    def _all_by(
+        self, voters: Sequence[str], node: str, since: float, until: float, *, excluded: bool
+    ) -> Decision | None:
+        """The decision by which every voter had excluded (or re-admitted) ``node`` in ``[since, until]``."""
+        last: Decision | None = None
+        for voter in voters:
+            mine = [
+                d
+                for d in self.decisions
+                if d.agent == voter
+                and since <= d.t <= until
+                and node in (d.excluded if excluded else d.readmitted)
+            ]
+            if not mine:
+                return None
+            earliest = min(mine, key=lambda d: d.t)
+            if last is None or earliest.t > last.t:
+                last = earliest
+        return last
+
+    def position_errors(self, node: str | None = None) -> dict[str, float]:
+        """Per-node position error after rigid alignment of ``node``'s latest frame to the truth."""
+        agent = self.agents.get(node or self.reference)
+        if agent is None or agent.core.last_record is None or self._world is None:
+            return {}
+        record = agent.core.last_record
+        truth = self._world.world.positions(self._world_time(record.t))
+        names = [n for n in record.positions if n in truth]
+        if len(names) < 3:
+            return {}
+        est = np.array([record.positions[n][:2] for n in names])
+        tru = np.array([np.asarray(truth[n])[:2] for n in names])
+        honest = [
+            k for k, n in enumerate(names) if n not in fault_labels(self.faults, self._world_time(record.t))
+        ]
+        try:
+            if len(honest) >= 3:
+                # align on the honest nodes only, then measure every node in that frame
+                from agent.estimation import align_rigid
+
+                rot, trans = align_rigid(est[honest], tru[honest])
+                errors = np.linalg.norm(est @ rot.T + trans - tru, axis=1)
+            else:
+                errors = aligned_errors(est, tru)
+        except EstimationError:
+            return {}
+        return {n: float(e) for n, e in zip(names, errors, strict=True)}
+
+
+# ------------------------------------------------------------------------------------------ live table
+
+
+class LiveTable:
+    """Prints the swarm's state: redrawn in place on a terminal, as periodic lines otherwise."""
+
+    def __init__(self, stream: TextIO | None = None, *, tty: bool | None = None, line_every_s: float = 5.0):
+        self.stream = stream if stream is not None else sys.stdout
+        self.tty = self.stream.isatty() if tty is None else tty
+        self.line_every_s = line_every_s
+        self._last_line = -math.inf
+        self._drawn = 0
+
+    def render(self, swarm: Swarm) -> str:
+        """The table as text."""
+        now = swarm.clock.now()
+        t = now - (swarm.t_start or 0.0)
+        ref = swarm.agents.get(swarm.reference)
+        truth = (
+            fault_labels(swarm.faults, swarm._world_time(now)) if swarm.t_start is not None else frozenset()
+        )
+        verdict = sorted(ref.core.excluded, key=natural_key) if ref else []
+        errors = swarm.position_errors()
+        record = ref.core.last_record if ref else None
+        lines = [
+            f"t={t:6.1f} s  swarm verdict (agent {swarm.reference}): {','.join(verdict) or '-'}   "
+            f"faulty now: {','.join(sorted(truth, key=natural_key)) or '-'}",
+            f"{'node':>5} {'agent':>5} {'err m':>6} {'score':>7} {'excl by':>7} {'frames':>6} {'p99 ms':>6} "
+            f"{'missed':>6}",
+        ]
+        n_agents = len(swarm.agents)
+        for node in swarm.ids:
+            agent = swarm.agents.get(node)
+            votes = sum(1 for a in swarm.agents.values() if node in a.core.excluded)
+            err = errors.get(node)
+            score = record.scores.get(node) if record else None
+            mark = "*" if node in truth else " "
+            if agent is not None:
+                c = agent.core.counters
+                p99 = agent.core.frame_stats().get("p99", 0.0)
+                frames, missed = c.get("frames", 0), c.get("frames.missed", 0)
+                tail = f"{frames:>6} {p99:>6.1f} {missed:>6}"
+            else:
+                tail = f"{'-':>6} {'-':>6} {'-':>6}"
+            lines.append(
+                f"{node:>4}{mark} {'yes' if agent else 'no':>5} "
+                f"{(f'{err:.2f}' if err is not None else '-'):>6} "
+                f"{(f'{score:.1f}' if score is not None else '-'):>7} {f'{votes}/{n_agents}':>7} {tail}"
+            )
+        return "\n".join(lines)
+
+    def __call__(self, swarm: Swarm) -> None:
+        if self.tty:
+            text = self.render(swarm)
+            if self._drawn:
+                self.stream.write(f"\x1b[{self._drawn}F\x1b[J")
+            self.stream.write(text + "\n")
+            self._drawn = text.count("\n") + 1
+            self.stream.flush()
+            return
+        now = swarm.clock.now()
+        if now - self._last_line < self.line_every_s:
+            return
+        self._last_line = now
+        ref = swarm.agents.get(swarm.reference)
+        errors = swarm.position_errors()
+        honest = [e for n, e in errors.items() if n not in (ref.core.excluded if ref else ())]
+        rmse = math.sqrt(sum(e * e for e in honest) / len(honest)) if honest else float("nan")
+        verdict = ",".join(sorted(ref.core.excluded, key=natural_key)) if ref else "-"
+        frames = min((a.core.counters.get("frames", 0) for a in swarm.agents.values()), default=0)
+        print(
+            f"t={now - (swarm.t_start or 0.0):6.1f} s  verdict={verdict or '-'}  rmse={rmse:.2f} m  "
+            f"frames/agent>={frames}",
+            file=self.stream,
+            flush=True,
+        )
+
+    def forget(self) -> None:
+        """The next redraw starts below whatever was printed since."""
+        self._drawn = 0
+
+
+def format_decision(swarm: Swarm, d: Decision) -> str:
+    """One line for a verdict change of the reference agent."""
+    t = d.t - (swarm.t_start or 0.0)
+    truth = fault_labels(swarm.faults, swarm._world_time(d.t))
+    parts = []
+    if d.excluded:
+        parts.append(f"excluded {','.join(sorted(d.excluded, key=natural_key))}")
+    if d.readmitted:
+        parts.append(f"re-admitted {','.join(sorted(d.readmitted, key=natural_key))}")
+    return (
+        f"t={t:6.2f} s  swarm {' and '.join(parts)} (epoch {d.epoch}, agent {d.agent}); "
+        f"faulty now: {','.join(sorted(truth, key=natural_key)) or 'none'}"
+    )
+
+
+def scenario_for_agents(scenario, n_agents: int | None):
+    """The scenario with at least ``n_agents`` nodes (grown when it has fewer)."""
+    if n_agents is None or n_agents <= scenario.n_nodes:
+        return scenario
+    return replace(scenario, n_nodes=n_agents)

@@ -1,0 +1,236 @@
+"""Eight agents in one process over real Zenoh sessions on loopback (multicast off, unique key prefix)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import numpy as np
+import zenoh
+
+from agent.core import AgentConfig
+from agent.estimation import EstimatorConfig, fault_observability
+from agent.swarm import Swarm
+from agent.tracker import FrameConfig
+from agent.zenoh_config import ZenohOptions, build_config, close_session, open_session
+from firmware.faults import ReplyTimingFault
+from protocol.codec import encode
+from protocol.keys import SwarmKeys
+from protocol.messages import Ballot, Measurement, RangeReport, Suspect
+from sim_harness.scenarios import Scenario, build
+
+SIGMA = 0.07
+BIAS_M = 1.2
+FRAME_S = 0.1
+CONFIG = AgentConfig(frame=FrameConfig(estimator=EstimatorConfig(sigma=SIGMA)))
+DETECTABLE_SIGMA = 15.0
+"""An onset counts as detectable when the fault leaves at least this many sigma of residual after a
+fault-free fit of the true, noise-free ranges (:func:`agent.estimation.fault_observability`) over the
+first 0.4 s of the fault."""
+
+
+def observability(world, t: float, node: str, bias: float = BIAS_M) -> float:
+    ids = world.ids
+    p = world.positions(t)
+    xy = np.array([p[i][:2] for i in ids])
+    ranges = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    k = ids.index(node)
+    ranges[k, :] += bias
+    ranges[:, k] += bias
+    ranges[k, k] = 0.0
+    return fault_observability(xy, ranges, SIGMA)
+
+
+def most_observable(
+    world, start: float, span: float, candidates, avoid=(), samples: int = 3
+) -> tuple[str, float]:
+    scored = {
+        n: min(observability(world, start + dt, n) for dt in np.linspace(0.0, span, samples))
+        for n in candidates
+        if n not in avoid
+    }
+    node = max(scored, key=scored.get)
+    return node, scored[node]
+
+
+def fault_scenario(seed: int, onsets: int, on_s: float = 1.0, off_s: float = 0.9, first_s: float = 0.8):
+    """An 8-robot scenario whose faults (+1.2 m) start on a clearly observable node each time; the onsets
+    fall at varying phases of the ranging round."""
+    base = Scenario(name="agents-onsets", description="test", n_nodes=8, duration_s=600.0)
+    world = build(base, seed).world
+    faults = []
+    previous: tuple[str, ...] = ()
+    start = first_s - (on_s + off_s)
+    for _ in range(onsets):
+        start += on_s + off_s + 0.023
+        node, score = most_observable(world, start, 0.4, world.ids, avoid=previous)
+        while score < DETECTABLE_SIGMA:  # wait for the robots to move into a clearer geometry
+            start += 0.25
+            node, score = most_observable(world, start, 0.4, world.ids, avoid=previous)
+        faults.append(ReplyTimingFault(node, BIAS_M, start_s=start, end_s=start + on_s))
+        previous = (node,)
+    duration = start + on_s + off_s
+    return Scenario(
+        name="agents-onsets", description="test", n_nodes=8, duration_s=duration, faults=tuple(faults)
+    )
+
+
+async def extra_session(swarm: Swarm) -> zenoh.Session:
+    """A session of the test itself, connected to the swarm's first agent."""
+    assert swarm.endpoint is not None
+    config = build_config(ZenohOptions(connect=(swarm.endpoint,), listen=()))
+    return await asyncio.to_thread(open_session, config)
+
+
+async def wait_until(predicate, timeout_s: float = 5.0) -> None:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while not predicate():
+        assert loop.time() < deadline, "condition not reached in time"
+        await asyncio.sleep(0.01)
+
+
+def assert_no_honest_exclusion(swarm: Swarm) -> None:
+    for d in swarm.decisions:
+        t_world = d.t - (swarm.t_start or 0.0)
+        wrong = {
+            n
+            for n in d.excluded
+            if not any(f.node == n and f.start_s - 0.05 <= t_world <= f.end_s + 1.0 for f in swarm.faults)
+        }
+        assert not wrong, f"agent {d.agent} excluded honest {sorted(wrong)} at {t_world:.2f} s"
+
+
+async def test_honest_agents_should_agree_on_a_faulty_node_within_three_frames_and_readmit_it(key_prefix):
+    scenario = fault_scenario(seed=12, onsets=6, on_s=1.0, off_s=0.8)
+    async with Swarm(scenario, seed=12, prefix=key_prefix, config=CONFIG, record=False) as swarm:
+        await swarm.run()
+        outcomes = swarm.outcomes()
+        assert all(a.failure is None for a in swarm.agents.values())
+    assert len(outcomes) == 6
+    frames = [o.latency_frames for o in outcomes]
+    within = [n is not None and n <= 3 for n in frames]
+    assert sum(within) >= 0.95 * len(outcomes), f"frames to agreement: {frames}"
+    assert all(o.latency_s is not None and o.latency_s < 3.5 * FRAME_S for o in outcomes), outcomes
+    assert all(o.readmit_s is not None and o.readmit_s < 1.0 for o in outcomes), [
+        o.readmit_s for o in outcomes
+    ]
+    assert_no_honest_exclusion(swarm)
+
+
+async def test_nominal_run_should_exclude_nobody_and_survive_malformed_messages_and_a_liar(key_prefix):
+    scenario = Scenario(name="agents-nominal", description="test", n_nodes=8, duration_s=5.0)
+    async with Swarm(
+        scenario, seed=5, prefix=key_prefix, swarm="nominal", config=CONFIG, record=False
+    ) as swarm:
+        keys = SwarmKeys("nominal", key_prefix)
+        session = await extra_session(swarm)
+        try:
+            token = session.liveliness().declare_token(keys.alive("9"))
+            await wait_until(lambda: all("9" in a.core.members for a in swarm.agents.values()))
+            swarm.start_world()
+            spoofed = encode(RangeReport("5", 10**6, 0.0, (Measurement("6", 2.0, 0.0),)))
+            for k in range(40):
+                epoch = swarm.agents["1"].core.epoch
+                session.put(keys.ballot("9"), encode(Ballot("9", epoch, (Suspect("3", 9.0),))))
+                session.put(keys.ranges("3"), b"\xc1 not msgpack")
+                session.put(keys.ballot("2"), b"\x00" * 70_000)
+                session.put(keys.ranges("4"), spoofed)
+                session.put(f"{keys.root}/7/unknown-channel", b"x")
+                await asyncio.sleep(0.1 if k else 0.2)
+            await swarm.run()
+            token.undeclare()
+        finally:
+            await asyncio.to_thread(close_session, session)
+        frames = {n: a.core.counters.get("frames", 0) for n, a in swarm.agents.items()}
+        counters = {n: a.core.counters for n, a in swarm.agents.items()}
+        failures = [a.failure for a in swarm.agents.values()]
+    assert swarm.decisions == [], swarm.decisions
+    assert failures == [None] * 8
+    assert min(frames.values()) >= 45
+    for node, c in counters.items():
+        assert c["invalid.not_msgpack"] >= 30, (node, c)
+        assert c["invalid.oversize"] >= 30, (node, c)
+        assert c["invalid.key_mismatch"] >= 30, (node, c)
+        assert c["ballots.counted"] >= 8 * 40, (node, c)
+
+
+async def test_an_excluded_liar_should_not_get_an_honest_node_excluded(key_prefix):
+    seed = 16
+    base = Scenario(name="agents-liar", description="test", n_nodes=8, duration_s=6.0)
+    world = build(base, seed).world
+    puppet, score = most_observable(world, 0.5, 5.0, world.ids, samples=11)
+    assert score >= DETECTABLE_SIGMA
+    scenario = Scenario(
+        name="agents-liar",
+        description="test",
+        n_nodes=8,
+        duration_s=6.0,
+        faults=(ReplyTimingFault(puppet, BIAS_M, start_s=0.5),),
+    )
+    agents = [n for n in world.ids if n != puppet]
+    victim = agents[len(agents) // 2]
+    async with Swarm(
+        scenario, seed=seed, prefix=key_prefix, swarm="liar", agent_ids=agents, config=CONFIG, record=False
+    ) as swarm:
+        keys = SwarmKeys("liar", key_prefix)
+        session = await extra_session(swarm)
+        try:
+            # the faulty node is a compromised robot: it ranges (its radio is in the world) and votes
+            # against an honest node every epoch; a second liar without a radio joins it
+            tokens = [session.liveliness().declare_token(keys.alive(n)) for n in (puppet, "liar")]
+            await wait_until(lambda: all({puppet, "liar"} <= a.core.members for a in swarm.agents.values()))
+            run = asyncio.create_task(swarm.run())
+            excluded: dict[str, frozenset[str]] = {}
+            while not run.done():
+                if swarm.t_end is not None and swarm.clock.now() < swarm.t_end:
+                    excluded = {n: a.core.excluded for n, a in swarm.agents.items()}  # before the world stops
+                epoch = max(0, swarm.agents[agents[0]].core.epoch)
+                for voter in (puppet, "liar"):
+                    for e in (epoch, epoch + 1):
+                        session.put(keys.ballot(voter), encode(Ballot(voter, e, (Suspect(victim, 9.0),))))
+                await asyncio.sleep(0.05)
+            await run
+            for token in tokens:
+                token.undeclare()
+        finally:
+            await asyncio.to_thread(close_session, session)
+        counters = {n: a.core.counters for n, a in swarm.agents.items()}
+    log = [
+        (d.agent, round(d.t - swarm.t_start, 2), sorted(d.excluded), sorted(d.readmitted))
+        for d in swarm.decisions
+    ]
+    log.append(
+        {n: {k: v for k, v in c.items() if k.startswith(("ballots", "frames"))} for n, c in counters.items()}
+    )
+    log.append((swarm.shared.hits, swarm.shared.misses, swarm.cpu_s, swarm.wall_s))
+    assert all(ex == frozenset({puppet}) for ex in excluded.values()), f"{excluded} {log}"
+    assert sum(1 for d in swarm.decisions if d.readmitted and d.t < swarm.t_end) <= len(agents), log
+    assert not any(victim in d.excluded for d in swarm.decisions)
+    for node, c in counters.items():
+        assert c["ballots.excluded_voter"] >= 20, (node, c)
+
+
+async def test_swarm_should_converge_with_a_fifth_of_range_reports_lost(key_prefix):
+    scenario = fault_scenario(seed=16, onsets=3, on_s=2.0, off_s=0.8)
+    async with Swarm(
+        scenario, seed=16, prefix=key_prefix, config=CONFIG, drop_probability=0.2, record=False
+    ) as swarm:
+        await swarm.run()
+        dropped = [a.core.counters.get("transport.dropped", 0) for a in swarm.agents.values()]
+        received = [a.core.counters.get("rx.ranges", 0) for a in swarm.agents.values()]
+        outcomes = swarm.outcomes()
+    for lost, got in zip(dropped, received, strict=True):
+        assert 0.12 < lost / (lost + got) < 0.28
+    # every honest agent excludes the faulty node well within each 2 s fault, and re-admits it after
+    assert all(o.latency_s is not None and o.latency_s < 1.5 for o in outcomes), outcomes
+    assert all(o.readmit_s is not None for o in outcomes), outcomes
+    assert_no_honest_exclusion(swarm)
+
+
+def test_scenario_helper_should_pick_clearly_observable_nodes():
+    scenario = fault_scenario(seed=3, onsets=3)
+    world = build(scenario, 3).world
+    for fault in scenario.faults:
+        assert observability(world, fault.start_s, fault.node) >= DETECTABLE_SIGMA
+    assert json.dumps([f.node for f in scenario.faults])
