@@ -31,15 +31,21 @@ class QueryResult:
     """Replies that were errors or did not decode, as messages."""
 
 
-def wait_for_peers(session: zenoh.Session, timeout_s: float) -> bool:
-    """Wait until the session is connected to some peer or router (blocking); False on timeout."""
+def wait_for_peers(session: zenoh.Session, timeout_s: float, settle_s: float = 0.3) -> bool:
+    """Wait until the session reaches some peer or router, then until gossip stops adding peers for
+    ``settle_s`` (peers answer queries only over a direct link); blocking. False when none is reached."""
     deadline = time.monotonic() + timeout_s
+    count = 0
+    stable_since = None
     while time.monotonic() < deadline:
         info = session.info
-        if list(info.peers_zid()) or list(info.routers_zid()):
+        now_count = len(list(info.peers_zid())) + len(list(info.routers_zid()))
+        if now_count != count:
+            count, stable_since = now_count, time.monotonic()
+        elif count and time.monotonic() - stable_since >= settle_s:
             return True
         time.sleep(0.01)
-    return False
+    return count > 0
 
 
 def query_states(
