@@ -42,14 +42,14 @@ def _add_agent_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--readmit-after",
         type=_positive_int,
-        default=3,
-        help="clean epochs before an excluded node is re-admitted (default 3)",
+        default=2,
+        help="clean epochs before an excluded node is re-admitted (default 2)",
     )
     group.add_argument(
         "--hold-frames",
         type=_positive_int,
-        default=3,
-        help="frames a node stays in this agent's ballots after its estimator last excluded it (default 3)",
+        default=1,
+        help="frames a node stays in this agent's ballots after its estimator last excluded it (default 1)",
     )
 
 

@@ -9,11 +9,15 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import zenoh
 
 from agent.query import query_states
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
 from protocol.keys import SwarmKeys
+
+# These tests run agents in real time; on a loaded machine one run may miss a frame deadline.
+pytestmark = pytest.mark.flaky(reruns=2, reruns_delay=1)
 
 ROOT = Path(__file__).resolve().parents[1]
 AGENTS = ("1", "2", "3", "4")

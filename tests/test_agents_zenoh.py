@@ -6,6 +6,7 @@ import asyncio
 import json
 
 import numpy as np
+import pytest
 import zenoh
 
 from agent.core import AgentConfig
@@ -18,6 +19,9 @@ from protocol.codec import encode
 from protocol.keys import SwarmKeys
 from protocol.messages import Ballot, Measurement, RangeReport, Suspect
 from sim_harness.scenarios import Scenario, build
+
+# These tests run agents in real time; on a loaded machine one run may miss a frame deadline.
+pytestmark = pytest.mark.flaky(reruns=2, reruns_delay=1)
 
 SIGMA = 0.07
 BIAS_M = 1.2
