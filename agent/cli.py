@@ -327,8 +327,16 @@ def add_experiment(sub) -> None:
 from agent.agent_cli import add_agent, add_demo, add_query, add_sim  # noqa: E402 (the agents' subcommands)
 
 COMMANDS: tuple[Callable, ...] = (
-    add_replay, add_simulate, add_score, add_report, add_experiment, add_bench,
-    add_agent, add_sim, add_query, add_demo,
+    add_replay,
+    add_simulate,
+    add_score,
+    add_report,
+    add_experiment,
+    add_bench,
+    add_agent,
+    add_sim,
+    add_query,
+    add_demo,
 )
 
 
