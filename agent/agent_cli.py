@@ -15,6 +15,8 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from agent.argtypes import positive_int
+
 log = logging.getLogger("uwb_swarm")
 
 
@@ -24,16 +26,6 @@ def _cli_error(message: str) -> Exception:
     return CliError(message)
 
 
-def _positive_int(value: str) -> int:
-    try:
-        number = int(value)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {value!r}") from exc
-    if number < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}")
-    return number
-
-
 def _add_agent_options(parser: argparse.ArgumentParser) -> None:
     from agent.cli import add_estimator_options
 
@@ -41,13 +33,13 @@ def _add_agent_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("voting")
     group.add_argument(
         "--readmit-after",
-        type=_positive_int,
+        type=positive_int,
         default=2,
         help="clean epochs before an excluded node is re-admitted (default 2)",
     )
     group.add_argument(
         "--hold-frames",
-        type=_positive_int,
+        type=positive_int,
         default=1,
         help="frames a node stays in this agent's ballots after its estimator last excluded it (default 1)",
     )
@@ -303,7 +295,7 @@ def _add_sim_options(p: argparse.ArgumentParser, *, scenario: str, duration: flo
     p.add_argument("--scenario", default=scenario, help=f"scenario name (default {scenario})")
     p.add_argument(
         "--agents",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="number of agents (default: one per node of the scenario; more nodes grow the world)",
     )

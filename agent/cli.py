@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 from importlib import resources
 from pathlib import Path
 
+from agent.argtypes import non_negative_int, positive_float
 from agent.estimation import AUTO, EstimationError, EstimatorConfig, Loss, Method
 
 log = logging.getLogger("uwb_swarm")
@@ -43,16 +44,6 @@ def _offset(value: str) -> float | str:
         raise argparse.ArgumentTypeError(f"expected metres or 'auto', got {value!r}") from exc
 
 
-def _positive(value: str) -> float:
-    try:
-        number = float(value)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected a number, got {value!r}") from exc
-    if not number > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {value!r}")
-    return number
-
-
 def add_estimator_options(parser: argparse.ArgumentParser) -> None:
     """Options shared by every command that estimates frames."""
     group = parser.add_argument_group("estimation")
@@ -63,16 +54,18 @@ def add_estimator_options(parser: argparse.ArgumentParser) -> None:
         help="mlat: the paper's multilateration and dispersion test; mlat+refine (default): least squares "
         "with a per-node bias test; gd: the paper's gradient-descent baseline",
     )
-    group.add_argument("--period", type=_positive, default=0.1, help="frame period in seconds (default 0.1)")
+    group.add_argument(
+        "--period", type=positive_float, default=0.1, help="frame period in seconds (default 0.1)"
+    )
     group.add_argument(
         "--max-age",
-        type=_positive,
+        type=positive_float,
         default=0.5,
         help="use a pair's latest range while it is at most this old, seconds (default 0.5)",
     )
     group.add_argument(
         "--sigma",
-        type=_positive,
+        type=positive_float,
         default=None,
         help="range noise standard deviation in metres (default: estimated from each frame)",
     )
@@ -105,7 +98,7 @@ def add_estimator_options(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--false-alarm",
-        type=_positive,
+        type=positive_float,
         default=1e-3,
         help="per-frame false-exclusion probability of the node-bias test (default 0.0001)",
     )
@@ -232,8 +225,10 @@ def add_simulate(sub) -> None:
         "links.csv and meta.json to DIR.",
     )
     p.add_argument("--scenario", default="paper-like", help="scenario name (default paper-like)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--duration", type=_positive, default=None, help="override the scenario's duration (s)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
+    p.add_argument(
+        "--duration", type=positive_float, default=None, help="override the scenario's duration (s)"
+    )
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(run=run_simulate)
 
@@ -274,7 +269,7 @@ def add_score(sub) -> None:
     p.add_argument("dir", help="run directory with truth.csv and labels.csv")
     p.add_argument("frames", help="frames.jsonl to score")
     p.add_argument(
-        "--sigma", type=_positive, default=None, help="range noise for the CRB (default meta.json)"
+        "--sigma", type=positive_float, default=None, help="range noise for the CRB (default meta.json)"
     )
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(run=run_score)

@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.argtypes import non_negative_int, positive_float
 from agent.estimation import EstimatorConfig, Method
 from protocol import logs
 from sim_harness.score import (
@@ -763,26 +764,6 @@ def run_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
-def _seed(value: str) -> int:
-    try:
-        number = int(value)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value!r}") from exc
-    if number < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value!r}")
-    return number
-
-
-def _duration(value: str) -> float:
-    try:
-        number = float(value)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {value!r}") from exc
-    if not (math.isfinite(number) and number > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {value!r}")
-    return number
-
-
 def add_experiment(sub: Any) -> None:
     """Add the ``experiment`` subcommand to an argparse subparsers object."""
     p = sub.add_parser(
@@ -803,8 +784,10 @@ def add_experiment(sub: Any) -> None:
         default=DEFAULT_OUT,
         help="output directory (default experiment-paper or experiment-evidence)",
     )
-    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
-    p.add_argument("--duration", type=_duration, default=None, help="length of the main run, s (default 60)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
+    p.add_argument(
+        "--duration", type=positive_float, default=None, help="length of the main run, s (default 60)"
+    )
     p.add_argument("--quick", action="store_true", help="a short run and a small sweep (smoke test)")
     p.add_argument(
         "--sigma-auto",

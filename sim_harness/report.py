@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from agent.argtypes import positive_float
 from agent.estimation import DegenerateGeometryError, align_rigid
 from protocol import logs
 from sim_harness.score import (
@@ -793,16 +794,6 @@ def run_report(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive_float(value: str) -> float:
-    try:
-        number = float(value)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected a number, got {value!r}") from exc
-    if not (math.isfinite(number) and number > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {value!r}")
-    return number
-
-
 def add_report(sub: Any) -> None:
     """Add the ``report`` subcommand to an argparse subparsers object."""
     p = sub.add_parser(
@@ -824,7 +815,7 @@ def add_report(sub: Any) -> None:
     )
     p.add_argument("--out", required=True, help="output directory for the PNG files")
     p.add_argument(
-        "--sigma", type=_positive_float, default=None, help="range noise for the CRB (default meta.json)"
+        "--sigma", type=positive_float, default=None, help="range noise for the CRB (default meta.json)"
     )
     p.add_argument(
         "--trajectory-method",
