@@ -807,6 +807,6 @@ class AgentCore:
             self.table.forget(node)
             self._guard.forget(node)
             if self._tracker is not None:
-                self._tracker._previous.pop(node, None)
+                self._tracker.forget(node)
             self._previous.pop(node, None)
             self._counters["nodes.forgotten"] += 1

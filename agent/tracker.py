@@ -62,8 +62,13 @@ class FrameEstimator:
         self.detector = EvidenceDetector(config.evidence) if config.evidence is not None else None
 
     def add(self, measurements: Iterable[RangeMeasurement]) -> None:
-        """Record measurements (validated by the caller)."""
+        """Record measurements; unusable ranges are refused and counted by the range table."""
         self.table.extend(measurements)
+
+    def forget(self, node: str) -> None:
+        """Drop everything held about ``node`` (it left the swarm): its ranges and its last position."""
+        self.table.forget(node)
+        self._previous.pop(node, None)
 
     def frame(self, now: float, ids: Sequence[str] | None = None, exclude: Sequence[str] = ()) -> Estimate:
         """Estimate the frame ending at ``now`` for ``ids`` (default: every node seen so far).
