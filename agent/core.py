@@ -60,7 +60,7 @@ import numpy as np
 
 from agent.estimation import Estimate, EstimationError, EstimatorConfig, RangeTable, estimate
 from agent.estimation.pipeline import node_threshold
-from agent.tracker import FrameConfig, FrameEstimator
+from agent.tracker import FrameConfig, FrameEstimator, placed_positions, warm_start
 from agent.voting import BallotDisposition, Tally, Verdict, VotingConfig
 from protocol.codec import MAX_MEASUREMENTS, SequenceGuard, decode, encode
 from protocol.errors import ProtocolError
@@ -764,12 +764,9 @@ class AgentCore:
         forced = tuple(node for node in ids if node in self.tally.excluded)
         if self._tracker is not None:
             return self._estimate_with_evidence(now, ids, forced)
-        init = None
-        if all(node in self._previous for node in ids):
-            init = np.array([self._previous[node] for node in ids])
+        init = warm_start(self._previous, ids)
         result = self._estimator(dist, ids, cfg.estimator, init, forced)
-        placed = np.isfinite(result.positions).all(axis=1)
-        self._previous = {node: result.positions[k] for k, node in enumerate(ids) if placed[k]}
+        self._previous = placed_positions(result)
         scores = result.score_map()
         named = {node: float(scores.get(node, 0.0)) for node in result.excluded if node not in forced}
         if forced:
@@ -793,7 +790,8 @@ class AgentCore:
         assert self._tracker is not None
         result = self._tracker.frame(now, ids, exclude=forced)
         scores = result.score_map()
-        alarmed = set(getattr(self._tracker.detector, "alarmed", ())) & set(ids)
+        detector = self._tracker.detector
+        alarmed = (set(detector.alarmed) if detector is not None else set()) & set(ids)
         named = {node: float(scores.get(node, 0.0)) for node in result.excluded if node not in forced}
         for node in alarmed:
             named[node] = float(scores.get(node, 0.0))

@@ -24,7 +24,7 @@ import numpy as np
 from agent.estimation import AUTO, Estimate, EstimatorConfig, RangeTable, estimate
 from agent.estimation.pipeline import check_distances
 from agent.estimation.temporal import EvidenceConfig, EvidenceDetector, frame_evidence
-from protocol.logs import FrameRecord
+from protocol.logs import FrameRecord, natural_key
 from protocol.types import RangeMeasurement
 
 MAX_COORDINATE_M = 1e4
@@ -77,20 +77,15 @@ class FrameEstimator:
         :func:`~agent.estimation.estimate` together with the nodes the evidence detector has alarmed.
         """
         if ids is None:
-            ids = sorted(self.table.nodes, key=_natural)
+            ids = sorted(self.table.nodes, key=natural_key)
         ids = tuple(ids)
         dist = self.table.snapshot(now, self.config.max_age_s, ids)
-        init = None
-        if ids and all(node in self._previous for node in ids):
-            init = np.array([self._previous[node] for node in ids])
-            if np.abs(init).max() > MAX_COORDINATE_M:  # a diverged frame must not seed the next one
-                init = None
+        init = warm_start(self._previous, ids)
         if self.detector is None:
             result = estimate(dist, ids, self.config.estimator, init=init, exclude=exclude)
         else:
             result = self._frame_with_evidence(now, dist, ids, init, exclude)
-        placed = np.isfinite(result.positions).all(1)
-        self._previous = {node: result.positions[k] for k, node in enumerate(ids) if placed[k]}
+        self._previous = placed_positions(result)
         self.table.prune(now, self.config.max_age_s)
         return result
 
@@ -161,7 +156,16 @@ def to_record(t: float, result: Estimate) -> FrameRecord:
     )
 
 
-def _natural(node: str):
-    from protocol.logs import natural_key
+def warm_start(previous: dict[str, np.ndarray], ids: Sequence[str]) -> np.ndarray | None:
+    """Start positions (N, 2) for ``ids`` from the previous frame's, or None when a node is new or the
+    previous frame diverged (a diverged frame must not seed the next one)."""
+    if not ids or not all(node in previous for node in ids):
+        return None
+    init = np.array([previous[node] for node in ids])
+    return None if np.abs(init).max() > MAX_COORDINATE_M else init
 
-    return natural_key(node)
+
+def placed_positions(result: Estimate) -> dict[str, np.ndarray]:
+    """The estimate's positions of the nodes it placed, by id (the next frame's warm start)."""
+    placed = np.isfinite(result.positions).all(1)
+    return {node: result.positions[k] for k, node in enumerate(result.ids) if placed[k]}
