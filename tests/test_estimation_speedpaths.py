@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.estimation import geometry, layouts, refine
+from agent.estimation import geometry, hypotheses, layouts, refine
 from agent.estimation.detect import dispersion_scores, total_dispersion
 from agent.estimation.layouts import align_layouts, build_layouts
 
@@ -119,3 +119,114 @@ def test_sign_sweeps_should_not_change_once_signs_settle():
     zero = build_layouts(dist, sign_sweeps=0)
     unchanged = np.isclose(zero.points, one.points, equal_nan=True).all((1, 2))
     assert not (flipped & unchanged).any()
+
+
+def _biased_frame(n: int, seed: int, node: int, bias: float, missing: float = 0.0):
+    rng = np.random.default_rng(seed)
+    truth = rng.uniform(0, 1, (n, 2)) * [8.0, 9.0]
+    dist = _layout_frame(n, seed, missing)
+    np.fill_diagonal(dist, np.nan)
+    dist[node] += bias
+    dist[:, node] += bias
+    start = truth + rng.normal(0, 0.2, truth.shape)
+    return dist, truth, start
+
+
+@pytest.mark.parametrize(("n", "offset", "missing"), [(8, 0.0, 0.0), (8, None, 0.0), (12, 0.1, 0.2)])
+def test_batched_bias_fits_should_match_one_fit_each(n, offset, missing):
+    dist, _, start = _biased_frame(n, 5 + n, node=2, bias=0.8, missing=missing)
+    nodes = np.arange(n)
+    candidates = np.array([2, 0, 5, 7])
+    rng = np.random.default_rng(9)
+    starts = start[None] + rng.normal(0, 0.05, (len(candidates), n, 2))
+    bias_init = np.array([0.5, np.nan, -0.2, 0.0])
+    batched = hypotheses.fit_batch(
+        dist, starts, nodes=nodes, offset=offset, bias_nodes=candidates, bias_init=bias_init
+    )
+    for k, node in enumerate(candidates):
+        one = refine.fit(
+            dist,
+            starts[k],
+            nodes=nodes,
+            loss=refine.Loss.LINEAR,
+            offset=offset,
+            bias_nodes=(int(node),),
+            bias_init=None if np.isnan(bias_init[k]) else (float(bias_init[k]),),
+        )
+        got = batched[k]
+        assert got.iterations == one.iterations
+        np.testing.assert_allclose(got.positions, one.positions, atol=1e-6)  # gauge: rounding
+        np.testing.assert_allclose(got.rss, one.rss, rtol=1e-8, atol=1e-12)
+        assert got.biases.keys() == one.biases.keys()
+        assert got.biases[int(node)] == pytest.approx(one.biases[int(node)], abs=1e-7)
+        assert got.offset == pytest.approx(one.offset, abs=1e-8)
+        np.testing.assert_array_equal(got.pairs, one.pairs)
+    if offset is not None:  # (an estimated offset trades with a corner node's bias in 8 nodes)
+        # the true node's own bias explains the most
+        assert min(batched, key=lambda f: f.rss) is batched[0]
+        assert batched[0].biases[2] == pytest.approx(0.8, abs=0.2)
+
+
+def test_batched_fits_with_dropped_links_should_match_one_fit_each():
+    dist, _, start = _biased_frame(9, 21, node=4, bias=0.0, missing=0.1)
+    dist[1, 6] += 1.5
+    dist[6, 1] += 1.5
+    nodes = np.array([0, 1, 2, 3, 4, 5, 6, 8])  # node 7 left out
+    drops = [set(), {(1, 6)}, {(1, 6), (0, 3)}, {(2, 7)}]  # (2, 7) touches a node outside the fit
+    starts = np.repeat(start[None], len(drops), axis=0)
+    batched = hypotheses.fit_batch(dist, starts, nodes=nodes, offset=None, drops=drops)
+    for got, drop in zip(batched, drops, strict=True):
+        one = refine.fit(dist, start, nodes=nodes, loss=refine.Loss.LINEAR, offset=None, drop=drop)
+        np.testing.assert_array_equal(got.pairs, one.pairs)
+        np.testing.assert_allclose(got.residuals, one.residuals, atol=1e-7)
+        np.testing.assert_allclose(got.positions, one.positions, atol=1e-6, equal_nan=True)
+        assert got.biases == {}
+    assert batched[1].rss < 0.2 * batched[0].rss  # dropping the bad link explains it
+
+
+def test_bias_placement_should_recover_position_and_bias_from_exact_ranges():
+    rng = np.random.default_rng(12)
+    truth = rng.uniform(0, 10, (8, 2))
+    dist = geometry.pairwise_distances(truth)
+    np.fill_diagonal(dist, np.nan)
+    nodes = np.array([1, 3, 6])
+    biases = np.array([0.7, -0.4, 2.2])
+    for node, bias in zip(nodes, biases, strict=True):
+        dist[node] += bias
+        dist[:, node] += bias  # the anchors' own rows stay exact where they meet a placed node
+    # each node is placed against the exact positions of the others, from a poor guess
+    guesses = truth[nodes] + rng.normal(0, 1.5, (3, 2))
+    for k, node in enumerate(nodes):
+        others = dist.copy()
+        for j, other in enumerate(nodes):
+            if other != node:
+                others[other] -= biases[j]
+                others[:, other] -= biases[j]
+        placed, bias = hypotheses.place_with_bias(others, truth, [node], 0.0, guesses[k : k + 1])
+        np.testing.assert_allclose(placed[0], truth[node], atol=1e-5)
+        assert bias[0] == pytest.approx(biases[k], abs=1e-5)
+
+
+def test_bias_placement_should_keep_the_guess_without_three_anchors():
+    truth = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 3.0], [5.0, 5.0]])
+    dist = geometry.pairwise_distances(truth)
+    positions = truth.copy()
+    positions[2] = np.nan  # node 3 sees only nodes 0 and 1 placed
+    placed, bias = hypotheses.place_with_bias(dist, positions, [3, 0], 0.0, np.array([[9.0, 9.0], [0.1, 0]]))
+    np.testing.assert_array_equal(placed[0], [9.0, 9.0])
+    assert np.isnan(bias[0])
+    assert np.isnan(bias[1])  # node 0 also has only two placed anchors (1 and 3)
+
+
+def test_bias_placement_should_handle_collinear_anchors():
+    anchors = np.array([[0.0, 0.0], [2.0, 0.0], [5.0, 0.0], [9.0, 0.0]])
+    node = np.array([[3.0, 4.0]])
+    truth = np.vstack([anchors, node])
+    dist = geometry.pairwise_distances(truth)
+    dist[4] += 0.5
+    dist[:, 4] += 0.5
+    placed, bias = hypotheses.place_with_bias(dist, truth, [4], 0.0, np.array([[3.5, 3.0]]))
+    assert np.isfinite(placed).all()
+    # collinear anchors cannot tell the node from its mirror image; the distance to the line is right
+    assert abs(placed[0, 1]) == pytest.approx(4.0, abs=1e-4)
+    assert bias[0] == pytest.approx(0.5, abs=1e-4)

@@ -28,6 +28,7 @@ from scipy.stats import chi2, norm
 
 from .detect import dispersion_scores, node_bias_test, realign_without, robust_sigma
 from .errors import EstimationError
+from .hypotheses import batch_fits, fit_batch, place_with_bias
 from .layouts import align_layouts, build_layouts
 from .refine import Fit, Loss, Solver, fit
 
@@ -353,23 +354,48 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
             solver=config.solver,
         )
 
-    def fault_free_bias(nodes, node, x0, offset_now):
-        # Re-place the candidate against the others with a free bias first: the fault-free fit has
+    def fault_free_bias(nodes, candidates, x0, offset_now):
+        # Re-place each candidate against the others with a free bias first: the fault-free fit has
         # moved it to absorb its bias, and a joint fit from there can stall in a local minimum.
-        x0 = x0.copy()
-        placed, bias = _place_with_bias(dist, x0, node, offset_now, x0[node])
-        x0[node] = placed
-        return fit(
-            dist,
-            x0,
-            nodes=np.array(nodes),
-            scale=config.loss_scale * scale_sigma,
-            loss=Loss.LINEAR,
-            offset=offset_arg,
-            bias_nodes=(node,),
-            bias_init=None if bias is None else (bias,),
-            solver=config.solver,
-        )
+        placed, bias = place_with_bias(dist, x0, candidates, offset_now, x0[candidates])
+        starts = np.repeat(x0[None], len(candidates), axis=0)
+        starts[np.arange(len(candidates)), candidates] = placed
+        if config.solver is Solver.NUMPY and batch_fits(len(nodes), offset_arg is None):
+            return fit_batch(
+                dist, starts, nodes=nodes, offset=offset_arg, bias_nodes=candidates, bias_init=bias
+            )
+        return [
+            fit(
+                dist,
+                start,
+                nodes=np.array(nodes),
+                scale=config.loss_scale * scale_sigma,
+                loss=Loss.LINEAR,
+                offset=offset_arg,
+                bias_nodes=(node,),
+                bias_init=None if np.isnan(b) else (float(b),),
+                solver=config.solver,
+            )
+            for node, start, b in zip(candidates, starts, bias, strict=True)
+        ]
+
+    def link_trials(nodes, drops, flagged, x0):
+        """``trials(count)``: (links, fit without them) for each set of ``count`` links in ``drops``; one
+        batch for every count when the frame is small enough, else fitted when asked for."""
+        if config.solver is Solver.NUMPY and batch_fits(len(nodes), offset_arg is None) and len(drops) > 1:
+            flat = [(count, d) for count in sorted(drops) for d in drops[count]]
+            fits = fit_batch(
+                dist,
+                np.repeat(x0[None], len(flat), axis=0),
+                nodes=nodes,
+                offset=offset_arg,
+                drops=[flagged | d for _, d in flat],
+            )
+            done: dict[int, list] = {}
+            for (count, d), f in zip(flat, fits, strict=True):
+                done.setdefault(count, []).append((d, f))
+            return done.__getitem__
+        return lambda count: [(d, fault_free(nodes, drop=flagged | d, x0=x0)) for d in drops[count]]
 
     excluded: list[int] = [k for k in forced if k in active]
     guesses: dict[int, np.ndarray] = {k: start[k].copy() for k in excluded}
@@ -401,18 +427,15 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
         tolerance = 0 if config.method is Method.GLRT else config.link_tolerance
         reads_short = node_fit.biases.get(worst, 0.0) < -2.0 * sigma
         nodes_now = result_nodes(result)
+        # Links to drop, by how many: any single link, not only the node's own (one bad link elsewhere
+        # also bends the fit), then the node's worst two, three, ...
+        singles = {frozenset(_worst_links(result, worst, 1))}
+        singles |= {frozenset({link}) for link in _global_worst_links(result, flagged, 3)}
+        drops = {1: [set(c) for c in singles]}
+        drops.update({count: [_worst_links(result, worst, count)] for count in range(2, tolerance + 1)})
+        trials = link_trials(nodes_now, drops, flagged, result.positions)
         for count in range(1, tolerance + 1):
-            if count == 1:
-                # Any single link, not only the node's own: one bad link elsewhere also bends the fit.
-                singles = {frozenset(_worst_links(result, worst, 1))}
-                singles |= {frozenset({link}) for link in _global_worst_links(result, flagged, 3)}
-                trials = [
-                    (set(c), fault_free(nodes_now, drop=flagged | c, x0=result.positions)) for c in singles
-                ]
-                worst_links, link_fit = min(trials, key=lambda item: item[1].rss)
-            else:
-                worst_links = _worst_links(result, worst, count)
-                link_fit = fault_free(nodes_now, drop=flagged | worst_links, x0=result.positions)
+            worst_links, link_fit = min(trials(count), key=lambda item: item[1].rss)
             # Dropping k links costs k parameters, the node's bias one: the links win unless the bias
             # fits clearly better, since one frame cannot tell a peripheral node's bias from k bad links.
             fits = link_fit.rss + (count - 1) * config.link_margin * sigma**2 <= node_fit.rss + (
@@ -471,10 +494,12 @@ def _best_node_hypothesis(z, result, fault_free_bias, sigma, candidates):
     likelihood ratios filled in for the candidates.
     """
     z = z.copy()
+    ranked = [int(k) for k in np.argsort(-z)[:candidates] if z[k] > 0]
+    if not ranked:
+        return None, None, z
+    trials = fault_free_bias(result_nodes(result), np.array(ranked), result.positions, result.offset)
     best = (None, None)
-    nodes = result_nodes(result)
-    for k in [int(k) for k in np.argsort(-z)[:candidates] if z[k] > 0]:
-        trial = fault_free_bias(nodes, k, result.positions, result.offset)
+    for k, trial in zip(ranked, trials, strict=True):
         z[k] = float(np.sqrt(max(result.rss - trial.rss, 0.0)) / sigma)
         if best[1] is None or trial.rss < best[1].rss:
             best = (k, trial)
@@ -522,62 +547,8 @@ def _worst_links(result: Fit, node: int, count: int) -> set[tuple[int, int]]:
     return {(int(result.pairs[k, 0]), int(result.pairs[k, 1])) for k in order}
 
 
-BIAS_GRID_M = np.linspace(-3.0, 3.0, 31)
-"""Range biases tried when placing one node with a bias of its own (metres)."""
-MAX_PLACEMENT_STEP_M = 1.0
-"""Longest Gauss-Newton step when placing one node with a bias (metres)."""
-
-
 def _place_with_bias(dist, positions, node, offset, guess):
-    """Place one node against fixed positions of the others, with a free range bias of its own.
-
-    The cost has local minima (a node can trade its bias for a position farther out), so every bias on
-    :data:`BIAS_GRID_M` is tried with a closed-form linear trilateration, and the best is refined by
-    Gauss-Newton over position and bias. Returns ``(position, bias)``; ``bias`` is None when the node
-    ranges to fewer than 3 placed nodes.
-    """
-    others = np.isfinite(positions).all(1)
-    others[node] = False
-    peers = np.nonzero(others & np.isfinite(dist[node]))[0]
-    if len(peers) < 3:
-        return guess, None
-    measured = dist[node, peers] - offset
-    anchors = positions[peers]
-    # Linear trilateration for every bias at once: |x - a_i|^2 = r_i^2, differenced against anchor 0.
-    radii = np.clip(measured[None, :] - BIAS_GRID_M[:, None], 0.0, None)
-    lhs = 2.0 * (anchors[1:] - anchors[0])
-    rhs = (radii[:, :1] ** 2 - radii[:, 1:] ** 2) + (np.sum(anchors[1:] ** 2, 1) - np.sum(anchors[0] ** 2))
-    sol, *_ = np.linalg.lstsq(lhs, rhs.T, rcond=None)
-    cand = sol.T
-    resid = (
-        measured[None, :] - BIAS_GRID_M[:, None] - np.linalg.norm(cand[:, None, :] - anchors[None], axis=-1)
-    )
-    best = int(np.argmin(np.sum(resid**2, 1)))
-    starts = [np.array([*cand[best], BIAS_GRID_M[best]])]
-    if np.isfinite(guess).all():
-        starts.append(np.array([guess[0], guess[1], 0.0]))
-    results = []
-    for x in starts:
-        for _ in range(20):
-            diff = x[:2] - anchors
-            d = np.linalg.norm(diff, axis=1)
-            unit = diff / np.maximum(d, 1e-9)[:, None]
-            jac = np.hstack([unit, np.ones((len(peers), 1))])
-            r = measured - (d + x[2])
-            normal = jac.T @ jac
-            normal.flat[::4] += 1e-9 * (normal[0, 0] + normal[1, 1] + normal[2, 2]) + 1e-12
-            step = np.linalg.solve(normal, jac.T @ r)
-            norm = float(np.sqrt(step @ step))
-            if norm > MAX_PLACEMENT_STEP_M:  # a poorly conditioned node trades bias for distance freely
-                step *= MAX_PLACEMENT_STEP_M / norm
-            x = x + step
-            if np.max(np.abs(step)) < 1e-6:
-                break
-        if not np.isfinite(x).all() or abs(x[2]) > 2 * BIAS_GRID_M[-1]:
-            continue
-        cost = float(np.sum((measured - np.linalg.norm(x[:2] - anchors, axis=1) - x[2]) ** 2))
-        results.append((cost, x))
-    if not results:
-        return cand[best], float(BIAS_GRID_M[best])
-    cost, x = min(results, key=lambda item: item[0])
-    return x[:2], float(x[2])
+    """One node placed with a free range bias (see :func:`agent.estimation.hypotheses.place_with_bias`);
+    ``bias`` is None when the node ranges to fewer than 3 placed nodes."""
+    placed, bias = place_with_bias(dist, positions, [node], offset, np.asarray(guess, float)[None])
+    return placed[0], (None if np.isnan(bias[0]) else float(bias[0]))

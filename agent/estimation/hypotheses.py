@@ -1,0 +1,309 @@
+"""Node-fault hypotheses tested side by side: one batched computation for K candidate nodes.
+
+The per-frame test asks, for each of the highest-ranked candidate nodes, how much of the residual a range
+bias of that node alone explains. Each hypothesis is a small problem of its own — place the candidate against
+the others with a free bias, then refit everything with that bias — and all K problems have the same shape,
+so they are solved together: every Gauss-Newton iteration is a handful of array operations over a leading
+batch axis instead of K passes through Python. The arithmetic is that of the one-hypothesis code
+(:func:`agent.estimation.refine.fit` with ``bias_nodes=(k,)`` and the linear loss), so the results agree with
+it to rounding.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .refine import Fit, links_of
+
+BIAS_GRID_M = np.linspace(-3.0, 3.0, 31)
+"""Range biases tried when placing one node with a bias of its own (metres)."""
+MAX_PLACEMENT_STEP_M = 1.0
+"""Longest Gauss-Newton step when placing one node with a bias (metres)."""
+PLACEMENT_ITERATIONS = 20
+"""Gauss-Newton iterations at most when placing one node with a bias."""
+MAX_BATCH_PARAMETERS = 72
+"""Largest parameter count (2 per node, plus offset and bias) solved as one dense batch; larger frames are
+tested one hypothesis at a time, where the sparse normal-equation assembly of :func:`fit` is cheaper."""
+
+
+def place_with_bias(
+    dist: np.ndarray, positions: np.ndarray, nodes, offset: float, guesses: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Place each of ``nodes`` against fixed positions of the others, with a free range bias of its own.
+
+    The cost has local minima (a node can trade its bias for a position farther out), so every bias on
+    :data:`BIAS_GRID_M` is tried with a closed-form linear trilateration (differenced against the node's
+    first anchor), and the best is refined by Gauss-Newton over position and bias, from there and from the
+    node's guess; the lower cost wins.
+
+    Args:
+        dist: (N, N) measured ranges, NaN where missing.
+        positions: (N, 2) positions of the anchors; NaN for nodes not placed.
+        nodes: (K,) node indices to place (each is left out of its own anchors).
+        offset: common range offset subtracted from every range.
+        guesses: (K, 2) starting guesses (NaN rows: no second start).
+
+    Returns:
+        ``(placed, bias)``: (K, 2) positions and (K,) biases in metres; a node with fewer than 3 anchors
+        keeps its guess and gets a NaN bias.
+    """
+    nodes = np.asarray(nodes, dtype=int).reshape(-1)
+    guesses = np.asarray(guesses, dtype=float).reshape(-1, 2)
+    k_count = len(nodes)
+    placed = guesses.copy()
+    bias = np.full(k_count, np.nan)
+    if k_count == 0:
+        return placed, bias
+    anchors_ok = np.isfinite(positions).all(1)
+    rows = dist[nodes] - offset  # (K, N)
+    mask = anchors_ok[None, :] & np.isfinite(rows)
+    mask[np.arange(k_count), nodes] = False
+    enough = mask.sum(1) >= 3
+    if not enough.any():
+        return placed, bias
+    sel = np.nonzero(enough)[0]
+    mask, rows = mask[sel], np.where(mask[sel], rows[sel], 0.0)
+    anchors = np.where(anchors_ok[:, None], positions, 0.0)  # (N, 2)
+    w = mask.astype(float)
+    # Linear trilateration for every bias at once: |x - a_i|^2 = r_i^2, differenced against anchor 0.
+    first = np.argmax(mask, axis=1)  # (S,) each node's first anchor
+    a0 = anchors[first]  # (S, 2)
+    radii = np.maximum(rows[:, None, :] - BIAS_GRID_M[None, :, None], 0.0)  # (S, G, N)
+    r0 = np.take_along_axis(radii, first[:, None, None].repeat(len(BIAS_GRID_M), 1), axis=2)  # (S, G, 1)
+    wd = w.copy()
+    wd[np.arange(len(sel)), first] = 0.0
+    lhs = 2.0 * (anchors[None, :, :] - a0[:, None, :])  # (S, N, 2)
+    rhs = (r0**2 - radii**2) + (np.sum(anchors**2, 1)[None, None, :] - np.sum(a0**2, 1)[:, None, None])
+    weighted = lhs * wd[..., None]
+    cand = _least_squares_2d(np.matmul(weighted.transpose(0, 2, 1), lhs), np.matmul(rhs, weighted))
+    diff = cand[:, :, None, :] - anchors[None, None]  # (S, G, N, 2)
+    resid = rows[:, None, :] - BIAS_GRID_M[None, :, None] - np.sqrt(np.einsum("sgni,sgni->sgn", diff, diff))
+    best = np.argmin(np.sum(w[:, None, :] * resid**2, axis=2), axis=1)  # (S,)
+    grid_pos = cand[np.arange(len(sel)), best]
+    grid_bias = BIAS_GRID_M[best]
+
+    # Gauss-Newton over (x, y, bias) from two starts per node: the grid's best and the guess.
+    starts = np.stack(
+        [
+            np.column_stack([grid_pos, grid_bias]),
+            np.column_stack([guesses[sel], np.zeros(len(sel))]),
+        ],
+        axis=1,
+    )  # (S, 2, 3)
+    live = np.ones(starts.shape[:2], bool)
+    live[:, 1] = np.isfinite(guesses[sel]).all(1)
+    x = np.where(live[..., None], starts, 0.0).reshape(-1, 3)  # (B, 3), B = 2 S
+    wb = np.repeat(w, 2, axis=0)[..., None]  # (B, N, 1)
+    rb = np.repeat(rows, 2, axis=0)  # (B, N)
+    moving = live.reshape(-1).copy()
+    # Augmented Jacobian [d/dx, d/dy, d/dbias, residual]: one product gives J^T W J and J^T W r.
+    aug = np.ones((len(x), rows.shape[1], 4))
+    diagonal = np.arange(3)
+    for _ in range(PLACEMENT_ITERATIONS):
+        if not moving.any():
+            break
+        diff = x[:, None, :2] - anchors[None]  # (B, N, 2)
+        d = np.sqrt(np.einsum("bni,bni->bn", diff, diff))
+        aug[..., :2] = diff / np.maximum(d, 1e-9)[..., None]
+        aug[..., 3] = rb - d - x[:, 2:3]
+        product = np.matmul((aug[..., :3] * wb).transpose(0, 2, 1), aug)  # (B, 3, 4)
+        normal = product[..., :3]
+        normal[:, diagonal, diagonal] += (1e-9 * np.trace(normal, axis1=1, axis2=2) + 1e-12)[:, None]
+        step = np.linalg.solve(normal, product[..., 3:])[..., 0]
+        norm = np.sqrt(np.einsum("bi,bi->b", step, step))
+        # a poorly conditioned node trades bias for distance freely: bound the step
+        step *= np.minimum(1.0, MAX_PLACEMENT_STEP_M / np.maximum(norm, 1e-300))[:, None]
+        step[~moving] = 0.0
+        x += step
+        moving &= np.max(np.abs(step), axis=1) >= 1e-6
+    x = x.reshape(-1, 2, 3)
+    wg = w[:, None, :]  # (S, 1, N)
+    ok = live & np.isfinite(x).all(-1) & (np.abs(x[..., 2]) <= 2 * BIAS_GRID_M[-1])
+    span = np.linalg.norm(np.where(ok[..., None], x, 0.0)[..., None, :2] - anchors[None, None], axis=-1)
+    cost = np.sum(wg * (rows[:, None, :] - span - np.where(ok, x[..., 2], 0.0)[..., None]) ** 2, axis=-1)
+    cost = np.where(ok, cost, np.inf)
+    pick = np.argmin(cost, axis=1)  # ties keep the grid start, as the first of the two
+    chosen = x[np.arange(len(sel)), pick]
+    found = ok.any(1)
+    placed[sel] = np.where(found[:, None], chosen[:, :2], grid_pos)
+    bias[sel] = np.where(found, chosen[:, 2], grid_bias)
+    return placed, bias
+
+
+def _least_squares_2d(normal: np.ndarray, proj: np.ndarray) -> np.ndarray:
+    """Minimum-norm solutions of ``normal[s] @ x = proj[s, g]`` for symmetric (S, 2, 2) ``normal`` (the
+    normal equations of a linear least-squares problem); (S, G, 2)."""
+    a, b, c = normal[:, 0, 0], normal[:, 0, 1], normal[:, 1, 1]
+    det = a * c - b * b
+    regular = det > 1e-12 * (a + c) ** 2
+    inverse = (
+        np.stack([np.stack([c, -b], -1), np.stack([-b, a], -1)], -2)
+        / np.where(regular, det, 1.0)[:, None, None]
+    )
+    if not regular.all():  # collinear anchors: the pseudo-inverse gives lstsq's minimum-norm solution
+        inverse[~regular] = np.linalg.pinv(normal[~regular])
+    return np.matmul(proj, inverse)  # inverse is symmetric
+
+
+def batch_fits(n_fitted: int, offset_estimated: bool) -> bool:
+    """Whether a frame fitting ``n_fitted`` nodes is tested as one dense batch (see
+    :data:`MAX_BATCH_PARAMETERS`)."""
+    return 2 * n_fitted + int(offset_estimated) + 1 <= MAX_BATCH_PARAMETERS
+
+
+def fit_batch(
+    dist: np.ndarray,
+    starts: np.ndarray,
+    *,
+    nodes,
+    offset: float | None,
+    bias_nodes=None,
+    bias_init: np.ndarray | None = None,
+    drops: list[set[tuple[int, int]]] | None = None,
+    max_iterations: int = 30,
+    tolerance: float = 1e-4,
+) -> list[Fit]:
+    """K linear least-squares fits of the same nodes, each with its own start, bias node and dropped links.
+
+    The batched form, for every k, of ``fit(dist, starts[k], nodes=nodes, loss=Loss.LINEAR, offset=offset,
+    bias_nodes=(bias_nodes[k],), bias_init=(bias_init[k],), drop=drops[k])`` (no bias where ``bias_nodes[k]``
+    is negative): the same damped Gauss-Newton (regularised normal equations, step halving on the cost,
+    stop on the step norm), each fit stopping on its own. A dropped link is a link of weight zero.
+
+    Args:
+        dist: (N, N) measured ranges, NaN where missing.
+        starts: (K, N, 2) start positions, finite for every node in ``nodes``.
+        nodes: indices of the nodes to fit.
+        offset: known common range offset, or None to estimate it.
+        bias_nodes: (K,) the node given a free bias in each fit (one of ``nodes``; negative: none); default
+            none.
+        bias_init: (K,) start values of the biases (NaN or None: 0).
+        drops: K sets of links (i, j), i < j, to leave out; default none.
+        max_iterations, tolerance: stopping rule on the step (metres).
+
+    Returns:
+        One :class:`Fit` per start, in order.
+    """
+    nodes = np.asarray(nodes, dtype=int)
+    starts = np.asarray(starts, dtype=float)
+    k_count, n = starts.shape[0], dist.shape[0]
+    if k_count == 0:
+        return []
+    biased = np.full(k_count, -1) if bias_nodes is None else np.asarray(bias_nodes, dtype=int).reshape(-1)
+    pairs = links_of(dist, nodes)
+    local = np.full(n, -1)
+    local[nodes] = np.arange(len(nodes))
+    lp = local[pairs]
+    pi, pj = lp[:, 0], lp[:, 1]
+    m = len(pairs)
+    weights = np.ones((k_count, m))
+    if drops is not None:
+        codes = pairs[:, 0] * n + pairs[:, 1]
+        for k, drop in enumerate(drops):
+            if drop:
+                weights[k, np.isin(codes, [a * n + b for a, b in drop])] = 0.0
+    estimate_offset = offset is None
+    fixed = 0.0 if offset is None else float(offset)
+    measured = dist[pairs[:, 0], pairs[:, 1]] - fixed
+    n_pos = 2 * len(nodes)
+    size = n_pos + int(estimate_offset) + 1
+    bias_local = np.where(biased >= 0, local[np.maximum(biased, 0)], -1)
+    touches = (lp[None, :, :] == bias_local[:, None, None]).any(2).astype(float)  # (K, M) links of the node
+    # the regularisation of the one-fit code, whose system has no bias column when there is no bias
+    sizes = size - (biased < 0)
+
+    theta = np.zeros((k_count, size))
+    theta[:, :n_pos] = starts[:, nodes].reshape(k_count, n_pos)
+    if bias_init is not None:
+        theta[:, -1] = np.nan_to_num(np.asarray(bias_init, dtype=float), nan=0.0)
+    theta[biased < 0, -1] = 0.0
+
+    jac = np.zeros((k_count, m, size))
+    if estimate_offset:
+        jac[:, :, n_pos] = 1.0
+    jac[:, :, -1] = touches
+    rows = np.arange(m) * size
+    jac_index = np.concatenate([rows + 2 * pi, rows + 2 * pi + 1, rows + 2 * pj, rows + 2 * pj + 1])
+    jac_flat = jac.reshape(k_count, m * size)
+
+    def predict(params, which):
+        pos = params[:, :n_pos].reshape(len(which), -1, 2)
+        diff = pos[:, pi] - pos[:, pj]
+        d = np.sqrt(np.einsum("kmi,kmi->km", diff, diff))
+        diff /= np.where(d > 1e-12, d, 1.0)[..., None]
+        pred = d + params[:, -1:] * touches[which]
+        if estimate_offset:
+            pred = pred + params[:, n_pos : n_pos + 1]
+        return pred, diff
+
+    def cost(resid, which):
+        return np.einsum("km,km,km->k", resid, resid, weights[which])
+
+    diagonal = np.arange(size)
+    everyone = np.arange(k_count)
+    pred, unit = predict(theta, everyone)
+    resid = measured - pred
+    current = cost(resid, everyone)
+    iterations = np.zeros(k_count, int)
+    active = everyone
+    for it in range(1, max_iterations + 1):
+        if not len(active):
+            break
+        iterations[active] = it
+        ux, uy = unit[..., 0], unit[..., 1]
+        jac_flat[np.ix_(active, jac_index)] = np.concatenate([ux, uy, -ux, -uy], 1)
+        ja = jac[active]
+        weighted = ja * weights[active][..., None]
+        normal = np.matmul(weighted.transpose(0, 2, 1), ja)
+        grad = np.einsum("kmp,km->kp", weighted, resid)
+        reg = 1e-9 * np.trace(normal, axis1=1, axis2=2) / sizes[active] + 1e-12
+        normal[:, diagonal, diagonal] += reg[:, None]
+        step = np.linalg.solve(normal, grad[..., None])[..., 0]
+        # Step halving on the cost, each fit on its own (six tries, as in the one-fit code).
+        base = theta[active]
+        trial = base + step
+        pred_t, unit_t = predict(trial, active)
+        resid_t = measured - pred_t
+        cost_t = cost(resid_t, active)
+        accepted = cost_t <= current[active] * (1 + 1e-12)
+        for _ in range(5):
+            retry = np.nonzero(~accepted)[0]
+            if not len(retry):
+                break
+            step[retry] *= 0.5
+            trial[retry] = base[retry] + step[retry]
+            p_r, u_r = predict(trial[retry], active[retry])
+            resid_t[retry] = measured - p_r
+            unit_t[retry] = u_r
+            cost_t[retry] = cost(resid_t[retry], active[retry])
+            accepted[retry] = cost_t[retry] <= current[active[retry]] * (1 + 1e-12)
+        # The accepted fits move on; the others stop here (no step lowered their cost).
+        keep = np.nonzero(accepted)[0]
+        moved = active[keep]
+        theta[moved] = trial[keep]
+        current[moved] = cost_t[keep]
+        still = keep[np.max(np.abs(step[keep]), axis=1) >= tolerance]
+        active = active[still]
+        unit, resid = unit_t[still], resid_t[still]
+
+    pred, _ = predict(theta, everyone)
+    residuals = measured - pred
+    out = []
+    for k in range(k_count):
+        used = weights[k] > 0
+        positions = np.full((n, 2), np.nan)
+        positions[nodes] = theta[k, :n_pos].reshape(-1, 2)
+        fitted_offset = fixed + (float(theta[k, n_pos]) if estimate_offset else 0.0)
+        biases = {int(biased[k]): float(theta[k, -1])} if biased[k] >= 0 else {}
+        out.append(
+            Fit(
+                positions,
+                fitted_offset,
+                biases,
+                pairs[used],
+                residuals[k, used],
+                np.ones(int(used.sum())),
+                int(iterations[k]),
+            )
+        )
+    return out
