@@ -77,6 +77,7 @@ __all__ = [
     "frame_evidence",
     "max_alarms",
     "node_link_llr",
+    "node_link_llr_batch",
 ]
 
 
@@ -394,33 +395,68 @@ def node_link_llr(
         the node's bias in the best node-plus-links model (metres), and the best link-only set ``S``
         (indices into the links).
     """
-    m = len(score)
+    llr, bias, links = node_link_llr_batch(score[None], info[None], sigma, link_tolerance)
+    return float(llr[0]), float(bias[0]), links[0]
+
+
+def node_link_llr_batch(
+    score: np.ndarray, info: np.ndarray, sigma: float, link_tolerance: int
+) -> tuple[np.ndarray, np.ndarray, list[tuple[int, ...]]]:
+    """:func:`node_link_llr` for B nodes (or windows) with the same number of links at once.
+
+    Args:
+        score: (B, m) summed residuals.
+        info: (B, m, m) summed projection blocks.
+        sigma: range noise, metres.
+        link_tolerance: the most links that may be biased on their own.
+
+    Returns:
+        ``(llr (B,), bias (B,), links)`` with ``links`` one index tuple per row.
+    """
+    b_count, m = score.shape
     k = max(0, min(link_tolerance, m - 3))
     if m < 3:
-        return 0.0, 0.0, ()
-    best_links, best_set = 0.0, ()
-    best_node, best_bias = -np.inf, 0.0
-    ones = np.ones(m)
+        return np.zeros(b_count), np.zeros(b_count), [()] * b_count
+    best_links = np.zeros(b_count)
+    best_set: list[tuple[int, ...]] = [()] * b_count
+    best_node = np.full(b_count, -np.inf)
+    best_bias = np.zeros(b_count)
+    rows = np.arange(b_count)
+    # The models' design columns are "all links" and one column per link of the subset: their scores and
+    # information are sums and picks of the node's score and information.
+    total = score.sum(1)
+    grand = info.sum((1, 2))
+    col_sums = info.sum(1)  # (B, m): sum over rows, per column
+    row_sums = info.sum(2)
     for subset in _subsets(m, k):
         count, size = subset.shape
         if count == 0:
             continue
-        onehot = np.zeros((count, m, size + 1))
-        onehot[:, :, 0] = ones
+        s_all = np.empty((b_count, count, size + 1))
+        s_all[..., 0] = total[:, None]
+        f_all = np.empty((b_count, count, size + 1, size + 1))
+        f_all[..., 0, 0] = grand[:, None]
         if size:
-            onehot[np.arange(count)[:, None], subset, np.arange(1, size + 1)[None, :]] = 1.0
-        s_all = np.einsum("bmp,m->bp", onehot, score)
-        f_all = np.einsum("bmp,mn,bnq->bpq", onehot, info, onehot)
+            s_all[..., 1:] = score[:, subset]
+            f_all[..., 0, 1:] = col_sums[:, subset]
+            f_all[..., 1:, 0] = row_sums[:, subset]
+            f_all[..., 1:, 1:] = info[:, subset[:, :, None], subset[:, None, :]]
+        s_all = s_all.reshape(b_count * count, size + 1)
+        f_all = f_all.reshape(b_count * count, size + 1, size + 1)
         value, sol = _quadratic(s_all, f_all)
-        q = int(np.argmax(value))
-        if value[q] > best_node:
-            best_node, best_bias = float(value[q]), float(sol[q, 0])
+        value, sol = value.reshape(b_count, count), sol.reshape(b_count, count, size + 1)
+        q = np.argmax(value, axis=1)
+        better = value[rows, q] > best_node
+        best_node = np.where(better, value[rows, q], best_node)
+        best_bias = np.where(better, sol[rows, q, 0], best_bias)
         if size:
             lv, _ = _quadratic(s_all[:, 1:], f_all[:, 1:, 1:])
-            ql = int(np.argmax(lv))
-            if lv[ql] > best_links:
-                best_links, best_set = float(lv[ql]), tuple(int(i) for i in subset[ql])
-    llr = max(0.0, best_node - best_links) / (2.0 * sigma**2)
+            lv = lv.reshape(b_count, count)
+            ql = np.argmax(lv, axis=1)
+            for r in np.nonzero(lv[rows, ql] > best_links)[0]:
+                best_links[r] = lv[r, ql[r]]
+                best_set[r] = tuple(int(i) for i in subset[ql[r]])
+    llr = np.maximum(0.0, best_node - best_links) / (2.0 * sigma**2)
     return llr, best_bias, best_set
 
 
@@ -566,7 +602,9 @@ class EvidenceDetector:
             if hist and t - hist[-1][0] > cfg.max_gap_s:
                 hist.clear()
             hist.append((t, ev))
-            llr, bias = self._node_llr(hist, sigma)
+        node_llrs = self._node_llrs({node: self._history[node] for node in evidence.nodes}, sigma)
+        for node in evidence.nodes:
+            llr, bias = node_llrs[node]
             scores[node] = max(math.sqrt(2.0 * llr), abs(jumps.get(node, (0.0, 0.0))[0]))
             if node in self._alarms:
                 continue
@@ -690,26 +728,54 @@ class EvidenceDetector:
             out[node] = (step / scale, step)
         return out
 
-    def _node_llr(self, hist: deque, sigma: float) -> tuple[float, float]:
-        """Strongest windowed node-over-links LLR of a node's history, and its bias."""
-        best = (0.0, 0.0)
-        frames = list(hist)
-        for w in self.config.windows:
-            if w > len(frames):
-                break
+    def _windows(self, hist: deque) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``(score, info)`` of a node's history summed over each window length that fits in it."""
+        frames = [ev for _, ev in hist]
+        lengths = [w for w in self.config.windows if w <= len(frames)]
+        if not lengths:
+            return []
+        longest = frames[-lengths[-1] :]
+        peers = longest[-1].peers
+        if all(ev.peers == peers for ev in longest):
+            # the same links throughout (the usual case): running sums from the newest frame back
+            score = np.cumsum(np.array([ev.residuals for ev in reversed(longest)]), axis=0)
+            info = np.cumsum(np.array([ev.projection for ev in reversed(longest)]), axis=0)
+            return [(score[w - 1], info[w - 1]) for w in lengths]
+        out = []
+        for w in lengths:
             window = frames[-w:]
-            peers = sorted({p for _, ev in window for p in ev.peers})
-            index = {p: i for i, p in enumerate(peers)}
-            m = len(peers)
-            score = np.zeros(m)
-            info = np.zeros((m, m))
-            for _, ev in window:
+            names = sorted({p for ev in window for p in ev.peers})
+            index = {p: i for i, p in enumerate(names)}
+            score = np.zeros(len(names))
+            info = np.zeros((len(names), len(names)))
+            for ev in window:
                 ix = np.array([index[p] for p in ev.peers])
                 score[ix] += ev.residuals
                 info[np.ix_(ix, ix)] += ev.projection
-            llr, bias, _ = node_link_llr(score, info, sigma, self.config.link_tolerance)
-            if llr > best[0]:
-                best = (llr, bias)
+            out.append((score, info))
+        return out
+
+    def _node_llrs(self, histories: dict[str, deque], sigma: float) -> dict[str, tuple[float, float]]:
+        """Per node: the strongest windowed node-over-links LLR of its history, and its bias; all nodes'
+        windows are tested in one batch per link count."""
+        items = [(node, *window) for node, hist in histories.items() for window in self._windows(hist)]
+        by_size: dict[int, list[int]] = {}
+        for i, (_, score, _) in enumerate(items):
+            by_size.setdefault(len(score), []).append(i)
+        llrs = np.zeros(len(items))
+        biases = np.zeros(len(items))
+        for members in by_size.values():
+            llr, bias, _ = node_link_llr_batch(
+                np.array([items[i][1] for i in members]),
+                np.array([items[i][2] for i in members]),
+                sigma,
+                self.config.link_tolerance,
+            )
+            llrs[members], biases[members] = llr, bias
+        best = {node: (0.0, 0.0) for node in histories}
+        for i, (node, _, _) in enumerate(items):  # windows in increasing length: the first maximum wins
+            if llrs[i] > best[node][0]:
+                best[node] = (float(llrs[i]), float(biases[i]))
         return best
 
     def _update_links(self, t: float, evidence: FrameEvidence) -> tuple[tuple[str, str], ...]:
