@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import statistics
 from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -311,22 +312,35 @@ def frame_evidence(
 
 
 def _gauss_newton_place(measured, anchors, x, free_bias):
-    """Gauss-Newton over the position (and the bias when ``free_bias``) of one node; ``x`` = (x, y, b)."""
-    x = x.copy()
+    """Gauss-Newton over the position (and the bias when ``free_bias``) of one node from each of B starts
+    ``x`` = (B, 3) rows (x, y, b), each start stopping on its own.
+
+    Returns ``(cost (B,), x (B, 3), unit (B, m, 2))``: the squared residuals, the solutions and the unit
+    vectors from the anchors to each solution.
+    """
+    x = np.array(x, dtype=float)
+    size = 3 if free_bias else 2
+    diagonal = np.arange(size)
+    moving = np.ones(len(x), bool)
     for _ in range(25):
-        d_vec = x[:2] - anchors
-        d = np.maximum(np.linalg.norm(d_vec, axis=1), 1e-9)
-        jac = d_vec / d[:, None]
+        d_vec = x[:, None, :2] - anchors[None]
+        d = np.maximum(np.sqrt(np.einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
+        jac = d_vec / d[..., None]
         if free_bias:
-            jac = np.hstack([jac, np.ones((len(anchors), 1))])
-        r = measured - d - x[2]
-        step, *_ = np.linalg.lstsq(jac, r, rcond=None)
-        x[: len(step)] += step
-        if np.max(np.abs(step)) < 1e-6:
+            jac = np.concatenate([jac, np.ones((*d.shape, 1))], axis=-1)
+        r = measured[None] - d - x[:, 2:3]
+        normal = np.matmul(jac.transpose(0, 2, 1), jac)
+        normal[:, diagonal, diagonal] += 1e-12 * (np.trace(normal, axis1=1, axis2=2) + 1.0)[:, None]
+        step = np.linalg.solve(normal, np.einsum("bmp,bm->bp", jac, r)[..., None])[..., 0]
+        step[~moving] = 0.0
+        x[:, :size] += step
+        moving &= np.max(np.abs(step), axis=1) >= 1e-6
+        if not moving.any():
             break
-    d_vec = x[:2] - anchors
-    d = np.maximum(np.linalg.norm(d_vec, axis=1), 1e-9)
-    return float(np.sum((measured - d - x[2]) ** 2)), x, d_vec / d[:, None]
+    d_vec = x[:, None, :2] - anchors[None]
+    d = np.maximum(np.sqrt(np.einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
+    cost = np.sum((measured[None] - d - x[:, 2:3]) ** 2, axis=1)
+    return cost, x, d_vec / d[..., None]
 
 
 def _place_with_bias(row, pos, nodes, offset, start, bias_ref, sigma) -> AlarmedEvidence | None:
@@ -337,21 +351,17 @@ def _place_with_bias(row, pos, nodes, offset, start, bias_ref, sigma) -> Alarmed
         return None
     measured = row[peers] - offset
     anchors = pos[peers]
-    free = min(
-        (_gauss_newton_place(measured, anchors, np.array([*start, b], float), True) for b in {bias_ref, 0.0}),
-        key=lambda item: item[0],
-    )
-    _, x, unit = free
+    start = np.asarray(start, float)
+    biases = sorted({float(bias_ref), 0.0})
+    cost, xs, units = _gauss_newton_place(measured, anchors, [[*start, b] for b in biases], True)
+    best = int(np.argmin(cost))
+    x, unit = xs[best], units[best]
     if not np.isfinite(x).all():
         return None
-    starts = [np.asarray(start, float), x[:2]]
-
-    def fixed(bias):
-        return min(
-            _gauss_newton_place(measured, anchors, np.array([*p, bias], float), False)[0] for p in starts
-        )
-
-    release = (fixed(bias_ref) - fixed(0.0)) / (2.0 * sigma**2)
+    # The bias fixed at the tracked value and at 0, each from the start and from the free solution.
+    fixed_starts = [[*p, b] for b in (float(bias_ref), 0.0) for p in (start, x[:2])]
+    fixed_cost, _, _ = _gauss_newton_place(measured, anchors, fixed_starts, False)
+    release = (min(fixed_cost[:2]) - min(fixed_cost[2:])) / (2.0 * sigma**2)
     q, _ = np.linalg.qr(unit)
     ones = np.ones(len(peers))
     info = float(ones @ ones - np.sum((q.T @ ones) ** 2))
@@ -372,11 +382,45 @@ def _subsets(m: int, k: int) -> tuple[np.ndarray, ...]:
 
 
 def _quadratic(score: np.ndarray, info: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched ``s^T F^{-1} s`` and ``F^{-1} s`` for score (B, p) and information (B, p, p)."""
+    """Batched ``s^T F^{-1} s`` and ``F^{-1} s`` for score (B, p) and information (B, p, p).
+
+    ``F`` gets a ridge of ``1e-9`` of its mean diagonal. Systems of up to three unknowns (all that the
+    node-over-links test forms with its default tolerance) are solved in closed form over the whole batch.
+    """
     p = info.shape[-1]
-    ridge = 1e-9 * (np.trace(info, axis1=1, axis2=2)[:, None, None] / max(p, 1) + 1e-12) * np.eye(p)
-    sol = np.linalg.solve(info + ridge, score[..., None])[..., 0]
+    ridge = 1e-9 * (np.trace(info, axis1=1, axis2=2) / max(p, 1) + 1e-12)
+    f = info + ridge[:, None, None] * np.eye(p)
+    if p <= 3:
+        sol = _solve_small(f, score)
+        bad = ~np.isfinite(sol).all(1)
+        if bad.any():
+            sol[bad] = np.linalg.solve(f[bad], score[bad][..., None])[..., 0]
+    else:
+        sol = np.linalg.solve(f, score[..., None])[..., 0]
     return np.einsum("bp,bp->b", score, sol), sol
+
+
+def _solve_small(f: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """``f^{-1} s`` by the adjugate for (B, p, p) ``f`` with p <= 3 (non-finite rows where singular)."""
+    p = f.shape[-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if p == 1:
+            return s / f[:, 0]
+        if p == 2:
+            a, b, c, d = f[:, 0, 0], f[:, 0, 1], f[:, 1, 0], f[:, 1, 1]
+            det = a * d - b * c
+            return np.stack([d * s[:, 0] - b * s[:, 1], a * s[:, 1] - c * s[:, 0]], 1) / det[:, None]
+        a, b, c = f[:, 0, 0], f[:, 0, 1], f[:, 0, 2]
+        d, e, g = f[:, 1, 0], f[:, 1, 1], f[:, 1, 2]
+        h, i, j = f[:, 2, 0], f[:, 2, 1], f[:, 2, 2]
+        c00, c01, c02 = e * j - g * i, g * h - d * j, d * i - e * h
+        c10, c11, c12 = c * i - b * j, a * j - c * h, b * h - a * i
+        c20, c21, c22 = b * g - c * e, c * d - a * g, a * e - b * d
+        det = a * c00 + b * c01 + c * c02
+        x = (c00 * s[:, 0] + c10 * s[:, 1] + c20 * s[:, 2]) / det
+        y = (c01 * s[:, 0] + c11 * s[:, 1] + c21 * s[:, 2]) / det
+        z = (c02 * s[:, 0] + c12 * s[:, 1] + c22 * s[:, 2]) / det
+        return np.stack([x, y, z], 1)
 
 
 def node_link_llr(
@@ -708,23 +752,23 @@ class EvidenceDetector:
                 hist.append((t, value))
             if len(past) < cfg.jump_min_history:
                 continue
-            ts = np.array([p[0] for p in past])
-            ds = np.array([p[1] for p in past])
-            tc = ts - ts.mean()
-            spread = float(np.sum(tc**2))
-            slope = float(np.sum(tc * (ds - ds.mean())) / spread) if spread > 0 else 0.0
-            dt = t - ts.mean()
-            predicted = ds.mean() + slope * dt
-            variance = sigma**2 * (1.0 + 1.0 / len(past) + (dt**2 / spread if spread > 0 else 0.0))
+            # A line through the past ranges, in plain floats (a handful of points per link).
+            count = len(past)
+            t_mean = sum(p[0] for p in past) / count
+            d_mean = sum(p[1] for p in past) / count
+            spread = sum((p[0] - t_mean) ** 2 for p in past)
+            slope = sum((p[0] - t_mean) * (p[1] - d_mean) for p in past) / spread if spread > 0 else 0.0
+            dt = t - t_mean
+            predicted = d_mean + slope * dt
+            variance = sigma**2 * (1.0 + 1.0 / count + (dt**2 / spread if spread > 0 else 0.0))
             for node in key:
                 innovations.setdefault(node, []).append((value - predicted, variance))
         out = {}
         for node, items in innovations.items():
             if len(items) < 4:
                 continue
-            e = np.array([i[0] for i in items])
-            scale = 1.2533 * math.sqrt(float(np.mean([i[1] for i in items])) / len(items))
-            step = float(np.median(e))
+            scale = 1.2533 * math.sqrt(sum(i[1] for i in items) / len(items) / len(items))
+            step = statistics.median(i[0] for i in items)
             out[node] = (step / scale, step)
         return out
 
