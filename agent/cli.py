@@ -279,6 +279,10 @@ def add_score(sub) -> None:
 
 
 def run_bench(args: argparse.Namespace) -> int:
+    if args.what == "codec":
+        from agent import bench_codec
+
+        return bench_codec.main(args)
     if args.what == "swarm":
         from agent import bench_swarm
 
@@ -297,7 +301,11 @@ def add_bench(sub) -> None:
         "derivatives) measured in the same run.",
     )
     p.add_argument(
-        "what", nargs="?", default="estimation", choices=["estimation", "swarm"], help="what to benchmark"
+        "what",
+        nargs="?",
+        default="estimation",
+        choices=["estimation", "swarm", "codec"],
+        help="what to benchmark",
     )
     p.add_argument("--sizes", default="4,8,16,32,64", help="comma-separated node counts")
     p.add_argument("--frames", type=int, default=30, help="frames per size and method (default 30)")

@@ -115,14 +115,12 @@ SUPPORTED_VERSIONS: dict[int, frozenset[int]] = {
 # Limits handed to msgpack itself. They are deliberately looser than the protocol limits so that a
 # slightly-too-long id or list is reported as BAD_NODE_ID/TOO_MANY with its field path, while absurd
 # sizes are stopped inside msgpack before any object is built.
-_UNPACK_LIMITS = {
-    "max_str_len": 1024,
-    "max_bin_len": 1024,
-    "max_ext_len": 1024,
-    "max_array_len": 4 * MAX_NODES,
-    "max_map_len": 4 * MAX_NODES,
-}
+# (They are passed to msgpack.unpackb as literal keywords: expanding a dict of them costs more than
+# unpacking a small message.)
+_UNPACK_MAX_BYTES = 1024
+_UNPACK_MAX_ITEMS = 4 * MAX_NODES
 _DETAIL_REPR_CHARS = 48
+_INF = math.inf
 
 M = TypeVar("M", RangeReport, Ballot, AgentState)
 
@@ -176,15 +174,16 @@ def decode(data: bytes | bytearray | memoryview, expected: type[Message] | None 
     Raises:
         ProtocolError: for any violation of the wire contract; no other exception escapes.
     """
-    if not isinstance(data, bytes | bytearray | memoryview):
+    if type(data) is bytes:
+        size = len(data)
+    elif isinstance(data, bytes | bytearray | memoryview):
+        size = len(data) if not isinstance(data, memoryview) else data.nbytes
+    else:
         _fail(R.WRONG_TYPE, "payload", f"expected bytes, got {type(data).__name__}")
-    size = len(data) if not isinstance(data, memoryview) else data.nbytes
     if size > MAX_PAYLOAD_BYTES:
         _fail(R.OVERSIZE, "payload", f"{size} bytes exceeds {MAX_PAYLOAD_BYTES}")
     try:
-        obj = msgpack.unpackb(
-            data, raw=False, strict_map_key=True, object_pairs_hook=_Map, use_list=True, **_UNPACK_LIMITS
-        )
+        obj = _unpack(data)
     except Exception as exc:  # msgpack raises many types (ValueError, OutOfData, StackError, ...)
         raise ProtocolError(R.NOT_MSGPACK, "payload", f"{type(exc).__name__}: {exc}") from exc
 
@@ -343,6 +342,27 @@ def _to_wire(msg: Message, as_map: Callable[[Any], Any]) -> list:
 
 # ---------------------------------------------------------------------------------------------------
 # Wire structure -> validated message
+#
+# Every check first tries a fast path that accepts only what well-formed input decodes to (exact
+# ``float``, ``int`` and ``str`` holding valid values); anything else goes to the general check, which
+# accepts the same values and more (ints and numpy scalars where floats are expected, ...) and raises
+# the error. The parsers inline the fast path for each list entry and build an entry's field path only
+# when it needs the general check, so a valid message costs no string formatting.
+
+
+def _unpack(data: bytes | bytearray | memoryview) -> Any:
+    """The msgpack object in ``data``, with maps as :class:`_Map`; raises what msgpack raises."""
+    return msgpack.unpackb(
+        data,
+        raw=False,
+        strict_map_key=True,
+        object_pairs_hook=_Map,
+        max_str_len=_UNPACK_MAX_BYTES,
+        max_bin_len=_UNPACK_MAX_BYTES,
+        max_ext_len=_UNPACK_MAX_BYTES,
+        max_array_len=_UNPACK_MAX_ITEMS,
+        max_map_len=_UNPACK_MAX_ITEMS,
+    )
 
 
 def _fail(reason: R, path: str, detail: str) -> NoReturn:
@@ -362,6 +382,8 @@ def _brief(value: Any) -> str:
 
 
 def _record(value: Any, path: str, fields: tuple[str, ...]) -> list:
+    if type(value) is list and len(value) == len(fields):
+        return value
     if type(value) is not list:
         _fail(
             R.WRONG_TYPE,
@@ -377,6 +399,8 @@ def _record(value: Any, path: str, fields: tuple[str, ...]) -> list:
 
 
 def _uint(value: Any, path: str) -> int:
+    if type(value) is int and 0 <= value <= MAX_UINT:
+        return value
     if not isinstance(value, numbers.Integral) or isinstance(value, bool):
         _fail(R.WRONG_TYPE, path, f"expected an integer, got {_brief(value)}")
     value = int(value)
@@ -388,9 +412,19 @@ def _uint(value: Any, path: str) -> int:
 
 
 def _float(value: Any, path: str, low: float | None = None, high: float | None = None) -> float:
+    if (
+        type(value) is float
+        and -_INF < value < _INF
+        and (low is None or value >= low)
+        and (high is None or value <= high)
+    ):
+        return value
     if not isinstance(value, numbers.Real) or isinstance(value, bool):
         _fail(R.WRONG_TYPE, path, f"expected a float, got {_brief(value)}")
-    number = float(value)
+    try:
+        number = float(value)
+    except OverflowError:  # an integer beyond the float range (only a sender's own message can hold one)
+        _fail(R.OUT_OF_RANGE, path, f"{_brief(value)} is too large for a float")
     if not math.isfinite(number):
         _fail(R.NOT_FINITE, path, f"{number} is not finite")
     if low is not None and number < low:
@@ -401,11 +435,17 @@ def _float(value: Any, path: str, low: float | None = None, high: float | None =
 
 
 def _node_id(value: Any, path: str) -> str:
+    if type(value) is str and is_valid_node_id(value):
+        return value
     if not isinstance(value, str):
         _fail(R.WRONG_TYPE, path, f"expected a node id string, got {_brief(value)}")
     if not is_valid_node_id(value):
         _fail(R.BAD_NODE_ID, path, f"{_brief(value)} is not a valid node id ([A-Za-z0-9_.-]{{1,32}})")
     return value
+
+
+def _is_name(value: str) -> bool:
+    return NAME_PATTERN.fullmatch(value) is not None
 
 
 def _name(value: Any, path: str) -> str:
@@ -417,6 +457,8 @@ def _name(value: Any, path: str) -> str:
 
 
 def _array(value: Any, path: str, max_len: int) -> list:
+    if type(value) is list and len(value) <= max_len:
+        return value
     if type(value) is not list:
         _fail(R.WRONG_TYPE, path, f"expected an array, got {_brief(value)}")
     if len(value) > max_len:
@@ -424,8 +466,13 @@ def _array(value: Any, path: str, max_len: int) -> list:
     return value
 
 
-def _map(value: Any, path: str, max_len: int, key: Callable[[Any, str], str]) -> list[tuple[str, Any]]:
-    """Validated ``(key, value)`` pairs of a wire map; keys are checked with ``key`` and must not repeat."""
+def _map(
+    value: Any, path: str, max_len: int, key: Callable[[Any, str], str], valid: Callable[[str], bool]
+) -> list[tuple[str, Any]]:
+    """Validated ``(key, value)`` pairs of a wire map; keys are checked with ``key`` and must not repeat.
+
+    ``valid`` tells whether a ``str`` key is one ``key`` accepts (the fast path: no path is built).
+    """
     if type(value) is not _Map:
         _fail(R.WRONG_TYPE, path, f"expected a map, got {_brief(value)}")
     if len(value) > max_len:
@@ -433,7 +480,8 @@ def _map(value: Any, path: str, max_len: int, key: Callable[[Any, str], str]) ->
     seen: set[str] = set()
     pairs = []
     for i, (k, v) in enumerate(value):
-        k = key(k, f"{path}.keys[{i}]")
+        if not (type(k) is str and valid(k)):
+            k = key(k, f"{path}.keys[{i}]")
         if k in seen:
             _fail(R.DUPLICATE, f"{path}.keys[{i}]", f"key {k!r} repeated")
         seen.add(k)
@@ -445,6 +493,9 @@ def _node_set(value: Any, path: str) -> tuple[str, ...]:
     items = _array(value, path, MAX_NODES)
     seen: set[str] = set()
     for i, item in enumerate(items):
+        if type(item) is str and item not in seen and is_valid_node_id(item):
+            seen.add(item)
+            continue
         node = _node_id(item, f"{path}[{i}]")
         if node in seen:
             _fail(R.DUPLICATE, f"{path}[{i}]", f"node {node!r} listed twice")
@@ -472,36 +523,71 @@ _STATE_FIELDS = (
 
 def _parse_range_report_v1(body: Any, path: str) -> RangeReport:
     node_v, seq_v, t_v, ms_v = _record(body, path, _REPORT_FIELDS)
-    node = _node_id(node_v, f"{path}.node")
-    seq = _uint(seq_v, f"{path}.seq")
-    t = _float(t_v, f"{path}.t")
-    measurements = []
-    for i, m in enumerate(_array(ms_v, f"{path}.measurements", MAX_MEASUREMENTS)):
-        mpath = f"{path}.measurements[{i}]"
-        peer_v, range_v, mt_v = _record(m, mpath, _MEASUREMENT_FIELDS)
-        peer = _node_id(peer_v, f"{mpath}.peer")
-        if peer == node:
-            _fail(R.SELF_REFERENCE, f"{mpath}.peer", f"node {node!r} cannot range itself")
-        range_m = _float(range_v, f"{mpath}.range_m", 0.0, MAX_RANGE_M)
-        measurements.append(Measurement(peer=peer, range_m=range_m, t=_float(mt_v, f"{mpath}.t")))
+    node = _node_id(node_v, path + ".node")
+    seq = _uint(seq_v, path + ".seq")
+    t = _float(t_v, path + ".t")
+    measurements: list[Measurement] = []
+    append = measurements.append
+    for m in _array(ms_v, path + ".measurements", MAX_MEASUREMENTS):
+        if type(m) is list and len(m) == 3:
+            peer, range_m, mt = m
+            if (
+                type(peer) is str
+                and is_valid_node_id(peer)
+                and peer != node
+                and type(range_m) is float
+                and 0.0 <= range_m <= MAX_RANGE_M
+                and type(mt) is float
+                and -_INF < mt < _INF
+            ):
+                append(Measurement(peer, range_m, mt))
+                continue
+        append(_measurement(m, f"{path}.measurements[{len(measurements)}]", node))
     return RangeReport(node=node, seq=seq, t=t, measurements=tuple(measurements))
+
+
+def _measurement(value: Any, path: str, node: str) -> Measurement:
+    """The general check of one measurement of ``node``'s report (see :func:`_parse_range_report_v1`)."""
+    peer_v, range_v, t_v = _record(value, path, _MEASUREMENT_FIELDS)
+    peer = _node_id(peer_v, f"{path}.peer")
+    if peer == node:
+        _fail(R.SELF_REFERENCE, f"{path}.peer", f"node {node!r} cannot range itself")
+    range_m = _float(range_v, f"{path}.range_m", 0.0, MAX_RANGE_M)
+    return Measurement(peer=peer, range_m=range_m, t=_float(t_v, f"{path}.t"))
 
 
 def _parse_ballot_v1(body: Any, path: str) -> Ballot:
     voter_v, epoch_v, suspects_v = _record(body, path, _BALLOT_FIELDS)
-    voter = _node_id(voter_v, f"{path}.voter")
-    epoch = _uint(epoch_v, f"{path}.epoch")
-    suspects = []
+    voter = _node_id(voter_v, path + ".voter")
+    epoch = _uint(epoch_v, path + ".epoch")
+    suspects: list[Suspect] = []
+    append = suspects.append
     seen: set[str] = set()
-    for i, s in enumerate(_array(suspects_v, f"{path}.suspects", MAX_NODES)):
-        spath = f"{path}.suspects[{i}]"
-        node_v, score_v = _record(s, spath, _SUSPECT_FIELDS)
-        node = _node_id(node_v, f"{spath}.node")
-        if node in seen:
-            _fail(R.DUPLICATE, f"{spath}.node", f"node {node!r} named twice")
-        seen.add(node)
-        suspects.append(Suspect(node=node, score=_float(score_v, f"{spath}.score")))
+    for s in _array(suspects_v, path + ".suspects", MAX_NODES):
+        if type(s) is list and len(s) == 2:
+            node, score = s
+            if (
+                type(node) is str
+                and node not in seen
+                and is_valid_node_id(node)
+                and type(score) is float
+                and -_INF < score < _INF
+            ):
+                seen.add(node)
+                append(Suspect(node, score))
+                continue
+        append(_suspect(s, f"{path}.suspects[{len(suspects)}]", seen))
     return Ballot(voter=voter, epoch=epoch, suspects=tuple(suspects))
+
+
+def _suspect(value: Any, path: str, seen: set[str]) -> Suspect:
+    """The general check of one suspect of a ballot; ``seen`` holds the nodes named before it (updated)."""
+    node_v, score_v = _record(value, path, _SUSPECT_FIELDS)
+    node = _node_id(node_v, f"{path}.node")
+    if node in seen:
+        _fail(R.DUPLICATE, f"{path}.node", f"node {node!r} named twice")
+    seen.add(node)
+    return Suspect(node=node, score=_float(score_v, f"{path}.score"))
 
 
 def _parse_agent_state_v1(body: Any, path: str) -> AgentState:
@@ -509,34 +595,39 @@ def _parse_agent_state_v1(body: Any, path: str) -> AgentState:
     node_v, t_v, positions_v, excluded_v, scores_v, ballots_v, members_v, counters_v, frame_v, epoch_v = (
         fields
     )
-    node = _node_id(node_v, f"{path}.node")
-    t = _float(t_v, f"{path}.t")
+    node = _node_id(node_v, path + ".node")
+    t = _float(t_v, path + ".t")
 
     positions: dict[str, tuple[float, float]] = {}
-    for k, v in _map(positions_v, f"{path}.positions", MAX_NODES, _node_id):
+    for k, v in _map(positions_v, path + ".positions", MAX_NODES, _node_id, is_valid_node_id):
+        if type(v) is list and len(v) == 2:
+            x, y = v
+            if type(x) is float and -_INF < x < _INF and type(y) is float and -_INF < y < _INF:
+                positions[k] = (x, y)
+                continue
         ppath = f"{path}.positions[{k!r}]"
         x_v, y_v = _record(v, ppath, ("x", "y"))
         positions[k] = (_float(x_v, f"{ppath}.x"), _float(y_v, f"{ppath}.y"))
 
-    excluded = _node_set(excluded_v, f"{path}.excluded")
+    excluded = _node_set(excluded_v, path + ".excluded")
     scores = {
-        k: _float(v, f"{path}.scores[{k!r}]")
-        for k, v in _map(scores_v, f"{path}.scores", MAX_NODES, _node_id)
+        k: v if type(v) is float and -_INF < v < _INF else _float(v, f"{path}.scores[{k!r}]")
+        for k, v in _map(scores_v, path + ".scores", MAX_NODES, _node_id, is_valid_node_id)
     }
     ballots = {
         k: _node_set(v, f"{path}.ballots[{k!r}]")
-        for k, v in _map(ballots_v, f"{path}.ballots", MAX_NODES, _node_id)
+        for k, v in _map(ballots_v, path + ".ballots", MAX_NODES, _node_id, is_valid_node_id)
     }
-    members = _node_set(members_v, f"{path}.members")
+    members = _node_set(members_v, path + ".members")
     counters = {
-        k: _uint(v, f"{path}.counters[{k!r}]")
-        for k, v in _map(counters_v, f"{path}.counters", MAX_NAMED_VALUES, _name)
+        k: v if type(v) is int and 0 <= v <= MAX_UINT else _uint(v, f"{path}.counters[{k!r}]")
+        for k, v in _map(counters_v, path + ".counters", MAX_NAMED_VALUES, _name, _is_name)
     }
     frame_ms = {
-        k: _float(v, f"{path}.frame_ms[{k!r}]", 0.0)
-        for k, v in _map(frame_v, f"{path}.frame_ms", MAX_NAMED_VALUES, _name)
+        k: v if type(v) is float and 0.0 <= v < _INF else _float(v, f"{path}.frame_ms[{k!r}]", 0.0)
+        for k, v in _map(frame_v, path + ".frame_ms", MAX_NAMED_VALUES, _name, _is_name)
     }
-    epoch = _uint(epoch_v, f"{path}.epoch")
+    epoch = _uint(epoch_v, path + ".epoch")
     return AgentState(
         node=node,
         t=t,

@@ -12,8 +12,25 @@ MAX_RANGE_M = 1000.0
 """Ranges above this are physically absurd for UWB two-way ranging and rejected as bad input."""
 
 
+_MATCHED_NODE_IDS: set[str] = set()
+"""Exact ``str`` values that matched :data:`NODE_ID_PATTERN`: a swarm repeats the same few ids in every
+message, so after the first time checking one is a set lookup instead of a regular-expression match."""
+_MATCHED_NODE_IDS_MAX = 4096
+"""Most ids remembered; when full the set is emptied and refills from the ids still in use."""
+
+
 def is_valid_node_id(value: object) -> bool:
     """True when ``value`` is a string that matches :data:`NODE_ID_PATTERN`."""
+    if type(value) is str:
+        if value in _MATCHED_NODE_IDS:
+            return True
+        if NODE_ID_PATTERN.fullmatch(value) is None:
+            return False
+        if len(_MATCHED_NODE_IDS) >= _MATCHED_NODE_IDS_MAX:
+            _MATCHED_NODE_IDS.clear()
+        _MATCHED_NODE_IDS.add(value)
+        return True
+    # str subclasses may redefine hashing and equality, so they are never looked up or remembered.
     return isinstance(value, str) and NODE_ID_PATTERN.fullmatch(value) is not None
 
 

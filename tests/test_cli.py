@@ -107,3 +107,22 @@ def test_replay_with_accumulated_evidence_should_catch_a_paper_like_fault(tmp_pa
     assert score["fault_frames"] > 20
     assert score["fault"]["right_pct"] >= 80.0
     assert score["nominal"]["false_alarm_pct"] <= 5.0
+
+
+def test_bench_codec_should_print_a_row_per_message_with_its_encoded_size(capsys):
+    from agent.bench_codec import agent_state, ballot, range_report
+    from protocol.codec import encode
+
+    assert main(["bench", "codec", "--frames", "1", "--sizes", "3"]) == 0
+    rows = {line[:22].strip(): line[22:].split() for line in capsys.readouterr().out.splitlines()[2:]}
+    messages = {
+        "RangeReport 2 meas": range_report(3),
+        "Ballot 2 suspects": ballot(),
+        "AgentState 8 nodes": agent_state(),
+    }
+    assert set(rows) == set(messages)
+    for label, msg in messages.items():
+        assert int(rows[label][0]) == len(encode(msg))
+        assert all(float(v) > 0 for v in rows[label][1:])
+    assert main(["bench", "codec", "--sizes", "0"]) == 2
+    assert "--sizes" in capsys.readouterr().err

@@ -15,19 +15,22 @@ import zenoh
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from protocol import types as protocol_types
 from protocol.codec import (
     MAX_MEASUREMENTS,
     MAX_NODES,
     MAX_PAYLOAD_BYTES,
     MAX_UINT,
     SequenceGuard,
+    _measurement,
+    _suspect,
     decode,
     encode,
 )
 from protocol.errors import KeySchemeError, ProtocolError, ProtocolErrorReason
 from protocol.keys import Channel, ParsedKey, SwarmKeys
 from protocol.messages import MESSAGE_TYPES, AgentState, Ballot, Measurement, RangeReport, Suspect
-from protocol.types import MAX_RANGE_M, RangeMeasurement
+from protocol.types import MAX_RANGE_M, RangeMeasurement, is_valid_node_id
 
 R = ProtocolErrorReason
 
@@ -456,6 +459,7 @@ def test_encode_should_reject_invalid_messages_with_the_decoding_rules() -> None
     cases = [
         (RangeReport("1", 0, 0.0, (Measurement("2", -1.0, 0.0),)), R.OUT_OF_RANGE),
         (RangeReport("1", 0, math.nan, ()), R.NOT_FINITE),
+        (RangeReport("1", 0, 10**400, ()), R.OUT_OF_RANGE),
         (RangeReport("1", True, 0.0, ()), R.WRONG_TYPE),
         (RangeReport("1", 0, 0.0, (Measurement("1", 1.0, 0.0),)), R.SELF_REFERENCE),
         (RangeReport("1", 0, 0.0, ("not a measurement",)), R.WRONG_TYPE),
@@ -482,6 +486,285 @@ def test_encode_should_reject_messages_over_the_payload_limit() -> None:
 def test_encode_should_refuse_objects_that_are_not_messages() -> None:
     with pytest.raises(TypeError):
         encode(Measurement("2", 1.0, 0.0))  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Edges of the value rules: what decode accepts, the exact values and types it returns, and the exact
+# message of each rejection (decode checks well-formed values on a fast path and everything else with a
+# general check; these pin down that both give the same answers)
+
+ACCEPTED_REPORTS: list[tuple[str, list, Any]] = [
+    ("int t", report_body(t=10), lambda r: r.t, 10.0),
+    ("largest wire int t", report_body(t=2**64 - 1), lambda r: r.t, float(2**64 - 1)),
+    ("most negative wire int t", report_body(t=-(2**63)), lambda r: r.t, float(-(2**63))),
+    ("negative t", report_body(t=-5.5), lambda r: r.t, -5.5),
+    ("zero range", report_body(m1_range_m=0.0), lambda r: r.measurements[1].range_m, 0.0),
+    (
+        "negative zero range",
+        report_body(m1_range_m=-0.0),
+        lambda r: math.copysign(1, r.measurements[1].range_m),
+        -1.0,
+    ),
+    ("int zero range", report_body(m1_range_m=0), lambda r: r.measurements[1].range_m, 0.0),
+    ("largest range", report_body(m1_range_m=MAX_RANGE_M), lambda r: r.measurements[1].range_m, MAX_RANGE_M),
+    ("int largest range", report_body(m1_range_m=1000), lambda r: r.measurements[1].range_m, 1000.0),
+    ("largest seq", report_body(seq=MAX_UINT), lambda r: r.seq, MAX_UINT),
+    ("zero seq", report_body(seq=0), lambda r: r.seq, 0),
+    ("longest ids", report_body(node="n" * 32, m1_peer="p" * 32), lambda r: r.measurements[1].peer, "p" * 32),
+    (
+        "repeated peer",
+        report_body(measurements=[["2", 1.0, 1.0], ["2", 2.0, 2.0]]),
+        lambda r: [(m.peer, m.range_m) for m in r.measurements],
+        [("2", 1.0), ("2", 2.0)],
+    ),
+    ("no measurements", report_body(measurements=[]), lambda r: r.measurements, ()),
+]
+
+
+@pytest.mark.parametrize(
+    ("body", "get", "expected"), [c[1:] for c in ACCEPTED_REPORTS], ids=[c[0] for c in ACCEPTED_REPORTS]
+)
+def test_decode_should_accept_edge_values_and_return_floats_where_floats_are_expected(
+    body: list, get: Any, expected: Any
+) -> None:
+    report = decode(wire(1, 1, body), RangeReport)
+    assert get(report) == expected
+    assert type(report.t) is float and type(report.seq) is int
+    assert all(type(m.range_m) is float and type(m.t) is float for m in report.measurements)
+    assert decode(encode(report)) == report
+
+
+def test_decode_should_return_floats_for_ints_in_every_float_field_of_every_message() -> None:
+    ballot = decode(wire(2, 1, ["1", 3, [["4", 2]]]), Ballot)
+    assert ballot.suspects[0].score == 2.0 and type(ballot.suspects[0].score) is float
+    positions = {"1": [0, -3.5], "2": [1.5, 2], "3": [4, 5]}
+    body = state_body(t=1, positions=positions, scores={"2": 5}, frame_ms={"last": 0})
+    state = decode(wire(3, 1, body), AgentState)
+    assert state.positions == {"1": (0.0, -3.5), "2": (1.5, 2.0), "3": (4.0, 5.0)}
+    assert state.scores == {"2": 5.0}
+    xy = [v for p in state.positions.values() for v in p]
+    floats = [state.t, *xy, *state.scores.values(), *state.frame_ms.values()]
+    assert all(type(v) is float for v in floats)
+
+
+EXACT_REJECTIONS: list[tuple[str, bytes, str]] = [
+    (
+        "int range below zero",
+        wire(1, 1, report_body(m1_range_m=-1)),
+        "out_of_range: RangeReport.measurements[1].range_m: -1.0 is below 0.0",
+    ),
+    (
+        "int range above the limit",
+        wire(1, 1, report_body(m1_range_m=1001)),
+        "out_of_range: RangeReport.measurements[1].range_m: 1001.0 exceeds 1000.0",
+    ),
+    (
+        "smallest float above the limit",
+        wire(1, 1, report_body(m1_range_m=math.nextafter(MAX_RANGE_M, math.inf))),
+        "out_of_range: RangeReport.measurements[1].range_m: 1000.0000000000001 exceeds 1000.0",
+    ),
+    (
+        "bool range",
+        wire(1, 1, report_body(m1_range_m=True)),
+        "wrong_type: RangeReport.measurements[1].range_m: expected a float, got bool True",
+    ),
+    (
+        "nan range",
+        wire(1, 1, report_body(m1_range_m=math.nan)),
+        "not_finite: RangeReport.measurements[1].range_m: nan is not finite",
+    ),
+    (
+        "float32 nan t",
+        b"\x93\x01\x01\x94\xa11\x05\xca" + struct.pack(">f", math.nan) + b"\x90",
+        "not_finite: RangeReport.t: nan is not finite",
+    ),
+    (
+        "seq just above the limit",
+        wire(1, 1, report_body(seq=MAX_UINT + 1)),
+        f"out_of_range: RangeReport.seq: {MAX_UINT + 1} exceeds {MAX_UINT}",
+    ),
+    (
+        "nil t",
+        wire(1, 1, report_body(t=None)),
+        "wrong_type: RangeReport.t: expected a float, got NoneType None",
+    ),
+    (
+        "self reference first",
+        wire(1, 1, report_body(measurements=[["1", 1.0, 1.0]])),
+        "self_reference: RangeReport.measurements[0].peer: node '1' cannot range itself",
+    ),
+    (
+        "newline in peer",
+        wire(1, 1, report_body(m1_peer="2\n")),
+        "bad_node_id: RangeReport.measurements[1].peer: str '2\\n' is not a valid node id "
+        "([A-Za-z0-9_.-]{1,32})",
+    ),
+    (
+        "non-ASCII digit in peer",
+        wire(1, 1, report_body(m1_peer="\u0663")),
+        "bad_node_id: RangeReport.measurements[1].peer: str '\u0663' is not a valid node id "
+        "([A-Za-z0-9_.-]{1,32})",
+    ),
+    (
+        "peer too long",
+        wire(1, 1, report_body(m1_peer="p" * 33)),
+        f"bad_node_id: RangeReport.measurements[1].peer: str '{'p' * 33}' is not a valid node id "
+        "([A-Za-z0-9_.-]{1,32})",
+    ),
+    (
+        "peer checked before range",
+        wire(1, 1, report_body(m1_peer="*", m1_range_m=-1.0)),
+        "bad_node_id: RangeReport.measurements[1].peer: str '*' is not a valid node id "
+        "([A-Za-z0-9_.-]{1,32})",
+    ),
+    (
+        "range checked before time",
+        wire(1, 1, report_body(m1_range_m=-1.0, m1_t=math.nan)),
+        "out_of_range: RangeReport.measurements[1].range_m: -1.0 is below 0.0",
+    ),
+    (
+        "index counts measurements that needed the general check",
+        wire(1, 1, report_body(measurements=[["2", 4, 1.0], ["3", 1.0, 1], ["4", math.inf, 1.0]])),
+        "not_finite: RangeReport.measurements[2].range_m: inf is not finite",
+    ),
+    (
+        "measurement of two fields",
+        wire(1, 1, report_body(measurements=[["2", 1.0, 1.0], ["3", 1.0]])),
+        "missing_field: RangeReport.measurements[1].t: missing field(s) ['t']",
+    ),
+    (
+        "duplicate after an int score",
+        wire(2, 1, ["1", 0, [["4", 1], ["4", 2.0]]]),
+        "duplicate: Ballot.suspects[1].node: node '4' named twice",
+    ),
+    (
+        "infinite score",
+        wire(2, 1, ["1", 0, [["4", 1.0], ["5", -math.inf]]]),
+        "not_finite: Ballot.suspects[1].score: -inf is not finite",
+    ),
+    (
+        "member listed twice",
+        wire(3, 1, state_body(members=["1", "2", "1"])),
+        "duplicate: AgentState.members[2]: node '1' listed twice",
+    ),
+    (
+        "infinite frame time",
+        wire(3, 1, state_body(frame_ms={"last": math.inf})),
+        "not_finite: AgentState.frame_ms['last']: inf is not finite",
+    ),
+    (
+        "bool counter",
+        wire(3, 1, state_body(counters={"rx": True})),
+        "wrong_type: AgentState.counters['rx']: expected an integer, got bool True",
+    ),
+    (
+        "nan position after an int",
+        wire(3, 1, state_body(positions={"1": [0, math.nan]})),
+        "not_finite: AgentState.positions['1'].y: nan is not finite",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("data", "message"), [c[1:] for c in EXACT_REJECTIONS], ids=[c[0] for c in EXACT_REJECTIONS]
+)
+def test_decode_should_reject_edge_values_with_the_exact_message(data: bytes, message: str) -> None:
+    with pytest.raises(ProtocolError) as info:
+        decode(data)
+    assert str(info.value) == message
+
+
+def test_an_invalid_node_id_should_stay_invalid_however_often_it_is_seen() -> None:
+    for _ in range(3):
+        assert decode(wire(1, 1, report_body(m1_peer="ok-1")), RangeReport).measurements[1].peer == "ok-1"
+        with pytest.raises(ProtocolError) as info:
+            decode(wire(1, 1, report_body(m1_peer="ok 1")))
+        assert info.value.reason is R.BAD_NODE_ID
+
+
+def test_node_id_check_should_stay_right_and_bounded_over_many_distinct_ids() -> None:
+    limit = protocol_types._MATCHED_NODE_IDS_MAX
+    ids = [f"id-{i}" for i in range(3 * limit)]
+    assert all(is_valid_node_id(i) for i in ids)
+    assert len(protocol_types._MATCHED_NODE_IDS) <= limit
+    assert all(is_valid_node_id(i) for i in ids[:10])  # forgotten ids are matched again
+    for bad in ["", "a b", "x" * 33, "a/b", "\u0663", "2\n", None, 3, b"ab"]:
+        assert not is_valid_node_id(bad) and not is_valid_node_id(bad)
+
+
+def test_node_ids_of_a_str_subclass_should_be_checked_by_their_text() -> None:
+    class Label(str):
+        pass
+
+    assert is_valid_node_id(Label("n-1")) and not is_valid_node_id(Label("n 1"))
+    data = encode(RangeReport(Label("1"), 0, 0.0, (Measurement(Label("2"), 1.0, 0.0),)))
+    assert data == encode(RangeReport("1", 0, 0.0, (Measurement("2", 1.0, 0.0),)))
+
+
+def test_encode_should_take_numpy_scalars_by_value_and_refuse_numpy_bools_and_nan() -> None:
+    plain = RangeReport("1", 5, 1.0, (Measurement("2", 2.5, 3.0),))
+    numpy = RangeReport("1", np.int64(5), np.float64(1.0), (Measurement("2", np.float32(2.5), np.int32(3)),))
+    assert encode(numpy) == encode(plain)
+    for bad, reason in [
+        (RangeReport("1", np.bool_(True), 1.0, ()), R.WRONG_TYPE),
+        (RangeReport("1", 5, np.bool_(False), ()), R.WRONG_TYPE),
+        (RangeReport("1", np.uint64(2**64 - 1), 1.0, ()), R.OUT_OF_RANGE),
+        (RangeReport("1", 5, np.float64(math.nan), ()), R.NOT_FINITE),
+        (RangeReport("1", 5, 1.0, (Measurement("2", np.float32(-1.0), 0.0),)), R.OUT_OF_RANGE),
+    ]:
+        with pytest.raises(ProtocolError) as info:
+            encode(bad)
+        assert info.value.reason is reason
+
+
+numbers_and_nil = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**63), 2**64 - 1),
+    st.integers(-3, 1001),
+    st.floats(),
+    st.floats(-1.0, MAX_RANGE_M + 1.0),
+    st.sampled_from([0.0, -0.0, MAX_RANGE_M, math.nextafter(MAX_RANGE_M, math.inf), math.nan, -math.inf]),
+)
+field_values = st.one_of(
+    numbers_and_nil,
+    node_ids,
+    st.sampled_from(["1", "2", "4", "", "a b", "x" * 33, "2\n", "\u0663"]),
+    st.binary(max_size=3),
+    st.lists(numbers_and_nil, max_size=2),
+)
+
+
+def _outcome(fn: Any) -> tuple:
+    try:
+        value = fn()
+    except ProtocolError as exc:
+        return ("rejected", exc.reason, exc.path, exc.detail)
+    return ("accepted", repr(value))  # repr tells 1 from 1.0 and -0.0 from 0.0
+
+
+@given(
+    st.one_of(
+        st.lists(field_values, min_size=3, max_size=3), st.lists(field_values, max_size=4), field_values
+    )
+)
+@settings(max_examples=300, suppress_health_check=[HealthCheck.too_slow])
+def test_decode_of_a_measurement_should_agree_with_the_general_check(m: Any) -> None:
+    data = wire(1, 1, report_body(measurements=[["2", 1.0, 1.0], m]))
+    expected = _outcome(lambda: _measurement(m, "RangeReport.measurements[1]", "1"))
+    assert _outcome(lambda: decode(data, RangeReport).measurements[1]) == expected
+
+
+@given(
+    st.one_of(
+        st.lists(field_values, min_size=2, max_size=2), st.lists(field_values, max_size=3), field_values
+    )
+)
+@settings(max_examples=200, suppress_health_check=[HealthCheck.too_slow])
+def test_decode_of_a_suspect_should_agree_with_the_general_check(s: Any) -> None:
+    data = wire(2, 1, ["1", 3, [["4", 2.5], s]])
+    expected = _outcome(lambda: _suspect(s, "Ballot.suspects[1]", {"4"}))
+    assert _outcome(lambda: decode(data, Ballot).suspects[1]) == expected
 
 
 # ---------------------------------------------------------------------------------------------------
