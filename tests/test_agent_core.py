@@ -19,6 +19,7 @@ from agent.core import (
     VerdictReached,
 )
 from agent.estimation import EstimatorConfig, aligned_errors
+from agent.estimation.temporal import EvidenceConfig
 from agent.tracker import FrameConfig
 from protocol.codec import MAX_PAYLOAD_BYTES, decode, encode
 from protocol.keys import SwarmKeys
@@ -259,9 +260,9 @@ def test_frames_should_run_once_per_slot_and_count_missed_slots():
 class Wire:
     """Cores connected by passing each published payload to every other core."""
 
-    def __init__(self, ids, faults: dict[str, float], seed: int = 0, drop: float = 0.0):
+    def __init__(self, ids, faults: dict[str, float], seed: int = 0, drop: float = 0.0, config=CONFIG):
         self.shared = SharedEstimates()
-        self.cores = {n: make_core(n, estimator=self.shared) for n in ids}
+        self.cores = {n: make_core(n, estimator=self.shared, config=config) for n in ids}
         for core in self.cores.values():
             join_all(core, ids)
         self.faults = faults
@@ -337,3 +338,29 @@ def test_wired_cores_should_agree_on_a_biased_node_place_the_others_without_it_a
     state = decode(encode(wire.cores["2"].state(2.5)), AgentState)
     assert state.members == IDS and state.counters["verdict.readmitted"] == 1
     assert wire.shared.hits > wire.shared.misses  # honest cores share identical frames
+
+
+def test_wired_cores_with_evidence_over_frames_should_agree_on_a_small_bias_and_readmit_it():
+    """0.3 m on a corner node, which no single frame shows (per-frame cores never agree on it in this run):
+    each agent's own sequential test sees a step on all the node's links at once within a few frames, the
+    ballots agree, and the step back at the end re-admits the node."""
+    config = AgentConfig(frame=FrameConfig(estimator=EstimatorConfig(sigma=0.07), evidence=EvidenceConfig()))
+    assert config.hold_frames == 1  # the detector's own hysteresis replaces the ballot hold
+    wire = Wire(IDS, faults={}, seed=3, config=config)
+    wire.step(2.0)
+    assert all(core.excluded == frozenset() for core in wire.cores.values())
+    honest = [n for n in IDS if n != "4"]
+    wire.faults = {"4": 0.3}
+    onset = 2.0
+    agreed = None
+    while agreed is None and wire.round * 0.1 < onset + 1.0:
+        wire.step((wire.round + 1) * 0.1 + 1e-9)  # the next round
+        if all(wire.cores[n].excluded == frozenset({"4"}) for n in honest):
+            agreed = wire.round * 0.1
+    assert agreed is not None and agreed - onset <= 0.35  # within 3 frame slots of the onset
+    wire.step(4.0)
+    assert all(wire.cores[n].excluded == frozenset({"4"}) for n in honest)
+    wire.faults = {}
+    wire.step(5.5)
+    assert all(core.excluded == frozenset() for core in wire.cores.values())
+    assert all(core.counters["verdict.excluded"] == 1 for core in wire.cores.values())
