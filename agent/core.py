@@ -60,7 +60,8 @@ import numpy as np
 
 from agent.estimation import Estimate, EstimationError, EstimatorConfig, RangeTable, estimate
 from agent.estimation.pipeline import node_threshold
-from agent.tracker import FrameConfig, FrameEstimator, placed_positions, warm_start
+from agent.estimation.temporal import FrameEvidence, frame_evidence
+from agent.tracker import FrameConfig, FrameEstimator, estimate_frame, placed_positions, warm_start
 from agent.voting import BallotDisposition, Tally, Verdict, VotingConfig
 from protocol.codec import MAX_MEASUREMENTS, SequenceGuard, decode, encode
 from protocol.errors import ProtocolError
@@ -217,16 +218,6 @@ EstimateFn = Callable[
 :func:`agent.estimation.estimate`."""
 
 
-def _estimate(
-    dist: np.ndarray,
-    ids: tuple[str, ...],
-    config: EstimatorConfig,
-    init: np.ndarray | None,
-    exclude: tuple[str, ...],
-) -> Estimate:
-    return estimate(dist, ids, config, init=init, exclude=exclude)
-
-
 class SharedEstimates:
     """:func:`agent.estimation.estimate` memoised on its exact inputs, for many agents in one process.
 
@@ -239,7 +230,7 @@ class SharedEstimates:
 
     def __init__(self, maxsize: int = 256) -> None:
         self.maxsize = maxsize
-        self._memo: dict[tuple, Estimate] = {}
+        self._memo: dict[tuple, Estimate | FrameEvidence] = {}
         self.hits = 0
         """Estimates served from memory."""
         self.misses = 0
@@ -266,6 +257,43 @@ class SharedEstimates:
             return found
         self.misses += 1
         result = estimate(dist, ids, config, init=init, exclude=exclude)
+        if len(self._memo) >= self.maxsize:
+            self._memo.pop(next(iter(self._memo)))
+        self._memo[key] = result
+        return result
+
+    def frame_evidence(
+        self,
+        dist: np.ndarray,
+        ids: tuple[str, ...],
+        positions: np.ndarray,
+        offset: float,
+        sigma: float,
+        alarmed=(),
+        bias_start=None,
+        estimate_offset: bool = False,
+    ) -> FrameEvidence:
+        """:func:`agent.estimation.temporal.frame_evidence` memoised on its exact inputs (agents with the
+        same frame and the same alarms share it; each agent's detector keeps its own state)."""
+        key = (
+            "evidence",
+            tuple(ids),
+            np.ascontiguousarray(dist, dtype=float).tobytes(),
+            np.ascontiguousarray(positions, dtype=float).tobytes(),
+            float(offset),
+            float(sigma),
+            tuple(alarmed),
+            tuple(sorted((bias_start or {}).items())),
+            bool(estimate_offset),
+        )
+        found = self._memo.get(key)
+        if found is not None:
+            self.hits += 1
+            return found
+        self.misses += 1
+        result = frame_evidence(
+            dist, ids, positions, offset, sigma, alarmed, bias_start, estimate_offset=estimate_offset
+        )
         if len(self._memo) >= self.maxsize:
             self._memo.pop(next(iter(self._memo)))
         self._memo[key] = result
@@ -349,10 +377,18 @@ class AgentCore:
         self.config = config if config is not None else AgentConfig()
         self.keys = keys
         self._timer = timer
-        self._estimator: EstimateFn = estimator if estimator is not None else _estimate
+        self._estimator: EstimateFn = estimator if estimator is not None else estimate_frame
         cfg = self.config
         evidence = getattr(cfg.frame, "evidence", None)
-        self._tracker = FrameEstimator(cfg.frame) if evidence is not None else None
+        self._tracker = (
+            FrameEstimator(
+                cfg.frame,
+                estimator=self._estimator,
+                evidence=getattr(self._estimator, "frame_evidence", None),
+            )
+            if evidence is not None
+            else None
+        )
         self.table = self._tracker.table if self._tracker is not None else RangeTable()
         self._guard = SequenceGuard(
             restart_after_s=cfg.restart_after_s, forget_after_s=max(300.0, cfg.restart_after_s)

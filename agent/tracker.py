@@ -16,14 +16,14 @@ their tracked bias; they are still reported as ``excluded`` (judged anomalous) w
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from agent.estimation import AUTO, Estimate, EstimatorConfig, RangeTable, estimate
 from agent.estimation.pipeline import check_distances
-from agent.estimation.temporal import EvidenceConfig, EvidenceDetector, frame_evidence
+from agent.estimation.temporal import EvidenceConfig, EvidenceDetector, FrameEvidence, frame_evidence
 from protocol.logs import FrameRecord, natural_key
 from protocol.types import RangeMeasurement
 
@@ -52,11 +52,39 @@ class FrameConfig:
     instead of excluding them."""
 
 
-class FrameEstimator:
-    """Turns measurements into estimates, one frame at a time."""
+def estimate_frame(
+    dist: np.ndarray,
+    ids: tuple[str, ...],
+    config: EstimatorConfig,
+    init: np.ndarray | None,
+    exclude: tuple[str, ...],
+) -> Estimate:
+    """:func:`agent.estimation.estimate` with positional arguments: the estimator signature that
+    :class:`FrameEstimator` and the agent core call (and that shared memos implement)."""
+    return estimate(dist, ids, config, init=init, exclude=exclude)
 
-    def __init__(self, config: FrameConfig = FrameConfig()) -> None:
+
+class FrameEstimator:
+    """Turns measurements into estimates, one frame at a time.
+
+    Args:
+        config: frame parameters.
+        estimator: ``(dist, ids, config, init, exclude) -> Estimate``, default
+            :func:`agent.estimation.estimate` (agents in one process pass a shared memo).
+        evidence: the frame-evidence function, default :func:`agent.estimation.temporal.frame_evidence`
+            (likewise).
+    """
+
+    def __init__(
+        self,
+        config: FrameConfig = FrameConfig(),
+        *,
+        estimator: Callable[..., Estimate] | None = None,
+        evidence: Callable[..., FrameEvidence] | None = None,
+    ) -> None:
         self.config = config
+        self._estimate = estimator if estimator is not None else estimate_frame
+        self._evidence = evidence if evidence is not None else frame_evidence
         self.table = RangeTable()
         self._previous: dict[str, np.ndarray] = {}
         self.detector = EvidenceDetector(config.evidence) if config.evidence is not None else None
@@ -82,7 +110,7 @@ class FrameEstimator:
         dist = self.table.snapshot(now, self.config.max_age_s, ids)
         init = warm_start(self._previous, ids)
         if self.detector is None:
-            result = estimate(dist, ids, self.config.estimator, init=init, exclude=exclude)
+            result = self._estimate(dist, ids, self.config.estimator, init, tuple(exclude))
         else:
             result = self._frame_with_evidence(now, dist, ids, init, exclude)
         self._previous = placed_positions(result)
@@ -107,13 +135,13 @@ class FrameEstimator:
                 corrected[k, :] -= bias
                 corrected[:, k] -= bias
                 corrected[k, k] = 0.0
-            result = estimate(corrected, ids, config, init=init, exclude=outside)
+            result = self._estimate(corrected, ids, config, init, tuple(outside))
         else:
-            result = estimate(dist, ids, config, init=init, exclude=[*alarmed, *outside])
+            result = self._estimate(dist, ids, config, init, (*alarmed, *outside))
         sigma = self.config.estimator.sigma or result.sigma
         if len(ids) < 3 or not sigma > 0:
             return result
-        evidence = frame_evidence(
+        evidence = self._evidence(
             check_distances(dist, ids),
             ids,
             result.positions,

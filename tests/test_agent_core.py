@@ -364,3 +364,5 @@ def test_wired_cores_with_evidence_over_frames_should_agree_on_a_small_bias_and_
     wire.step(5.5)
     assert all(core.excluded == frozenset() for core in wire.cores.values())
     assert all(core.counters["verdict.excluded"] == 1 for core in wire.cores.values())
+    # agents with the same frame and alarms share its estimate and its evidence; detectors stay their own
+    assert wire.shared.hits > 4 * wire.shared.misses

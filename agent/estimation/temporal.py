@@ -722,6 +722,9 @@ class EvidenceDetector:
         if step * last[1] < 0 and abs(step) > 0.5 * abs(last[1]):
             del self._steps[node]
             self._undone[node] = (t, step)
+            # The link histories hold the fault (and, for a fault that grew slowly, its slope): predicted
+            # from them, the ranges after the step back would look like a second step.
+            self._forget_ranges(node)
             return True
         return False
 
@@ -785,18 +788,24 @@ class EvidenceDetector:
             score = np.cumsum(np.array([ev.residuals for ev in reversed(longest)]), axis=0)
             info = np.cumsum(np.array([ev.projection for ev in reversed(longest)]), axis=0)
             return [(score[w - 1], info[w - 1]) for w in lengths]
+        # Links came or went: running sums over the union of the longest window's links, each window
+        # then keeping the links it saw.
+        names = sorted({p for ev in longest for p in ev.peers})
+        index = {p: i for i, p in enumerate(names)}
+        m = len(names)
+        score = np.zeros((len(longest), m))
+        info = np.zeros((len(longest), m, m))
+        seen = np.zeros((len(longest), m), bool)
+        for f, ev in enumerate(reversed(longest)):
+            ix = np.array([index[p] for p in ev.peers], dtype=int)
+            score[f, ix] = ev.residuals
+            info[f, ix[:, None], ix[None, :]] = ev.projection
+            seen[f, ix] = True
+        score, info, seen = np.cumsum(score, 0), np.cumsum(info, 0), np.logical_or.accumulate(seen, 0)
         out = []
         for w in lengths:
-            window = frames[-w:]
-            names = sorted({p for ev in window for p in ev.peers})
-            index = {p: i for i, p in enumerate(names)}
-            score = np.zeros(len(names))
-            info = np.zeros((len(names), len(names)))
-            for ev in window:
-                ix = np.array([index[p] for p in ev.peers])
-                score[ix] += ev.residuals
-                info[np.ix_(ix, ix)] += ev.projection
-            out.append((score, info))
+            keep = np.flatnonzero(seen[w - 1])
+            out.append((score[w - 1, keep], info[w - 1][np.ix_(keep, keep)]))
         return out
 
     def _node_llrs(self, histories: dict[str, deque], sigma: float) -> dict[str, tuple[float, float]]:
