@@ -841,17 +841,20 @@ class EvidenceDetector:
             if hist and t - hist[-1][0] > cfg.max_gap_s:
                 hist.clear()
             hist.append((t, r, p))
+        windows = set(cfg.windows)
         for key in list(self._links):
             hist = self._links[key]
             if key not in evidence.links:
                 if not hist or t - hist[-1][0] > cfg.max_gap_s:
                     del self._links[key]
                 continue
-            values = np.array([(r, p) for _, r, p in hist])
-            r_cum = np.cumsum(values[::-1, 0])
-            p_cum = np.cumsum(values[::-1, 1])
-            ws = [w for w in cfg.windows if w <= len(values)]
-            llr = max(r_cum[w - 1] ** 2 / max(p_cum[w - 1], 1e-9) / (2.0 * sigma**2) for w in ws)
+            # running sums from the newest frame back, in plain floats (a few values per link)
+            llr = r_sum = p_sum = 0.0
+            for count, (_, r, p) in enumerate(reversed(hist), 1):
+                r_sum += r
+                p_sum += p
+                if count in windows:
+                    llr = max(llr, r_sum**2 / max(p_sum, 1e-9) / (2.0 * sigma**2))
             if llr > cfg.link_threshold:
                 reported.append(key)
         return tuple(sorted(reported))
