@@ -1,13 +1,12 @@
-"""Node-fault hypotheses tested side by side: one batched computation for K candidate nodes.
+"""Fault hypotheses of one frame tested side by side: one batched computation for K alternatives.
 
 The per-frame test asks, for each of the highest-ranked candidate nodes, how much of the residual a range
-bias of that node alone explains. Each hypothesis is a small problem of its own — place the candidate against
-the others with a free bias, then refit everything with that bias — and all K problems have the same shape,
-so they are solved together: every Gauss-Newton iteration is a handful of array operations over a leading
-batch axis instead of K passes through Python. The arithmetic is that of the one-hypothesis code
-(:func:`agent.estimation.refine.fit` with ``bias_nodes=(k,)`` and the linear loss), so the results agree with
-it to rounding.
-"""
+bias of that node alone explains, and then whether dropping a few links explains it as well. Each
+hypothesis is a small problem of its own — place the candidate against the others with a free bias and
+refit everything with that bias, or refit without some links — and all K problems have the same shape, so
+they are solved together: every Gauss-Newton iteration is a handful of array operations over a leading
+batch axis instead of K passes through Python. The arithmetic is that of the one-fit code
+(:func:`agent.estimation.refine.fit` with the linear loss), so the results agree with it to rounding."""
 
 from __future__ import annotations
 
