@@ -1,7 +1,8 @@
 """Subcommands of the decentralised agents: ``agent``, ``sim``, ``query`` and ``demo``.
 
 Each ``add_*`` function declares one subparser and its runner; the runners are thin: they build
-configurations, run :class:`agent.node.Agent` or :class:`agent.swarm.Swarm`, and print.
+configurations, run :class:`agent.node.Agent`, :class:`agent.swarm.Swarm` or
+:class:`agent.swarm_processes.ProcessSwarm` (``sim --processes K``), and print.
 """
 
 from __future__ import annotations
@@ -202,6 +203,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
 async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
     from agent.swarm import LiveTable, Swarm, SwarmError, format_decision, scenario_for_agents
+    from agent.swarm_processes import ProcessSwarm
     from sim_harness.scenarios import ScenarioError
     from sim_harness.score import format_table, score_run
 
@@ -209,33 +211,42 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
     n_agents = args.agents or scenario.n_nodes
     agent_ids = scenario.ids[:n_agents]
     config = _agent_config(args, scenario.sigma)
+    processes = args.processes
+    if processes > n_agents:
+        raise _cli_error(
+            f"--processes {processes} is more than the {n_agents} agents (one agent per process at most)"
+        )
     table = LiveTable(sys.stdout)
     out = Path(args.out)
-    swarm: Swarm | None = None
+    swarm: Swarm | ProcessSwarm | None = None
 
     def on_decision(decision) -> None:
         if swarm is not None and decision.agent == swarm.reference:
             print(format_decision(swarm, decision), flush=True)
             table.forget()
 
+    common = {
+        "agent_ids": agent_ids,
+        "swarm": args.swarm,
+        "prefix": args.prefix,
+        "config": config,
+        "all_frames": args.all_frames,
+        "on_decision": on_decision,
+        "share_estimates": not args.no_share,
+        "share_session": args.share_session,
+    }
     try:
-        swarm = Swarm(
-            scenario,
-            args.seed,
-            agent_ids=agent_ids,
-            swarm=args.swarm,
-            prefix=args.prefix,
-            config=config,
-            all_frames=args.all_frames,
-            on_decision=on_decision,
-            share_estimates=not args.no_share,
-        )
+        if processes > 1:
+            swarm = ProcessSwarm(scenario, args.seed, processes=processes, **common)
+        else:
+            swarm = Swarm(scenario, args.seed, **common)
     except (ScenarioError, SwarmError) as exc:
         raise _cli_error(str(exc)) from exc
+    where = f"{processes} worker processes" if processes > 1 else "one process"
     print(
         f"{'demo' if demo else 'sim'}: scenario {scenario.name} ({scenario.description}), seed {args.seed}, "
-        f"{n_agents} agents over Zenoh on loopback, {scenario.duration_s:g} s; swarm record from agent "
-        f"{swarm.reference}",
+        f"{n_agents} agents in {where} over Zenoh on loopback, {scenario.duration_s:g} s; swarm record from "
+        f"agent {swarm.reference}",
         flush=True,
     )
     stop = _stop_event()
@@ -250,7 +261,7 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
                 print("interrupted: writing what was recorded", flush=True)
             with contextlib.suppress(asyncio.CancelledError):
                 await run
-            counters = {n: a.core.counters for n, a in swarm.agents.items()}
+            counters = swarm.agent_counters()
     except SwarmError as exc:
         raise _cli_error(str(exc)) from exc
     run_dir = swarm.write(out)
@@ -310,9 +321,23 @@ def _add_sim_options(p: argparse.ArgumentParser, *, scenario: str, duration: flo
         action="store_true",
         help="every agent computes every frame itself (no shared memo of identical frames)",
     )
+    p.add_argument(
+        "--share-session",
+        action="store_true",
+        help="the agents of a process share one Zenoh session (messages between them stay inside it) "
+        "instead of one session each over loopback",
+    )
+    p.add_argument(
+        "--processes",
+        type=positive_int,
+        default=1,
+        metavar="K",
+        help="split the agents over K worker processes on this host, over Zenoh on loopback; each builds the "
+        "same seeded world and feeds its own agents (default 1: every agent in this process)",
+    )
     _add_agent_options(p)
     # In one process the agents share one interpreter: per-frame estimation lets identical frames be
-    # computed once (agent.core.SharedEstimates) and keeps 10 Hz; evidence accumulated over frames is
+    # computed once (agent.swarm.SharedFrames) and keeps 10 Hz; evidence accumulated over frames is
     # computed by every agent on its own and cannot keep up with many agents on a small machine.
     p.set_defaults(evidence="off")
 
@@ -321,8 +346,9 @@ def add_sim(sub) -> None:
     p = sub.add_parser(
         "sim",
         help="N in-process agents over Zenoh on loopback, fed by one simulated world",
-        description="Run a scenario with one agent per robot in this process, wired over Zenoh on loopback "
-        "(multicast off). Prints a live table, the swarm's decisions and its score at the end, and writes "
+        description="Run a scenario with one agent per robot in this process (or split over --processes K "
+        "worker processes), wired over Zenoh on loopback (multicast off). Prints a live table, the swarm's "
+        "decisions and its score at the end, and writes "
         "DIR with ranges.csv, truth.csv, labels.csv, meta.json and frames.jsonl (the swarm's verdict as the "
         "lowest-id fault-free agent tallied it), which `uwb-swarm score DIR DIR/frames.jsonl` re-scores. "
         "Estimation defaults to per-frame (--evidence off) here, so that identical frames are shared and "

@@ -1,13 +1,18 @@
-"""``uwb-swarm bench swarm``: N agents in one process at 10 Hz, over Zenoh on loopback.
+"""``uwb-swarm bench swarm``: N agents over Zenoh on loopback, in one process or in several.
 
 For N = 8, 16, 32 (``--sizes``) the paper-like scenario (grown to N robots) runs for ``--frames / 10``
-seconds (at least 10) twice: with every agent computing every frame itself (``own``: what each robot
-spends on its own CPU; in one process all N share this machine, so large N cannot keep up), and with
-identical frames computed once and shared (``shared``: :class:`agent.core.SharedEstimates`). Reported per
-run: per-agent frame compute time (median and p99 over all agents' frames), frames missed, CPU use
-(process time / wall time, and per core), frames from a fault's onset to swarm-wide exclusion (median over
-the onsets the swarm agreed on, and how many it agreed on), and messages and bytes per second sent and
-received per agent.
+seconds (at least 10) at 10 Hz in four ways: with every agent computing every frame itself (``own``: what
+each robot spends on its own CPU; on one machine all N share its cores, so large N cannot keep up) or with
+identical frames computed once and shared among the agents of a process (``shared``:
+:class:`agent.swarm.SharedFrames`), each with every agent in this process (``procs`` 1:
+:class:`agent.swarm.Swarm`) or split over two worker processes (:class:`agent.swarm_processes.ProcessSwarm`;
+each builds the same world and feeds its own agents). Shared frames are also measured with the agents of a
+process sharing one Zenoh session (``sess`` proc) instead of one session each, and for 32 agents and more
+at 5 Hz (frames and ranging rounds). Reported per run: per-agent frame compute time (median and p99
+over all agents' frames), frames missed and the frame rate the agents kept, the share of own measurements
+refused as stale (the world fell behind), CPU use (process time of every process over wall time, and per
+core), frames from a fault's onset to swarm-wide exclusion (median over the onsets the swarm agreed on, and
+how many it agreed on), and messages and bytes per second sent and received per agent.
 """
 
 from __future__ import annotations
@@ -25,6 +30,10 @@ ESTIMATION_DEFAULT_SIZES = "4,8,16,32,64"
 """The bench parser's shared ``--sizes`` default (the estimation benchmark's); swarm sizes then default to
 :data:`SWARM_SIZES`."""
 SWARM_SIZES = (8, 16, 32)
+PROCESSES = (1, 2)
+"""Worker processes of each configuration (1: every agent in this process)."""
+SLOW_RATE_HZ = 5.0
+"""The frame (and ranging round) rate also measured, with shared frames, for swarms of 32 and more."""
 
 
 @dataclass(frozen=True)
@@ -35,6 +44,12 @@ class SwarmBenchRow:
     """Agents (and robots)."""
     mode: str
     """``own`` (every agent computes every frame) or ``shared`` (identical frames computed once)."""
+    processes: int
+    """Worker processes (1: every agent in this process)."""
+    rate_hz: float
+    """Configured frame rate (and ranging round rate)."""
+    session: str
+    """``agent`` (one Zenoh session per agent) or ``proc`` (the agents of a process share one)."""
     duration_s: float
     """Wall time of the run."""
     frame_median_ms: float
@@ -43,6 +58,11 @@ class SwarmBenchRow:
     """99th percentile per-agent frame compute time."""
     missed_pct: float
     """Frame slots missed, percent of all slots."""
+    frame_hz: float
+    """Frames run per second per agent (the configured rate less the missed slots)."""
+    stale_pct: float
+    """Own measurements an agent refused as too old, percent: the world (stepped on the agents' event loop)
+    fell behind real time, and the frames had fewer ranges than the radio measured."""
     cpu_cores: float
     """Process CPU time over wall time (cores busy)."""
     cpu_pct: float
@@ -70,44 +90,74 @@ def _sizes(args: argparse.Namespace) -> tuple[int, ...]:
     return tuple(int(x) for x in str(raw).split(",") if x.strip())
 
 
-async def run_one(n: int, mode: str, duration_s: float, seed: int = 0) -> SwarmBenchRow:
-    """Run the paper-like scenario with ``n`` agents for ``duration_s`` seconds and measure it."""
+async def run_one(
+    n: int,
+    mode: str,
+    duration_s: float,
+    seed: int = 0,
+    processes: int = 1,
+    rate_hz: float = 10.0,
+    share_session: bool = False,
+) -> SwarmBenchRow:
+    """Run the paper-like scenario with ``n`` agents for ``duration_s`` seconds, frames and ranging rounds at
+    ``rate_hz``, and measure it."""
     from agent.core import AgentConfig
     from agent.estimation import EstimatorConfig
     from agent.swarm import Swarm
+    from agent.swarm_processes import ProcessSwarm
     from agent.tracker import FrameConfig
     from sim_harness.scenarios import get_scenario
 
-    scenario = replace(get_scenario("paper-like"), name=f"paper-like-{n}", n_nodes=n, duration_s=duration_s)
-    config = AgentConfig(frame=FrameConfig(estimator=EstimatorConfig(sigma=scenario.sigma)))
+    scenario = replace(
+        get_scenario("paper-like"),
+        name=f"paper-like-{n}",
+        n_nodes=n,
+        duration_s=duration_s,
+        round_rate_hz=rate_hz,
+    )
+    frame = FrameConfig(period_s=1.0 / rate_hz, estimator=EstimatorConfig(sigma=scenario.sigma))
+    config = AgentConfig(frame=frame)
     prefix = f"bench/{uuid.uuid4().hex[:12]}/uwb"
-    async with Swarm(
-        scenario,
-        seed,
-        prefix=prefix,
-        config=config,
-        record=False,
-        share_estimates=(mode == "shared"),
-        mesh_timeout_s=30.0,
-    ) as swarm:
+    common = {
+        "prefix": prefix,
+        "config": config,
+        "record": False,
+        "share_estimates": mode == "shared",
+        "share_session": share_session,
+        "mesh_timeout_s": 30.0,
+    }
+    if processes > 1:
+        swarm = ProcessSwarm(scenario, seed, processes=processes, tick_s=None, **common)
+    else:
+        swarm = Swarm(scenario, seed, **common)
+    async with swarm:
         await swarm.run()
-        times = np.concatenate([np.asarray(a.core.frame_times_ms()) for a in swarm.agents.values()])
-        counters = [a.core.counters for a in swarm.agents.values()]
+        times_by_agent = swarm.agent_frame_times()
+        counters = list(swarm.agent_counters().values())
         outcomes = swarm.outcomes()
         wall, cpu = swarm.wall_s, swarm.cpu_s
+    times = np.concatenate([np.asarray(t, dtype=float) for t in times_by_agent.values()] or [np.zeros(0)])
     frames = sum(c.get("frames", 0) for c in counters)
     missed = sum(c.get("frames.missed", 0) for c in counters)
     agreed = [o for o in outcomes if o.latency_frames is not None]
     per_agent = max(len(counters), 1) * max(wall, 1e-9)
     tx = sum(c.get("tx.ranges", 0) + c.get("tx.ballots", 0) for c in counters)
     rx = sum(c.get("rx.ranges", 0) + c.get("rx.ballots", 0) + c.get("rx.self", 0) for c in counters)
+    missed_share = missed / max(frames + missed, 1)
+    own = sum(c.get("own.ranges", 0) for c in counters)
+    stale = sum(c.get("own.rejected", 0) for c in counters)
     return SwarmBenchRow(
         n=n,
         mode=mode,
+        processes=processes,
+        rate_hz=rate_hz,
+        session="proc" if share_session else "agent",
         duration_s=wall,
         frame_median_ms=float(np.median(times)) if times.size else 0.0,
         frame_p99_ms=float(np.percentile(times, 99)) if times.size else 0.0,
-        missed_pct=100.0 * missed / max(frames + missed, 1),
+        missed_pct=100.0 * missed_share,
+        frame_hz=(1.0 - missed_share) / config.period_s,
+        stale_pct=100.0 * stale / max(own + stale, 1),
         cpu_cores=cpu / max(wall, 1e-9),
         cpu_pct=100.0 * cpu / max(wall, 1e-9) / (os.cpu_count() or 1),
         onsets=len(outcomes),
@@ -123,19 +173,37 @@ async def run_one(n: int, mode: str, duration_s: float, seed: int = 0) -> SwarmB
 def format_rows(rows: list[SwarmBenchRow]) -> str:
     """The benchmark table."""
     head = (
-        f"{'N':>3} {'mode':>6} {'frame med ms':>12} {'p99 ms':>7} {'missed %':>8} {'cores':>5} {'cpu %':>5} "
-        f"{'agreed':>7} {'lat frames':>10} {'lat s':>5} {'tx msg/s':>8} {'tx B/s':>7} {'rx msg/s':>8}"
+        f"{'N':>3} {'mode':>6} {'procs':>5} {'sess':>5} {'rate':>4} {'frame med ms':>12} {'p99 ms':>7} "
+        f"{'missed %':>8} {'Hz':>5} {'stale %':>7} {'cores':>5} {'cpu %':>5} {'agreed':>7} "
+        f"{'lat frames':>10} {'lat s':>5} {'tx msg/s':>8} {'tx B/s':>7} {'rx msg/s':>8}"
     )
     lines = [head]
     for r in rows:
         lat_f = f"{r.latency_frames:g}" if r.latency_frames is not None else "-"
         lat_s = f"{r.latency_s:.2f}" if r.latency_s is not None else "-"
         lines.append(
-            f"{r.n:>3} {r.mode:>6} {r.frame_median_ms:>12.2f} {r.frame_p99_ms:>7.1f} {r.missed_pct:>8.1f} "
-            f"{r.cpu_cores:>5.2f} {r.cpu_pct:>5.0f} {f'{r.agreed}/{r.onsets}':>7} {lat_f:>10} {lat_s:>5} "
-            f"{r.tx_msgs:>8.1f} {r.tx_bytes:>7.0f} {r.rx_msgs:>8.1f}"
+            f"{r.n:>3} {r.mode:>6} {r.processes:>5} {r.session:>5} {r.rate_hz:>4g} "
+            f"{r.frame_median_ms:>12.2f} {r.frame_p99_ms:>7.1f} {r.missed_pct:>8.1f} {r.frame_hz:>5.1f} "
+            f"{r.stale_pct:>7.1f} {r.cpu_cores:>5.2f} {r.cpu_pct:>5.0f} {f'{r.agreed}/{r.onsets}':>7} "
+            f"{lat_f:>10} {lat_s:>5} {r.tx_msgs:>8.1f} {r.tx_bytes:>7.0f} {r.rx_msgs:>8.1f}"
         )
     return "\n".join(lines)
+
+
+def configurations(sizes: tuple[int, ...]) -> list[tuple[int, str, int, float, bool]]:
+    """``(n, mode, processes, rate_hz, share_session)`` of every run: own and shared frames in one process
+    and in :data:`PROCESSES`, one session per agent, at 10 Hz; shared frames with one session per process;
+    for 32 agents and more also shared frames at :data:`SLOW_RATE_HZ`, both ways."""
+    runs = [(n, mode, p, 10.0, False) for n in sizes for p in PROCESSES for mode in ("own", "shared")]
+    runs += [(n, "shared", p, 10.0, True) for n in sizes for p in PROCESSES]
+    runs += [
+        (n, "shared", p, SLOW_RATE_HZ, sess)
+        for n in sizes
+        if n >= 32
+        for p in PROCESSES
+        for sess in (False, True)
+    ]
+    return sorted(runs, key=lambda r: (r[0], -r[3], r[4], r[2]))
 
 
 def main(args: argparse.Namespace) -> int:
@@ -145,15 +213,18 @@ def main(args: argparse.Namespace) -> int:
 
     async def run_all() -> list[SwarmBenchRow]:
         rows = []
-        for n in sizes:
-            for mode in ("own", "shared"):
-                row = await run_one(n, mode, duration)
-                print(format_rows([row]).splitlines()[1], flush=True)
-                rows.append(row)
+        for n, mode, processes, rate, share_session in configurations(sizes):
+            row = await run_one(
+                n, mode, duration, processes=processes, rate_hz=rate, share_session=share_session
+            )
+            print(format_rows([row]).splitlines()[1], flush=True)
+            rows.append(row)
         return rows
 
     print(
-        f"swarm benchmark: paper-like scenario, {duration:g} s per run, 10 Hz frames, {os.cpu_count()} cores"
+        f"swarm benchmark: paper-like scenario, {duration:g} s per run, {os.cpu_count()} cores; procs ="
+        f" worker processes (1: every agent in this process); sess = one Zenoh session per agent or per"
+        f" process; rate = frames and ranging rounds per second"
     )
     print(format_rows([]), flush=True)
     rows = asyncio.run(run_all())

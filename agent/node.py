@@ -9,14 +9,27 @@ One :class:`Agent` per robot. As an async context manager it opens a Zenoh sessi
 - publishers for its own ranges and ballots,
 
 and runs three tasks: *ingest* (everything Zenoh delivers, handed over from Zenoh's threads through one
-queue), *radio* (own measurements from the :class:`agent.sources.RangeSource`, published as range
+inbox), *radio* (own measurements from the :class:`agent.sources.RangeSource`, published as range
 reports) and *clock* (calls :meth:`AgentCore.tick` at the core's deadlines and performs the actions).
 
-Zenoh callbacks never do work: each only checks that the loop is open and calls
-``loop.call_soon_threadsafe`` with the raw bytes. Decoding, validation and estimation happen in the core,
-on the event loop; queries are answered from the loop too, with a fresh state. Leaving the context (or
-:meth:`Agent.close`) cancels the tasks, undeclares everything and closes the session in a ``finally``, so no
-session outlives its agent.
+Zenoh callbacks never do work: each only appends the raw bytes (or the query) and the arrival time to a
+thread-safe inbox and, when no wake-up of the loop is pending yet, schedules one with
+``loop.call_soon_threadsafe``: a burst of samples costs one wake-up of the loop, not one per sample. The
+ingest task then takes everything waiting in the inbox. Decoding, validation and estimation happen in the
+core, on the event loop; queries are answered from the loop too, with a fresh state. Leaving the context
+(or :meth:`Agent.close`) cancels the tasks, undeclares everything and closes the session in a ``finally``,
+so no session outlives its agent.
+
+Messages reach the core in arrival order, each as of its arrival time, interleaved with the core's ticks
+in time order (:meth:`Agent._serve`): when the loop is late for a frame (one process running many agents),
+what arrived after the period boundary that follows the frame's deadline waits until the frame has run, so
+a late frame sees the same round of ranges as a punctual one.
+
+Publishers are declared with ``allowed_destination=Locality.REMOTE`` (the agent's own subscribers do not
+need its own messages: delivering them locally cost a decode each and made every ``put`` wait for this
+session's subscriber threads; in a session shared by several agents, ``Locality.ANY``, and the agent drops
+its own messages before decoding them) and ``express=True`` (a report or ballot goes out at once instead
+of waiting in Zenoh's batching queue: lower latency for the few small messages of each frame).
 """
 
 from __future__ import annotations
@@ -24,7 +37,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import random
+import threading
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -49,6 +65,9 @@ from protocol.messages import AgentState
 log = logging.getLogger(__name__)
 
 _RANGES, _BALLOT, _JOIN, _LEAVE, _QUERY = "ranges", "ballot", "join", "leave", "query"
+
+_PUBLISHER_OPTIONS: dict[str, Any] = {"allowed_destination": zenoh.Locality.REMOTE, "express": True}
+"""How the agent's publishers are declared (see the module docstring)."""
 
 
 def _resolve(future: asyncio.Future) -> None:
@@ -76,10 +95,13 @@ class Agent:
         seed: seed of the loss injection.
         on_frame: called with ``(agent, FrameDone)`` after each frame, on the event loop.
         on_verdict: called with ``(agent, VerdictReached)`` after each closed epoch, on the event loop.
-        queue_size: most received messages waiting for the ingest task; beyond it new ones are dropped and
-            counted as ``rx.overflow``.
-        estimator: estimation function handed to the core (e.g. a shared
-            :class:`agent.core.SharedEstimates` for agents in one process).
+        queue_size: most received messages waiting in the inbox for the ingest task; beyond it new ones are
+            dropped and counted as ``rx.overflow``.
+        estimator: estimation function handed to the core (e.g. a shared :class:`agent.swarm.SharedFrames`
+            for agents in one process).
+        session: an open session to use instead of opening one (``zenoh_config`` is then ignored): agents
+            of one process may share a session. It stays open when the agent closes; the agent undeclares
+            only what it declared.
     """
 
     def __init__(
@@ -98,6 +120,7 @@ class Agent:
         on_verdict: Callable[[Agent, VerdictReached], None] | None = None,
         queue_size: int = 4096,
         estimator: EstimateFn | None = None,
+        session: zenoh.Session | None = None,
     ) -> None:
         if not 0.0 <= drop_probability <= 1.0:
             raise ValueError(f"drop_probability must be in [0, 1], got {drop_probability!r}")
@@ -107,7 +130,10 @@ class Agent:
         self.clock: Clock = clock if clock is not None else WallClock()
         self.config = config if config is not None else AgentConfig()
         self._zenoh_config = zenoh_config
+        self._given_session = session
         self.core = AgentCore(node_id, self.config, self.clock.now(), keys=self.keys, estimator=estimator)
+        self._own_keys = frozenset((self.keys.ranges(node_id), self.keys.ballot(node_id)))
+        self._sent: deque[bytes] = deque(maxlen=8)
         self.drop_probability = drop_probability
         self._rng = random.Random(seed)
         self.on_frame = on_frame
@@ -117,7 +143,11 @@ class Agent:
         self._entities: list[Any] = []
         self._pub_ranges: zenoh.Publisher | None = None
         self._pub_ballot: zenoh.Publisher | None = None
-        self._queue: asyncio.Queue[tuple[str, str, Any]] | None = None
+        self._inbox: deque[tuple[str, str, Any, float]] = deque()
+        self._inbox_lock = threading.Lock()
+        self._wake_pending = False
+        self._overflow = 0
+        self._inbox_ready: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: set[asyncio.Task] = set()
         self._wakeup: asyncio.Future | None = None
@@ -148,14 +178,19 @@ class Agent:
         if self.session is not None:
             raise AgentError(f"agent {self.node} is already started")
         self._loop = asyncio.get_running_loop()
-        self._queue = asyncio.Queue()
-        cfg = self._zenoh_config
-        if not isinstance(cfg, zenoh.Config):
-            cfg = build_config(cfg)
-        try:
-            self.session = await asyncio.to_thread(open_session, cfg)
-        except Exception as exc:
-            raise AgentError(f"agent {self.node}: cannot open a Zenoh session: {exc}") from exc
+        self._inbox_ready = asyncio.Event()
+        if self._given_session is not None:
+            if self._given_session.is_closed():
+                raise AgentError(f"agent {self.node}: the session it was given is closed")
+            self.session = self._given_session
+        else:
+            cfg = self._zenoh_config
+            if not isinstance(cfg, zenoh.Config):
+                cfg = build_config(cfg)
+            try:
+                self.session = await asyncio.to_thread(open_session, cfg)
+            except Exception as exc:
+                raise AgentError(f"agent {self.node}: cannot open a Zenoh session: {exc}") from exc
         try:
             self._declare()
         except Exception as exc:
@@ -176,8 +211,13 @@ class Agent:
         self._entities.append(
             s.liveliness().declare_subscriber(keys.all_alive(), self._on_liveliness, history=True)
         )
-        self._pub_ranges = s.declare_publisher(keys.ranges(self.node))
-        self._pub_ballot = s.declare_publisher(keys.ballot(self.node))
+        # In a session of its own the agent's messages only need to leave the process; in a shared session
+        # the other agents' subscribers are local to it.
+        options = dict(_PUBLISHER_OPTIONS)
+        if self._given_session is not None:
+            options["allowed_destination"] = zenoh.Locality.ANY
+        self._pub_ranges = s.declare_publisher(keys.ranges(self.node), **options)
+        self._pub_ballot = s.declare_publisher(keys.ballot(self.node), **options)
         self._entities += [self._pub_ranges, self._pub_ballot]
         self._entities.append(s.liveliness().declare_token(keys.alive(self.node)))
 
@@ -192,6 +232,7 @@ class Agent:
         if tasks:
             await asyncio.gather(*tasks, return_exceptions=True)
         self._tasks.clear()
+        self._drop_inbox()
         with contextlib.suppress(Exception):
             self.source.close()
         session, self.session = self.session, None
@@ -201,7 +242,7 @@ class Agent:
                     entity.undeclare()
         finally:
             self._entities.clear()
-            if session is not None:
+            if session is not None and session is not self._given_session:
                 await asyncio.to_thread(close_session, session)
 
     def _task_done(self, task: asyncio.Task) -> None:
@@ -215,66 +256,120 @@ class Agent:
 
     # -- Zenoh callbacks (Zenoh threads: hand off only) -------------------------------------------------
 
-    def _hand_off(self, item: tuple[str, str, Any]) -> None:
+    def _hand_off(self, kind: str, key: str, payload: Any) -> None:
         loop = self._loop
         if loop is None or self._closing or loop.is_closed():
             return
-        with contextlib.suppress(RuntimeError):  # the loop closed between the check and the call
-            loop.call_soon_threadsafe(self._offer, item)
+        with self._inbox_lock:
+            if len(self._inbox) >= self._queue_size:
+                self._overflow += 1
+                return
+            self._inbox.append((kind, key, payload, self.clock.now()))
+            if self._wake_pending:
+                return
+            self._wake_pending = True
+        ready = self._inbox_ready
+        assert ready is not None
+        try:
+            loop.call_soon_threadsafe(ready.set)
+        except RuntimeError:  # the loop closed between the check and the call
+            with self._inbox_lock:
+                self._wake_pending = False
 
-    def _offer(self, item: tuple[str, str, Any]) -> None:
-        queue = self._queue
-        if queue is None:
-            return
-        if queue.qsize() >= self._queue_size:
-            self.core.count("rx.overflow")
-            return
-        queue.put_nowait(item)
+    def _serve(self, until: float | None = None) -> None:
+        """Hand the core the waiting messages in arrival order, each as of its arrival, and run the ticks
+        that are due.
+
+        When the loop is late for a tick (busy with other agents), messages that arrived after the frame
+        period boundary following the tick's deadline are held back until the tick has run: a late frame
+        then sees the same round of ranges as a punctual one, not a mix with the next round's, and agents
+        holding the same messages still compute the same frame. With ``until``, only ticks due before that
+        time are run (the radio's measurements of a round come before the ticks that follow the round,
+        however late the radio task runs).
+        """
+        core = self.core
+        period = self.config.period_s
+        inbox, lock = self._inbox, self._inbox_lock
+        with lock:
+            self._wake_pending = False
+            overflow, self._overflow = self._overflow, 0
+        if overflow:
+            core.count("rx.overflow", overflow)
+        while not self._closing:
+            due = core.next_deadline()
+            boundary = (math.floor(due / period + 1e-9) + 1) * period
+            with lock:
+                item = inbox.popleft() if inbox and inbox[0][3] < boundary else None
+            if item is not None:
+                kind, key, payload, arrived = item
+                self._receive(kind, key, payload, arrived)
+                continue
+            now = self.clock.now()
+            if due > now or (until is not None and due >= until):
+                return
+            for action in core.tick(now):
+                self._perform(action)
+
+    def _drop_inbox(self) -> None:
+        with self._inbox_lock:
+            items = list(self._inbox)
+            self._inbox.clear()
+        for kind, _, payload, _ in items:
+            if kind == _QUERY:  # unanswered queries get their final reply now, not at garbage collection
+                with contextlib.suppress(Exception):
+                    payload.drop()
 
     def _sample_handler(self, kind: str) -> Callable[[zenoh.Sample], None]:
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind != zenoh.SampleKind.PUT:
                 return
-            self._hand_off((kind, str(sample.key_expr), sample.payload.to_bytes()))
+            self._hand_off(kind, str(sample.key_expr), sample.payload.to_bytes())
 
         return on_sample
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         kind = _JOIN if sample.kind == zenoh.SampleKind.PUT else _LEAVE
-        self._hand_off((kind, str(sample.key_expr), None))
+        self._hand_off(kind, str(sample.key_expr), None)
 
     def _on_query(self, query: zenoh.Query) -> None:
-        self._hand_off((_QUERY, str(query.key_expr), query))
+        self._hand_off(_QUERY, str(query.key_expr), query)
 
     # -- tasks ------------------------------------------------------------------------------------------
 
     async def _ingest(self) -> None:
-        queue = self._queue
-        assert queue is not None
-        core = self.core
+        ready = self._inbox_ready
+        assert ready is not None
         while True:
-            kind, key, payload = await queue.get()
-            now = self.clock.now()
-            if kind == _RANGES:
-                if self.drop_probability and self._rng.random() < self.drop_probability:
-                    core.count("transport.dropped")
-                    continue
-                core.on_range_report(payload, key, now)
-            elif kind == _BALLOT:
-                due = core.next_deadline()
-                core.on_ballot(payload, key, now)
-                if core.next_deadline() < due:  # the open epoch can close now: wake the clock
-                    self._wake()
-            elif kind in (_JOIN, _LEAVE):
-                node = self.keys.node_of(key)
-                if node is None:
-                    core.count("invalid.member_key")
-                elif kind == _JOIN:
-                    core.on_member_joined(node, now)
-                else:
-                    core.on_member_left(node, now)
-            elif kind == _QUERY:
-                self._answer(payload, now)
+            await ready.wait()
+            ready.clear()
+            self._serve()
+
+    def _receive(self, kind: str, key: str, payload: Any, now: float) -> None:
+        """One message, as of ``now``, the time it arrived."""
+        core = self.core
+        if key in self._own_keys and payload in self._sent:  # its own message, back through a shared session
+            core.count("rx.self")
+            return
+        if kind == _RANGES:
+            if self.drop_probability and self._rng.random() < self.drop_probability:
+                core.count("transport.dropped")
+                return
+            core.on_range_report(payload, key, now)
+        elif kind == _BALLOT:
+            due = core.next_deadline()
+            core.on_ballot(payload, key, now)
+            if core.next_deadline() < due:  # the open epoch can close now: wake the clock
+                self._wake()
+        elif kind in (_JOIN, _LEAVE):
+            node = self.keys.node_of(key)
+            if node is None:
+                core.count("invalid.member_key")
+            elif kind == _JOIN:
+                core.on_member_joined(node, now)
+            else:
+                core.on_member_left(node, now)
+        elif kind == _QUERY:
+            self._answer(payload, self.clock.now())
 
     def _answer(self, query: zenoh.Query, now: float) -> None:
         try:
@@ -294,6 +389,9 @@ class Agent:
 
     async def _radio(self) -> None:
         async for batch in self.source.measurements():
+            times = [m.t for m in batch if isinstance(m.t, float | int) and math.isfinite(m.t)]
+            if times:
+                self._serve(until=max(times))
             action = self.core.on_own_measurements(batch, self.clock.now())
             if action is not None:
                 self._perform(action)
@@ -315,8 +413,9 @@ class Agent:
                     self._wakeup = None
             else:
                 await asyncio.sleep(0)
-            for action in core.tick(clock.now()):
-                self._perform(action)
+            # whatever reached the inbox before the deadline goes into this tick, even when the ingest task
+            # has not run yet (a busy loop); what arrived after it, after the tick
+            self._serve()
 
     def _wake(self) -> None:
         if self._wakeup is not None:
@@ -336,6 +435,8 @@ class Agent:
     def _put(self, publisher: zenoh.Publisher | None, payload: bytes) -> None:
         if publisher is None or self._closing:
             return
+        if self._given_session is not None:
+            self._sent.append(payload)
         try:
             publisher.put(payload)
         except zenoh.ZError as exc:

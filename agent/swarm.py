@@ -6,8 +6,8 @@ space, the others connect to it and find each other by gossip; multicast scoutin
 full mesh, and then steps the world in real time: every round, each agent receives the measurements it
 initiated, publishes them, and the agents estimate, vote and tally on their own.
 
-Frames with bit-identical inputs (honest agents holding the same ranges) are computed once and shared
-(:class:`agent.core.SharedEstimates`), so that one process can keep up with many simulated robots; pass
+Frames with the same inputs (honest agents holding the same ranges) are computed once and shared
+(:class:`SharedFrames`), so that one process can keep up with many simulated robots; pass
 ``share_estimates=False`` to make every agent compute every frame, as it would on its own robot.
 
 Time: every agent and the world use one :class:`agent.sources.MonotonicClock`. The scenario's time zero is
@@ -20,6 +20,13 @@ seed, reference agent) and ``frames.jsonl``: the frames of the *reference agent*
 whose node has no fault in the run — whose ``excluded`` is the swarm's verdict as that agent tallied it at
 the frame's time (honest agents receive the same ballots and reach the same verdict, up to message
 timing). ``frames-<id>.jsonl`` holds every agent's frames when ``all_frames`` is set.
+
+A swarm can span processes (:mod:`agent.swarm_processes`): every process builds the same seeded world and
+runs a :class:`Swarm` of some of the agents, connected to one endpoint (``connect``), waiting for every agent
+of the whole swarm (``members``) and starting its world at one shared round boundary (``start_world(t0)``)
+on one shared clock. :class:`SwarmRun` holds what both kinds of swarm share: the analysis of the decisions
+(:meth:`SwarmRun.outcomes`), the recording (:meth:`SwarmRun.write`) and the per-agent views of the live
+table (:meth:`SwarmRun.snapshot`).
 """
 
 from __future__ import annotations
@@ -31,23 +38,28 @@ import logging
 import math
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TextIO
 
 import numpy as np
+import zenoh
 
 from agent.core import AgentConfig, FrameDone, SharedEstimates, VerdictReached
-from agent.estimation import EstimationError, aligned_errors
+from agent.estimation import Estimate, EstimationError, EstimatorConfig, aligned_errors, estimate
 from agent.node import Agent
 from agent.sources import MonotonicClock, SimulatedWorld
-from agent.zenoh_config import ZenohOptions, bound_locators
+from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
 from firmware.faults import GarbageOutput, ReplyTimingFault, fault_labels, fault_nodes
 from protocol.logs import FrameRecord, FrameWriter, natural_key, write_labels, write_range_log, write_truth
 from protocol.types import RangeMeasurement
 
 log = logging.getLogger(__name__)
+
+
+PRECOMPUTE_S = 600.0
+"""Seconds of robot motion a swarm integrates before its world starts (the rest as the run reaches it)."""
 
 
 class SwarmError(RuntimeError):
@@ -100,47 +112,128 @@ class OnsetOutcome:
 
 
 @dataclass
-class _Recording:
+class Recording:
+    """What a swarm recorded of its run (the contents of :meth:`SwarmRun.write`'s files)."""
+
     ranges: list[RangeMeasurement] = field(default_factory=list)
+    """Every measurement of the radio, in clock time."""
     truth: list[tuple[float, str, float, float]] = field(default_factory=list)
+    """``(t, node, x, y)`` true positions at each round start."""
     labels: list[tuple[float, frozenset[str]]] = field(default_factory=list)
+    """``(t, faulty nodes)`` at each round start."""
     frames: dict[str, list[FrameRecord]] = field(default_factory=dict)
+    """Recorded frames per agent."""
 
 
-class Swarm:
-    """A simulated world and one agent per node (or per chosen node) in this process.
+@dataclass(frozen=True)
+class AgentSnapshot:
+    """One agent's state as the live table shows it."""
+
+    node: str
+    """The agent's node."""
+    excluded: frozenset[str]
+    """The swarm's verdict as this agent tallied it."""
+    frames: int
+    """Frames run."""
+    missed: int
+    """Frame slots missed."""
+    p99_ms: float
+    """99th percentile of its frame compute time, milliseconds."""
+    last_record: FrameRecord | None
+    """Its latest frame."""
+    failure: str | None = None
+    """What stopped one of its tasks, if anything."""
+
+
+class SharedFrames(SharedEstimates):
+    """:func:`agent.estimation.estimate` memoised for the agents of one process, up to the warm start.
+
+    As :class:`agent.core.SharedEstimates` (whose memo of frame evidence it keeps), a frame is computed once
+    for every agent holding the same distance matrix, ids, configuration and exclusions; in addition it is
+    served to an agent whose warm start differs from the computing agent's by at most ``init_tol_m`` in
+    every coordinate (same unknown nodes). An exact memo loses an agent for good once its frames diverged:
+    a report that reached it a frame late makes its estimate differ, its next warm start differs, and from
+    then on the fit from that warm start ends a few tens of micrometres from the others' (the fit's
+    convergence tolerance), so its inputs never match theirs again. Measured: in a paper-like run of 8
+    agents (NLOS, one fault) the exact memo served 33 of 83 frames in the first second and none from the
+    third second on; replaying 8 agent cores in lockstep with one report reaching one agent a frame late,
+    that agent never shared again with the exact memo and shared again two frames later with this one. A
+    warm start within a millimetre leads the fit to the same solution within its tolerance, far below the
+    ranges' noise, so serving the other agents' frame changes nothing measurable.
 
     Args:
-        scenario: a :class:`sim_harness.scenarios.Scenario`.
-        seed: run seed.
-        agent_ids: nodes that run an agent (default: every node); the others only range.
-        swarm: swarm name.
-        prefix: key prefix.
-        config: agent parameters (shared by all agents).
-        drop_probability: share of received range reports each agent drops (loss injection).
-        record: keep ranges, truth, labels and frames for :meth:`write` and scoring.
-        all_frames: record every agent's frames, not only the reference agent's.
-        on_decision: called with each :class:`Decision` (any agent) as it happens.
-        mesh_timeout_s: how long to wait for the full mesh.
-        share_estimates: memoise identical frames across the agents (:class:`agent.core.SharedEstimates`);
-            off, every agent computes every frame as it would on its own robot.
+        maxsize: distinct inputs kept (oldest dropped first).
+        init_tol_m: largest warm-start difference, per coordinate, that still shares a frame (metres).
+    """
+
+    def __init__(self, maxsize: int = 256, init_tol_m: float = 1e-3) -> None:
+        super().__init__(maxsize)
+        self.init_tol_m = init_tol_m
+        self._frames: dict[tuple, list[tuple[np.ndarray | None, Estimate]]] = {}
+
+    def __call__(
+        self,
+        dist: np.ndarray,
+        ids: tuple[str, ...],
+        config: EstimatorConfig,
+        init: np.ndarray | None,
+        exclude: tuple[str, ...] = (),
+    ) -> Estimate:
+        start = None if init is None else np.array(init, dtype=float)
+        key = (
+            ids,
+            config,
+            tuple(exclude),
+            np.ascontiguousarray(dist, dtype=float).tobytes(),
+            None if start is None else (start.shape, np.isnan(start).tobytes()),
+        )
+        entries = self._frames.get(key)
+        if entries is not None:
+            for known, result in entries:
+                if self._close(known, start):
+                    self.hits += 1
+                    return result
+        self.misses += 1
+        result = estimate(dist, ids, config, init=init, exclude=exclude)
+        if entries is None:
+            if len(self._frames) >= self.maxsize:
+                self._frames.pop(next(iter(self._frames)))
+            entries = self._frames[key] = []
+        entries.append((start, result))
+        del entries[:-8]
+        return result
+
+    def _close(self, a: np.ndarray | None, b: np.ndarray | None) -> bool:
+        if a is None or b is None:
+            return a is None and b is None
+        diff = np.abs(a - b)
+        finite = diff[np.isfinite(diff)]
+        return finite.size == 0 or float(finite.max()) <= self.init_tol_m
+
+
+def faulty_nodes_of(faults: Iterable) -> frozenset[str]:
+    """Nodes with a node fault (reply timing or garbage output) at some time of the run."""
+    return frozenset(
+        n for f in faults if isinstance(f, ReplyTimingFault | GarbageOutput) for n in fault_nodes(f)
+    )
+
+
+def reference_agent(agent_ids: Sequence[str], faulty_nodes: frozenset[str]) -> str:
+    """The agent whose frames are a swarm's record: the lowest-id agent without a fault (else the first)."""
+    ordered = sorted(agent_ids, key=natural_key)
+    honest = [a for a in ordered if a not in faulty_nodes]
+    return honest[0] if honest else ordered[0]
+
+
+class SwarmRun:
+    """The analysis, recording and live views shared by :class:`Swarm` and a swarm over processes.
+
+    Subclasses set the attributes named in ``__init__`` and implement :meth:`snapshot`,
+    :meth:`agent_counters` and :meth:`agent_frame_times`.
     """
 
     def __init__(
-        self,
-        scenario,
-        seed: int = 0,
-        *,
-        agent_ids: Sequence[str] | None = None,
-        swarm: str = "sim",
-        prefix: str = "uwb",
-        config: AgentConfig | None = None,
-        drop_probability: float = 0.0,
-        record: bool = True,
-        all_frames: bool = False,
-        on_decision: Callable[[Decision], None] | None = None,
-        mesh_timeout_s: float = 10.0,
-        share_estimates: bool = True,
+        self, scenario, seed: int, agent_ids: Sequence[str] | None, config: AgentConfig | None
     ) -> None:
         from sim_harness.scenarios import build
 
@@ -155,216 +248,55 @@ class Swarm:
                 f"agent ids must be distinct nodes of the scenario {list(ids)}, got {list(chosen)}"
             )
         self.ids = ids
+        """Every node of the world (agents and nodes that only range)."""
         self.agent_ids = tuple(sorted(chosen, key=natural_key))
-        self.swarm = swarm
-        self.prefix = prefix
+        """The nodes that run an agent here."""
         self.config = config if config is not None else AgentConfig()
-        self.drop_probability = drop_probability
-        self.record = record
-        self.all_frames = all_frames
-        self.on_decision = on_decision
-        self.mesh_timeout_s = mesh_timeout_s
-        self.clock = MonotonicClock()
-        self.shared = SharedEstimates() if share_estimates else None
-        """The memo shared by the agents' estimators (None when every agent computes its own frames)."""
         self.faults = tuple(self.built.faults)
-        self.faulty_nodes = frozenset(
-            n for f in self.faults if isinstance(f, ReplyTimingFault | GarbageOutput) for n in fault_nodes(f)
-        )
-        honest = [a for a in self.agent_ids if a not in self.faulty_nodes]
-        self.reference = honest[0] if honest else self.agent_ids[0]
+        self.faulty_nodes = faulty_nodes_of(self.faults)
+        self.reference = reference_agent(self.agent_ids, self.faulty_nodes)
         """The agent whose frames are the swarm's record (lowest-id agent without a fault)."""
-        self.agents: dict[str, Agent] = {}
         self.decisions: list[Decision] = []
-        self.endpoint: str | None = None
-        """The first agent's listening endpoint: other sessions (queries, tests) connect here."""
         self.t_start: float | None = None
         """Clock time of the scenario's time zero (set when the world starts)."""
         self.t_end: float | None = None
-        self._rec = _Recording()
-        self._world: SimulatedWorld | None = None
-        self._world_task: asyncio.Task | None = None
-        self._started = False
-        self.cpu_s = 0.0
-        """Process CPU time spent while the world ran, seconds."""
-        self.wall_s = 0.0
-        """Wall time the world ran, seconds."""
+        self.all_frames = False
+        self.clock = MonotonicClock()
+        self._rec = Recording()
 
-    # -- lifecycle --------------------------------------------------------------------------------------
+    # -- views (subclasses) -----------------------------------------------------------------------------
 
-    async def __aenter__(self) -> Swarm:
-        await self.open()
-        return self
+    def snapshot(self) -> dict[str, AgentSnapshot]:
+        """The latest known state of every agent, by node."""
+        raise NotImplementedError
 
-    async def __aexit__(self, *exc_info: object) -> None:
-        await self.close()
+    def agent_counters(self) -> dict[str, dict[str, int]]:
+        """Every agent's event counters, by node."""
+        raise NotImplementedError
+
+    def agent_frame_times(self) -> dict[str, tuple[float, ...]]:
+        """Every agent's recent frame compute times (milliseconds), by node."""
+        raise NotImplementedError
+
+    def _live_agents(self) -> Iterable[str]:
+        return self.agent_ids
+
+    # -- time -------------------------------------------------------------------------------------------
 
     def _world_time(self, t: float) -> float:
         return t - (self.t_start if self.t_start is not None else 0.0)
-
-    async def open(self) -> None:
-        """Build the world, open every agent and wait for the full mesh (world not yet running).
-
-        Raises:
-            SwarmError: the mesh did not form within ``mesh_timeout_s``.
-        """
-        world = SimulatedWorld(
-            self.built.world,
-            self.built.radio,
-            self.clock,
-            round_rate_hz=self.scenario.round_rate_hz,
-            world_time=self._world_time,
-        )
-        self._world = world
-        if self.record:
-            world.add_observer(self._observe)
-        try:
-            first, *rest = self.agent_ids
-            agent = self._make_agent(first, world, ZenohOptions(adminspace=True))
-            await agent.start()
-            self.agents[first] = agent
-            assert agent.session is not None
-            locators = await asyncio.to_thread(bound_locators, agent.session)
-            tcp = [loc for loc in locators if loc.startswith("tcp/")]
-            if not tcp:
-                raise SwarmError(f"cannot read the first agent's listening port (locators: {locators})")
-            self.endpoint = tcp[0]
-            others = [self._make_agent(a, world, ZenohOptions(connect=(self.endpoint,))) for a in rest]
-            results = await asyncio.gather(*(a.start() for a in others), return_exceptions=True)
-            for a, result in zip(others, results, strict=True):
-                if isinstance(result, BaseException):
-                    raise SwarmError(f"agent {a.node} did not start: {result}") from result
-                self.agents[a.node] = a
-            await self.wait_for_mesh(len(self.agent_ids) - 1)
-        except BaseException:
-            await self.close()
-            raise
-
-    def _make_agent(self, node: str, world: SimulatedWorld, options: ZenohOptions) -> Agent:
-        return Agent(
-            node,
-            self.swarm,
-            source=world.source(node),
-            zenoh_config=options,
-            config=self.config,
-            keys_prefix=self.prefix,
-            clock=self.clock,
-            drop_probability=self.drop_probability,
-            seed=int(
-                np.random.SeedSequence([self.seed, int.from_bytes(node.encode()[:8], "big")]).generate_state(
-                    1
-                )[0]
-            ),
-            on_frame=self._on_frame,
-            on_verdict=self._on_verdict,
-            estimator=self.shared,
-        )
-
-    async def wait_for_mesh(self, peers: int, timeout_s: float | None = None) -> None:
-        """Wait until every agent's session has at least ``peers`` peers and sees every agent as a member.
-
-        Raises:
-            SwarmError: not reached within the timeout.
-        """
-        deadline = time.monotonic() + (timeout_s if timeout_s is not None else self.mesh_timeout_s)
-        want = frozenset(self.agents)
-        while True:
-            ready = all(a.peers() >= peers and want <= a.core.members for a in self.agents.values())
-            if ready:
-                return
-            if time.monotonic() > deadline:
-                counts = {n: (a.peers(), len(a.core.members)) for n, a in self.agents.items()}
-                raise SwarmError(f"the Zenoh mesh did not form in time: (peers, members) per agent {counts}")
-            await asyncio.sleep(0.01)
-
-    def start_world(self) -> None:
-        """Start stepping the world at the next round boundary (scenario time zero)."""
-        if self._world_task is not None:
-            return
-        assert self._world is not None
-        rate = self.scenario.round_rate_hz
-        t0 = math.ceil((self.clock.now() + 0.05) * rate) / rate
-        self.t_start = t0
-        self.t_end = t0 + float(self.scenario.duration_s)
-        self._world.start_at(t0)
-        self._world_task = asyncio.create_task(self._world.run(until=self.t_end), name="swarm-world")
-
-    async def run(
-        self,
-        duration_s: float | None = None,
-        *,
-        on_tick: Callable[[Swarm], None] | None = None,
-        tick_s: float = 1.0,
-    ) -> None:
-        """Run the world for ``duration_s`` seconds of scenario time (default: the scenario's duration).
-
-        ``on_tick`` is called every ``tick_s`` seconds (live tables).
-        """
-        self.start_world()
-        assert self.t_start is not None
-        end = self.t_start + (
-            float(duration_s) if duration_s is not None else float(self.scenario.duration_s)
-        )
-        self.t_end = min(self.t_end or end, end)
-        cpu0, wall0 = time.process_time(), time.monotonic()
-        next_tick = self.clock.now() + tick_s
-        try:
-            while self.clock.now() < end + 0.2:
-                failed = [a for a in self.agents.values() if a.failure is not None]
-                if failed:
-                    raise SwarmError(f"agent {failed[0].node} failed: {failed[0].failure!r}") from failed[
-                        0
-                    ].failure
-                await self.clock.sleep_until(min(end + 0.2, next_tick))
-                if self.clock.now() >= next_tick:
-                    next_tick += tick_s
-                    if on_tick is not None:
-                        on_tick(self)
-        finally:
-            self.cpu_s += time.process_time() - cpu0
-            self.wall_s += time.monotonic() - wall0
-
-    async def close(self) -> None:
-        """Stop the world and every agent; every session is closed."""
-        task, self._world_task = self._world_task, None
-        if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
-        agents = list(self.agents.values())
-        await asyncio.gather(*(a.close() for a in agents), return_exceptions=True)
-
-    # -- recording --------------------------------------------------------------------------------------
 
     def _in_run(self, t: float) -> bool:
         return self.t_start is not None and self.t_start <= t < (
             self.t_end if self.t_end is not None else math.inf
         )
 
-    def _observe(self, start: float, positions, measured) -> None:
-        if not self._in_run(start):
-            return
-        rec = self._rec
-        rec.ranges.extend(measured)
-        for node in self.ids:
-            p = positions[node]
-            rec.truth.append((start, node, float(p[0]), float(p[1])))
-        rec.labels.append((start, fault_labels(self.faults, self._world_time(start))))
+    def _first_round(self, lead_s: float) -> float:
+        """The first round boundary at least ``lead_s`` from now (clock time)."""
+        rate = self.scenario.round_rate_hz
+        return math.ceil((self.clock.now() + lead_s) * rate) / rate
 
-    def _on_frame(self, agent: Agent, done: FrameDone) -> None:
-        if not self.record or not self._in_run(done.t):
-            return
-        if agent.node == self.reference or self.all_frames:
-            self._rec.frames.setdefault(agent.node, []).append(done.record)
-
-    def _on_verdict(self, agent: Agent, reached: VerdictReached) -> None:
-        v = reached.verdict
-        if not (v.newly_excluded or v.readmitted):
-            return
-        decision = Decision(agent.node, reached.t, v.epoch, v.newly_excluded, v.readmitted)
-        self.decisions.append(decision)
-        if self.on_decision is not None:
-            self.on_decision(decision)
+    # -- recording --------------------------------------------------------------------------------------
 
     def frames(self, node: str | None = None) -> list[FrameRecord]:
         """Recorded frames of ``node`` (default: the reference agent)."""
@@ -417,7 +349,8 @@ class Swarm:
     def honest_agents(self, t: float | None = None) -> tuple[str, ...]:
         """Agents whose node has no fault at ``t`` (or at any time when None) and that are running."""
         bad = self.faulty_nodes if t is None else fault_labels(self.faults, self._world_time(t))
-        return tuple(a for a in self.agent_ids if a not in bad and a in self.agents)
+        live = set(self._live_agents())
+        return tuple(a for a in self.agent_ids if a not in bad and a in live)
 
     def outcomes(self, agents: Sequence[str] | None = None) -> list[OnsetOutcome]:
         """For every onset, how long until all ``agents`` (default: agents never faulty) excluded the
@@ -462,38 +395,436 @@ class Swarm:
 
     def position_errors(self, node: str | None = None) -> dict[str, float]:
         """Per-node position error after rigid alignment of ``node``'s latest frame to the truth."""
+        view = self.snapshot().get(node or self.reference)
+        record = view.last_record if view is not None else None
+        if record is None:
+            return {}
+        return frame_position_errors(record, self.built.world, self.faults, self._world_time(record.t))
+
+
+def frame_position_errors(record: FrameRecord, world, faults: Sequence, world_t: float) -> dict[str, float]:
+    """Per-node position error of a frame after rigid alignment to the truth at world time ``world_t``
+    (aligned on the nodes without a fault at that time when there are at least three)."""
+    truth = world.positions(world_t)
+    names = [n for n in record.positions if n in truth]
+    if len(names) < 3:
+        return {}
+    est = np.array([record.positions[n][:2] for n in names])
+    tru = np.array([np.asarray(truth[n])[:2] for n in names])
+    bad = fault_labels(faults, world_t)
+    honest = [k for k, n in enumerate(names) if n not in bad]
+    try:
+        if len(honest) >= 3:
+            # align on the honest nodes only, then measure every node in that frame
+            from agent.estimation import align_rigid
+
+            rot, trans = align_rigid(est[honest], tru[honest])
+            errors = np.linalg.norm(est @ rot.T + trans - tru, axis=1)
+        else:
+            errors = aligned_errors(est, tru)
+    except EstimationError:
+        return {}
+    return {n: float(e) for n, e in zip(names, errors, strict=True)}
+
+
+class Swarm(SwarmRun):
+    """A simulated world and one agent per node (or per chosen node) in this process.
+
+    Args:
+        scenario: a :class:`sim_harness.scenarios.Scenario`.
+        seed: run seed.
+        agent_ids: nodes that run an agent here (default: every node); the others only range, or run their
+            agents elsewhere (``members``).
+        swarm: swarm name.
+        prefix: key prefix.
+        config: agent parameters (shared by all agents).
+        drop_probability: share of received range reports each agent drops (loss injection).
+        record: keep ranges, truth, labels and the reference agent's frames for :meth:`write` and scoring.
+        all_frames: record every agent's frames, not only the reference agent's.
+        on_decision: called with each :class:`Decision` (any agent) as it happens.
+        mesh_timeout_s: how long to wait for the full mesh.
+        share_estimates: memoise identical frames across the agents (:class:`SharedFrames`); off, every
+            agent computes every frame as it would on its own robot.
+        clock: the swarm's time base (default: a new :class:`agent.sources.MonotonicClock`); processes
+            sharing a swarm pass clocks with one origin.
+        connect: an endpoint of an agent elsewhere (another process) that every agent here connects to;
+            None: the first agent here listens on an ephemeral loopback port and the others connect to it.
+        members: every agent of the swarm, here or elsewhere (default: ``agent_ids``): the mesh is complete
+            when every agent here has a session to each of them and sees all of them as members.
+        reference: the agent whose frames are the record (default: the lowest-id agent of ``members``
+            without a fault); it may run elsewhere.
+        share_session: the agents here share one Zenoh session (listening on an ephemeral loopback port,
+            or connected to ``connect``) instead of one each: messages between them are routed inside the
+            session rather than over loopback TCP, which costs less than half as much per message; every
+            agent still declares its own subscribers, queryable, liveliness token and publishers.
+    """
+
+    def __init__(
+        self,
+        scenario,
+        seed: int = 0,
+        *,
+        agent_ids: Sequence[str] | None = None,
+        swarm: str = "sim",
+        prefix: str = "uwb",
+        config: AgentConfig | None = None,
+        drop_probability: float = 0.0,
+        record: bool = True,
+        all_frames: bool = False,
+        on_decision: Callable[[Decision], None] | None = None,
+        mesh_timeout_s: float = 10.0,
+        share_estimates: bool = True,
+        clock: MonotonicClock | None = None,
+        connect: str | None = None,
+        members: Sequence[str] | None = None,
+        reference: str | None = None,
+        share_session: bool = False,
+    ) -> None:
+        super().__init__(scenario, seed, agent_ids, config)
+        everyone = tuple(members) if members is not None else self.agent_ids
+        outside = [a for a in (*self.agent_ids, *everyone) if a not in self.ids]
+        if outside or not set(self.agent_ids) <= set(everyone) or len(set(everyone)) != len(everyone):
+            raise SwarmError(
+                f"members must be distinct nodes of the scenario including every agent here "
+                f"{list(self.agent_ids)}, got {list(everyone)}"
+            )
+        self.members = tuple(sorted(everyone, key=natural_key))
+        """Every agent of the swarm, in this process or elsewhere."""
+        if reference is not None and reference not in self.members:
+            raise SwarmError(f"reference agent {reference!r} is not a member {list(self.members)}")
+        self.reference = (
+            reference if reference is not None else reference_agent(self.members, self.faulty_nodes)
+        )
+        self.swarm = swarm
+        self.prefix = prefix
+        self.drop_probability = drop_probability
+        self.record = record
+        self.all_frames = all_frames
+        self.on_decision = on_decision
+        self.mesh_timeout_s = mesh_timeout_s
+        self.clock = clock if clock is not None else MonotonicClock()
+        self.connect = connect
+        self.share_session = share_session
+        self.session: zenoh.Session | None = None
+        """The session the agents share (``share_session``), else None."""
+        self.shared = SharedFrames() if share_estimates else None
+        """The memo shared by the agents' estimators (None when every agent computes its own frames)."""
+        self.agents: dict[str, Agent] = {}
+        self.endpoint: str | None = None
+        """The endpoint the agents connect to (the first agent's, or ``connect``): other sessions (queries,
+        tests, other processes) connect here."""
+        self._world: SimulatedWorld | None = None
+        self._world_task: asyncio.Task | None = None
+        self.cpu_s = 0.0
+        """Process CPU time spent while the world ran, seconds."""
+        self.wall_s = 0.0
+        """Wall time the world ran, seconds."""
+
+    # -- lifecycle --------------------------------------------------------------------------------------
+
+    async def __aenter__(self) -> Swarm:
+        await self.open()
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        await self.close()
+
+    async def open(self) -> None:
+        """Build the world, open every agent and wait for the full mesh (world not yet running).
+
+        Raises:
+            SwarmError: an agent did not start, or the mesh did not form within ``mesh_timeout_s``.
+        """
+        try:
+            await self.start_agents()
+            await self.wait_for_mesh()
+        except BaseException:
+            await self.close()
+            raise
+
+    async def start_agents(self) -> None:
+        """Build the world and start every agent here (no waiting for the mesh); sets :attr:`endpoint`.
+
+        Raises:
+            SwarmError: an agent did not start or the first agent's port cannot be read (agents already
+                started stay open: :meth:`close` closes them).
+        """
+        world = SimulatedWorld(
+            self.built.world,
+            self.built.radio,
+            self.clock,
+            round_rate_hz=self.scenario.round_rate_hz,
+            world_time=self._world_time,
+        )
+        self._world = world
+        if self.record:
+            world.add_observer(self._observe)
+        # The world integrates its robots' motion lazily, in chunks (20 s of motion at a time): the first
+        # query of a chunk stalls the loop for 0.1-0.3 s on a small machine, long enough for frames to miss
+        # their deadlines. Integrate the motion of the run now, before its time zero.
+        horizon = getattr(getattr(self.built.world, "config", None), "horizon", math.inf)
+        await asyncio.sleep(0)
+        self.built.world.positions(min(float(self.scenario.duration_s) + 1.0, PRECOMPUTE_S, horizon))
+        if self.share_session:
+            await self._start_sharing(world)
+            return
+        pending = list(self.agent_ids)
+        if self.connect is None:
+            first = pending.pop(0)
+            agent = self._make_agent(first, world, ZenohOptions(adminspace=True))
+            try:
+                await agent.start()
+            except Exception as exc:
+                raise SwarmError(f"agent {first} did not start: {exc}") from exc
+            self.agents[first] = agent
+            assert agent.session is not None
+            locators = await asyncio.to_thread(bound_locators, agent.session)
+            tcp = [loc for loc in locators if loc.startswith("tcp/")]
+            if not tcp:
+                raise SwarmError(f"cannot read the first agent's listening port (locators: {locators})")
+            self.endpoint = tcp[0]
+        else:
+            self.endpoint = self.connect
+        others = [self._make_agent(a, world, ZenohOptions(connect=(self.endpoint,))) for a in pending]
+        results = await asyncio.gather(*(a.start() for a in others), return_exceptions=True)
+        failed: list[tuple[Agent, BaseException]] = []
+        for a, result in zip(others, results, strict=True):
+            if isinstance(result, BaseException):
+                failed.append((a, result))
+            else:
+                self.agents[a.node] = a
+        if failed:
+            a, result = failed[0]
+            raise SwarmError(f"agent {a.node} did not start: {result}") from result
+
+    async def _start_sharing(self, world: SimulatedWorld) -> None:
+        options = (
+            ZenohOptions(adminspace=True) if self.connect is None else ZenohOptions(connect=(self.connect,))
+        )
+        try:
+            self.session = await asyncio.to_thread(open_session, build_config(options))
+        except Exception as exc:
+            raise SwarmError(f"cannot open the agents' shared Zenoh session: {exc}") from exc
+        if self.connect is None:
+            locators = await asyncio.to_thread(bound_locators, self.session)
+            tcp = [loc for loc in locators if loc.startswith("tcp/")]
+            if not tcp:
+                raise SwarmError(f"cannot read the shared session's listening port (locators: {locators})")
+            self.endpoint = tcp[0]
+        else:
+            self.endpoint = self.connect
+        agents = [self._make_agent(a, world, None, session=self.session) for a in self.agent_ids]
+        results = await asyncio.gather(*(a.start() for a in agents), return_exceptions=True)
+        failed: list[tuple[Agent, BaseException]] = []
+        for a, result in zip(agents, results, strict=True):
+            if isinstance(result, BaseException):
+                failed.append((a, result))
+            else:
+                self.agents[a.node] = a
+        if failed:
+            a, result = failed[0]
+            raise SwarmError(f"agent {a.node} did not start: {result}") from result
+
+    def _make_agent(
+        self,
+        node: str,
+        world: SimulatedWorld,
+        options: ZenohOptions | None,
+        session: zenoh.Session | None = None,
+    ) -> Agent:
+        return Agent(
+            node,
+            self.swarm,
+            source=world.source(node),
+            zenoh_config=options,
+            session=session,
+            config=self.config,
+            keys_prefix=self.prefix,
+            clock=self.clock,
+            drop_probability=self.drop_probability,
+            seed=int(
+                np.random.SeedSequence([self.seed, int.from_bytes(node.encode()[:8], "big")]).generate_state(
+                    1
+                )[0]
+            ),
+            on_frame=self._on_frame,
+            on_verdict=self._on_verdict,
+            estimator=self.shared,
+        )
+
+    async def wait_for_mesh(self, peers: int | None = None, timeout_s: float | None = None) -> None:
+        """Wait until every agent's session has at least ``peers`` peers (default: one per other member)
+        and sees every member as a member (with a shared session: default 0 peers, membership only).
+
+        Raises:
+            SwarmError: not reached within the timeout.
+        """
+        if peers is None:
+            # with a shared session, seeing a member's liveliness token means a direct link to its session
+            # (peers do not route for each other)
+            peers = 0 if self.share_session else len(self.members) - 1
+        deadline = time.monotonic() + (timeout_s if timeout_s is not None else self.mesh_timeout_s)
+        want = frozenset(self.members)
+        while True:
+            ready = all(a.peers() >= peers and want <= a.core.members for a in self.agents.values())
+            if ready:
+                return
+            if time.monotonic() > deadline:
+                counts = {n: (a.peers(), len(a.core.members)) for n, a in self.agents.items()}
+                raise SwarmError(
+                    f"the Zenoh mesh did not form in time: (peers, members) per agent {counts}, "
+                    f"want ({peers}, {len(want)})"
+                )
+            await asyncio.sleep(0.01)
+
+    def start_world(self, t0: float | None = None) -> None:
+        """Start stepping the world at round boundary ``t0`` (clock time; default: the next boundary at
+        least 50 ms away), the scenario's time zero."""
+        if self._world_task is not None:
+            return
+        assert self._world is not None
+        if t0 is None:
+            t0 = self._first_round(0.05)
+        self.t_start = t0
+        self.t_end = t0 + float(self.scenario.duration_s)
+        self._world.start_at(t0)
+        self._world_task = asyncio.create_task(self._world.run(until=self.t_end), name="swarm-world")
+
+    async def run(
+        self,
+        duration_s: float | None = None,
+        *,
+        on_tick: Callable[[Swarm], None] | None = None,
+        tick_s: float = 1.0,
+        t0: float | None = None,
+    ) -> None:
+        """Run the world for ``duration_s`` seconds of scenario time (default: the scenario's duration).
+
+        ``on_tick`` is called every ``tick_s`` seconds (live tables); ``t0`` is the world's start when it is
+        not started yet (:meth:`start_world`).
+
+        Raises:
+            SwarmError: an agent's task failed.
+        """
+        self.start_world(t0)
+        assert self.t_start is not None
+        end = self.t_start + (
+            float(duration_s) if duration_s is not None else float(self.scenario.duration_s)
+        )
+        self.t_end = min(self.t_end or end, end)
+        cpu0, wall0 = time.process_time(), time.monotonic()
+        next_tick = self.clock.now() + tick_s
+        try:
+            while self.clock.now() < end + 0.2:
+                failed = [a for a in self.agents.values() if a.failure is not None]
+                if failed:
+                    raise SwarmError(f"agent {failed[0].node} failed: {failed[0].failure!r}") from failed[
+                        0
+                    ].failure
+                await self.clock.sleep_until(min(end + 0.2, next_tick))
+                if self.clock.now() >= next_tick:
+                    next_tick += tick_s
+                    if on_tick is not None:
+                        on_tick(self)
+        finally:
+            self.cpu_s += time.process_time() - cpu0
+            self.wall_s += time.monotonic() - wall0
+
+    async def close(self) -> None:
+        """Stop the world and every agent; every session is closed."""
+        task, self._world_task = self._world_task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        agents = list(self.agents.values())
+        try:
+            await asyncio.gather(*(a.close() for a in agents), return_exceptions=True)
+        finally:
+            session, self.session = self.session, None
+            if session is not None:
+                await asyncio.to_thread(close_session, session)
+
+    # -- recording --------------------------------------------------------------------------------------
+
+    def _observe(self, start: float, positions, measured) -> None:
+        if not self._in_run(start):
+            return
+        rec = self._rec
+        rec.ranges.extend(measured)
+        for node in self.ids:
+            p = positions[node]
+            rec.truth.append((start, node, float(p[0]), float(p[1])))
+        rec.labels.append((start, fault_labels(self.faults, self._world_time(start))))
+
+    def _on_frame(self, agent: Agent, done: FrameDone) -> None:
+        if not self._in_run(done.t):
+            return
+        if (self.record and agent.node == self.reference) or self.all_frames:
+            self._rec.frames.setdefault(agent.node, []).append(done.record)
+
+    def _on_verdict(self, agent: Agent, reached: VerdictReached) -> None:
+        v = reached.verdict
+        if not (v.newly_excluded or v.readmitted):
+            return
+        decision = Decision(agent.node, reached.t, v.epoch, v.newly_excluded, v.readmitted)
+        self.decisions.append(decision)
+        if self.on_decision is not None:
+            self.on_decision(decision)
+
+    @property
+    def recording(self) -> Recording:
+        """What was recorded so far."""
+        return self._rec
+
+    # -- views ------------------------------------------------------------------------------------------
+
+    def _live_agents(self) -> Iterable[str]:
+        return self.agents
+
+    def snapshot(self) -> dict[str, AgentSnapshot]:
+        """The state of every agent in this process, by node."""
+        out = {}
+        for node, agent in self.agents.items():
+            core = agent.core
+            c = core.counters
+            out[node] = AgentSnapshot(
+                node=node,
+                excluded=core.excluded,
+                frames=c.get("frames", 0),
+                missed=c.get("frames.missed", 0),
+                p99_ms=core.frame_stats().get("p99", 0.0),
+                last_record=core.last_record,
+                failure=None if agent.failure is None else repr(agent.failure),
+            )
+        return out
+
+    def agent_counters(self) -> dict[str, dict[str, int]]:
+        """Every agent's event counters, by node."""
+        return {node: agent.core.counters for node, agent in self.agents.items()}
+
+    def agent_frame_times(self) -> dict[str, tuple[float, ...]]:
+        """Every agent's recent frame compute times (milliseconds), by node."""
+        return {node: agent.core.frame_times_ms() for node, agent in self.agents.items()}
+
+    def position_errors(self, node: str | None = None) -> dict[str, float]:
+        """Per-node position error after rigid alignment of ``node``'s latest frame to the truth."""
         agent = self.agents.get(node or self.reference)
-        if agent is None or agent.core.last_record is None or self._world is None:
+        if agent is None or agent.core.last_record is None:
             return {}
         record = agent.core.last_record
-        truth = self._world.world.positions(self._world_time(record.t))
-        names = [n for n in record.positions if n in truth]
-        if len(names) < 3:
-            return {}
-        est = np.array([record.positions[n][:2] for n in names])
-        tru = np.array([np.asarray(truth[n])[:2] for n in names])
-        honest = [
-            k for k, n in enumerate(names) if n not in fault_labels(self.faults, self._world_time(record.t))
-        ]
-        try:
-            if len(honest) >= 3:
-                # align on the honest nodes only, then measure every node in that frame
-                from agent.estimation import align_rigid
-
-                rot, trans = align_rigid(est[honest], tru[honest])
-                errors = np.linalg.norm(est @ rot.T + trans - tru, axis=1)
-            else:
-                errors = aligned_errors(est, tru)
-        except EstimationError:
-            return {}
-        return {n: float(e) for n, e in zip(names, errors, strict=True)}
+        return frame_position_errors(record, self.built.world, self.faults, self._world_time(record.t))
 
 
 # ------------------------------------------------------------------------------------------ live table
 
 
 class LiveTable:
-    """Prints the swarm's state: redrawn in place on a terminal, as periodic lines otherwise."""
+    """Prints the swarm's state: redrawn in place on a terminal, as periodic lines otherwise.
+
+    Works on any :class:`SwarmRun` (a :class:`Swarm` or a swarm over processes), from its
+    :meth:`SwarmRun.snapshot`.
+    """
 
     def __init__(self, stream: TextIO | None = None, *, tty: bool | None = None, line_every_s: float = 5.0):
         self.stream = stream if stream is not None else sys.stdout
@@ -502,45 +833,43 @@ class LiveTable:
         self._last_line = -math.inf
         self._drawn = 0
 
-    def render(self, swarm: Swarm) -> str:
+    def render(self, swarm: SwarmRun) -> str:
         """The table as text."""
         now = swarm.clock.now()
         t = now - (swarm.t_start or 0.0)
-        ref = swarm.agents.get(swarm.reference)
+        views = swarm.snapshot()
+        ref = views.get(swarm.reference)
         truth = (
             fault_labels(swarm.faults, swarm._world_time(now)) if swarm.t_start is not None else frozenset()
         )
-        verdict = sorted(ref.core.excluded, key=natural_key) if ref else []
+        verdict = sorted(ref.excluded, key=natural_key) if ref else []
         errors = swarm.position_errors()
-        record = ref.core.last_record if ref else None
+        record = ref.last_record if ref else None
         lines = [
             f"t={t:6.1f} s  swarm verdict (agent {swarm.reference}): {','.join(verdict) or '-'}   "
             f"faulty now: {','.join(sorted(truth, key=natural_key)) or '-'}",
             f"{'node':>5} {'agent':>5} {'err m':>6} {'score':>7} {'excl by':>7} {'frames':>6} {'p99 ms':>6} "
             f"{'missed':>6}",
         ]
-        n_agents = len(swarm.agents)
+        n_agents = len(views)
         for node in swarm.ids:
-            agent = swarm.agents.get(node)
-            votes = sum(1 for a in swarm.agents.values() if node in a.core.excluded)
+            view = views.get(node)
+            votes = sum(1 for v in views.values() if node in v.excluded)
             err = errors.get(node)
             score = record.scores.get(node) if record else None
             mark = "*" if node in truth else " "
-            if agent is not None:
-                c = agent.core.counters
-                p99 = agent.core.frame_stats().get("p99", 0.0)
-                frames, missed = c.get("frames", 0), c.get("frames.missed", 0)
-                tail = f"{frames:>6} {p99:>6.1f} {missed:>6}"
+            if view is not None:
+                tail = f"{view.frames:>6} {view.p99_ms:>6.1f} {view.missed:>6}"
             else:
                 tail = f"{'-':>6} {'-':>6} {'-':>6}"
             lines.append(
-                f"{node:>4}{mark} {'yes' if agent else 'no':>5} "
+                f"{node:>4}{mark} {'yes' if view else 'no':>5} "
                 f"{(f'{err:.2f}' if err is not None else '-'):>6} "
                 f"{(f'{score:.1f}' if score is not None else '-'):>7} {f'{votes}/{n_agents}':>7} {tail}"
             )
         return "\n".join(lines)
 
-    def __call__(self, swarm: Swarm) -> None:
+    def __call__(self, swarm: SwarmRun) -> None:
         if self.tty:
             text = self.render(swarm)
             if self._drawn:
@@ -553,12 +882,13 @@ class LiveTable:
         if now - self._last_line < self.line_every_s:
             return
         self._last_line = now
-        ref = swarm.agents.get(swarm.reference)
+        views = swarm.snapshot()
+        ref = views.get(swarm.reference)
         errors = swarm.position_errors()
-        honest = [e for n, e in errors.items() if n not in (ref.core.excluded if ref else ())]
+        honest = [e for n, e in errors.items() if n not in (ref.excluded if ref else ())]
         rmse = math.sqrt(sum(e * e for e in honest) / len(honest)) if honest else float("nan")
-        verdict = ",".join(sorted(ref.core.excluded, key=natural_key)) if ref else "-"
-        frames = min((a.core.counters.get("frames", 0) for a in swarm.agents.values()), default=0)
+        verdict = ",".join(sorted(ref.excluded, key=natural_key)) if ref else "-"
+        frames = min((v.frames for v in views.values()), default=0)
         print(
             f"t={now - (swarm.t_start or 0.0):6.1f} s  verdict={verdict or '-'}  rmse={rmse:.2f} m  "
             f"frames/agent>={frames}",
@@ -571,7 +901,7 @@ class LiveTable:
         self._drawn = 0
 
 
-def format_decision(swarm: Swarm, d: Decision) -> str:
+def format_decision(swarm: SwarmRun, d: Decision) -> str:
     """One line for a verdict change of the reference agent."""
     t = d.t - (swarm.t_start or 0.0)
     truth = fault_labels(swarm.faults, swarm._world_time(d.t))

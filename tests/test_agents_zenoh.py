@@ -1,4 +1,5 @@
-"""Eight agents in one process over real Zenoh sessions on loopback (multicast off, unique key prefix)."""
+"""Eight and sixteen agents in one process over real Zenoh sessions on loopback (multicast off, unique key
+prefix)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import zenoh
 
 from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig, fault_observability
+from agent.query import query_states, wait_for_peers
 from agent.swarm import Swarm
 from agent.tracker import FrameConfig
 from agent.zenoh_config import ZenohOptions, build_config, close_session, open_session
@@ -57,10 +59,19 @@ def most_observable(
     return node, scored[node]
 
 
-def fault_scenario(seed: int, onsets: int, on_s: float = 1.0, off_s: float = 0.9, first_s: float = 0.8):
-    """An 8-robot scenario whose faults (+1.2 m) start on a clearly observable node each time; the onsets
-    fall at varying phases of the ranging round."""
-    base = Scenario(name="agents-onsets", description="test", n_nodes=8, duration_s=600.0)
+def fault_scenario(
+    seed: int,
+    onsets: int,
+    on_s: float = 1.0,
+    off_s: float = 0.9,
+    first_s: float = 0.8,
+    *,
+    n_nodes: int = 8,
+    round_rate_hz: float = 10.0,
+):
+    """An ``n_nodes``-robot scenario whose faults (+1.2 m) start on a clearly observable node each time; the
+    onsets fall at varying phases of the ranging round."""
+    base = Scenario(name="agents-onsets", description="test", n_nodes=n_nodes, duration_s=600.0)
     world = build(base, seed).world
     faults = []
     previous: tuple[str, ...] = ()
@@ -75,7 +86,12 @@ def fault_scenario(seed: int, onsets: int, on_s: float = 1.0, off_s: float = 0.9
         previous = (node,)
     duration = start + on_s + off_s
     return Scenario(
-        name="agents-onsets", description="test", n_nodes=8, duration_s=duration, faults=tuple(faults)
+        name="agents-onsets",
+        description="test",
+        n_nodes=n_nodes,
+        duration_s=duration,
+        faults=tuple(faults),
+        round_rate_hz=round_rate_hz,
     )
 
 
@@ -120,6 +136,77 @@ async def test_honest_agents_should_agree_on_a_faulty_node_within_three_frames_a
         o.readmit_s for o in outcomes
     ]
     assert_no_honest_exclusion(swarm)
+
+
+SIXTEEN_PERIOD_S = 0.25
+"""Frame period (and ranging round) of the 16-agent test: 4 Hz. Sixteen agents in one process do not hold
+10 Hz on this 2-core machine: measured with shared frames, 554 of about 1600 frame slots were missed at
+10 Hz (the process receives and decodes 16 x 15 x 20 = 4800 messages a second besides estimating, about one
+core); at 5 Hz with the default 60 ms ballot wait, runs used 0.8 of a core and some onsets took 5 frames
+because ballots delayed on the busy loop missed their epoch. At 4 Hz, with a 50 ms frame phase and 170 ms
+for ballots, runs missed no slot, used 0.65 of a core and agreed within 1-2 frames."""
+
+
+async def test_sixteen_agents_should_agree_within_three_frames_exclude_nobody_in_nominal_time_and_readmit(
+    key_prefix,
+):
+    period = SIXTEEN_PERIOD_S
+    # nominal for the first 2 s, then four faults of 1.5 s with 1.8 s of nominal ranging after each
+    scenario = fault_scenario(
+        seed=21, onsets=4, on_s=1.5, off_s=1.8, first_s=2.0, n_nodes=16, round_rate_hz=1.0 / period
+    )
+    config = AgentConfig(
+        frame=FrameConfig(period_s=period, estimator=EstimatorConfig(sigma=SIGMA)),
+        frame_phase_s=0.05,
+        ballot_wait_s=0.17,
+    )
+    async with Swarm(scenario, seed=21, prefix=key_prefix, config=config, record=False) as swarm:
+        assert swarm.shared is not None  # shared estimates, the default
+        await swarm.run()
+        outcomes = swarm.outcomes()
+        assert all(a.failure is None for a in swarm.agents.values())
+        counters = swarm.agent_counters()
+    assert len(swarm.agents) == 16
+    assert len(outcomes) == 4
+    frames = [o.latency_frames for o in outcomes]
+    within = [n is not None and n <= 3 for n in frames]
+    assert sum(within) >= 0.95 * len(outcomes), f"frames to agreement: {frames}"
+    # re-admitted by every honest agent before the next fault starts
+    assert all(o.readmit_s is not None and o.readmit_s < 1.8 for o in outcomes), [
+        o.readmit_s for o in outcomes
+    ]
+    # nobody is excluded while the ranging is nominal (before the first fault), nor any honest node ever
+    first = min(f.start_s for f in swarm.faults) + swarm.t_start
+    assert not [d for d in swarm.decisions if d.t < first], swarm.decisions[:3]
+    assert_no_honest_exclusion(swarm)
+    missed = sum(c.get("frames.missed", 0) for c in counters.values())
+    slots = sum(c.get("frames", 0) + c.get("frames.missed", 0) for c in counters.values())
+    assert missed <= 0.05 * slots, f"{missed} of {slots} frame slots missed"
+
+
+async def test_agents_sharing_one_session_should_hear_each_other_and_answer_queries(key_prefix):
+    scenario = Scenario(name="agents-shared-session", description="test", n_nodes=6, duration_s=2.5)
+    async with Swarm(
+        scenario, seed=4, prefix=key_prefix, swarm="one", config=CONFIG, record=False, share_session=True
+    ) as swarm:
+        assert swarm.session is not None and all(a.session is swarm.session for a in swarm.agents.values())
+        await swarm.run()
+        session = await extra_session(swarm)
+        try:
+            assert await asyncio.to_thread(wait_for_peers, session, 5.0)
+            result = await asyncio.to_thread(query_states, session, SwarmKeys("one", key_prefix), None, 2.0)
+        finally:
+            await asyncio.to_thread(close_session, session)
+        counters = swarm.agent_counters()
+        shared = swarm.session
+    assert shared.is_closed()
+    assert sorted(s.node for s in result.states) == list(scenario.ids)
+    assert swarm.decisions == []
+    for node, c in counters.items():
+        assert c["members.joined"] == 5, (node, c)
+        assert c["rx.ranges"] >= 5 * 15 and c["rx.ballots"] >= 5 * 15, (node, c)
+        assert c["rx.self"] > 0, (node, c)  # its own messages came back through the shared session, dropped
+        assert not [k for k in c if k.startswith("invalid.")], (node, c)
 
 
 async def test_nominal_run_should_exclude_nobody_and_survive_malformed_messages_and_a_liar(key_prefix):
@@ -216,9 +303,18 @@ async def test_an_excluded_liar_should_not_get_an_honest_node_excluded(key_prefi
 
 
 async def test_swarm_should_converge_with_a_fifth_of_range_reports_lost(key_prefix):
-    scenario = fault_scenario(seed=16, onsets=3, on_s=2.0, off_s=0.8)
+    """With reports lost, every agent holds a different range table, so no frame is shared and each of the
+    8 agents estimates every frame itself; at 5 Hz that fits one 2-core process (at 10 Hz the fault frames
+    of 8 agents did not)."""
+    period = 0.2
+    scenario = fault_scenario(seed=16, onsets=3, on_s=2.0, off_s=1.5, first_s=2.0, round_rate_hz=1.0 / period)
+    config = AgentConfig(
+        frame=FrameConfig(period_s=period, estimator=EstimatorConfig(sigma=SIGMA)),
+        frame_phase_s=0.04,
+        ballot_wait_s=0.12,
+    )
     async with Swarm(
-        scenario, seed=16, prefix=key_prefix, config=CONFIG, drop_probability=0.2, record=False
+        scenario, seed=16, prefix=key_prefix, config=config, drop_probability=0.2, record=False
     ) as swarm:
         await swarm.run()
         dropped = [a.core.counters.get("transport.dropped", 0) for a in swarm.agents.values()]
@@ -226,8 +322,8 @@ async def test_swarm_should_converge_with_a_fifth_of_range_reports_lost(key_pref
         outcomes = swarm.outcomes()
     for lost, got in zip(dropped, received, strict=True):
         assert 0.12 < lost / (lost + got) < 0.28
-    # every honest agent excludes the faulty node well within each 2 s fault, and re-admits it after
-    assert all(o.latency_s is not None and o.latency_s < 1.5 for o in outcomes), outcomes
+    # every honest agent excludes the faulty node within each 2 s fault, and re-admits it after
+    assert all(o.latency_s is not None and o.latency_s < 1.8 for o in outcomes), outcomes
     assert all(o.readmit_s is not None for o in outcomes), outcomes
     assert_no_honest_exclusion(swarm)
 
