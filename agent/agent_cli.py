@@ -11,6 +11,7 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import os
 import signal
 import sys
 from dataclasses import replace
@@ -358,15 +359,23 @@ def add_sim(sub) -> None:
     p.set_defaults(run=run_sim)
 
 
+DEMO_PROCESSES = 2 if (os.cpu_count() or 1) >= 2 else 1
+"""Worker processes of the demo's agents (two on a machine with two cores or more)."""
+
+
 def add_demo(sub) -> None:
     p = sub.add_parser(
         "demo",
         help="8 agents, the paper-like scenario, 30 s: decisions as they happen, score and figures",
-        description="The paper-like scenario with 8 in-process agents for 30 s: prints the swarm's decisions "
-        "as they happen and the score at the end, and writes the run and its figures to --out.",
+        description="The paper-like scenario with 8 agents for 30 s: prints the swarm's decisions as they "
+        "happen and the score at the end, and writes the run and its figures to --out. Every agent "
+        "accumulates evidence over frames (--evidence on), the detector that catches faults a single "
+        "frame cannot see; that costs more than one Python process has for 8 agents, so by default the "
+        f"agents run in {DEMO_PROCESSES} worker process(es) of 8/{DEMO_PROCESSES} agents each "
+        "(--processes 1 --evidence off: all in this process, each frame judged alone).",
     )
     _add_sim_options(p, scenario="paper-like", duration=30.0, out="out/demo")
-    p.set_defaults(run=run_demo)
+    p.set_defaults(run=run_demo, evidence="on", processes=DEMO_PROCESSES)
 
 
 # ------------------------------------------------------------------------------------------------ query
