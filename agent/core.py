@@ -218,6 +218,12 @@ EstimateFn = Callable[
 :func:`agent.estimation.estimate`."""
 
 
+def frame_key(dist: np.ndarray, ids: tuple[str, ...], config: EstimatorConfig, exclude, start) -> tuple:
+    """Memo key of a frame's estimation inputs; ``start`` stands for the warm start (bytes, or whatever
+    part of it the memo matches exactly)."""
+    return (ids, config, tuple(exclude), np.ascontiguousarray(dist, dtype=float).tobytes(), start)
+
+
 class SharedEstimates:
     """:func:`agent.estimation.estimate` memoised on its exact inputs, for many agents in one process.
 
@@ -244,23 +250,21 @@ class SharedEstimates:
         init: np.ndarray | None,
         exclude: tuple[str, ...] = (),
     ) -> Estimate:
-        key = (
-            ids,
-            config,
-            tuple(exclude),
-            np.ascontiguousarray(dist, dtype=float).tobytes(),
-            None if init is None else np.ascontiguousarray(init, dtype=float).tobytes(),
-        )
+        init_key = None if init is None else np.ascontiguousarray(init, dtype=float).tobytes()
+        key = frame_key(dist, ids, config, exclude, init_key)
         found = self._memo.get(key)
         if found is not None:
             self.hits += 1
             return found
         self.misses += 1
         result = estimate(dist, ids, config, init=init, exclude=exclude)
+        self._store(key, result)
+        return result
+
+    def _store(self, key: tuple, value) -> None:
         if len(self._memo) >= self.maxsize:
             self._memo.pop(next(iter(self._memo)))
-        self._memo[key] = result
-        return result
+        self._memo[key] = value
 
     def frame_evidence(
         self,
@@ -294,9 +298,7 @@ class SharedEstimates:
         result = frame_evidence(
             dist, ids, positions, offset, sigma, alarmed, bias_start, estimate_offset=estimate_offset
         )
-        if len(self._memo) >= self.maxsize:
-            self._memo.pop(next(iter(self._memo)))
-        self._memo[key] = result
+        self._store(key, result)
         return result
 
 

@@ -46,7 +46,7 @@ from typing import TextIO
 import numpy as np
 import zenoh
 
-from agent.core import AgentConfig, FrameDone, SharedEstimates, VerdictReached
+from agent.core import AgentConfig, FrameDone, SharedEstimates, VerdictReached, frame_key
 from agent.estimation import Estimate, EstimationError, EstimatorConfig, aligned_errors, estimate
 from agent.node import Agent
 from agent.sources import MonotonicClock, SimulatedWorld
@@ -180,12 +180,8 @@ class SharedFrames(SharedEstimates):
         exclude: tuple[str, ...] = (),
     ) -> Estimate:
         start = None if init is None else np.array(init, dtype=float)
-        key = (
-            ids,
-            config,
-            tuple(exclude),
-            np.ascontiguousarray(dist, dtype=float).tobytes(),
-            None if start is None else (start.shape, np.isnan(start).tobytes()),
+        key = frame_key(
+            dist, ids, config, exclude, None if start is None else (start.shape, np.isnan(start).tobytes())
         )
         entries = self._frames.get(key)
         if entries is not None:
@@ -585,17 +581,9 @@ class Swarm(SwarmRun):
             self.endpoint = tcp[0]
         else:
             self.endpoint = self.connect
-        others = [self._make_agent(a, world, ZenohOptions(connect=(self.endpoint,))) for a in pending]
-        results = await asyncio.gather(*(a.start() for a in others), return_exceptions=True)
-        failed: list[tuple[Agent, BaseException]] = []
-        for a, result in zip(others, results, strict=True):
-            if isinstance(result, BaseException):
-                failed.append((a, result))
-            else:
-                self.agents[a.node] = a
-        if failed:
-            a, result = failed[0]
-            raise SwarmError(f"agent {a.node} did not start: {result}") from result
+        await self._start_all(
+            [self._make_agent(a, world, ZenohOptions(connect=(self.endpoint,))) for a in pending]
+        )
 
     async def _start_sharing(self, world: SimulatedWorld) -> None:
         options = (
@@ -613,7 +601,12 @@ class Swarm(SwarmRun):
             self.endpoint = tcp[0]
         else:
             self.endpoint = self.connect
-        agents = [self._make_agent(a, world, None, session=self.session) for a in self.agent_ids]
+        session = self.session
+        await self._start_all([self._make_agent(a, world, None, session=session) for a in self.agent_ids])
+
+    async def _start_all(self, agents: list[Agent]) -> None:
+        """Start ``agents`` together; the started ones join :attr:`agents` (and are closed with the swarm)
+        even when another failed, which raises :class:`SwarmError` naming the first."""
         results = await asyncio.gather(*(a.start() for a in agents), return_exceptions=True)
         failed: list[tuple[Agent, BaseException]] = []
         for a, result in zip(agents, results, strict=True):
