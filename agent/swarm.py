@@ -207,6 +207,15 @@ class SharedFrames(SharedEstimates):
         return finite.size == 0 or float(finite.max()) <= self.init_tol_m
 
 
+async def _tcp_endpoint(session, whose: str) -> str:
+    """The TCP locator a session listens on (read back from its admin space), for the others to connect."""
+    locators = await asyncio.to_thread(bound_locators, session)
+    tcp = [loc for loc in locators if loc.startswith("tcp/")]
+    if not tcp:
+        raise SwarmError(f"cannot read {whose} listening port (locators: {locators})")
+    return tcp[0]
+
+
 def faulty_nodes_of(faults: Iterable) -> frozenset[str]:
     """Nodes with a node fault (reply timing or garbage output) at some time of the run."""
     return frozenset(
@@ -574,11 +583,7 @@ class Swarm(SwarmRun):
                 raise SwarmError(f"agent {first} did not start: {exc}") from exc
             self.agents[first] = agent
             assert agent.session is not None
-            locators = await asyncio.to_thread(bound_locators, agent.session)
-            tcp = [loc for loc in locators if loc.startswith("tcp/")]
-            if not tcp:
-                raise SwarmError(f"cannot read the first agent's listening port (locators: {locators})")
-            self.endpoint = tcp[0]
+            self.endpoint = await _tcp_endpoint(agent.session, "the first agent's")
         else:
             self.endpoint = self.connect
         await self._start_all(
@@ -594,11 +599,7 @@ class Swarm(SwarmRun):
         except Exception as exc:
             raise SwarmError(f"cannot open the agents' shared Zenoh session: {exc}") from exc
         if self.connect is None:
-            locators = await asyncio.to_thread(bound_locators, self.session)
-            tcp = [loc for loc in locators if loc.startswith("tcp/")]
-            if not tcp:
-                raise SwarmError(f"cannot read the shared session's listening port (locators: {locators})")
-            self.endpoint = tcp[0]
+            self.endpoint = await _tcp_endpoint(self.session, "the shared session's")
         else:
             self.endpoint = self.connect
         session = self.session
