@@ -67,8 +67,11 @@ from protocol.codec import MAX_MEASUREMENTS, SequenceGuard, decode, encode
 from protocol.errors import ProtocolError
 from protocol.keys import Channel, SwarmKeys
 from protocol.logs import FrameRecord, natural_key
-from protocol.messages import AgentState, Ballot, Measurement, RangeReport, Suspect
+from protocol.messages import AgentState, Ballot, Measurement, Message, RangeReport, Suspect
 from protocol.types import MAX_RANGE_M, RangeMeasurement, is_valid_node_id
+
+_MAX_KEYS_REMEMBERED = 4096
+"""Most distinct message keys whose parse the core remembers (bounded against floods of made-up keys)."""
 
 
 class AgentConfigError(ValueError):
@@ -358,6 +361,8 @@ class AgentCore:
         timer: monotonic clock for measuring compute time only (never for scheduling).
         estimator: the estimation function (default :func:`agent.estimation.estimate`; a
             :class:`SharedEstimates` in an in-process swarm).
+        decoder: the payload decoder (default :func:`protocol.codec.decode`; a shared
+            :class:`protocol.codec.DecodeMemo` in an in-process swarm).
 
     Raises:
         AgentConfigError: ``node_id`` is not a valid node id.
@@ -372,6 +377,7 @@ class AgentCore:
         keys: SwarmKeys,
         timer: Callable[[], float] = time.perf_counter,
         estimator: EstimateFn | None = None,
+        decoder: Callable[..., Message] | None = None,
     ) -> None:
         if not is_valid_node_id(node_id):
             raise AgentConfigError(f"invalid node id {node_id!r}")
@@ -380,6 +386,7 @@ class AgentCore:
         self.keys = keys
         self._timer = timer
         self._estimator: EstimateFn = estimator if estimator is not None else estimate_frame
+        self._decode = decoder if decoder is not None else decode
         cfg = self.config
         evidence = getattr(cfg.frame, "evidence", None)
         self._tracker = (
@@ -396,6 +403,7 @@ class AgentCore:
             restart_after_s=cfg.restart_after_s, forget_after_s=max(300.0, cfg.restart_after_s)
         )
         self._counters: Counter[str] = Counter()
+        self._senders: dict[str, tuple[str, Channel | None]] = {}
         self._members: set[str] = {node_id}
         self._last_seen: dict[str, float] = {}
         self._previous: dict[str, np.ndarray] = {}
@@ -444,8 +452,7 @@ class AgentCore:
         epoch = self._pending_close
         if epoch is None or self._ready_at is not None:
             return
-        voters = self._members - self.tally.excluded
-        if voters <= self.tally.ballots(epoch).keys():
+        if self.tally.holds_ballots_from(epoch, self._members - self.tally.excluded):
             self._ready_at = now
 
     # -- views ------------------------------------------------------------------------------------------
@@ -607,14 +614,20 @@ class AgentCore:
     def _record(self, t: float, src: str, dst: str, range_m: float) -> None:
         if self.config.latest_per_pair and dst < src:
             src, dst = dst, src
-        self.table.add(RangeMeasurement(t, src, dst, range_m))
+        self.table.add_range(t, src, dst, range_m)
 
     def _sender(self, key: str, channel: Channel) -> str | None:
-        parsed = self.keys.parse(key)
-        if parsed is None or parsed.channel is not channel:
+        found = self._senders.get(key) if type(key) is str else None
+        if found is None:
+            parsed = self.keys.parse(key)
+            found = (parsed.node, parsed.channel) if parsed is not None else ("", None)
+            if type(key) is str and len(self._senders) < _MAX_KEYS_REMEMBERED:
+                self._senders[key] = found
+        node, kind = found
+        if kind is not channel:
             self._counters["invalid.bad_key"] += 1
             return None
-        return parsed.node
+        return node
 
     def _rejected(self, exc: ProtocolError) -> None:
         self._counters[f"invalid.{exc.reason.value}"] += 1
@@ -627,7 +640,7 @@ class AgentCore:
         """
         self._counters["rx.ranges.bytes"] += len(payload) if isinstance(payload, bytes | bytearray) else 0
         try:
-            report = decode(payload, RangeReport)
+            report = self._decode(payload, RangeReport)
         except ProtocolError as exc:
             self._rejected(exc)
             return None
@@ -648,19 +661,19 @@ class AgentCore:
         cfg = self.config
         oldest = now - cfg.frame.max_age_s
         newest = now + cfg.max_future_s
-        used = 0
-        for m in report.measurements:
-            if m.t > newest:
-                self._counters["measurements.future"] += 1
-            elif m.t < oldest:
-                self._counters["measurements.old"] += 1
-            else:
-                self._record(m.t, sender, m.peer, m.range_m)
-                self._last_seen[m.peer] = now
-                used += 1
-        self._last_seen[sender] = now
+        used, future = self.table.add_report(
+            sender, report.measurements, oldest, newest, unordered=cfg.latest_per_pair
+        )
+        old = len(report.measurements) - len(used) - future
+        if future:
+            self._counters["measurements.future"] += future
+        if old:
+            self._counters["measurements.old"] += old
+        seen = self._last_seen
+        seen.update(dict.fromkeys(used, now))
+        seen[sender] = now
         self._counters["rx.ranges"] += 1
-        self._counters["rx.measurements"] += used
+        self._counters["rx.measurements"] += len(used)
         return report
 
     def on_ballot(self, payload: bytes, key: str, now: float) -> BallotDisposition | None:
@@ -670,7 +683,7 @@ class AgentCore:
             What the tally did with the ballot, or None when it was dropped before (the reason is counted).
         """
         try:
-            ballot = decode(payload, Ballot)
+            ballot = self._decode(payload, Ballot)
         except ProtocolError as exc:
             self._rejected(exc)
             return None

@@ -25,11 +25,16 @@ in time order (:meth:`Agent._serve`): when the loop is late for a frame (one pro
 what arrived after the period boundary that follows the frame's deadline waits until the frame has run, so
 a late frame sees the same round of ranges as a punctual one.
 
+Agents of one process may share a session (:class:`SharedSession`): they then subscribe through it, one
+Zenoh subscriber per key expression for all of them, so that a sample crosses from Zenoh into Python once
+(one callback thread, one copy of the payload) and joins every agent's inbox with one wake-up of the loop
+for all of them; an agent is never handed its own messages.
+
 Publishers are declared with ``allowed_destination=Locality.REMOTE`` (the agent's own subscribers do not
 need its own messages: delivering them locally cost a decode each and made every ``put`` wait for this
-session's subscriber threads; in a session shared by several agents, ``Locality.ANY``, and the agent drops
-its own messages before decoding them) and ``express=True`` (a report or ballot goes out at once instead
-of waiting in Zenoh's batching queue: lower latency for the few small messages of each frame).
+session's subscriber threads; in a session shared by several agents, ``Locality.ANY``) and ``express=True``
+(a report or ballot goes out at once instead of waiting in Zenoh's batching queue: lower latency for the
+few small messages of each frame).
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ import random
 import threading
 from collections import deque
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import zenoh
 
@@ -75,6 +80,102 @@ def _resolve(future: asyncio.Future) -> None:
         future.set_result(None)
 
 
+class _Receiver(NamedTuple):
+    own_key: str
+    enqueue: Callable[[str, bytes], bool]
+    """Adds a sample to the agent's inbox; True when the agent's loop must be woken for it."""
+    agent: Agent
+
+
+class SharedSession:
+    """A Zenoh session shared by the agents of one process, with one subscriber per key expression for all.
+
+    Pass it as ``Agent(session=...)``. A sample on a key expression the agents subscribed to is taken from
+    Zenoh once and handed to every agent that subscribed to it, except the agent that published it (its own
+    key); the loop is woken once per sample for all the agents that were idle. The caller owns the session
+    and closes it after the agents.
+
+    Args:
+        session: the open session.
+    """
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self._lock = threading.Lock()
+        self._routes: dict[str, tuple[Any, tuple[_Receiver, ...]]] = {}
+
+    def subscribe(self, key_expr: str, receiver: _Receiver) -> Callable[[], None]:
+        """Hand ``receiver`` the samples on ``key_expr``; returns the function that ends it."""
+        with self._lock:
+            route = self._routes.get(key_expr)
+            if route is None:
+                subscriber = self.session.declare_subscriber(key_expr, self._dispatcher(key_expr))
+                route = (subscriber, ())
+            self._routes[key_expr] = (route[0], (*route[1], receiver))
+
+        def unsubscribe() -> None:
+            with self._lock:
+                route = self._routes.get(key_expr)
+                if route is None or receiver not in route[1]:
+                    return
+                rest = tuple(r for r in route[1] if r is not receiver)
+                if rest:
+                    self._routes[key_expr] = (route[0], rest)
+                    return
+                del self._routes[key_expr]
+            with contextlib.suppress(Exception):
+                route[0].undeclare()
+
+        return unsubscribe
+
+    def _dispatcher(self, key_expr: str) -> Callable[[zenoh.Sample], None]:
+        routes = self._routes
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            route = routes.get(key_expr)
+            if route is None:
+                return
+            key = str(sample.key_expr)
+            payload = sample.payload.to_bytes()
+            woken: list[Agent] = []
+            for receiver in route[1]:
+                if key != receiver.own_key and receiver.enqueue(key, payload):
+                    woken.append(receiver.agent)
+            if woken:
+                _wake_all(woken)
+
+        return on_sample
+
+
+def _wake_all(agents: list[Agent]) -> None:
+    """Wake the loops of ``agents`` (from a Zenoh thread): one call per loop."""
+    by_loop: dict[asyncio.AbstractEventLoop, list[Agent]] = {}
+    for agent in agents:
+        if agent._loop is not None:
+            by_loop.setdefault(agent._loop, []).append(agent)
+    for loop, group in by_loop.items():
+        try:
+            loop.call_soon_threadsafe(_set_ready, group)
+        except RuntimeError:  # the loop closed in between
+            for agent in group:
+                agent._wake_failed()
+
+
+def _set_ready(agents: list[Agent]) -> None:
+    for agent in agents:
+        if agent._inbox_ready is not None:
+            agent._inbox_ready.set()
+
+
+class _Undeclare:
+    """A declared entity whose ``undeclare`` is a given function."""
+
+    def __init__(self, undeclare: Callable[[], None]) -> None:
+        self.undeclare = undeclare
+
+
 class AgentError(RuntimeError):
     """The agent could not start (Zenoh session, declarations)."""
 
@@ -99,9 +200,11 @@ class Agent:
             dropped and counted as ``rx.overflow``.
         estimator: estimation function handed to the core (e.g. a shared :class:`agent.swarm.SharedFrames`
             for agents in one process).
-        session: an open session to use instead of opening one (``zenoh_config`` is then ignored): agents
-            of one process may share a session. It stays open when the agent closes; the agent undeclares
-            only what it declared.
+        session: an open session to use instead of opening one (``zenoh_config`` is then ignored); agents
+            of one process share one through a :class:`SharedSession` (their subscriptions shared too). It
+            stays open when the agent closes; the agent undeclares only what it declared.
+        decoder: payload decoder handed to the core (e.g. a :class:`protocol.codec.DecodeMemo` shared by the
+            agents of one process).
     """
 
     def __init__(
@@ -120,7 +223,8 @@ class Agent:
         on_verdict: Callable[[Agent, VerdictReached], None] | None = None,
         queue_size: int = 4096,
         estimator: EstimateFn | None = None,
-        session: zenoh.Session | None = None,
+        session: zenoh.Session | SharedSession | None = None,
+        decoder: Callable[..., Any] | None = None,
     ) -> None:
         if not 0.0 <= drop_probability <= 1.0:
             raise ValueError(f"drop_probability must be in [0, 1], got {drop_probability!r}")
@@ -130,8 +234,11 @@ class Agent:
         self.clock: Clock = clock if clock is not None else WallClock()
         self.config = config if config is not None else AgentConfig()
         self._zenoh_config = zenoh_config
-        self._given_session = session
-        self.core = AgentCore(node_id, self.config, self.clock.now(), keys=self.keys, estimator=estimator)
+        self._bus = session if isinstance(session, SharedSession) else None
+        self._given_session = session.session if isinstance(session, SharedSession) else session
+        self.core = AgentCore(
+            node_id, self.config, self.clock.now(), keys=self.keys, estimator=estimator, decoder=decoder
+        )
         self._own_keys = frozenset((self.keys.ranges(node_id), self.keys.ballot(node_id)))
         self._sent: deque[bytes] = deque(maxlen=8)
         self.drop_probability = drop_probability
@@ -205,8 +312,15 @@ class Agent:
         s = self.session
         assert s is not None
         keys = self.keys
-        self._entities.append(s.declare_subscriber(keys.all_ranges(), self._sample_handler(_RANGES)))
-        self._entities.append(s.declare_subscriber(keys.all_ballots(), self._sample_handler(_BALLOT)))
+        for kind, key_expr, own in (
+            (_RANGES, keys.all_ranges(), keys.ranges(self.node)),
+            (_BALLOT, keys.all_ballots(), keys.ballot(self.node)),
+        ):
+            if self._bus is not None:
+                receiver = _Receiver(own, self._enqueuer(kind), self)
+                self._entities.append(_Undeclare(self._bus.subscribe(key_expr, receiver)))
+            else:
+                self._entities.append(s.declare_subscriber(key_expr, self._sample_handler(kind)))
         self._entities.append(s.declare_queryable(keys.state(self.node), self._on_query))
         self._entities.append(
             s.liveliness().declare_subscriber(keys.all_alive(), self._on_liveliness, history=True)
@@ -257,24 +371,39 @@ class Agent:
     # -- Zenoh callbacks (Zenoh threads: hand off only) -------------------------------------------------
 
     def _hand_off(self, kind: str, key: str, payload: Any) -> None:
-        loop = self._loop
-        if loop is None or self._closing or loop.is_closed():
+        if not self._enqueue(kind, key, payload):
             return
-        with self._inbox_lock:
-            if len(self._inbox) >= self._queue_size:
-                self._overflow += 1
-                return
-            self._inbox.append((kind, key, payload, self.clock.now()))
-            if self._wake_pending:
-                return
-            self._wake_pending = True
-        ready = self._inbox_ready
-        assert ready is not None
+        loop, ready = self._loop, self._inbox_ready
+        assert loop is not None and ready is not None
         try:
             loop.call_soon_threadsafe(ready.set)
         except RuntimeError:  # the loop closed between the check and the call
-            with self._inbox_lock:
-                self._wake_pending = False
+            self._wake_failed()
+
+    def _enqueue(self, kind: str, key: str, payload: Any) -> bool:
+        """Add a received item to the inbox; True when the loop must be woken for it (none pending yet)."""
+        loop = self._loop
+        if loop is None or self._closing or loop.is_closed():
+            return False
+        with self._inbox_lock:
+            if len(self._inbox) >= self._queue_size:
+                self._overflow += 1
+                return False
+            self._inbox.append((kind, key, payload, self.clock.now()))
+            if self._wake_pending:
+                return False
+            self._wake_pending = True
+            return True
+
+    def _enqueuer(self, kind: str) -> Callable[[str, bytes], bool]:
+        def enqueue(key: str, payload: bytes) -> bool:
+            return self._enqueue(kind, key, payload)
+
+        return enqueue
+
+    def _wake_failed(self) -> None:
+        with self._inbox_lock:
+            self._wake_pending = False
 
     def _serve(self, until: float | None = None) -> None:
         """Hand the core the waiting messages in arrival order, each as of its arrival, and run the ticks
@@ -347,8 +476,8 @@ class Agent:
     def _receive(self, kind: str, key: str, payload: Any, now: float) -> None:
         """One message, as of ``now``, the time it arrived."""
         core = self.core
-        if key in self._own_keys and payload in self._sent:  # its own message, back through a shared session
-            core.count("rx.self")
+        if self._given_session is not None and key in self._own_keys and payload in self._sent:
+            core.count("rx.self")  # its own message, back through a shared session
             return
         if kind == _RANGES:
             if self.drop_probability and self._rng.random() < self.drop_probability:

@@ -48,10 +48,11 @@ import zenoh
 
 from agent.core import AgentConfig, FrameDone, SharedEstimates, VerdictReached, frame_key
 from agent.estimation import Estimate, EstimationError, EstimatorConfig, aligned_errors, estimate
-from agent.node import Agent
+from agent.node import Agent, SharedSession
 from agent.sources import MonotonicClock, SimulatedWorld
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
 from firmware.faults import GarbageOutput, ReplyTimingFault, fault_labels, fault_nodes
+from protocol.codec import DecodeMemo
 from protocol.logs import FrameRecord, FrameWriter, natural_key, write_labels, write_range_log, write_truth
 from protocol.types import RangeMeasurement
 
@@ -448,8 +449,9 @@ class Swarm(SwarmRun):
         all_frames: record every agent's frames, not only the reference agent's.
         on_decision: called with each :class:`Decision` (any agent) as it happens.
         mesh_timeout_s: how long to wait for the full mesh.
-        share_estimates: memoise identical frames across the agents (:class:`SharedFrames`); off, every
-            agent computes every frame as it would on its own robot.
+        share_estimates: memoise identical frames across the agents (:class:`SharedFrames`) and decode each
+            payload once for all of them (:class:`protocol.codec.DecodeMemo`); off, every agent computes
+            every frame and decodes every message as it would on its own robot.
         clock: the swarm's time base (default: a new :class:`agent.sources.MonotonicClock`); processes
             sharing a swarm pass clocks with one origin.
         connect: an endpoint of an agent elsewhere (another process) that every agent here connects to;
@@ -460,8 +462,10 @@ class Swarm(SwarmRun):
             without a fault); it may run elsewhere.
         share_session: the agents here share one Zenoh session (listening on an ephemeral loopback port,
             or connected to ``connect``) instead of one each: messages between them are routed inside the
-            session rather than over loopback TCP, which costs less than half as much per message; every
-            agent still declares its own subscribers, queryable, liveliness token and publishers.
+            session rather than over loopback TCP, which costs less than half as much per message, and the
+            agents subscribe through one :class:`agent.node.SharedSession` (one subscriber per key
+            expression for all of them); every agent still declares its own queryable, liveliness token
+            and publishers.
     """
 
     def __init__(
@@ -514,6 +518,8 @@ class Swarm(SwarmRun):
         """The session the agents share (``share_session``), else None."""
         self.shared = SharedFrames() if share_estimates else None
         """The memo shared by the agents' estimators (None when every agent computes its own frames)."""
+        self.decoder = DecodeMemo() if share_estimates else None
+        """The decoder shared by the agents (None when every agent decodes every message itself)."""
         self.agents: dict[str, Agent] = {}
         self.endpoint: str | None = None
         """The endpoint the agents connect to (the first agent's, or ``connect``): other sessions (queries,
@@ -602,8 +608,8 @@ class Swarm(SwarmRun):
             self.endpoint = await _tcp_endpoint(self.session, "the shared session's")
         else:
             self.endpoint = self.connect
-        session = self.session
-        await self._start_all([self._make_agent(a, world, None, session=session) for a in self.agent_ids])
+        bus = SharedSession(self.session)
+        await self._start_all([self._make_agent(a, world, None, session=bus) for a in self.agent_ids])
 
     async def _start_all(self, agents: list[Agent]) -> None:
         """Start ``agents`` together; the started ones join :attr:`agents` (and are closed with the swarm)
@@ -624,7 +630,7 @@ class Swarm(SwarmRun):
         node: str,
         world: SimulatedWorld,
         options: ZenohOptions | None,
-        session: zenoh.Session | None = None,
+        session: SharedSession | None = None,
     ) -> Agent:
         return Agent(
             node,
@@ -644,6 +650,7 @@ class Swarm(SwarmRun):
             on_frame=self._on_frame,
             on_verdict=self._on_verdict,
             estimator=self.shared,
+            decoder=self.decoder,
         )
 
     async def wait_for_mesh(self, peers: int | None = None, timeout_s: float | None = None) -> None:

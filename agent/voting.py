@@ -268,6 +268,11 @@ class Tally:
         """Voter -> node ids named, for the ballots held for ``epoch`` (empty once it is closed)."""
         return dict(self._ballots.get(epoch, {}))
 
+    def holds_ballots_from(self, epoch: int, voters: AbstractSet[str]) -> bool:
+        """True when a ballot of every one of ``voters`` is held for ``epoch``."""
+        held = self._ballots.get(epoch, {})
+        return len(held) >= len(voters) and voters <= held.keys()
+
     def add_ballot(self, ballot: Ballot) -> BallotDisposition:
         """Store ``ballot`` for its epoch, or drop it; returns (and counts) what happened."""
         epoch = ballot.epoch

@@ -212,6 +212,48 @@ def decode(data: bytes | bytearray | memoryview, expected: type[Message] | None 
     return parser(body, cls.__name__)
 
 
+class DecodeMemo:
+    """:func:`decode` remembered for recent payloads, for many receivers of the same messages in one process.
+
+    The agents of one process (an in-process swarm) each receive every peer's report and ballot: the same
+    bytes, decoded once per agent. A memo shared by them decodes each distinct payload once; the others get
+    the same (immutable) message. It changes no outcome: :func:`decode` is a pure function of the bytes,
+    and everything that depends on the receiver (the sender bound to the key, sequence numbers, freshness)
+    is checked by each receiver after decoding. Payloads that fail to decode are not remembered: the error
+    is raised again each time. Only ``bytes`` payloads are remembered (others are decoded every time).
+
+    Args:
+        maxsize: distinct payloads remembered (oldest dropped first; >= 1).
+    """
+
+    def __init__(self, maxsize: int = 4096) -> None:
+        if maxsize < 1:
+            raise ValueError(f"maxsize must be >= 1, got {maxsize!r}")
+        self.maxsize = maxsize
+        self._memo: dict[tuple[bytes, type | None], Message] = {}
+        self.hits = 0
+        """Payloads served from memory."""
+        self.misses = 0
+        """Payloads decoded."""
+
+    def __call__(self, data: bytes | bytearray | memoryview, expected: type[M] | None = None) -> M:
+        """As :func:`decode`."""
+        if type(data) is not bytes:
+            return decode(data, expected)
+        key = (data, expected)
+        memo = self._memo
+        found = memo.get(key)
+        if found is not None:
+            self.hits += 1
+            return found
+        message = decode(data, expected)
+        self.misses += 1
+        if len(memo) >= self.maxsize:
+            del memo[next(iter(memo))]
+        memo[key] = message
+        return message
+
+
 class SequenceGuard:
     """Rejects replayed and stale messages per sender, tolerating sender restarts; time is passed in.
 

@@ -12,6 +12,7 @@ import zenoh
 
 from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig, fault_observability
+from agent.node import SharedSession, _Receiver
 from agent.query import query_states, wait_for_peers
 from agent.swarm import Swarm
 from agent.tracker import FrameConfig
@@ -217,7 +218,7 @@ async def test_agents_sharing_one_session_should_hear_each_other_and_answer_quer
     for node, c in counters.items():
         assert c["members.joined"] == 5, (node, c)
         assert c["rx.ranges"] >= 5 * 15 and c["rx.ballots"] >= 5 * 15, (node, c)
-        assert c["rx.self"] > 0, (node, c)  # its own messages came back through the shared session, dropped
+        assert "rx.self" not in c, (node, c)  # the shared subscription never hands an agent its own messages
         assert not [k for k in c if k.startswith("invalid.")], (node, c)
 
 
@@ -342,3 +343,35 @@ def test_scenario_helper_should_pick_clearly_observable_nodes():
     for fault in scenario.faults:
         assert observability(world, fault.start_s, fault.node) >= DETECTABLE_SIGMA
     assert json.dumps([f.node for f in scenario.faults])
+
+
+async def test_shared_session_should_hand_each_sample_to_every_subscriber_but_its_publisher(key_prefix):
+    session = await asyncio.to_thread(open_session, build_config(ZenohOptions()))
+    try:
+        bus, keys = SharedSession(session), SwarmKeys("bus", key_prefix)
+        got: dict[str, list[tuple[str, bytes]]] = {"1": [], "2": []}
+
+        def receiver(node: str) -> _Receiver:
+            def enqueue(key: str, payload: bytes) -> bool:
+                got[node].append((key, payload))
+                return False  # nothing to wake
+
+            return _Receiver(keys.ranges(node), enqueue, None)
+
+        stops = [bus.subscribe(keys.all_ranges(), receiver(node)) for node in ("1", "2")]
+        assert len(bus._routes) == 1  # one Zenoh subscriber for both
+        session.put(keys.ranges("1"), b"one")
+        session.put(keys.ranges("3"), b"three")
+        await wait_until(lambda: len(got["2"]) == 2)
+        await asyncio.sleep(0.05)
+        assert got["1"] == [(keys.ranges("3"), b"three")]  # not its own report
+        assert got["2"] == [(keys.ranges("1"), b"one"), (keys.ranges("3"), b"three")]
+        stops[0]()
+        session.put(keys.ranges("3"), b"again")
+        await wait_until(lambda: len(got["2"]) == 3)
+        assert len(got["1"]) == 1
+        stops[1]()
+        stops[1]()  # idempotent
+        assert bus._routes == {}
+    finally:
+        await asyncio.to_thread(close_session, session)

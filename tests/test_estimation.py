@@ -23,6 +23,7 @@ from agent.estimation import (
     fit,
     pairwise_distances,
 )
+from protocol.messages import Measurement
 from protocol.types import RangeMeasurement
 
 SIGMA = 0.07
@@ -350,3 +351,87 @@ def test_range_table_should_refuse_unusable_measurements():
     assert not any(table.add(m) for m in bad)
     assert table.rejected == len(bad) and len(table) == 0
     assert table.add(RangeMeasurement(0.0, "a", "b", 2.0))
+
+
+class _DictRangeTable:
+    """The range table's contract written the plain way (a dict per directed pair), to check it against."""
+
+    def __init__(self) -> None:
+        self.latest: dict[tuple[str, str], tuple[float, float]] = {}
+        self.nodes: set[str] = set()
+
+    def add(self, t: float, src: str, dst: str, r: float) -> bool:
+        if not (np.isfinite(t) and np.isfinite(r) and 0.0 <= r <= 1000.0) or src == dst:
+            return False
+        held = self.latest.get((src, dst))
+        if held is None or t >= held[0]:
+            self.latest[(src, dst)] = (t, r)
+        self.nodes |= {src, dst}
+        return True
+
+    def forget(self, node: str) -> None:
+        self.latest = {k: v for k, v in self.latest.items() if node not in k}
+        self.nodes.discard(node)
+
+    def prune(self, now: float, max_age: float) -> None:
+        self.latest = {k: v for k, v in self.latest.items() if now - v[0] <= max_age}
+
+    def snapshot(self, now: float, max_age: float, ids: list[str]) -> np.ndarray:
+        index = {node: k for k, node in enumerate(ids)}
+        total, count = np.zeros((len(ids), len(ids))), np.zeros((len(ids), len(ids)))
+        for (src, dst), (t, value) in self.latest.items():
+            if now - t > max_age or t > now or src not in index or dst not in index:
+                continue
+            i, j = index[src], index[dst]
+            total[i, j] += value
+            total[j, i] += value
+            count[i, j] += 1
+            count[j, i] += 1
+        with np.errstate(invalid="ignore", divide="ignore"):
+            dist = total / count
+        np.fill_diagonal(dist, 0.0)
+        return dist
+
+
+def test_range_table_should_match_the_plain_contract_through_growth_forgetting_and_pruning():
+    rng = np.random.default_rng(24)
+    for _ in range(16):
+        table, plain = RangeTable(), _DictRangeTable()
+        names = [str(k) for k in range(int(rng.integers(2, 14)))]  # past the first growth of the tables
+        now = 0.0
+        for _ in range(200):
+            now += float(rng.random()) * 0.05
+            op = rng.random()
+            if op < 0.7:
+                src, dst = rng.choice(names, 2)
+                t = now - float(rng.random()) * 0.6
+                r = float(rng.choice([rng.random() * 10, -1.0, np.nan, 0.0, 1e9]))
+                assert table.add_range(t, str(src), str(dst), r) == plain.add(t, str(src), str(dst), r)
+            elif op < 0.85:  # a report: measurements of one node, some stamped outside the window
+                src = str(rng.choice(names))
+                ranges = [rng.random() * 10, -1.0, 1e9]
+                batch = [
+                    Measurement(str(peer), float(rng.choice(ranges)), now - rng.random())
+                    for peer in rng.choice(names, int(rng.integers(1, 4)))
+                ]
+                unordered = bool(rng.random() < 0.5)
+                used, future = table.add_report(src, batch, now - 0.5, now - 0.1, unordered)
+                expected = []
+                for m in batch:
+                    if now - 0.5 <= m.t <= now - 0.1:
+                        a, b = sorted((src, m.peer)) if unordered else (src, m.peer)
+                        if plain.add(m.t, a, b, m.range_m):
+                            expected.append(m.peer)
+                assert used == expected and future == sum(m.t > now - 0.1 for m in batch)
+            elif op < 0.9:
+                node = str(rng.choice(names))
+                table.forget(node)
+                plain.forget(node)
+            elif op < 0.95:
+                table.prune(now, 0.4)
+                plain.prune(now, 0.4)
+            size = int(rng.integers(1, len(names) + 1))
+            ids = [str(x) for x in rng.choice([*names, "absent"], size, replace=False)]
+            expected = plain.snapshot(now, 0.4, ids)
+            assert np.array_equal(table.snapshot(now, 0.4, ids), expected, equal_nan=True)
+            assert table.nodes == plain.nodes and len(table) == len(plain.latest)

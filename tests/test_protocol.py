@@ -21,6 +21,7 @@ from protocol.codec import (
     MAX_NODES,
     MAX_PAYLOAD_BYTES,
     MAX_UINT,
+    DecodeMemo,
     SequenceGuard,
     _measurement,
     _suspect,
@@ -1071,3 +1072,27 @@ def test_swarm_keys_should_reject_bad_node_ids(node: str) -> None:
         keys.ranges(node)
     with pytest.raises(ValueError):
         keys.key(node, Channel.ALIVE)
+
+
+def test_decode_memo_should_decode_each_payload_once_and_raise_every_time_for_bad_ones():
+    memo = DecodeMemo(maxsize=2)
+    report = RangeReport("1", 3, 1.5, (Measurement("2", 4.25, 1.4),))
+    payload = encode(report)
+    first = memo(payload, RangeReport)
+    assert first == report and memo(bytes(payload), RangeReport) is first  # equal bytes, one decode
+    assert (memo.hits, memo.misses) == (1, 1)
+    with pytest.raises(ProtocolError) as wrong:  # the expected type is part of what is remembered
+        memo(payload, Ballot)
+    assert wrong.value.reason is ProtocolErrorReason.UNEXPECTED_TYPE
+    for _ in range(2):
+        with pytest.raises(ProtocolError) as bad:
+            memo(b"\xc1", RangeReport)
+        assert bad.value.reason is ProtocolErrorReason.NOT_MSGPACK
+    assert memo(bytearray(payload), RangeReport) == report  # not remembered, decoded as it is
+    others = [encode(RangeReport("1", seq, 1.5, ())) for seq in (4, 5)]
+    for other in others:
+        memo(other, RangeReport)
+    assert memo(payload, RangeReport) is not first  # dropped (oldest first) and decoded again
+    assert memo.misses == 4
+    with pytest.raises(ValueError, match="maxsize"):
+        DecodeMemo(0)

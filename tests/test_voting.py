@@ -340,3 +340,14 @@ def test_unanimous_honest_voters_should_exclude_a_liar_whatever_the_other_liars_
     target = liars[0]
     votes = {v: [target] for v in honest} | {v: names for v, names in votes.items() if v not in honest}
     assert target in decide(0, votes, live).excluded
+
+
+def test_tally_should_say_when_every_given_voter_has_a_ballot_held():
+    tally = Tally(first_epoch=4)
+    assert not tally.holds_ballots_from(4, {"1"}) and tally.holds_ballots_from(4, set())
+    tally.add_ballot(Ballot("1", 4, ()))
+    tally.add_ballot(Ballot("3", 4, (Suspect("2", 5.0),)))
+    tally.add_ballot(Ballot("2", 5, ()))
+    assert tally.holds_ballots_from(4, {"1", "3"}) and tally.holds_ballots_from(4, {"3"})
+    assert not tally.holds_ballots_from(4, {"1", "2"})
+    assert not tally.holds_ballots_from(5, {"1", "2"}) and tally.holds_ballots_from(5, {"2"})
