@@ -17,13 +17,15 @@ deliver their rounds: a round that ends at ``k * P`` has reached every agent whe
 ``k * P + phi`` looks at the range table.
 
 A voting epoch is ``epoch_frames`` consecutive slots (default 1): epoch ``e`` holds slots
-``e * epoch_frames .. (e + 1) * epoch_frames - 1``. At its first frame in an epoch the agent publishes its
+``e * epoch_frames .. (e + 1) * epoch_frames - 1``. At its first frame in an epoch the agent casts its
 ballot for that epoch — the nodes its own estimator excluded in that frame or in the
 ``suspect_hold_frames - 1`` frames before (default 3 frames in all: the estimator sometimes explains a
-large node fault as two or three bad links of that node for a frame or two) — and feeds it into its own
-tally. The epoch is closed as soon as every live, non-excluded member's ballot for it is in, and at the
-latest ``ballot_wait_s`` (default 0.06 s) after the epoch's first frame slot; the tally's verdict becomes
-the agent's excluded set.
+large node fault as two or three bad links of that node for a frame or two) — into its own tally, and
+publishes it when the nodes it names changed or ``ballot_refresh_epochs`` epochs (default 5) passed since
+it last published one; in the epochs between, the peers count its last ballot for it (standing ballots,
+:mod:`agent.voting`). The epoch is closed as soon as a ballot for it from every live, non-excluded member
+is in, and at the latest ``ballot_wait_s`` (default 0.06 s) after the epoch's first frame slot; the
+tally's verdict becomes the agent's excluded set.
 
 One epoch per frame gives decisions right after the evidence: a fault that starts inside round ``k`` is in
 every range of round ``k + 1``; every honest agent names it at the frame after that round, and the epoch
@@ -97,7 +99,11 @@ class AgentConfig:
     explains a node's fault as a few bad links of that node instead. None: 3 for per-frame estimation, 1
     when ``frame.evidence`` accumulates evidence over frames (it has its own hysteresis)."""
     voting: VotingConfig = field(default_factory=VotingConfig)
-    """The agreement rule's parameters (re-admission hysteresis, ballot buffer)."""
+    """The agreement rule's parameters (re-admission hysteresis, ballot buffer, standing ballots)."""
+    ballot_refresh_epochs: int = 5
+    """A ballot naming the same nodes as the last one published is published again only after this many
+    epochs (>= 1; 1: every epoch); at most ``voting.stand_epochs + 1``, so that the peers' standing
+    ballot for this agent never lapses while it runs."""
     latest_per_pair: bool = True
     """Keep the latest range of each unordered pair, whichever node initiated it (a fault shows in full after
     one round); False keeps the latest of each direction and averages the two (noise lower by about
@@ -130,6 +136,14 @@ class AgentConfig:
             raise AgentConfigError(
                 f"ballot_wait_s must be >= 0 with frame_phase_s + ballot_wait_s below one epoch "
                 f"({self.epoch_s} s), got {self.ballot_wait_s!r}"
+            )
+        refresh = self.ballot_refresh_epochs
+        if isinstance(refresh, bool) or not isinstance(refresh, int) or refresh < 1:
+            raise AgentConfigError(f"ballot_refresh_epochs must be an integer >= 1, got {refresh!r}")
+        if refresh > self.voting.stand_epochs + 1:
+            raise AgentConfigError(
+                f"ballot_refresh_epochs ({refresh}) must be at most voting.stand_epochs + 1 "
+                f"({self.voting.stand_epochs + 1}): the peers would stop counting this agent's ballot"
             )
         if self.suspect_hold_frames is not None and self.suspect_hold_frames < 1:
             raise AgentConfigError(f"suspect_hold_frames must be >= 1, got {self.suspect_hold_frames!r}")
@@ -414,6 +428,8 @@ class AgentCore:
         self._epoch = slot // cfg.epoch_frames
         self.tally = Tally(cfg.voting, first_epoch=max(0, self._epoch + 1))
         self._ballot_epoch = self._epoch
+        self._published: tuple[int, tuple[str, ...]] | None = None
+        """Epoch and names of the last ballot published."""
         self._pending_close: int | None = None
         self._ready_at: float | None = None
         self._last_estimate: Estimate | None = None
@@ -761,15 +777,22 @@ class AgentCore:
             self._ballot_epoch = epoch
             suspects = tuple(Suspect(n, score) for n, (_, score) in sorted(self._suspects.items()))
             ballot = Ballot(voter=self.node, epoch=epoch, suspects=suspects)
-            try:
-                payload = encode(ballot)
-            except ProtocolError as exc:
-                self._counters[f"own.{exc.reason.value}"] += 1
-            else:
+            names = tuple(s.node for s in suspects)
+            last = self._published
+            if last is not None and last[1] == names and epoch - last[0] < cfg.ballot_refresh_epochs:
                 self.tally.add_ballot(ballot)
-                self._counters["tx.ballots"] += 1
-                self._counters["tx.bytes"] += len(payload)
-                actions.append(PublishBallot(ballot, payload))
+                self._counters["tx.ballots_unchanged"] += 1
+            else:
+                try:
+                    payload = encode(ballot)
+                except ProtocolError as exc:
+                    self._counters[f"own.{exc.reason.value}"] += 1
+                else:
+                    self.tally.add_ballot(ballot)
+                    self._published = (epoch, names)
+                    self._counters["tx.ballots"] += 1
+                    self._counters["tx.bytes"] += len(payload)
+                    actions.append(PublishBallot(ballot, payload))
             self._pending_close = epoch
             self._check_ready(now)
 

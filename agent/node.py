@@ -25,10 +25,13 @@ in time order (:meth:`Agent._serve`): when the loop is late for a frame (one pro
 what arrived after the period boundary that follows the frame's deadline waits until the frame has run, so
 a late frame sees the same round of ranges as a punctual one.
 
-Agents of one process may share a session (:class:`SharedSession`): they then subscribe through it, one
-Zenoh subscriber per key expression for all of them, so that a sample crosses from Zenoh into Python once
-(one callback thread, one copy of the payload) and joins every agent's inbox with one wake-up of the loop
-for all of them; an agent is never handed its own messages.
+Agents of one process may share a session (:class:`SharedSession`). They then subscribe through it, one
+Zenoh subscriber per key expression for all of them: a sample from another process crosses from Zenoh
+into Python once (one callback thread, one copy of the payload) and joins every agent's inbox with one
+wake-up of the loop for all of them. What an agent publishes goes to the other processes through Zenoh
+and straight into the inboxes of the other agents of the session, on the event loop: no thread hop
+between agents that share a process. An agent is never handed its own messages. The payloads are the
+same bytes either way; every agent decodes and validates what it receives as from any other sender.
 
 Publishers are declared with ``allowed_destination=Locality.REMOTE`` (the agent's own subscribers do not
 need its own messages: delivering them locally cost a decode each and made every ``put`` wait for this
@@ -90,10 +93,12 @@ class _Receiver(NamedTuple):
 class SharedSession:
     """A Zenoh session shared by the agents of one process, with one subscriber per key expression for all.
 
-    Pass it as ``Agent(session=...)``. A sample on a key expression the agents subscribed to is taken from
-    Zenoh once and handed to every agent that subscribed to it, except the agent that published it (its own
-    key); the loop is woken once per sample for all the agents that were idle. The caller owns the session
-    and closes it after the agents.
+    Pass it as ``Agent(session=...)``. A sample from another session on a key expression the agents
+    subscribed to is taken from Zenoh once and handed to every agent that subscribed to it; the loop is
+    woken once per sample for all the agents that were idle. The agents publish with
+    ``Locality.REMOTE`` and hand each payload to :meth:`deliver`, which puts it into the inboxes of the
+    other agents here that subscribed to its key. No agent is handed the messages of its own key. The
+    caller owns the session and closes it after the agents.
 
     Args:
         session: the open session.
@@ -103,6 +108,8 @@ class SharedSession:
         self.session = session
         self._lock = threading.Lock()
         self._routes: dict[str, tuple[Any, tuple[_Receiver, ...]]] = {}
+        self._matching: dict[str, tuple[str, ...]] = {}
+        """Concrete key -> the subscribed key expressions it matches (cleared on every change)."""
 
     def subscribe(self, key_expr: str, receiver: _Receiver) -> Callable[[], None]:
         """Hand ``receiver`` the samples on ``key_expr``; returns the function that ends it."""
@@ -112,12 +119,14 @@ class SharedSession:
                 subscriber = self.session.declare_subscriber(key_expr, self._dispatcher(key_expr))
                 route = (subscriber, ())
             self._routes[key_expr] = (route[0], (*route[1], receiver))
+            self._matching = {}
 
         def unsubscribe() -> None:
             with self._lock:
                 route = self._routes.get(key_expr)
                 if route is None or receiver not in route[1]:
                     return
+                self._matching = {}
                 rest = tuple(r for r in route[1] if r is not receiver)
                 if rest:
                     self._routes[key_expr] = (route[0], rest)
@@ -127,6 +136,34 @@ class SharedSession:
                 route[0].undeclare()
 
         return unsubscribe
+
+    def deliver(self, key: str, payload: bytes) -> None:
+        """Hand a payload published on ``key`` by an agent here to the other agents here subscribed to it
+        (call on the agents' event loop)."""
+        routes = self._routes
+        matching = self._matching.get(key)
+        if matching is None:
+            concrete = zenoh.KeyExpr(key)
+            matching = tuple(k for k in list(routes) if zenoh.KeyExpr(k).intersects(concrete))
+            self._matching[key] = matching
+        woken: list[Agent] = []
+        for key_expr in matching:
+            route = routes.get(key_expr)
+            if route is None:
+                continue
+            for receiver in route[1]:
+                if key != receiver.own_key and receiver.enqueue(key, payload):
+                    woken.append(receiver.agent)
+        if not woken:
+            return
+        try:
+            current = asyncio.get_running_loop()
+        except RuntimeError:
+            current = None
+        here = [a for a in woken if a._loop is current]
+        _set_ready(here)
+        if len(here) < len(woken):
+            _wake_all([a for a in woken if a._loop is not current])
 
     def _dispatcher(self, key_expr: str) -> Callable[[zenoh.Sample], None]:
         routes = self._routes
@@ -239,7 +276,8 @@ class Agent:
         self.core = AgentCore(
             node_id, self.config, self.clock.now(), keys=self.keys, estimator=estimator, decoder=decoder
         )
-        self._own_keys = frozenset((self.keys.ranges(node_id), self.keys.ballot(node_id)))
+        self._ranges_key, self._ballot_key = self.keys.ranges(node_id), self.keys.ballot(node_id)
+        self._own_keys = frozenset((self._ranges_key, self._ballot_key))
         self._sent: deque[bytes] = deque(maxlen=8)
         self.drop_probability = drop_probability
         self._rng = random.Random(seed)
@@ -325,10 +363,11 @@ class Agent:
         self._entities.append(
             s.liveliness().declare_subscriber(keys.all_alive(), self._on_liveliness, history=True)
         )
-        # In a session of its own the agent's messages only need to leave the process; in a shared session
-        # the other agents' subscribers are local to it.
+        # The agent's messages only need to leave the process: in a shared session (SharedSession) they are
+        # handed to the other agents here directly; a plain session given by the caller also delivers them
+        # to the subscribers of the other agents declared on it.
         options = dict(_PUBLISHER_OPTIONS)
-        if self._given_session is not None:
+        if self._given_session is not None and self._bus is None:
             options["allowed_destination"] = zenoh.Locality.ANY
         self._pub_ranges = s.declare_publisher(keys.ranges(self.node), **options)
         self._pub_ballot = s.declare_publisher(keys.ballot(self.node), **options)
@@ -552,19 +591,21 @@ class Agent:
 
     def _perform(self, action: Any) -> None:
         if isinstance(action, PublishRanges):
-            self._put(self._pub_ranges, action.payload)
+            self._put(self._pub_ranges, self._ranges_key, action.payload)
         elif isinstance(action, PublishBallot):
-            self._put(self._pub_ballot, action.payload)
+            self._put(self._pub_ballot, self._ballot_key, action.payload)
         elif isinstance(action, FrameDone):
             if self.on_frame is not None:
                 self._call(self.on_frame, action)
         elif isinstance(action, VerdictReached) and self.on_verdict is not None:
             self._call(self.on_verdict, action)
 
-    def _put(self, publisher: zenoh.Publisher | None, payload: bytes) -> None:
+    def _put(self, publisher: zenoh.Publisher | None, key: str, payload: bytes) -> None:
         if publisher is None or self._closing:
             return
-        if self._given_session is not None:
+        if self._bus is not None:
+            self._bus.deliver(key, payload)
+        elif self._given_session is not None:
             self._sent.append(payload)
         try:
             publisher.put(payload)

@@ -14,6 +14,12 @@ before the epoch, and for a candidate node ``x`` let ``E(x) = (L - X) - {x}``: i
 - A ballot counts only if its voter is in ``L - X`` (excluded nodes' and non-members' ballots do not
   count). A voter naming itself is ignored. One ballot per voter and epoch: **the last one received
   wins** (a voter may revise its ballot as more ranges arrive).
+- **Standing ballots**: a voter with no ballot for ``e`` votes with its latest ballot of an earlier epoch
+  ``e'``, if ``e - e' <= stand_epochs`` (:attr:`VotingConfig.stand_epochs`; 0 turns this off). Voters
+  send a ballot only when what they name changes, and again at least every few epochs (the agent's
+  ``ballot_refresh_epochs``), instead of one per epoch: the swarm's ballot traffic shrinks several times
+  over while nothing changes, and a ballot that arrives after its epoch was closed still stands for the
+  following epochs.
 - ``votes(x)`` is the number of counted ballots naming ``x``; ``support[x] = (votes(x), |E(x)|)``.
 - **Exclusion**: ``x`` not in ``X`` is excluded in ``e`` iff ``3 * votes(x) > 2 * |E(x)|`` — strictly
   more than two thirds of its eligible voters name it. Voters that sent nothing still count in
@@ -34,8 +40,10 @@ Assume honest voters never name an honest node. Then, for the ballots an agent r
 
 - **Safety**: ``f`` lying voters can exclude an honest node ``x`` only if they are more than two thirds
   of ``E(x)``. With ``N >= 3f + 1`` live nodes of which at most ``f`` lie, by induction over epochs no
-  honest node is ever excluded: ``|E(x)| >= N - 1 >= 3f`` so ``3 * votes(x) <= 3f < 2 * |E(x)|``. Lost
-  or late ballots only remove votes, so they can delay an exclusion but never cause one.
+  honest node is ever excluded: ``|E(x)| >= N - 1 >= 3f`` so ``3 * votes(x) <= 3f < 2 * |E(x)|``. A lost
+  or late ballot leaves the voter's previous ballot standing (for at most ``stand_epochs``) or removes
+  its vote: it can delay a decision by up to the refresh interval, and it cannot make an honest voter
+  name a node it never named while that node was faulty.
 - **Liveness**: if every honest voter in ``E(x)`` names ``x`` and the honest voters are more than two
   thirds of ``E(x)``, ``x`` is excluded whatever the others do (silent, lying, voting the opposite). With
   ``N >= 3f + 1`` and ``x`` one of the ``f`` faulty nodes this holds: at least ``2f + 1`` honest voters
@@ -50,7 +58,10 @@ Limits
   loss, ballots arriving after the epoch was closed or different liveliness views can make two agents'
   verdicts differ for an epoch. The rule converges when the inputs do.
 - Silent voters count against exclusion: if more than a third of ``E(x)`` are live but silent (e.g. a
-  frozen process until its liveliness lease expires), nobody can be excluded until they leave.
+  frozen process until its liveliness lease expires), nobody can be excluded until they leave. A voter
+  frozen with a standing ballot keeps voting it for up to ``stand_epochs``.
+- A voter's ballot that stops naming a repaired node may be lost: its earlier ballot naming the node then
+  stands until the voter's next ballot (the refresh interval), which delays re-admission by as much.
 - The guarantees are relative to the current eligible set: as nodes leave or are excluded it shrinks,
   and ``f`` liars become a larger fraction of it.
 - Nothing here authenticates voters. The shell must bind each ballot to its sender (``voter`` equal to
@@ -94,7 +105,11 @@ class VotingConfig:
     """Ballots are kept for the open epoch and this many epochs after it (>= 0); later ones are dropped.
     Absorbs small differences between the agents' epoch clocks."""
     max_ballots_per_epoch: int = 1024
-    """Most distinct voters kept for one epoch (>= 1); bounds memory against ballot floods."""
+    """Most distinct voters kept for one epoch (>= 1); bounds memory against ballot floods (and the number
+    of voters whose standing ballot is kept)."""
+    stand_epochs: int = 10
+    """A voter's latest ballot counts for it in up to this many later epochs in which it sent none (>= 0;
+    0: a ballot counts only in its own epoch)."""
 
     def __post_init__(self) -> None:
         if self.readmit_after < 1:
@@ -103,6 +118,8 @@ class VotingConfig:
             raise ValueError(f"future_epochs must be >= 0, got {self.future_epochs}")
         if self.max_ballots_per_epoch < 1:
             raise ValueError(f"max_ballots_per_epoch must be >= 1, got {self.max_ballots_per_epoch}")
+        if self.stand_epochs < 0:
+            raise ValueError(f"stand_epochs must be >= 0, got {self.stand_epochs}")
 
 
 @unique
@@ -120,9 +137,11 @@ class BallotDisposition(Enum):
     OVERFLOW = "overflow"
     """Dropped: its epoch already holds ``max_ballots_per_epoch`` voters."""
     SKIPPED = "skipped"
-    """Dropped at close: stored for an epoch that was jumped over and never closed."""
+    """Not counted: stored for an epoch that was jumped over and never closed (it stands for later epochs)."""
     COUNTED = "counted"
     """At close: the ballot counted."""
+    STANDING = "standing"
+    """At close: a voter without a ballot for the epoch voted with its latest earlier ballot."""
     NOT_LIVE = "not_live"
     """At close: ignored, its voter is not a live member."""
     EXCLUDED_VOTER = "excluded_voter"
@@ -219,9 +238,10 @@ class Tally:
     """Collects ballots per epoch and closes epochs with :func:`decide`, keeping the excluded set.
 
     Epochs are closed in increasing order. Ballots are kept for the open epoch (the next one to be
-    closed) and up to ``config.future_epochs`` after it; ballots for closed epochs are dropped as late.
-    The shell feeds every received ballot (its own included) to :meth:`add_ballot` and calls
-    :meth:`close_epoch` once per epoch with its current liveliness view.
+    closed) and up to ``config.future_epochs`` after it; ballots for closed epochs are late: they do not
+    count for their epoch, but one newer than the voter's standing ballot replaces it. The shell feeds
+    every received ballot (its own included) to :meth:`add_ballot` and calls :meth:`close_epoch` once per
+    epoch with its current liveliness view.
     """
 
     def __init__(self, config: VotingConfig | None = None, first_epoch: int = 0) -> None:
@@ -234,6 +254,8 @@ class Tally:
         self.config = config if config is not None else VotingConfig()
         self._open = first_epoch
         self._ballots: dict[int, dict[str, tuple[str, ...]]] = {}
+        self._standing: dict[str, tuple[int, tuple[str, ...]]] = {}
+        """Voter -> (epoch, names) of its latest ballot for a closed epoch."""
         self._excluded: frozenset[str] = frozenset()
         self._clean_runs: dict[str, int] = {}
         self._counters: dict[BallotDisposition, int] = dict.fromkeys(BallotDisposition, 0)
@@ -265,8 +287,21 @@ class Tally:
         return dict(self._counters)
 
     def ballots(self, epoch: int) -> dict[str, tuple[str, ...]]:
-        """Voter -> node ids named, for the ballots held for ``epoch`` (empty once it is closed)."""
-        return dict(self._ballots.get(epoch, {}))
+        """Voter -> node ids named, for the ballots that would count for ``epoch`` if it closed now: those
+        held for it and the standing ballots of the other voters (empty once it is closed)."""
+        if epoch < self._open:
+            return {}
+        held = dict(self._standing_for(epoch))
+        held.update(self._ballots.get(epoch, {}))
+        return held
+
+    def _standing_for(self, epoch: int) -> dict[str, tuple[str, ...]]:
+        limit = self.config.stand_epochs
+        return {
+            voter: names
+            for voter, (since, names) in self._standing.items()
+            if since < epoch and epoch - since <= limit
+        }
 
     def holds_ballots_from(self, epoch: int, voters: AbstractSet[str]) -> bool:
         """True when a ballot of every one of ``voters`` is held for ``epoch``."""
@@ -278,6 +313,9 @@ class Tally:
         epoch = ballot.epoch
         if epoch < self._open:
             disposition = BallotDisposition.LATE
+            standing = self._standing.get(ballot.voter)
+            if standing is None or standing[0] < epoch:
+                self._stand(ballot.voter, epoch, tuple(s.node for s in ballot.suspects))
         elif epoch > self._open + self.config.future_epochs:
             disposition = BallotDisposition.EARLY
         else:
@@ -293,11 +331,18 @@ class Tally:
         self._counters[disposition] += 1
         return disposition
 
+    def _stand(self, voter: str, epoch: int, names: tuple[str, ...]) -> None:
+        standing = self._standing
+        if voter not in standing and len(standing) >= self.config.max_ballots_per_epoch:
+            del standing[min(standing, key=lambda v: standing[v][0])]
+        standing[voter] = (epoch, names)
+
     def close_epoch(self, epoch: int, live_members: AbstractSet[str]) -> Verdict:
         """Decide ``epoch`` from the ballots held for it and the live members, and open the next epoch.
 
         Closing a later epoch than :attr:`open_epoch` jumps over the epochs in between: their ballots
-        are dropped (``SKIPPED``) and every excluded node's clean run restarts.
+        do not count for them (``SKIPPED``; they stand for the later epochs) and every excluded node's
+        clean run restarts.
 
         Raises:
             ValueError: ``epoch`` is earlier than :attr:`open_epoch` (already closed).
@@ -306,13 +351,17 @@ class Tally:
             raise ValueError(f"epoch {epoch} is already closed (open epoch is {self._open})")
         if epoch > self._open:
             for skipped in range(self._open, epoch):
-                self._counters[BallotDisposition.SKIPPED] += len(self._ballots.pop(skipped, {}))
+                dropped = self._ballots.pop(skipped, {})
+                self._counters[BallotDisposition.SKIPPED] += len(dropped)
+                for voter, names in dropped.items():  # still the voters' latest word
+                    self._stand(voter, skipped, names)
             self._clean_runs = dict.fromkeys(self._clean_runs, 0)
 
         held = self._ballots.pop(epoch, {})
+        standing = {v: names for v, names in self._standing_for(epoch).items() if v not in held}
         verdict = decide(
             epoch,
-            held,
+            {**standing, **held},
             live_members,
             self._excluded,
             self._clean_runs,
@@ -325,6 +374,9 @@ class Tally:
                 self._counters[BallotDisposition.EXCLUDED_VOTER] += 1
             else:
                 self._counters[BallotDisposition.NOT_LIVE] += 1
+        self._counters[BallotDisposition.STANDING] += sum(1 for v in standing if v in verdict.counted_voters)
+        for voter, names in held.items():
+            self._stand(voter, epoch, names)
 
         self._excluded = verdict.excluded
         self._clean_runs = dict(verdict.clean_runs)

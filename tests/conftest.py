@@ -1,4 +1,7 @@
-"""Shared fixtures: leak guards for Zenoh sessions and asyncio tasks, and a unique key prefix per test."""
+"""Shared fixtures: leak guards for Zenoh sessions and asyncio tasks, and a unique key prefix per test.
+
+The tests run numpy's BLAS with one thread, as the command line does (:func:`agent.cli.limit_blas_threads`):
+the real-time swarm tests need the second core for Zenoh's threads."""
 
 from __future__ import annotations
 
@@ -8,6 +11,10 @@ import threading
 import uuid
 
 import pytest
+
+from agent.cli import limit_blas_threads
+
+limit_blas_threads()
 
 _opened: dict[int, object] = {}
 _lock = threading.Lock()

@@ -21,6 +21,7 @@ from agent.core import (
 from agent.estimation import EstimatorConfig, aligned_errors
 from agent.estimation.temporal import EvidenceConfig
 from agent.tracker import FrameConfig
+from agent.voting import VotingConfig
 from protocol.codec import MAX_PAYLOAD_BYTES, decode, encode
 from protocol.keys import SwarmKeys
 from protocol.messages import AgentState, Ballot, Measurement, RangeReport, Suspect
@@ -178,18 +179,37 @@ def test_a_node_named_by_more_than_two_thirds_should_be_excluded_and_readmitted_
     actions = run_until(core, 0.2 + 0.095)
     verdicts = [a for a in actions if isinstance(a, VerdictReached)]
     own = [a for a in actions if isinstance(a, PublishBallot)]
-    assert [b.ballot.epoch for b in own] == [0, 1, 2]
-    assert all(b.ballot.suspects == () for b in own)
+    assert [b.ballot.epoch for b in own] == [0]  # naming nobody, unchanged: not published again yet
+    assert own[0].ballot.suspects == () and core.counters["tx.ballots_unchanged"] == 2
     by_epoch = {v.verdict.epoch: v.verdict for v in verdicts}
     assert by_epoch[0].excluded == frozenset()
     assert by_epoch[1].newly_excluded == frozenset({"4"})
     assert core.excluded == frozenset({"4"})
-    # epochs 3..5 clean (nobody names "4"): re-admitted at the end of the third clean epoch
+    # epoch 3: the five stop naming "4" and send nothing after (their empty ballots stand): re-admitted at
+    # the end of the third clean epoch
+    for voter in ("2", "3", "5", "6", "7"):
+        core.on_ballot(ballot_bytes(voter, 3), KEYS.ballot(voter), 0.3)
     actions = run_until(core, 0.5 + 0.095)
     readmitted = [a.verdict.epoch for a in actions if isinstance(a, VerdictReached) and a.verdict.readmitted]
     assert readmitted == [5]
     assert core.excluded == frozenset()
     assert core.state(0.6).excluded == ()
+
+
+def test_an_unchanged_ballot_should_be_published_again_after_the_refresh_interval():
+    core = make_core("1", config=AgentConfig(frame=CONFIG.frame, ballot_refresh_epochs=4))
+    join_all(core)
+    own = [a for a in run_until(core, 1.0 + 0.095) if isinstance(a, PublishBallot)]
+    assert [b.ballot.epoch for b in own] == [0, 4, 8]
+    assert core.counters["tx.ballots"] == 3 and core.counters["tx.ballots_unchanged"] == 8
+    every = make_core("1", config=AgentConfig(frame=CONFIG.frame, ballot_refresh_epochs=1))
+    assert len([a for a in run_until(every, 1.0 + 0.095) if isinstance(a, PublishBallot)]) == 11
+
+
+@pytest.mark.parametrize("refresh", [0, True, 12])
+def test_a_refresh_interval_the_standing_ballots_cannot_cover_should_be_refused(refresh):
+    with pytest.raises(AgentConfigError, match="ballot_refresh_epochs"):
+        AgentConfig(ballot_refresh_epochs=refresh, voting=VotingConfig(stand_epochs=10))
 
 
 def test_a_lying_voter_should_not_exclude_an_honest_node():

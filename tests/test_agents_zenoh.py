@@ -217,7 +217,8 @@ async def test_agents_sharing_one_session_should_hear_each_other_and_answer_quer
     assert swarm.decisions == []
     for node, c in counters.items():
         assert c["members.joined"] == 5, (node, c)
-        assert c["rx.ranges"] >= 5 * 15 and c["rx.ballots"] >= 5 * 15, (node, c)
+        # a ballot from each peer at least every ballot_refresh_epochs (5) epochs
+        assert c["rx.ranges"] >= 5 * 15 and c["rx.ballots"] >= 5 * 3, (node, c)
         assert "rx.self" not in c, (node, c)  # the shared subscription never hands an agent its own messages
         assert not [k for k in c if k.startswith("invalid.")], (node, c)
 
@@ -256,7 +257,7 @@ async def test_nominal_run_should_exclude_nobody_and_survive_malformed_messages_
         assert c["invalid.not_msgpack"] >= 30, (node, c)
         assert c["invalid.oversize"] >= 30, (node, c)
         assert c["invalid.key_mismatch"] >= 30, (node, c)
-        assert c["ballots.counted"] >= 8 * 40, (node, c)
+        assert c["ballots.counted"] + c["ballots.standing"] >= 8 * 40, (node, c)
 
 
 async def test_an_excluded_liar_should_not_get_an_honest_node_excluded(key_prefix):

@@ -166,7 +166,7 @@ def test_ballots_from_non_members_should_be_ignored() -> None:
 
 
 def test_ballots_for_other_epochs_should_be_ignored_and_counted() -> None:
-    tally = Tally(VotingConfig(future_epochs=1), first_epoch=5)
+    tally = Tally(VotingConfig(future_epochs=1, stand_epochs=0), first_epoch=5)
     assert tally.add_ballot(ballot("1", 4, "3")) is D.LATE
     assert tally.add_ballot(ballot("2", 7, "3")) is D.EARLY
     assert tally.add_ballot(ballot("2", 6, "3")) is D.ACCEPTED  # held for the next epoch
@@ -219,13 +219,60 @@ def test_a_node_leaving_should_not_count_as_a_voter_in_the_tally() -> None:
     assert tally.counters[D.NOT_LIVE] == 1
 
 
+def test_a_voters_ballot_should_stand_for_the_following_epochs_until_replaced_or_too_old() -> None:
+    live = nodes(4)
+    tally = Tally(VotingConfig(stand_epochs=3))
+    first = run_epoch(tally, 0, {"1": ["4"], "2": ["4"], "3": ["4"]}, live)
+    assert first.newly_excluded == frozenset({"4"})
+    for epoch in (1, 2, 3):  # nobody sends: the ballots of epoch 0 stand
+        verdict = run_epoch(tally, epoch, {}, live)
+        assert verdict.support["4"] == (3, 3) and verdict.clean_runs == {"4": 0}
+    assert tally.counters[D.STANDING] == 9
+    assert run_epoch(tally, 4, {}, live).clean_runs == {"4": 1}  # 4 epochs old: no longer counted
+    assert tally.ballots(5) == {}
+    run_epoch(tally, 5, {"1": ["4"], "2": []}, live)  # "2" withdraws; its empty ballot stands as well
+    support = run_epoch(tally, 6, {}, live).support["4"]
+    assert support == (1, 3)
+    assert tally.ballots(7) == {"1": ("4",), "2": ()}
+
+
+def test_a_late_ballot_should_not_count_for_its_epoch_but_stand_for_the_next() -> None:
+    live = nodes(4)
+    tally = Tally(VotingConfig(stand_epochs=2))
+    run_epoch(tally, 0, {"1": ["4"], "2": ["4"]}, live)
+    assert tally.add_ballot(ballot("3", 0, "4")) is D.LATE
+    assert tally.add_ballot(ballot("1", 0)) is D.LATE  # not newer than the standing one: ignored
+    verdict = run_epoch(tally, 1, {}, live)
+    assert verdict.support["4"] == (3, 3) and verdict.newly_excluded == frozenset({"4"})
+    assert tally.add_ballot(ballot("2", 9, "1")) is D.EARLY  # too far ahead: never stands
+    assert "2" in run_epoch(tally, 2, {}, live).counted_voters
+    assert tally.ballots(3) == {}  # every ballot is from epoch 0, three epochs before
+
+
+def test_ballots_of_a_skipped_epoch_should_stand_for_the_next_one() -> None:
+    live = nodes(4)
+    tally = Tally(VotingConfig(stand_epochs=2, future_epochs=2))
+    for voter in ("1", "2", "3"):
+        assert tally.add_ballot(ballot(voter, 1, "4")) is D.ACCEPTED  # held for epoch 1
+    verdict = tally.close_epoch(2, set(live))  # epochs 0 and 1 jumped over
+    assert tally.counters[D.SKIPPED] == 3 and tally.counters[D.STANDING] == 3
+    assert verdict.newly_excluded == frozenset({"4"})
+
+
+def test_standing_ballots_should_be_kept_for_a_bounded_number_of_voters() -> None:
+    tally = Tally(VotingConfig(max_ballots_per_epoch=3))
+    for epoch, voter in enumerate(("1", "2", "3", "4")):
+        run_epoch(tally, epoch, {voter: ["9"]}, nodes(9))
+    assert tally.ballots(4) == {"2": ("9",), "3": ("9",), "4": ("9",)}  # the oldest was dropped
+
+
 # ---------------------------------------------------------------------------------------------------
 # Re-admission
 
 
 def test_re_admission_should_follow_the_configured_clean_epochs_and_not_before() -> None:
     live = nodes(7)
-    tally = Tally(VotingConfig(readmit_after=3))
+    tally = Tally(VotingConfig(readmit_after=3, stand_epochs=0))
     run_epoch(tally, 0, {v: ["7"] for v in nodes(6)}, live)
     for epoch, run in ((1, 1), (2, 2)):
         verdict = run_epoch(tally, epoch, {"1": ["7"], "2": ["7"]}, live)  # 2 of 6: at most one third
@@ -238,7 +285,7 @@ def test_re_admission_should_follow_the_configured_clean_epochs_and_not_before()
 
 def test_support_above_one_third_should_restart_the_clean_run() -> None:
     live = nodes(7)
-    tally = Tally(VotingConfig(readmit_after=2))
+    tally = Tally(VotingConfig(readmit_after=2, stand_epochs=0))
     run_epoch(tally, 0, {v: ["7"] for v in nodes(6)}, live)
     assert run_epoch(tally, 1, {}, live).clean_runs == {"7": 1}
     middle = run_epoch(tally, 2, {v: ["7"] for v in nodes(3)}, live)  # 3 of 6: not clean, not exclusion
@@ -249,7 +296,7 @@ def test_support_above_one_third_should_restart_the_clean_run() -> None:
 
 def test_a_gap_in_closed_epochs_should_restart_the_clean_run_and_drop_skipped_ballots() -> None:
     live = nodes(4)
-    tally = Tally(VotingConfig(readmit_after=2, future_epochs=3))
+    tally = Tally(VotingConfig(readmit_after=2, future_epochs=3, stand_epochs=0))
     run_epoch(tally, 0, {v: ["4"] for v in nodes(3)}, live)
     assert run_epoch(tally, 1, {}, live).clean_runs == {"4": 1}
     tally.add_ballot(ballot("1", 2, "4"))
@@ -285,7 +332,8 @@ def test_decisions_in_one_epoch_should_use_the_excluded_set_from_before() -> Non
 
 
 @pytest.mark.parametrize(
-    "kwargs", [{"readmit_after": 0}, {"future_epochs": -1}, {"max_ballots_per_epoch": 0}]
+    "kwargs",
+    [{"readmit_after": 0}, {"future_epochs": -1}, {"max_ballots_per_epoch": 0}, {"stand_epochs": -1}],
 )
 def test_voting_config_should_reject_bad_values(kwargs: dict) -> None:
     with pytest.raises(ValueError):

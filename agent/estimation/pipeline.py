@@ -119,15 +119,14 @@ class Estimate:
 
     def position_map(self) -> dict[str, tuple[float, float]]:
         """Placed nodes only, as plain tuples."""
-        return {
-            node: (float(p[0]), float(p[1]))
-            for node, p in zip(self.ids, self.positions, strict=True)
-            if np.isfinite(p).all()
-        }
+        placed = np.isfinite(self.positions).all(axis=1).tolist()
+        xy = self.positions[:, :2].tolist()
+        return {node: (p[0], p[1]) for node, p, ok in zip(self.ids, xy, placed, strict=True) if ok}
 
     def score_map(self) -> dict[str, float]:
         """Finite scores by node id."""
-        return {node: float(s) for node, s in zip(self.ids, self.scores, strict=True) if np.isfinite(s)}
+        finite = np.isfinite(self.scores).tolist()
+        return {node: s for node, s, ok in zip(self.ids, self.scores.tolist(), finite, strict=True) if ok}
 
 
 def check_distances(dist: np.ndarray, ids: Sequence[str]) -> np.ndarray:
