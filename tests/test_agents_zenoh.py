@@ -367,10 +367,14 @@ async def test_shared_session_should_hand_each_sample_to_every_subscriber_but_it
         await asyncio.sleep(0.05)
         assert got["1"] == [(keys.ranges("3"), b"three")]  # not its own report
         assert got["2"] == [(keys.ranges("1"), b"one"), (keys.ranges("3"), b"three")]
+        bus.deliver(keys.ranges("2"), b"local")  # an agent here publishing: handed over directly
+        bus.deliver(keys.ballot("3"), b"ballot")  # nobody subscribed to ballots
+        assert got["1"][-1] == (keys.ranges("2"), b"local") and got["2"][-1] == (keys.ranges("3"), b"three")
+        assert len(got["1"]) == 2
         stops[0]()
         session.put(keys.ranges("3"), b"again")
         await wait_until(lambda: len(got["2"]) == 3)
-        assert len(got["1"]) == 1
+        assert len(got["1"]) == 2
         stops[1]()
         stops[1]()  # idempotent
         assert bus._routes == {}
