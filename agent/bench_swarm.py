@@ -1,18 +1,27 @@
 """``uwb-swarm bench swarm``: N agents over Zenoh on loopback, in one process or in several.
 
-For N = 8, 16, 32 (``--sizes``) the paper-like scenario (grown to N robots) runs for ``--frames / 10``
-seconds (at least 10) at 10 Hz in four ways: with every agent computing every frame itself (``own``: what
-each robot spends on its own CPU; on one machine all N share its cores, so large N cannot keep up) or with
-identical frames computed once and shared among the agents of a process (``shared``:
-:class:`agent.swarm.SharedFrames`), each with every agent in this process (``procs`` 1:
-:class:`agent.swarm.Swarm`) or split over two worker processes (:class:`agent.swarm_processes.ProcessSwarm`;
-each builds the same world and feeds its own agents). Shared frames are also measured with the agents of a
-process sharing one Zenoh session (``sess`` proc) instead of one session each, and for 32 agents and more
-at 5 Hz (frames and ranging rounds). Reported per run: per-agent frame compute time (median and p99
-over all agents' frames), frames missed and the frame rate the agents kept, the share of own measurements
-refused as stale (the world fell behind), CPU use (process time of every process over wall time, and per
-core), frames from a fault's onset to swarm-wide exclusion (median over the onsets the swarm agreed on, and
-how many it agreed on), and messages and bytes per second sent and received per agent.
+For N = 8, 16, 32 (``--sizes``) the paper-like scenario (grown to N robots; one moving node at a time has a
+reply-timing bias of 0.3-1.5 m, half of the time) runs for ``--frames / 10`` seconds (at least 30, for a
+few fault onsets per run) at 10 Hz:
+
+- ``shared``, ``sess`` proc, ``procs`` 1: every agent in this process (:class:`agent.swarm.Swarm`), sharing
+  one Zenoh session, identical frames computed once for all of them (:class:`agent.swarm.SharedFrames`)
+  and each payload decoded once (:class:`protocol.codec.DecodeMemo`): what one machine needs to simulate
+  the swarm;
+- ``own``, ``sess`` agent: every agent with its own session, computing every frame and decoding every
+  message itself: the frame compute time is what each robot spends on its own CPU (on one machine all N
+  share its cores, so large N cannot keep up);
+- ``shared`` over two worker processes (:class:`agent.swarm_processes.ProcessSwarm`; each builds the same
+  world and feeds its own agents; traffic between them crosses loopback TCP);
+- for 32 agents and more, ``shared`` at 5 Hz (frames and ranging rounds) in one and in two processes.
+
+Reported per run: per-agent frame compute time (median and p99 over all agents' frames), frames missed and
+the frame rate the agents kept, the share of own measurements refused as stale (the world fell behind), CPU
+use (process time of every process over wall time, and per core), frames from a fault's onset to
+swarm-wide exclusion (how many onsets the swarm agreed on, the median over those, and the same for the
+detectable onsets only: :data:`agent.swarm.DETECTABLE_SIGMA`; onsets in the last :data:`ONSET_MARGIN_S` of a
+run are left out), and messages and bytes per second sent and
+received per agent.
 """
 
 from __future__ import annotations
@@ -32,6 +41,9 @@ ESTIMATION_DEFAULT_SIZES = "4,8,16,32,64"
 SWARM_SIZES = (8, 16, 32)
 PROCESSES = (1, 2)
 """Worker processes of each configuration (1: every agent in this process)."""
+ONSET_MARGIN_S = 2.0
+"""Onsets this close to the end of a run are left out of the latency figures (too little of the fault is
+run to judge it)."""
 SLOW_RATE_HZ = 5.0
 """The frame (and ranging round) rate also measured, with shared frames, for swarms of 32 and more."""
 
@@ -75,6 +87,12 @@ class SwarmBenchRow:
     """Median frames from onset to swarm-wide exclusion, over the agreed onsets."""
     latency_s: float | None
     """Median seconds from onset to swarm-wide exclusion."""
+    detectable: int
+    """Onsets whose fault is detectable (:attr:`agent.swarm.OnsetOutcome.detectable`)."""
+    detectable_agreed: int
+    """Detectable onsets the swarm agreed on."""
+    detectable_latency_frames: float | None
+    """Median frames from onset to swarm-wide exclusion, over the agreed detectable onsets."""
     tx_msgs: float
     """Messages published per second per agent."""
     tx_bytes: float
@@ -134,12 +152,15 @@ async def run_one(
         await swarm.run()
         times_by_agent = swarm.agent_frame_times()
         counters = list(swarm.agent_counters().values())
-        outcomes = swarm.outcomes()
+        end = swarm.t_end if swarm.t_end is not None else float("inf")
+        outcomes = [o for o in swarm.outcomes() if end - o.onset.t >= ONSET_MARGIN_S]
         wall, cpu = swarm.wall_s, swarm.cpu_s
     times = np.concatenate([np.asarray(t, dtype=float) for t in times_by_agent.values()] or [np.zeros(0)])
     frames = sum(c.get("frames", 0) for c in counters)
     missed = sum(c.get("frames.missed", 0) for c in counters)
     agreed = [o for o in outcomes if o.latency_frames is not None]
+    detectable = [o for o in outcomes if o.detectable]
+    detectable_agreed = [o for o in detectable if o.latency_frames is not None]
     per_agent = max(len(counters), 1) * max(wall, 1e-9)
     tx = sum(c.get("tx.ranges", 0) + c.get("tx.ballots", 0) for c in counters)
     rx = sum(c.get("rx.ranges", 0) + c.get("rx.ballots", 0) + c.get("rx.self", 0) for c in counters)
@@ -164,6 +185,11 @@ async def run_one(
         agreed=len(agreed),
         latency_frames=statistics.median(o.latency_frames for o in agreed) if agreed else None,
         latency_s=statistics.median(o.latency_s for o in agreed) if agreed else None,
+        detectable=len(detectable),
+        detectable_agreed=len(detectable_agreed),
+        detectable_latency_frames=(
+            statistics.median(o.latency_frames for o in detectable_agreed) if detectable_agreed else None
+        ),
         tx_msgs=tx / per_agent,
         tx_bytes=sum(c.get("tx.bytes", 0) for c in counters) / per_agent,
         rx_msgs=rx / per_agent,
@@ -175,41 +201,36 @@ def format_rows(rows: list[SwarmBenchRow]) -> str:
     head = (
         f"{'N':>3} {'mode':>6} {'procs':>5} {'sess':>5} {'rate':>4} {'frame med ms':>12} {'p99 ms':>7} "
         f"{'missed %':>8} {'Hz':>5} {'stale %':>7} {'cores':>5} {'cpu %':>5} {'agreed':>7} "
-        f"{'lat frames':>10} {'lat s':>5} {'tx msg/s':>8} {'tx B/s':>7} {'rx msg/s':>8}"
+        f"{'lat frames':>10} {'lat s':>5} {'det agreed':>10} {'det frames':>10} "
+        f"{'tx msg/s':>8} {'tx B/s':>7} {'rx msg/s':>8}"
     )
     lines = [head]
     for r in rows:
         lat_f = f"{r.latency_frames:g}" if r.latency_frames is not None else "-"
         lat_s = f"{r.latency_s:.2f}" if r.latency_s is not None else "-"
+        det_f = f"{r.detectable_latency_frames:g}" if r.detectable_latency_frames is not None else "-"
         lines.append(
             f"{r.n:>3} {r.mode:>6} {r.processes:>5} {r.session:>5} {r.rate_hz:>4g} "
             f"{r.frame_median_ms:>12.2f} {r.frame_p99_ms:>7.1f} {r.missed_pct:>8.1f} {r.frame_hz:>5.1f} "
             f"{r.stale_pct:>7.1f} {r.cpu_cores:>5.2f} {r.cpu_pct:>5.0f} {f'{r.agreed}/{r.onsets}':>7} "
-            f"{lat_f:>10} {lat_s:>5} {r.tx_msgs:>8.1f} {r.tx_bytes:>7.0f} {r.rx_msgs:>8.1f}"
+            f"{lat_f:>10} {lat_s:>5} {f'{r.detectable_agreed}/{r.detectable}':>10} {det_f:>10} "
+            f"{r.tx_msgs:>8.1f} {r.tx_bytes:>7.0f} {r.rx_msgs:>8.1f}"
         )
     return "\n".join(lines)
 
 
 def configurations(sizes: tuple[int, ...]) -> list[tuple[int, str, int, float, bool]]:
-    """``(n, mode, processes, rate_hz, share_session)`` of every run: own and shared frames in one process
-    and in :data:`PROCESSES`, one session per agent, at 10 Hz; shared frames with one session per process;
-    for 32 agents and more also shared frames at :data:`SLOW_RATE_HZ`, both ways."""
-    runs = [(n, mode, p, 10.0, False) for n in sizes for p in PROCESSES for mode in ("own", "shared")]
-    runs += [(n, "shared", p, 10.0, True) for n in sizes for p in PROCESSES]
-    runs += [
-        (n, "shared", p, SLOW_RATE_HZ, sess)
-        for n in sizes
-        if n >= 32
-        for p in PROCESSES
-        for sess in (False, True)
-    ]
-    return sorted(runs, key=lambda r: (r[0], -r[3], r[4], r[2]))
+    """``(n, mode, processes, rate_hz, share_session)`` of every run (see the module docstring)."""
+    runs = [(n, "shared", p, 10.0, True) for n in sizes for p in PROCESSES]
+    runs += [(n, "own", 1, 10.0, False) for n in sizes]
+    runs += [(n, "shared", p, SLOW_RATE_HZ, True) for n in sizes if n >= 32 for p in PROCESSES]
+    return sorted(runs, key=lambda r: (r[0], r[1] == "own", -r[3], r[2]))
 
 
 def main(args: argparse.Namespace) -> int:
     """Run the benchmark and print its table."""
     sizes = _sizes(args)
-    duration = max(10.0, float(getattr(args, "frames", 100)) / 10.0)
+    duration = max(30.0, float(getattr(args, "frames", 100)) / 10.0)
 
     async def run_all() -> list[SwarmBenchRow]:
         rows = []

@@ -47,7 +47,14 @@ import numpy as np
 import zenoh
 
 from agent.core import AgentConfig, FrameDone, SharedEstimates, VerdictReached, frame_key
-from agent.estimation import Estimate, EstimationError, EstimatorConfig, aligned_errors, estimate
+from agent.estimation import (
+    Estimate,
+    EstimationError,
+    EstimatorConfig,
+    aligned_errors,
+    estimate,
+    fault_observability,
+)
 from agent.node import Agent, SharedSession
 from agent.sources import MonotonicClock, SimulatedWorld
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
@@ -110,6 +117,39 @@ class OnsetOutcome:
     exclude the node: 1 means the first frame after the onset already carried the decision."""
     readmit_s: float | None
     """Time from the fault's end until every honest agent re-admitted the node (None: not observed)."""
+    observability: float = math.nan
+    """How visible the fault is in the ranges, in sigma: :func:`onset_observability` (NaN when unknown)."""
+
+    @property
+    def detectable(self) -> bool:
+        """The fault leaves at least :data:`DETECTABLE_SIGMA` of residual after a fault-free fit."""
+        return self.observability >= DETECTABLE_SIGMA
+
+
+DETECTABLE_SIGMA = 15.0
+"""An onset counts as detectable when the fault leaves at least this many sigma of residual after a
+fault-free fit of the true, noise-free ranges over the first 0.4 s of the fault
+(:func:`onset_observability`): below it some fault-free geometry explains the biased ranges almost as well
+(a node at the edge of the swarm moved outward), and no estimator can tell from one frame."""
+
+
+def onset_observability(
+    world, t: float, node: str, bias_m: float, sigma: float, span_s: float = 0.4, samples: int = 3
+) -> float:
+    """The smallest :func:`agent.estimation.fault_observability` of a ``bias_m`` bias on ``node`` over the
+    true positions of ``world`` at ``samples`` times in ``[t, t + span_s]`` (world time), in sigma."""
+    ids = list(world.ids)
+    k = ids.index(node)
+    worst = math.inf
+    for dt in np.linspace(0.0, span_s, samples):
+        p = world.positions(t + float(dt))
+        xy = np.array([np.asarray(p[i])[:2] for i in ids])
+        ranges = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+        ranges[k, :] += bias_m
+        ranges[:, k] += bias_m
+        ranges[k, k] = 0.0
+        worst = min(worst, fault_observability(xy, ranges, sigma))
+    return worst
 
 
 @dataclass
@@ -376,7 +416,14 @@ class SwarmRun:
                 if self.t_end is not None and onset.end < self.t_end:
                     back = self._all_by(voters, onset.node, onset.end, self.t_end + 1.0, excluded=False)
                     readmit = None if back is None else back.t - onset.end
-            results.append(OnsetOutcome(onset, lat, frames, readmit))
+            seen = (
+                onset_observability(
+                    self.built.world, self._world_time(onset.t), onset.node, onset.bias_m, self.scenario.sigma
+                )
+                if onset.bias_m
+                else math.nan
+            )
+            results.append(OnsetOutcome(onset, lat, frames, readmit, seen))
         return results
 
     def _all_by(

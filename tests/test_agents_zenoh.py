@@ -11,10 +11,10 @@ import pytest
 import zenoh
 
 from agent.core import AgentConfig
-from agent.estimation import EstimatorConfig, fault_observability
+from agent.estimation import EstimatorConfig
 from agent.node import SharedSession, _Receiver
 from agent.query import query_states, wait_for_peers
-from agent.swarm import Swarm
+from agent.swarm import DETECTABLE_SIGMA, Swarm, onset_observability
 from agent.tracker import FrameConfig
 from agent.zenoh_config import ZenohOptions, build_config, close_session, open_session
 from firmware.faults import ReplyTimingFault
@@ -29,22 +29,10 @@ pytestmark = pytest.mark.flaky(reruns=2, reruns_delay=1)
 SIGMA = 0.07
 BIAS_M = 1.2
 CONFIG = AgentConfig(frame=FrameConfig(estimator=EstimatorConfig(sigma=SIGMA)))
-DETECTABLE_SIGMA = 15.0
-"""An onset counts as detectable when the fault leaves at least this many sigma of residual after a
-fault-free fit of the true, noise-free ranges (:func:`agent.estimation.fault_observability`) over the
-first 0.4 s of the fault."""
 
 
 def observability(world, t: float, node: str, bias: float = BIAS_M) -> float:
-    ids = world.ids
-    p = world.positions(t)
-    xy = np.array([p[i][:2] for i in ids])
-    ranges = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
-    k = ids.index(node)
-    ranges[k, :] += bias
-    ranges[:, k] += bias
-    ranges[k, k] = 0.0
-    return fault_observability(xy, ranges, SIGMA)
+    return onset_observability(world, t, node, bias, SIGMA, span_s=0.0, samples=1)
 
 
 def most_observable(
