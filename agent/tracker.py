@@ -87,7 +87,9 @@ class FrameEstimator:
         self._evidence = evidence if evidence is not None else frame_evidence
         self.table = RangeTable()
         self._previous: dict[str, np.ndarray] = {}
+        self._last: Estimate | None = None
         self.detector = EvidenceDetector(config.evidence) if config.evidence is not None else None
+        self._derived: tuple[FrameConfig, EstimatorConfig] | None = None
 
     def add(self, measurements: Iterable[RangeMeasurement]) -> None:
         """Record measurements; unusable ranges are refused and counted by the range table."""
@@ -96,7 +98,26 @@ class FrameEstimator:
     def forget(self, node: str) -> None:
         """Drop everything held about ``node`` (it left the swarm): its ranges and its last position."""
         self.table.forget(node)
-        self._previous.pop(node, None)
+        self._positions().pop(node, None)
+
+    def _positions(self) -> dict[str, np.ndarray]:
+        """The previous frame's placed positions by id (:func:`placed_positions`, derived from its result
+        when first needed)."""
+        if self._last is not None:
+            self._previous = placed_positions(self._last)
+            self._last = None
+        return self._previous
+
+    def _warm_start(self, ids: tuple[str, ...]) -> np.ndarray | None:
+        """:func:`warm_start` from the previous frame; for the same ids in the same order (the usual case),
+        straight from its positions."""
+        last = self._last
+        if last is None or not ids or last.ids != ids:
+            return warm_start(self._positions(), ids)
+        positions = last.positions
+        if not np.isfinite(positions).all():
+            return None  # a node was not placed: no warm start
+        return None if np.abs(positions).max() > MAX_COORDINATE_M else np.array(positions)
 
     def frame(self, now: float, ids: Sequence[str] | None = None, exclude: Sequence[str] = ()) -> Estimate:
         """Estimate the frame ending at ``now`` for ``ids`` (default: every node seen so far).
@@ -108,23 +129,32 @@ class FrameEstimator:
             ids = sorted(self.table.nodes, key=natural_key)
         ids = tuple(ids)
         dist = self.table.snapshot(now, self.config.max_age_s, ids)
-        init = warm_start(self._previous, ids)
+        init = self._warm_start(ids)
         if self.detector is None:
             result = self._estimate(dist, ids, self.config.estimator, init, tuple(exclude))
         else:
             result = self._frame_with_evidence(now, dist, ids, init, exclude)
-        self._previous = placed_positions(result)
+        self._last = result
         self.table.prune(now, self.config.max_age_s)
         return result
+
+    def _evidence_estimator_config(self) -> EstimatorConfig:
+        """The estimator configuration of a frame with evidence: the per-frame exclusions switched off (or
+        left to the strong one-frame test). Derived once per configuration: the same object every frame
+        compares at once in a shared estimator's memo key."""
+        if self._derived is None or self._derived[0] is not self.config:
+            strong = self.config.strong_false_alarm
+            if strong is None:
+                derived = replace(self.config.estimator, max_exclusions=0)
+            else:
+                derived = replace(self.config.estimator, false_alarm=strong)
+            self._derived = (self.config, derived)
+        return self._derived[1]
 
     def _frame_with_evidence(self, now, dist, ids, init, exclude) -> Estimate:
         detector = self.detector
         assert detector is not None
-        strong = self.config.strong_false_alarm
-        if strong is None:
-            config = replace(self.config.estimator, max_exclusions=0)
-        else:
-            config = replace(self.config.estimator, false_alarm=strong)
+        config = self._evidence_estimator_config()
         alarmed = [node for node in detector.alarmed if node in ids]
         outside = [node for node in dict.fromkeys(exclude) if node not in alarmed]
         if self.config.repair and alarmed and len(ids) >= 3:
@@ -142,7 +172,7 @@ class FrameEstimator:
         if len(ids) < 3 or not sigma > 0:
             return result
         evidence = self._evidence(
-            check_distances(dist, ids),
+            dist,
             ids,
             result.positions,
             result.offset,
@@ -166,7 +196,10 @@ class FrameEstimator:
         links = tuple(sorted({*result.links, *out.links}))
         links = tuple(link for link in links if not set(link) & set(excluded))
         scores = np.array(
-            [out.scores.get(node, float(s)) for node, s in zip(ids, result.scores, strict=True)]
+            [
+                out.scores.get(node, s)
+                for node, s in zip(ids, np.asarray(result.scores, dtype=float).tolist(), strict=True)
+            ]
         )
         return replace(result, excluded=excluded, biases=biases, links=links, scores=scores)
 

@@ -62,10 +62,13 @@ from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
+from itertools import accumulate
+from operator import itemgetter
 
 import numpy as np
 
 from .errors import EstimationError
+from .pipeline import check_distances
 from .refine import Loss, fit
 
 __all__ = [
@@ -201,6 +204,12 @@ class FrameEvidence:
     """Range noise in metres."""
     ranges: dict[tuple[str, str], float] = field(default_factory=dict)
     """Measured range of every link of the frame (alarmed nodes' too), metres, keyed by ordered id pair."""
+    memo: dict[tuple, object] = field(default_factory=dict, init=False, compare=False, repr=False)
+    """What detectors computed from this frame, for the other detectors handed the same object (agents of
+    one process sharing their frame evidence): each entry is keyed by everything it depends on (the
+    detector's link histories by value, a node's evidence objects by identity, the frame time and the
+    configuration), so a detector in the same state takes the result instead of computing it again.
+    At most :data:`MEMO_SIZE` entries."""
 
 
 def _pair_key(a: str, b: str) -> tuple[str, str]:
@@ -222,7 +231,8 @@ def frame_evidence(
     """One frame's evidence.
 
     Args:
-        dist: (N, N) measured ranges in metres, symmetric, NaN where missing.
+        dist: (N, N) measured ranges in metres, NaN where missing (validated and symmetrised here, as by
+            :func:`agent.estimation.pipeline.check_distances`).
         ids: N node ids.
         positions: (N, 2) positions to start from (e.g. the frame's estimate); NaN for unplaced nodes.
         offset: common range offset in metres (subtracted; re-estimated when ``estimate_offset``).
@@ -234,7 +244,8 @@ def frame_evidence(
             removes the offset direction).
 
     Raises:
-        EstimationError: shapes do not match or sigma is not positive.
+        EstimationError: shapes do not match, sigma is not positive, or the ranges are unusable (negative or
+            infinite; duplicate ids).
     """
     ids = tuple(ids)
     n = len(ids)
@@ -246,6 +257,7 @@ def frame_evidence(
         )
     if not (math.isfinite(sigma) and sigma > 0):
         raise EstimationError(f"frame_evidence: sigma must be positive, got {sigma!r}")
+    dist = check_distances(dist, ids)
     alarmed = set(alarmed)
     bias_start = dict(bias_start or {})
     placed = np.isfinite(positions).all(1)
@@ -457,12 +469,29 @@ def node_link_llr_batch(
     Returns:
         ``(llr (B,), bias (B,), links)`` with ``links`` one index tuple per row.
     """
+    llr, bias, sizes, picks = _node_link_llr(score, info, sigma, link_tolerance)
+    if not len(sizes):
+        return llr, bias, [()] * len(llr)
+    subsets = _subsets(score.shape[1], max(0, min(link_tolerance, score.shape[1] - 3)))
+    links = [
+        tuple(int(i) for i in subsets[size][q]) if size else ()
+        for size, q in zip(sizes.tolist(), picks.tolist(), strict=True)
+    ]
+    return llr, bias, links
+
+
+def _node_link_llr(
+    score: np.ndarray, info: np.ndarray, sigma: float, link_tolerance: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`node_link_llr_batch` with the best link-only set of each row as ``(size, index)`` into
+    :func:`_subsets` (size 0: no link beats the empty set); empty size and index arrays when m < 3."""
     b_count, m = score.shape
     k = max(0, min(link_tolerance, m - 3))
     if m < 3:
-        return np.zeros(b_count), np.zeros(b_count), [()] * b_count
+        return np.zeros(b_count), np.zeros(b_count), np.zeros(0, int), np.zeros(0, int)
     best_links = np.zeros(b_count)
-    best_set: list[tuple[int, ...]] = [()] * b_count
+    best_size = np.zeros(b_count, int)
+    best_pick = np.zeros(b_count, int)
     best_node = np.full(b_count, -np.inf)
     best_bias = np.zeros(b_count)
     rows = np.arange(b_count)
@@ -497,14 +526,102 @@ def node_link_llr_batch(
             lv, _ = _quadratic(s_all[:, 1:], f_all[:, 1:, 1:])
             lv = lv.reshape(b_count, count)
             ql = np.argmax(lv, axis=1)
-            for r in np.nonzero(lv[rows, ql] > best_links)[0]:
-                best_links[r] = lv[r, ql[r]]
-                best_set[r] = tuple(int(i) for i in subset[ql[r]])
+            top = lv[rows, ql]
+            better = top > best_links
+            best_links = np.where(better, top, best_links)
+            best_size[better] = size
+            best_pick[better] = ql[better]
     llr = np.maximum(0.0, best_node - best_links) / (2.0 * sigma**2)
-    return llr, best_bias, best_set
+    return llr, best_bias, best_size, best_pick
+
+
+def _line_innovations(
+    t: float,
+    past_t: tuple[float, ...],
+    past_d: Sequence[tuple[float, ...]],
+    values: Sequence[float],
+    sigma: float,
+) -> tuple[list[float], float]:
+    """Measured minus predicted range at ``t`` of L links whose past ranges share the frame times ``past_t``,
+    each predicted by a line fitted to its past ranges, and the variance of those innovations.
+
+    Args:
+        t: time of the tested ranges, seconds.
+        past_t: (C,) times of the past ranges, oldest first.
+        past_d: L tuples of C past ranges, metres.
+        values: L tested ranges, metres.
+        sigma: range noise, metres.
+
+    Returns:
+        ``(innovations, variance)``: L innovations (metres) and their common variance (m^2).
+    """
+    count = len(past_t)
+    # Every sum runs in order from the oldest point (Python's sum; np.cumsum, not NumPy's pairwise sum,
+    # which rounds differently) and squares use Python's power (not always x * x to the last bit): each
+    # link gets the floats of a line fit of its own in plain Python.
+    t_mean = sum(past_t) / count
+    spread = sum((x - t_mean) ** 2 for x in past_t)
+    dt = t - t_mean
+    variance = sigma**2 * (1.0 + 1.0 / count + (dt**2 / spread if spread > 0 else 0.0))
+    ranges = np.array(past_d, dtype=float)
+    d_mean = np.cumsum(ranges, axis=1)[:, -1] / count
+    if spread > 0:
+        deviation = np.array([x - t_mean for x in past_t])
+        slope = np.cumsum(deviation * (ranges - d_mean[:, None]), axis=1)[:, -1] / spread
+        predicted = d_mean + slope * dt
+    else:
+        predicted = d_mean + 0.0 * dt
+    return (np.array(values, dtype=float) - predicted).tolist(), variance
 
 
 # -------------------------------------------------------------------------------------------- detector
+
+
+class _Track:
+    """Immutable per-frame history of one link, oldest first: frame times and up to two values per frame.
+
+    A value (equality and a hash computed once), so that the link histories of a detector can key a frame's
+    memo and be shared by the detectors in the same state (:meth:`EvidenceDetector._jumps`).
+    """
+
+    __slots__ = ("_hash", "info", "times", "values")
+
+    def __init__(
+        self, times: tuple[float, ...] = (), values: tuple[float, ...] = (), info: tuple[float, ...] = ()
+    ) -> None:
+        self.times = times
+        """Frame times, seconds."""
+        self.values = values
+        """The link's range (range history) or residual (link evidence), metres."""
+        self.info = info
+        """The link's projection diagonal (link evidence only)."""
+        self._hash = hash((times, values, info))
+
+    def __hash__(self) -> int:
+        return self._hash
+
+    def __eq__(self, other: object) -> bool:
+        if self is other:
+            return True
+        if not isinstance(other, _Track) or self._hash != other._hash:
+            return False
+        return self.times == other.times and self.values == other.values and self.info == other.info
+
+
+_NO_TRACK = _Track()
+
+MEMO_SIZE = 64
+"""Most results kept in one frame's memo (:attr:`FrameEvidence.memo`); the oldest go first."""
+
+
+def _remember(memo: dict, key: tuple, value):
+    """Store ``value`` under ``key`` in a frame's memo, dropping its oldest entry when it is full (a frame
+    object handed to detectors over and over, when the inputs do not change, must not grow without end);
+    returns ``value``."""
+    if len(memo) >= MEMO_SIZE:
+        del memo[next(iter(memo))]
+    memo[key] = value
+    return value
 
 
 @dataclass
@@ -537,13 +654,21 @@ class DetectorOutput:
 
 @dataclass
 class EvidenceDetector:
-    """Stateful per-node detector over :class:`FrameEvidence`; one :meth:`update` per frame, time given."""
+    """Stateful per-node detector over :class:`FrameEvidence`; one :meth:`update` per frame, time given.
+
+    Detectors handed the same frame objects (the agents of one process, through a shared memo of frame
+    evidence) compute each frame's link and node statistics once: what one detector computed is kept in the
+    frame's :attr:`~FrameEvidence.memo` under its inputs, and a detector in the same state takes it. Each
+    detector still keeps and decides on its own state; a detector whose frames differed computes its own
+    until its histories equal the others' again.
+    """
 
     config: EvidenceConfig = field(default_factory=EvidenceConfig)
     """Thresholds and windows."""
     _history: dict[str, deque] = field(default_factory=dict, init=False, repr=False)
-    _links: dict[tuple[str, str], deque] = field(default_factory=dict, init=False, repr=False)
-    _ranges: dict[tuple[str, str], deque] = field(default_factory=dict, init=False, repr=False)
+    # Link histories: mappings that are replaced, never changed in place (detectors may share one).
+    _links: Mapping[tuple[str, str], _Track] = field(default_factory=dict, init=False, repr=False)
+    _ranges: Mapping[tuple[str, str], _Track] = field(default_factory=dict, init=False, repr=False)
     _settling: dict[str, int] = field(default_factory=dict, init=False, repr=False)
     _alarms: dict[str, _Alarm] = field(default_factory=dict, init=False, repr=False)
     _steps: dict[str, tuple[float, float]] = field(default_factory=dict, init=False, repr=False)
@@ -563,8 +688,8 @@ class EvidenceDetector:
     def reset(self) -> None:
         """Forget all evidence and alarms."""
         self._history.clear()
-        self._links.clear()
-        self._ranges.clear()
+        self._links = {}
+        self._ranges = {}
         self._settling.clear()
         self._alarms.clear()
         self._steps.clear()
@@ -590,8 +715,8 @@ class EvidenceDetector:
             raise EstimationError(f"EvidenceDetector.update: time went back from {self._last_t} to {t}")
         if self._last_t is not None and t - self._last_t > cfg.max_gap_s:
             self._history.clear()
-            self._links.clear()
-            self._ranges.clear()
+            self._links = {}
+            self._ranges = {}
             self._settling.clear()
             for alarm in self._alarms.values():
                 alarm.cusum = 0.0
@@ -646,7 +771,7 @@ class EvidenceDetector:
             if hist and t - hist[-1][0] > cfg.max_gap_s:
                 hist.clear()
             hist.append((t, ev))
-        node_llrs = self._node_llrs({node: self._history[node] for node in evidence.nodes}, sigma)
+        node_llrs = self._node_llrs({node: self._history[node] for node in evidence.nodes}, evidence)
         for node in evidence.nodes:
             llr, bias = node_llrs[node]
             scores[node] = max(math.sqrt(2.0 * llr), abs(jumps.get(node, (0.0, 0.0))[0]))
@@ -736,48 +861,82 @@ class EvidenceDetector:
 
     def _forget_ranges(self, node: str) -> None:
         """Restart the range histories of a node's links (a step inside a history would fake another)."""
-        for key in [k for k in self._ranges if node in k]:
-            del self._ranges[key]
+        if any(node in key for key in self._ranges):
+            self._ranges = {key: track for key, track in self._ranges.items() if node not in key}
 
     def _jumps(self, t: float, evidence: FrameEvidence, frozen: set[str]) -> dict[str, tuple[float, float]]:
-        """Per node: z and size of the median step of its links' ranges against their predictions."""
-        cfg = self.config
-        sigma = evidence.sigma
-        keep = cfg.jump_history + cfg.jump_lag
-        innovations: dict[str, list[tuple[float, float]]] = {}
-        for key, value in evidence.ranges.items():
-            hist = self._ranges.setdefault(key, deque(maxlen=keep))
-            if hist and t - hist[-1][0] > cfg.max_gap_s:
-                hist.clear()
-            held = bool(frozen & set(key))
-            past = list(hist) if held else list(hist)[: max(0, len(hist) + 1 - cfg.jump_lag)]
-            if not held:
-                hist.append((t, value))
-            if len(past) < cfg.jump_min_history:
-                continue
-            # A line through the past ranges, in plain floats (a handful of points per link).
-            count = len(past)
-            t_mean = sum(p[0] for p in past) / count
-            d_mean = sum(p[1] for p in past) / count
-            spread = sum((p[0] - t_mean) ** 2 for p in past)
-            slope = sum((p[0] - t_mean) * (p[1] - d_mean) for p in past) / spread if spread > 0 else 0.0
-            dt = t - t_mean
-            predicted = d_mean + slope * dt
-            variance = sigma**2 * (1.0 + 1.0 / count + (dt**2 / spread if spread > 0 else 0.0))
-            for node in key:
-                innovations.setdefault(node, []).append((value - predicted, variance))
-        out = {}
-        for node, items in innovations.items():
-            if len(items) < 4:
-                continue
-            scale = 1.2533 * math.sqrt(sum(i[1] for i in items) / len(items) / len(items))
-            step = statistics.median(i[0] for i in items)
-            out[node] = (step / scale, step)
-        return out
+        """Per node: z and size of the median step of its links' ranges against their predictions.
 
-    def _windows(self, hist: deque) -> list[tuple[np.ndarray, np.ndarray]]:
-        """``(score, info)`` of a node's history summed over each window length that fits in it."""
-        frames = [ev for _, ev in hist]
+        The result and the new range histories are a function of the histories, ``t``, the frame and
+        ``frozen``: detectors given the same frame object with equal histories share them through the
+        frame's memo (the histories are values; the memo key holds them)."""
+        cfg = self.config
+        key = (
+            "jumps",
+            cfg.jump_history,
+            cfg.jump_lag,
+            cfg.jump_min_history,
+            cfg.max_gap_s,
+            t,
+            frozenset(frozen),
+            tuple(self._ranges.items()),
+        )
+        found = evidence.memo.get(key)
+        if found is None:
+            found = _remember(evidence.memo, key, self._step_ranges(t, evidence, frozen))
+        self._ranges = found[0]
+        return found[1]
+
+    def _step_ranges(
+        self, t: float, evidence: FrameEvidence, frozen: set[str]
+    ) -> tuple[dict[tuple[str, str], _Track], dict[str, tuple[float, float]]]:
+        """The range histories after this frame, and :meth:`_jumps`' result."""
+        cfg = self.config
+        keep = cfg.jump_history + cfg.jump_lag
+        state = dict(self._ranges)
+        # Links whose past ranges were taken in the same frames share the time part of their line fits.
+        groups: dict[tuple[float, ...], list[int]] = {}
+        fitted: list[tuple[tuple[str, str], float, tuple[float, ...]]] = []
+        for key, value in evidence.ranges.items():
+            track = state.get(key, _NO_TRACK)
+            if track.times and t - track.times[-1] > cfg.max_gap_s:
+                track = _NO_TRACK
+            times = track.times
+            held = bool(frozen) and (key[0] in frozen or key[1] in frozen)
+            count = len(times) if held else max(0, len(times) + 1 - cfg.jump_lag)
+            if count >= cfg.jump_min_history:
+                groups.setdefault(times[:count], []).append(len(fitted))
+                fitted.append((key, value, track.values[:count]))
+            if not held:
+                track = _Track((*times, t)[-keep:], (*track.values, value)[-keep:])
+            state[key] = track
+        if not fitted:
+            return state, {}
+        innovations = [0.0] * len(fitted)
+        variances = [0.0] * len(fitted)
+        sigma = evidence.sigma
+        for past_t, members in groups.items():
+            innovation, variance = _line_innovations(
+                t, past_t, [fitted[i][2] for i in members], [fitted[i][1] for i in members], sigma
+            )
+            for i, v in zip(members, innovation, strict=True):
+                innovations[i] = v
+                variances[i] = variance
+        per_node: dict[str, list[int]] = {}
+        for i, (key, _, _) in enumerate(fitted):
+            for node in key:
+                per_node.setdefault(node, []).append(i)
+        out = {}
+        for node, members in per_node.items():
+            if len(members) < 4:
+                continue
+            scale = 1.2533 * math.sqrt(sum(variances[i] for i in members) / len(members) / len(members))
+            step = statistics.median(innovations[i] for i in members)
+            out[node] = (step / scale, step)
+        return state, out
+
+    def _windows(self, frames: Sequence[NodeEvidence]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``(score, info)`` of a node's evidence, oldest first, summed over each window length that fits."""
         lengths = [w for w in self.config.windows if w <= len(frames)]
         if not lengths:
             return []
@@ -808,53 +967,92 @@ class EvidenceDetector:
             out.append((score[w - 1, keep], info[w - 1][np.ix_(keep, keep)]))
         return out
 
-    def _node_llrs(self, histories: dict[str, deque], sigma: float) -> dict[str, tuple[float, float]]:
-        """Per node: the strongest windowed node-over-links LLR of its history, and its bias; all nodes'
-        windows are tested in one batch per link count."""
-        items = [(node, *window) for node, hist in histories.items() for window in self._windows(hist)]
+    def _node_llrs(
+        self, histories: dict[str, deque], evidence: FrameEvidence
+    ) -> dict[str, tuple[float, float]]:
+        """Per node: the strongest windowed node-over-links LLR of its history, and its bias; the windows of
+        all nodes not found in the frame's memo are tested in one batch per link count."""
+        memo = evidence.memo
+        best: dict[str, tuple[float, float]] = {}
+        missing: dict[str, tuple[tuple, tuple[NodeEvidence, ...]]] = {}
+        for node, hist in histories.items():
+            frames = tuple(map(itemgetter(1), hist))
+            # The key names the evidence objects by identity; the memo holds them, so their ids stay theirs.
+            key = ("node_llr", self.config.windows, self.config.link_tolerance, tuple(map(id, frames)))
+            found = memo.get(key)
+            if found is not None:
+                best[node] = found[1]
+            else:
+                missing[node] = (key, frames)
+        if not missing:
+            return best
+        items = [(node, *window) for node, (_, frames) in missing.items() for window in self._windows(frames)]
         by_size: dict[int, list[int]] = {}
         for i, (_, score, _) in enumerate(items):
             by_size.setdefault(len(score), []).append(i)
         llrs = np.zeros(len(items))
         biases = np.zeros(len(items))
         for members in by_size.values():
-            llr, bias, _ = node_link_llr_batch(
+            llr, bias, _, _ = _node_link_llr(
                 np.array([items[i][1] for i in members]),
                 np.array([items[i][2] for i in members]),
-                sigma,
+                evidence.sigma,
                 self.config.link_tolerance,
             )
             llrs[members], biases[members] = llr, bias
-        best = {node: (0.0, 0.0) for node in histories}
+        found = {node: (0.0, 0.0) for node in missing}
         for i, (node, _, _) in enumerate(items):  # windows in increasing length: the first maximum wins
-            if llrs[i] > best[node][0]:
-                best[node] = (float(llrs[i]), float(biases[i]))
+            if llrs[i] > found[node][0]:
+                found[node] = (float(llrs[i]), float(biases[i]))
+        for node, (key, frames) in missing.items():
+            _remember(memo, key, (frames, found[node]))
+            best[node] = found[node]
         return best
 
     def _update_links(self, t: float, evidence: FrameEvidence) -> tuple[tuple[str, str], ...]:
+        """Add the frame's link evidence to the link histories; the links whose windowed evidence exceeds
+        the link threshold. Shared through the frame's memo as :meth:`_jumps`."""
+        cfg = self.config
+        key = ("links", cfg.windows, cfg.max_gap_s, cfg.link_threshold, t, tuple(self._links.items()))
+        found = evidence.memo.get(key)
+        if found is None:
+            found = _remember(evidence.memo, key, self._step_links(t, evidence))
+        self._links = found[0]
+        return found[1]
+
+    def _step_links(
+        self, t: float, evidence: FrameEvidence
+    ) -> tuple[dict[tuple[str, str], _Track], tuple[tuple[str, str], ...]]:
+        """The link histories after this frame, and :meth:`_update_links`' result."""
         cfg = self.config
         longest = max(cfg.windows)
-        sigma = evidence.sigma
-        reported = []
+        state = dict(self._links)
         for key, (r, p) in evidence.links.items():
-            hist = self._links.setdefault(key, deque(maxlen=longest))
-            if hist and t - hist[-1][0] > cfg.max_gap_s:
-                hist.clear()
-            hist.append((t, r, p))
-        windows = set(cfg.windows)
-        for key in list(self._links):
-            hist = self._links[key]
+            track = state.get(key, _NO_TRACK)
+            if track.times and t - track.times[-1] > cfg.max_gap_s:
+                track = _NO_TRACK
+            state[key] = _Track(
+                (*track.times, t)[-longest:], (*track.values, r)[-longest:], (*track.info, p)[-longest:]
+            )
+        scale = 2.0 * evidence.sigma**2
+        reported = []
+        for key in list(state):
+            track = state[key]
             if key not in evidence.links:
-                if not hist or t - hist[-1][0] > cfg.max_gap_s:
-                    del self._links[key]
+                if not track.times or t - track.times[-1] > cfg.max_gap_s:
+                    del state[key]
                 continue
             # running sums from the newest frame back, in plain floats (a few values per link)
-            llr = r_sum = p_sum = 0.0
-            for count, (_, r, p) in enumerate(reversed(hist), 1):
-                r_sum += r
-                p_sum += p
-                if count in windows:
-                    llr = max(llr, r_sum**2 / max(p_sum, 1e-9) / (2.0 * sigma**2))
+            r_sums = list(accumulate(reversed(track.values)))
+            p_sums = list(accumulate(reversed(track.info)))
+            llr = 0.0
+            for w in cfg.windows:
+                if w > len(r_sums):
+                    break
+                p_sum = p_sums[w - 1]
+                value = r_sums[w - 1] ** 2 / (1e-9 if p_sum < 1e-9 else p_sum) / scale  # max(p_sum, 1e-9)
+                if value > llr:
+                    llr = value
             if llr > cfg.link_threshold:
                 reported.append(key)
-        return tuple(sorted(reported))
+        return state, tuple(sorted(reported))
