@@ -13,6 +13,8 @@ few fault onsets per run) at 10 Hz:
   share its cores, so large N cannot keep up);
 - ``shared`` over two worker processes (:class:`agent.swarm_processes.ProcessSwarm`; each builds the same
   world and feeds its own agents; traffic between them crosses loopback TCP);
+- for up to 16 agents, ``shared`` in one process with every agent accumulating evidence over frames
+  (``ev`` on; the demo's detector; otherwise each agent judges every frame alone);
 - for 32 agents and more, ``shared`` at 5 Hz (frames and ranging rounds) in one and in two processes.
 
 Reported per run: per-agent frame compute time (median and p99 over all agents' frames), frames missed and
@@ -44,6 +46,8 @@ PROCESSES = (1, 2)
 ONSET_MARGIN_S = 2.0
 """Onsets this close to the end of a run are left out of the latency figures (too little of the fault is
 run to judge it)."""
+EVIDENCE_MAX_N = 16
+"""Swarms up to this size are also run with every agent accumulating evidence over frames."""
 SLOW_RATE_HZ = 5.0
 """The frame (and ranging round) rate also measured, with shared frames, for swarms of 32 and more."""
 
@@ -60,6 +64,8 @@ class SwarmBenchRow:
     """Worker processes (1: every agent in this process)."""
     rate_hz: float
     """Configured frame rate (and ranging round rate)."""
+    evidence: bool
+    """Each agent accumulates evidence over frames (else it judges every frame alone)."""
     session: str
     """``agent`` (one Zenoh session per agent) or ``proc`` (the agents of a process share one)."""
     duration_s: float
@@ -116,11 +122,14 @@ async def run_one(
     processes: int = 1,
     rate_hz: float = 10.0,
     share_session: bool = False,
+    evidence: bool = False,
 ) -> SwarmBenchRow:
     """Run the paper-like scenario with ``n`` agents for ``duration_s`` seconds, frames and ranging rounds at
-    ``rate_hz``, and measure it."""
+    ``rate_hz``, each agent judging every frame alone or (``evidence``) accumulating evidence over frames,
+    and measure it."""
     from agent.core import AgentConfig
     from agent.estimation import EstimatorConfig
+    from agent.estimation.temporal import EvidenceConfig
     from agent.swarm import Swarm
     from agent.swarm_processes import ProcessSwarm
     from agent.tracker import FrameConfig
@@ -133,7 +142,11 @@ async def run_one(
         duration_s=duration_s,
         round_rate_hz=rate_hz,
     )
-    frame = FrameConfig(period_s=1.0 / rate_hz, estimator=EstimatorConfig(sigma=scenario.sigma))
+    frame = FrameConfig(
+        period_s=1.0 / rate_hz,
+        estimator=EstimatorConfig(sigma=scenario.sigma),
+        evidence=EvidenceConfig() if evidence else None,
+    )
     config = AgentConfig(frame=frame)
     prefix = f"bench/{uuid.uuid4().hex[:12]}/uwb"
     common = {
@@ -172,6 +185,7 @@ async def run_one(
         mode=mode,
         processes=processes,
         rate_hz=rate_hz,
+        evidence=evidence,
         session="proc" if share_session else "agent",
         duration_s=wall,
         frame_median_ms=float(np.median(times)) if times.size else 0.0,
@@ -199,8 +213,8 @@ async def run_one(
 def format_rows(rows: list[SwarmBenchRow]) -> str:
     """The benchmark table."""
     head = (
-        f"{'N':>3} {'mode':>6} {'procs':>5} {'sess':>5} {'rate':>4} {'frame med ms':>12} {'p99 ms':>7} "
-        f"{'missed %':>8} {'Hz':>5} {'stale %':>7} {'cores':>5} {'cpu %':>5} {'agreed':>7} "
+        f"{'N':>3} {'mode':>6} {'ev':>3} {'procs':>5} {'sess':>5} {'rate':>4} {'frame med ms':>12} "
+        f"{'p99 ms':>7} {'missed %':>8} {'Hz':>5} {'stale %':>7} {'cores':>5} {'cpu %':>5} {'agreed':>7} "
         f"{'lat frames':>10} {'lat s':>5} {'det agreed':>10} {'det frames':>10} "
         f"{'tx msg/s':>8} {'tx B/s':>7} {'rx msg/s':>8}"
     )
@@ -210,7 +224,8 @@ def format_rows(rows: list[SwarmBenchRow]) -> str:
         lat_s = f"{r.latency_s:.2f}" if r.latency_s is not None else "-"
         det_f = f"{r.detectable_latency_frames:g}" if r.detectable_latency_frames is not None else "-"
         lines.append(
-            f"{r.n:>3} {r.mode:>6} {r.processes:>5} {r.session:>5} {r.rate_hz:>4g} "
+            f"{r.n:>3} {r.mode:>6} {'on' if r.evidence else 'off':>3} {r.processes:>5} {r.session:>5} "
+            f"{r.rate_hz:>4g} "
             f"{r.frame_median_ms:>12.2f} {r.frame_p99_ms:>7.1f} {r.missed_pct:>8.1f} {r.frame_hz:>5.1f} "
             f"{r.stale_pct:>7.1f} {r.cpu_cores:>5.2f} {r.cpu_pct:>5.0f} {f'{r.agreed}/{r.onsets}':>7} "
             f"{lat_f:>10} {lat_s:>5} {f'{r.detectable_agreed}/{r.detectable}':>10} {det_f:>10} "
@@ -219,12 +234,14 @@ def format_rows(rows: list[SwarmBenchRow]) -> str:
     return "\n".join(lines)
 
 
-def configurations(sizes: tuple[int, ...]) -> list[tuple[int, str, int, float, bool]]:
-    """``(n, mode, processes, rate_hz, share_session)`` of every run (see the module docstring)."""
-    runs = [(n, "shared", p, 10.0, True) for n in sizes for p in PROCESSES]
-    runs += [(n, "own", 1, 10.0, False) for n in sizes]
-    runs += [(n, "shared", p, SLOW_RATE_HZ, True) for n in sizes if n >= 32 for p in PROCESSES]
-    return sorted(runs, key=lambda r: (r[0], r[1] == "own", -r[3], r[2]))
+def configurations(sizes: tuple[int, ...]) -> list[tuple[int, str, int, float, bool, bool]]:
+    """``(n, mode, processes, rate_hz, share_session, evidence)`` of every run (see the module
+    docstring)."""
+    runs = [(n, "shared", p, 10.0, True, False) for n in sizes for p in PROCESSES]
+    runs += [(n, "shared", 1, 10.0, True, True) for n in sizes if n <= EVIDENCE_MAX_N]
+    runs += [(n, "own", 1, 10.0, False, False) for n in sizes]
+    runs += [(n, "shared", p, SLOW_RATE_HZ, True, False) for n in sizes if n >= 32 for p in PROCESSES]
+    return sorted(runs, key=lambda r: (r[0], r[1] == "own", -r[3], r[5], r[2]))
 
 
 def main(args: argparse.Namespace) -> int:
@@ -234,9 +251,15 @@ def main(args: argparse.Namespace) -> int:
 
     async def run_all() -> list[SwarmBenchRow]:
         rows = []
-        for n, mode, processes, rate, share_session in configurations(sizes):
+        for n, mode, processes, rate, share_session, evidence in configurations(sizes):
             row = await run_one(
-                n, mode, duration, processes=processes, rate_hz=rate, share_session=share_session
+                n,
+                mode,
+                duration,
+                processes=processes,
+                rate_hz=rate,
+                share_session=share_session,
+                evidence=evidence,
             )
             print(format_rows([row]).splitlines()[1], flush=True)
             rows.append(row)
