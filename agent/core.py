@@ -837,7 +837,7 @@ class AgentCore:
             return None
         forced = tuple(node for node in ids if node in self.tally.excluded)
         if self._tracker is not None:
-            return self._estimate_with_evidence(now, ids, forced)
+            return self._estimate_with_evidence(now, ids, forced, dist)
         init = warm_start(self._previous, ids)
         result = self._estimator(dist, ids, cfg.estimator, init, forced)
         self._previous = placed_positions(result)
@@ -856,13 +856,14 @@ class AgentCore:
         return result, named, scores
 
     def _estimate_with_evidence(
-        self, now: float, ids: tuple[str, ...], forced: tuple[str, ...]
+        self, now: float, ids: tuple[str, ...], forced: tuple[str, ...], dist: np.ndarray
     ) -> tuple[Estimate, dict[str, float], dict[str, float]]:
-        """A frame of :class:`agent.tracker.FrameEstimator` with its evidence accumulated over frames: the
-        swarm's exclusions go in as ``exclude``; this agent names its detector's alarmed nodes (which it
-        keeps tracking while they are excluded) and the nodes the frame excluded on its own."""
+        """A frame of :class:`agent.tracker.FrameEstimator` (on the snapshot ``dist`` of ``ids``) with its
+        evidence accumulated over frames: the swarm's exclusions go in as ``exclude``; this agent names its
+        detector's alarmed nodes (which it keeps tracking while they are excluded) and the nodes the frame
+        excluded on its own."""
         assert self._tracker is not None
-        result = self._tracker.frame(now, ids, exclude=forced)
+        result = self._tracker.frame(now, ids, exclude=forced, dist=dist)
         scores = result.score_map()
         detector = self._tracker.detector
         alarmed = (set(detector.alarmed) if detector is not None else set()) & set(ids)

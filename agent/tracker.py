@@ -119,16 +119,24 @@ class FrameEstimator:
             return None  # a node was not placed: no warm start
         return None if np.abs(positions).max() > MAX_COORDINATE_M else np.array(positions)
 
-    def frame(self, now: float, ids: Sequence[str] | None = None, exclude: Sequence[str] = ()) -> Estimate:
+    def frame(
+        self,
+        now: float,
+        ids: Sequence[str] | None = None,
+        exclude: Sequence[str] = (),
+        dist: np.ndarray | None = None,
+    ) -> Estimate:
         """Estimate the frame ending at ``now`` for ``ids`` (default: every node seen so far).
 
         ``exclude`` names nodes excluded from outside (e.g. by the swarm's vote), passed to
         :func:`~agent.estimation.estimate` together with the nodes the evidence detector has alarmed.
+        ``dist`` is the range table's snapshot for ``ids`` at ``now`` when the caller already took it.
         """
         if ids is None:
             ids = sorted(self.table.nodes, key=natural_key)
         ids = tuple(ids)
-        dist = self.table.snapshot(now, self.config.max_age_s, ids)
+        if dist is None:
+            dist = self.table.snapshot(now, self.config.max_age_s, ids)
         init = self._warm_start(ids)
         if self.detector is None:
             result = self._estimate(dist, ids, self.config.estimator, init, tuple(exclude))
