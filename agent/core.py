@@ -344,17 +344,14 @@ def _bias_z(
     p = result.positions[k]
     if bias is None or not (math.isfinite(bias) and np.isfinite(p).all()):
         return None
-    rows = []
-    for j, other in enumerate(ids):
-        q = result.positions[j]
-        if j == k or other in forced or not np.isfinite(dist[k, j]) or not np.isfinite(q).all():
-            continue
-        d = float(np.hypot(*(p - q)))
-        if d > 1e-6:
-            rows.append(((p[0] - q[0]) / d, (p[1] - q[1]) / d, 1.0))
-    if len(rows) < 4:
+    peers = np.array([j != k and other not in forced for j, other in enumerate(ids)], dtype=bool)
+    peers &= np.isfinite(dist[k]) & np.isfinite(result.positions).all(axis=1)
+    diff = p - result.positions[peers]
+    d = np.hypot(diff[:, 0], diff[:, 1])
+    far = d > 1e-6
+    if np.count_nonzero(far) < 4:
         return None
-    jac = np.asarray(rows)
+    jac = np.column_stack((diff[far, 0] / d[far], diff[far, 1] / d[far], np.ones(np.count_nonzero(far))))
     try:
         var_b = float(np.linalg.inv(jac.T @ jac)[2, 2]) * sigma * sigma
     except np.linalg.LinAlgError:
