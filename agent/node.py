@@ -35,9 +35,10 @@ same bytes either way; every agent decodes and validates what it receives as fro
 
 Publishers are declared with ``allowed_destination=Locality.REMOTE`` (the agent's own subscribers do not
 need its own messages: delivering them locally cost a decode each and made every ``put`` wait for this
-session's subscriber threads; in a session shared by several agents, ``Locality.ANY``) and ``express=True``
-(a report or ballot goes out at once instead of waiting in Zenoh's batching queue: lower latency for the
-few small messages of each frame).
+session's subscriber threads; through a :class:`SharedSession` the agents here get them directly; only a
+plain session handed to several agents needs ``Locality.ANY``, and then each agent drops its own messages)
+and ``express=True`` (a report or ballot goes out at once instead of waiting in Zenoh's batching queue:
+lower latency for the few small messages of each frame).
 """
 
 from __future__ import annotations
@@ -84,10 +85,19 @@ def _resolve(future: asyncio.Future) -> None:
 
 
 class _Receiver(NamedTuple):
+    """One agent's subscription through a :class:`SharedSession`."""
+
     own_key: str
+    """The agent's own key on this channel: samples on it are not handed to it."""
     enqueue: Callable[[str, bytes], bool]
     """Adds a sample to the agent's inbox; True when the agent's loop must be woken for it."""
     agent: Agent
+    """The agent (whose loop is woken)."""
+
+
+def _fan_out(receivers: tuple[_Receiver, ...], key: str, payload: bytes) -> list[Agent]:
+    """Hand a sample to every receiver but its publisher; returns the agents whose loop must be woken."""
+    return [r.agent for r in receivers if key != r.own_key and r.enqueue(key, payload)]
 
 
 class SharedSession:
@@ -149,11 +159,8 @@ class SharedSession:
         woken: list[Agent] = []
         for key_expr in matching:
             route = routes.get(key_expr)
-            if route is None:
-                continue
-            for receiver in route[1]:
-                if key != receiver.own_key and receiver.enqueue(key, payload):
-                    woken.append(receiver.agent)
+            if route is not None:
+                woken += _fan_out(route[1], key, payload)
         if not woken:
             return
         try:
@@ -174,12 +181,7 @@ class SharedSession:
             route = routes.get(key_expr)
             if route is None:
                 return
-            key = str(sample.key_expr)
-            payload = sample.payload.to_bytes()
-            woken: list[Agent] = []
-            for receiver in route[1]:
-                if key != receiver.own_key and receiver.enqueue(key, payload):
-                    woken.append(receiver.agent)
+            woken = _fan_out(route[1], str(sample.key_expr), sample.payload.to_bytes())
             if woken:
                 _wake_all(woken)
 
@@ -351,8 +353,8 @@ class Agent:
         assert s is not None
         keys = self.keys
         for kind, key_expr, own in (
-            (_RANGES, keys.all_ranges(), keys.ranges(self.node)),
-            (_BALLOT, keys.all_ballots(), keys.ballot(self.node)),
+            (_RANGES, keys.all_ranges(), self._ranges_key),
+            (_BALLOT, keys.all_ballots(), self._ballot_key),
         ):
             if self._bus is not None:
                 receiver = _Receiver(own, self._enqueuer(kind), self)
@@ -369,8 +371,8 @@ class Agent:
         options = dict(_PUBLISHER_OPTIONS)
         if self._given_session is not None and self._bus is None:
             options["allowed_destination"] = zenoh.Locality.ANY
-        self._pub_ranges = s.declare_publisher(keys.ranges(self.node), **options)
-        self._pub_ballot = s.declare_publisher(keys.ballot(self.node), **options)
+        self._pub_ranges = s.declare_publisher(self._ranges_key, **options)
+        self._pub_ballot = s.declare_publisher(self._ballot_key, **options)
         self._entities += [self._pub_ranges, self._pub_ballot]
         self._entities.append(s.liveliness().declare_token(keys.alive(self.node)))
 
