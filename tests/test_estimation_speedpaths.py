@@ -132,7 +132,11 @@ def _biased_frame(n: int, seed: int, node: int, bias: float, missing: float = 0.
     return dist, truth, start
 
 
-@pytest.mark.parametrize(("n", "offset", "missing"), [(8, 0.0, 0.0), (8, None, 0.0), (12, 0.1, 0.2)])
+@pytest.mark.parametrize(
+    ("n", "offset", "missing"),
+    # 30 nodes: systems beyond refine._DENSE_MAX_SIZE, assembled by scattering each link's blocks
+    [(8, 0.0, 0.0), (8, None, 0.0), (12, 0.1, 0.2), (30, None, 0.1), (30, 0.05, 0.0)],
+)
 def test_batched_bias_fits_should_match_one_fit_each(n, offset, missing):
     dist, _, start = _biased_frame(n, 5 + n, node=2, bias=0.8, missing=missing)
     nodes = np.arange(n)
@@ -167,11 +171,12 @@ def test_batched_bias_fits_should_match_one_fit_each(n, offset, missing):
         assert batched[0].biases[2] == pytest.approx(0.8, abs=0.2)
 
 
-def test_batched_fits_with_dropped_links_should_match_one_fit_each():
-    dist, _, start = _biased_frame(9, 21, node=4, bias=0.0, missing=0.1)
+@pytest.mark.parametrize("n", [9, 28])
+def test_batched_fits_with_dropped_links_should_match_one_fit_each(n):
+    dist, _, start = _biased_frame(n, 21, node=4, bias=0.0, missing=0.1)
     dist[1, 6] += 1.5
     dist[6, 1] += 1.5
-    nodes = np.array([0, 1, 2, 3, 4, 5, 6, 8])  # node 7 left out
+    nodes = np.array([k for k in range(n) if k != 7])  # node 7 left out
     drops = [set(), {(1, 6)}, {(1, 6), (0, 3)}, {(2, 7)}]  # (2, 7) touches a node outside the fit
     starts = np.repeat(start[None], len(drops), axis=0)
     batched = hypotheses.fit_batch(dist, starts, nodes=nodes, offset=None, drops=drops)
@@ -181,7 +186,8 @@ def test_batched_fits_with_dropped_links_should_match_one_fit_each():
         np.testing.assert_allclose(got.residuals, one.residuals, atol=1e-7)
         np.testing.assert_allclose(got.positions, one.positions, atol=1e-6, equal_nan=True)
         assert got.biases == {}
-    assert batched[1].rss < 0.2 * batched[0].rss  # dropping the bad link explains it
+    if n == 9:  # with 28 nodes the noise of the other links outweighs the one bad link
+        assert batched[1].rss < 0.2 * batched[0].rss  # dropping the bad link explains it
 
 
 def test_bias_placement_should_recover_position_and_bias_from_exact_ranges():

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .refine import Fit, links_of
+from .refine import _DENSE_MAX_SIZE, Fit, links_of
 
 BIAS_GRID_M = np.linspace(-3.0, 3.0, 31)
 """Range biases tried when placing one node with a bias of its own (metres)."""
@@ -150,6 +150,61 @@ def batch_fits(n_fitted: int, offset_estimated: bool) -> bool:
     return 2 * n_fitted + int(offset_estimated) + 1 <= MAX_BATCH_PARAMETERS
 
 
+def _scattered_normal_equations(pi, pj, n_pos, size, touches, estimate_offset, weights):
+    """``(unit, resid, active) -> (J^T W J, J^T W r)`` of the fits ``active``, assembled link by link as
+    :class:`agent.estimation.refine.NormalAssembler` does for large systems (the 2x2 blocks of each link
+    scattered, the offset and bias columns apart), for all the fits in one scatter: the cost grows with the
+    links, not with the links times the parameters squared as the product of dense Jacobians does."""
+    n2 = n_pos
+    i2, j2 = 2 * pi[:, None], 2 * pj[:, None]
+    r_idx, c_idx = np.array([0, 0, 1, 1]), np.array([0, 1, 0, 1])
+    index = np.concatenate(
+        [
+            (i2 + r_idx) * size + (i2 + c_idx),
+            (j2 + r_idx) * size + (j2 + c_idx),
+            (i2 + r_idx) * size + (j2 + c_idx),
+            (j2 + r_idx) * size + (i2 + c_idx),
+        ]
+    ).ravel()
+    grad_index = np.concatenate([i2 + np.arange(2), j2 + np.arange(2)]).ravel()
+    extras = size - n2
+    cross_index = (grad_index[:, None] * extras + np.arange(extras)).ravel()
+    columns = [np.ones_like(touches)] if estimate_offset else []
+    extra = np.stack([*columns, touches], axis=2)  # (K, M, extras): the offset and bias columns
+
+    def assemble(unit, resid, active):
+        count = len(active)
+        w = weights[active]
+        outer = (w[..., None, None] * unit[..., :, None] * unit[..., None, :]).reshape(count, -1, 4)
+        values = np.concatenate([outer, outer, -outer, -outer], axis=1).ravel()
+        step = np.arange(count)[:, None]
+        normal = np.bincount(
+            (index + step * (size * size)).ravel(), values, minlength=count * size * size
+        ).reshape(count, size, size)
+        wu = (w * resid)[..., None] * unit
+        grad = np.zeros((count, size))
+        grad[:, :n2] = np.bincount(
+            (grad_index + step * n2).ravel(),
+            np.concatenate([wu, -wu], axis=1).ravel(),
+            minlength=count * n2,
+        ).reshape(count, n2)
+        e = extra[active]
+        we = w[..., None] * e
+        cross = we[:, :, None, :] * unit[..., :, None]
+        cross = np.bincount(
+            (cross_index + step * (n2 * extras)).ravel(),
+            np.concatenate([cross, -cross], axis=1).ravel(),
+            minlength=count * n2 * extras,
+        ).reshape(count, n2, extras)
+        normal[:, :n2, n2:] = cross
+        normal[:, n2:, :n2] = cross.transpose(0, 2, 1)
+        normal[:, n2:, n2:] = np.matmul(we.transpose(0, 2, 1), e)
+        grad[:, n2:] = np.einsum("kme,km->ke", we, resid)
+        return normal, grad
+
+    return assemble
+
+
 def fit_batch(
     dist: np.ndarray,
     starts: np.ndarray,
@@ -217,13 +272,24 @@ def fit_batch(
         theta[:, -1] = np.nan_to_num(np.asarray(bias_init, dtype=float), nan=0.0)
     theta[biased < 0, -1] = 0.0
 
-    jac = np.zeros((k_count, m, size))
-    if estimate_offset:
-        jac[:, :, n_pos] = 1.0
-    jac[:, :, -1] = touches
-    rows = np.arange(m) * size
-    jac_index = np.concatenate([rows + 2 * pi, rows + 2 * pi + 1, rows + 2 * pj, rows + 2 * pj + 1])
-    jac_flat = jac.reshape(k_count, m * size)
+    if size <= _DENSE_MAX_SIZE:
+        jac = np.zeros((k_count, m, size))
+        if estimate_offset:
+            jac[:, :, n_pos] = 1.0
+        jac[:, :, -1] = touches
+        rows = np.arange(m) * size
+        jac_index = np.concatenate([rows + 2 * pi, rows + 2 * pi + 1, rows + 2 * pj, rows + 2 * pj + 1])
+        jac_flat = jac.reshape(k_count, m * size)
+
+        def normal_equations(unit, resid, active):
+            ux, uy = unit[..., 0], unit[..., 1]
+            jac_flat[np.ix_(active, jac_index)] = np.concatenate([ux, uy, -ux, -uy], 1)
+            ja = jac[active]
+            weighted = ja * weights[active][..., None]
+            return np.matmul(weighted.transpose(0, 2, 1), ja), np.einsum("kmp,km->kp", weighted, resid)
+
+    else:
+        normal_equations = _scattered_normal_equations(pi, pj, n_pos, size, touches, estimate_offset, weights)
 
     def predict(params, which):
         pos = params[:, :n_pos].reshape(len(which), -1, 2)
@@ -249,12 +315,7 @@ def fit_batch(
         if not len(active):
             break
         iterations[active] = it
-        ux, uy = unit[..., 0], unit[..., 1]
-        jac_flat[np.ix_(active, jac_index)] = np.concatenate([ux, uy, -ux, -uy], 1)
-        ja = jac[active]
-        weighted = ja * weights[active][..., None]
-        normal = np.matmul(weighted.transpose(0, 2, 1), ja)
-        grad = np.einsum("kmp,km->kp", weighted, resid)
+        normal, grad = normal_equations(unit, resid, active)
         reg = 1e-9 * np.trace(normal, axis1=1, axis2=2) / sizes[active] + 1e-12
         normal[:, diagonal, diagonal] += reg[:, None]
         step = np.linalg.solve(normal, grad[..., None])[..., 0]
