@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from firmware.twr import (
@@ -220,6 +220,9 @@ def test_timestamps_outside_the_counter_should_be_rejected_with_the_field_name()
 
 
 @settings(max_examples=150, deadline=None)
+@example(  # found by this test: 10.02 mm off at 279 m with both clocks 18 ppm fast
+    distance=279.06152367655443, drift_a=18.0, drift_b=18.0, before_wrap_a=0, before_wrap_b=0, start_s=0.0
+)
 @given(
     distance=st.floats(0.05, 300.0),
     drift_a=st.floats(-20.0, 20.0),
@@ -247,7 +250,9 @@ def test_property_ds_recovers_and_ss_error_matches_drift_model(
         responder_antenna=ANTENNA_B,
     )
     ds = twr_distance(ts, TwrScheme.DS_TWR, initiator_antenna=ANTENNA, responder_antenna=ANTENNA_B)
-    assert abs(ds - distance) < 0.01
+    # the drift of the reply times cancels; the time of flight itself is still counted by drifting clocks
+    # (a scale error of up to their drift: 6 mm at 300 m and 20 ppm), on top of the timestamps' rounding
+    assert abs(ds - distance) < 0.01 + distance * max(abs(drift_a), abs(drift_b)) * 1e-6
     ss = twr_distance(ts, TwrScheme.SS_TWR, initiator_antenna=ANTENNA, responder_antenna=ANTENNA_B)
     reply_true_s = round(REPLY_S / TICK_S) * TICK_S / (1 + drift_b * 1e-6)
     predicted = (
