@@ -1,20 +1,27 @@
 """Shared fixtures: leak guards for Zenoh sessions and asyncio tasks, and a unique key prefix per test.
 
 The tests run numpy's BLAS with one thread, as the command line does (:func:`agent.cli.limit_blas_threads`):
-the real-time swarm tests need the second core for Zenoh's threads."""
+the real-time swarm tests need the second core for Zenoh's threads. Property tests draw the same examples
+on every run (Hypothesis ``derandomize``, no example database); ``HYPOTHESIS_PROFILE=explore`` draws new
+ones, to look for failing cases (pin what it finds with ``@example``)."""
 
 from __future__ import annotations
 
 import asyncio
 import inspect
+import os
 import threading
 import uuid
 
 import pytest
+from hypothesis import settings
 
 from agent.cli import limit_blas_threads
 
 limit_blas_threads()
+settings.register_profile("deterministic", derandomize=True, database=None)
+settings.register_profile("explore")
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "deterministic"))
 
 _opened: dict[int, object] = {}
 _lock = threading.Lock()
