@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .refine import _DENSE_MAX_SIZE, Fit, links_of
+from .refine import _DENSE_MAX_SIZE, Fit, links_of, scatter_indices
 
 BIAS_GRID_M = np.linspace(-3.0, 3.0, 31)
 """Range biases tried when placing one node with a bias of its own (metres)."""
@@ -156,19 +156,8 @@ def _scattered_normal_equations(pi, pj, n_pos, size, touches, estimate_offset, w
     scattered, the offset and bias columns apart), for all the fits in one scatter: the cost grows with the
     links, not with the links times the parameters squared as the product of dense Jacobians does."""
     n2 = n_pos
-    i2, j2 = 2 * pi[:, None], 2 * pj[:, None]
-    r_idx, c_idx = np.array([0, 0, 1, 1]), np.array([0, 1, 0, 1])
-    index = np.concatenate(
-        [
-            (i2 + r_idx) * size + (i2 + c_idx),
-            (j2 + r_idx) * size + (j2 + c_idx),
-            (i2 + r_idx) * size + (j2 + c_idx),
-            (j2 + r_idx) * size + (i2 + c_idx),
-        ]
-    ).ravel()
-    grad_index = np.concatenate([i2 + np.arange(2), j2 + np.arange(2)]).ravel()
     extras = size - n2
-    cross_index = (grad_index[:, None] * extras + np.arange(extras)).ravel()
+    index, grad_index, cross_index = scatter_indices(np.stack([pi, pj], axis=1), size, extras)
     columns = [np.ones_like(touches)] if estimate_offset else []
     extra = np.stack([*columns, touches], axis=2)  # (K, M, extras): the offset and bias columns
 

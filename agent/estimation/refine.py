@@ -133,6 +133,27 @@ _DENSE_MAX_SIZE = 48
 by scattering the 2x2 blocks of each link (cost linear in the number of links)."""
 
 
+def scatter_indices(pairs: np.ndarray, size: int, extras: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each link's terms go in a normal system of ``size`` unknowns (two per node, then ``extras``
+    columns such as an offset and a bias): ``(index, grad_index, cross_index)`` into the flattened
+    ``J^T W J`` (the link's four 2x2 blocks), the node part of ``J^T W r`` and the flattened node-by-extra
+    block, in the order :class:`NormalAssembler` lays out the values."""
+    i2 = 2 * pairs[:, :1]
+    j2 = 2 * pairs[:, 1:]
+    r_idx = np.array([0, 0, 1, 1])
+    c_idx = np.array([0, 1, 0, 1])
+    blocks = [
+        (i2 + r_idx) * size + (i2 + c_idx),
+        (j2 + r_idx) * size + (j2 + c_idx),
+        (i2 + r_idx) * size + (j2 + c_idx),
+        (j2 + r_idx) * size + (i2 + c_idx),
+    ]
+    index = np.concatenate(blocks).ravel()
+    grad_index = np.concatenate([i2 + np.arange(2), j2 + np.arange(2)]).ravel()
+    cross_index = (grad_index[:, None] * extras + np.arange(extras)).ravel()
+    return index, grad_index, cross_index
+
+
 class NormalAssembler:
     """Assembles ``J^T W J`` and ``J^T W r`` link by link.
 
@@ -156,21 +177,7 @@ class NormalAssembler:
             i2, j2 = 2 * pairs[:, 0], 2 * pairs[:, 1]
             self.jac_index = np.concatenate([rows + i2, rows + i2 + 1, rows + j2, rows + j2 + 1])
             return
-        i2 = 2 * pairs[:, :1]
-        j2 = 2 * pairs[:, 1:]
-        r_idx = np.array([0, 0, 1, 1])
-        c_idx = np.array([0, 1, 0, 1])
-        blocks = [
-            (i2 + r_idx) * size + (i2 + c_idx),
-            (j2 + r_idx) * size + (j2 + c_idx),
-            (i2 + r_idx) * size + (j2 + c_idx),
-            (j2 + r_idx) * size + (i2 + c_idx),
-        ]
-        self.index = np.concatenate(blocks).ravel()
-        self.grad_index = np.concatenate([i2 + np.arange(2), j2 + np.arange(2)]).ravel()
-        k = extra.shape[1]
-        if k:
-            self.cross_index = (self.grad_index[:, None] * k + np.arange(k)).ravel()
+        self.index, self.grad_index, self.cross_index = scatter_indices(pairs, size, extra.shape[1])
 
     def __call__(self, unit: np.ndarray, weights: np.ndarray, resid: np.ndarray):
         if self.dense:
