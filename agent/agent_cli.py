@@ -338,7 +338,7 @@ def _add_sim_options(p: argparse.ArgumentParser, *, scenario: str, duration: flo
     )
     _add_agent_options(p)
     # In one process the agents share one interpreter: per-frame estimation lets identical frames be
-    # computed once (agent.swarm.SharedFrames) and keeps 10 Hz; evidence accumulated over frames is
+    # computed once (agent.core.SharedEstimates) and keeps 10 Hz; evidence accumulated over frames is
     # computed by every agent on its own and cannot keep up with many agents on a small machine.
     p.set_defaults(evidence="off")
 

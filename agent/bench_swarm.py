@@ -5,7 +5,7 @@ reply-timing bias of 0.3-1.5 m, half of the time) runs for ``--frames / 10`` sec
 few fault onsets per run) at 10 Hz:
 
 - ``shared``, ``sess`` proc, ``procs`` 1: every agent in this process (:class:`agent.swarm.Swarm`), sharing
-  one Zenoh session, identical frames computed once for all of them (:class:`agent.swarm.SharedFrames`)
+  one Zenoh session, identical frames computed once for all of them (:class:`agent.core.SharedEstimates`)
   and each payload decoded once (:class:`protocol.codec.DecodeMemo`): what one machine needs to simulate
   the swarm;
 - ``own``, ``sess`` agent: every agent with its own session, computing every frame and decoding every

@@ -237,7 +237,7 @@ class Agent:
         on_verdict: called with ``(agent, VerdictReached)`` after each closed epoch, on the event loop.
         queue_size: most received messages waiting in the inbox for the ingest task; beyond it new ones are
             dropped and counted as ``rx.overflow``.
-        estimator: estimation function handed to the core (e.g. a shared :class:`agent.swarm.SharedFrames`
+        estimator: estimation function handed to the core (e.g. a shared :class:`agent.core.SharedEstimates`
             for agents in one process).
         session: an open session to use instead of opening one (``zenoh_config`` is then ignored); agents
             of one process share one through a :class:`SharedSession` (their subscriptions shared too). It

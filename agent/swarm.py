@@ -7,7 +7,7 @@ full mesh, and then steps the world in real time: every round, each agent receiv
 initiated, publishes them, and the agents estimate, vote and tally on their own.
 
 Frames with the same inputs (honest agents holding the same ranges) are computed once and shared
-(:class:`SharedFrames`), so that one process can keep up with many simulated robots; pass
+(:class:`agent.core.SharedEstimates`), so that one process can keep up with many simulated robots; pass
 ``share_estimates=False`` to make every agent compute every frame, as it would on its own robot.
 
 Time: every agent and the world use one :class:`agent.sources.MonotonicClock`. The scenario's time zero is
@@ -46,13 +46,10 @@ from typing import TextIO
 import numpy as np
 import zenoh
 
-from agent.core import AgentConfig, FrameDone, SharedEstimates, VerdictReached, frame_key
+from agent.core import AgentConfig, FrameDone, SharedEstimates, VerdictReached
 from agent.estimation import (
-    Estimate,
     EstimationError,
-    EstimatorConfig,
     aligned_errors,
-    estimate,
     fault_observability,
 )
 from agent.node import Agent, SharedSession
@@ -184,68 +181,6 @@ class AgentSnapshot:
     """Its latest frame."""
     failure: str | None = None
     """What stopped one of its tasks, if anything."""
-
-
-class SharedFrames(SharedEstimates):
-    """:func:`agent.estimation.estimate` memoised for the agents of one process, up to the warm start.
-
-    As :class:`agent.core.SharedEstimates` (whose memo of frame evidence it keeps), a frame is computed once
-    for every agent holding the same distance matrix, ids, configuration and exclusions; in addition it is
-    served to an agent whose warm start differs from the computing agent's by at most ``init_tol_m`` in
-    every coordinate (same unknown nodes). An exact memo loses an agent for good once its frames diverged:
-    a report that reached it a frame late makes its estimate differ, its next warm start differs, and from
-    then on the fit from that warm start ends a few tens of micrometres from the others' (the fit's
-    convergence tolerance), so its inputs never match theirs again. Measured: in a paper-like run of 8
-    agents (NLOS, one fault) the exact memo served 33 of 83 frames in the first second and none from the
-    third second on; replaying 8 agent cores in lockstep with one report reaching one agent a frame late,
-    that agent never shared again with the exact memo and shared again two frames later with this one. A
-    warm start within a millimetre leads the fit to the same solution within its tolerance, far below the
-    ranges' noise, so serving the other agents' frame changes nothing measurable.
-
-    Args:
-        maxsize: distinct inputs kept (oldest dropped first).
-        init_tol_m: largest warm-start difference, per coordinate, that still shares a frame (metres).
-    """
-
-    def __init__(self, maxsize: int = 256, init_tol_m: float = 1e-3) -> None:
-        super().__init__(maxsize)
-        self.init_tol_m = init_tol_m
-        self._frames: dict[tuple, list[tuple[np.ndarray | None, Estimate]]] = {}
-
-    def __call__(
-        self,
-        dist: np.ndarray,
-        ids: tuple[str, ...],
-        config: EstimatorConfig,
-        init: np.ndarray | None,
-        exclude: tuple[str, ...] = (),
-    ) -> Estimate:
-        start = None if init is None else np.array(init, dtype=float)
-        key = frame_key(
-            dist, ids, config, exclude, None if start is None else (start.shape, np.isnan(start).tobytes())
-        )
-        entries = self._frames.get(key)
-        if entries is not None:
-            for known, result in entries:
-                if self._close(known, start):
-                    self.hits += 1
-                    return result
-        self.misses += 1
-        result = estimate(dist, ids, config, init=init, exclude=exclude)
-        if entries is None:
-            if len(self._frames) >= self.maxsize:
-                self._frames.pop(next(iter(self._frames)))
-            entries = self._frames[key] = []
-        entries.append((start, result))
-        del entries[:-8]
-        return result
-
-    def _close(self, a: np.ndarray | None, b: np.ndarray | None) -> bool:
-        if a is None or b is None:
-            return a is None and b is None
-        diff = np.abs(a - b)
-        finite = diff[np.isfinite(diff)]
-        return finite.size == 0 or float(finite.max()) <= self.init_tol_m
 
 
 async def _tcp_endpoint(session, whose: str) -> str:
@@ -496,9 +431,9 @@ class Swarm(SwarmRun):
         all_frames: record every agent's frames, not only the reference agent's.
         on_decision: called with each :class:`Decision` (any agent) as it happens.
         mesh_timeout_s: how long to wait for the full mesh.
-        share_estimates: memoise identical frames across the agents (:class:`SharedFrames`) and decode each
-            payload once for all of them (:class:`protocol.codec.DecodeMemo`); off, every agent computes
-            every frame and decodes every message as it would on its own robot.
+        share_estimates: memoise identical frames across the agents (:class:`agent.core.SharedEstimates`)
+            and decode each payload once for all of them (:class:`protocol.codec.DecodeMemo`); off, every
+            agent computes every frame and decodes every message as it would on its own robot.
         clock: the swarm's time base (default: a new :class:`agent.sources.MonotonicClock`); processes
             sharing a swarm pass clocks with one origin.
         connect: an endpoint of an agent elsewhere (another process) that every agent here connects to;
@@ -563,7 +498,7 @@ class Swarm(SwarmRun):
         self.share_session = share_session
         self.session: zenoh.Session | None = None
         """The session the agents share (``share_session``), else None."""
-        self.shared = SharedFrames() if share_estimates else None
+        self.shared = SharedEstimates() if share_estimates else None
         """The memo shared by the agents' estimators (None when every agent computes its own frames)."""
         self.decoder = DecodeMemo() if share_estimates else None
         """The decoder shared by the agents (None when every agent decodes every message itself)."""

@@ -30,6 +30,9 @@ from protocol.types import RangeMeasurement
 MAX_COORDINATE_M = 1e4
 """Previous positions farther than this from the origin are not used to start a frame."""
 
+WARM_START_GRID_M = 1e-4
+"""Canonical warm starts are rounded to this grid, metres (:func:`canonical_start`)."""
+
 
 @dataclass(frozen=True)
 class FrameConfig:
@@ -137,11 +140,13 @@ class FrameEstimator:
         ids = tuple(ids)
         if dist is None:
             dist = self.table.snapshot(now, self.config.max_age_s, ids)
-        init = self._warm_start(ids)
+        init, gauge = canonical_start(self._warm_start(ids))
         if self.detector is None:
             result = self._estimate(dist, ids, self.config.estimator, init, tuple(exclude))
         else:
             result = self._frame_with_evidence(now, dist, ids, init, exclude)
+        if gauge is not None:
+            result = gauge.restore(result)
         self._last = result
         self.table.prune(now, self.config.max_age_s)
         return result
@@ -232,6 +237,55 @@ def warm_start(previous: dict[str, np.ndarray], ids: Sequence[str]) -> np.ndarra
         return None
     init = np.array([previous[node] for node in ids])
     return None if np.abs(init).max() > MAX_COORDINATE_M else init
+
+
+@dataclass(frozen=True)
+class StartGauge:
+    """Where a warm start's canonical coordinates sit in the frame it came from: canonical point ``q`` is
+    ``q @ axes.T + origin`` there."""
+
+    origin: np.ndarray
+    """(2,) the warm start's centroid."""
+    axes: np.ndarray
+    """(2, 2) rotation or reflection whose columns are the canonical x and y axes."""
+
+    def restore(self, result: Estimate) -> Estimate:
+        """``result`` (estimated from the canonical start) with its positions moved back into the frame of
+        the warm start, which it then continues."""
+        return replace(result, positions=result.positions @ self.axes.T + self.origin)
+
+
+def canonical_start(init: np.ndarray | None) -> tuple[np.ndarray | None, StartGauge | None]:
+    """A warm start ``init`` (N, 2) in canonical coordinates, and the gauge that moves an estimate from it
+    back into ``init``'s frame; ``(init, None)`` when there is no 2-D warm start.
+
+    A relative frame is free up to a rigid motion, and the refinement stays in the frame of its start: the
+    shape it converges to does not depend on the start (to about 1e-14 m, measured), the frame does.
+    Two agents whose estimates once differed (one took a frame without a late report) would otherwise
+    carry frames centimetres apart, or mirrored, from then on, and with them different warm starts even
+    once they hold the same ranges again. Canonical coordinates put the centroid at the origin and the
+    first node on the +x axis, mirror so that the polygon through the nodes in their order turns
+    counter-clockwise, and round to :data:`WARM_START_GRID_M`: the starts of such agents are equal again
+    one frame after their inputs are, and so are their estimates. A frame's estimate then depends on its
+    ranges and on the previous solution's shape only, and agents of one process holding the same ranges
+    compute it once (:class:`agent.core.SharedEstimates`). The rounding (0.1 mm) is far below the ranging
+    noise.
+    """
+    if init is None or init.ndim != 2 or init.shape[1] != 2 or not len(init):
+        return init, None
+    origin = init.mean(axis=0)
+    centred = init - origin
+    radius = float(np.hypot(*centred[0]))
+    cos, sin = (centred[0] / radius).tolist() if radius > 1e-3 else (1.0, 0.0)
+    # mirrored so that the polygon through the nodes in their order turns counter-clockwise
+    turn = float(
+        np.sum(centred[:, 0] * np.roll(centred[:, 1], -1) - np.roll(centred[:, 0], -1) * centred[:, 1])
+    )
+    side = -1.0 if turn < 0 else 1.0
+    axes = np.array([[cos, -side * sin], [sin, side * cos]])
+    canonical = np.round(centred @ axes / WARM_START_GRID_M) * WARM_START_GRID_M
+    canonical += 0.0  # no negative zeros: equal starts are equal bytes
+    return canonical, StartGauge(origin, axes)
 
 
 def placed_positions(result: Estimate) -> dict[str, np.ndarray]:

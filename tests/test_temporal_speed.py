@@ -26,7 +26,14 @@ from agent.estimation.temporal import (
     node_link_llr,
     node_link_llr_batch,
 )
-from agent.tracker import FrameEstimator, placed_positions, to_record, warm_start
+from agent.tracker import (
+    WARM_START_GRID_M,
+    FrameEstimator,
+    canonical_start,
+    placed_positions,
+    to_record,
+    warm_start,
+)
 from firmware.faults import ReplyTimingFault
 from sim_harness.evidence_study import frame_config, sweep_scenario
 from sim_harness.simulate import simulate
@@ -241,3 +248,58 @@ def test_agents_sharing_an_exact_memo_should_compute_each_frame_once():
             records.append(to_record(now, agent.frame(now, result.ids)))
         assert records[0] == records[1]
     assert memo.misses == memo.hits == 2 * frames
+
+
+def _rigid_motion(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A random rotation (mirrored half of the time) and translation."""
+    angle = rng.uniform(-np.pi, np.pi)
+    turn = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    if rng.random() < 0.5:
+        turn = turn @ np.diag([1.0, -1.0])
+    return turn, rng.uniform(-50.0, 50.0, 2)
+
+
+def test_canonical_start_should_be_the_same_whatever_the_frame_of_the_warm_start():
+    rng = np.random.default_rng(11)
+    for n in (3, 5, 8, 32):
+        for _ in range(10):
+            init = rng.uniform(0.0, 20.0, (n, 2))
+            turn, shift = _rigid_motion(rng)
+            canonical, gauge = canonical_start(init)
+            moved, _ = canonical_start(init @ turn.T + shift)
+            assert canonical.tobytes() == moved.tobytes(), n
+            assert not np.signbit(canonical[canonical == 0.0]).any()  # no -0.0 to break byte equality
+            assert np.allclose(canonical, np.round(canonical / WARM_START_GRID_M) * WARM_START_GRID_M)
+            # the gauge moves an estimate from the canonical start back onto the warm start
+            back = gauge.restore(Estimate(tuple(map(str, range(n))), canonical, (), np.zeros(n), 0.07, 0.0))
+            assert np.abs(back.positions - init).max() <= WARM_START_GRID_M
+    assert canonical_start(None) == (None, None)
+
+
+def test_agents_whose_frames_differ_by_a_rigid_motion_should_share_the_next_frame():
+    # Two agents hold the same ranges, but one carries its relative frame rotated, mirrored and shifted
+    # (as after a frame it once computed on its own): the next frame is computed once for both, each
+    # agent gets it in its own frame, and its shape is the other's.
+    result = simulate(sweep_scenario(0.6, "4", 2.0), 5)
+    memo = SharedEstimates()
+    agents = [FrameEstimator(frame_config("mlat+refine"), estimator=memo) for _ in range(2)]
+    ms = result.measurements
+    turn, shift = _rigid_motion(np.random.default_rng(3))
+    turn = turn @ np.diag([1.0, -1.0]) if np.linalg.det(turn) > 0 else turn  # mirrored, to be sure
+    cursor = 0
+    for k in range(1, 11):
+        now = k * PERIOD
+        start = cursor
+        while cursor < len(ms) and ms[cursor].t <= now:
+            cursor += 1
+        for agent in agents:
+            agent.add(ms[start:cursor])
+        misses = memo.misses
+        first, second = (agent.frame(now, result.ids) for agent in agents)
+        if k > 1:
+            assert memo.misses == misses + 1, k
+            assert np.allclose(second.positions, first.positions @ turn.T + shift, atol=1e-9), k
+            assert second.excluded == first.excluded and np.array_equal(second.scores, first.scores)
+        if k == 1:
+            moved = replace(second, positions=second.positions @ turn.T + shift)
+            agents[1]._last, agents[1]._previous = moved, {}
