@@ -24,8 +24,12 @@ large node fault as two or three bad links of that node for a frame or two) — 
 publishes it when the nodes it names changed or ``ballot_refresh_epochs`` epochs (default 5) passed since
 it last published one; in the epochs between, the peers count its last ballot for it (standing ballots,
 :mod:`agent.voting`). The epoch is closed as soon as a ballot for it from every live, non-excluded member
-is in, and at the latest ``ballot_wait_s`` (default 0.06 s) after the epoch's first frame slot; the
-tally's verdict becomes the agent's excluded set.
+is in, and at the latest ``ballot_wait_s`` after the epoch's first frame slot (default: at the next frame
+slot); the tally's verdict becomes the agent's excluded set. A verdict is first used by the frame after
+the close, so waiting until that frame costs no frame of latency, and it leaves every peer a whole period
+to publish its ballot: peers that take their frame late (a slow robot computer, a loaded machine running
+many agents) still reach the same verdict. Closing earlier splits verdicts instead: measured on 32 agents
+at 5 Hz in one process with a 60 ms wait, 10 of 154 epochs ended with agents excluding different nodes.
 
 One epoch per frame gives decisions right after the evidence: a fault that starts inside round ``k`` is in
 every range of round ``k + 1``; every honest agent names it at the frame after that round, and the epoch
@@ -97,9 +101,9 @@ class AgentConfig:
     """Offset of the frame slots from multiples of the period, seconds, in ``[0, period)``."""
     epoch_frames: int = 1
     """Frame slots per voting epoch (>= 1)."""
-    ballot_wait_s: float = 0.06
-    """How long after an epoch's first frame slot the epoch is closed, seconds; with the phase it must stay
-    below one epoch."""
+    ballot_wait_s: float | None = None
+    """How long after an epoch's first frame slot the epoch is closed at the latest, seconds, at most one
+    epoch; None: at the next frame slot (the latest that delays no frame's use of the verdict)."""
     suspect_hold_frames: int | None = None
     """A node stays in this agent's ballots until its estimator has not excluded it for this many frames
     (>= 1; 1 names exactly the latest frame's exclusions). Absorbs frames in which a per-frame estimator
@@ -139,10 +143,10 @@ class AgentConfig:
             or self.epoch_frames < 1
         ):
             raise AgentConfigError(f"epoch_frames must be an integer >= 1, got {self.epoch_frames!r}")
-        if not (self.ballot_wait_s >= 0 and self.frame_phase_s + self.ballot_wait_s < self.epoch_s):
+        wait = self.ballot_wait_s
+        if wait is not None and not (isinstance(wait, float | int) and 0 <= wait <= self.epoch_s):
             raise AgentConfigError(
-                f"ballot_wait_s must be >= 0 with frame_phase_s + ballot_wait_s below one epoch "
-                f"({self.epoch_s} s), got {self.ballot_wait_s!r}"
+                f"ballot_wait_s must be None or between 0 and one epoch ({self.epoch_s} s), got {wait!r}"
             )
         refresh = self.ballot_refresh_epochs
         if isinstance(refresh, bool) or not isinstance(refresh, int) or refresh < 1:
@@ -455,7 +459,9 @@ class AgentCore:
         return slot * self.config.period_s + self.config.frame_phase_s
 
     def _close_time(self, epoch: int) -> float:
-        return self._slot_time(epoch * self.config.epoch_frames) + self.config.ballot_wait_s
+        first = epoch * self.config.epoch_frames
+        wait = self.config.ballot_wait_s
+        return self._slot_time(first + 1) if wait is None else self._slot_time(first) + wait
 
     def next_deadline(self) -> float:
         """When :meth:`tick` has something to do next (a frame slot or an epoch close), seconds."""

@@ -66,7 +66,7 @@ def run_until(core: AgentCore, t_end: float, on_action=None) -> list:
 
 def test_config_should_reject_a_ballot_wait_beyond_the_epoch():
     with pytest.raises(AgentConfigError, match="ballot_wait_s"):
-        AgentConfig(ballot_wait_s=0.08)
+        AgentConfig(ballot_wait_s=0.11)
     with pytest.raises(AgentConfigError, match="frame_phase_s"):
         AgentConfig(frame_phase_s=0.1)
     with pytest.raises(AgentConfigError, match="invalid node id"):
@@ -189,11 +189,34 @@ def test_a_node_named_by_more_than_two_thirds_should_be_excluded_and_readmitted_
     # the end of the third clean epoch
     for voter in ("2", "3", "5", "6", "7"):
         core.on_ballot(ballot_bytes(voter, 3), KEYS.ballot(voter), 0.3)
-    actions = run_until(core, 0.5 + 0.095)
+    actions = run_until(core, 0.6 + 0.021)  # epoch 5 closes at the next frame slot
     readmitted = [a.verdict.epoch for a in actions if isinstance(a, VerdictReached) and a.verdict.readmitted]
     assert readmitted == [5]
     assert core.excluded == frozenset()
     assert core.state(0.6).excluded == ()
+
+
+@pytest.mark.parametrize(("wait", "excluded_by_epoch_1"), [(None, True), (0.06, False)])
+def test_a_ballot_sent_late_in_the_period_should_count_unless_the_epoch_closed_before(
+    wait, excluded_by_epoch_1
+):
+    # Epoch 1's frame slot is at 0.12 s; five peers' ballots naming "4" arrive at 0.19 s (peers that took
+    # their frame late). By default the epoch closes at the next frame slot (0.22 s) and counts them; with
+    # a 60 ms wait it closed at 0.18 s, they count as late and stand for epoch 2, a frame later.
+    core = make_core("1", config=AgentConfig(frame=CONFIG.frame, ballot_wait_s=wait))
+    join_all(core)
+    actions = run_until(core, 0.19)
+    for voter in ("2", "3", "5", "6", "7"):
+        core.on_ballot(ballot_bytes(voter, 1, "4"), KEYS.ballot(voter), 0.19)
+    actions += run_until(core, 0.33)
+    verdicts = {a.verdict.epoch: a for a in actions if isinstance(a, VerdictReached)}
+    assert ("4" in verdicts[1].verdict.excluded) is excluded_by_epoch_1
+    assert "4" in verdicts[2].verdict.excluded
+    late = core.counters.get("ballots.late", 0)
+    if wait is None:
+        assert verdicts[1].t == pytest.approx(0.22) and late == 0
+    else:
+        assert verdicts[1].t == pytest.approx(0.18) and late == 5
 
 
 def test_an_unchanged_ballot_should_be_published_again_after_the_refresh_interval():
@@ -228,7 +251,7 @@ def test_ballots_of_an_excluded_node_should_not_count():
     # exclude "8": everybody else names it in epoch 1
     for voter in ("2", "3", "4", "5", "6", "7"):
         core.on_ballot(ballot_bytes(voter, 1, "8"), KEYS.ballot(voter), 0.1)
-    run_until(core, 0.1 + 0.095)
+    run_until(core, 0.2 + 0.021)  # epoch 1 closes at the next frame slot
     assert core.excluded == frozenset({"8"})
     # epoch 2: "8" keeps being named; "8" and four others name "3". Eligible voters for "3" are the six
     # non-excluded members other than "3": four votes are exactly two thirds (not enough), five would be.
@@ -236,7 +259,7 @@ def test_ballots_of_an_excluded_node_should_not_count():
         names = ("8", "3") if voter in ("2", "4", "5", "6") else ("8",)
         core.on_ballot(ballot_bytes(voter, 2, *names), KEYS.ballot(voter), 0.2)
     core.on_ballot(ballot_bytes("8", 2, "3"), KEYS.ballot("8"), 0.2)
-    run_until(core, 0.2 + 0.095)
+    run_until(core, 0.3 + 0.021)
     verdict = core.tally.last_verdict
     assert verdict is not None and verdict.epoch == 2
     assert verdict.support["3"] == (4, 6)
