@@ -833,9 +833,11 @@ class AgentCore:
         self._suspects = {n: v for n, v in self._suspects.items() if slot - v[0] < hold}
 
     def _frame_ids(self, now: float) -> tuple[tuple[str, ...], np.ndarray]:
-        everyone = sorted(self.table.nodes, key=natural_key)
+        everyone = self.table.ordered_nodes()
         dist = self.table.snapshot(now, self.config.frame.max_age_s, everyone)
         links = np.isfinite(dist).sum(axis=1) - 1
+        if not len(links) or links.min() >= self.config.min_links:
+            return everyone, dist
         keep = np.flatnonzero(links >= self.config.min_links)
         ids = tuple(everyone[k] for k in keep)
         return ids, dist[np.ix_(keep, keep)]

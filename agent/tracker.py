@@ -16,6 +16,7 @@ their tracked bias; they are still reported as ``excluded`` (judged anomalous) w
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 
@@ -273,17 +274,17 @@ def canonical_start(init: np.ndarray | None) -> tuple[np.ndarray | None, StartGa
     """
     if init is None or init.ndim != 2 or init.shape[1] != 2 or not len(init):
         return init, None
-    origin = init.mean(axis=0)
+    origin = init.sum(axis=0) / len(init)
     centred = init - origin
-    radius = float(np.hypot(*centred[0]))
-    cos, sin = (centred[0] / radius).tolist() if radius > 1e-3 else (1.0, 0.0)
+    x0, y0 = centred[0].tolist()
+    radius = math.hypot(x0, y0)
+    cos, sin = (x0 / radius, y0 / radius) if radius > 1e-3 else (1.0, 0.0)
     # mirrored so that the polygon through the nodes in their order turns counter-clockwise
-    turn = float(
-        np.sum(centred[:, 0] * np.roll(centred[:, 1], -1) - np.roll(centred[:, 0], -1) * centred[:, 1])
-    )
+    x, y = centred[:, 0], centred[:, 1]
+    turn = float(x[:-1] @ y[1:] - x[1:] @ y[:-1] + x[-1] * y[0] - x[0] * y[-1])  # twice the signed area
     side = -1.0 if turn < 0 else 1.0
     axes = np.array([[cos, -side * sin], [sin, side * cos]])
-    canonical = np.round(centred @ axes / WARM_START_GRID_M) * WARM_START_GRID_M
+    canonical = np.rint(centred @ axes / WARM_START_GRID_M) * WARM_START_GRID_M
     canonical += 0.0  # no negative zeros: equal starts are equal bytes
     return canonical, StartGauge(origin, axes)
 

@@ -23,6 +23,7 @@ from agent.estimation import (
     fit,
     pairwise_distances,
 )
+from protocol.logs import natural_key
 from protocol.messages import Measurement
 from protocol.types import RangeMeasurement
 
@@ -435,3 +436,8 @@ def test_range_table_should_match_the_plain_contract_through_growth_forgetting_a
             expected = plain.snapshot(now, 0.4, ids)
             assert np.array_equal(table.snapshot(now, 0.4, ids), expected, equal_nan=True)
             assert table.nodes == plain.nodes and len(table) == len(plain.latest)
+            ordered = table.ordered_nodes()
+            assert ordered == tuple(sorted(plain.nodes, key=natural_key))
+            expected = plain.snapshot(now, 0.4, list(ordered))
+            for _ in range(2):  # the second snapshot of the same ids reuses the positions gathered
+                assert np.array_equal(table.snapshot(now, 0.4, ordered), expected, equal_nan=True)

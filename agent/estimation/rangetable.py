@@ -11,6 +11,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
+from protocol.logs import natural_key
 from protocol.types import MAX_RANGE_M, RangeMeasurement
 
 _NONE = -math.inf
@@ -36,6 +37,8 @@ class RangeTable:
         self._cap = 0
         self._t = array("d")
         self._r = array("d")
+        self._ordered: tuple[str, ...] | None = None
+        self._gather: tuple[tuple[str, ...], int, np.ndarray] | None = None
         self.rejected = 0
         """Measurements refused by :meth:`add` (non-finite, negative or absurd, or a node to itself)."""
 
@@ -47,6 +50,13 @@ class RangeTable:
     def nodes(self) -> frozenset[str]:
         """Every node id seen so far (and not forgotten)."""
         return frozenset(self._index)
+
+    def ordered_nodes(self) -> tuple[str, ...]:
+        """:attr:`nodes` in natural order (:func:`protocol.logs.natural_key`), kept until a node comes or
+        goes."""
+        if self._ordered is None:
+            self._ordered = tuple(sorted(self._index, key=natural_key))
+        return self._ordered
 
     def add(self, m: RangeMeasurement) -> bool:
         """Record one measurement; returns False (and counts it) when it is not a usable range."""
@@ -119,6 +129,7 @@ class RangeTable:
             if k >= self._cap:
                 self._resize(max(8, 2 * self._cap))
         self._index[node] = k
+        self._ordered = self._gather = None
         return k
 
     def _resize(self, cap: int) -> None:
@@ -129,6 +140,29 @@ class RangeTable:
             t[i * cap : i * cap + n] = self._t[i * old : i * old + n]
             r[i * cap : i * cap + n] = self._r[i * old : i * old + n]
         self._t, self._r, self._cap = t, r, cap
+
+    def _gathered(self, ids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        """The time and range tables of ``ids`` (unknown ids: no value); when every id is known, the flat
+        positions gathered are kept for the next snapshot of the same ids."""
+        n = len(ids)
+        index = self._index
+        rows = [index.get(node, -1) for node in ids]
+        known = [k for k, i in enumerate(rows) if i >= 0]
+        if len(known) == n:
+            at = np.asarray(rows, dtype=np.intp)
+            flat = (at[:, None] * self._cap + at[None, :]).ravel()
+            self._gather = (tuple(ids), self._cap, flat)
+            t = np.frombuffer(self._t, dtype=float).take(flat).reshape(n, n)
+            r = np.frombuffer(self._r, dtype=float).take(flat).reshape(n, n)
+            return t, r
+        t = np.full((n, n), _NONE)
+        r = np.zeros((n, n))
+        if known:
+            held = [rows[k] for k in known]
+            at, into = np.ix_(held, held), np.ix_(known, known)
+            t[into] = self._times()[at]
+            r[into] = self._ranges()[at]
+        return t, r
 
     def _times(self) -> np.ndarray:
         return np.frombuffer(self._t, dtype=float).reshape(self._cap, self._cap)
@@ -146,6 +180,7 @@ class RangeTable:
         k = self._index.pop(node, None)
         if k is None:
             return
+        self._ordered = self._gather = None
         t = self._times()
         t[k, :] = _NONE
         t[:, k] = _NONE
@@ -162,21 +197,13 @@ class RangeTable:
     def snapshot(self, now: float, max_age: float, ids: Sequence[str]) -> np.ndarray:
         """Distance matrix (N, N) for ``ids`` at time ``now``: symmetric, zero diagonal, NaN where unknown."""
         n = len(ids)
-        index = self._index
-        rows = [index.get(node, -1) for node in ids]
-        known = [k for k, i in enumerate(rows) if i >= 0]
-        if len(known) == n:
-            at = np.ix_(rows, rows)
-            t = self._times()[at]
-            r = self._ranges()[at]
+        gather = self._gather
+        if gather is not None and gather[1] == self._cap and (gather[0] is ids or gather[0] == ids):
+            flat = gather[2]
+            t = np.frombuffer(self._t, dtype=float).take(flat).reshape(n, n)
+            r = np.frombuffer(self._r, dtype=float).take(flat).reshape(n, n)
         else:
-            t = np.full((n, n), _NONE)
-            r = np.zeros((n, n))
-            if known:
-                held = [rows[k] for k in known]
-                at, into = np.ix_(held, held), np.ix_(known, known)
-                t[into] = self._times()[at]
-                r[into] = self._ranges()[at]
+            t, r = self._gathered(ids)
         fresh = (now - t <= max_age) & (t <= now)
         value = np.where(fresh, r, 0.0)
         count = fresh.astype(float)
