@@ -95,7 +95,7 @@ def run_agent(args: argparse.Namespace) -> int:
 
 
 async def _agent_main(args: argparse.Namespace) -> int:
-    from agent.node import Agent, AgentError
+    from agent.node import Agent, AgentError, frozen_heap
     from agent.sources import ReplaySource, SimulatedSource, WallClock
     from agent.zenoh_config import ZenohConfigError, options_from_args
     from protocol.errors import KeySchemeError
@@ -146,23 +146,29 @@ async def _agent_main(args: argparse.Namespace) -> int:
                 f"agent {args.id} up: swarm {args.swarm!r}, keys {agent.keys.root}/..., source {args.source}",
                 flush=True,
             )
-            while not stop.is_set():
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(stop.wait(), timeout=args.status_every or None)
-                if args.status_every and not stop.is_set():
-                    s = agent.state()
-                    print(
-                        f"agent {args.id}: members {','.join(s.members)}  "
-                        f"excluded {','.join(s.excluded) or '-'}  "
-                        f"frames {s.counters.get('frames', 0)}  p99 {s.frame_ms.get('p99', 0.0):.1f} ms",
-                        flush=True,
-                    )
-                if agent.failure is not None:
-                    raise _cli_error(f"agent task failed: {agent.failure!r}")
+            with frozen_heap():
+                await _serve_until(agent, args, stop)
     except AgentError as exc:
         raise _cli_error(str(exc)) from exc
     print(f"agent {args.id} stopped", flush=True)
     return 0
+
+
+async def _serve_until(agent, args: argparse.Namespace, stop: asyncio.Event) -> None:
+    """Run until ``stop`` is set, printing the agent's status every ``--status-every`` seconds."""
+    while not stop.is_set():
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), timeout=args.status_every or None)
+        if args.status_every and not stop.is_set():
+            s = agent.state()
+            print(
+                f"agent {args.id}: members {','.join(s.members)}  "
+                f"excluded {','.join(s.excluded) or '-'}  "
+                f"frames {s.counters.get('frames', 0)}  p99 {s.frame_ms.get('p99', 0.0):.1f} ms",
+                flush=True,
+            )
+        if agent.failure is not None:
+            raise _cli_error(f"agent task failed: {agent.failure!r}")
 
 
 def add_agent(sub) -> None:

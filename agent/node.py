@@ -45,12 +45,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import math
 import random
 import threading
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any, NamedTuple
 
 import zenoh
@@ -77,6 +78,22 @@ _RANGES, _BALLOT, _JOIN, _LEAVE, _QUERY = "ranges", "ballot", "join", "leave", "
 
 _PUBLISHER_OPTIONS: dict[str, Any] = {"allowed_destination": zenoh.Locality.REMOTE, "express": True}
 """How the agent's publishers are declared (see the module docstring)."""
+
+
+@contextlib.contextmanager
+def frozen_heap() -> Iterator[None]:
+    """Keep every object alive now out of the garbage collector's scans while the block runs
+    (:func:`gc.freeze`; released at the end).
+
+    What is set up before a run (modules, the world, the agents, their sessions) is never garbage, yet each
+    full collection scans it all: in a 32-agent process a full collection took about 100 ms, a missed frame
+    at 10 Hz, and 25 ms with the set-up frozen.
+    """
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 def _resolve(future: asyncio.Future) -> None:

@@ -52,7 +52,7 @@ from agent.estimation import (
     aligned_errors,
     fault_observability,
 )
-from agent.node import Agent, SharedSession
+from agent.node import Agent, SharedSession, frozen_heap
 from agent.sources import MonotonicClock, SimulatedWorld
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
 from firmware.faults import GarbageOutput, ReplyTimingFault, fault_labels, fault_nodes
@@ -698,17 +698,17 @@ class Swarm(SwarmRun):
         cpu0, wall0 = time.process_time(), time.monotonic()
         next_tick = self.clock.now() + tick_s
         try:
-            while self.clock.now() < end + 0.2:
-                failed = [a for a in self.agents.values() if a.failure is not None]
-                if failed:
-                    raise SwarmError(f"agent {failed[0].node} failed: {failed[0].failure!r}") from failed[
-                        0
-                    ].failure
-                await self.clock.sleep_until(min(end + 0.2, next_tick))
-                if self.clock.now() >= next_tick:
-                    next_tick += tick_s
-                    if on_tick is not None:
-                        on_tick(self)
+            with frozen_heap():
+                while self.clock.now() < end + 0.2:
+                    failed = [a for a in self.agents.values() if a.failure is not None]
+                    if failed:
+                        first = failed[0]
+                        raise SwarmError(f"agent {first.node} failed: {first.failure!r}") from first.failure
+                    await self.clock.sleep_until(min(end + 0.2, next_tick))
+                    if self.clock.now() >= next_tick:
+                        next_tick += tick_s
+                        if on_tick is not None:
+                            on_tick(self)
         finally:
             self.cpu_s += time.process_time() - cpu0
             self.wall_s += time.monotonic() - wall0

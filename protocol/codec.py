@@ -222,11 +222,16 @@ class DecodeMemo:
     is checked by each receiver after decoding. Payloads that fail to decode are not remembered: the error
     is raised again each time. Only ``bytes`` payloads are remembered (others are decoded every time).
 
+    Every receiver gets a payload within a frame period or two of the first, so the memo needs to hold a
+    few rounds of messages, not more: what it holds stays in memory, and a few thousand decoded reports
+    made each full garbage collection of a 32-agent process take about 100 ms (a missed frame).
+
     Args:
-        maxsize: distinct payloads remembered (oldest dropped first; >= 1).
+        maxsize: distinct payloads remembered (oldest dropped first; >= 1); the default holds 8 rounds of
+            reports and ballots of 32 agents.
     """
 
-    def __init__(self, maxsize: int = 4096) -> None:
+    def __init__(self, maxsize: int = 512) -> None:
         if maxsize < 1:
             raise ValueError(f"maxsize must be >= 1, got {maxsize!r}")
         self.maxsize = maxsize

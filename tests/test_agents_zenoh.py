@@ -4,6 +4,7 @@ prefix)."""
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 
 import numpy as np
@@ -12,7 +13,7 @@ import zenoh
 
 from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig
-from agent.node import SharedSession, _Receiver
+from agent.node import SharedSession, _Receiver, frozen_heap
 from agent.query import query_states, wait_for_peers
 from agent.swarm import DETECTABLE_SIGMA, Swarm, onset_observability
 from agent.tracker import FrameConfig
@@ -368,3 +369,12 @@ async def test_shared_session_should_hand_each_sample_to_every_subscriber_but_it
         assert bus._routes == {}
     finally:
         await asyncio.to_thread(close_session, session)
+
+
+def test_a_frozen_heap_should_keep_the_objects_alive_at_entry_out_of_collections_until_the_end():
+    assert gc.get_freeze_count() == 0
+    with frozen_heap():
+        assert gc.get_freeze_count() > 1000  # at least the modules' functions
+        gc.collect()
+        assert gc.get_freeze_count() > 1000  # a full collection leaves them frozen
+    assert gc.get_freeze_count() == 0
