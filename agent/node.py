@@ -482,20 +482,25 @@ class Agent:
             overflow, self._overflow = self._overflow, 0
         if overflow:
             core.count("rx.overflow", overflow)
+        due = None
         while not self._closing:
-            due = core.next_deadline()
-            boundary = (math.floor(due / period + 1e-9) + 1) * period
+            if due is None:
+                due = core.next_deadline()
+                boundary = (math.floor(due / period + 1e-9) + 1) * period
             with lock:
                 item = inbox.popleft() if inbox and inbox[0][3] < boundary else None
             if item is not None:
                 kind, key, payload, arrived = item
                 self._receive(kind, key, payload, arrived)
+                if kind != _RANGES:  # a ballot or a membership change may move the deadline
+                    due = None
                 continue
             now = self.clock.now()
             if due > now or (until is not None and due >= until):
                 return
             for action in core.tick(now):
                 self._perform(action)
+            due = None
 
     def _drop_inbox(self) -> None:
         with self._inbox_lock:
