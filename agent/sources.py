@@ -179,9 +179,7 @@ class SimulatedWorld:
         """Run the round starting at clock time ``start`` now and hand its measurements out."""
         wt = self.world_time(start)
         positions = self.world.positions(wt)
-        shift = start - wt
-        raw = self.radio.ranging_round(wt, positions)
-        measured = [RangeMeasurement(m.t + shift, m.src, m.dst, m.range_m) for m in raw] if shift else raw
+        measured = self.radio.ranging_round(wt, positions, stamp_shift=start - wt)
         self.rounds += 1
         per_node: dict[str, list[RangeMeasurement]] = {}
         for m in measured:

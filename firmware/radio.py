@@ -313,7 +313,9 @@ class SimulatedRadio:
         """:func:`firmware.faults.fault_labels` over this radio's faults."""
         return fault_labels(self._faults, t)
 
-    def ranging_round(self, t: float, positions: Mapping[str, NDArray[np.float64]]) -> list[RangeMeasurement]:
+    def ranging_round(
+        self, t: float, positions: Mapping[str, NDArray[np.float64]], stamp_shift: float = 0.0
+    ) -> list[RangeMeasurement]:
         """Run one TDMA round over every unordered pair and return the measurements that succeeded.
 
         Args:
@@ -321,6 +323,7 @@ class SimulatedRadio:
                 ``t + k * round_period_s / len(pairs)``, which is the measurement's ``t``.
             positions: true position of every node, each a ``(2,)`` or ``(3,)`` array (one dimension for
                 all), metres; extra entries are ignored. Positions are taken as constant over the round.
+            stamp_shift: added to every measurement's ``t`` (another time base, e.g. an agent clock's).
 
         The lower-index node of a pair initiates in even rounds and the higher-index one in odd rounds.
         Dropped exchanges and exchanges with a silent node are absent from the list.
@@ -342,7 +345,12 @@ class SimulatedRadio:
         return [
             RangeMeasurement(tk, ids[i], ids[j], r)
             for tk, i, j, r, k in zip(
-                times.tolist(), init.tolist(), resp.tolist(), ranges.tolist(), keep.tolist(), strict=True
+                (times + stamp_shift).tolist() if stamp_shift else times.tolist(),
+                init.tolist(),
+                resp.tolist(),
+                ranges.tolist(),
+                keep.tolist(),
+                strict=True,
             )
             if k
         ]

@@ -64,6 +64,17 @@ def test_same_seed_should_give_identical_output_and_other_seeds_differ() -> None
     assert len(a) != len(c) or not np.array_equal(ra, _as_arrays(c)[2], equal_nan=True)
 
 
+def test_a_stamp_shift_should_move_the_times_and_change_nothing_else() -> None:
+    cfg = RadioConfig(nlos_rate_hz=0.5, dropout_probability=0.1)
+    pos = _positions(IDS)
+    plain, shifted = SimulatedRadio(IDS, cfg, seed=3), SimulatedRadio(IDS, cfg, seed=3)
+    for k in range(3):
+        a = plain.ranging_round(0.1 * k, pos)
+        b = shifted.ranging_round(0.1 * k, pos, stamp_shift=100.0)
+        assert [(m.src, m.dst, m.range_m) for m in a] == [(m.src, m.dst, m.range_m) for m in b]
+        np.testing.assert_allclose([m.t for m in b], [m.t + 100.0 for m in a], rtol=0, atol=1e-9)
+
+
 @pytest.mark.parametrize("scheme", list(TwrScheme))
 def test_los_range_error_should_have_the_configured_std_and_zero_mean(scheme: TwrScheme) -> None:
     drift = 10.0 if scheme is TwrScheme.DS_TWR else 0.0  # SS-TWR is only unbiased with perfect clocks
