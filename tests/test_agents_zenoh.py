@@ -120,9 +120,9 @@ def paced_config(period: float, phase: float, ballot_wait: float) -> AgentConfig
 
 
 EIGHT_PERIOD_S = 0.2
-"""Frame period of the 8-agent agreement test: 5 Hz. At 10 Hz, on a slow 2-core machine, frames whose
-inputs differ between agents (a report that reached some a frame late) are computed by each agent, the
-loop falls behind and some onsets took 4-7 frames; at 5 Hz one process keeps every slot."""
+"""Frame period of the 8-agent agreement test: 5 Hz. The swarm keeps 10 Hz as well (measured on a 2-core
+machine: no slot of 1584 missed, a third of a core), but one of its six onsets then takes 4 frames in every
+run (0.38 s, where at 5 Hz every onset takes at most 3 frames, 0.6 s): the criterion counts frames."""
 
 
 async def test_honest_agents_should_agree_on_a_faulty_node_within_three_frames_and_readmit_it(key_prefix):
@@ -146,11 +146,11 @@ async def test_honest_agents_should_agree_on_a_faulty_node_within_three_frames_a
 
 SIXTEEN_PERIOD_S = 0.25
 """Frame period (and ranging round) of the 16-agent test: 4 Hz. Sixteen agents in one process do not hold
-10 Hz on this 2-core machine: measured with shared frames, 554 of about 1600 frame slots were missed at
-10 Hz (the process receives and decodes 16 x 15 x 20 = 4800 messages a second besides estimating, about one
-core); at 5 Hz with the default 60 ms ballot wait, runs used 0.8 of a core and some onsets took 5 frames
-because ballots delayed on the busy loop missed their epoch. At 4 Hz, with a 50 ms frame phase and 170 ms
-for ballots, runs missed no slot, used 0.65 of a core and agreed within 1-2 frames."""
+10 Hz on this 2-core machine with a Zenoh session per agent, as here: 354-582 of 2544 frame slots were
+missed at 10 Hz, at 1.1 cores (with one session for the process, ``bench swarm`` keeps 10 Hz at about half
+a core); earlier, at 5 Hz with a 60 ms ballot wait, runs used 0.8 of a core and some onsets took 5
+frames because ballots delayed on the busy loop missed their epoch. At 4 Hz, with a 50 ms frame phase and
+170 ms for ballots, runs missed no slot, used 0.65 of a core and agreed within 1-2 frames."""
 
 
 async def test_sixteen_agents_should_agree_within_three_frames_exclude_nobody_in_nominal_time_and_readmit(
