@@ -144,7 +144,9 @@ class AgentConfig:
         ):
             raise AgentConfigError(f"epoch_frames must be an integer >= 1, got {self.epoch_frames!r}")
         wait = self.ballot_wait_s
-        if wait is not None and not (isinstance(wait, float | int) and 0 <= wait <= self.epoch_s):
+        if wait is not None and (
+            isinstance(wait, bool) or not (isinstance(wait, float | int) and 0 <= wait <= self.epoch_s)
+        ):
             raise AgentConfigError(
                 f"ballot_wait_s must be None or between 0 and one epoch ({self.epoch_s} s), got {wait!r}"
             )

@@ -67,6 +67,8 @@ def run_until(core: AgentCore, t_end: float, on_action=None) -> list:
 def test_config_should_reject_a_ballot_wait_beyond_the_epoch():
     with pytest.raises(AgentConfigError, match="ballot_wait_s"):
         AgentConfig(ballot_wait_s=0.11)
+    with pytest.raises(AgentConfigError, match="ballot_wait_s"):
+        AgentConfig(ballot_wait_s=True)
     with pytest.raises(AgentConfigError, match="frame_phase_s"):
         AgentConfig(frame_phase_s=0.1)
     with pytest.raises(AgentConfigError, match="invalid node id"):
