@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.estimation import geometry, hypotheses, layouts, refine
+from agent.estimation import detect, geometry, hypotheses, layouts, refine
 from agent.estimation.detect import dispersion_scores, total_dispersion
 from agent.estimation.layouts import align_layouts, build_layouts
 
@@ -73,6 +73,90 @@ def test_dense_and_scattered_normal_equations_should_agree(monkeypatch):
     assert not scattered.dense
     for got, want in zip(dense(unit, weights, resid), scattered(unit, weights, resid), strict=True):
         np.testing.assert_allclose(got, want, atol=1e-12)
+
+
+def _scatter_reference(pairs, n_nodes, weights, unit, resid, extra):
+    """Normal equations of one system by adding every link term to its bin in order (np.bincount)."""
+    n2, k = 2 * n_nodes, extra.shape[1]
+    size = n2 + k
+    index, grad_index, cross_index = refine.scatter_indices(pairs, size, k)
+    outer = (weights[:, None, None] * unit[:, :, None] * unit[:, None, :]).reshape(-1, 4)
+    values = np.concatenate([outer, outer, -outer, -outer]).ravel()
+    normal = np.bincount(index, values, minlength=size * size).reshape(size, size)
+    wu = (weights * resid)[:, None] * unit
+    grad = np.zeros(size)
+    grad[:n2] = np.bincount(grad_index, np.concatenate([wu, -wu]).ravel(), minlength=n2)
+    we = weights[:, None] * extra
+    cross = we[:, None, :] * unit[:, :, None]
+    cross = np.bincount(cross_index, np.concatenate([cross, -cross]).ravel(), minlength=n2 * k).reshape(n2, k)
+    normal[:n2, n2:] = cross
+    normal[n2:, :n2] = cross.T
+    normal[n2:, n2:] = we.T @ extra
+    grad[n2:] = we.T @ resid
+    return normal, grad
+
+
+def _assert_bitwise_equal(got, want):
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(np.signbit(got), np.signbit(want))  # signed zeros too
+
+
+@pytest.mark.parametrize(("n", "missing", "extras"), [(5, 0.0, 1), (12, 0.3, 2), (24, 0.1, 0), (31, 0.0, 3)])
+def test_link_sums_should_add_in_scatter_order_bit_for_bit(n, missing, extras):
+    rng = np.random.default_rng(n)
+    pairs = refine.links_of(_layout_frame(n, n, missing))
+    pos = rng.uniform(0, 8, (n, 2))
+    _, unit = refine._unit_vectors(pos, pairs)
+    batch = 3
+    weights = rng.uniform(0.0, 1.0, (batch, len(pairs)))
+    weights[rng.uniform(size=weights.shape) < 0.2] = 0.0  # zero weights give signed zeros
+    resid = rng.normal(0, 0.1, (batch, len(pairs)))
+    units = unit[None] * rng.choice([-1.0, 1.0], (batch, len(pairs), 2))
+    extra = rng.integers(0, 2, (batch, len(pairs), extras)).astype(float)
+    sums = refine.LinkSums(pairs, n, extras)
+    size = 2 * n + extras
+    normal, grad = np.zeros((batch, size, size)), np.zeros((batch, size))
+    we = sums.assemble(weights, units, resid, extra, normal, grad)
+    for b in range(batch):
+        want_normal, want_grad = _scatter_reference(pairs, n, weights[b], units[b], resid[b], extra[b])
+        if extras:
+            normal[b, 2 * n :, 2 * n :] = we[b].T @ extra[b]
+            grad[b, 2 * n :] = we[b].T @ resid[b]
+        _assert_bitwise_equal(normal[b], want_normal)
+        _assert_bitwise_equal(grad[b], want_grad)
+        one_normal, one_grad = np.zeros((size, size)), np.zeros(size)
+        sums.assemble(weights[b], units[b], resid[b], extra[b], one_normal, one_grad)
+        _assert_bitwise_equal(one_normal[: 2 * n], normal[b, : 2 * n])  # batched as one at a time
+
+
+@pytest.mark.parametrize("offset", [True, False])
+def test_bias_test_assembly_should_match_the_general_one_bit_for_bit(offset):
+    n = 26
+    dist, _, start = _biased_frame(n, 31, node=3, bias=0.6, missing=0.15)
+    result = refine.fit(
+        dist, start, nodes=np.arange(1, n), loss=refine.Loss.HUBER, offset=None if offset else 0.0
+    )
+    nodes = np.unique(result.pairs)
+    local = np.full(n, -1)
+    local[nodes] = np.arange(len(nodes))
+    lp = local[result.pairs]
+    _, unit = refine._unit_vectors(result.positions[nodes], lp)
+    indicator = refine._extra_columns(lp, len(nodes), np.arange(len(nodes)), offset)
+    got = detect._indicator_normal_equations(lp, len(nodes), unit, indicator, result, offset)
+    want = _scatter_reference(lp, len(nodes), result.weights, unit, result.residuals, indicator)
+    for g, w in zip(got, want, strict=True):
+        _assert_bitwise_equal(g, w)
+
+
+def test_bias_placement_should_not_depend_on_the_other_nodes_placed():
+    dist, _, start = _biased_frame(14, 17, node=5, bias=0.9, missing=0.1)
+    nodes = [5, 0, 9, 13]
+    together = hypotheses.place_with_bias(dist, start, nodes, 0.0, start[nodes] + 0.3)
+    for k, node in enumerate(nodes):
+        alone = hypotheses.place_with_bias(dist, start, [node], 0.0, start[[node]] + 0.3)
+        np.testing.assert_array_equal(alone[0][0], together[0][k])
+        np.testing.assert_array_equal(alone[1][0], together[1][k])
+    assert together[1][0] == pytest.approx(0.9, abs=0.3)
 
 
 def test_links_of_should_leave_out_dropped_links_only():

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .layouts import Alignment, Layouts, align_layouts
-from .refine import Fit, _extra_columns, _unit_vectors, normal_equations
+from .refine import _DENSE_MAX_SIZE, Fit, _extra_columns, _unit_vectors, link_sums, normal_equations
 
 
 @dataclass(frozen=True)
@@ -128,7 +128,10 @@ def node_bias_test(result: Fit, sigma: float, estimated_offset: bool) -> BiasTes
     pos = result.positions[nodes]
     _, unit = _unit_vectors(pos, lp)
     indicator = _extra_columns(lp, len(nodes), np.arange(len(nodes)), estimated_offset)
-    normal, grad = normal_equations(pos, lp, unit, indicator, result.weights, result.residuals)
+    if 2 * len(nodes) + indicator.shape[1] <= _DENSE_MAX_SIZE:
+        normal, grad = normal_equations(pos, lp, unit, indicator, result.weights, result.residuals)
+    else:
+        normal, grad = _indicator_normal_equations(lp, len(nodes), unit, indicator, result, estimated_offset)
     k0 = 2 * len(nodes) + int(estimated_offset)
     h = normal[:k0, :k0].copy()
     h[np.diag_indices_from(h)] += 1e-9 * np.trace(h) / k0 + 1e-12
@@ -142,6 +145,50 @@ def node_bias_test(result: Fit, sigma: float, estimated_offset: bool) -> BiasTes
     z[nodes] = zz
     bias[nodes] = b
     return BiasTest(z, bias)
+
+
+def _indicator_normal_equations(lp, n_nodes, unit, indicator, result: Fit, estimated_offset: bool):
+    """``J^T W J`` and ``J^T W r`` of a fit extended by one bias column per node (the ``indicator``
+    columns after the optional offset), as :class:`agent.estimation.refine.NormalAssembler` assembles them
+    for large systems, bit for bit, without summing every node's terms over every column.
+
+    Node ``a``'s entry in a bias column sums the terms ``w e u`` of its links: in its own column (and the
+    offset's) every link contributes ``w u``, the same sum; in node ``b``'s column only the link ``(a, b)``
+    does (the others add zeros to the zero start), so that entry is ``0 + w u`` (``0 - w u`` on the link's
+    second node).
+    """
+    weights, resid = result.weights, result.residuals
+    n2 = 2 * n_nodes
+    size = n2 + indicator.shape[1]
+    first = n2 + int(estimated_offset)  # column of node 0's bias
+    base = link_sums(lp, n_nodes, 1)
+    small_normal = np.zeros((n2 + 1, n2 + 1))
+    small_grad = np.zeros(n2 + 1)
+    base.assemble(weights, unit, resid, np.ones((len(lp), 1)), small_normal, small_grad)
+    normal = np.zeros((size, size))
+    grad = np.zeros(size)
+    normal[:n2, :n2] = small_normal[:n2, :n2]
+    grad[:n2] = small_grad[:n2]
+    own = small_normal[:n2, n2]  # (2 N,) each coordinate's sum of w u over its node's links
+    coordinate = np.arange(n2)
+    columns = [first + coordinate // 2]
+    if estimated_offset:
+        columns.append(np.full(n2, n2))
+    wu = weights[:, None] * unit  # (M, 2): w u of each link, as (w * 1) u
+    i2, j2 = 2 * lp[:, 0], 2 * lp[:, 1]
+    rows = np.concatenate([i2, i2 + 1, j2, j2 + 1, *(coordinate for _ in columns)])
+    cols = np.concatenate(
+        [*(first + lp[:, 1] for _ in range(2)), *(first + lp[:, 0] for _ in range(2)), *columns]
+    )
+    values = np.concatenate(
+        [0.0 + wu[:, 0], 0.0 + wu[:, 1], 0.0 - wu[:, 0], 0.0 - wu[:, 1], *(own for _ in columns)]
+    )
+    normal[rows, cols] = values
+    normal[cols, rows] = values
+    we = weights[:, None] * indicator
+    normal[n2:, n2:] = we.T @ indicator
+    grad[n2:] = we.T @ resid
+    return normal, grad
 
 
 def robust_sigma(residuals: np.ndarray, parameters: int, floor: float = 0.01) -> float:

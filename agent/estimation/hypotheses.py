@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .refine import _DENSE_MAX_SIZE, Fit, links_of, scatter_indices
+from .refine import _DENSE_MAX_SIZE, Fit, link_sums, links_of
 
 BIAS_GRID_M = np.linspace(-3.0, 3.0, 31)
 """Range biases tried when placing one node with a bias of its own (metres)."""
@@ -99,22 +99,24 @@ def place_with_bias(
     aug = np.ones((len(x), rows.shape[1], 4))
     diagonal = np.arange(3)
     for _ in range(PLACEMENT_ITERATIONS):
-        if not moving.any():
+        run = np.nonzero(moving)[0]  # only the starts still moving are computed
+        if not len(run):
             break
-        diff = x[:, None, :2] - anchors[None]  # (B, N, 2)
+        xr = x[run]
+        diff = xr[:, None, :2] - anchors[None]  # (R, N, 2)
         d = np.sqrt(np.einsum("bni,bni->bn", diff, diff))
-        aug[..., :2] = diff / np.maximum(d, 1e-9)[..., None]
-        aug[..., 3] = rb - d - x[:, 2:3]
-        product = np.matmul((aug[..., :3] * wb).transpose(0, 2, 1), aug)  # (B, 3, 4)
+        ar = aug[: len(run)]
+        ar[..., :2] = diff / np.maximum(d, 1e-9)[..., None]
+        ar[..., 3] = rb[run] - d - xr[:, 2:3]
+        product = np.matmul((ar[..., :3] * wb[run]).transpose(0, 2, 1), ar)  # (R, 3, 4)
         normal = product[..., :3]
         normal[:, diagonal, diagonal] += (1e-9 * np.trace(normal, axis1=1, axis2=2) + 1e-12)[:, None]
         step = np.linalg.solve(normal, product[..., 3:])[..., 0]
         norm = np.sqrt(np.einsum("bi,bi->b", step, step))
         # a poorly conditioned node trades bias for distance freely: bound the step
         step *= np.minimum(1.0, MAX_PLACEMENT_STEP_M / np.maximum(norm, 1e-300))[:, None]
-        step[~moving] = 0.0
-        x += step
-        moving &= np.max(np.abs(step), axis=1) >= 1e-6
+        x[run] = xr + step
+        moving[run] = np.max(np.abs(step), axis=1) >= 1e-6
     x = x.reshape(-1, 2, 3)
     wg = w[:, None, :]  # (S, 1, N)
     ok = live & np.isfinite(x).all(-1) & (np.abs(x[..., 2]) <= 2 * BIAS_GRID_M[-1])
@@ -152,41 +154,22 @@ def batch_fits(n_fitted: int, offset_estimated: bool) -> bool:
 
 def _scattered_normal_equations(pi, pj, n_pos, size, touches, estimate_offset, weights):
     """``(unit, resid, active) -> (J^T W J, J^T W r)`` of the fits ``active``, assembled link by link as
-    :class:`agent.estimation.refine.NormalAssembler` does for large systems (the 2x2 blocks of each link
-    scattered, the offset and bias columns apart), for all the fits in one scatter: the cost grows with the
-    links, not with the links times the parameters squared as the product of dense Jacobians does."""
+    :class:`agent.estimation.refine.NormalAssembler` does for large systems (each node's link terms summed
+    in scatter order, :class:`agent.estimation.refine.LinkSums`; the offset and bias columns apart), for
+    all the fits at once: the cost grows with the links, not with the links times the parameters squared
+    as the product of dense Jacobians does."""
     n2 = n_pos
     extras = size - n2
-    index, grad_index, cross_index = scatter_indices(np.stack([pi, pj], axis=1), size, extras)
+    sums = link_sums(np.stack([pi, pj], axis=1), n2 // 2, extras)
     columns = [np.ones_like(touches)] if estimate_offset else []
     extra = np.stack([*columns, touches], axis=2)  # (K, M, extras): the offset and bias columns
 
     def assemble(unit, resid, active):
         count = len(active)
-        w = weights[active]
-        outer = (w[..., None, None] * unit[..., :, None] * unit[..., None, :]).reshape(count, -1, 4)
-        values = np.concatenate([outer, outer, -outer, -outer], axis=1).ravel()
-        step = np.arange(count)[:, None]
-        normal = np.bincount(
-            (index + step * (size * size)).ravel(), values, minlength=count * size * size
-        ).reshape(count, size, size)
-        wu = (w * resid)[..., None] * unit
+        normal = np.zeros((count, size, size))
         grad = np.zeros((count, size))
-        grad[:, :n2] = np.bincount(
-            (grad_index + step * n2).ravel(),
-            np.concatenate([wu, -wu], axis=1).ravel(),
-            minlength=count * n2,
-        ).reshape(count, n2)
         e = extra[active]
-        we = w[..., None] * e
-        cross = we[:, :, None, :] * unit[..., :, None]
-        cross = np.bincount(
-            (cross_index + step * (n2 * extras)).ravel(),
-            np.concatenate([cross, -cross], axis=1).ravel(),
-            minlength=count * n2 * extras,
-        ).reshape(count, n2, extras)
-        normal[:, :n2, n2:] = cross
-        normal[:, n2:, :n2] = cross.transpose(0, 2, 1)
+        we = sums.assemble(weights[active], unit, resid, e, normal, grad)
         normal[:, n2:, n2:] = np.matmul(we.transpose(0, 2, 1), e)
         grad[:, n2:] = np.einsum("kme,km->ke", we, resid)
         return normal, grad
@@ -282,12 +265,13 @@ def fit_batch(
 
     def predict(params, which):
         pos = params[:, :n_pos].reshape(len(which), -1, 2)
-        diff = pos[:, pi] - pos[:, pj]
+        diff = pos.take(pi, axis=1)
+        diff -= pos.take(pj, axis=1)
         d = np.sqrt(np.einsum("kmi,kmi->km", diff, diff))
         diff /= np.where(d > 1e-12, d, 1.0)[..., None]
-        pred = d + params[:, -1:] * touches[which]
+        pred = d + params[:, -1:] * touches.take(which, axis=0)
         if estimate_offset:
-            pred = pred + params[:, n_pos : n_pos + 1]
+            pred += params[:, n_pos : n_pos + 1]
         return pred, diff
 
     def cost(resid, which):

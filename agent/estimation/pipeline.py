@@ -463,9 +463,8 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
     final = fault_free(honest, drop=flagged, loss=config.loss, sigma=sigma, x0=result.positions)
     links = set(flagged)
     z_links = final.residuals / sigma
-    for (a, b), zl in zip(final.pairs, z_links, strict=True):
-        if abs(zl) > config.link_threshold:
-            links.add((int(a), int(b)))
+    for a, b in final.pairs[np.abs(z_links) > config.link_threshold].tolist():
+        links.add((a, b))
     positions = final.positions.copy()
     biases: dict[str, float] = {}
     for k in excluded:
@@ -513,7 +512,7 @@ def rss_threshold(dof: int, false_alarm: float) -> float:
 
 def result_nodes(result: Fit) -> list[int]:
     """Indices of the nodes a fit placed."""
-    return [k for k in range(result.positions.shape[0]) if np.isfinite(result.positions[k]).all()]
+    return np.nonzero(np.isfinite(result.positions).all(1))[0].tolist()
 
 
 def _dropped_link_bias(dist, result: Fit, links) -> float:

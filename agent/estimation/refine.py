@@ -13,6 +13,7 @@ Ranges fix the layout only up to a rigid motion; the damping keeps those gauge d
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import Enum, unique
 from functools import lru_cache
@@ -137,7 +138,8 @@ def scatter_indices(pairs: np.ndarray, size: int, extras: int) -> tuple[np.ndarr
     """Where each link's terms go in a normal system of ``size`` unknowns (two per node, then ``extras``
     columns such as an offset and a bias): ``(index, grad_index, cross_index)`` into the flattened
     ``J^T W J`` (the link's four 2x2 blocks), the node part of ``J^T W r`` and the flattened node-by-extra
-    block, in the order :class:`NormalAssembler` lays out the values."""
+    block. Adding each link's terms at these indices in order (``np.bincount``) is the reference that
+    :class:`LinkSums` reproduces bit for bit."""
     i2 = 2 * pairs[:, :1]
     j2 = 2 * pairs[:, 1:]
     r_idx = np.array([0, 0, 1, 1])
@@ -154,13 +156,138 @@ def scatter_indices(pairs: np.ndarray, size: int, extras: int) -> tuple[np.ndarr
     return index, grad_index, cross_index
 
 
+class LinkSums:
+    """Normal equations assembled by summing, for every node, the terms of its links in scatter order.
+
+    Scattering the terms of each link into a normal system (``np.bincount`` over :func:`scatter_indices`)
+    adds, for node ``a``, first the terms of the links ``(a, j)`` in link order, then those of the links
+    ``(i, a)``, each to a bin that starts at zero; a link's off-diagonal 2x2 blocks receive one term each.
+    Here the terms are gathered into a table of ``width`` (the largest node degree) rows by node and summed
+    row by row from zero: the additions are the scatter's own, in its order, so the sums agree with it bit
+    for bit (signed zeros too), at a fraction of the cost (no index arrays over every value, no bins over
+    the whole matrix). The layout follows :class:`NormalAssembler`: unknowns ``2 a`` and ``2 a + 1`` are
+    the coordinates of node ``a``, the ``k`` extra columns (offset, biases) follow the ``2 n_nodes``
+    coordinates.
+    """
+
+    def __init__(self, pairs: np.ndarray, n_nodes: int, extras: int) -> None:
+        """Args:
+        pairs: (M, 2) local node indices i < j of the links.
+        n_nodes: nodes of the system (``pairs`` index into ``range(n_nodes)``).
+        extras: extra columns after the node coordinates.
+        """
+        m = len(pairs)
+        self.m = m
+        self.n2 = 2 * n_nodes
+        self.extras = extras
+        self.size = size = self.n2 + extras
+        keys = np.concatenate([pairs[:, 0], pairs[:, 1]])
+        order = np.argsort(keys, kind="stable")  # by node; the (a, j) links first, each side in link order
+        counts = np.bincount(keys, minlength=n_nodes)
+        first = np.cumsum(counts) - counts
+        ranked = keys[order]
+        table = np.full((int(counts.max(initial=0)), n_nodes), 2 * m)  # padding: the zero row 2 M
+        table[np.arange(2 * m) - first[ranked], ranked] = order
+        self.table = table
+        """(width, n_nodes): row of each node's k-th term in a (2 M + 1, features) term array."""
+        r_idx = np.array([0, 0, 1, 1])
+        c_idx = np.array([0, 1, 0, 1])
+        i2, j2 = 2 * pairs[:, :1], 2 * pairs[:, 1:]
+        a2 = 2 * np.arange(n_nodes)[:, None]
+        rows = (a2[:, :, None] + np.arange(2)[:, None]).reshape(n_nodes, 2, 1)  # (a, r, 1)
+        cols = (self.n2 + np.arange(extras))[None, None, :]  # (1, 1, e)
+        self._index = np.concatenate(
+            [
+                ((a2 + r_idx) * size + a2 + c_idx).ravel(),  # each node's diagonal 2x2 block
+                ((i2 + r_idx) * size + j2 + c_idx).ravel(),  # each link's (i, j) block
+                ((j2 + r_idx) * size + i2 + c_idx).ravel(),  # and its (j, i) block
+                (rows * size + cols).ravel(),  # the node-by-extra block, entry (a, r k + e)
+                (cols * size + rows).ravel(),  # and the extra-by-node block
+            ]
+        )
+        """Flat indices into ``normal`` of the values :meth:`assemble` lays out."""
+        self._batch_index = self._index
+        """:attr:`_index` for the most systems stacked so far (a prefix serves fewer)."""
+
+    def _flat_index(self, count: int) -> np.ndarray:
+        """:attr:`_index` for ``count`` stacked systems."""
+        per = len(self._index)
+        if len(self._batch_index) < count * per:
+            steps = np.arange(count)[:, None] * (self.size * self.size)
+            self._batch_index = (self._index + steps).ravel()
+        return self._batch_index[: count * per]
+
+    def assemble(self, weights, unit, resid, extra, normal, grad) -> np.ndarray | None:
+        """Fill the node rows and columns of ``normal`` (*L, size, size) and the node part of ``grad``
+        (*L, size), both zeroed and contiguous, for a leading batch shape ``L``.
+
+        Args:
+            weights: (*L, M) link weights.
+            unit: (*L, M, 2) unit vectors of the links.
+            resid: (*L, M) residuals.
+            extra: (*L, M, k) offset and bias columns of the Jacobian (k = ``extras``).
+            normal, grad: filled in place.
+
+        Returns:
+            ``weights[..., None] * extra`` (*L, M, k), for the extra-by-extra block and the extra part of
+            ``grad`` (None when ``extras`` is 0).
+        """
+        m, k = self.m, self.extras
+        lead = weights.shape[:-1]
+        ux, uy = unit[..., 0], unit[..., 1]
+        # (2 M + 1, features): the terms of each link on its first node, on its second node, then zeros
+        terms = np.empty((*lead, 2 * m + 1, 6 + 2 * k))
+        terms[..., -1, :] = 0.0
+        mine, theirs = terms[..., :m, :], terms[..., m : 2 * m, :]
+        wx, wy = weights * ux, weights * uy  # w u u^T entry by entry, as (w u_r) u_c
+        np.multiply(wx, ux, out=mine[..., 0])
+        np.multiply(wx, uy, out=mine[..., 1])
+        np.multiply(wy, ux, out=mine[..., 2])
+        np.multiply(wy, uy, out=mine[..., 3])
+        theirs[..., :4] = mine[..., :4]
+        wr = weights * resid
+        np.multiply(wr, ux, out=mine[..., 4])
+        np.multiply(wr, uy, out=mine[..., 5])
+        we = None
+        if k:
+            we = weights[..., None] * extra
+            np.multiply(we, ux[..., None], out=mine[..., 6 : 6 + k])
+            np.multiply(we, uy[..., None], out=mine[..., 6 + k :])
+        np.negative(mine[..., 4:], out=theirs[..., 4:])
+        # a reduction over an axis that is not the innermost one adds row by row, from the initial zero
+        sums = np.add.reduce(terms.take(self.table, axis=-2), axis=-3, initial=0.0)  # (*L, N, features)
+        # a scatter adds each off-diagonal term to a zero bin: 0 - x is that sum for every x, signed zeros too
+        off = 0.0 - mine[..., :4]
+        parts = [sums[..., :4], off, off]
+        if k:
+            parts += [sums[..., 6:], sums[..., 6:]]
+        values = np.concatenate([part.reshape(*lead, -1) for part in parts], axis=-1)
+        count = math.prod(lead)
+        normal.reshape(-1)[self._flat_index(count)] = values.reshape(-1)
+        grad[..., : self.n2] = sums[..., 4:6].reshape(*lead, self.n2)
+        return we
+
+
+def link_sums(pairs: np.ndarray, n_nodes: int, extras: int) -> LinkSums:
+    """The :class:`LinkSums` of a link set, shared between the fits of a frame that use the same links
+    (the fault-free fit, the hypothesis batches, the bias test and the final refinement)."""
+    key = np.ascontiguousarray(pairs, dtype=np.int64)
+    return _cached_link_sums(key.tobytes(), key.shape, n_nodes, extras)
+
+
+@lru_cache(maxsize=16)
+def _cached_link_sums(key: bytes, shape: tuple[int, ...], n_nodes: int, extras: int) -> LinkSums:
+    return LinkSums(np.frombuffer(key, dtype=np.int64).reshape(shape), n_nodes, extras)
+
+
 class NormalAssembler:
     """Assembles ``J^T W J`` and ``J^T W r`` link by link.
 
     Each link touches two nodes: its block of ``J^T W J`` is ``+w u u^T`` on both diagonal blocks and
-    ``-w u u^T`` off the diagonal. The scatter indices depend only on the links, so they are computed once
-    per fit; ``extra`` (M, k) holds the offset and bias columns. Small systems are assembled from a dense
-    Jacobian whose constant columns are filled once; large ones never form the Jacobian.
+    ``-w u u^T`` off the diagonal. The layout of the sums depends only on the links, so it is computed once
+    per fit (:class:`LinkSums`); ``extra`` (M, k) holds the offset and bias columns. Small systems are
+    assembled from a dense Jacobian whose constant columns are filled once; large ones never form the
+    Jacobian.
     """
 
     def __init__(self, n_nodes: int, pairs: np.ndarray, extra: np.ndarray) -> None:
@@ -177,7 +304,7 @@ class NormalAssembler:
             i2, j2 = 2 * pairs[:, 0], 2 * pairs[:, 1]
             self.jac_index = np.concatenate([rows + i2, rows + i2 + 1, rows + j2, rows + j2 + 1])
             return
-        self.index, self.grad_index, self.cross_index = scatter_indices(pairs, size, extra.shape[1])
+        self.link_sums = link_sums(pairs, n_nodes, extra.shape[1])
 
     def __call__(self, unit: np.ndarray, weights: np.ndarray, resid: np.ndarray):
         if self.dense:
@@ -187,20 +314,10 @@ class NormalAssembler:
             weighted = jac.T * weights
             return weighted @ jac, weighted @ resid
         n2, size, extra = self.n2, self.size, self.extra
-        outer = (weights[:, None, None] * unit[:, :, None] * unit[:, None, :]).reshape(-1, 4)
-        values = np.concatenate([outer, outer, -outer, -outer]).ravel()
-        normal = np.bincount(self.index, values, minlength=size * size).reshape(size, size)
-        wu = (weights * resid)[:, None] * unit
+        normal = np.zeros((size, size))
         grad = np.zeros(size)
-        grad[:n2] = np.bincount(self.grad_index, np.concatenate([wu, -wu]).ravel(), minlength=n2)
-        k = extra.shape[1]
-        if k:
-            we = weights[:, None] * extra
-            cross_vals = we[:, None, :] * unit[:, :, None]
-            cross_vals = np.concatenate([cross_vals, -cross_vals]).ravel()
-            cross = np.bincount(self.cross_index, cross_vals, minlength=n2 * k).reshape(n2, k)
-            normal[:n2, n2:] = cross
-            normal[n2:, :n2] = cross.T
+        we = self.link_sums.assemble(weights, unit, resid, extra, normal, grad)
+        if we is not None:
             normal[n2:, n2:] = we.T @ extra
             grad[n2:] = we.T @ resid
         return normal, grad
