@@ -8,6 +8,7 @@ vectorised statistics give the floats of their plain definitions.
 
 from __future__ import annotations
 
+import platform
 from dataclasses import replace
 
 import numpy as np
@@ -22,6 +23,9 @@ from agent.estimation.temporal import (
     EvidenceDetector,
     FrameEvidence,
     _line_innovations,
+    _link_llr,
+    _quadratic,
+    _Track,
     frame_evidence,
     node_link_llr,
     node_link_llr_batch,
@@ -303,3 +307,103 @@ def test_agents_whose_frames_differ_by_a_rigid_motion_should_share_the_next_fram
         if k == 1:
             moved = replace(second, positions=second.positions @ turn.T + shift)
             agents[1]._last, agents[1]._previous = moved, {}
+
+
+def _stacked_quadratic(score, info):
+    """``s^T F^{-1} s`` and ``F^{-1} s`` on stacked (B, p) and (B, p, p) arrays, F with its ridge (the
+    definition): NumPy's trace, the adjugate over the stacked matrices, ``np.linalg.solve`` where that is
+    singular, NumPy's ``einsum``."""
+    p = info.shape[-1]
+    with np.errstate(all="ignore"):
+        ridge = 1e-9 * (np.trace(info, axis1=1, axis2=2) / p + 1e-12)
+        f = info + ridge[:, None, None] * np.eye(p)
+        if p == 1:
+            sol = score / f[:, 0]
+        elif p == 2:
+            a, b, c, d = f[:, 0, 0], f[:, 0, 1], f[:, 1, 0], f[:, 1, 1]
+            det = a * d - b * c
+            sol = np.stack([d * score[:, 0] - b * score[:, 1], a * score[:, 1] - c * score[:, 0]], 1)
+            sol = sol / det[:, None]
+        else:
+            cof = np.empty_like(f)
+            for i in range(3):
+                for j in range(3):
+                    r, c = [k for k in range(3) if k != i], [k for k in range(3) if k != j]
+                    cof[:, i, j] = f[:, r[0], c[0]] * f[:, r[1], c[1]] - f[:, r[0], c[1]] * f[:, r[1], c[0]]
+            # the adjugate's signs, in the operand order of the closed form
+            c00, c01, c02 = cof[:, 0, 0], -cof[:, 0, 1], cof[:, 0, 2]
+            c10, c11, c12 = -cof[:, 1, 0], cof[:, 1, 1], -cof[:, 1, 2]
+            c20, c21, c22 = cof[:, 2, 0], -cof[:, 2, 1], cof[:, 2, 2]
+            det = f[:, 0, 0] * c00 + f[:, 0, 1] * c01 + f[:, 0, 2] * c02
+            s0, s1, s2 = score[:, 0], score[:, 1], score[:, 2]
+            sol = np.stack(
+                [
+                    (c00 * s0 + c10 * s1 + c20 * s2) / det,
+                    (c01 * s0 + c11 * s1 + c21 * s2) / det,
+                    (c02 * s0 + c12 * s1 + c22 * s2) / det,
+                ],
+                1,
+            )
+    bad = ~np.isfinite(sol).all(1)
+    if bad.any():
+        sol[bad] = np.linalg.solve(f[bad], score[bad][..., None])[..., 0]
+    return np.einsum("bp,bp->b", score, sol), sol
+
+
+def _bits(values: np.ndarray) -> bytes:
+    """The bytes of an array, NaNs as one pattern (their sign and payload carry no value)."""
+    return np.where(np.isnan(values), np.nan, values).tobytes()
+
+
+@pytest.mark.skipif(
+    platform.machine().lower() not in ("x86_64", "amd64"),
+    reason="the order of einsum's short dot products is that of NumPy's x86 vector code",
+)
+@pytest.mark.parametrize("p", [1, 2, 3])
+def test_quadratic_by_elements_should_give_the_floats_of_the_stacked_computation(p):
+    rng = np.random.default_rng(20 + p)
+    for trial in range(30):
+        b = int(rng.integers(1, 400))
+        score = rng.normal(0.0, 0.1, (b, p)) * 10.0 ** rng.uniform(-3, 3, (b, 1))
+        if trial % 3:
+            jac = rng.normal(size=(b, p + 3, 2))
+            info = (np.eye(p + 3) - jac @ np.linalg.pinv(jac))[:, :p, :p] * rng.uniform(1, 16, (b, 1, 1))
+        else:
+            info = rng.normal(size=(b, p, p))
+        if trial % 5 == 1:
+            info[:, :, 0] = info[:, :1, 0]  # singular rows: the linear solve
+            score[rng.random(b) < 0.3] = -0.0
+        if trial % 5 == 2:
+            info[rng.random(info.shape) < 0.05] = np.inf
+        expected_value, expected_sol = _stacked_quadratic(score, info)
+        with np.errstate(all="ignore"):
+            value, sol = _quadratic(score, info)
+        assert _bits(value) == _bits(expected_value), trial
+        assert _bits(sol) == _bits(expected_sol), trial
+
+
+def test_reported_links_should_be_those_whose_plain_float_evidence_exceeds_the_threshold(recorded):
+    detector = EvidenceDetector()
+    checked = 0
+    for t, evidence, n in recorded:
+        detector.update(t, _copy(evidence), n)
+        scale = 2.0 * evidence.sigma**2
+        tracks = detector._links
+        llrs = {key: _link_llr(tracks[key], detector.config.windows, scale) for key in evidence.links}
+        for threshold in sorted(llrs.values())[-3:]:
+            # a threshold at a link's own evidence, and just below it: the comparisons closest to a tie
+            for level in (threshold, np.nextafter(threshold, 0.0)):
+                if not level > 0.0:
+                    continue
+                probe = EvidenceDetector(replace(detector.config, link_threshold=float(level)))
+                probe._links = {
+                    key: _Track(track.times[:-1], track.values[:-1], track.info[:-1])
+                    for key, track in tracks.items()
+                    if key in evidence.links and len(track.times) > 1
+                }
+                if len(probe._links) != len(evidence.links):
+                    continue
+                _, reported = probe._step_links(t, evidence)
+                assert reported == tuple(sorted(k for k, v in llrs.items() if v > level))
+                checked += 1
+    assert checked > 100

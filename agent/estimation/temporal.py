@@ -62,7 +62,7 @@ from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from itertools import accumulate
+from itertools import accumulate, chain
 from operator import itemgetter
 
 import numpy as np
@@ -397,42 +397,92 @@ def _quadratic(score: np.ndarray, info: np.ndarray) -> tuple[np.ndarray, np.ndar
     """Batched ``s^T F^{-1} s`` and ``F^{-1} s`` for score (B, p) and information (B, p, p).
 
     ``F`` gets a ridge of ``1e-9`` of its mean diagonal. Systems of up to three unknowns (all that the
-    node-over-links test forms with its default tolerance) are solved in closed form over the whole batch.
+    node-over-links test forms with its default tolerance) are solved in closed form over the whole batch
+    (:func:`_quadratic_parts`).
     """
     p = info.shape[-1]
+    if p <= 3:
+        value, sol = _quadratic_parts(
+            [score[:, i] for i in range(p)], [[info[:, i, j] for j in range(p)] for i in range(p)]
+        )
+        return value, np.stack(sol, 1)
     ridge = 1e-9 * (np.trace(info, axis1=1, axis2=2) / max(p, 1) + 1e-12)
     f = info + ridge[:, None, None] * np.eye(p)
-    if p <= 3:
-        sol = _solve_small(f, score)
-        bad = ~np.isfinite(sol).all(1)
-        if bad.any():
-            sol[bad] = np.linalg.solve(f[bad], score[bad][..., None])[..., 0]
-    else:
-        sol = np.linalg.solve(f, score[..., None])[..., 0]
+    sol = np.linalg.solve(f, score[..., None])[..., 0]
     return np.einsum("bp,bp->b", score, sol), sol
 
 
-def _solve_small(f: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """``f^{-1} s`` by the adjugate for (B, p, p) ``f`` with p <= 3 (non-finite rows where singular)."""
-    p = f.shape[-1]
+def _quadratic_parts(
+    s: Sequence[np.ndarray], f: Sequence[Sequence[np.ndarray]]
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """:func:`_quadratic` for p <= 3 unknowns given element by element: ``s[i]`` and ``f[i][j]`` are arrays
+    over the batch, of one shape (C-contiguous ones keep every step a single pass over memory).
+
+    No (B, p, p) arrays are formed, but every element goes through the floats of the stacked
+    computation: the trace summed in order from ``f[0][0]``, the ridge added to the diagonal and
+    ``0 * ridge`` to the rest, the adjugate solve (``np.linalg.solve`` of the rows where that is singular)
+    and ``s^T x`` as :func:`_dot_parts`.
+
+    Returns:
+        ``(value, x)``: ``s^T F^{-1} s`` and the p elements of ``F^{-1} s``.
+    """
+    p = len(s)
+    trace = f[0][0]  # the sign of a zero trace is lost to the ridge's 1e-12 anyway
+    for i in range(1, p):
+        trace = trace + f[i][i]
+    ridge = 1e-9 * (trace / p + 1e-12)
+    zero = ridge * 0.0
+    g = [[f[i][j] + (ridge if i == j else zero) for j in range(p)] for i in range(p)]
+    x = _solve_parts(g, s)
+    value = _dot_parts(s, x)
+    if not np.isfinite(value).all():  # a non-finite element of x makes the value non-finite
+        bad = ~np.isfinite(x[0])
+        for v in x[1:]:
+            bad |= ~np.isfinite(v)
+        if bad.any():
+            # x holds fresh arrays of the batch's shape (every operand of the solve had that shape)
+            rows = np.stack([np.stack([v[bad] for v in row], -1) for row in g], -2)
+            solved = np.linalg.solve(rows, np.stack([v[bad] for v in s], -1)[..., None])[..., 0]
+            for i in range(p):
+                x[i][bad] = solved[:, i]
+            value = _dot_parts(s, x)
+    return value, x
+
+
+def _dot_parts(s: Sequence[np.ndarray], x: Sequence[np.ndarray]) -> np.ndarray:
+    """``s^T x`` for p <= 3 elements in the order of NumPy's vectorised dot product of short rows (x86
+    ``einsum``): ``s0 x0 + s2 x2`` first, then ``s1 x1``, plus 0 (a zero product counts as +0)."""
+    if len(s) == 1:
+        value = s[0] * x[0]
+    elif len(s) == 2:
+        value = s[0] * x[0] + s[1] * x[1]
+    else:
+        value = s[0] * x[0] + s[2] * x[2] + s[1] * x[1]
+    value += 0.0
+    return value
+
+
+def _solve_parts(f: Sequence[Sequence[np.ndarray]], s: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """``f^{-1} s`` by the adjugate for p <= 3 unknowns given element by element (non-finite where
+    singular)."""
+    p = len(s)
     with np.errstate(divide="ignore", invalid="ignore"):
         if p == 1:
-            return s / f[:, 0]
+            return [s[0] / f[0][0]]
         if p == 2:
-            a, b, c, d = f[:, 0, 0], f[:, 0, 1], f[:, 1, 0], f[:, 1, 1]
+            (a, b), (c, d) = f
             det = a * d - b * c
-            return np.stack([d * s[:, 0] - b * s[:, 1], a * s[:, 1] - c * s[:, 0]], 1) / det[:, None]
-        a, b, c = f[:, 0, 0], f[:, 0, 1], f[:, 0, 2]
-        d, e, g = f[:, 1, 0], f[:, 1, 1], f[:, 1, 2]
-        h, i, j = f[:, 2, 0], f[:, 2, 1], f[:, 2, 2]
+            return [(d * s[0] - b * s[1]) / det, (a * s[1] - c * s[0]) / det]
+        (a, b, c), (d, e, g), (h, i, j) = f
         c00, c01, c02 = e * j - g * i, g * h - d * j, d * i - e * h
         c10, c11, c12 = c * i - b * j, a * j - c * h, b * h - a * i
         c20, c21, c22 = b * g - c * e, c * d - a * g, a * e - b * d
         det = a * c00 + b * c01 + c * c02
-        x = (c00 * s[:, 0] + c10 * s[:, 1] + c20 * s[:, 2]) / det
-        y = (c01 * s[:, 0] + c11 * s[:, 1] + c21 * s[:, 2]) / det
-        z = (c02 * s[:, 0] + c12 * s[:, 1] + c22 * s[:, 2]) / det
-        return np.stack([x, y, z], 1)
+        return [
+            (c00 * s[0] + c10 * s[1] + c20 * s[2]) / det,
+            (c01 * s[0] + c11 * s[1] + c21 * s[2]) / det,
+            (c02 * s[0] + c12 * s[1] + c22 * s[2]) / det,
+        ]
 
 
 def node_link_llr(
@@ -480,6 +530,45 @@ def node_link_llr_batch(
     return llr, bias, links
 
 
+_CHUNK = 2048
+"""Systems solved per array operation of :func:`_node_link_llr` (rows are taken in chunks of about this
+many systems so that the temporaries stay in cache)."""
+
+
+def _subset_values(
+    total: np.ndarray,
+    grand: np.ndarray,
+    score: np.ndarray,
+    col_sums: np.ndarray,
+    row_sums: np.ndarray,
+    flat_info: np.ndarray,
+    subset: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The node-plus-links model's ``s^T F^{-1} s`` and bias, and the link-only model's ``s^T F^{-1} s``
+    (None for the empty subset), per row and subset of at most 2 links: (B, count) arrays.
+
+    Args:
+        total: (B,) summed score of each row's links; ``grand`` (B,) its summed information.
+        score: (B, m) scores; ``col_sums``, ``row_sums`` (B, m) the information's column and row sums.
+        flat_info: (B, m * m) the information, each row flattened.
+        subset: (count, size) link subsets (:func:`_subsets`).
+    """
+    b_count, m = score.shape
+    count, size = subset.shape
+    # One C-contiguous (B, count) array per element of the models' scores and information.
+    cols = [subset[:, i] for i in range(size)]
+    s_all = [np.repeat(total, count).reshape(b_count, count)]
+    s_all += [np.take(score, c, axis=1) for c in cols]
+    f_all = [[np.repeat(grand, count).reshape(b_count, count)]]
+    f_all[0] += [np.take(col_sums, c, axis=1) for c in cols]
+    f_all += [
+        [np.take(row_sums, c, axis=1), *(np.take(flat_info, c * m + d, axis=1) for d in cols)] for c in cols
+    ]
+    value, sol = _quadratic_parts(s_all, f_all)
+    links = _quadratic_parts(s_all[1:], [row[1:] for row in f_all[1:]])[0] if size else None
+    return value, sol[0], links
+
+
 def _node_link_llr(
     score: np.ndarray, info: np.ndarray, sigma: float, link_tolerance: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -501,30 +590,50 @@ def _node_link_llr(
     grand = info.sum((1, 2))
     col_sums = info.sum(1)  # (B, m): sum over rows, per column
     row_sums = info.sum(2)
+    flat_info = info.reshape(b_count, m * m)
     for subset in _subsets(m, k):
         count, size = subset.shape
         if count == 0:
             continue
-        s_all = np.empty((b_count, count, size + 1))
-        s_all[..., 0] = total[:, None]
-        f_all = np.empty((b_count, count, size + 1, size + 1))
-        f_all[..., 0, 0] = grand[:, None]
-        if size:
+        if size < 3:
+            value, bias = np.empty((b_count, count)), np.empty((b_count, count))
+            lv = np.empty((b_count, count)) if size else None
+            step = max(1, _CHUNK // count)
+            for lo in range(0, b_count, step):
+                part = slice(lo, lo + step)
+                v, b, lvp = _subset_values(
+                    total[part],
+                    grand[part],
+                    score[part],
+                    col_sums[part],
+                    row_sums[part],
+                    flat_info[part],
+                    subset,
+                )
+                value[part], bias[part] = v, b
+                if lv is not None:
+                    lv[part] = lvp
+        else:
+            s_all = np.empty((b_count, count, size + 1))
+            s_all[..., 0] = total[:, None]
+            f_all = np.empty((b_count, count, size + 1, size + 1))
+            f_all[..., 0, 0] = grand[:, None]
             s_all[..., 1:] = score[:, subset]
             f_all[..., 0, 1:] = col_sums[:, subset]
             f_all[..., 1:, 0] = row_sums[:, subset]
             f_all[..., 1:, 1:] = info[:, subset[:, :, None], subset[:, None, :]]
-        s_all = s_all.reshape(b_count * count, size + 1)
-        f_all = f_all.reshape(b_count * count, size + 1, size + 1)
-        value, sol = _quadratic(s_all, f_all)
-        value, sol = value.reshape(b_count, count), sol.reshape(b_count, count, size + 1)
+            s_all = s_all.reshape(b_count * count, size + 1)
+            f_all = f_all.reshape(b_count * count, size + 1, size + 1)
+            value, sol = _quadratic(s_all, f_all)
+            value, bias = value.reshape(b_count, count), sol[:, 0].reshape(b_count, count)
         q = np.argmax(value, axis=1)
         better = value[rows, q] > best_node
         best_node = np.where(better, value[rows, q], best_node)
-        best_bias = np.where(better, sol[rows, q, 0], best_bias)
+        best_bias = np.where(better, bias[rows, q], best_bias)
         if size:
-            lv, _ = _quadratic(s_all[:, 1:], f_all[:, 1:, 1:])
-            lv = lv.reshape(b_count, count)
+            if size >= 3:
+                lv, _ = _quadratic(s_all[:, 1:], f_all[:, 1:, 1:])
+                lv = lv.reshape(b_count, count)
             ql = np.argmax(lv, axis=1)
             top = lv[rows, ql]
             better = top > best_links
@@ -606,6 +715,22 @@ class _Track:
         if not isinstance(other, _Track) or self._hash != other._hash:
             return False
         return self.times == other.times and self.values == other.values and self.info == other.info
+
+
+def _link_llr(track: _Track, windows: Sequence[int], scale: float) -> float:
+    """The strongest windowed LLR of a bias on one link (``(sum r)^2 / max(sum p, 1e-9) / scale`` over the
+    window lengths that fit), its sums run from the newest frame back in plain floats."""
+    r_sums = list(accumulate(reversed(track.values)))
+    p_sums = list(accumulate(reversed(track.info)))
+    llr = 0.0
+    for w in windows:
+        if w > len(r_sums):
+            break
+        p_sum = p_sums[w - 1]
+        value = r_sums[w - 1] ** 2 / (1e-9 if p_sum < 1e-9 else p_sum) / scale  # max(p_sum, 1e-9)
+        if value > llr:
+            llr = value
+    return llr
 
 
 _NO_TRACK = _Track()
@@ -894,22 +1019,41 @@ class EvidenceDetector:
         cfg = self.config
         keep = cfg.jump_history + cfg.jump_lag
         state = dict(self._ranges)
-        # Links whose past ranges were taken in the same frames share the time part of their line fits.
-        groups: dict[tuple[float, ...], list[int]] = {}
+        max_gap, lag, min_history = cfg.max_gap_s, cfg.jump_lag, cfg.jump_min_history
+        # Links whose past ranges were taken in the same frames share the time part of their line fits. Their
+        # time tuples are shared objects (each new one made once per old one), so links are grouped by the
+        # identity of their times first, and the groups merged by value after.
+        by_identity: dict[tuple[int, int], tuple[tuple[float, ...], list[int]]] = {}
+        extended: dict[int, tuple[float, ...]] = {}
         fitted: list[tuple[tuple[str, str], float, tuple[float, ...]]] = []
         for key, value in evidence.ranges.items():
             track = state.get(key, _NO_TRACK)
-            if track.times and t - track.times[-1] > cfg.max_gap_s:
-                track = _NO_TRACK
             times = track.times
+            if times and t - times[-1] > max_gap:
+                track = _NO_TRACK
+                times = track.times
             held = bool(frozen) and (key[0] in frozen or key[1] in frozen)
-            count = len(times) if held else max(0, len(times) + 1 - cfg.jump_lag)
-            if count >= cfg.jump_min_history:
-                groups.setdefault(times[:count], []).append(len(fitted))
+            count = len(times) if held else max(0, len(times) + 1 - lag)
+            if count >= min_history:
+                group = by_identity.get((id(times), count))
+                if group is None:
+                    group = by_identity[id(times), count] = (times[:count], [])
+                group[1].append(len(fitted))
                 fitted.append((key, value, track.values[:count]))
             if not held:
-                track = _Track((*times, t)[-keep:], (*track.values, value)[-keep:])
+                new_times = extended.get(id(times))
+                if new_times is None:
+                    new_times = extended[id(times)] = (*times, t)[-keep:]
+                track = _Track(new_times, (*track.values, value)[-keep:])
             state[key] = track
+        groups: dict[tuple[float, ...], list[int]] = {}
+        for past_t, members in by_identity.values():
+            merged = groups.setdefault(past_t, [])
+            if merged:
+                merged.extend(members)
+                merged.sort()
+            else:
+                merged.extend(members)
         if not fitted:
             return state, {}
         innovations = [0.0] * len(fitted)
@@ -967,6 +1111,43 @@ class EvidenceDetector:
             out.append((score[w - 1, keep], info[w - 1][np.ix_(keep, keep)]))
         return out
 
+    def _windows_of(
+        self, histories: Iterable[Sequence[NodeEvidence]]
+    ) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+        """:meth:`_windows` of several nodes' histories; those that kept the same links throughout their
+        longest window are summed together, one array operation per frame for all of them (the sums of
+        each window run from the newest frame back, in the floats of :meth:`_windows`)."""
+        histories = list(histories)
+        out: list[list[tuple[np.ndarray, np.ndarray]] | None] = [None] * len(histories)
+        groups: dict[tuple[int, int], list[int]] = {}
+        windows = self.config.windows
+        for i, frames in enumerate(histories):
+            lengths = [w for w in windows if w <= len(frames)]
+            if not lengths:
+                out[i] = []
+                continue
+            longest = frames[-lengths[-1] :]
+            peers = longest[-1].peers
+            if all(ev.peers == peers for ev in longest):
+                groups.setdefault((lengths[-1], len(peers)), []).append(i)
+            else:
+                out[i] = self._windows(frames)
+        for (span, _), members in groups.items():
+            lengths = [w for w in windows if w <= span]
+            # (frames back from the newest, node, ...) stacks, running sums over the first axis
+            residuals = np.array([[histories[i][-1 - f].residuals for i in members] for f in range(span)])
+            projections = np.array([[histories[i][-1 - f].projection for i in members] for f in range(span)])
+            score, info = residuals[0], projections[0]
+            sums = {}
+            for f in range(span):
+                if f:
+                    score, info = score + residuals[f], info + projections[f]
+                if f + 1 in lengths:
+                    sums[f + 1] = (score, info)
+            for g, i in enumerate(members):
+                out[i] = [(sums[w][0][g], sums[w][1][g]) for w in lengths]
+        return out  # type: ignore[return-value]
+
     def _node_llrs(
         self, histories: dict[str, deque], evidence: FrameEvidence
     ) -> dict[str, tuple[float, float]]:
@@ -986,7 +1167,12 @@ class EvidenceDetector:
                 missing[node] = (key, frames)
         if not missing:
             return best
-        items = [(node, *window) for node, (_, frames) in missing.items() for window in self._windows(frames)]
+        windows = self._windows_of(frames for _, frames in missing.values())
+        items = [
+            (node, *window)
+            for node, node_windows in zip(missing, windows, strict=True)
+            for window in node_windows
+        ]
         by_size: dict[int, list[int]] = {}
         for i, (_, score, _) in enumerate(items):
             by_size.setdefault(len(score), []).append(i)
@@ -1027,32 +1213,49 @@ class EvidenceDetector:
         cfg = self.config
         longest = max(cfg.windows)
         state = dict(self._links)
+        max_gap = cfg.max_gap_s
+        extended: dict[int, tuple[float, ...]] = {}  # new time tuples, shared as in :meth:`_step_ranges`
         for key, (r, p) in evidence.links.items():
             track = state.get(key, _NO_TRACK)
-            if track.times and t - track.times[-1] > cfg.max_gap_s:
+            times = track.times
+            if times and t - times[-1] > max_gap:
                 track = _NO_TRACK
-            state[key] = _Track(
-                (*track.times, t)[-longest:], (*track.values, r)[-longest:], (*track.info, p)[-longest:]
-            )
+                times = track.times
+            new_times = extended.get(id(times))
+            if new_times is None:
+                new_times = extended[id(times)] = (*times, t)[-longest:]
+            state[key] = _Track(new_times, (*track.values, r)[-longest:], (*track.info, p)[-longest:])
         scale = 2.0 * evidence.sigma**2
-        reported = []
+        by_length: dict[int, list[tuple[str, str]]] = {}
         for key in list(state):
             track = state[key]
             if key not in evidence.links:
                 if not track.times or t - track.times[-1] > cfg.max_gap_s:
                     del state[key]
                 continue
-            # running sums from the newest frame back, in plain floats (a few values per link)
-            r_sums = list(accumulate(reversed(track.values)))
-            p_sums = list(accumulate(reversed(track.info)))
-            llr = 0.0
-            for w in cfg.windows:
-                if w > len(r_sums):
-                    break
-                p_sum = p_sums[w - 1]
-                value = r_sums[w - 1] ** 2 / (1e-9 if p_sum < 1e-9 else p_sum) / scale  # max(p_sum, 1e-9)
-                if value > llr:
-                    llr = value
-            if llr > cfg.link_threshold:
-                reported.append(key)
+            by_length.setdefault(len(track.values), []).append(key)
+        reported = []
+        threshold = cfg.link_threshold
+        for count, keys in by_length.items():
+            lengths = [w for w in cfg.windows if w <= count]
+            if not lengths:
+                continue
+            # Running sums from the newest frame back over all links of this history length at once: the
+            # floats of :func:`_link_llr`'s sums; its squares (Python's power) may differ from r * r in the
+            # last bit, so a link whose windowed evidence is within 1e-9 of the threshold is decided by it.
+            size = len(keys) * count
+            values = np.fromiter(chain.from_iterable(state[key].values for key in keys), float, size)
+            info = np.fromiter(chain.from_iterable(state[key].info for key in keys), float, size)
+            values, info = values.reshape(len(keys), count), info.reshape(len(keys), count)
+            r_sum, p_sum = values[:, -1], info[:, -1]
+            llr = np.zeros(len(keys))
+            for w in range(1, lengths[-1] + 1):
+                if w > 1:
+                    r_sum, p_sum = r_sum + values[:, -w], p_sum + info[:, -w]
+                if w in lengths:
+                    llr = np.fmax(llr, r_sum * r_sum / np.where(p_sum < 1e-9, 1e-9, p_sum) / scale)
+            near = np.abs(llr - threshold) <= 1e-9 * threshold
+            for i in np.flatnonzero((llr > threshold) | near).tolist():
+                if not near[i] or _link_llr(state[keys[i]], cfg.windows, scale) > threshold:
+                    reported.append(keys[i])
         return state, tuple(sorted(reported))
