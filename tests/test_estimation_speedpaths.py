@@ -75,11 +75,33 @@ def test_dense_and_scattered_normal_equations_should_agree(monkeypatch):
         np.testing.assert_allclose(got, want, atol=1e-12)
 
 
+def _scatter_indices(pairs: np.ndarray, size: int, extras: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each link's terms go in a normal system of ``size`` unknowns (two per node, then ``extras``
+    columns such as an offset and a bias): ``(index, grad_index, cross_index)`` into the flattened
+    ``J^T W J`` (the link's four 2x2 blocks), the node part of ``J^T W r`` and the flattened node-by-extra
+    block: adding each link's terms at these indices in order (``np.bincount``) is the reference that
+    :class:`agent.estimation.refine.LinkSums` reproduces bit for bit."""
+    i2 = 2 * pairs[:, :1]
+    j2 = 2 * pairs[:, 1:]
+    r_idx = np.array([0, 0, 1, 1])
+    c_idx = np.array([0, 1, 0, 1])
+    blocks = [
+        (i2 + r_idx) * size + (i2 + c_idx),
+        (j2 + r_idx) * size + (j2 + c_idx),
+        (i2 + r_idx) * size + (j2 + c_idx),
+        (j2 + r_idx) * size + (i2 + c_idx),
+    ]
+    index = np.concatenate(blocks).ravel()
+    grad_index = np.concatenate([i2 + np.arange(2), j2 + np.arange(2)]).ravel()
+    cross_index = (grad_index[:, None] * extras + np.arange(extras)).ravel()
+    return index, grad_index, cross_index
+
+
 def _scatter_reference(pairs, n_nodes, weights, unit, resid, extra):
     """Normal equations of one system by adding every link term to its bin in order (np.bincount)."""
     n2, k = 2 * n_nodes, extra.shape[1]
     size = n2 + k
-    index, grad_index, cross_index = refine.scatter_indices(pairs, size, k)
+    index, grad_index, cross_index = _scatter_indices(pairs, size, k)
     outer = (weights[:, None, None] * unit[:, :, None] * unit[:, None, :]).reshape(-1, 4)
     values = np.concatenate([outer, outer, -outer, -outer]).ravel()
     normal = np.bincount(index, values, minlength=size * size).reshape(size, size)

@@ -134,32 +134,10 @@ _DENSE_MAX_SIZE = 48
 by scattering the 2x2 blocks of each link (cost linear in the number of links)."""
 
 
-def scatter_indices(pairs: np.ndarray, size: int, extras: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Where each link's terms go in a normal system of ``size`` unknowns (two per node, then ``extras``
-    columns such as an offset and a bias): ``(index, grad_index, cross_index)`` into the flattened
-    ``J^T W J`` (the link's four 2x2 blocks), the node part of ``J^T W r`` and the flattened node-by-extra
-    block. Adding each link's terms at these indices in order (``np.bincount``) is the reference that
-    :class:`LinkSums` reproduces bit for bit."""
-    i2 = 2 * pairs[:, :1]
-    j2 = 2 * pairs[:, 1:]
-    r_idx = np.array([0, 0, 1, 1])
-    c_idx = np.array([0, 1, 0, 1])
-    blocks = [
-        (i2 + r_idx) * size + (i2 + c_idx),
-        (j2 + r_idx) * size + (j2 + c_idx),
-        (i2 + r_idx) * size + (j2 + c_idx),
-        (j2 + r_idx) * size + (i2 + c_idx),
-    ]
-    index = np.concatenate(blocks).ravel()
-    grad_index = np.concatenate([i2 + np.arange(2), j2 + np.arange(2)]).ravel()
-    cross_index = (grad_index[:, None] * extras + np.arange(extras)).ravel()
-    return index, grad_index, cross_index
-
-
 class LinkSums:
     """Normal equations assembled by summing, for every node, the terms of its links in scatter order.
 
-    Scattering the terms of each link into a normal system (``np.bincount`` over :func:`scatter_indices`)
+    Scattering the terms of each link into a normal system (``np.bincount`` over each term's flat index)
     adds, for node ``a``, first the terms of the links ``(a, j)`` in link order, then those of the links
     ``(i, a)``, each to a bin that starts at zero; a link's off-diagonal 2x2 blocks receive one term each.
     Here the terms are gathered into a table of ``width`` (the largest node degree) rows by node and summed
