@@ -248,11 +248,6 @@ EstimateFn = Callable[
 :func:`agent.estimation.estimate`."""
 
 
-def frame_key(dist: np.ndarray, ids: tuple[str, ...], config: EstimatorConfig, exclude, start) -> tuple:
-    """Memo key of a frame's estimation inputs; ``start`` stands for the warm start (its bytes, or None)."""
-    return (ids, config, tuple(exclude), np.ascontiguousarray(dist, dtype=float).tobytes(), start)
-
-
 class SharedEstimates:
     """:func:`agent.estimation.estimate` memoised on its exact inputs, for many agents in one process.
 
@@ -283,21 +278,27 @@ class SharedEstimates:
         init: np.ndarray | None,
         exclude: tuple[str, ...] = (),
     ) -> Estimate:
-        init_key = None if init is None else np.ascontiguousarray(init, dtype=float).tobytes()
-        key = frame_key(dist, ids, config, exclude, init_key)
+        key = (
+            ids,
+            config,
+            tuple(exclude),
+            np.ascontiguousarray(dist, dtype=float).tobytes(),
+            None if init is None else np.ascontiguousarray(init, dtype=float).tobytes(),
+        )
+        return self._remembered(key, lambda: estimate(dist, ids, config, init=init, exclude=exclude))
+
+    def _remembered(self, key: tuple, compute: Callable[[], Estimate | FrameEvidence]):
+        """The value held for ``key``, else ``compute()`` (held from then on; the oldest is dropped)."""
         found = self._memo.get(key)
         if found is not None:
             self.hits += 1
             return found
         self.misses += 1
-        result = estimate(dist, ids, config, init=init, exclude=exclude)
-        self._store(key, result)
-        return result
-
-    def _store(self, key: tuple, value) -> None:
+        value = compute()
         if len(self._memo) >= self.maxsize:
             self._memo.pop(next(iter(self._memo)))
         self._memo[key] = value
+        return value
 
     def frame_evidence(
         self,
@@ -323,16 +324,12 @@ class SharedEstimates:
             tuple(sorted((bias_start or {}).items())),
             bool(estimate_offset),
         )
-        found = self._memo.get(key)
-        if found is not None:
-            self.hits += 1
-            return found
-        self.misses += 1
-        result = frame_evidence(
-            dist, ids, positions, offset, sigma, alarmed, bias_start, estimate_offset=estimate_offset
+        return self._remembered(
+            key,
+            lambda: frame_evidence(
+                dist, ids, positions, offset, sigma, alarmed, bias_start, estimate_offset=estimate_offset
+            ),
         )
-        self._store(key, result)
-        return result
 
 
 # --------------------------------------------------------------------------------------------------- core
