@@ -66,6 +66,7 @@ import numpy as np
 
 from agent.estimation import Estimate, EstimationError, EstimatorConfig, RangeTable, estimate
 from agent.estimation.pipeline import node_threshold
+from agent.estimation.rangetable import ReportColumns
 from agent.estimation.temporal import FrameEvidence, frame_evidence
 from agent.tracker import (
     FrameConfig,
@@ -666,7 +667,7 @@ class AgentCore:
         Returns:
             The accepted report, or None when it was dropped (the reason is counted).
         """
-        self._counters["rx.ranges.bytes"] += len(payload) if isinstance(payload, bytes | bytearray) else 0
+        self._counters["rx.ranges.bytes"] += len(payload) if isinstance(payload, (bytes, bytearray)) else 0
         try:
             report = self._decode(payload, RangeReport)
         except ProtocolError as exc:
@@ -689,8 +690,8 @@ class AgentCore:
         cfg = self.config
         oldest = now - cfg.frame.max_age_s
         newest = now + cfg.max_future_s
-        used, future = self.table.add_report(
-            sender, report.measurements, oldest, newest, unordered=cfg.latest_per_pair
+        used, future = self.table.add_columns(
+            ReportColumns.of(sender, report.measurements), oldest, newest, unordered=cfg.latest_per_pair
         )
         old = len(report.measurements) - len(used) - future
         if future:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -23,6 +25,7 @@ from agent.estimation import (
     fit,
     pairwise_distances,
 )
+from agent.estimation.rangetable import ReportColumns
 from protocol.logs import natural_key
 from protocol.messages import Measurement
 from protocol.types import RangeMeasurement
@@ -394,7 +397,27 @@ class _DictRangeTable:
         return dist
 
 
-def test_range_table_should_match_the_plain_contract_through_growth_forgetting_and_pruning():
+def _report(rng, names, src, now, clean):
+    """A random report of ``src``: with ``clean``, distinct peers with usable ranges stamped within the
+    window on a 0.1 s grid (equal times across reports); else anything, some outside the window or
+    unusable."""
+    if clean:
+        others = [n for n in names if n != src]
+        peers = rng.choice(others, int(rng.integers(1, len(others) + 1)), replace=False) if others else []
+        tick = math.floor(now * 10)
+        return [
+            Measurement(str(p), float(rng.random() * 10), (tick - int(rng.integers(1, 5))) / 10)
+            for p in peers
+        ]
+    ranges = [rng.random() * 10, -1.0, 1e9]
+    return [
+        Measurement(str(peer), float(rng.choice(ranges)), now - rng.random())
+        for peer in rng.choice(names, int(rng.integers(1, 4)))
+    ]
+
+
+@pytest.mark.parametrize("columns", [False, True], ids=["one-by-one", "columns"])
+def test_range_table_should_match_the_plain_contract_through_growth_forgetting_and_pruning(columns):
     rng = np.random.default_rng(24)
     for _ in range(16):
         table, plain = RangeTable(), _DictRangeTable()
@@ -403,27 +426,28 @@ def test_range_table_should_match_the_plain_contract_through_growth_forgetting_a
         for _ in range(200):
             now += float(rng.random()) * 0.05
             op = rng.random()
-            if op < 0.7:
+            if op < (0.4 if columns else 0.7):
                 src, dst = rng.choice(names, 2)
                 t = now - float(rng.random()) * 0.6
                 r = float(rng.choice([rng.random() * 10, -1.0, np.nan, 0.0, 1e9]))
                 assert table.add_range(t, str(src), str(dst), r) == plain.add(t, str(src), str(dst), r)
-            elif op < 0.85:  # a report: measurements of one node, some stamped outside the window
+            elif op < 0.85:  # a report: measurements of one node
                 src = str(rng.choice(names))
-                ranges = [rng.random() * 10, -1.0, 1e9]
-                batch = [
-                    Measurement(str(peer), float(rng.choice(ranges)), now - rng.random())
-                    for peer in rng.choice(names, int(rng.integers(1, 4)))
-                ]
+                batch = _report(rng, names, src, now, clean=columns and rng.random() < 0.7)
                 unordered = bool(rng.random() < 0.5)
-                used, future = table.add_report(src, batch, now - 0.5, now - 0.1, unordered)
+                if columns:  # clean reports of known nodes are queued and merged at the next read
+                    used, future = table.add_columns(
+                        ReportColumns(src, batch), now - 0.5, now - 0.1, unordered
+                    )
+                else:
+                    used, future = table.add_report(src, batch, now - 0.5, now - 0.1, unordered)
                 expected = []
                 for m in batch:
                     if now - 0.5 <= m.t <= now - 0.1:
                         a, b = sorted((src, m.peer)) if unordered else (src, m.peer)
                         if plain.add(m.t, a, b, m.range_m):
                             expected.append(m.peer)
-                assert used == expected and future == sum(m.t > now - 0.1 for m in batch)
+                assert list(used) == expected and future == sum(m.t > now - 0.1 for m in batch)
             elif op < 0.9:
                 node = str(rng.choice(names))
                 table.forget(node)
@@ -431,6 +455,8 @@ def test_range_table_should_match_the_plain_contract_through_growth_forgetting_a
             elif op < 0.95:
                 table.prune(now, 0.4)
                 plain.prune(now, 0.4)
+            if columns and rng.random() < 0.7:
+                continue  # let reports queue up
             size = int(rng.integers(1, len(names) + 1))
             ids = [str(x) for x in rng.choice([*names, "absent"], size, replace=False)]
             expected = plain.snapshot(now, 0.4, ids)
@@ -441,3 +467,15 @@ def test_range_table_should_match_the_plain_contract_through_growth_forgetting_a
             expected = plain.snapshot(now, 0.4, list(ordered))
             for _ in range(2):  # the second snapshot of the same ids reuses the positions gathered
                 assert np.array_equal(table.snapshot(now, 0.4, ordered), expected, equal_nan=True)
+
+
+def test_report_columns_should_be_built_once_per_measurement_tuple_and_sender():
+    batch = (Measurement("2", 3.0, 1.0), Measurement("3", 4.0, 1.0))
+    first = ReportColumns.of("1", batch)
+    assert ReportColumns.of("1", batch) is first
+    assert first.peers == ("2", "3") and first.t.tolist() == [1.0, 1.0] and first.r.tolist() == [3.0, 4.0]
+    assert first.clean
+    other = ReportColumns.of("2", batch)  # another sender: its own columns (here a peer is the sender)
+    assert other is not first and other.src == "2" and not other.clean
+    copy = ReportColumns.of("1", tuple(list(batch)))  # an equal tuple, another object
+    assert copy is not first and copy.peers == first.peers

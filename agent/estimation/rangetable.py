@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from array import array
 from collections.abc import Iterable, Sequence
+from typing import ClassVar
 
 import numpy as np
 
@@ -16,6 +17,67 @@ from protocol.types import MAX_RANGE_M, RangeMeasurement
 
 _NONE = -math.inf
 """Time of a directed pair with no value held."""
+
+
+_COLUMNS_KEPT = 256
+"""Reports whose :class:`ReportColumns` are remembered (by the identity of their measurement tuple): a few
+rounds of a 32-node swarm; also the (sender, peers) combinations whose table positions a table keeps."""
+
+_PENDING_MAX = 256
+"""Reports queued by :meth:`RangeTable.add_columns` before they are merged regardless of reads."""
+
+
+class ReportColumns:
+    """The measurements of one report of ``src`` as arrays, for :meth:`RangeTable.add_columns`. Immutable;
+    one report's columns serve every table that records it (:meth:`of`).
+
+    Args:
+        src: the reporting node (the initiator of every measurement).
+        measurements: items with ``peer``, ``range_m`` and ``t`` (:class:`protocol.messages.Measurement`).
+    """
+
+    __slots__ = ("clean", "items", "peers", "r", "src", "t", "t_max", "t_min")
+
+    _kept: ClassVar[dict[int, tuple[tuple, str, ReportColumns]]] = {}
+
+    def __init__(self, src: str, measurements: Iterable) -> None:
+        self.src = src
+        self.items: tuple = tuple(measurements)
+        """The measurements as given."""
+        self.peers: tuple[str, ...] = tuple(m.peer for m in self.items)
+        """Peer of each measurement."""
+        self.t = np.array([m.t for m in self.items], dtype=float)
+        """Time of each measurement (s)."""
+        self.r = np.array([m.range_m for m in self.items], dtype=float)
+        """Range of each measurement (m)."""
+        self.t.flags.writeable = self.r.flags.writeable = False
+        finite = bool(np.isfinite(self.t).all()) and len(self.items) > 0
+        self.t_min = float(self.t.min()) if finite else math.nan
+        """Earliest measurement time (NaN when a time is not finite or there is none)."""
+        self.t_max = float(self.t.max()) if finite else math.nan
+        """Latest measurement time (NaN likewise)."""
+        self.clean = (
+            finite
+            and bool(((self.r >= 0.0) & (self.r <= MAX_RANGE_M)).all())
+            and src not in self.peers
+            and len(set(self.peers)) == len(self.peers)
+        )
+        """Every range is in bounds, no peer is ``src`` and none repeats: when all times are in the window,
+        every measurement is recorded."""
+
+    @classmethod
+    def of(cls, src: str, measurements: tuple) -> ReportColumns:
+        """The columns of ``measurements`` (a tuple), built once per tuple object: the agents of one process
+        that share decoded messages (:class:`protocol.codec.DecodeMemo`) share their columns too."""
+        kept = cls._kept
+        found = kept.get(id(measurements))
+        if found is not None and found[0] is measurements and found[1] == src:
+            return found[2]
+        columns = cls(src, measurements)
+        if len(kept) >= _COLUMNS_KEPT:
+            del kept[next(iter(kept))]
+        kept[id(measurements)] = (measurements, src, columns)
+        return columns
 
 
 class RangeTable:
@@ -29,6 +91,8 @@ class RangeTable:
     The values are held in two square tables (time and range per directed pair, a row and a column per
     node) stored flat in :class:`array.array` buffers: recording a measurement costs two item accesses, and
     a frame's matrix is taken with a few array operations on views of the buffers, without copying them.
+    Whole reports given as :class:`ReportColumns` (:meth:`add_columns`) are queued and merged at the next
+    read or write, all at once: an agent records about as many reports per frame as there are nodes.
     """
 
     def __init__(self) -> None:
@@ -39,11 +103,14 @@ class RangeTable:
         self._r = array("d")
         self._ordered: tuple[str, ...] | None = None
         self._gather: tuple[tuple[str, ...], int, np.ndarray] | None = None
+        self._flat: dict[tuple[str, tuple[str, ...], bool], np.ndarray] = {}
+        self._pending: list[tuple[np.ndarray, ReportColumns]] = []
         self.rejected = 0
         """Measurements refused by :meth:`add` (non-finite, negative or absurd, or a node to itself)."""
 
     def __len__(self) -> int:
         """Directed pairs with a value held."""
+        self._merge()
         return int(np.count_nonzero(self._times() != _NONE)) if self._cap else 0
 
     @property
@@ -67,6 +134,8 @@ class RangeTable:
         if not (math.isfinite(t) and math.isfinite(range_m) and 0.0 <= range_m <= MAX_RANGE_M) or src == dst:
             self.rejected += 1
             return False
+        if self._pending:
+            self._merge()
         index = self._index
         i = index.get(src)
         if i is None:
@@ -90,6 +159,8 @@ class RangeTable:
         Returns:
             The peers of the measurements recorded, and how many were stamped after ``newest``.
         """
+        if self._pending:
+            self._merge()
         index = self._index
         times, ranges, cap = self._t, self._r, self._cap
         used: list[str] = []
@@ -120,6 +191,74 @@ class RangeTable:
             used.append(peer)
         return used, future
 
+    def add_columns(
+        self, columns: ReportColumns, oldest: float, newest: float, unordered: bool = False
+    ) -> tuple[Sequence[str], int]:
+        """:meth:`add_report` of a report given as :class:`ReportColumns`, with the same result and the same
+        values held at every read. A clean report of known nodes stamped within the window is queued and
+        merged with the others queued, by array operations, at the next read or write of the table (the
+        latest time per pair wins, the later report on equal times, as one by one); anything else is
+        recorded one by one at once.
+        """
+        if columns.clean and oldest <= columns.t_min and columns.t_max <= newest:
+            flat = self._flat_positions(columns, unordered)
+            if flat is not None:
+                self._pending.append((flat, columns))
+                if len(self._pending) >= _PENDING_MAX:
+                    self._merge()
+                return columns.peers, 0
+        return self.add_report(columns.src, columns.items, oldest, newest, unordered)
+
+    def _flat_positions(self, columns: ReportColumns, unordered: bool) -> np.ndarray | None:
+        """Flat table positions of the pairs (src, peer) of ``columns`` (each pair's nodes in sorted order
+        with ``unordered``), kept per sender and peers until a node comes or goes; None when a node is new."""
+        key = (columns.src, columns.peers, unordered)
+        flat = self._flat.get(key)
+        if flat is not None:
+            return flat
+        index = self._index
+        i = index.get(columns.src)
+        rows = [index.get(p) for p in columns.peers]
+        if i is None or None in rows:
+            return None
+        at = np.asarray(rows, dtype=np.intp)
+        flat = i * self._cap + at
+        if unordered:
+            lower = np.array([p < columns.src for p in columns.peers], dtype=bool)
+            flat = np.where(lower, at * self._cap + i, flat)
+        flat.flags.writeable = False
+        if len(self._flat) >= _COLUMNS_KEPT:
+            self._flat.clear()
+        self._flat[key] = flat
+        return flat
+
+    def _merge(self) -> None:
+        """Record the queued reports: per pair the latest time wins, on equal times the later report."""
+        pending = self._pending
+        if not pending:
+            return
+        self._pending = []
+        if len(pending) == 1:
+            flat, columns = pending[0]
+            t, r = columns.t, columns.r
+        else:
+            flat = np.concatenate([f for f, _ in pending])
+            t = np.concatenate([c.t for _, c in pending])
+            r = np.concatenate([c.r for _, c in pending])
+            # a stable sort by pair, then time: the last of each pair's run is its latest, later report
+            order = np.lexsort((t, flat))
+            flat, t, r = flat[order], t[order], r[order]
+            last = np.empty(len(flat), dtype=bool)
+            np.not_equal(flat[1:], flat[:-1], out=last[:-1])
+            last[-1] = True
+            flat, t, r = flat[last], t[last], r[last]
+        times = np.frombuffer(self._t, dtype=float)
+        newer = t >= times[flat]
+        if not newer.all():
+            flat, t, r = flat[newer], t[newer], r[newer]
+        times[flat] = t
+        np.frombuffer(self._r, dtype=float)[flat] = r
+
     def _slot(self, node: str) -> int:
         """A row and column for a new node: a forgotten node's, or a new one (the tables grow by doubling)."""
         if self._free:
@@ -129,8 +268,15 @@ class RangeTable:
             if k >= self._cap:
                 self._resize(max(8, 2 * self._cap))
         self._index[node] = k
-        self._ordered = self._gather = None
+        self._moved()
         return k
+
+    def _moved(self) -> None:
+        """A node came or went: forget what was derived from the node order and the flat positions (the
+        queued reports are merged before: every change of nodes goes through :meth:`add_range`,
+        :meth:`add_report` or :meth:`forget`)."""
+        self._ordered = self._gather = None
+        self._flat.clear()
 
     def _resize(self, cap: int) -> None:
         old, n = self._cap, self._cap
@@ -177,10 +323,11 @@ class RangeTable:
 
     def forget(self, node: str) -> None:
         """Drop every value that involves ``node`` (e.g. when it leaves the swarm)."""
+        self._merge()
         k = self._index.pop(node, None)
         if k is None:
             return
-        self._ordered = self._gather = None
+        self._moved()
         t = self._times()
         t[k, :] = _NONE
         t[:, k] = _NONE
@@ -191,11 +338,13 @@ class RangeTable:
         """Drop values older than ``max_age`` at time ``now`` (they would never be used again)."""
         if not self._cap:
             return
+        self._merge()
         t = self._times()
         t[now - t > max_age] = _NONE
 
     def snapshot(self, now: float, max_age: float, ids: Sequence[str]) -> np.ndarray:
         """Distance matrix (N, N) for ``ids`` at time ``now``: symmetric, zero diagonal, NaN where unknown."""
+        self._merge()
         n = len(ids)
         gather = self._gather
         if gather is not None and gather[1] == self._cap and (gather[0] is ids or gather[0] == ids):
