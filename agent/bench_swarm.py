@@ -1,8 +1,8 @@
 """``uwb-swarm bench swarm``: N agents over Zenoh on loopback, in one process or in several.
 
 For N = 8, 16, 32 (``--sizes``) the paper-like scenario (grown to N robots; one moving node at a time has a
-reply-timing bias of 0.3-1.5 m, half of the time) runs for ``--frames / 10`` seconds (at least 30, for a
-few fault onsets per run) at 10 Hz:
+reply-timing bias of 0.3-1.5 m, half of the time) runs for ``--frames`` frame periods (at least 300, for a
+few fault onsets per run: 30 s at 10 Hz, 60 s at 5 Hz):
 
 - ``shared``, ``sess`` proc, ``procs`` 1: every agent in this process (:class:`agent.swarm.Swarm`), sharing
   one Zenoh session, identical frames computed once for all of them (:class:`agent.core.SharedEstimates`)
@@ -48,6 +48,8 @@ ONSET_MARGIN_S = 2.0
 run to judge it)."""
 EVIDENCE_MAX_N = 16
 """Swarms up to this size are also run with every agent accumulating evidence over frames."""
+MIN_FRAMES = 300
+"""Frame periods per run at least (whatever ``--frames`` asks): a few fault onsets per run at any rate."""
 SLOW_RATE_HZ = 5.0
 """The frame (and ranging round) rate also measured, with shared frames, for swarms of 32 and more."""
 
@@ -226,7 +228,7 @@ def format_rows(rows: list[SwarmBenchRow]) -> str:
         lines.append(
             f"{r.n:>3} {r.mode:>6} {'on' if r.evidence else 'off':>3} {r.processes:>5} {r.session:>5} "
             f"{r.rate_hz:>4g} "
-            f"{r.frame_median_ms:>12.2f} {r.frame_p99_ms:>7.1f} {r.missed_pct:>8.1f} {r.frame_hz:>5.1f} "
+            f"{r.frame_median_ms:>12.2f} {r.frame_p99_ms:>7.1f} {r.missed_pct:>8.1f} {r.frame_hz:>5.2f} "
             f"{r.stale_pct:>7.1f} {r.cpu_cores:>5.2f} {r.cpu_pct:>5.0f} {f'{r.agreed}/{r.onsets}':>7} "
             f"{lat_f:>10} {lat_s:>5} {f'{r.detectable_agreed}/{r.detectable}':>10} {det_f:>10} "
             f"{r.tx_msgs:>8.1f} {r.tx_bytes:>7.0f} {r.rx_msgs:>8.1f}"
@@ -247,7 +249,7 @@ def configurations(sizes: tuple[int, ...]) -> list[tuple[int, str, int, float, b
 def main(args: argparse.Namespace) -> int:
     """Run the benchmark and print its table."""
     sizes = _sizes(args)
-    duration = max(30.0, float(getattr(args, "frames", 100)) / 10.0)
+    frames = max(MIN_FRAMES, int(getattr(args, "frames", MIN_FRAMES)))
 
     async def run_all() -> list[SwarmBenchRow]:
         rows = []
@@ -255,7 +257,7 @@ def main(args: argparse.Namespace) -> int:
             row = await run_one(
                 n,
                 mode,
-                duration,
+                frames / rate,
                 processes=processes,
                 rate_hz=rate,
                 share_session=share_session,
@@ -266,7 +268,7 @@ def main(args: argparse.Namespace) -> int:
         return rows
 
     print(
-        f"swarm benchmark: paper-like scenario, {duration:g} s per run, {os.cpu_count()} cores; procs ="
+        f"swarm benchmark: paper-like scenario, {frames} frames per run, {os.cpu_count()} cores; procs ="
         f" worker processes (1: every agent in this process); sess = one Zenoh session per agent or per"
         f" process; rate = frames and ranging rounds per second"
     )

@@ -298,7 +298,9 @@ def add_bench(sub) -> None:
         help="benchmarks that print a table",
         description="estimation: median per-frame time per method for N = 4..64 nodes, and the speed-up over "
         "a straightforward implementation (Python loops over layouts, scipy least squares with numeric "
-        "derivatives) measured in the same run.",
+        "derivatives) measured in the same run. swarm: N = 8, 16, 32 agents over Zenoh on loopback, in one "
+        "and in two processes (frame compute, frames missed, CPU, decision latency, traffic); each run lasts "
+        "at least 300 frame periods. codec: encode and decode time and size of every message.",
     )
     p.add_argument(
         "what",
@@ -308,7 +310,13 @@ def add_bench(sub) -> None:
         help="what to benchmark",
     )
     p.add_argument("--sizes", default="4,8,16,32,64", help="comma-separated node counts")
-    p.add_argument("--frames", type=int, default=30, help="frames per size and method (default 30)")
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=30,
+        help="estimation: frames per size and method (default 30); swarm: frame periods per run "
+        "(at least 300)",
+    )
     p.set_defaults(run=run_bench)
 
 

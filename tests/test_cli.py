@@ -146,6 +146,6 @@ def test_bench_swarm_table_should_cover_every_configuration_and_show_both_latenc
     head, line = format_rows([row]).splitlines()
     assert "det agreed" in head and "det frames" in head
     assert line.split() == [
-        "8", "shared", "on", "1", "proc", "10", "1.50", "20.0", "0.5", "9.9", "0.0", "0.40", "20", "2/3", "4",
-        "0.41", "1/1", "2", "11.0", "900", "77.0",
+        "8", "shared", "on", "1", "proc", "10", "1.50", "20.0", "0.5", "9.90", "0.0", "0.40", "20", "2/3",
+        "4", "0.41", "1/1", "2", "11.0", "900", "77.0",
     ]  # fmt: skip
