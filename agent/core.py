@@ -68,14 +68,7 @@ from agent.estimation import Estimate, EstimationError, EstimatorConfig, RangeTa
 from agent.estimation.pipeline import node_threshold
 from agent.estimation.rangetable import ReportColumns
 from agent.estimation.temporal import FrameEvidence, frame_evidence
-from agent.tracker import (
-    FrameConfig,
-    FrameEstimator,
-    canonical_start,
-    estimate_frame,
-    placed_positions,
-    warm_start,
-)
+from agent.tracker import FrameConfig, FrameEstimator, WarmStarts, canonical_start, estimate_frame
 from agent.voting import BallotDisposition, Tally, Verdict, VotingConfig
 from protocol.codec import MAX_MEASUREMENTS, SequenceGuard, decode, encode
 from protocol.errors import ProtocolError
@@ -431,7 +424,7 @@ class AgentCore:
         self._senders: dict[str, tuple[str, Channel | None]] = {}
         self._members: set[str] = {node_id}
         self._last_seen: dict[str, float] = {}
-        self._previous: dict[str, np.ndarray] = {}
+        self._starts = WarmStarts()
         self._frame_ms: deque[float] = deque(maxlen=cfg.frame_stats_window)
         self._seq = max(0, int(now * 1000.0))
         slot = self._slot(now)
@@ -853,11 +846,11 @@ class AgentCore:
         forced = tuple(node for node in ids if node in self.tally.excluded)
         if self._tracker is not None:
             return self._estimate_with_evidence(now, ids, forced, dist)
-        init, gauge = canonical_start(warm_start(self._previous, ids))
+        init, gauge = canonical_start(self._starts.start(ids))
         result = self._estimator(dist, ids, cfg.estimator, init, forced)
         if gauge is not None:
             result = gauge.restore(result)
-        self._previous = placed_positions(result)
+        self._starts.keep(result)
         scores = result.score_map()
         named = {node: float(scores.get(node, 0.0)) for node in result.excluded if node not in forced}
         if forced:
@@ -898,5 +891,5 @@ class AgentCore:
             self._guard.forget(node)
             if self._tracker is not None:
                 self._tracker.forget(node)
-            self._previous.pop(node, None)
+            self._starts.forget(node)
             self._counters["nodes.forgotten"] += 1

@@ -68,6 +68,42 @@ def estimate_frame(
     return estimate(dist, ids, config, init=init, exclude=exclude)
 
 
+class WarmStarts:
+    """The previous frame's solution, which starts the next frame: :func:`warm_start` from the last
+    estimate, taken straight from its positions when the next frame has the same ids in the same order
+    (the usual case) and from its placed positions by id otherwise."""
+
+    def __init__(self) -> None:
+        self._previous: dict[str, np.ndarray] = {}
+        self._last: Estimate | None = None
+
+    def keep(self, result: Estimate) -> None:
+        """Remember ``result`` to start the next frame."""
+        self._last = result
+
+    def forget(self, node: str) -> None:
+        """Start no frame from ``node``'s last position again (it left the swarm)."""
+        self._positions().pop(node, None)
+
+    def _positions(self) -> dict[str, np.ndarray]:
+        """The placed positions by id (:func:`placed_positions`, derived from the last estimate when first
+        needed)."""
+        if self._last is not None:
+            self._previous = placed_positions(self._last)
+            self._last = None
+        return self._previous
+
+    def start(self, ids: tuple[str, ...]) -> np.ndarray | None:
+        """Start positions (N, 2) for ``ids``, or None (see :func:`warm_start`)."""
+        last = self._last
+        if last is None or not ids or last.ids != ids:
+            return warm_start(self._positions(), ids)
+        positions = last.positions
+        if not np.isfinite(positions).all():
+            return None  # a node was not placed: no warm start
+        return None if np.abs(positions).max() > MAX_COORDINATE_M else np.array(positions)
+
+
 class FrameEstimator:
     """Turns measurements into estimates, one frame at a time.
 
@@ -90,8 +126,7 @@ class FrameEstimator:
         self._estimate = estimator if estimator is not None else estimate_frame
         self._evidence = evidence if evidence is not None else frame_evidence
         self.table = RangeTable()
-        self._previous: dict[str, np.ndarray] = {}
-        self._last: Estimate | None = None
+        self._starts = WarmStarts()
         self.detector = EvidenceDetector(config.evidence) if config.evidence is not None else None
         self._derived: tuple[FrameConfig, EstimatorConfig] | None = None
 
@@ -102,26 +137,7 @@ class FrameEstimator:
     def forget(self, node: str) -> None:
         """Drop everything held about ``node`` (it left the swarm): its ranges and its last position."""
         self.table.forget(node)
-        self._positions().pop(node, None)
-
-    def _positions(self) -> dict[str, np.ndarray]:
-        """The previous frame's placed positions by id (:func:`placed_positions`, derived from its result
-        when first needed)."""
-        if self._last is not None:
-            self._previous = placed_positions(self._last)
-            self._last = None
-        return self._previous
-
-    def _warm_start(self, ids: tuple[str, ...]) -> np.ndarray | None:
-        """:func:`warm_start` from the previous frame; for the same ids in the same order (the usual case),
-        straight from its positions."""
-        last = self._last
-        if last is None or not ids or last.ids != ids:
-            return warm_start(self._positions(), ids)
-        positions = last.positions
-        if not np.isfinite(positions).all():
-            return None  # a node was not placed: no warm start
-        return None if np.abs(positions).max() > MAX_COORDINATE_M else np.array(positions)
+        self._starts.forget(node)
 
     def frame(
         self,
@@ -141,14 +157,14 @@ class FrameEstimator:
         ids = tuple(ids)
         if dist is None:
             dist = self.table.snapshot(now, self.config.max_age_s, ids)
-        init, gauge = canonical_start(self._warm_start(ids))
+        init, gauge = canonical_start(self._starts.start(ids))
         if self.detector is None:
             result = self._estimate(dist, ids, self.config.estimator, init, tuple(exclude))
         else:
             result = self._frame_with_evidence(now, dist, ids, init, exclude)
         if gauge is not None:
             result = gauge.restore(result)
-        self._last = result
+        self._starts.keep(result)
         self.table.prune(now, self.config.max_age_s)
         return result
 

@@ -33,6 +33,7 @@ from agent.estimation.temporal import (
 from agent.tracker import (
     WARM_START_GRID_M,
     FrameEstimator,
+    WarmStarts,
     canonical_start,
     placed_positions,
     to_record,
@@ -206,8 +207,7 @@ def test_frame_evidence_should_symmetrise_the_distance_matrix_it_is_given():
         frame_evidence(raw, ids, pos, 0.0, 0.07)
 
 
-def test_warm_start_of_a_frame_estimator_should_be_that_of_the_previous_placed_positions():
-    engine = FrameEstimator()
+def test_warm_starts_should_be_those_of_the_previous_placed_positions():
     ids = ("1", "2", "3", "4")
     rng = np.random.default_rng(2)
     positions = rng.uniform(0.0, 8.0, (4, 2))
@@ -219,16 +219,19 @@ def test_warm_start_of_a_frame_estimator_should_be_that_of_the_previous_placed_p
     for name, pos in cases.items():
         last = Estimate(ids, pos, (), np.zeros(4), 0.07, 0.0)
         for order in (ids, ids[::-1], ids[:3], ()):
-            engine._last, engine._previous = last, {}
+            starts = WarmStarts()
+            starts.keep(last)
             expected = warm_start(placed_positions(last), order)
-            got = engine._warm_start(order)
+            got = starts.start(order)
             assert (got is None) == (expected is None), (name, order)
             if got is not None:
                 assert np.array_equal(got, expected) and got is not pos, (name, order)
-    engine._last = Estimate(ids, positions, (), np.zeros(4), 0.07, 0.0)
-    engine.forget("3")
-    assert engine._warm_start(ids) is None
-    assert np.array_equal(engine._warm_start(("1", "2", "4")), positions[[0, 1, 3]])
+    starts = WarmStarts()
+    assert starts.start(ids) is None
+    starts.keep(Estimate(ids, positions, (), np.zeros(4), 0.07, 0.0))
+    starts.forget("3")
+    assert starts.start(ids) is None
+    assert np.array_equal(starts.start(("1", "2", "4")), positions[[0, 1, 3]])
 
 
 def test_agents_sharing_an_exact_memo_should_compute_each_frame_once():
@@ -306,7 +309,7 @@ def test_agents_whose_frames_differ_by_a_rigid_motion_should_share_the_next_fram
             assert second.excluded == first.excluded and np.array_equal(second.scores, first.scores)
         if k == 1:
             moved = replace(second, positions=second.positions @ turn.T + shift)
-            agents[1]._last, agents[1]._previous = moved, {}
+            agents[1]._starts.keep(moved)
 
 
 def _stacked_quadratic(score, info):
