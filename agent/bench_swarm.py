@@ -125,6 +125,7 @@ async def run_one(
     rate_hz: float = 10.0,
     share_session: bool = False,
     evidence: bool = False,
+    estimate_workers: int = 0,
 ) -> SwarmBenchRow:
     """Run the paper-like scenario with ``n`` agents for ``duration_s`` seconds, frames and ranging rounds at
     ``rate_hz``, each agent judging every frame alone or (``evidence``) accumulating evidence over frames,
@@ -162,7 +163,7 @@ async def run_one(
     if processes > 1:
         swarm = ProcessSwarm(scenario, seed, processes=processes, tick_s=None, **common)
     else:
-        swarm = Swarm(scenario, seed, **common)
+        swarm = Swarm(scenario, seed, estimate_workers=estimate_workers, **common)
     async with swarm:
         await swarm.run()
         times_by_agent = swarm.agent_frame_times()

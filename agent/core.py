@@ -68,7 +68,14 @@ from agent.estimation import Estimate, EstimationError, EstimatorConfig, RangeTa
 from agent.estimation.pipeline import node_threshold
 from agent.estimation.rangetable import ReportColumns
 from agent.estimation.temporal import FrameEvidence, frame_evidence
-from agent.tracker import FrameConfig, FrameEstimator, WarmStarts, canonical_start, estimate_frame
+from agent.tracker import (
+    FrameConfig,
+    FrameEstimator,
+    StartGauge,
+    WarmStarts,
+    canonical_start,
+    estimate_frame,
+)
 from agent.voting import BallotDisposition, Tally, Verdict, VotingConfig
 from protocol.codec import MAX_MEASUREMENTS, SequenceGuard, decode, encode
 from protocol.errors import ProtocolError
@@ -76,6 +83,9 @@ from protocol.keys import Channel, SwarmKeys
 from protocol.logs import FrameRecord, natural_key
 from protocol.messages import AgentState, Ballot, Measurement, Message, RangeReport, Suspect
 from protocol.types import MAX_RANGE_M, RangeMeasurement, is_valid_node_id
+
+_FRAME_ERRORS = (EstimationError, np.linalg.LinAlgError, ValueError, FloatingPointError)
+"""Errors a frame's estimation may raise on bad input: counted as a failed frame, never raised."""
 
 _MAX_KEYS_REMEMBERED = 4096
 """Most distinct message keys whose parse the core remembers (bounded against floods of made-up keys)."""
@@ -242,6 +252,46 @@ EstimateFn = Callable[
 :func:`agent.estimation.estimate`."""
 
 
+@dataclass(frozen=True, slots=True)
+class EstimateCall:
+    """The estimator call a frame will make, prepared ahead of it (:meth:`AgentCore.prepare`): a shell can
+    have it computed elsewhere (:meth:`SharedEstimates.prefetch`) while its event loop goes on."""
+
+    dist: np.ndarray
+    """(N, N) the frame's range snapshot."""
+    ids: tuple[str, ...]
+    """The frame's nodes."""
+    config: EstimatorConfig
+    """The estimator configuration."""
+    init: np.ndarray | None
+    """(N, 2) the warm start in canonical coordinates, or None."""
+    exclude: tuple[str, ...]
+    """Nodes the swarm excluded."""
+
+
+@dataclass(frozen=True, slots=True)
+class _FrameInputs:
+    """What a frame estimates from: its nodes and snapshot, the swarm's exclusions, the warm start."""
+
+    ids: tuple[str, ...]
+    dist: np.ndarray
+    forced: tuple[str, ...]
+    init: np.ndarray | None
+    gauge: StartGauge | None
+
+
+@dataclass(frozen=True, slots=True)
+class _Prepared:
+    """A frame begun by :meth:`AgentCore.prepare`: its slot and time, inputs (None: fewer than three nodes)
+    or the error taking them raised, and the compute time spent on it so far."""
+
+    slot: int
+    t_frame: float
+    inputs: _FrameInputs | None
+    error: Exception | None
+    compute_ms: float
+
+
 class SharedEstimates:
     """:func:`agent.estimation.estimate` memoised on its exact inputs, for many agents in one process.
 
@@ -254,6 +304,13 @@ class SharedEstimates:
     against 1.84 with warm starts in each agent's own frame and a memo that tolerated 1 mm of difference.
     Agents on separate robots compute every frame themselves: :attr:`misses` counts the estimates actually
     computed, :attr:`hits` the ones served from memory.
+
+    An :class:`agent.estimate_pool.EstimatePool` computes the estimates of prepared frames
+    (:meth:`AgentCore.prepare`) in worker processes and holds them here (:meth:`hold`), so that the
+    frames find them in memory.
+
+    Args:
+        maxsize: results remembered (the oldest dropped first).
     """
 
     def __init__(self, maxsize: int = 256) -> None:
@@ -262,7 +319,24 @@ class SharedEstimates:
         self.hits = 0
         """Estimates served from memory."""
         self.misses = 0
-        """Estimates computed."""
+        """Estimates computed (here, or elsewhere and then held: :meth:`hold`)."""
+
+    @staticmethod
+    def key(
+        dist: np.ndarray,
+        ids: tuple[str, ...],
+        config: EstimatorConfig,
+        init: np.ndarray | None,
+        exclude: tuple[str, ...] = (),
+    ) -> tuple:
+        """The memo key of an estimator call: its exact inputs."""
+        return (
+            ids,
+            config,
+            tuple(exclude),
+            np.ascontiguousarray(dist, dtype=float).tobytes(),
+            None if init is None else np.ascontiguousarray(init, dtype=float).tobytes(),
+        )
 
     def __call__(
         self,
@@ -272,14 +346,17 @@ class SharedEstimates:
         init: np.ndarray | None,
         exclude: tuple[str, ...] = (),
     ) -> Estimate:
-        key = (
-            ids,
-            config,
-            tuple(exclude),
-            np.ascontiguousarray(dist, dtype=float).tobytes(),
-            None if init is None else np.ascontiguousarray(init, dtype=float).tobytes(),
-        )
+        key = self.key(dist, ids, config, init, exclude)
         return self._remembered(key, lambda: estimate(dist, ids, config, init=init, exclude=exclude))
+
+    def holds(self, key: tuple) -> bool:
+        """Whether the result for ``key`` is held."""
+        return key in self._memo
+
+    def hold(self, key: tuple, value: Estimate) -> None:
+        """Hold ``value``, computed elsewhere, as the result for ``key`` (counted as computed)."""
+        self.misses += 1
+        self._hold(key, value)
 
     def _remembered(self, key: tuple, compute: Callable[[], Estimate | FrameEvidence]):
         """The value held for ``key``, else ``compute()`` (held from then on; the oldest is dropped)."""
@@ -289,10 +366,15 @@ class SharedEstimates:
             return found
         self.misses += 1
         value = compute()
+        self._hold(key, value)
+        return value
+
+    def _hold(self, key: tuple, value: Estimate | FrameEvidence) -> None:
+        if key in self._memo:
+            return
         if len(self._memo) >= self.maxsize:
             self._memo.pop(next(iter(self._memo)))
         self._memo[key] = value
-        return value
 
     def frame_evidence(
         self,
@@ -441,6 +523,7 @@ class AgentCore:
         self._last_ballots: dict[str, tuple[str, ...]] = {}
         self._suspects: dict[str, tuple[int, float]] = {}
         self._state_t = now
+        self._prepared: _Prepared | None = None
 
     # -- time -------------------------------------------------------------------------------------------
 
@@ -732,15 +815,43 @@ class AgentCore:
         actions: list[Action] = []
         if self._pending_close is not None and now >= self._close_due():
             actions.append(self._close(now))
-        slot = self._slot(now)
+        prepared, self._prepared = self._prepared, None
+        slot = prepared.slot if prepared is not None else self._slot(now)
         if slot >= self._next_slot:
             missed = slot - self._next_slot
             if missed > 0:
                 self._counters["frames.missed"] += missed
             self._next_slot = slot + 1
-            actions.extend(self._frame(now, slot))
+            actions.extend(self._frame(now, slot, prepared))
             self._forget_departed(now)
         return actions
+
+    def prepare(self, now: float) -> tuple[list[Action], EstimateCall | None]:
+        """The first half of :meth:`tick`, for a shell that has frames estimated elsewhere: close an epoch
+        that is due and, when a frame is due, take its snapshot and return the estimator call the frame
+        will make (None: no frame due, fewer than three nodes, or evidence over frames). The next
+        :meth:`tick` runs that frame from the inputs taken now, whenever it comes; messages handled in
+        between count for the frames after it. ``prepare(now)`` then ``tick(now)`` does what ``tick(now)``
+        does.
+        """
+        actions: list[Action] = []
+        if self._pending_close is not None and now >= self._close_due():
+            actions.append(self._close(now))
+        slot = self._slot(now)
+        if self._prepared is not None or slot < self._next_slot or self._tracker is not None:
+            return actions, None
+        t_frame = min(now, self._slot_time(slot))
+        start = self._timer()
+        inputs, error = None, None
+        try:
+            inputs = self._frame_inputs(t_frame)
+        except _FRAME_ERRORS as exc:
+            error = exc
+        self._prepared = _Prepared(slot, t_frame, inputs, error, (self._timer() - start) * 1000.0)
+        if inputs is None:
+            return actions, None
+        call = EstimateCall(inputs.dist, inputs.ids, self.config.frame.estimator, inputs.init, inputs.forced)
+        return actions, call
 
     def _close(self, now: float) -> VerdictReached:
         epoch = self._pending_close
@@ -758,20 +869,25 @@ class AgentCore:
             self._counters["verdict.readmitted"] += len(verdict.readmitted)
         return VerdictReached(now, verdict)
 
-    def _frame(self, now: float, slot: int) -> list[Action]:
+    def _frame(self, now: float, slot: int, prepared: _Prepared | None = None) -> list[Action]:
         actions: list[Action] = []
         cfg = self.config
         # The frame is taken at its slot's nominal time, not at the (slightly later) moment the tick ran:
         # agents with the same ranges then estimate from the same matrix, whatever their scheduling.
-        t_frame = min(now, self._slot_time(slot))
+        t_frame = prepared.t_frame if prepared is not None else min(now, self._slot_time(slot))
         start = self._timer()
         try:
-            frame = self._estimate(t_frame)
-        except (EstimationError, np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
+            if prepared is None:
+                frame = self._estimate(t_frame, self._frame_inputs(t_frame))
+            elif prepared.error is not None:
+                raise prepared.error
+            else:
+                frame = self._estimate(t_frame, prepared.inputs)
+        except _FRAME_ERRORS as exc:
             self._counters["frames.failed"] += 1
             self._counters[f"frames.failed.{type(exc).__name__}"] += 1
             frame = None
-        compute_ms = (self._timer() - start) * 1000.0
+        compute_ms = (self._timer() - start) * 1000.0 + (prepared.compute_ms if prepared is not None else 0.0)
         self._frame_ms.append(compute_ms)
         self._counters["frames"] += 1
         self._update_suspects(slot, frame[1] if frame is not None else {})
@@ -835,21 +951,33 @@ class AgentCore:
         ids = tuple(everyone[k] for k in keep)
         return ids, dist[np.ix_(keep, keep)]
 
-    def _estimate(self, now: float) -> tuple[Estimate, dict[str, float], dict[str, float]] | None:
-        """One frame: the estimate with the swarm's exclusions applied, the nodes this agent judges faulty
-        (node -> score) and the per-node scores; None with fewer than three nodes."""
-        cfg = self.config.frame
+    def _frame_inputs(self, now: float) -> _FrameInputs | None:
+        """The snapshot of a frame at ``now`` and what else it starts from; None with fewer than three
+        nodes."""
         ids, dist = self._frame_ids(now)
-        self.table.prune(now, cfg.max_age_s)
+        self.table.prune(now, self.config.frame.max_age_s)
         if len(ids) < 3:
             return None
         forced = tuple(node for node in ids if node in self.tally.excluded)
+        if self._tracker is not None:  # the frame estimator keeps its own warm starts
+            return _FrameInputs(ids, dist, forced, None, None)
+        init, gauge = canonical_start(self._starts.start(ids))
+        return _FrameInputs(ids, dist, forced, init, gauge)
+
+    def _estimate(
+        self, now: float, inputs: _FrameInputs | None
+    ) -> tuple[Estimate, dict[str, float], dict[str, float]] | None:
+        """One frame from its ``inputs``: the estimate with the swarm's exclusions applied, the nodes this
+        agent judges faulty (node -> score) and the per-node scores; None with fewer than three nodes."""
+        if inputs is None:
+            return None
+        cfg = self.config.frame
+        ids, dist, forced = inputs.ids, inputs.dist, inputs.forced
         if self._tracker is not None:
             return self._estimate_with_evidence(now, ids, forced, dist)
-        init, gauge = canonical_start(self._starts.start(ids))
-        result = self._estimator(dist, ids, cfg.estimator, init, forced)
-        if gauge is not None:
-            result = gauge.restore(result)
+        result = self._estimator(dist, ids, cfg.estimator, inputs.init, forced)
+        if inputs.gauge is not None:
+            result = inputs.gauge.restore(result)
         self._starts.keep(result)
         scores = result.score_map()
         named = {node: float(scores.get(node, 0.0)) for node in result.excluded if node not in forced}

@@ -52,7 +52,7 @@ import random
 import threading
 from collections import deque
 from collections.abc import Callable, Iterator
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import zenoh
 
@@ -71,6 +71,9 @@ from protocol.codec import encode
 from protocol.errors import ProtocolError
 from protocol.keys import SwarmKeys
 from protocol.messages import AgentState
+
+if TYPE_CHECKING:
+    from agent.estimate_pool import EstimatePool
 
 log = logging.getLogger(__name__)
 
@@ -261,6 +264,9 @@ class Agent:
             stays open when the agent closes; the agent undeclares only what it declared.
         decoder: payload decoder handed to the core (e.g. a :class:`protocol.codec.DecodeMemo` shared by the
             agents of one process).
+        estimate_pool: worker processes that compute the frames' estimates into ``estimator`` (its
+            :class:`agent.estimate_pool.EstimatePool`): a due frame is prepared, its estimate asked for, and
+            the frame runs once the estimate is held, while messages keep being handled.
     """
 
     def __init__(
@@ -281,6 +287,7 @@ class Agent:
         estimator: EstimateFn | None = None,
         session: zenoh.Session | SharedSession | None = None,
         decoder: Callable[..., Any] | None = None,
+        estimate_pool: EstimatePool | None = None,
     ) -> None:
         if not 0.0 <= drop_probability <= 1.0:
             raise ValueError(f"drop_probability must be in [0, 1], got {drop_probability!r}")
@@ -315,6 +322,9 @@ class Agent:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: set[asyncio.Task] = set()
         self._wakeup: asyncio.Future | None = None
+        self._pool = estimate_pool
+        self._landing: asyncio.Future | None = None
+        """The estimate of the prepared frame, on its way from the pool."""
         self._closing = False
         self.failure: BaseException | None = None
         """The exception that stopped one of the agent's tasks, if any."""
@@ -498,9 +508,32 @@ class Agent:
             now = self.clock.now()
             if due > now or (until is not None and due >= until):
                 return
+            if self._pool is not None and not self._frame_ready(now):
+                return  # the clock task runs the tick once the estimate is held
             for action in core.tick(now):
                 self._perform(action)
             due = None
+
+    def _frame_ready(self, now: float) -> bool:
+        """With an estimate pool: whether the tick due at ``now`` can run. The first time, the frame due is
+        prepared and its estimate asked for: False while it is on its way."""
+        landing = self._landing
+        if landing is not None:
+            if not landing.done():
+                return False
+            self._landing = None
+            return True
+        assert self._pool is not None
+        actions, call = self.core.prepare(now)
+        for action in actions:
+            self._perform(action)
+        if call is None:
+            return True
+        landing = self._pool.prefetch(call)
+        if landing is None:
+            return True
+        self._landing = landing
+        return False
 
     def _drop_inbox(self) -> None:
         with self._inbox_lock:
@@ -592,8 +625,11 @@ class Agent:
         core, clock = self.core, self.clock
         loop = asyncio.get_running_loop()
         while True:
+            landing = self._landing
             delay = core.next_deadline() - clock.now()
-            if delay > 0:
+            if landing is not None and not landing.done():
+                await asyncio.wait([landing])  # the prepared frame's estimate
+            elif delay > 0:
                 # sleep until the deadline, or until the ingest task wakes us for an earlier one
                 wakeup = loop.create_future()
                 timer = loop.call_later(delay, _resolve, wakeup)

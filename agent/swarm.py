@@ -47,6 +47,7 @@ import numpy as np
 import zenoh
 
 from agent.core import AgentConfig, FrameDone, SharedEstimates, VerdictReached
+from agent.estimate_pool import EstimatePool
 from agent.estimation import (
     EstimationError,
     aligned_errors,
@@ -448,6 +449,10 @@ class Swarm(SwarmRun):
             agents subscribe through one :class:`agent.node.SharedSession` (one subscriber per key
             expression for all of them); every agent still declares its own queryable, liveliness token
             and publishers.
+        estimate_workers: with ``share_estimates``, compute the shared estimates in this many worker
+            processes (:class:`agent.estimate_pool.EstimatePool`) while the agents' event loop goes on; 0
+            computes them on the loop. Frames with evidence over frames are computed on the loop either
+            way.
     """
 
     def __init__(
@@ -470,8 +475,14 @@ class Swarm(SwarmRun):
         members: Sequence[str] | None = None,
         reference: str | None = None,
         share_session: bool = False,
+        estimate_workers: int = 0,
     ) -> None:
         super().__init__(scenario, seed, agent_ids, config)
+        workers = estimate_workers
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+            raise SwarmError(f"estimate_workers must be an integer >= 0, got {estimate_workers!r}")
+        if estimate_workers and not share_estimates:
+            raise SwarmError("estimate_workers needs share_estimates: the workers fill the shared memo")
         everyone = tuple(members) if members is not None else self.agent_ids
         outside = [a for a in (*self.agent_ids, *everyone) if a not in self.ids]
         if outside or not set(self.agent_ids) <= set(everyone) or len(set(everyone)) != len(everyone):
@@ -500,6 +511,8 @@ class Swarm(SwarmRun):
         """The session the agents share (``share_session``), else None."""
         self.shared = SharedEstimates() if share_estimates else None
         """The memo shared by the agents' estimators (None when every agent computes its own frames)."""
+        self.pool = EstimatePool(self.shared, estimate_workers) if self.shared and estimate_workers else None
+        """The worker processes computing the shared estimates (None: computed on the event loop)."""
         self.decoder = DecodeMemo() if share_estimates else None
         """The decoder shared by the agents (None when every agent decodes every message itself)."""
         self.agents: dict[str, Agent] = {}
@@ -509,7 +522,7 @@ class Swarm(SwarmRun):
         self._world: SimulatedWorld | None = None
         self._world_task: asyncio.Task | None = None
         self.cpu_s = 0.0
-        """Process CPU time spent while the world ran, seconds."""
+        """Process CPU time spent while the world ran (with the estimate workers'), seconds."""
         self.wall_s = 0.0
         """Wall time the world ran, seconds."""
 
@@ -542,6 +555,8 @@ class Swarm(SwarmRun):
             SwarmError: an agent did not start or the first agent's port cannot be read (agents already
                 started stay open: :meth:`close` closes them).
         """
+        if self.pool is not None:
+            await self.pool.start()
         world = SimulatedWorld(
             self.built.world,
             self.built.radio,
@@ -632,6 +647,7 @@ class Swarm(SwarmRun):
             on_frame=self._on_frame,
             on_verdict=self._on_verdict,
             estimator=self.shared,
+            estimate_pool=self.pool,
             decoder=self.decoder,
         )
 
@@ -695,7 +711,7 @@ class Swarm(SwarmRun):
             float(duration_s) if duration_s is not None else float(self.scenario.duration_s)
         )
         self.t_end = min(self.t_end or end, end)
-        cpu0, wall0 = time.process_time(), time.monotonic()
+        cpu0, wall0 = self._cpu_s(), time.monotonic()
         next_tick = self.clock.now() + tick_s
         try:
             with frozen_heap():
@@ -710,8 +726,12 @@ class Swarm(SwarmRun):
                         if on_tick is not None:
                             on_tick(self)
         finally:
-            self.cpu_s += time.process_time() - cpu0
+            self.cpu_s += self._cpu_s() - cpu0
             self.wall_s += time.monotonic() - wall0
+
+    def _cpu_s(self) -> float:
+        """Process time of this process and of the estimate workers' computations so far, seconds."""
+        return time.process_time() + (self.pool.cpu_s if self.pool is not None else 0.0)
 
     async def close(self) -> None:
         """Stop the world and every agent; every session is closed."""
@@ -727,6 +747,8 @@ class Swarm(SwarmRun):
             session, self.session = self.session, None
             if session is not None:
                 await asyncio.to_thread(close_session, session)
+            if self.pool is not None:
+                await self.pool.close()
 
     # -- recording --------------------------------------------------------------------------------------
 

@@ -305,7 +305,13 @@ def test_frames_should_run_once_per_slot_and_count_missed_slots():
 class Wire:
     """Cores connected by passing each published payload to every other core."""
 
-    def __init__(self, ids, faults: dict[str, float], seed: int = 0, drop: float = 0.0, config=CONFIG):
+    def __init__(
+        self, ids, faults: dict[str, float], seed: int = 0, drop: float = 0.0, config=CONFIG, prepare=False
+    ):
+        self.prepare = prepare
+        """Run each tick as ``prepare`` then ``tick`` (as a shell with an estimate pool does)."""
+        self.calls: list = []
+        """The estimator calls ``prepare`` returned."""
         self.shared = SharedEstimates()
         self.cores = {n: make_core(n, estimator=self.shared, config=config) for n in ids}
         for core in self.cores.values():
@@ -355,7 +361,11 @@ class Wire:
                 continue
             for node, core in self.cores.items():
                 if core.next_deadline() <= deadline:
-                    for action in core.tick(deadline):
+                    actions = []
+                    if self.prepare:
+                        actions, call = core.prepare(deadline)
+                        self.calls.append(call)
+                    for action in [*actions, *core.tick(deadline)]:
                         if isinstance(action, FrameDone):
                             self.frames[node].append(action)
                         else:
@@ -383,6 +393,79 @@ def test_wired_cores_should_agree_on_a_biased_node_place_the_others_without_it_a
     state = decode(encode(wire.cores["2"].state(2.5)), AgentState)
     assert state.members == IDS and state.counters["verdict.readmitted"] == 1
     assert wire.shared.hits > wire.shared.misses  # honest cores share identical frames
+
+
+def _frame_bits(done: FrameDone) -> tuple:
+    e = done.estimate
+    return (done.t, done.epoch, e.ids, e.positions.tobytes(), e.excluded, np.asarray(e.scores).tobytes(),
+            e.sigma, e.links, tuple(sorted(e.biases.items())), done.record)  # fmt: skip
+
+
+def test_a_frame_prepared_then_ticked_should_be_the_frame_ticked_at_once():
+    runs = {}
+    for prepare in (False, True):
+        wire = Wire(IDS, faults={}, seed=5, prepare=prepare)
+        wire.step(0.8)
+        wire.faults = {"3": 1.2}
+        wire.step(1.6)
+        wire.faults = {}
+        wire.step(2.4)
+        runs[prepare] = wire
+    once, prepared = runs[False], runs[True]
+    for node in IDS:
+        assert [_frame_bits(d) for d in prepared.frames[node]] == [_frame_bits(d) for d in once.frames[node]]
+        assert prepared.cores[node].counters == once.cores[node].counters
+    assert any(prepared.cores[n].counters.get("verdict.excluded") for n in IDS)  # the fault was excluded
+    calls = [c for c in prepared.calls if c is not None]
+    assert len(calls) > len(IDS) * 10 and {c.ids for c in calls} == {IDS}
+    assert all(c.init is not None for c in calls[len(IDS) :])  # warm starts after the first frame
+    assert prepared.shared.misses == once.shared.misses  # the calls are what the frames estimated
+
+
+def test_messages_between_prepare_and_tick_should_count_for_the_next_frame():
+    cores = {}
+    for prepare in (False, True):
+        core = make_core("1")
+        join_all(core)
+        cores[prepare] = core
+    rng = np.random.default_rng(8)
+
+    def report(node: str, seq: int, t: float, bias: float = 0.0) -> bytes:
+        i = IDS.index(node)
+        ms = tuple(
+            Measurement(p, float(np.linalg.norm(POSITIONS[i] - POSITIONS[IDS.index(p)]) + bias), t - 0.01)
+            for p in IDS
+            if p != node
+        )
+        return encode(RangeReport(node, seq, t, ms))
+
+    for k in range(1, 4):
+        t = 0.1 * k
+        for node in IDS[1:]:
+            payload = report(node, k, t, float(rng.normal(0, 0.05)))
+            for core in cores.values():
+                core.on_range_report(payload, KEYS.ranges(node), t)
+        for core in cores.values():
+            run_until(core, t)
+    deadline = cores[False].next_deadline()
+    late = report("3", 9, deadline, bias=1.5)
+    frames = {}
+    for prepare, core in cores.items():
+        if prepare:
+            _, call = core.prepare(deadline)
+            assert call is not None and call.ids == IDS
+            assert core.on_range_report(late, KEYS.ranges("3"), deadline) is not None
+            frames[prepare] = [a for a in core.tick(deadline + 0.05) if isinstance(a, FrameDone)]
+        else:
+            frames[prepare] = [a for a in core.tick(deadline) if isinstance(a, FrameDone)]
+            assert core.on_range_report(late, KEYS.ranges("3"), deadline) is not None
+    assert len(frames[True]) == len(frames[False]) == 1
+    assert _frame_bits(frames[True][0]) == _frame_bits(frames[False][0])
+    following = {
+        p: [a for a in c.tick(c.next_deadline()) if isinstance(a, FrameDone)] for p, c in cores.items()
+    }
+    assert _frame_bits(following[True][0]) == _frame_bits(following[False][0])
+    assert not np.array_equal(following[True][0].estimate.positions, frames[True][0].estimate.positions)
 
 
 def test_wired_cores_with_evidence_over_frames_should_agree_on_a_small_bias_and_readmit_it():

@@ -1,0 +1,146 @@
+"""Frames estimated in worker processes while the agents' event loop goes on.
+
+The agents of one process (an in-process swarm) share their estimates (:class:`agent.core.SharedEstimates`):
+the first agent to take a frame computes it and the others find it in memory. Computed on the event loop,
+that estimate holds up every agent of the process meanwhile: their messages wait, and so do their frames.
+A frame with a fault costs the estimator several times a clean one (a node-hypothesis search), and on a
+32-agent process those frames were the slots missed.
+
+:class:`EstimatePool` moves the computation to worker processes. An agent whose frame is due prepares it
+(:meth:`agent.core.AgentCore.prepare`: the snapshot is taken then), hands the estimator call to the pool
+(:meth:`EstimatePool.prefetch`) and runs the frame when the estimate is held; an agent that prepares the
+same call meanwhile waits for the same computation. Messages keep being handled while the estimate is
+computed; they count for the frames after it, as they would have had the frame run at once. A worker runs
+the same code on the same inputs (with BLAS on one thread, as the agents' process), so the results are
+those of computing on the loop.
+
+Workers are started with ``spawn`` (the agents' process runs Zenoh threads, which ``fork`` would copy in an
+unknown state) when the pool starts, and stopped when it closes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import functools
+import multiprocessing
+import time
+
+import numpy as np
+
+from agent.core import EstimateCall, SharedEstimates
+from agent.estimation import Estimate
+from agent.tracker import estimate_frame
+
+
+def _timed_estimate(call: EstimateCall) -> tuple[Estimate, float]:
+    """The estimate of ``call`` and the process time it took (in a worker)."""
+    start = time.process_time()
+    result = estimate_frame(call.dist, call.ids, call.config, call.init, call.exclude)
+    return result, time.process_time() - start
+
+
+def _start_worker() -> None:
+    """Set a worker up as the agents' process is: BLAS on one thread."""
+    from agent.cli import limit_blas_threads
+
+    limit_blas_threads()
+
+
+def _warm_up() -> int:
+    """Import the estimator's code and run it once (the first call of a process is slow)."""
+    ids = ("1", "2", "3", "4")
+    xy = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [0.0, 3.0]])
+    dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    from agent.estimation import EstimatorConfig
+
+    estimate_frame(dist, ids, EstimatorConfig(), None, ())
+    return 0
+
+
+class EstimatePool:
+    """Worker processes that compute prepared estimator calls into a :class:`SharedEstimates` memo.
+
+    Use as an async context manager (or :meth:`start` and :meth:`close`).
+
+    Args:
+        shared: the memo the agents' frames read.
+        workers: worker processes (>= 1).
+    """
+
+    def __init__(self, shared: SharedEstimates, workers: int = 1) -> None:
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+        self.shared = shared
+        self.workers = workers
+        self._executor: concurrent.futures.ProcessPoolExecutor | None = None
+        self._landing: dict[tuple, asyncio.Future] = {}
+        self.cpu_s = 0.0
+        """Process time the workers spent on the estimates they computed, seconds."""
+        self.computed = 0
+        """Estimates computed by the workers."""
+        self.failed = 0
+        """Estimates whose computation raised (the frame then computes, and fails, on its own)."""
+
+    async def __aenter__(self) -> EstimatePool:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        await self.close()
+
+    async def start(self) -> None:
+        """Start the workers and wait until each has run the estimator once."""
+        if self._executor is not None:
+            return
+        self._executor = concurrent.futures.ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_start_worker,
+        )
+        loop = asyncio.get_running_loop()
+        await asyncio.gather(*(loop.run_in_executor(self._executor, _warm_up) for _ in range(self.workers)))
+
+    async def close(self) -> None:
+        """Stop the workers (computations under way are abandoned) and wait for them to exit."""
+        executor, self._executor = self._executor, None
+        if executor is None:
+            return
+        for landing in list(self._landing.values()):
+            landing.cancel()
+        self._landing.clear()
+        await asyncio.to_thread(executor.shutdown, wait=True, cancel_futures=True)
+
+    def prefetch(self, call: EstimateCall) -> asyncio.Future | None:
+        """Start computing ``call`` in a worker, unless its result is held or already on its way (asked for
+        by another agent); the future to wait for, or None when the result is held or the pool is closed.
+        Once the future is done the result is held (a computation that raised leaves nothing held). Call
+        from the event loop."""
+        if self._executor is None:
+            return None
+        key = self.shared.key(call.dist, call.ids, call.config, call.init, call.exclude)
+        if self.shared.holds(key):
+            return None
+        landing = self._landing.get(key)
+        if landing is None:
+            loop = asyncio.get_running_loop()
+            try:
+                landing = loop.run_in_executor(self._executor, _timed_estimate, call)
+            except RuntimeError:  # the pool broke (a worker died) or is shutting down
+                self.failed += 1
+                return None
+            self._landing[key] = landing
+            landing.add_done_callback(functools.partial(self._landed, key))
+        return landing
+
+    def _landed(self, key: tuple, landing: asyncio.Future) -> None:
+        self._landing.pop(key, None)
+        if landing.cancelled():
+            return
+        if landing.exception() is not None:
+            self.failed += 1
+            return
+        value, cpu_s = landing.result()
+        self.cpu_s += cpu_s
+        self.computed += 1
+        self.shared.hold(key, value)
