@@ -223,6 +223,9 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
         raise _cli_error(
             f"--processes {processes} is more than the {n_agents} agents (one agent per process at most)"
         )
+    workers = args.estimate_workers
+    if workers < 0 or (workers and processes > 1):
+        raise _cli_error(f"--estimate-workers must be >= 0 and works with --processes 1, got {workers}")
     table = LiveTable(sys.stdout)
     out = Path(args.out)
     swarm: Swarm | ProcessSwarm | None = None
@@ -246,7 +249,7 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
         if processes > 1:
             swarm = ProcessSwarm(scenario, args.seed, processes=processes, **common)
         else:
-            swarm = Swarm(scenario, args.seed, **common)
+            swarm = Swarm(scenario, args.seed, estimate_workers=workers, **common)
     except (ScenarioError, SwarmError) as exc:
         raise _cli_error(str(exc)) from exc
     where = f"{processes} worker processes" if processes > 1 else "one process"
@@ -341,6 +344,15 @@ def _add_sim_options(p: argparse.ArgumentParser, *, scenario: str, duration: flo
         metavar="K",
         help="split the agents over K worker processes on this host, over Zenoh on loopback; each builds the "
         "same seeded world and feeds its own agents (default 1: every agent in this process)",
+    )
+    p.add_argument(
+        "--estimate-workers",
+        type=int,
+        default=0,
+        metavar="W",
+        help="with --processes 1, compute the agents' shared frame estimates in W worker processes while "
+        "their event loop goes on (a frame with a fault then holds up no other agent; uses another core); "
+        "default 0: on the loop. Frames with --evidence on are computed on the loop either way",
     )
     _add_agent_options(p)
     # In one process the agents share one interpreter: per-frame estimation lets identical frames be

@@ -15,15 +15,18 @@ few fault onsets per run: 30 s at 10 Hz, 60 s at 5 Hz):
   world and feeds its own agents; traffic between them crosses loopback TCP);
 - for up to 16 agents, ``shared`` in one process with every agent accumulating evidence over frames
   (``ev`` on; the demo's detector; otherwise each agent judges every frame alone);
-- for 32 agents and more, ``shared`` at 5 Hz (frames and ranging rounds) in one and in two processes.
+- for 16 agents and more, ``shared`` in one process with the shared estimates computed in a worker process
+  (``ew`` 1; :class:`agent.estimate_pool.EstimatePool`) while the agents' event loop goes on;
+- for 32 agents and more, ``shared`` at 5 Hz (frames and ranging rounds) in one and in two processes, and
+  in one with an estimate worker.
 
-Reported per run: per-agent frame compute time (median and p99 over all agents' frames), frames missed and
-the frame rate the agents kept, the share of own measurements refused as stale (the world fell behind), CPU
-use (process time of every process over wall time, and per core), frames from a fault's onset to
+Reported per run: per-agent frame compute time on the agents' event loop (median and p99 over all agents'
+frames; an estimate computed by a worker is not in it), frames missed and the frame rate the agents kept,
+the share of own measurements refused as stale (the world fell behind), CPU use (process time of every
+process, the estimate workers' included, over wall time, and per core), frames from a fault's onset to
 swarm-wide exclusion (how many onsets the swarm agreed on, the median over those, and the same for the
 detectable onsets only: :data:`agent.swarm.DETECTABLE_SIGMA`; onsets in the last :data:`ONSET_MARGIN_S` of a
-run are left out), and messages and bytes per second sent and
-received per agent.
+run are left out), and messages and bytes per second sent and received per agent.
 """
 
 from __future__ import annotations
@@ -46,6 +49,9 @@ PROCESSES = (1, 2)
 ONSET_MARGIN_S = 2.0
 """Onsets this close to the end of a run are left out of the latency figures (too little of the fault is
 run to judge it)."""
+POOL_MIN_N = 16
+"""Swarms of this size and more are also run with their shared estimates computed in a worker process
+(``ew`` 1: :class:`agent.estimate_pool.EstimatePool`)."""
 EVIDENCE_MAX_N = 16
 """Swarms up to this size are also run with every agent accumulating evidence over frames."""
 MIN_FRAMES = 300
@@ -107,6 +113,8 @@ class SwarmBenchRow:
     """Bytes published per second per agent."""
     rx_msgs: float
     """Messages received per second per agent."""
+    estimate_workers: int = 0
+    """Worker processes computing the shared estimates (0: on the agents' event loop)."""
 
 
 def _sizes(args: argparse.Namespace) -> tuple[int, ...]:
@@ -210,13 +218,14 @@ async def run_one(
         tx_msgs=tx / per_agent,
         tx_bytes=sum(c.get("tx.bytes", 0) for c in counters) / per_agent,
         rx_msgs=rx / per_agent,
+        estimate_workers=estimate_workers,
     )
 
 
 def format_rows(rows: list[SwarmBenchRow]) -> str:
     """The benchmark table."""
     head = (
-        f"{'N':>3} {'mode':>6} {'ev':>3} {'procs':>5} {'sess':>5} {'rate':>4} {'frame med ms':>12} "
+        f"{'N':>3} {'mode':>6} {'ev':>3} {'procs':>5} {'sess':>5} {'ew':>2} {'rate':>4} {'frame med ms':>12} "
         f"{'p99 ms':>7} {'missed %':>8} {'Hz':>5} {'stale %':>7} {'cores':>5} {'cpu %':>5} {'agreed':>7} "
         f"{'lat frames':>10} {'lat s':>5} {'det agreed':>10} {'det frames':>10} "
         f"{'tx msg/s':>8} {'tx B/s':>7} {'rx msg/s':>8}"
@@ -228,6 +237,7 @@ def format_rows(rows: list[SwarmBenchRow]) -> str:
         det_f = f"{r.detectable_latency_frames:g}" if r.detectable_latency_frames is not None else "-"
         lines.append(
             f"{r.n:>3} {r.mode:>6} {'on' if r.evidence else 'off':>3} {r.processes:>5} {r.session:>5} "
+            f"{r.estimate_workers:>2} "
             f"{r.rate_hz:>4g} "
             f"{r.frame_median_ms:>12.2f} {r.frame_p99_ms:>7.1f} {r.missed_pct:>8.1f} {r.frame_hz:>5.2f} "
             f"{r.stale_pct:>7.1f} {r.cpu_cores:>5.2f} {r.cpu_pct:>5.0f} {f'{r.agreed}/{r.onsets}':>7} "
@@ -237,14 +247,16 @@ def format_rows(rows: list[SwarmBenchRow]) -> str:
     return "\n".join(lines)
 
 
-def configurations(sizes: tuple[int, ...]) -> list[tuple[int, str, int, float, bool, bool]]:
-    """``(n, mode, processes, rate_hz, share_session, evidence)`` of every run (see the module
-    docstring)."""
-    runs = [(n, "shared", p, 10.0, True, False) for n in sizes for p in PROCESSES]
-    runs += [(n, "shared", 1, 10.0, True, True) for n in sizes if n <= EVIDENCE_MAX_N]
-    runs += [(n, "own", 1, 10.0, False, False) for n in sizes]
-    runs += [(n, "shared", p, SLOW_RATE_HZ, True, False) for n in sizes if n >= 32 for p in PROCESSES]
-    return sorted(runs, key=lambda r: (r[0], r[1] == "own", -r[3], r[5], r[2]))
+def configurations(sizes: tuple[int, ...]) -> list[tuple[int, str, int, float, bool, bool, int]]:
+    """``(n, mode, processes, rate_hz, share_session, evidence, estimate_workers)`` of every run (see the
+    module docstring)."""
+    runs = [(n, "shared", p, 10.0, True, False, 0) for n in sizes for p in PROCESSES]
+    runs += [(n, "shared", 1, 10.0, True, False, 1) for n in sizes if n >= POOL_MIN_N]
+    runs += [(n, "shared", 1, 10.0, True, True, 0) for n in sizes if n <= EVIDENCE_MAX_N]
+    runs += [(n, "own", 1, 10.0, False, False, 0) for n in sizes]
+    runs += [(n, "shared", p, SLOW_RATE_HZ, True, False, 0) for n in sizes if n >= 32 for p in PROCESSES]
+    runs += [(n, "shared", 1, SLOW_RATE_HZ, True, False, 1) for n in sizes if n >= 32]
+    return sorted(runs, key=lambda r: (r[0], r[1] == "own", -r[3], r[5], r[2], r[6]))
 
 
 def main(args: argparse.Namespace) -> int:
@@ -254,7 +266,7 @@ def main(args: argparse.Namespace) -> int:
 
     async def run_all() -> list[SwarmBenchRow]:
         rows = []
-        for n, mode, processes, rate, share_session, evidence in configurations(sizes):
+        for n, mode, processes, rate, share_session, evidence, workers in configurations(sizes):
             row = await run_one(
                 n,
                 mode,
@@ -263,6 +275,7 @@ def main(args: argparse.Namespace) -> int:
                 rate_hz=rate,
                 share_session=share_session,
                 evidence=evidence,
+                estimate_workers=workers,
             )
             print(format_rows([row]).splitlines()[1], flush=True)
             rows.append(row)
@@ -271,7 +284,8 @@ def main(args: argparse.Namespace) -> int:
     print(
         f"swarm benchmark: paper-like scenario, {frames} frames per run, {os.cpu_count()} cores; procs ="
         f" worker processes (1: every agent in this process); sess = one Zenoh session per agent or per"
-        f" process; rate = frames and ranging rounds per second"
+        f" process; ew = processes computing the shared estimates (0: the agents' event loop); rate = frames"
+        f" and ranging rounds per second"
     )
     print(format_rows([]), flush=True)
     rows = asyncio.run(run_all())

@@ -121,3 +121,19 @@ async def test_agents_with_an_estimate_pool_should_agree_within_three_frames_on_
     assert swarm.cpu_s > pool.cpu_s > 0
     with pytest.raises(Exception, match="estimate_workers"):
         Swarm(scenario, seed=12, prefix=key_prefix, share_estimates=False, estimate_workers=1)
+
+
+def test_sim_should_run_with_an_estimate_worker_and_refuse_it_with_worker_processes(
+    tmp_path, capsys, key_prefix
+):
+    from agent.cli import main
+    from protocol.logs import read_frames
+
+    out = tmp_path / "run"
+    args = ["sim", "--scenario", "nominal", "--agents", "4", "--duration", "3", "--seed", "2"]
+    code = main([*args, "--estimate-workers", "1", "--out", str(out), "--prefix", key_prefix])
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    assert len(read_frames(out / "frames.jsonl")) >= 20 and "Nominal frames: false alarms 0/" in printed
+    assert main([*args, "--estimate-workers", "1", "--processes", "2", "--out", str(out)]) == 2
+    assert "--estimate-workers" in capsys.readouterr().err
