@@ -226,6 +226,10 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
     workers = args.estimate_workers
     if workers < 0 or (workers and processes > 1):
         raise _cli_error(f"--estimate-workers must be >= 0 and works with --processes 1, got {workers}")
+    if workers and args.evidence == "on":
+        raise _cli_error(
+            "--estimate-workers works with --evidence off: frames with evidence are estimated on the loop"
+        )
     table = LiveTable(sys.stdout)
     out = Path(args.out)
     swarm: Swarm | ProcessSwarm | None = None

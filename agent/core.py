@@ -52,6 +52,11 @@ placed afterwards with a free range bias of its own. This agent names (in its ba
 estimator newly excluded, and keeps naming a swarm-excluded node while its fitted bias is significant
 (``|bias| * sqrt(links - 2) / sigma`` above the estimator's own Bonferroni threshold): re-admission rests
 on each agent's own evidence, not on the verdict feeding itself.
+
+A shell may split a tick in two (:meth:`AgentCore.prepare`, then :meth:`AgentCore.tick`): the frame's
+snapshot is taken and its estimator call handed out first, so that the estimate can be computed elsewhere
+(:class:`agent.estimate_pool.EstimatePool`) while messages keep being handled; the frame then runs from
+the inputs taken at ``prepare``, as it would have run at once.
 """
 
 from __future__ import annotations
@@ -255,7 +260,8 @@ EstimateFn = Callable[
 @dataclass(frozen=True, slots=True)
 class EstimateCall:
     """The estimator call a frame will make, prepared ahead of it (:meth:`AgentCore.prepare`): a shell can
-    have it computed elsewhere (:meth:`SharedEstimates.prefetch`) while its event loop goes on."""
+    have it computed elsewhere (:meth:`agent.estimate_pool.EstimatePool.prefetch`) while its event loop goes
+    on."""
 
     dist: np.ndarray
     """(N, N) the frame's range snapshot."""

@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import functools
+import logging
 import multiprocessing
 import time
 
@@ -31,6 +32,8 @@ import numpy as np
 from agent.core import EstimateCall, SharedEstimates
 from agent.estimation import Estimate
 from agent.tracker import estimate_frame
+
+log = logging.getLogger(__name__)
 
 
 def _timed_estimate(call: EstimateCall) -> tuple[Estimate, float]:
@@ -80,7 +83,8 @@ class EstimatePool:
         self.computed = 0
         """Estimates computed by the workers."""
         self.failed = 0
-        """Estimates whose computation raised (the frame then computes, and fails, on its own)."""
+        """Estimates whose computation raised or could not start (the frame then computes on the loop)."""
+        self._warned = False
 
     async def __aenter__(self) -> EstimatePool:
         await self.start()
@@ -126,8 +130,8 @@ class EstimatePool:
             loop = asyncio.get_running_loop()
             try:
                 landing = loop.run_in_executor(self._executor, _timed_estimate, call)
-            except RuntimeError:  # the pool broke (a worker died) or is shutting down
-                self.failed += 1
+            except RuntimeError as exc:  # the pool broke (a worker died) or is shutting down
+                self._failure(exc)
                 return None
             self._landing[key] = landing
             landing.add_done_callback(functools.partial(self._landed, key))
@@ -138,9 +142,16 @@ class EstimatePool:
         if landing.cancelled():
             return
         if landing.exception() is not None:
-            self.failed += 1
+            self._failure(landing.exception())
             return
         value, cpu_s = landing.result()
+        self._warned = False
         self.cpu_s += cpu_s
         self.computed += 1
         self.shared.hold(key, value)
+
+    def _failure(self, exc: BaseException) -> None:
+        self.failed += 1
+        if not self._warned:  # once until a computation succeeds again
+            self._warned = True
+            log.warning("estimate worker: %r; frames are estimated on the event loop meanwhile", exc)

@@ -78,6 +78,26 @@ async def test_a_failing_estimate_should_leave_nothing_held_and_the_pool_usable(
         assert pool.computed == 1 and pool.prefetch(good) is None
 
 
+async def test_a_dead_worker_should_leave_the_estimates_to_the_loop(caplog):
+    shared = SharedEstimates()
+    async with EstimatePool(shared) as pool:
+        (worker,) = pool._executor._processes.values()
+        worker.kill()
+        await asyncio.to_thread(worker.join, 10.0)
+        call = biased_call(5)
+        landing = pool.prefetch(call)
+        if landing is not None:  # the pool may notice the death only when the work fails
+            await asyncio.wait([landing])
+        assert pool.failed == 1 and pool.computed == 0 and not shared.holds(shared.key(*_args(call)))
+        assert "estimated on the event loop" in caplog.text
+        assert shared(*_args(call)).excluded == ("3",)  # the frame computes on its own
+        assert shared.misses == 1
+
+
+def _args(call: EstimateCall) -> tuple:
+    return call.dist, call.ids, call.config, call.init, call.exclude
+
+
 async def test_a_closed_pool_should_leave_no_worker_running_and_compute_nothing():
     pool = EstimatePool(SharedEstimates(), workers=2)
     await pool.start()
@@ -137,3 +157,5 @@ def test_sim_should_run_with_an_estimate_worker_and_refuse_it_with_worker_proces
     assert len(read_frames(out / "frames.jsonl")) >= 20 and "Nominal frames: false alarms 0/" in printed
     assert main([*args, "--estimate-workers", "1", "--processes", "2", "--out", str(out)]) == 2
     assert "--estimate-workers" in capsys.readouterr().err
+    assert main([*args, "--estimate-workers", "1", "--evidence", "on", "--out", str(out)]) == 2
+    assert "--evidence off" in capsys.readouterr().err
