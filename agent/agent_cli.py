@@ -226,10 +226,6 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
     workers = args.estimate_workers
     if workers < 0 or (workers and processes > 1):
         raise _cli_error(f"--estimate-workers must be >= 0 and works with --processes 1, got {workers}")
-    if workers and args.evidence == "on":
-        raise _cli_error(
-            "--estimate-workers works with --evidence off: frames with evidence are estimated on the loop"
-        )
     table = LiveTable(sys.stdout)
     out = Path(args.out)
     swarm: Swarm | ProcessSwarm | None = None
@@ -354,9 +350,9 @@ def _add_sim_options(p: argparse.ArgumentParser, *, scenario: str, duration: flo
         type=int,
         default=0,
         metavar="W",
-        help="with --processes 1, compute the agents' shared frame estimates in W worker processes while "
-        "their event loop goes on (a frame with a fault then holds up no other agent; uses another core); "
-        "default 0: on the loop. Frames with --evidence on are computed on the loop either way",
+        help="with --processes 1, compute the agents' shared frame estimates (and with --evidence on their "
+        "frame evidence) in W worker processes while their event loop goes on (a frame with a fault then "
+        "holds up no other agent; uses another core); default 0: on the loop",
     )
     _add_agent_options(p)
     # In one process the agents share one interpreter: per-frame estimation lets identical frames be

@@ -74,6 +74,7 @@ from agent.estimation.pipeline import node_threshold
 from agent.estimation.rangetable import ReportColumns
 from agent.estimation.temporal import FrameEvidence, frame_evidence
 from agent.tracker import (
+    EstimateCall,
     FrameConfig,
     FrameEstimator,
     StartGauge,
@@ -258,24 +259,6 @@ EstimateFn = Callable[
 
 
 @dataclass(frozen=True, slots=True)
-class EstimateCall:
-    """The estimator call a frame will make, prepared ahead of it (:meth:`AgentCore.prepare`): a shell can
-    have it computed elsewhere (:meth:`agent.estimate_pool.EstimatePool.prefetch`) while its event loop goes
-    on."""
-
-    dist: np.ndarray
-    """(N, N) the frame's range snapshot."""
-    ids: tuple[str, ...]
-    """The frame's nodes."""
-    config: EstimatorConfig
-    """The estimator configuration."""
-    init: np.ndarray | None
-    """(N, 2) the warm start in canonical coordinates, or None."""
-    exclude: tuple[str, ...]
-    """Nodes the swarm excluded."""
-
-
-@dataclass(frozen=True, slots=True)
 class _FrameInputs:
     """What a frame estimates from: its nodes and snapshot, the swarm's exclusions, the warm start."""
 
@@ -355,11 +338,28 @@ class SharedEstimates:
         key = self.key(dist, ids, config, init, exclude)
         return self._remembered(key, lambda: estimate(dist, ids, config, init=init, exclude=exclude))
 
+    @staticmethod
+    def evidence_key(
+        dist, ids, positions, offset, sigma, alarmed=(), bias_start=None, estimate_offset: bool = False
+    ) -> tuple:
+        """The memo key of a :meth:`frame_evidence` call: its exact inputs."""
+        return (
+            "evidence",
+            tuple(ids),
+            np.ascontiguousarray(dist, dtype=float).tobytes(),
+            np.ascontiguousarray(positions, dtype=float).tobytes(),
+            float(offset),
+            float(sigma),
+            tuple(alarmed),
+            tuple(sorted((bias_start or {}).items())),
+            bool(estimate_offset),
+        )
+
     def holds(self, key: tuple) -> bool:
         """Whether the result for ``key`` is held."""
         return key in self._memo
 
-    def hold(self, key: tuple, value: Estimate) -> None:
+    def hold(self, key: tuple, value: Estimate | FrameEvidence) -> None:
         """Hold ``value``, computed elsewhere, as the result for ``key`` (counted as computed)."""
         self.misses += 1
         self._hold(key, value)
@@ -395,17 +395,7 @@ class SharedEstimates:
     ) -> FrameEvidence:
         """:func:`agent.estimation.temporal.frame_evidence` memoised on its exact inputs (agents with the
         same frame and the same alarms share it; each agent's detector keeps its own state)."""
-        key = (
-            "evidence",
-            tuple(ids),
-            np.ascontiguousarray(dist, dtype=float).tobytes(),
-            np.ascontiguousarray(positions, dtype=float).tobytes(),
-            float(offset),
-            float(sigma),
-            tuple(alarmed),
-            tuple(sorted((bias_start or {}).items())),
-            bool(estimate_offset),
-        )
+        key = self.evidence_key(dist, ids, positions, offset, sigma, alarmed, bias_start, estimate_offset)
         return self._remembered(
             key,
             lambda: frame_evidence(
@@ -835,7 +825,8 @@ class AgentCore:
     def prepare(self, now: float) -> tuple[list[Action], EstimateCall | None]:
         """The first half of :meth:`tick`, for a shell that has frames estimated elsewhere: close an epoch
         that is due and, when a frame is due, take its snapshot and return the estimator call the frame
-        will make (None: no frame due, fewer than three nodes, or evidence over frames). The next
+        will make, with what its frame evidence needs when it accumulates evidence over frames (None: no
+        frame due, fewer than three nodes, or ranges repaired by tracked biases). The next
         :meth:`tick` runs that frame from the inputs taken now, whenever it comes; messages handled in
         between count for the frames after it. ``prepare(now)`` then ``tick(now)`` does what ``tick(now)``
         does.
@@ -844,7 +835,7 @@ class AgentCore:
         if self._pending_close is not None and now >= self._close_due():
             actions.append(self._close(now))
         slot = self._slot(now)
-        if self._prepared is not None or slot < self._next_slot or self._tracker is not None:
+        if self._prepared is not None or slot < self._next_slot:
             return actions, None
         t_frame = min(now, self._slot_time(slot))
         start = self._timer()
@@ -856,6 +847,8 @@ class AgentCore:
         self._prepared = _Prepared(slot, t_frame, inputs, error, (self._timer() - start) * 1000.0)
         if inputs is None:
             return actions, None
+        if self._tracker is not None:
+            return actions, self._tracker.prepare(inputs.ids, inputs.forced, inputs.dist)
         call = EstimateCall(inputs.dist, inputs.ids, self.config.frame.estimator, inputs.init, inputs.forced)
         return actions, call
 

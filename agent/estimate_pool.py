@@ -9,7 +9,9 @@ A frame with a fault costs the estimator several times a clean one (a node-hypot
 :class:`EstimatePool` moves the computation to worker processes. An agent whose frame is due prepares it
 (:meth:`agent.core.AgentCore.prepare`: the snapshot is taken then), hands the estimator call to the pool
 (:meth:`EstimatePool.prefetch`) and runs the frame when the estimate is held; an agent that prepares the
-same call meanwhile waits for the same computation. Messages keep being handled while the estimate is
+same call meanwhile waits for the same computation. A frame with evidence over frames hands out what its
+frame evidence needs as well (:class:`agent.tracker.EvidenceCall`): the worker computes both, and only the
+agent's own detector update is left to the loop. Messages keep being handled while the estimate is
 computed; they count for the frames after it, as they would have had the frame run at once. A worker runs
 the same code on the same inputs (with BLAS on one thread, as the agents' process), so the results are
 those of computing on the loop.
@@ -29,18 +31,25 @@ import time
 
 import numpy as np
 
-from agent.core import EstimateCall, SharedEstimates
+from agent.core import SharedEstimates
 from agent.estimation import Estimate
-from agent.tracker import estimate_frame
+from agent.estimation.temporal import FrameEvidence, frame_evidence
+from agent.tracker import EstimateCall, estimate_frame, evidence_arguments
 
 log = logging.getLogger(__name__)
 
 
-def _timed_estimate(call: EstimateCall) -> tuple[Estimate, float]:
-    """The estimate of ``call`` and the process time it took (in a worker)."""
+def _timed_estimate(call: EstimateCall) -> tuple[Estimate, tuple | None, FrameEvidence | None, float]:
+    """The estimate of ``call``, the arguments and result of its frame evidence when it has some, and the
+    process time they took (in a worker)."""
     start = time.process_time()
     result = estimate_frame(call.dist, call.ids, call.config, call.init, call.exclude)
-    return result, time.process_time() - start
+    arguments = evidence = None
+    if call.evidence is not None:
+        arguments = evidence_arguments(call.evidence, call.dist, call.ids, result)
+        if arguments is not None:
+            evidence = frame_evidence(*arguments[0], **arguments[1])
+    return result, arguments, evidence, time.process_time() - start
 
 
 def _start_worker() -> None:
@@ -81,7 +90,7 @@ class EstimatePool:
         self.cpu_s = 0.0
         """Process time the workers spent on the estimates they computed, seconds."""
         self.computed = 0
-        """Estimates computed by the workers."""
+        """Estimates computed by the workers (each with its frame evidence, when it has some)."""
         self.failed = 0
         """Estimates whose computation raised or could not start (the frame then computes on the loop)."""
         self._warned = False
@@ -144,11 +153,14 @@ class EstimatePool:
         if landing.exception() is not None:
             self._failure(landing.exception())
             return
-        value, cpu_s = landing.result()
+        value, arguments, evidence, cpu_s = landing.result()
         self._warned = False
         self.cpu_s += cpu_s
         self.computed += 1
         self.shared.hold(key, value)
+        if evidence is not None:
+            positional, keywords = arguments
+            self.shared.hold(self.shared.evidence_key(*positional, **keywords), evidence)
 
     def _failure(self, exc: BaseException) -> None:
         self.failed += 1

@@ -449,10 +449,10 @@ class Swarm(SwarmRun):
             agents subscribe through one :class:`agent.node.SharedSession` (one subscriber per key
             expression for all of them); every agent still declares its own queryable, liveliness token
             and publishers.
-        estimate_workers: with ``share_estimates``, compute the shared estimates in this many worker
-            processes (:class:`agent.estimate_pool.EstimatePool`) while the agents' event loop goes on; 0
-            computes them on the loop. Frames with evidence over frames are computed on the loop either
-            way.
+        estimate_workers: with ``share_estimates``, compute the shared estimates (and the frame evidence
+            of frames with evidence over frames) in this many worker processes
+            (:class:`agent.estimate_pool.EstimatePool`) while the agents' event loop goes on; 0 computes
+            them on the loop. Each agent's evidence detector updates on the loop.
     """
 
     def __init__(

@@ -68,6 +68,59 @@ def estimate_frame(
     return estimate(dist, ids, config, init=init, exclude=exclude)
 
 
+@dataclass(frozen=True, slots=True)
+class EvidenceCall:
+    """What the frame evidence of a frame with evidence over frames needs besides the frame's estimate
+    (:func:`evidence_arguments`), prepared ahead of the frame."""
+
+    alarmed: tuple[str, ...]
+    """Nodes the detector had alarmed (excluded from the estimate, tracked with their bias)."""
+    outside: tuple[str, ...]
+    """Nodes excluded from outside (the swarm's verdict)."""
+    tracked: tuple[float | None, ...]
+    """The detector's tracked bias of each alarmed node (None: none yet)."""
+    sigma: float | None
+    """The configured range noise (None: the estimate's)."""
+    estimate_offset: bool
+    """The range offset is estimated."""
+
+
+@dataclass(frozen=True, slots=True)
+class EstimateCall:
+    """The estimator call a frame will make, prepared ahead of it (:meth:`agent.core.AgentCore.prepare`,
+    :meth:`FrameEstimator.prepare`): a shell can have it computed elsewhere
+    (:meth:`agent.estimate_pool.EstimatePool.prefetch`) while its event loop goes on."""
+
+    dist: np.ndarray
+    """(N, N) the frame's range snapshot."""
+    ids: tuple[str, ...]
+    """The frame's nodes."""
+    config: EstimatorConfig
+    """The estimator configuration."""
+    init: np.ndarray | None
+    """(N, 2) the warm start in canonical coordinates, or None."""
+    exclude: tuple[str, ...]
+    """Nodes excluded from the estimate."""
+    evidence: EvidenceCall | None = None
+    """With evidence over frames: what the frame's evidence needs besides the estimate."""
+
+
+def evidence_arguments(call: EvidenceCall, dist: np.ndarray, ids: tuple[str, ...], result: Estimate):
+    """The arguments of :func:`agent.estimation.temporal.frame_evidence` for a frame whose estimate is
+    ``result`` (a tuple, then a dict of keywords), or None when the frame has no evidence (fewer than three
+    nodes, no noise level)."""
+    sigma = call.sigma or result.sigma
+    if len(ids) < 3 or not sigma > 0:
+        return None
+    alarmed = list(dict.fromkeys([*call.alarmed, *call.outside, *result.excluded]))
+    bias_start = {
+        node: tracked or result.biases.get(node, 0.0)
+        for node, tracked in zip(call.alarmed, call.tracked, strict=True)
+    }
+    positional = (dist, ids, result.positions, result.offset, sigma)
+    return positional, {"alarmed": alarmed, "bias_start": bias_start, "estimate_offset": call.estimate_offset}
+
+
 class WarmStarts:
     """The previous frame's solution, which starts the next frame: :func:`warm_start` from the last
     estimate, taken straight from its positions when the next frame has the same ids in the same order
@@ -181,12 +234,48 @@ class FrameEstimator:
             self._derived = (self.config, derived)
         return self._derived[1]
 
+    def prepare(self, ids: Sequence[str], exclude: Sequence[str], dist: np.ndarray) -> EstimateCall | None:
+        """The estimator call (with what its frame evidence needs) that :meth:`frame` will make for ``ids``,
+        ``exclude`` and the snapshot ``dist``, as long as nothing is recorded or estimated in between; None
+        with :attr:`FrameConfig.repair` (its ranges are corrected in the frame)."""
+        ids = tuple(ids)
+        init, _ = canonical_start(self._starts.start(ids))
+        if self.detector is None:
+            return EstimateCall(dist, ids, self.config.estimator, init, tuple(exclude))
+        alarmed, outside = self._alarmed_and_outside(ids, exclude)
+        if self.config.repair and alarmed and len(ids) >= 3:
+            return None
+        return EstimateCall(
+            dist,
+            ids,
+            self._evidence_estimator_config(),
+            init,
+            (*alarmed, *outside),
+            self._evidence_call(alarmed, outside),
+        )
+
+    def _alarmed_and_outside(self, ids, exclude) -> tuple[list[str], list[str]]:
+        """The detector's alarmed nodes among ``ids``, and the other nodes of ``exclude``."""
+        assert self.detector is not None
+        alarmed = [node for node in self.detector.alarmed if node in ids]
+        outside = [node for node in dict.fromkeys(exclude) if node not in alarmed]
+        return alarmed, outside
+
+    def _evidence_call(self, alarmed, outside) -> EvidenceCall:
+        assert self.detector is not None
+        return EvidenceCall(
+            tuple(alarmed),
+            tuple(outside),
+            tuple(self.detector.bias(node) for node in alarmed),
+            self.config.estimator.sigma,
+            self.config.estimator.range_offset == AUTO,
+        )
+
     def _frame_with_evidence(self, now, dist, ids, init, exclude) -> Estimate:
         detector = self.detector
         assert detector is not None
         config = self._evidence_estimator_config()
-        alarmed = [node for node in detector.alarmed if node in ids]
-        outside = [node for node in dict.fromkeys(exclude) if node not in alarmed]
+        alarmed, outside = self._alarmed_and_outside(ids, exclude)
         if self.config.repair and alarmed and len(ids) >= 3:
             corrected = check_distances(dist, ids).copy()
             for node in alarmed:
@@ -198,19 +287,10 @@ class FrameEstimator:
             result = self._estimate(corrected, ids, config, init, tuple(outside))
         else:
             result = self._estimate(dist, ids, config, init, (*alarmed, *outside))
-        sigma = self.config.estimator.sigma or result.sigma
-        if len(ids) < 3 or not sigma > 0:
+        arguments = evidence_arguments(self._evidence_call(alarmed, outside), dist, ids, result)
+        if arguments is None:
             return result
-        evidence = self._evidence(
-            dist,
-            ids,
-            result.positions,
-            result.offset,
-            sigma,
-            alarmed=list(dict.fromkeys([*alarmed, *outside, *result.excluded])),
-            bias_start={node: detector.bias(node) or result.biases.get(node, 0.0) for node in alarmed},
-            estimate_offset=self.config.estimator.range_offset == AUTO,
-        )
+        evidence = self._evidence(*arguments[0], **arguments[1])
         for node in result.excluded:
             if node not in alarmed and node not in outside and node in result.biases:
                 detector.remember(node, result.biases[node], now)

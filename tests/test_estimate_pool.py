@@ -157,5 +157,39 @@ def test_sim_should_run_with_an_estimate_worker_and_refuse_it_with_worker_proces
     assert len(read_frames(out / "frames.jsonl")) >= 20 and "Nominal frames: false alarms 0/" in printed
     assert main([*args, "--estimate-workers", "1", "--processes", "2", "--out", str(out)]) == 2
     assert "--estimate-workers" in capsys.readouterr().err
-    assert main([*args, "--estimate-workers", "1", "--evidence", "on", "--out", str(out)]) == 2
-    assert "--evidence off" in capsys.readouterr().err
+
+
+def test_a_prepared_frame_with_evidence_should_find_its_estimate_and_evidence_held():
+    """What a frame with evidence over frames computes, computed ahead by the worker's function: the frame
+    then computes nothing but its detector update, and every frame equals the one computed in place."""
+    from agent.estimate_pool import _timed_estimate
+    from agent.estimation.temporal import EvidenceConfig
+    from agent.tracker import FrameConfig, FrameEstimator
+
+    config = FrameConfig(estimator=EstimatorConfig(sigma=0.07), evidence=EvidenceConfig())
+    shared = SharedEstimates()
+    ahead = FrameEstimator(config, estimator=shared, evidence=shared.frame_evidence)
+    alone = FrameEstimator(config)
+    rng = np.random.default_rng(9)
+    xy = rng.uniform(0.0, 9.0, (8, 2))
+    alarms = 0
+    for k in range(40):
+        dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.triu(rng.normal(0, 0.07, (8, 8)), 1)
+        dist = np.triu(dist, 1) + np.triu(dist, 1).T
+        if 15 <= k < 30:  # node "3" reads 0.4 m long: alarmed over frames, then released
+            dist[2, :] += 0.4
+            dist[:, 2] += 0.4
+        np.fill_diagonal(dist, 0.0)
+        call = ahead.prepare(IDS, (), dist)
+        assert call is not None and call.evidence is not None
+        estimate, arguments, evidence, _ = _timed_estimate(call)
+        shared.hold(shared.key(call.dist, call.ids, call.config, call.init, call.exclude), estimate)
+        if evidence is not None:
+            shared.hold(shared.evidence_key(*arguments[0], **arguments[1]), evidence)
+        computed = shared.misses
+        got = ahead.frame(0.1 * k, IDS, dist=dist)
+        assert shared.misses == computed, k  # both found in memory
+        expected = alone.frame(0.1 * k, IDS, dist=dist)
+        assert bits(got) == bits(expected) and got.biases == expected.biases, k
+        alarms += "3" in got.excluded
+    assert alarms >= 5
