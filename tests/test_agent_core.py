@@ -401,10 +401,16 @@ def _frame_bits(done: FrameDone) -> tuple:
             e.sigma, e.links, tuple(sorted(e.biases.items())), done.record)  # fmt: skip
 
 
-def test_a_frame_prepared_then_ticked_should_be_the_frame_ticked_at_once():
+EVIDENCE_CONFIG = AgentConfig(
+    frame=FrameConfig(estimator=EstimatorConfig(sigma=0.07), evidence=EvidenceConfig())
+)
+
+
+@pytest.mark.parametrize("config", [CONFIG, EVIDENCE_CONFIG], ids=["one frame", "evidence over frames"])
+def test_a_frame_prepared_then_ticked_should_be_the_frame_ticked_at_once(config):
     runs = {}
     for prepare in (False, True):
-        wire = Wire(IDS, faults={}, seed=5, prepare=prepare)
+        wire = Wire(IDS, faults={}, seed=5, prepare=prepare, config=config)
         wire.step(0.8)
         wire.faults = {"3": 1.2}
         wire.step(1.6)
@@ -419,6 +425,7 @@ def test_a_frame_prepared_then_ticked_should_be_the_frame_ticked_at_once():
     calls = [c for c in prepared.calls if c is not None]
     assert len(calls) > len(IDS) * 10 and {c.ids for c in calls} == {IDS}
     assert all(c.init is not None for c in calls[len(IDS) :])  # warm starts after the first frame
+    assert all((c.evidence is not None) == (config is EVIDENCE_CONFIG) for c in calls)
     assert prepared.shared.misses == once.shared.misses  # the calls are what the frames estimated
 
 
