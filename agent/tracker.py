@@ -105,7 +105,9 @@ class EstimateCall:
     """With evidence over frames: what the frame's evidence needs besides the estimate."""
 
 
-def evidence_arguments(call: EvidenceCall, dist: np.ndarray, ids: tuple[str, ...], result: Estimate):
+def evidence_arguments(
+    call: EvidenceCall, dist: np.ndarray, ids: tuple[str, ...], result: Estimate
+) -> tuple[tuple, dict] | None:
     """The arguments of :func:`agent.estimation.temporal.frame_evidence` for a frame whose estimate is
     ``result`` (a tuple, then a dict of keywords), or None when the frame has no evidence (fewer than three
     nodes, no noise level)."""
