@@ -17,7 +17,8 @@ the same code on the same inputs (with BLAS on one thread, as the agents' proces
 those of computing on the loop.
 
 Workers are started with ``spawn`` (the agents' process runs Zenoh threads, which ``fork`` would copy in an
-unknown state) when the pool starts, and stopped when it closes.
+unknown state) when the pool starts, and stopped when it closes. As with any ``spawn`` start, a script that
+starts a pool must guard its entry point (``if __name__ == "__main__":``): each worker imports the script.
 """
 
 from __future__ import annotations
