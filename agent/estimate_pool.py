@@ -71,6 +71,10 @@ def _warm_up() -> int:
     return 0
 
 
+class EstimatePoolError(RuntimeError):
+    """The estimate workers could not be started."""
+
+
 class EstimatePool:
     """Worker processes that compute prepared estimator calls into a :class:`SharedEstimates` memo.
 
@@ -104,7 +108,11 @@ class EstimatePool:
         await self.close()
 
     async def start(self) -> None:
-        """Start the workers and wait until each has run the estimator once."""
+        """Start the workers and wait until each has run the estimator once.
+
+        Raises:
+            EstimatePoolError: a worker did not start (the pool is closed again).
+        """
         if self._executor is not None:
             return
         self._executor = concurrent.futures.ProcessPoolExecutor(
@@ -113,7 +121,16 @@ class EstimatePool:
             initializer=_start_worker,
         )
         loop = asyncio.get_running_loop()
-        await asyncio.gather(*(loop.run_in_executor(self._executor, _warm_up) for _ in range(self.workers)))
+        warm = [loop.run_in_executor(self._executor, _warm_up) for _ in range(self.workers)]
+        try:
+            await asyncio.gather(*warm)
+        except concurrent.futures.BrokenExecutor as exc:
+            await self.close()
+            raise EstimatePoolError(
+                "the estimate workers did not start; a script that starts them must guard its entry point "
+                'with `if __name__ == "__main__":` (each worker imports the script), see the traceback '
+                "above for what else went wrong"
+            ) from exc
 
     async def close(self) -> None:
         """Stop the workers (computations under way are abandoned) and wait for them to exit."""

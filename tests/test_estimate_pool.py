@@ -193,3 +193,29 @@ def test_a_prepared_frame_with_evidence_should_find_its_estimate_and_evidence_he
         assert bits(got) == bits(expected) and got.biases == expected.biases, k
         alarms += "3" in got.excluded
     assert alarms >= 5
+
+
+def test_a_script_that_starts_workers_unguarded_should_get_a_clear_error(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "import asyncio\n"
+        "from agent.core import SharedEstimates\n"
+        "from agent.estimate_pool import EstimatePool, EstimatePoolError\n"
+        "async def main():\n"
+        "    try:\n"
+        "        await EstimatePool(SharedEstimates()).start()\n"
+        "    except EstimatePoolError as exc:\n"
+        "        print('refused:', exc)\n"
+        "asyncio.run(main())\n"
+    )
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run(
+        [sys.executable, str(script)], cwd=root, capture_output=True, text=True, timeout=120,
+        env={"PYTHONPATH": str(root), "PATH": "/usr/bin:/bin"},
+    )  # fmt: skip
+    assert "refused: the estimate workers did not start" in done.stdout, done.stdout + done.stderr
+    assert 'if __name__ == "__main__":' in done.stdout
