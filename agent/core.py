@@ -808,9 +808,7 @@ class AgentCore:
     def tick(self, now: float) -> list[Action]:
         """Do what is due at ``now``: close an epoch whose ballot wait is over, run a due frame (publishing
         the ballot at an epoch's first frame), forget departed nodes."""
-        actions: list[Action] = []
-        if self._pending_close is not None and now >= self._close_due():
-            actions.append(self._close(now))
+        actions = self._close_if_due(now)
         prepared, self._prepared = self._prepared, None
         slot = prepared.slot if prepared is not None else self._slot(now)
         if slot >= self._next_slot:
@@ -831,9 +829,7 @@ class AgentCore:
         between count for the frames after it. ``prepare(now)`` then ``tick(now)`` does what ``tick(now)``
         does.
         """
-        actions: list[Action] = []
-        if self._pending_close is not None and now >= self._close_due():
-            actions.append(self._close(now))
+        actions = self._close_if_due(now)
         slot = self._slot(now)
         if self._prepared is not None or slot < self._next_slot:
             return actions, None
@@ -851,6 +847,12 @@ class AgentCore:
             return actions, self._tracker.prepare(inputs.ids, inputs.forced, inputs.dist)
         call = EstimateCall(inputs.dist, inputs.ids, self.config.frame.estimator, inputs.init, inputs.forced)
         return actions, call
+
+    def _close_if_due(self, now: float) -> list[Action]:
+        """The close of the pending epoch when its time has come (else nothing)."""
+        if self._pending_close is not None and now >= self._close_due():
+            return [self._close(now)]
+        return []
 
     def _close(self, now: float) -> VerdictReached:
         epoch = self._pending_close

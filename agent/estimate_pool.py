@@ -33,7 +33,7 @@ import time
 import numpy as np
 
 from agent.core import SharedEstimates
-from agent.estimation import Estimate
+from agent.estimation import Estimate, EstimatorConfig
 from agent.estimation.temporal import FrameEvidence, frame_evidence
 from agent.tracker import EstimateCall, estimate_frame, evidence_arguments
 
@@ -65,8 +65,6 @@ def _warm_up() -> int:
     ids = ("1", "2", "3", "4")
     xy = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 3.0], [0.0, 3.0]])
     dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
-    from agent.estimation import EstimatorConfig
-
     estimate_frame(dist, ids, EstimatorConfig(), None, ())
     return 0
 

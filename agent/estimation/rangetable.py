@@ -21,7 +21,11 @@ _NONE = -math.inf
 
 _COLUMNS_KEPT = 256
 """Reports whose :class:`ReportColumns` are remembered (by the identity of their measurement tuple): a few
-rounds of a 32-node swarm; also the (sender, peers) combinations whose table positions a table keeps."""
+rounds of a 32-node swarm."""
+
+_FLAT_KEPT = 256
+"""(sender, peers) combinations whose flat table positions a :class:`RangeTable` keeps (a sender's peers
+change rarely: a few per node)."""
 
 _PENDING_MAX = 256
 """Reports queued by :meth:`RangeTable.add_columns` before they are merged regardless of reads."""
@@ -227,7 +231,7 @@ class RangeTable:
             lower = np.array([p < columns.src for p in columns.peers], dtype=bool)
             flat = np.where(lower, at * self._cap + i, flat)
         flat.flags.writeable = False
-        if len(self._flat) >= _COLUMNS_KEPT:
+        if len(self._flat) >= _FLAT_KEPT:
             self._flat.clear()
         self._flat[key] = flat
         return flat
