@@ -37,6 +37,7 @@ import json
 import math
 import types
 import typing
+from bisect import bisect_left, bisect_right
 from collections import Counter
 from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import MISSING, asdict, dataclass, fields, is_dataclass, replace
@@ -56,6 +57,7 @@ __all__ = [
     "OBSERVABILITY_FILE",
     "OBSERVABLE_SIGMA",
     "PAPER_REFERENCE",
+    "WINDOW_EDGE_FRACTION",
     "AllFrameShares",
     "ErrorStats",
     "FaultClassShares",
@@ -65,6 +67,7 @@ __all__ = [
     "NominalStats",
     "ObservabilityStats",
     "PositionStats",
+    "ReleaseStats",
     "RocStats",
     "Score",
     "ScoreError",
@@ -85,6 +88,9 @@ CLEARLY_OBSERVABLE_SIGMA = 10.0
 """A fault frame whose observability is at least this many sigma counts as clearly observable."""
 MIN_NODES_FOR_ERROR = 3
 """Fewest honest placed nodes for which a frame's position error is scored."""
+WINDOW_EDGE_FRACTION = 1e-3
+"""A label change within this fraction of the label window from either end of a frame's window counts as
+outside it (a change at a frame's time belongs to the next frame; frame times are written to 1 us)."""
 OBSERVABILITY_FILE = "observability.csv"
 """Optional file of a run directory (this project's own, not an interchange format): columns
 ``t,observability_sigma``, the observability of the labelled fault at time ``t`` in sigma."""
@@ -226,6 +232,35 @@ class LatencyStats:
     """90th percentile of the latency in frame periods."""
     latencies_s: tuple[float, ...]
     """Latency of every detected interval in seconds, in time order."""
+    observable: LatencyStats | None = None
+    """The same over the observable onsets only (intervals whose first frame has an observability of at
+    least OBSERVABLE_SIGMA); None when no observability values were given (and in its own value)."""
+
+
+@dataclass(frozen=True)
+class ReleaseStats:
+    """Time from the end of each fault to the re-admission of the nodes whose fault ended."""
+
+    intervals: int
+    """Fault intervals that end some node's fault before the run ends (followed by a frame scored without
+    that node in its labelled faulty set)."""
+    released: int
+    """Of those, intervals whose ended nodes were all no longer excluded at some frame before the next fault
+    of one of them and before the end of the run."""
+    never_released: int
+    """``intervals - released``."""
+    frame_period_s: float | None
+    """Median time between consecutive frames in seconds (None with fewer than two frame times)."""
+    median_s: float | None
+    """Median release latency of the released intervals in seconds."""
+    p90_s: float | None
+    """90th percentile of the release latency of the released intervals in seconds."""
+    median_frames: float | None
+    """Median release latency in frame periods."""
+    p90_frames: float | None
+    """90th percentile of the release latency in frame periods."""
+    latencies_s: tuple[float, ...]
+    """Release latency of every released interval in seconds, in time order."""
 
 
 @dataclass(frozen=True)
@@ -332,7 +367,7 @@ class Score:
     """Everything measured on one run. ``to_dict`` gives plain JSON data; ``from_dict`` reads it back."""
 
     frames: int
-    """Number of frames scored."""
+    """Number of frames scored (``fault_frames + nominal_frames``; frames left out are not counted)."""
     fault_frames: int
     """Frames with a non-empty labelled faulty set."""
     nominal_frames: int
@@ -359,6 +394,14 @@ class Score:
     """Link-report accuracy; None when no true bad links were given."""
     notes: tuple[str, ...] = ()
     """Remarks on the input (missing optional files, skipped rows)."""
+    left_out_frames: int = 0
+    """Frames whose label window straddles a label change, left out of every statistic that depends on the
+    label (all but ``duration_s`` and ``links``); not counted in ``frames``."""
+    label_window_s: float | None = None
+    """Length in seconds of the window before each frame's time whose centre gives the frame's label (0:
+    the label at the frame's time); None in scores written before the window existed."""
+    release: ReleaseStats | None = None
+    """Release latency per ended fault interval; None in scores written before it was measured."""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable data (nested dicts, lists, numbers, strings, None)."""
@@ -407,6 +450,8 @@ def score_frames(
     sigma: float = DEFAULT_SIGMA_M,
     observability: ObservabilityInput | None = None,
     bad_links: BadLinks | None = None,
+    *,
+    label_window_s: float | None = None,
 ) -> Score:
     """Score estimation frames against ground truth and labels.
 
@@ -417,27 +462,44 @@ def score_frames(
         sigma: range noise standard deviation in metres, for the Cramer-Rao bound.
         observability: per-frame observability in sigma (see :data:`ObservabilityInput`), or None.
         bad_links: the truly anomalous links (see :data:`BadLinks`), or None to skip link scoring.
+        label_window_s: the window ``[t - w, t]`` of ranges a frame at ``t`` holds: the frame's label is taken
+            at ``t - w/2`` and a frame whose window straddles a label change is left out. None: the median
+            frame period (0 with fewer than two frame times); 0: the label at ``t``, nothing left out.
 
     Raises:
-        ScoreInputError: non-positive sigma, a non-finite frame time, or an observability sequence whose
-            length differs from the number of frames.
+        ScoreInputError: non-positive sigma, a negative or non-finite label window, a non-finite frame time,
+            or an observability sequence whose length differs from the number of frames.
     """
     if isinstance(sigma, bool) or not (isinstance(sigma, int | float) and math.isfinite(sigma) and sigma > 0):
         raise ScoreInputError(f"sigma must be a positive number of metres, got {sigma!r}")
+    if label_window_s is not None and (
+        isinstance(label_window_s, bool)
+        or not isinstance(label_window_s, int | float)
+        or not math.isfinite(label_window_s)
+        or label_window_s < 0
+    ):
+        raise ScoreInputError(
+            f"label_window_s must be a non-negative number of seconds, got {label_window_s!r}"
+        )
     frames = list(frames)
     for k, frame in enumerate(frames):
         if not math.isfinite(float(frame.t)):
             raise ScoreInputError(f"frame {k} has a non-finite time {frame.t!r}")
-    obs_values = _observability_per_frame(frames, observability)
+    period = _median_period(np.array([float(f.t) for f in frames]))
+    window = float(label_window_s) if label_window_s is not None else (period or 0.0)
+    obs_values = _observability_per_frame(frames, observability, window)
     order = sorted(range(len(frames)), key=lambda k: float(frames[k].t))
-    frames = [frames[k] for k in order]
+    all_times = np.array([float(frames[k].t) for k in order])
+    faulty_all, straddles = _frame_labels(all_times, labels, window)
+    kept = [j for j, left_out in enumerate(straddles) if not left_out]
+    ordered = [frames[k] for k in order]
+    frames = [ordered[j] for j in kept]
     if obs_values is not None:
-        obs_values = [obs_values[k] for k in order]
+        obs_values = [obs_values[order[j]] for j in kept]
 
-    times = np.array([float(f.t) for f in frames])
-    faulty = [frozenset(labels.faulty_at(float(f.t))) for f in frames]
+    times = all_times[kept]
+    faulty = [faulty_all[j] for j in kept]
     excluded = [frozenset(f.excluded) for f in frames]
-    period = _median_period(times)
     notes: list[str] = []
 
     fault_idx = [k for k, fs in enumerate(faulty) if fs]
@@ -447,11 +509,16 @@ def score_frames(
     fault_shares = _fault_shares(outcomes, excluded, faulty)
     nominal = _nominal_stats(nominal_idx, excluded)
     of_all = _all_frame_shares(len(frames), fault_shares, nominal)
-    latency = _latency(times, faulty, excluded, period)
+    intervals = _fault_intervals(faulty)
+    latency = _latency(times, faulty, excluded, period, intervals)
+    if obs_values is not None:
+        observable = [(s, e) for s, e in intervals if (obs_values[s] or 0.0) >= OBSERVABLE_SIGMA]
+        latency = replace(latency, observable=_latency(times, faulty, excluded, period, observable))
+    release = _release(times, faulty, excluded, period, intervals)
     position = _position_stats(frames, truth, faulty, sigma)
     roc = _roc_stats(frames, faulty)
     obs_stats = None if obs_values is None else _observability_stats(fault_idx, outcomes, obs_values)
-    link_stats = None if bad_links is None else _link_stats(frames, bad_links)
+    link_stats = None if bad_links is None else _link_stats(ordered, bad_links)
     if position.frames_skipped:
         notes.append(
             f"{position.frames_skipped} frame(s) had fewer than {MIN_NODES_FOR_ERROR} honest placed nodes "
@@ -463,7 +530,7 @@ def score_frames(
         fault_frames=len(fault_idx),
         nominal_frames=len(nominal_idx),
         sigma_m=float(sigma),
-        duration_s=float(times[-1] - times[0]) if len(times) else None,
+        duration_s=float(all_times[-1] - all_times[0]) if len(all_times) else None,
         fault=fault_shares,
         of_all_frames=of_all,
         nominal=nominal,
@@ -473,6 +540,9 @@ def score_frames(
         observability=obs_stats,
         links=link_stats,
         notes=tuple(notes),
+        left_out_frames=len(all_times) - len(kept),
+        label_window_s=window,
+        release=release,
     )
 
 
@@ -520,16 +590,11 @@ def _all_frame_shares(total: int, fault: FaultClassShares, nominal: NominalStats
     )
 
 
-def _latency(
-    times: np.ndarray,
-    faulty: Sequence[frozenset[str]],
-    excluded: Sequence[frozenset[str]],
-    period: float | None,
-) -> LatencyStats:
-    latencies: list[float] = []
-    intervals = 0
+def _fault_intervals(faulty: Sequence[frozenset[str]]) -> list[tuple[int, int]]:
+    """``(start, stop)`` index ranges of the maximal runs of consecutive frames with one non-empty set."""
+    out: list[tuple[int, int]] = []
     k = 0
-    n = len(times)
+    n = len(faulty)
     while k < n:
         if not faulty[k]:
             k += 1
@@ -537,23 +602,124 @@ def _latency(
         start = k
         while k < n and faulty[k] == faulty[start]:
             k += 1
-        intervals += 1
-        hit = next((j for j in range(start, k) if faulty[start] <= excluded[j]), None)
+        out.append((start, k))
+    return out
+
+
+def _summary(values: Sequence[float], period: float | None) -> tuple[float | None, ...]:
+    """``(median_s, p90_s, median_frames, p90_frames)`` of latencies in seconds."""
+    if not values:
+        return None, None, None, None
+    median = float(np.median(values))
+    p90 = float(np.percentile(values, 90))
+    if not period:
+        return median, p90, None, None
+    return median, p90, median / period, p90 / period
+
+
+def _latency(
+    times: np.ndarray,
+    faulty: Sequence[frozenset[str]],
+    excluded: Sequence[frozenset[str]],
+    period: float | None,
+    intervals: Sequence[tuple[int, int]],
+) -> LatencyStats:
+    latencies: list[float] = []
+    for start, stop in intervals:
+        hit = next((j for j in range(start, stop) if faulty[start] <= excluded[j]), None)
         if hit is not None:
             latencies.append(float(times[hit] - times[start]))
-    arr = np.array(latencies)
-    median = float(np.median(arr)) if arr.size else None
-    p90 = float(np.percentile(arr, 90)) if arr.size else None
+    median, p90, median_frames, p90_frames = _summary(latencies, period)
     return LatencyStats(
-        intervals=intervals,
+        intervals=len(intervals),
         detected=len(latencies),
         frame_period_s=period,
         median_s=median,
         p90_s=p90,
-        median_frames=None if median is None or not period else median / period,
-        p90_frames=None if p90 is None or not period else p90 / period,
+        median_frames=median_frames,
+        p90_frames=p90_frames,
         latencies_s=tuple(latencies),
     )
+
+
+def _release(
+    times: np.ndarray,
+    faulty: Sequence[frozenset[str]],
+    excluded: Sequence[frozenset[str]],
+    period: float | None,
+    intervals: Sequence[tuple[int, int]],
+) -> ReleaseStats:
+    latencies: list[float] = []
+    ended = 0
+    for _, stop in intervals:
+        if stop >= len(faulty):
+            continue  # the run ends during the fault
+        nodes = faulty[stop - 1] - faulty[stop]
+        if not nodes:
+            continue  # every node of the interval stays faulty (another node joined)
+        ended += 1
+        for j in range(stop, len(faulty)):
+            if faulty[j] & nodes:
+                break  # the next fault of one of the nodes came first
+            if not excluded[j] & nodes:
+                latencies.append(float(times[j] - times[stop]))
+                break
+    median, p90, median_frames, p90_frames = _summary(latencies, period)
+    return ReleaseStats(
+        intervals=ended,
+        released=len(latencies),
+        never_released=ended - len(latencies),
+        frame_period_s=period,
+        median_s=median,
+        p90_s=p90,
+        median_frames=median_frames,
+        p90_frames=p90_frames,
+        latencies_s=tuple(latencies),
+    )
+
+
+def _frame_labels(
+    times: np.ndarray, labels: LabelsLike, window: float
+) -> tuple[list[frozenset[str]], list[bool]]:
+    """Per frame time: the label at the centre of its window ``[t - window, t]``, and whether a label change
+    lies inside the window (more than ``WINDOW_EDGE_FRACTION * window`` from both ends)."""
+    centre = [frozenset(labels.faulty_at(float(t) - 0.5 * window)) for t in times]
+    if window <= 0:
+        return centre, [False] * len(centre)
+    edge = WINDOW_EDGE_FRACTION * window
+    lows = [float(t) - window + edge for t in times]
+    highs = [float(t) - edge for t in times]
+    changes = _label_changes(labels)
+    if changes is not None:
+        straddles = [
+            bisect_right(changes, lo) < bisect_left(changes, hi) for lo, hi in zip(lows, highs, strict=True)
+        ]
+    else:
+        straddles = [
+            frozenset(labels.faulty_at(lo)) != c or frozenset(labels.faulty_at(hi)) != c
+            for lo, hi, c in zip(lows, highs, centre, strict=True)
+        ]
+    return centre, straddles
+
+
+def _label_changes(labels: LabelsLike) -> list[float] | None:
+    """The times at which the faulty set changes, when the labels expose their rows (``times`` and
+    ``faulty``, as :class:`protocol.logs.Labels` does); None otherwise."""
+    row_times = getattr(labels, "times", None)
+    row_sets = getattr(labels, "faulty", None)
+    if row_times is None or row_sets is None or callable(row_times) or callable(row_sets):
+        return None
+    try:
+        rows = sorted(zip((float(t) for t in row_times), (frozenset(f) for f in row_sets), strict=True))
+    except (TypeError, ValueError):
+        return None
+    out: list[float] = []
+    previous: frozenset[str] = frozenset()
+    for t, nodes in rows:
+        if nodes != previous:
+            out.append(t)
+        previous = nodes
+    return out
 
 
 def _position_stats(
@@ -703,13 +869,14 @@ def _link_set(links: Iterable[Sequence[str]], where: str) -> frozenset[tuple[str
 
 
 def _observability_per_frame(
-    frames: Sequence[FrameLike], observability: ObservabilityInput | None
+    frames: Sequence[FrameLike], observability: ObservabilityInput | None, window: float
 ) -> list[float | None] | None:
-    """Observability value per frame (in the given frame order), None where unknown."""
+    """Observability value per frame (in the given frame order), None where unknown; a mapping by time is
+    matched to the centres of the frames' label windows."""
     if observability is None:
         return None
     if isinstance(observability, Mapping):
-        return _match_by_time([float(f.t) for f in frames], observability)
+        return _match_by_time([float(f.t) - 0.5 * window for f in frames], observability)
     values = list(observability)
     if len(values) != len(frames):
         raise ScoreInputError(
@@ -721,7 +888,9 @@ def _observability_per_frame(
 
 def _match_by_time(frame_times: Sequence[float], mapping: Mapping[float, float]) -> list[float | None]:
     """For each frame time, the value of the nearest mapping time, if within half the larger of the median
-    frame period and the median spacing of the mapping's times (exact match only when neither is known)."""
+    frame period and the median spacing of the mapping's times (exact match only when neither is known).
+    Of two mapping times equally near (to a millionth of that tolerance) the earlier one is taken: a value
+    sampled at the start of a round holds over the round."""
     items = sorted((float(t), _finite_or_none(v)) for t, v in mapping.items() if math.isfinite(float(t)))
     if not items:
         return [None] * len(frame_times)
@@ -731,7 +900,7 @@ def _match_by_time(frame_times: Sequence[float], mapping: Mapping[float, float])
     ts = np.asarray(frame_times, dtype=float)
     right = np.clip(np.searchsorted(keys, ts), 0, len(keys) - 1)
     left = np.clip(right - 1, 0, len(keys) - 1)
-    nearest = np.where(np.abs(keys[left] - ts) <= np.abs(keys[right] - ts), left, right)
+    nearest = np.where(np.abs(keys[left] - ts) <= np.abs(keys[right] - ts) + 1e-6 * tol, left, right)
     return [
         items[j][1] if abs(keys[j] - t) <= tol + 1e-12 else None for j, t in zip(nearest, ts, strict=True)
     ]
@@ -851,6 +1020,13 @@ def _f(value: float | None, digits: int = 1, unit: str = "") -> str:
     return "-" if value is None else f"{value:.{digits}f}{unit}"
 
 
+def _latency_text(stats: LatencyStats | ReleaseStats) -> str:
+    return (
+        f"median {_f(stats.median_s, 2, ' s')} ({_f(stats.median_frames, 1)} frames), "
+        f"p90 {_f(stats.p90_s, 2, ' s')} ({_f(stats.p90_frames, 1)} frames)"
+    )
+
+
 def format_table(score: Score) -> str:
     """A plain-text report of a score, one section per measure."""
     s = score
@@ -859,6 +1035,10 @@ def format_table(score: Score) -> str:
         f"frames {s.frames} (fault {s.fault_frames}, nominal {s.nominal_frames}); "
         f"duration {_f(s.duration_s, 1, ' s')}; frame period {_f(s.latency.frame_period_s, 3, ' s')}; "
         f"sigma {s.sigma_m:.3f} m"
+    )
+    lines.append(
+        f"Labels at the centre of each frame's window of {_f(s.label_window_s, 3, ' s')}; "
+        f"left out {s.left_out_frames} frame(s) whose window straddles a label change"
     )
     lines.append("")
     fc = s.fault
@@ -884,10 +1064,20 @@ def format_table(score: Score) -> str:
     )
     lt = s.latency
     lines.append(
-        f"Detection latency: {lt.detected}/{lt.intervals} fault intervals detected; median "
-        f"{_f(lt.median_s, 2, ' s')} ({_f(lt.median_frames, 1)} frames), p90 {_f(lt.p90_s, 2, ' s')} "
-        f"({_f(lt.p90_frames, 1)} frames)"
+        f"Detection latency: {lt.detected}/{lt.intervals} fault intervals detected; {_latency_text(lt)}"
     )
+    if lt.observable is not None:
+        ol = lt.observable
+        lines.append(
+            f"  observable onsets (>= {OBSERVABLE_SIGMA:g} sigma): {ol.detected}/{ol.intervals} detected; "
+            f"{_latency_text(ol)}"
+        )
+    if s.release is not None:
+        rl = s.release
+        lines.append(
+            f"Release latency: {rl.released}/{rl.intervals} ended fault intervals released, "
+            f"{rl.never_released} never; {_latency_text(rl)}"
+        )
     lines.append("")
     ps = s.position
     lines.append(
@@ -991,6 +1181,7 @@ def score_run(
     sigma: float | None = None,
     *,
     bad_links: BadLinks | None = None,
+    label_window_s: float | None = None,
 ) -> Score:
     """Score ``frames.jsonl`` against the ground truth of a run directory.
 
@@ -998,6 +1189,7 @@ def score_run(
     note says so), ``run_dir/observability.csv`` (optional, see :data:`OBSERVABILITY_FILE`) and
     ``run_dir/meta.json`` (optional: ``sigma`` in metres, used unless ``sigma`` is given, default
     :data:`DEFAULT_SIGMA_M`; ``bad_links`` as a list of node pairs, used unless ``bad_links`` is given).
+    ``label_window_s`` is passed to :func:`score_frames`.
 
     Raises:
         ScoreInputError: a required file is missing or a file is malformed.
@@ -1055,5 +1247,13 @@ def score_run(
         if skipped:
             notes.append(f"{OBSERVABILITY_FILE}: {skipped} bad row(s) skipped")
 
-    score = score_frames(frames, truth, labels, sigma, observability=observability, bad_links=bad_links)
+    score = score_frames(
+        frames,
+        truth,
+        labels,
+        sigma,
+        observability=observability,
+        bad_links=bad_links,
+        label_window_s=label_window_s,
+    )
     return replace(score, notes=tuple(notes) + score.notes)

@@ -79,7 +79,8 @@ def test_classify_should_follow_the_papers_classes() -> None:
 
 def test_perfect_estimates_should_score_zero_error_and_all_right() -> None:
     labels = _labels([(0.0, []), (1.0, ["3"]), (2.0, [])])
-    frames = [_frame(k * PERIOD, excluded=["3"] if 1.0 <= k * PERIOD < 2.0 else []) for k in range(30)]
+    # a frame holds the ranges of the period before it: frames 11..20 hold the fault
+    frames = [_frame(k * PERIOD, excluded=["3"] if 10 < k <= 20 else []) for k in range(30)]
     score = score_frames(frames, _truth(), labels, SIGMA)
     assert score.frames == 30 and score.fault_frames == 10 and score.nominal_frames == 20
     assert score.fault.right_pct == 100.0 and score.fault.exact_pct == 100.0
@@ -159,10 +160,10 @@ def test_frames_with_too_few_honest_placed_nodes_should_be_skipped() -> None:
 def test_wrong_and_missing_exclusions_should_count_as_other_and_none() -> None:
     labels = _labels([(0.0, ["3"])])
     frames = [
-        _frame(0.0, excluded=["3"]),
-        _frame(0.1, excluded=["4"]),
-        _frame(0.2, excluded=["3", "4"]),
-        _frame(0.3, excluded=[]),
+        _frame(0.1, excluded=["3"]),
+        _frame(0.2, excluded=["4"]),
+        _frame(0.3, excluded=["3", "4"]),
+        _frame(0.4, excluded=[]),
     ]
     score = score_frames(frames, _truth(), labels, SIGMA)
     assert (score.fault.right, score.fault.other, score.fault.none) == (1, 2, 1)
@@ -171,7 +172,7 @@ def test_wrong_and_missing_exclusions_should_count_as_other_and_none() -> None:
 
 def test_false_alarms_should_be_counted_per_node_on_nominal_frames() -> None:
     frames = [_frame(0.0, ["4"]), _frame(0.1, ["4", "6"]), _frame(0.2), _frame(0.3), _frame(0.4, ["5"])]
-    labels = _labels([(0.0, []), (0.35, ["5"])])
+    labels = _labels([(0.0, []), (0.3, ["5"])])
     score = score_frames(frames, _truth(), labels, SIGMA)
     assert score.nominal.frames == 4
     assert score.nominal.false_alarms == 2
@@ -182,15 +183,15 @@ def test_false_alarms_should_be_counted_per_node_on_nominal_frames() -> None:
 
 
 def test_latency_should_be_measured_per_fault_interval() -> None:
-    # frames every 0.1 s from 0 to 4.9 s
-    # interval A: node 3 faulty over frames 5..14 (0.5-1.4 s), first excluded at frame 8 -> 0.3 s, 3 frames
-    # interval B: node 4 faulty over frames 15..19, directly after A: a separate interval, caught at once
-    # interval C: node 6 faulty over frames 30..39, never excluded
-    # interval D: nodes 3 and 5 over frames 42..47, only both excluded from frame 46 -> 0.4 s
+    # frames every 0.1 s from 0 to 4.7 s; frame k holds the ranges of (k-1, k] periods
+    # interval A: node 3 faulty over frames 6..15 (0.5-1.5 s), first excluded at frame 9 -> 0.3 s, 3 frames
+    # interval B: node 4 faulty over frames 16..20, directly after A: a separate interval, caught at once
+    # interval C: node 6 faulty over frames 31..40, never excluded
+    # interval D: nodes 3 and 5 over frames 43..47, only both excluded from frame 47 -> 0.4 s
     labels = _labels(
         [(0.0, []), (0.5, ["3"]), (1.5, ["4"]), (2.0, []), (3.0, ["6"]), (4.0, []), (4.2, ["3", "5"])]
     )
-    excluded: dict[int, list[str]] = {8: ["3"], 9: ["3"], 12: ["3"], 15: ["4"], 44: ["3"], 46: ["3", "5"]}
+    excluded: dict[int, list[str]] = {9: ["3"], 10: ["3"], 13: ["3"], 16: ["4"], 45: ["3"], 47: ["3", "5"]}
     frames = [_frame(round(k * PERIOD, 6), excluded.get(k, [])) for k in range(48)]
     score = score_frames(frames, _truth(), labels, SIGMA)
     lat = score.latency
@@ -205,7 +206,7 @@ def test_latency_should_be_measured_per_fault_interval() -> None:
 
 def test_frames_should_be_scored_in_time_order() -> None:
     labels = _labels([(0.0, []), (0.2, ["3"])])
-    frames = [_frame(0.4, ["3"]), _frame(0.2), _frame(0.0), _frame(0.3)]
+    frames = [_frame(0.5, ["3"]), _frame(0.3), _frame(0.0), _frame(0.4), _frame(0.2)]
     score = score_frames(frames, _truth(), labels, SIGMA)
     assert score.latency.latencies_s == pytest.approx((0.2,))
 
@@ -221,7 +222,7 @@ def test_roc_auc_should_be_one_for_separating_scores_and_half_for_constant() -> 
 
 
 def test_frame_scores_should_give_auc_with_both_choices_of_negatives() -> None:
-    labels = _labels([(0.0, []), (0.2, ["3"])])
+    labels = _labels([(0.0, []), (0.1, ["3"])])
     nominal_scores = {n: 0.1 for n in LAYOUT}
     fault_scores = {n: 0.2 for n in LAYOUT} | {"3": 5.0, "4": 9.0}  # an honest node outscores the faulty one
     frames = [_frame(0.0, scores=nominal_scores), _frame(0.1, scores=nominal_scores)]
@@ -246,7 +247,7 @@ def _observability_case() -> tuple[list[FrameRecord], Labels, list[float | None]
     """Ten fault frames: observability and whether the frame excluded the faulty node."""
     values: list[float | None] = [1.0, 2.0, 3.0, 6.0, 7.0, 8.0, 12.0, 15.0, 20.0, None]
     right = [False, False, True, False, True, True, True, True, False, True]
-    frames = [_frame(k * PERIOD, ["3"] if ok else []) for k, ok in enumerate(right)]
+    frames = [_frame((k + 1) * PERIOD, ["3"] if ok else []) for k, ok in enumerate(right)]
     return frames, _labels([(0.0, ["3"])]), values
 
 
@@ -267,7 +268,8 @@ def test_observability_split_should_be_correct() -> None:
 
 def test_observability_by_time_should_match_nearest_frames() -> None:
     frames, labels, values = _observability_case()
-    # sampled at slightly different times than the frames; the last frame has no sample near it
+    # sampled near the start of the round each frame holds (matched at the centre of the frame's window,
+    # half a period before the frame); the last frame has no sample near it
     by_time = {k * PERIOD + 0.01: v for k, v in enumerate(values) if v is not None}
     by_seq = score_frames(frames, _truth(), labels, SIGMA, observability=values).observability
     by_map = score_frames(frames, _truth(), labels, SIGMA, observability=by_time).observability
@@ -355,8 +357,8 @@ def _write_run(tmp_path: Path, meta: dict | None) -> tuple[Path, Path]:
     run = tmp_path / "run"
     run.mkdir()
     write_truth(run / "truth.csv", [(0.0, n, x, y) for n, (x, y) in LAYOUT.items()])
-    write_labels(run / "labels.csv", [(0.0, []), (0.2, ["3"])])
-    (run / "observability.csv").write_text("t,observability_sigma\n0.2,12.5\n0.3,4.0\nbad,row\n0.4,nan\n")
+    write_labels(run / "labels.csv", [(0.0, []), (0.1, ["3"])])
+    (run / "observability.csv").write_text("t,observability_sigma\n0.1,12.5\n0.2,4.0\nbad,row\n0.3,nan\n")
     if meta is not None:
         (run / "meta.json").write_text(json.dumps(meta))
     frames_path = tmp_path / "frames.jsonl"
