@@ -4,16 +4,33 @@ The library call is :func:`score_frames` (frames, truth, labels and the range no
 out); :func:`score_run` reads a run directory and a ``frames.jsonl`` file and calls it; :func:`format_table`
 renders a score for people. Everything here is pure except :func:`score_run` and the file readers it uses.
 
-Definitions (``F`` is the labelled faulty set at the frame's time, ``E`` the frame's excluded set):
+Definitions (``F`` is a frame's labelled faulty set, ``E`` the frame's excluded set):
 
-- A frame is a *fault frame* when ``F`` is non-empty, else a *nominal frame*.
+- A frame at time ``t`` holds the ranges of the window ``[t - w, t]`` before it (``w`` = ``label_window_s``,
+  by default the median frame period: a frame's ranges are up to one period old; the range table may keep
+  older ones, so callers can widen it). Its label ``F`` is the labelled faulty set at the window's centre,
+  ``t - w/2``. A frame whose window *straddles* a label change (a change more than
+  :data:`WINDOW_EDGE_FRACTION` of ``w`` inside either end; a change at a frame's time belongs to the next
+  frame) holds ranges of two labels: it is *left out* of every statistic below except the link reports, and
+  counted in ``left_out_frames``. With ``w = 0`` the label is that at ``t`` and no frame is left out. A node
+  still excluded after its fault ended is then excluded on frames that hold none of its faulty ranges: a
+  false exclusion (a false alarm on a nominal frame, class *other* on another node's fault frame).
+- Everything else is computed on the frames kept, in time order. A frame is a *fault frame* when ``F`` is
+  non-empty, else a *nominal frame*.
 - The paper's classes of a fault frame: *right* when ``E`` is non-empty and ``E`` is a subset of ``F``;
   *other* when ``E`` holds a node outside ``F``; *none* when ``E`` is empty. *Exact* (a sub-class of right)
   when ``E == F``. Shares are reported of the fault frames, and of all frames as the paper normalises them.
 - A *false alarm* is a nominal frame with a non-empty ``E``.
 - A *fault interval* is a maximal run of consecutive frames (in time order) with the same non-empty ``F``.
-  It is *detected* at the first of its frames with ``F`` a subset of ``E``; the latency is that frame's time
-  minus the time of the interval's first frame, also given in frames (divided by the median frame period).
+  It is *detected* at the first of its frames with ``F`` a subset of ``E``; the (onset) latency is that
+  frame's time minus the time of the interval's first frame, also given in frames (divided by the median
+  frame period). The same is reported over the *observable onsets*: the intervals whose first frame has an
+  observability of at least :data:`OBSERVABLE_SIGMA`.
+- *Release latency*: an interval *ends* the fault of the nodes ``R`` of its ``F`` that are not in the ``F``
+  of the next frame; intervals after which no frame follows, or with ``R`` empty, are not counted. Its
+  release latency is the time from the first frame after it to the first frame from then on that excludes no
+  node of ``R`` (0 when that first frame already excludes none), also in frames. An interval is *never
+  released* when a node of ``R`` is labelled faulty again, or the run ends, before that frame.
 - Position error: for every frame, the *honest placed* nodes (not in ``F``, with ground truth and a finite
   estimated position) are aligned to the truth by the best rigid transform with reflection; errors are the
   per-node distances after alignment, in x and y. Frames with fewer than :data:`MIN_NODES_FOR_ERROR` such
@@ -25,7 +42,8 @@ Definitions (``F`` is the labelled faulty set at the frame's time, ``E`` the fra
   fault frames: :attr:`RocStats.auc`), or the pairs of nominal frames only (:attr:`RocStats.auc_nominal`).
   Pairs without a finite score are left out. AUC is the Mann-Whitney statistic, ties counting one half.
 - Observability of a fault frame: how many sigma of range residual the fault leaves after a fault-free
-  least-squares fit (computed by the simulator, which knows the fault). A *miss* is a fault frame that is
+  least-squares fit (computed by the simulator, which knows the fault, at the start of each ranging round;
+  values given by time are matched to the centres of the frames' windows). A *miss* is a fault frame that is
   not *right*; misses are *explained* by observability when the frame is below :data:`OBSERVABLE_SIGMA`.
 """
 
@@ -131,7 +149,11 @@ class TruthLike(Protocol):
 
 
 class LabelsLike(Protocol):
-    """Fault labels: the faulty set at a time (``protocol.logs.Labels`` satisfies it)."""
+    """Fault labels: the faulty set at a time (``protocol.logs.Labels`` satisfies it).
+
+    When the object also has ``times`` and ``faulty`` (its rows: start times and the faulty set from each),
+    label changes inside a frame's window are found exactly; otherwise ``faulty_at`` is compared at both ends
+    of the window and its centre, which misses a change that is undone inside one window."""
 
     def faulty_at(self, t: float) -> frozenset[str]: ...
 

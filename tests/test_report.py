@@ -175,8 +175,9 @@ def test_confusion_matrix_should_be_in_percent_of_all_frames(tmp_path: Path) -> 
 
     run, frames = _write_run(tmp_path)
     truth, labels = read_truth(run / "truth.csv"), read_labels(run / "labels.csv")
-    good = confusion_matrix(score_frames(read_frames(frames["good"]), truth, labels, 0.07))
-    poor = confusion_matrix(score_frames(read_frames(frames["poor"]), truth, labels, 0.07))
+    # the synthetic frames exclude node 3 on the frames labelled faulty at their own time
+    good = confusion_matrix(score_frames(read_frames(frames["good"]), truth, labels, 0.07, label_window_s=0))
+    poor = confusion_matrix(score_frames(read_frames(frames["poor"]), truth, labels, 0.07, label_window_s=0))
     assert good.sum() == pytest.approx(100.0) and poor.sum() == pytest.approx(100.0)
     fault_pct = 100.0 * 15 / N_FRAMES
     np.testing.assert_allclose(good, [[fault_pct, 0, 0], [0, 0, 100 - fault_pct]])

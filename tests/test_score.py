@@ -211,6 +211,127 @@ def test_frames_should_be_scored_in_time_order() -> None:
     assert score.latency.latencies_s == pytest.approx((0.2,))
 
 
+def _grid(n: int, excluded: Mapping[int, Sequence[str]]) -> list[FrameRecord]:
+    """Frames ``k = 0..n-1`` at ``k * PERIOD``, frame ``k`` excluding ``excluded.get(k, ())``."""
+    return [_frame(round(k * PERIOD, 6), excluded.get(k, ())) for k in range(n)]
+
+
+class _SampledLabels:
+    """Labels that only answer ``faulty_at`` (no rows): changes are found by sampling."""
+
+    def __init__(self, labels: Labels) -> None:
+        self._labels = labels
+
+    def faulty_at(self, t: float) -> frozenset[str]:
+        return self._labels.faulty_at(t)
+
+
+@pytest.mark.parametrize("wrap", [lambda labels: labels, _SampledLabels], ids=["rows", "faulty_at only"])
+def test_a_frame_whose_window_straddles_a_label_change_should_be_left_out(wrap) -> None:
+    # node 3 faulty over [0.55, 1.05): frame 6 (window 0.5-0.6) and frame 11 (1.0-1.1) hold ranges of both
+    labels = wrap(_labels([(0.0, []), (0.55, ["3"]), (1.05, [])]))
+    frames = _grid(15, {6: ["4"], 7: ["3"], 10: ["3"], 11: ["3"]})
+    score = score_frames(frames, _truth(), labels, SIGMA)
+    assert score.left_out_frames == 2
+    assert score.frames == 13 and score.fault_frames == 4 and score.nominal_frames == 9  # frames 7..10
+    assert (score.fault.right, score.fault.other, score.fault.none) == (2, 0, 2)  # frame 6 is no "other"
+    assert score.nominal.false_alarms == 0  # frame 11's exclusion is not counted
+    assert score.position.overall.frames == 13 and score.roc.positives == 0
+    assert score.of_all_frames.right_pct == pytest.approx(100 * 2 / 13)
+
+
+def test_a_frame_should_take_its_label_at_the_centre_of_its_window() -> None:
+    # node 3 faulty over [0.5, 1.0), changes at frame times: frame 5 holds 0.4-0.5 (nominal), frame 10 holds
+    # 0.9-1.0 (fault); no window straddles a change
+    labels = _labels([(0.0, []), (0.5, ["3"]), (1.0, [])])
+    score = score_frames(_grid(15, {k: ["3"] for k in range(6, 11)}), _truth(), labels, SIGMA)
+    assert score.left_out_frames == 0 and score.label_window_s == pytest.approx(PERIOD)
+    assert score.fault_frames == 5 and score.fault.right == 5
+    assert score.nominal.false_alarms == 0
+    assert score.latency.latencies_s == (0.0,)
+    # a window of three periods: frame k is labelled at k - 1.5 periods, frames 6 and 7 straddle 0.5
+    # and frames 11 and 12 straddle 1.0
+    wide = score_frames(
+        _grid(15, {k: ["3"] for k in range(8, 11)}), _truth(), labels, SIGMA, label_window_s=0.3
+    )
+    assert wide.left_out_frames == 4 and wide.label_window_s == 0.3
+    assert wide.fault_frames == 3 and wide.fault.right == 3  # frames 8..10
+    assert wide.nominal_frames == 8 and wide.nominal.false_alarms == 0
+
+
+def test_label_window_zero_should_restore_the_label_at_the_frame_time() -> None:
+    labels = _labels([(0.0, []), (0.55, ["3"]), (1.0, [])])
+    frames = _grid(15, {k: ["3"] for k in range(6, 11)})
+    score = score_frames(frames, _truth(), labels, SIGMA, label_window_s=0)
+    assert score.left_out_frames == 0 and score.label_window_s == 0.0
+    assert score.frames == 15 and score.fault_frames == 4  # frames 6..9: labelled at their own time
+    assert score.fault.right == 4
+    assert score.nominal.false_alarms == 1 and score.nominal.exclusions_per_node == {"3": 1}  # frame 10
+    assert score.release is not None and score.release.latencies_s == pytest.approx((0.1,))
+    default = score_frames(frames, _truth(), labels, SIGMA)
+    assert default.left_out_frames == 1 and default.fault_frames == 4  # frame 6 left out, frames 7..10
+    assert default.nominal.false_alarms == 0 and default.release.latencies_s == (0.0,)
+
+
+@pytest.mark.parametrize("window", [-0.1, math.nan, math.inf, True, "0.1"])
+def test_invalid_label_window_should_be_rejected(window) -> None:
+    with pytest.raises(ScoreInputError, match="label_window_s"):
+        score_frames([_frame(0.0)], _truth(), _labels(), SIGMA, label_window_s=window)
+
+
+def test_a_node_excluded_two_frames_after_its_fault_should_count_two_false_exclusions() -> None:
+    # node 3 faulty over [0.5, 1.0): fault frames 6..10, still excluded on frames 11 and 12, re-admitted at 13
+    labels = _labels([(0.0, []), (0.5, ["3"]), (1.0, [])])
+    score = score_frames(_grid(20, {k: ["3"] for k in range(7, 13)}), _truth(), labels, SIGMA)
+    assert score.left_out_frames == 0
+    assert score.nominal.false_alarms == 2 and score.nominal.exclusions_per_node == {"3": 2}
+    assert score.latency.latencies_s == pytest.approx((0.1,))
+    release = score.release
+    assert release is not None
+    assert (release.intervals, release.released, release.never_released) == (1, 1, 0)
+    assert release.latencies_s == pytest.approx((0.2,))
+    assert release.median_frames == pytest.approx(2.0) and release.p90_frames == pytest.approx(2.0)
+    assert release.frame_period_s == pytest.approx(PERIOD)
+
+
+def test_a_fault_never_released_before_the_nodes_next_fault_or_the_end_should_be_counted() -> None:
+    # node 3 faulty over [0.5, 1.0) and [2.0, 2.5) and excluded from frame 6 to the end; node 4 faulty over
+    # [3.0, 3.3), excluded on frames 32 and 33 and re-admitted at once (node 3's exclusion does not delay it);
+    # node 5 joins node 3 over [4.0, 4.2), which ends no fault of node 3, and is faulty until the end
+    rows = [(0.0, []), (0.5, ["3"]), (1.0, []), (2.0, ["3"]), (2.5, []), (3.0, ["4"]), (3.3, [])]
+    labels = _labels([*rows, (3.8, ["3"]), (4.0, ["3", "5"]), (4.2, ["5"])])
+    excluded = {k: ["3"] for k in range(6, 45)} | {32: ["3", "4"], 33: ["3", "4"]}
+    score = score_frames(_grid(45, excluded), _truth(), labels, SIGMA)
+    assert score.left_out_frames == 0
+    assert score.latency.intervals == 6  # {3}, {3}, {4}, {3}, {3, 5}, {5}
+    release = score.release
+    assert release is not None
+    # ended: the two faults of node 3 (never released), node 4 (released at once), node 3's third fault (its
+    # interval {3, 5} ends it: never released); {3} -> {3, 5} ends nothing and {5} lasts to the end
+    assert (release.intervals, release.released, release.never_released) == (4, 1, 3)
+    assert release.latencies_s == (0.0,)
+
+
+def test_onset_latency_should_use_kept_frames_and_be_reported_for_observable_onsets() -> None:
+    # node 3 faulty over [0.55, 1.05) and [2.05, 2.55): frames 6, 11, 21 and 26 straddle a change
+    labels = _labels([(0.0, []), (0.55, ["3"]), (1.05, []), (2.05, ["3"]), (2.55, [])])
+    frames = _grid(30, {6: ["3"], 8: ["3"], 9: ["3"], 21: ["3"], 22: ["3"]})
+    values: list[float | None] = [None] * 30
+    values[7], values[22] = 8.0, 2.0  # the first kept frames of the two intervals
+    score = score_frames(frames, _truth(), labels, SIGMA, observability=values)
+    assert score.left_out_frames == 4
+    lat = score.latency
+    assert (lat.intervals, lat.detected) == (2, 2)
+    assert lat.latencies_s == pytest.approx((0.1, 0.0))  # frame 6's exclusion does not count
+    assert lat.observable is not None and lat.observable.observable is None
+    assert (lat.observable.intervals, lat.observable.detected) == (1, 1)
+    assert lat.observable.latencies_s == pytest.approx((0.1,))
+    assert lat.observable.median_frames == pytest.approx(1.0)
+    assert score_frames(frames, _truth(), labels, SIGMA).latency.observable is None
+    point = score_frames(frames, _truth(), labels, SIGMA, observability=values, label_window_s=0)
+    assert point.latency.latencies_s == pytest.approx((0.0, 0.0))  # frames 6 and 21 count as fault frames
+
+
 def test_roc_auc_should_be_one_for_separating_scores_and_half_for_constant() -> None:
     assert roc_auc([2.0, 3.0], [0.0, 1.0, 1.5]) == 1.0
     assert roc_auc([0.0], [1.0, 2.0]) == 0.0
@@ -327,6 +448,28 @@ def test_score_should_survive_a_json_round_trip() -> None:
     back = Score.from_dict(json.loads(text))
     assert back == score
     assert isinstance(back.latency.latencies_s, tuple)
+    assert back.release is not None and isinstance(back.release.latencies_s, tuple)
+    assert back.latency.observable is not None and back.label_window_s == pytest.approx(PERIOD)
+
+
+def test_score_json_without_the_newer_fields_should_still_load() -> None:
+    score = _full_score()
+    assert score.release is not None and score.latency.observable is not None
+    data = score.to_dict()
+    for key in ("release", "left_out_frames", "label_window_s"):
+        del data[key]
+    del data["latency"]["observable"]
+    old = Score.from_dict(json.loads(json.dumps(data)))
+    assert old.release is None and old.latency.observable is None
+    assert old.left_out_frames == 0 and old.label_window_s is None
+    assert old == replace(
+        score,
+        release=None,
+        left_out_frames=0,
+        label_window_s=None,
+        latency=replace(score.latency, observable=None),
+    )
+    assert "Release latency" not in format_table(old) and "Detection latency" in format_table(old)
 
 
 def test_malformed_score_json_should_raise_a_clear_error() -> None:
@@ -351,6 +494,9 @@ def test_table_should_contain_the_key_numbers() -> None:
     assert "misses explained" in table and "2/4" in table
     assert "Links: detected 1/11" in table
     assert "node 3" in table
+    assert "left out 0 frame(s)" in table
+    assert "observable onsets (>= 5 sigma): 0/0 detected" in table
+    assert "Release latency: 1/1 ended fault intervals released, 0 never; median 0.00 s" in table
 
 
 def _write_run(tmp_path: Path, meta: dict | None) -> tuple[Path, Path]:
