@@ -11,7 +11,9 @@ Definitions (``F`` is a frame's labelled faulty set, ``E`` the frame's excluded 
   older ones, so callers can widen it). Its label ``F`` is the labelled faulty set at the window's centre,
   ``t - w/2``. A frame whose window *straddles* a label change (a change more than
   :data:`WINDOW_EDGE_FRACTION` of ``w`` inside either end; a change at a frame's time belongs to the next
-  frame) holds ranges of two labels: it is *left out* of every statistic below except the link reports, and
+  frame; with ``label_lag_s`` = ``l`` a change recorded at ``T`` may be anywhere in ``(T - l, T]``, and
+  :func:`score_run` sets ``l`` to one round of a simulated run, which labels each round by its start) holds
+  ranges of two labels: it is *left out* of every statistic below except the link reports, and
   counted in ``left_out_frames``. With ``w = 0`` the label is that at ``t`` and no frame is left out. A node
   still excluded after its fault ended is then excluded on frames that hold none of its faulty ranges: a
   false exclusion (a false alarm on a nominal frame, class *other* on another node's fault frame).
@@ -424,6 +426,9 @@ class Score:
     the label at the frame's time); None in scores written before the window existed."""
     release: ReleaseStats | None = None
     """Release latency per ended fault interval; None in scores written before it was measured."""
+    label_lag_s: float | None = None
+    """How late a label change was taken to be recorded, in seconds (see ``score_frames``); None in scores
+    written before it existed."""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable data (nested dicts, lists, numbers, strings, None)."""
@@ -474,6 +479,7 @@ def score_frames(
     bad_links: BadLinks | None = None,
     *,
     label_window_s: float | None = None,
+    label_lag_s: float = 0.0,
 ) -> Score:
     """Score estimation frames against ground truth and labels.
 
@@ -487,22 +493,19 @@ def score_frames(
         label_window_s: the window ``[t - w, t]`` of ranges a frame at ``t`` holds: the frame's label is taken
             at ``t - w/2`` and a frame whose window straddles a label change is left out. None: the median
             frame period (0 with fewer than two frame times); 0: the label at ``t``, nothing left out.
+        label_lag_s: how late a label change may be recorded: a change at ``T`` happened in
+            ``(T - label_lag_s, T]``, and a frame whose window overlaps that span is left out (a simulated
+            run labels each round by its start, so its changes are up to one round late).
 
     Raises:
-        ScoreInputError: non-positive sigma, a negative or non-finite label window, a non-finite frame time,
-            or an observability sequence whose length differs from the number of frames.
+        ScoreInputError: non-positive sigma, a negative or non-finite label window or lag, a non-finite frame
+            time, or an observability sequence whose length differs from the number of frames.
     """
     if isinstance(sigma, bool) or not (isinstance(sigma, int | float) and math.isfinite(sigma) and sigma > 0):
         raise ScoreInputError(f"sigma must be a positive number of metres, got {sigma!r}")
-    if label_window_s is not None and (
-        isinstance(label_window_s, bool)
-        or not isinstance(label_window_s, int | float)
-        or not math.isfinite(label_window_s)
-        or label_window_s < 0
-    ):
-        raise ScoreInputError(
-            f"label_window_s must be a non-negative number of seconds, got {label_window_s!r}"
-        )
+    for name, value in (("label_window_s", label_window_s), ("label_lag_s", label_lag_s)):
+        if value is not None and not _non_negative(value):
+            raise ScoreInputError(f"{name} must be a non-negative number of seconds, got {value!r}")
     frames = list(frames)
     for k, frame in enumerate(frames):
         if not math.isfinite(float(frame.t)):
@@ -512,7 +515,7 @@ def score_frames(
     obs_values = _observability_per_frame(frames, observability, window)
     order = sorted(range(len(frames)), key=lambda k: float(frames[k].t))
     all_times = np.array([float(frames[k].t) for k in order])
-    faulty_all, straddles = _frame_labels(all_times, labels, window)
+    faulty_all, straddles = _frame_labels(all_times, labels, window, float(label_lag_s))
     kept = [j for j, left_out in enumerate(straddles) if not left_out]
     ordered = [frames[k] for k in order]
     frames = [ordered[j] for j in kept]
@@ -565,6 +568,13 @@ def score_frames(
         left_out_frames=len(all_times) - len(kept),
         label_window_s=window,
         release=release,
+        label_lag_s=float(label_lag_s),
+    )
+
+
+def _non_negative(value: Any) -> bool:
+    return (
+        not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value) and value >= 0
     )
 
 
@@ -701,16 +711,17 @@ def _release(
 
 
 def _frame_labels(
-    times: np.ndarray, labels: LabelsLike, window: float
+    times: np.ndarray, labels: LabelsLike, window: float, lag: float
 ) -> tuple[list[frozenset[str]], list[bool]]:
     """Per frame time: the label at the centre of its window ``[t - window, t]``, and whether a label change
-    lies inside the window (more than ``WINDOW_EDGE_FRACTION * window`` from both ends)."""
+    may lie inside the window (more than ``WINDOW_EDGE_FRACTION * window`` from both ends; a change recorded
+    at ``T`` lies in ``(T - lag, T]``). Nothing straddles a window of 0."""
     centre = [frozenset(labels.faulty_at(float(t) - 0.5 * window)) for t in times]
     if window <= 0:
         return centre, [False] * len(centre)
     edge = WINDOW_EDGE_FRACTION * window
     lows = [float(t) - window + edge for t in times]
-    highs = [float(t) - edge for t in times]
+    highs = [float(t) - edge + lag for t in times]  # a change recorded before t - edge + lag may be inside
     changes = _label_changes(labels)
     if changes is not None:
         straddles = [
@@ -1059,7 +1070,8 @@ def format_table(score: Score) -> str:
         f"sigma {s.sigma_m:.3f} m"
     )
     lines.append(
-        f"Labels at the centre of each frame's window of {_f(s.label_window_s, 3, ' s')}; "
+        f"Labels at the centre of each frame's window of {_f(s.label_window_s, 3, ' s')} "
+        f"(changes up to {_f(s.label_lag_s, 3, ' s')} late); "
         f"left out {s.left_out_frames} frame(s) whose window straddles a label change"
     )
     lines.append("")
@@ -1204,6 +1216,7 @@ def score_run(
     *,
     bad_links: BadLinks | None = None,
     label_window_s: float | None = None,
+    label_lag_s: float | None = None,
 ) -> Score:
     """Score ``frames.jsonl`` against the ground truth of a run directory.
 
@@ -1211,7 +1224,9 @@ def score_run(
     note says so), ``run_dir/observability.csv`` (optional, see :data:`OBSERVABILITY_FILE`) and
     ``run_dir/meta.json`` (optional: ``sigma`` in metres, used unless ``sigma`` is given, default
     :data:`DEFAULT_SIGMA_M`; ``bad_links`` as a list of node pairs, used unless ``bad_links`` is given).
-    ``label_window_s`` is passed to :func:`score_frames`.
+    ``label_window_s`` is passed to :func:`score_frames`, and so is ``label_lag_s``, by default one round
+    (``1 / round_rate_hz`` of ``meta.json``: a simulated run labels each round by the faulty set at its
+    start) or 0 without one.
 
     Raises:
         ScoreInputError: a required file is missing or a file is malformed.
@@ -1236,6 +1251,19 @@ def score_run(
         sigma = float(raw)
         if "sigma" not in meta:
             notes.append(f"no sigma in {meta_path.name}; assumed {DEFAULT_SIGMA_M} m")
+    if label_lag_s is None:
+        rate = meta.get("round_rate_hz")
+        if rate is None:
+            label_lag_s = 0.0
+        elif (
+            isinstance(rate, bool)
+            or not isinstance(rate, int | float)
+            or not math.isfinite(rate)
+            or rate <= 0
+        ):
+            raise ScoreInputError(f"{meta_path}: 'round_rate_hz' must be a positive number, got {rate!r}")
+        else:
+            label_lag_s = 1.0 / rate
     if bad_links is None and "bad_links" in meta:
         raw_links = meta["bad_links"]
         if not isinstance(raw_links, list):
@@ -1277,5 +1305,6 @@ def score_run(
         observability=observability,
         bad_links=bad_links,
         label_window_s=label_window_s,
+        label_lag_s=label_lag_s,
     )
     return replace(score, notes=tuple(notes) + score.notes)

@@ -273,10 +273,27 @@ def test_label_window_zero_should_restore_the_label_at_the_frame_time() -> None:
     assert default.nominal.false_alarms == 0 and default.release.latencies_s == (0.0,)
 
 
-@pytest.mark.parametrize("window", [-0.1, math.nan, math.inf, True, "0.1"])
-def test_invalid_label_window_should_be_rejected(window) -> None:
-    with pytest.raises(ScoreInputError, match="label_window_s"):
-        score_frames([_frame(0.0)], _truth(), _labels(), SIGMA, label_window_s=window)
+def test_a_label_lag_should_leave_out_the_frames_that_may_hold_the_change() -> None:
+    # rows at round starts, up to one round after the change: the change recorded at 0.5 happened in
+    # (0.4, 0.5], inside frame 5's window; the one recorded at 1.0 inside frame 10's
+    labels = _labels([(0.0, []), (0.5, ["3"]), (1.0, [])])
+    frames = _grid(15, {k: ["3"] for k in range(5, 11)})
+    score = score_frames(frames, _truth(), labels, SIGMA, label_lag_s=PERIOD)
+    assert score.left_out_frames == 2 and score.label_lag_s == PERIOD
+    assert score.fault_frames == 4 and score.fault.right == 4  # frames 6..9
+    assert score.nominal_frames == 9 and score.nominal.false_alarms == 0
+    assert score_frames(frames, _truth(), labels, SIGMA).nominal.false_alarms == 1  # frame 5, without the lag
+    assert (
+        score_frames(frames, _truth(), labels, SIGMA, label_lag_s=PERIOD, label_window_s=0).left_out_frames
+        == 0
+    )
+
+
+@pytest.mark.parametrize("name", ["label_window_s", "label_lag_s"])
+@pytest.mark.parametrize("value", [-0.1, math.nan, math.inf, True, "0.1"])
+def test_invalid_label_window_or_lag_should_be_rejected(name: str, value) -> None:
+    with pytest.raises(ScoreInputError, match=name):
+        score_frames([_frame(0.0)], _truth(), _labels(), SIGMA, **{name: value})
 
 
 def test_a_node_excluded_two_frames_after_its_fault_should_count_two_false_exclusions() -> None:
@@ -456,17 +473,18 @@ def test_score_json_without_the_newer_fields_should_still_load() -> None:
     score = _full_score()
     assert score.release is not None and score.latency.observable is not None
     data = score.to_dict()
-    for key in ("release", "left_out_frames", "label_window_s"):
+    for key in ("release", "left_out_frames", "label_window_s", "label_lag_s"):
         del data[key]
     del data["latency"]["observable"]
     old = Score.from_dict(json.loads(json.dumps(data)))
     assert old.release is None and old.latency.observable is None
-    assert old.left_out_frames == 0 and old.label_window_s is None
+    assert old.left_out_frames == 0 and old.label_window_s is None and old.label_lag_s is None
     assert old == replace(
         score,
         release=None,
         left_out_frames=0,
         label_window_s=None,
+        label_lag_s=None,
         latency=replace(score.latency, observable=None),
     )
     assert "Release latency" not in format_table(old) and "Detection latency" in format_table(old)
@@ -528,6 +546,18 @@ def test_score_run_should_read_a_run_directory(tmp_path: Path) -> None:
     assert score.links is not None and score.links.bad_link_frames == 5
     assert any("observability.csv: 2 bad row(s)" in note for note in score.notes)
     assert any("frames.jsonl: 1 bad row(s)" in note for note in score.notes)
+
+
+def test_score_run_should_take_the_label_lag_from_the_round_rate(tmp_path: Path) -> None:
+    run, frames_path = _write_run(tmp_path, {"sigma": 0.05, "round_rate_hz": 10.0})
+    score = score_run(run, frames_path)
+    assert score.label_lag_s == pytest.approx(0.1)
+    assert score.left_out_frames == 1 and score.fault_frames == 3  # frame 1 may hold the change at 0.1
+    assert score_run(run, frames_path, label_lag_s=0.0).left_out_frames == 0
+    assert score_run(run, frames_path, label_window_s=0.0).fault_frames == 4  # labelled at their own time
+    (run / "meta.json").write_text(json.dumps({"round_rate_hz": 0}))
+    with pytest.raises(ScoreInputError, match="round_rate_hz"):
+        score_run(run, frames_path)
 
 
 def test_score_run_should_default_sigma_and_tolerate_missing_labels(tmp_path: Path) -> None:
