@@ -120,8 +120,15 @@ async def _agent_main(args: argparse.Namespace) -> int:
             source = ReplaySource(path, args.id, clock)
         except (LogError, ValueError, OSError) as exc:
             raise _cli_error(str(exc)) from exc
+    elif args.source.startswith("serial:"):
+        from agent.serial_source import SerialSource, SerialSourceError, SerialSpec
+
+        try:
+            source = SerialSource(SerialSpec.parse(args.source), args.id, clock)
+        except SerialSourceError as exc:
+            raise _cli_error(str(exc)) from exc
     else:
-        raise _cli_error(f"unknown source {args.source!r}: use sim or replay:FILE")
+        raise _cli_error(f"unknown source {args.source!r}: use sim, replay:FILE or serial:PORT")
     try:
         options = options_from_args(args)
     except ZenohConfigError as exc:
@@ -185,7 +192,12 @@ def add_agent(sub) -> None:
     p.add_argument("--id", required=True, help="this robot's node id")
     p.add_argument("--swarm", default="swarm", help="swarm name (default swarm)")
     p.add_argument("--prefix", default="uwb", help="key prefix (default uwb)")
-    p.add_argument("--source", default="sim", help="sim (default) or replay:FILE (ranges.csv or a ROS 2 bag)")
+    p.add_argument(
+        "--source",
+        default="sim",
+        help="sim (default), replay:FILE (ranges.csv, a ROS 2 bag or .mcap) or "
+        "serial:PORT[?baud=115200&format=plain|qorvo-cli] (a UWB module's range lines)",
+    )
     p.add_argument("--scenario", default="nominal", help="scenario of the sim source (default nominal)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sim source (default 0)")
     p.add_argument("--t0", type=float, default=0.0, help="wall-clock time of the sim's time zero (default 0)")

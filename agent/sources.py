@@ -12,10 +12,8 @@ A :class:`RangeSource` yields batches of :class:`protocol.types.RangeMeasurement
   what separate radios would do anyway.)
 - :class:`ReplaySource` — the rows of a range log in which the node takes part, paced in real time.
 
-A driver for real DWM1001-class modules on a serial port fits the same interface: its ``measurements()``
-would read the module's range lines from the port (in a thread, or through an asyncio stream), stamp them
-with :meth:`Clock.now`, and yield them per ranging round; ``close()`` releases the port. It is not part of
-this package yet.
+- :class:`agent.serial_source.SerialSource` — a UWB module's range lines on a serial port, read in a thread,
+  stamped with :meth:`Clock.now` and yielded per read; ``close()`` releases the port.
 """
 
 from __future__ import annotations
