@@ -91,6 +91,16 @@ def _stop_event() -> asyncio.Event:
 
 
 def run_agent(args: argparse.Namespace) -> int:
+    from agent.config_file import ConfigFileError, apply_config, format_config
+
+    try:
+        args = apply_config(args)  # flags, then --config FILE, then defaults
+    except ConfigFileError as exc:
+        raise _cli_error(str(exc)) from exc
+    if args.print_config:
+        header = "uwb-swarm agent configuration: uwb-swarm agent --config FILE (flags override it)"
+        print(format_config(args, header=header), end="")
+        return 0
     return asyncio.run(_agent_main(args))
 
 
@@ -179,6 +189,7 @@ async def _serve_until(agent, args: argparse.Namespace, stop: asyncio.Event) -> 
 
 
 def add_agent(sub) -> None:
+    from agent.config_file import make_configurable
     from agent.zenoh_config import add_zenoh_options
 
     p = sub.add_parser(
@@ -206,7 +217,19 @@ def add_agent(sub) -> None:
     )
     add_zenoh_options(p)
     _add_agent_options(p)
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help="robot configuration file (TOML): every option of this command, named as its flag without "
+        "the dashes, at the top level or in the table of its group ([estimation], [voting], [zenoh]); "
+        "flags given here override it",
+    )
+    p.add_argument(
+        "--print-config", action="store_true", help="print the effective configuration as TOML and exit"
+    )
     p.set_defaults(run=run_agent)
+    make_configurable(p)  # the options the parser has when it parses, including ones added after this
 
 
 # -------------------------------------------------------------------------------------------- sim, demo

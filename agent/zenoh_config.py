@@ -206,7 +206,6 @@ def add_zenoh_options(parser: argparse.ArgumentParser, *, with_listen: bool = Tr
     group.add_argument("--no-gossip", action="store_true", help="do not learn peers from connected peers")
     group.add_argument(
         "--zenoh-config",
-        "--config",
         dest="zenoh_config",
         default=None,
         metavar="FILE",
