@@ -145,30 +145,71 @@ async def _agent_main(args: argparse.Namespace) -> int:
         raise _cli_error(str(exc)) from exc
     config = _agent_config(args, sigma)
     stop = _stop_event()
+    recorder = _recorder(args.record)
+    if recorder is not None:
+        from agent.recording import RecordedSource
+
+        source = RecordedSource(source, recorder.ranges)
     try:
-        agent = Agent(
-            args.id,
-            args.swarm,
-            source=source,
-            zenoh_config=options,
-            config=config,
-            keys_prefix=args.prefix,
-            clock=clock,
-        )
-    except (KeySchemeError, ValueError) as exc:
-        raise _cli_error(str(exc)) from exc
-    try:
-        async with agent:
-            print(
-                f"agent {args.id} up: swarm {args.swarm!r}, keys {agent.keys.root}/..., source {args.source}",
-                flush=True,
+        try:
+            agent = Agent(
+                args.id,
+                args.swarm,
+                source=source,
+                zenoh_config=options,
+                config=config,
+                keys_prefix=args.prefix,
+                clock=clock,
+                on_frame=recorder.agent_frame if recorder is not None else None,
             )
-            with frozen_heap():
-                await _serve_until(agent, args, stop)
-    except AgentError as exc:
-        raise _cli_error(str(exc)) from exc
+        except (KeySchemeError, ValueError) as exc:
+            raise _cli_error(str(exc)) from exc
+        try:
+            async with agent:
+                print(
+                    f"agent {args.id} up: swarm {args.swarm!r}, keys {agent.keys.root}/..., "
+                    f"source {args.source}",
+                    flush=True,
+                )
+                received = []
+                if recorder is not None:
+                    from agent.recording import subscribe_received
+
+                    received = subscribe_received(agent.session, agent.keys, recorder, clock)
+                try:
+                    with frozen_heap():
+                        await _serve_until(agent, args, stop)
+                finally:
+                    for subscriber in received:
+                        with contextlib.suppress(Exception):
+                            subscriber.undeclare()
+        except AgentError as exc:
+            raise _cli_error(str(exc)) from exc
+    finally:
+        _close_recorder(recorder)
     print(f"agent {args.id} stopped", flush=True)
     return 0
+
+
+def _recorder(path: str | None):
+    """An MCAP recorder writing to ``path`` (None: no recording)."""
+    if not path:
+        return None
+    from agent.recording import McapRecorder
+
+    try:
+        return McapRecorder(path)
+    except OSError as exc:
+        raise _cli_error(f"cannot record to {path}: {exc}") from exc
+
+
+def _close_recorder(recorder) -> None:
+    if recorder is None:
+        return
+    counts = recorder.close()
+    done = ", ".join(f"{counts.get(k, 0)} {k}" for k in ("ranges", "frames", "ballots"))
+    lost = ", ".join(f"{counts[k]} {k}" for k in ("dropped", "invalid", "errors") if counts.get(k))
+    print(f"recorded {recorder.path}: {done}" + (f" ({lost})" if lost else ""), flush=True)
 
 
 async def _serve_until(agent, args: argparse.Namespace, stop: asyncio.Event) -> None:
@@ -214,6 +255,13 @@ def add_agent(sub) -> None:
     p.add_argument("--t0", type=float, default=0.0, help="wall-clock time of the sim's time zero (default 0)")
     p.add_argument(
         "--status-every", type=float, default=0.0, metavar="S", help="print a status line every S seconds"
+    )
+    p.add_argument(
+        "--record",
+        default=None,
+        metavar="FILE.mcap",
+        help="record the ranges in, the poses and verdicts out and the ballots to an MCAP file (ROS 2 "
+        "messages; uwb-swarm replay FILE.mcap reads the ranges back)",
     )
     add_zenoh_options(p)
     _add_agent_options(p)
@@ -261,6 +309,9 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
     workers = args.estimate_workers
     if workers < 0 or (workers and processes > 1):
         raise _cli_error(f"--estimate-workers must be >= 0 and works with --processes 1, got {workers}")
+    record = getattr(args, "record", None)
+    if record and processes > 1:
+        raise _cli_error("--record works with --processes 1 (the agents of one process are recorded)")
     table = LiveTable(sys.stdout)
     out = Path(args.out)
     swarm: Swarm | ProcessSwarm | None = None
@@ -280,12 +331,14 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
         "share_estimates": not args.no_share,
         "share_session": args.share_session,
     }
+    recorder = _recorder(record)
     try:
         if processes > 1:
             swarm = ProcessSwarm(scenario, args.seed, processes=processes, **common)
         else:
-            swarm = Swarm(scenario, args.seed, estimate_workers=workers, **common)
+            swarm = Swarm(scenario, args.seed, estimate_workers=workers, recorder=recorder, **common)
     except (ScenarioError, SwarmError) as exc:
+        _close_recorder(recorder)
         raise _cli_error(str(exc)) from exc
     where = f"{processes} worker processes" if processes > 1 else "one process"
     print(
@@ -309,6 +362,8 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
             counters = swarm.agent_counters()
     except SwarmError as exc:
         raise _cli_error(str(exc)) from exc
+    finally:
+        _close_recorder(recorder)
     run_dir = swarm.write(out)
     frames = run_dir / "frames.jsonl"
     print(f"wrote {run_dir} (ranges.csv, truth.csv, labels.csv, meta.json, frames.jsonl)")
@@ -409,6 +464,13 @@ def add_sim(sub) -> None:
         "one process keeps up; --evidence on runs each agent's own sequential test.",
     )
     _add_sim_options(p, scenario="paper-like", duration=None, out="out/sim")
+    p.add_argument(
+        "--record",
+        default=None,
+        metavar="FILE.mcap",
+        help="record every measurement, every agent's poses and verdicts and their ballots to an MCAP file "
+        "(ROS 2 messages; uwb-swarm replay FILE.mcap reads the ranges back); with --processes 1",
+    )
     p.set_defaults(run=run_sim)
 
 

@@ -41,7 +41,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 import zenoh
@@ -56,6 +56,9 @@ from agent.estimation import (
 from agent.node import Agent, SharedSession, frozen_heap
 from agent.sources import MonotonicClock, SimulatedWorld
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
+
+if TYPE_CHECKING:
+    from agent.recording import McapRecorder
 from firmware.faults import GarbageOutput, ReplyTimingFault, fault_labels, fault_nodes
 from protocol.codec import DecodeMemo
 from protocol.logs import FrameRecord, FrameWriter, natural_key, write_labels, write_range_log, write_truth
@@ -453,6 +456,8 @@ class Swarm(SwarmRun):
             of frames with evidence over frames) in this many worker processes
             (:class:`agent.estimate_pool.EstimatePool`) while the agents' event loop goes on; 0 computes
             them on the loop. Each agent's evidence detector updates on the loop.
+        recorder: an :class:`agent.recording.McapRecorder` that gets every measurement of the radio and
+            every agent's frames and ballots (the caller closes it).
     """
 
     def __init__(
@@ -476,8 +481,11 @@ class Swarm(SwarmRun):
         reference: str | None = None,
         share_session: bool = False,
         estimate_workers: int = 0,
+        recorder: McapRecorder | None = None,
     ) -> None:
         super().__init__(scenario, seed, agent_ids, config)
+        self.recorder = recorder
+        """Where every measurement and every agent's frames and ballots are recorded (None: nowhere)."""
         workers = estimate_workers
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
             raise SwarmError(f"estimate_workers must be an integer >= 0, got {estimate_workers!r}")
@@ -567,6 +575,9 @@ class Swarm(SwarmRun):
         self._world = world
         if self.record:
             world.add_observer(self._observe)
+        if self.recorder is not None:
+            recorder = self.recorder
+            world.add_observer(lambda start, positions, measured: recorder.ranges(measured))
         # The world integrates its robots' motion lazily, in chunks (20 s of motion at a time): the first
         # query of a chunk stalls the loop for 0.1-0.3 s on a small machine, long enough for frames to miss
         # their deadlines. Integrate the motion of the run now, before its time zero.
@@ -763,6 +774,8 @@ class Swarm(SwarmRun):
         rec.labels.append((start, fault_labels(self.faults, self._world_time(start))))
 
     def _on_frame(self, agent: Agent, done: FrameDone) -> None:
+        if self.recorder is not None:
+            self.recorder.agent_frame(agent, done)
         if not self._in_run(done.t):
             return
         if (self.record and agent.node == self.reference) or self.all_frames:

@@ -1,7 +1,9 @@
 """Reading and writing the interchange files of ``formats.md``.
 
 - Range logs (``ranges.csv``): :func:`read_range_log`, :func:`read_range_rows`, :func:`write_range_log`, and
-  ROS 2 / ROS 1 bags with :func:`read_rosbag_ranges`; :func:`read_ranges` picks the reader from the path.
+  ROS 2 / ROS 1 bags with :func:`read_rosbag_ranges` (rosbag2 directories, ``.db3`` and ``.mcap`` storage
+  files, also a single MCAP file without ``metadata.yaml`` such as ``--record FILE.mcap`` writes, whose
+  message definitions are read from the file); :func:`read_ranges` picks the reader from the path.
 - Ground truth (``truth.csv``): :func:`read_truth`, :func:`write_truth`, :class:`Truth`; bags with
   :func:`read_rosbag_truth`.
 - Fault labels (``labels.csv``): :func:`read_labels`, :func:`write_labels`, :class:`Labels`.
