@@ -17,7 +17,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from agent.argtypes import positive_int
+from agent.argtypes import positive_float, positive_int
 
 log = logging.getLogger("uwb_swarm")
 
@@ -292,6 +292,8 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
+    if getattr(args, "source", "sim") != "sim":
+        return await _log_sim_main(args)
     from agent.swarm import LiveTable, Swarm, SwarmError, format_decision, scenario_for_agents
     from agent.swarm_processes import ProcessSwarm
     from sim_harness.scenarios import ScenarioError
@@ -389,6 +391,92 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
     return 0
 
 
+async def _log_sim_main(args: argparse.Namespace) -> int:
+    """``sim --source replay:FILE``: one agent per node of a recorded log."""
+    from agent.cli import BUNDLED_LOG, bundled_path
+    from agent.log_swarm import LogSwarm, run_log_swarm, summary_lines
+    from agent.swarm import SwarmError
+    from protocol.logs import LogError, natural_key
+    from sim_harness.score import format_table, score_run
+
+    if not args.source.startswith("replay:"):
+        raise _cli_error(f"unknown source {args.source!r}: use sim or replay:FILE")
+    path = args.source.removeprefix("replay:") or str(bundled_path(BUNDLED_LOG, "test1"))
+    for flag, bad in (
+        ("--processes", args.processes != 1),
+        ("--estimate-workers", args.estimate_workers != 0),
+        ("--agents", args.agents is not None),
+    ):
+        if bad:
+            raise _cli_error(
+                f"{flag} does not apply to --source replay: (one agent per node of the log here)"
+            )
+    config = _agent_config(args)
+    recorder = _recorder(args.record)
+    swarm = None
+
+    def on_decision(d) -> None:
+        if swarm is not None and d.agent == swarm.reference:
+            parts = [f"excluded {','.join(sorted(d.excluded, key=natural_key))}"] if d.excluded else []
+            parts += (
+                [f"re-admitted {','.join(sorted(d.readmitted, key=natural_key))}"] if d.readmitted else []
+            )
+            print(f"log t={d.t - swarm.t0:6.2f} s  swarm {' and '.join(parts)} (epoch {d.epoch})", flush=True)
+
+    try:
+        try:
+            swarm = LogSwarm(
+                path,
+                config=config,
+                swarm=args.swarm,
+                prefix=args.prefix,
+                speed=args.speed,
+                duration_s=args.duration,
+                all_frames=args.all_frames,
+                on_decision=on_decision,
+                share_estimates=not args.no_share,
+                share_session=args.share_session,
+                recorder=recorder,
+            )
+        except (LogError, SwarmError, OSError) as exc:
+            raise _cli_error(str(exc)) from exc
+        print(
+            f"sim: {len(swarm.ids)} agents over the log {path} ({len(swarm.rows)} ranges, "
+            f"{swarm.t_last - swarm.t0:.1f} s at speed {swarm.speed:g}), over Zenoh on loopback; "
+            f"swarm record from agent {swarm.reference}",
+            flush=True,
+        )
+        stop = _stop_event()
+        try:
+            async with swarm:
+                if not await run_log_swarm(swarm, stop):
+                    print("interrupted: writing what was recorded", flush=True)
+                counters = swarm.agent_counters()
+        except SwarmError as exc:
+            raise _cli_error(str(exc)) from exc
+    finally:
+        _close_recorder(recorder)
+    run_dir = swarm.write(Path(args.out), sigma=args.sigma)
+    frames = run_dir / "frames.jsonl"
+    print(f"wrote {run_dir} (ranges.csv, meta.json, frames.jsonl{', truth.csv' if swarm.truth else ''})")
+    for line in summary_lines(swarm):
+        print(line)
+    missed = sum(c.get("frames.missed", 0) for c in counters.values())
+    rejected = sum(v for c in counters.values() for k, v in c.items() if k.startswith("invalid."))
+    print(f"frames missed (all agents): {missed}; rejected messages: {rejected}")
+    if swarm.truth is None:
+        print("the log has no ground truth: frames written, not scored")
+        return 0
+    try:
+        score = score_run(run_dir, frames)
+    except Exception as exc:  # a run too short to score is reported, not fatal
+        print(f"cannot score the run: {exc}")
+        return 0
+    print(format_table(score))
+    print(f"re-score with: uwb-swarm score {run_dir} {frames}")
+    return 0
+
+
 def _figures(run_dir: Path, frames: Path, out: Path) -> None:
     try:
         from sim_harness.report import write_report
@@ -464,6 +552,19 @@ def add_sim(sub) -> None:
         "one process keeps up; --evidence on runs each agent's own sequential test.",
     )
     _add_sim_options(p, scenario="paper-like", duration=None, out="out/sim")
+    p.add_argument(
+        "--source",
+        default="sim",
+        help="sim (default): the scenario's simulated world; replay:FILE: one agent per node of a recorded "
+        "log (ranges.csv, a ROS 2 bag or .mcap; replay: alone is the bundled TIERS recording), each "
+        "publishing the measurements its node initiated; --duration then plays that much of the log",
+    )
+    p.add_argument(
+        "--speed",
+        type=positive_float,
+        default=1.0,
+        help="with --source replay: play the log this many times faster (default 1: log speed)",
+    )
     p.add_argument(
         "--record",
         default=None,

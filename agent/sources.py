@@ -10,8 +10,8 @@ A :class:`RangeSource` yields batches of :class:`protocol.types.RangeMeasurement
   time, and every process maps the shared wall clock onto the same world time, so separate processes see
   the same robots moving; each keeps only its own measurements. (Radio noise is drawn per process, which is
   what separate radios would do anyway.)
-- :class:`ReplaySource` — the rows of a range log in which the node takes part, paced in real time.
-
+- :class:`ReplaySource` — the rows of a range log in which the node takes part (or that it initiated),
+  paced in real time.
 - :class:`agent.serial_source.SerialSource` — a UWB module's range lines on a serial port, read in a thread,
   stamped with :meth:`Clock.now` and yielded per read; ``close()`` releases the port.
 """
@@ -274,15 +274,21 @@ class ReplaySource(RangeSource):
         speed: float = 1.0,
         batch_s: float = 0.1,
         rows: Iterable[RangeMeasurement] | None = None,
+        start: float | None = None,
+        own_only: bool = False,
     ) -> None:
         """Args:
         path: ``ranges.csv`` or a ROS 2 bag (:func:`protocol.logs.read_ranges`).
         node_id: the replaying node.
         clock: time base (default wall clock).
-        origin: clock time at which the log's first row plays (default: when iteration starts).
+        origin: clock time at which log time ``start`` plays (default: when iteration starts).
         speed: playback speed factor (> 0).
         batch_s: clock seconds per yielded batch (> 0).
         rows: measurements to use instead of reading ``path`` (already loaded logs).
+        start: the log time that plays at ``origin`` (default: the node's first row); agents replaying one
+            log together pass the log's first time.
+        own_only: only the rows the node initiated (``src``), as each agent of a swarm replaying one log
+            publishes its own measurements; the node may then have none (the iterator ends at once).
 
         Raises:
             protocol.logs.LogError: the log cannot be read; ValueError: bad speed or batch length, or the
@@ -294,8 +300,12 @@ class ReplaySource(RangeSource):
             from protocol.logs import read_ranges
 
             rows = read_ranges(Path(path)).measurements
-        mine = sorted((m for m in rows if node_id in (m.src, m.dst)), key=lambda m: m.t)
-        if not mine:
+        rows = list(rows)
+        mine = sorted(
+            (m for m in rows if (m.src == node_id if own_only else node_id in (m.src, m.dst))),
+            key=lambda m: m.t,
+        )
+        if not mine and not (own_only and any(node_id == m.dst for m in rows)):
             raise ValueError(f"node {node_id!r} takes part in no measurement of {path}")
         self.path = str(path)
         self.node = node_id
@@ -303,6 +313,7 @@ class ReplaySource(RangeSource):
         self.origin = origin
         self.speed = speed
         self.batch_s = batch_s
+        self.start = start
         self._rows = mine
         self._closed = False
 
@@ -312,7 +323,9 @@ class ReplaySource(RangeSource):
     async def measurements(self) -> AsyncIterator[list[RangeMeasurement]]:
         """Batches of the node's rows as their (re-stamped) time comes."""
         origin = self.origin if self.origin is not None else self.clock.now()
-        t_first = self._rows[0].t
+        if not self._rows:
+            return
+        t_first = self.start if self.start is not None else self._rows[0].t
         index = 0
         total = len(self._rows)
         while index < total and not self._closed:
