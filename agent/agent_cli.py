@@ -145,50 +145,41 @@ async def _agent_main(args: argparse.Namespace) -> int:
         raise _cli_error(str(exc)) from exc
     config = _agent_config(args, sigma)
     stop = _stop_event()
-    recorder = _recorder(args.record)
-    if recorder is not None:
-        from agent.recording import RecordedSource
-
-        source = RecordedSource(source, recorder.ranges)
     try:
-        try:
-            agent = Agent(
-                args.id,
-                args.swarm,
-                source=source,
-                zenoh_config=options,
-                config=config,
-                keys_prefix=args.prefix,
-                clock=clock,
-                on_frame=recorder.agent_frame if recorder is not None else None,
+        agent = Agent(
+            args.id,
+            args.swarm,
+            source=source,
+            zenoh_config=options,
+            config=config,
+            keys_prefix=args.prefix,
+            clock=clock,
+        )
+    except (KeySchemeError, ValueError) as exc:
+        raise _cli_error(str(exc)) from exc
+    recorder = _recorder(args.record)
+    recording = _recording(agent, recorder)  # before the agent starts: it wraps the agent's source
+    try:
+        async with agent, recording:
+            print(
+                f"agent {args.id} up: swarm {args.swarm!r}, keys {agent.keys.root}/..., source {args.source}",
+                flush=True,
             )
-        except (KeySchemeError, ValueError) as exc:
-            raise _cli_error(str(exc)) from exc
-        try:
-            async with agent:
-                print(
-                    f"agent {args.id} up: swarm {args.swarm!r}, keys {agent.keys.root}/..., "
-                    f"source {args.source}",
-                    flush=True,
-                )
-                received = []
-                if recorder is not None:
-                    from agent.recording import subscribe_received
-
-                    received = subscribe_received(agent.session, agent.keys, recorder, clock)
-                try:
-                    with frozen_heap():
-                        await _serve_until(agent, args, stop)
-                finally:
-                    for subscriber in received:
-                        with contextlib.suppress(Exception):
-                            subscriber.undeclare()
-        except AgentError as exc:
-            raise _cli_error(str(exc)) from exc
+            with frozen_heap():
+                await _serve_until(agent, args, stop)
+    except AgentError as exc:
+        raise _cli_error(str(exc)) from exc
     finally:
         _close_recorder(recorder)
     print(f"agent {args.id} stopped", flush=True)
     return 0
+
+
+def _recording(agent, recorder):
+    """Record ``agent``'s own ranges, frames and ballots and what its peers send (nothing without one)."""
+    from agent.recording import AgentRecording
+
+    return AgentRecording(agent, recorder) if recorder is not None else contextlib.nullcontext()
 
 
 def _recorder(path: str | None):

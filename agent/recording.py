@@ -29,6 +29,7 @@ the newest item and counts it (:attr:`McapRecorder.counters`).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import queue
@@ -434,6 +435,38 @@ def subscribe_received(session, keys, recorder: McapRecorder, clock) -> list[Any
         session.declare_subscriber(keys.all_ranges(), handler("ranges")),
         session.declare_subscriber(keys.all_ballots(), handler("ballot")),
     ]
+
+
+class AgentRecording:
+    """Record a (not yet started) agent: its own ranges (its source is wrapped), its frames and ballots
+    (its ``on_frame``), and, once its session is open, what its peers publish. ``async with agent,
+    AgentRecording(agent, recorder):``."""
+
+    def __init__(self, agent: Agent, recorder: McapRecorder) -> None:
+        self.agent = agent
+        self.recorder = recorder
+        self._subscribers: list[Any] = []
+        agent.source = RecordedSource(agent.source, recorder.ranges)
+        previous = agent.on_frame
+
+        def on_frame(a: Agent, done: FrameDone) -> None:
+            recorder.agent_frame(a, done)
+            if previous is not None:
+                previous(a, done)
+
+        agent.on_frame = on_frame
+
+    async def __aenter__(self) -> AgentRecording:
+        agent = self.agent
+        if agent.session is not None:
+            self._subscribers = subscribe_received(agent.session, agent.keys, self.recorder, agent.clock)
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        subscribers, self._subscribers = self._subscribers, []
+        for subscriber in subscribers:
+            with contextlib.suppress(Exception):
+                subscriber.undeclare()
 
 
 # ------------------------------------------------------------------------------------------ reading back

@@ -14,13 +14,7 @@ from agent.cli import main
 from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig
 from agent.node import Agent
-from agent.recording import (
-    BALLOT_TYPE,
-    McapRecorder,
-    RecordedSource,
-    read_messages,
-    subscribe_received,
-)
+from agent.recording import BALLOT_TYPE, AgentRecording, McapRecorder, read_messages
 from agent.sources import MonotonicClock, ReplaySource
 from agent.tracker import FrameConfig
 from agent.zenoh_config import ZenohOptions, bound_locators
@@ -92,44 +86,34 @@ async def test_a_recording_agent_records_its_own_and_its_peers_messages(tmp_path
     config = AgentConfig(frame=FrameConfig(estimator=EstimatorConfig(sigma=0.05)))
     recorder = McapRecorder(tmp_path / "a.mcap")
     done: list[float] = []
-
-    def on_frame(agent, frame):
-        done.append(frame.t)
-        recorder.agent_frame(agent, frame)
-
-    source = RecordedSource(ReplaySource("rows", "a", clock, origin=origin, rows=rows), recorder.ranges)
     first = Agent(
         "a",
         "rec",
-        source=source,
+        source=ReplaySource("rows", "a", clock, origin=origin, rows=rows),
         zenoh_config=ZenohOptions(adminspace=True),
         config=config,
         keys_prefix=key_prefix,
         clock=clock,
-        on_frame=on_frame,
+        on_frame=lambda agent, frame: done.append(frame.t),
     )
-    async with first:
+    recording = AgentRecording(first, recorder)  # as `uwb-swarm agent --record` does
+    async with first, recording:
         endpoint = next(
             x for x in await asyncio.to_thread(bound_locators, first.session) if x.startswith("tcp/")
         )
-        peer_source = ReplaySource("rows", "b", clock, origin=origin, rows=rows)
-        async with Agent(
+        peer = Agent(
             "b",
             "rec",
-            source=peer_source,
+            source=ReplaySource("rows", "b", clock, origin=origin, rows=rows),
             zenoh_config=ZenohOptions(connect=(endpoint,)),
             config=config,
             keys_prefix=key_prefix,
             clock=clock,
-        ):
-            received = subscribe_received(first.session, first.keys, recorder, clock)
-            try:
-                async with asyncio.timeout(10.0):
-                    while len(done) < 15:
-                        await asyncio.sleep(0.05)
-            finally:
-                for subscriber in received:
-                    subscriber.undeclare()
+        )
+        async with peer:
+            async with asyncio.timeout(10.0):
+                while len(done) < 15:
+                    await asyncio.sleep(0.05)
     counts = recorder.close()
     assert counts["frames"] == len(done) >= 15
     assert counts.get("dropped", 0) == 0 and counts.get("errors", 0) == 0 and counts.get("invalid", 0) == 0
