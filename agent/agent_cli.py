@@ -232,7 +232,7 @@ def add_agent(sub) -> None:
         "world in every process (world time = (wall clock - t0) mod duration), so agents started "
         "separately see the same robots.",
     )
-    p.add_argument("--id", required=True, help="this robot's node id")
+    p.add_argument("--id", required=True, help="this robot's node id (required: here or as id in --config)")
     p.add_argument("--swarm", default="swarm", help="swarm name (default swarm)")
     p.add_argument("--prefix", default="uwb", help="key prefix (default uwb)")
     p.add_argument(
