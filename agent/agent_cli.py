@@ -17,7 +17,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from agent.argtypes import positive_int
+from agent.argtypes import positive_float, positive_int
 
 log = logging.getLogger("uwb_swarm")
 
@@ -91,6 +91,16 @@ def _stop_event() -> asyncio.Event:
 
 
 def run_agent(args: argparse.Namespace) -> int:
+    from agent.config_file import ConfigFileError, apply_config, format_config
+
+    try:
+        args = apply_config(args)  # flags, then --config FILE, then defaults
+    except ConfigFileError as exc:
+        raise _cli_error(str(exc)) from exc
+    if args.print_config:
+        header = "uwb-swarm agent configuration: uwb-swarm agent --config FILE (flags override it)"
+        print(format_config(args, header=header), end="")
+        return 0
     return asyncio.run(_agent_main(args))
 
 
@@ -120,8 +130,15 @@ async def _agent_main(args: argparse.Namespace) -> int:
             source = ReplaySource(path, args.id, clock)
         except (LogError, ValueError, OSError) as exc:
             raise _cli_error(str(exc)) from exc
+    elif args.source.startswith("serial:"):
+        from agent.serial_source import SerialSource, SerialSourceError, SerialSpec
+
+        try:
+            source = SerialSource(SerialSpec.parse(args.source), args.id, clock)
+        except SerialSourceError as exc:
+            raise _cli_error(str(exc)) from exc
     else:
-        raise _cli_error(f"unknown source {args.source!r}: use sim or replay:FILE")
+        raise _cli_error(f"unknown source {args.source!r}: use sim, replay:FILE or serial:PORT")
     try:
         options = options_from_args(args)
     except ZenohConfigError as exc:
@@ -140,8 +157,10 @@ async def _agent_main(args: argparse.Namespace) -> int:
         )
     except (KeySchemeError, ValueError) as exc:
         raise _cli_error(str(exc)) from exc
+    recorder = _recorder(args.record)
+    recording = _recording(agent, recorder)  # before the agent starts: it wraps the agent's source
     try:
-        async with agent:
+        async with agent, recording:
             print(
                 f"agent {args.id} up: swarm {args.swarm!r}, keys {agent.keys.root}/..., source {args.source}",
                 flush=True,
@@ -150,8 +169,38 @@ async def _agent_main(args: argparse.Namespace) -> int:
                 await _serve_until(agent, args, stop)
     except AgentError as exc:
         raise _cli_error(str(exc)) from exc
+    finally:
+        _close_recorder(recorder)
     print(f"agent {args.id} stopped", flush=True)
     return 0
+
+
+def _recording(agent, recorder):
+    """Record ``agent``'s own ranges, frames and ballots and what its peers send (nothing without one)."""
+    from agent.recording import AgentRecording
+
+    return AgentRecording(agent, recorder) if recorder is not None else contextlib.nullcontext()
+
+
+def _recorder(path: str | None):
+    """An MCAP recorder writing to ``path`` (None: no recording)."""
+    if not path:
+        return None
+    from agent.recording import McapRecorder
+
+    try:
+        return McapRecorder(path)
+    except OSError as exc:
+        raise _cli_error(f"cannot record to {path}: {exc}") from exc
+
+
+def _close_recorder(recorder) -> None:
+    if recorder is None:
+        return
+    counts = recorder.close()
+    done = ", ".join(f"{counts.get(k, 0)} {k}" for k in ("ranges", "frames", "ballots"))
+    lost = ", ".join(f"{counts[k]} {k}" for k in ("dropped", "invalid", "errors") if counts.get(k))
+    print(f"recorded {recorder.path}: {done}" + (f" ({lost})" if lost else ""), flush=True)
 
 
 async def _serve_until(agent, args: argparse.Namespace, stop: asyncio.Event) -> None:
@@ -172,6 +221,7 @@ async def _serve_until(agent, args: argparse.Namespace, stop: asyncio.Event) -> 
 
 
 def add_agent(sub) -> None:
+    from agent.config_file import make_configurable
     from agent.zenoh_config import add_zenoh_options
 
     p = sub.add_parser(
@@ -182,19 +232,43 @@ def add_agent(sub) -> None:
         "world in every process (world time = (wall clock - t0) mod duration), so agents started "
         "separately see the same robots.",
     )
-    p.add_argument("--id", required=True, help="this robot's node id")
+    p.add_argument("--id", required=True, help="this robot's node id (required: here or as id in --config)")
     p.add_argument("--swarm", default="swarm", help="swarm name (default swarm)")
     p.add_argument("--prefix", default="uwb", help="key prefix (default uwb)")
-    p.add_argument("--source", default="sim", help="sim (default) or replay:FILE (ranges.csv or a ROS 2 bag)")
+    p.add_argument(
+        "--source",
+        default="sim",
+        help="sim (default), replay:FILE (ranges.csv, a ROS 2 bag or .mcap) or "
+        "serial:PORT[?baud=115200&format=plain|qorvo-cli] (a UWB module's range lines)",
+    )
     p.add_argument("--scenario", default="nominal", help="scenario of the sim source (default nominal)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sim source (default 0)")
     p.add_argument("--t0", type=float, default=0.0, help="wall-clock time of the sim's time zero (default 0)")
     p.add_argument(
         "--status-every", type=float, default=0.0, metavar="S", help="print a status line every S seconds"
     )
+    p.add_argument(
+        "--record",
+        default=None,
+        metavar="FILE.mcap",
+        help="record the ranges in, the poses and verdicts out and the ballots to an MCAP file (ROS 2 "
+        "messages; uwb-swarm replay FILE.mcap reads the ranges back)",
+    )
     add_zenoh_options(p)
     _add_agent_options(p)
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help="robot configuration file (TOML): every option of this command, named as its flag without "
+        "the dashes, at the top level or in the table of its group ([estimation], [voting], [zenoh]); "
+        "flags given here override it",
+    )
+    p.add_argument(
+        "--print-config", action="store_true", help="print the effective configuration as TOML and exit"
+    )
     p.set_defaults(run=run_agent)
+    make_configurable(p)  # the options the parser has when it parses, including ones added after this
 
 
 # -------------------------------------------------------------------------------------------- sim, demo
@@ -209,6 +283,8 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
+    if getattr(args, "source", "sim") != "sim":
+        return await _log_sim_main(args)
     from agent.swarm import LiveTable, Swarm, SwarmError, format_decision, scenario_for_agents
     from agent.swarm_processes import ProcessSwarm
     from sim_harness.scenarios import ScenarioError
@@ -226,6 +302,9 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
     workers = args.estimate_workers
     if workers < 0 or (workers and processes > 1):
         raise _cli_error(f"--estimate-workers must be >= 0 and works with --processes 1, got {workers}")
+    record = getattr(args, "record", None)
+    if record and processes > 1:
+        raise _cli_error("--record works with --processes 1 (the agents of one process are recorded)")
     table = LiveTable(sys.stdout)
     out = Path(args.out)
     swarm: Swarm | ProcessSwarm | None = None
@@ -245,12 +324,14 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
         "share_estimates": not args.no_share,
         "share_session": args.share_session,
     }
+    recorder = _recorder(record)
     try:
         if processes > 1:
             swarm = ProcessSwarm(scenario, args.seed, processes=processes, **common)
         else:
-            swarm = Swarm(scenario, args.seed, estimate_workers=workers, **common)
+            swarm = Swarm(scenario, args.seed, estimate_workers=workers, recorder=recorder, **common)
     except (ScenarioError, SwarmError) as exc:
+        _close_recorder(recorder)
         raise _cli_error(str(exc)) from exc
     where = f"{processes} worker processes" if processes > 1 else "one process"
     print(
@@ -274,6 +355,8 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
             counters = swarm.agent_counters()
     except SwarmError as exc:
         raise _cli_error(str(exc)) from exc
+    finally:
+        _close_recorder(recorder)
     run_dir = swarm.write(out)
     frames = run_dir / "frames.jsonl"
     print(f"wrote {run_dir} (ranges.csv, truth.csv, labels.csv, meta.json, frames.jsonl)")
@@ -296,6 +379,92 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
     print(f"re-score with: uwb-swarm score {run_dir} {frames}")
     if demo:
         _figures(run_dir, frames, Path(args.out))
+    return 0
+
+
+async def _log_sim_main(args: argparse.Namespace) -> int:
+    """``sim --source replay:FILE``: one agent per node of a recorded log."""
+    from agent.cli import BUNDLED_LOG, bundled_path
+    from agent.log_swarm import LogSwarm, run_log_swarm, summary_lines
+    from agent.swarm import SwarmError
+    from protocol.logs import LogError, natural_key
+    from sim_harness.score import format_table, score_run
+
+    if not args.source.startswith("replay:"):
+        raise _cli_error(f"unknown source {args.source!r}: use sim or replay:FILE")
+    path = args.source.removeprefix("replay:") or str(bundled_path(BUNDLED_LOG, "test1"))
+    for flag, bad in (
+        ("--processes", args.processes != 1),
+        ("--estimate-workers", args.estimate_workers != 0),
+        ("--agents", args.agents is not None),
+    ):
+        if bad:
+            raise _cli_error(
+                f"{flag} does not apply to --source replay: (one agent per node of the log here)"
+            )
+    config = _agent_config(args)
+    recorder = _recorder(args.record)
+    swarm = None
+
+    def on_decision(d) -> None:
+        if swarm is not None and d.agent == swarm.reference:
+            parts = [f"excluded {','.join(sorted(d.excluded, key=natural_key))}"] if d.excluded else []
+            parts += (
+                [f"re-admitted {','.join(sorted(d.readmitted, key=natural_key))}"] if d.readmitted else []
+            )
+            print(f"log t={d.t - swarm.t0:6.2f} s  swarm {' and '.join(parts)} (epoch {d.epoch})", flush=True)
+
+    try:
+        try:
+            swarm = LogSwarm(
+                path,
+                config=config,
+                swarm=args.swarm,
+                prefix=args.prefix,
+                speed=args.speed,
+                duration_s=args.duration,
+                all_frames=args.all_frames,
+                on_decision=on_decision,
+                share_estimates=not args.no_share,
+                share_session=args.share_session,
+                recorder=recorder,
+            )
+        except (LogError, SwarmError, OSError) as exc:
+            raise _cli_error(str(exc)) from exc
+        print(
+            f"sim: {len(swarm.ids)} agents over the log {path} ({len(swarm.rows)} ranges, "
+            f"{swarm.t_last - swarm.t0:.1f} s at speed {swarm.speed:g}), over Zenoh on loopback; "
+            f"swarm record from agent {swarm.reference}",
+            flush=True,
+        )
+        stop = _stop_event()
+        try:
+            async with swarm:
+                if not await run_log_swarm(swarm, stop):
+                    print("interrupted: writing what was recorded", flush=True)
+                counters = swarm.agent_counters()
+        except SwarmError as exc:
+            raise _cli_error(str(exc)) from exc
+    finally:
+        _close_recorder(recorder)
+    run_dir = swarm.write(Path(args.out), sigma=args.sigma)
+    frames = run_dir / "frames.jsonl"
+    print(f"wrote {run_dir} (ranges.csv, meta.json, frames.jsonl{', truth.csv' if swarm.truth else ''})")
+    for line in summary_lines(swarm):
+        print(line)
+    missed = sum(c.get("frames.missed", 0) for c in counters.values())
+    rejected = sum(v for c in counters.values() for k, v in c.items() if k.startswith("invalid."))
+    print(f"frames missed (all agents): {missed}; rejected messages: {rejected}")
+    if swarm.truth is None:
+        print("the log has no ground truth: frames written, not scored")
+        return 0
+    try:
+        score = score_run(run_dir, frames)
+    except Exception as exc:  # a run too short to score is reported, not fatal
+        print(f"cannot score the run: {exc}")
+        return 0
+    print(format_table(score))
+    print(f"re-score with: uwb-swarm score {run_dir} {frames}")
     return 0
 
 
@@ -374,6 +543,26 @@ def add_sim(sub) -> None:
         "one process keeps up; --evidence on runs each agent's own sequential test.",
     )
     _add_sim_options(p, scenario="paper-like", duration=None, out="out/sim")
+    p.add_argument(
+        "--source",
+        default="sim",
+        help="sim (default): the scenario's simulated world; replay:FILE: one agent per node of a recorded "
+        "log (ranges.csv, a ROS 2 bag or .mcap; replay: alone is the bundled TIERS recording), each "
+        "publishing the measurements its node initiated; --duration then plays that much of the log",
+    )
+    p.add_argument(
+        "--speed",
+        type=positive_float,
+        default=1.0,
+        help="with --source replay: play the log this many times faster (default 1: log speed)",
+    )
+    p.add_argument(
+        "--record",
+        default=None,
+        metavar="FILE.mcap",
+        help="record every measurement, every agent's poses and verdicts and their ballots to an MCAP file "
+        "(ROS 2 messages; uwb-swarm replay FILE.mcap reads the ranges back); with --processes 1",
+    )
     p.set_defaults(run=run_sim)
 
 
