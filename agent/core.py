@@ -267,6 +267,8 @@ class _FrameInputs:
     forced: tuple[str, ...]
     init: np.ndarray | None
     gauge: StartGauge | None
+    latest: tuple[np.ndarray, np.ndarray] | None = None
+    """The newest measurement of each pair (evidence over frames only)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -340,9 +342,22 @@ class SharedEstimates:
 
     @staticmethod
     def evidence_key(
-        dist, ids, positions, offset, sigma, alarmed=(), bias_start=None, estimate_offset: bool = False
+        dist,
+        ids,
+        positions,
+        offset,
+        sigma,
+        alarmed=(),
+        bias_start=None,
+        estimate_offset: bool = False,
+        latest: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple:
         """The memo key of a :meth:`frame_evidence` call: its exact inputs."""
+        newest = (
+            None
+            if latest is None
+            else tuple(np.ascontiguousarray(a, dtype=float).tobytes() for a in latest)
+        )
         return (
             "evidence",
             tuple(ids),
@@ -353,6 +368,7 @@ class SharedEstimates:
             tuple(alarmed),
             tuple(sorted((bias_start or {}).items())),
             bool(estimate_offset),
+            newest,
         )
 
     def holds(self, key: tuple) -> bool:
@@ -392,14 +408,25 @@ class SharedEstimates:
         alarmed=(),
         bias_start=None,
         estimate_offset: bool = False,
+        latest: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> FrameEvidence:
         """:func:`agent.estimation.temporal.frame_evidence` memoised on its exact inputs (agents with the
         same frame and the same alarms share it; each agent's detector keeps its own state)."""
-        key = self.evidence_key(dist, ids, positions, offset, sigma, alarmed, bias_start, estimate_offset)
+        key = self.evidence_key(
+            dist, ids, positions, offset, sigma, alarmed, bias_start, estimate_offset, latest
+        )
         return self._remembered(
             key,
             lambda: frame_evidence(
-                dist, ids, positions, offset, sigma, alarmed, bias_start, estimate_offset=estimate_offset
+                dist,
+                ids,
+                positions,
+                offset,
+                sigma,
+                alarmed,
+                bias_start,
+                estimate_offset=estimate_offset,
+                latest=latest,
             ),
         )
 
@@ -844,7 +871,7 @@ class AgentCore:
         if inputs is None:
             return actions, None
         if self._tracker is not None:
-            return actions, self._tracker.prepare(inputs.ids, inputs.forced, inputs.dist)
+            return actions, self._tracker.prepare(inputs.ids, inputs.forced, inputs.dist, inputs.latest)
         call = EstimateCall(inputs.dist, inputs.ids, self.config.frame.estimator, inputs.init, inputs.forced)
         return actions, call
 
@@ -961,7 +988,8 @@ class AgentCore:
             return None
         forced = tuple(node for node in ids if node in self.tally.excluded)
         if self._tracker is not None:  # the frame estimator keeps its own warm starts
-            return _FrameInputs(ids, dist, forced, None, None)
+            latest = self.table.latest(now, self.config.frame.max_age_s, ids)
+            return _FrameInputs(ids, dist, forced, None, None, latest)
         init, gauge = canonical_start(self._starts.start(ids))
         return _FrameInputs(ids, dist, forced, init, gauge)
 
@@ -975,7 +1003,7 @@ class AgentCore:
         cfg = self.config.frame
         ids, dist, forced = inputs.ids, inputs.dist, inputs.forced
         if self._tracker is not None:
-            return self._estimate_with_evidence(now, ids, forced, dist)
+            return self._estimate_with_evidence(now, ids, forced, dist, inputs.latest)
         result = self._estimator(dist, ids, cfg.estimator, inputs.init, forced)
         if inputs.gauge is not None:
             result = inputs.gauge.restore(result)
@@ -995,14 +1023,19 @@ class AgentCore:
         return result, named, scores
 
     def _estimate_with_evidence(
-        self, now: float, ids: tuple[str, ...], forced: tuple[str, ...], dist: np.ndarray
+        self,
+        now: float,
+        ids: tuple[str, ...],
+        forced: tuple[str, ...],
+        dist: np.ndarray,
+        latest: tuple[np.ndarray, np.ndarray] | None,
     ) -> tuple[Estimate, dict[str, float], dict[str, float]]:
         """A frame of :class:`agent.tracker.FrameEstimator` (on the snapshot ``dist`` of ``ids``) with its
         evidence accumulated over frames: the swarm's exclusions go in as ``exclude``; this agent names its
         detector's alarmed nodes (which it keeps tracking while they are excluded) and the nodes the frame
         excluded on its own."""
         assert self._tracker is not None
-        result = self._tracker.frame(now, ids, exclude=forced, dist=dist)
+        result = self._tracker.frame(now, ids, exclude=forced, dist=dist, latest=latest)
         scores = result.score_map()
         detector = self._tracker.detector
         alarmed = (set(detector.alarmed) if detector is not None else set()) & set(ids)

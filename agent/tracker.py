@@ -83,6 +83,9 @@ class EvidenceCall:
     """The configured range noise (None: the estimate's)."""
     estimate_offset: bool
     """The range offset is estimated."""
+    latest: tuple[np.ndarray, np.ndarray] | None = None
+    """``(ranges, times)`` (N, N): the newest single measurement of each pair at the snapshot
+    (:meth:`agent.estimation.RangeTable.latest`), which step detection compares."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,7 +123,13 @@ def evidence_arguments(
         for node, tracked in zip(call.alarmed, call.tracked, strict=True)
     }
     positional = (dist, ids, result.positions, result.offset, sigma)
-    return positional, {"alarmed": alarmed, "bias_start": bias_start, "estimate_offset": call.estimate_offset}
+    keywords = {
+        "alarmed": alarmed,
+        "bias_start": bias_start,
+        "estimate_offset": call.estimate_offset,
+        "latest": call.latest,
+    }
+    return positional, keywords
 
 
 class WarmStarts:
@@ -200,12 +209,14 @@ class FrameEstimator:
         ids: Sequence[str] | None = None,
         exclude: Sequence[str] = (),
         dist: np.ndarray | None = None,
+        latest: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> Estimate:
         """Estimate the frame ending at ``now`` for ``ids`` (default: every node seen so far).
 
         ``exclude`` names nodes excluded from outside (e.g. by the swarm's vote), passed to
         :func:`~agent.estimation.estimate` together with the nodes the evidence detector has alarmed.
-        ``dist`` is the range table's snapshot for ``ids`` at ``now`` when the caller already took it.
+        ``dist`` is the range table's snapshot for ``ids`` at ``now`` when the caller already took it, and
+        ``latest`` its newest measurements (:meth:`~agent.estimation.RangeTable.latest`) likewise.
         """
         if ids is None:
             ids = sorted(self.table.nodes, key=natural_key)
@@ -216,7 +227,9 @@ class FrameEstimator:
         if self.detector is None:
             result = self._estimate(dist, ids, self.config.estimator, init, tuple(exclude))
         else:
-            result = self._frame_with_evidence(now, dist, ids, init, exclude)
+            if latest is None:
+                latest = self.table.latest(now, self.config.max_age_s, ids)
+            result = self._frame_with_evidence(now, dist, ids, init, exclude, latest)
         if gauge is not None:
             result = gauge.restore(result)
         self._starts.keep(result)
@@ -236,10 +249,17 @@ class FrameEstimator:
             self._derived = (self.config, derived)
         return self._derived[1]
 
-    def prepare(self, ids: Sequence[str], exclude: Sequence[str], dist: np.ndarray) -> EstimateCall | None:
+    def prepare(
+        self,
+        ids: Sequence[str],
+        exclude: Sequence[str],
+        dist: np.ndarray,
+        latest: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> EstimateCall | None:
         """The estimator call (with what its frame evidence needs) that :meth:`frame` will make for ``ids``,
-        ``exclude`` and the snapshot ``dist``, as long as nothing is recorded or estimated in between; None
-        with :attr:`FrameConfig.repair` (its ranges are corrected in the frame)."""
+        ``exclude``, the snapshot ``dist`` and its newest measurements ``latest``, as long as nothing is
+        recorded or estimated in between; None with :attr:`FrameConfig.repair` (its ranges are corrected in
+        the frame)."""
         ids = tuple(ids)
         init, _ = canonical_start(self._starts.start(ids))
         if self.detector is None:
@@ -253,7 +273,7 @@ class FrameEstimator:
             self._evidence_estimator_config(),
             init,
             (*alarmed, *outside),
-            self._evidence_call(alarmed, outside),
+            self._evidence_call(alarmed, outside, latest),
         )
 
     def _alarmed_and_outside(self, ids, exclude) -> tuple[list[str], list[str]]:
@@ -263,7 +283,7 @@ class FrameEstimator:
         outside = [node for node in dict.fromkeys(exclude) if node not in alarmed]
         return alarmed, outside
 
-    def _evidence_call(self, alarmed, outside) -> EvidenceCall:
+    def _evidence_call(self, alarmed, outside, latest) -> EvidenceCall:
         assert self.detector is not None
         return EvidenceCall(
             tuple(alarmed),
@@ -271,9 +291,10 @@ class FrameEstimator:
             tuple(self.detector.bias(node) for node in alarmed),
             self.config.estimator.sigma,
             self.config.estimator.range_offset == AUTO,
+            latest,
         )
 
-    def _frame_with_evidence(self, now, dist, ids, init, exclude) -> Estimate:
+    def _frame_with_evidence(self, now, dist, ids, init, exclude, latest) -> Estimate:
         detector = self.detector
         assert detector is not None
         config = self._evidence_estimator_config()
@@ -289,7 +310,7 @@ class FrameEstimator:
             result = self._estimate(corrected, ids, config, init, tuple(outside))
         else:
             result = self._estimate(dist, ids, config, init, (*alarmed, *outside))
-        arguments = evidence_arguments(self._evidence_call(alarmed, outside), dist, ids, result)
+        arguments = evidence_arguments(self._evidence_call(alarmed, outside, latest), dist, ids, result)
         if arguments is None:
             return result
         evidence = self._evidence(*arguments[0], **arguments[1])

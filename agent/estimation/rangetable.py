@@ -364,3 +364,22 @@ class RangeTable:
             dist = (value + value.T) / (count + count.T)
         np.fill_diagonal(dist, 0.0)
         return dist
+
+    def latest(self, now: float, max_age: float, ids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        """The newest measurement of each pair of ``ids`` at ``now``, whichever node initiated it.
+
+        Returns:
+            ``(ranges, times)``: symmetric (N, N) matrices, NaN where no measurement of the pair is at most
+            ``max_age`` old; the diagonal is NaN. Unlike :meth:`snapshot`, which averages both directions,
+            each value is one measurement, stamped with its own time, so a change of the ranges shows in a
+            pair's value at the first measurement after it.
+        """
+        self._merge()
+        t, r = self._gathered(ids)
+        fresh = (now - t <= max_age) & (t <= now)
+        t = np.where(fresh, t, -np.inf)
+        forward = t >= t.T
+        times = np.where(forward, t, t.T)
+        ranges = np.where(forward, r, r.T)
+        held = np.isfinite(times)
+        return np.where(held, ranges, np.nan), np.where(held, times, np.nan)

@@ -1,69 +1,63 @@
 """Detection beyond one frame: per-node evidence accumulated over time (pure, sans-IO).
 
-One frame cannot always tell a faulty node from an honest one: a node at the edge of the swarm hides most
-of a common range bias ``b`` by appearing farther out, and non-line-of-sight (NLOS) on a few of a node's
-links looks like a small node fault. Over time the two differ in two ways, and :class:`EvidenceDetector`
-uses both.
+One frame cannot always tell a faulty node from an honest one: a node at the edge of the swarm hides most of
+a common range bias by appearing farther out, and non-line-of-sight (NLOS) on a few of a node's links looks
+like a small node fault. Over time the two differ, and :class:`EvidenceDetector` uses three signals.
 
-Steps. A node fault (a broken reply timer, a wrong antenna delay) starts and ends as one step of ``b`` on
-*all* links of the node at once, while NLOS comes and goes link by link. Each link's measured range is
-predicted from a line fitted to its last :attr:`EvidenceConfig.jump_history` frames, ending
-:attr:`EvidenceConfig.jump_lag` frames back (a range averages both directions of a pair, which may fall
-into consecutive frames); the median of a node's innovations, in units of its standard error, is the
-node's step statistic. Ranges cannot hide a step by geometry, so this sees peripheral faults that no
-single frame shows; the median ignores NLOS switching on a minority of the links. A step above
-:attr:`EvidenceConfig.jump_threshold` alarms the node; for :attr:`EvidenceConfig.jump_lag` + 1 frames its
-links' histories stay frozen so the step, and the tracked bias, grow to the full size; then they restart.
-A step of the opposite sign of at least half the tracked bias releases an alarmed node.
+Steps. A node fault (a broken reply timer, a wrong antenna delay) starts and ends as one step of the same size
+on *all* links of the node at once, while NLOS comes and goes link by link, each link by its own amount. Each
+link keeps its last :attr:`EvidenceConfig.step_history` measurements (one per measurement, stamped with its
+own time, not one per frame: :attr:`FrameEvidence.latest`); its newest measurement is compared with a line
+fitted to the measurements older than :attr:`EvidenceConfig.step_lag_s`. A history that a line does not fit
+(a point beyond :attr:`EvidenceConfig.step_consistency` noise units: a step inside it) is not used. The median
+of a node's innovations over its standard error is the node's step statistic, and the robust spread of the
+innovations around that median tells one shared step (a node fault) from many links changing by different
+amounts (a robot driving behind an obstacle). Geometry cannot hide a step, which is why steps catch faults
+no single frame shows.
 
-Windowed likelihood ratio (optional, :attr:`EvidenceConfig.onset`). Per frame (:func:`frame_evidence`) the
-nodes that are not alarmed are fitted by linear least squares, and each node keeps, for its links, the
-residuals ``r`` and the block ``P`` of the residual projection ``I - J J^+``. A bias on a set of links with
-indicator columns ``C``, shared by the frames of a window (positions free per frame), reduces the residual
-sum of squares by ``(sum C^T r)^T (sum C^T P C)^{-1} (sum C^T r)`` to first order. The node statistic
-(:func:`node_link_llr`) is ``max_S LLR(node + S) - max_S LLR(S)`` over sets ``S`` of at most ``k`` =
-:attr:`EvidenceConfig.link_tolerance` of its links, maximised over the window lengths
-:attr:`EvidenceConfig.windows`: "one bias on all links" against "a few biased links". It catches slowly
-growing faults that make no step, but NLOS on more than ``k`` links of one node reaches it too, so it is off
-by default; its values are reported as scores either way. With it on, a node whose per-frame evidence rate
-is ``e`` is alarmed within ``ceil(onset / e)`` frames when that fits in the longest window.
+Levels. For faults that make no step (present from the first frame, or ramping up slowly), every fitted node's
+common bias is tested on the frame fit's residuals, summed over windows of :attr:`EvidenceConfig.level_windows`
+frames (positions free per frame): ``z = sum(1^T r) / (sigma sqrt(sum 1^T P 1))`` with ``P`` the residual
+projection. A node is alarmed when ``z`` is beyond :attr:`EvidenceConfig.level_threshold` and its common bias
+explains at least :attr:`EvidenceConfig.level_share` of what independent biases on each of its links would
+explain (NLOS on most of a robot's links, each by its own amount, does not).
 
-Release. An alarmed node leaves the fit and each frame is placed against the others three times: with a
-free bias, with its tracked bias and with bias 0 (position refitted each time). ``(RSS(b_ref) - RSS(0)) /
-(2 sigma^2)`` feeds a CUSUM that releases the node above :attr:`EvidenceConfig.release`; frames whose
-information on the bias (:attr:`AlarmedEvidence.information`) is below
-:attr:`EvidenceConfig.min_release_information` are skipped, since there the node trades bias for position
-and only a step back can release it. Onset and release on separate statistics give the hysteresis.
+Noise, measured rather than assumed. Every statistic is scaled by what the data show: the innovation noise is
+the robust spread of all links' recent innovations (so both directions of a pair averaged or not, stale or
+quantised ranges, heavy tails, all calibrate themselves), and each statistic is divided by its *empirical
+null* scale, ``max(1, 1.4826 median |z|)`` over the recent values of every node (Efron's empirical null): with
+static multipath on real links, sums over many frames do not shrink their errors as white noise would, and the
+null scale takes that into account instead of turning it into alarms.
+
+Release, and ends that end faults. An alarmed node leaves the fit and is placed against the others with a free
+bias, with its tracked bias and with bias 0; ``(RSS(b_ref) - RSS(0)) / (2 sigma^2)`` feeds a CUSUM that
+releases it above :attr:`EvidenceConfig.release` (frames with little information on its bias are skipped).
+A step back that cancels at least half of the tracked bias releases it at once. A step never opens a fault
+when it cancels the node's last fault (within :attr:`EvidenceConfig.step_memory_s`) or returns a node whose
+level was biased the other way to zero: the end of a fault is not a new one. After an alarm or a release
+the node's link histories restart from the measurements after the change, once
+:attr:`EvidenceConfig.settle_s` has passed, so a step never sits inside a history.
 
 Links apart from nodes: every link of the fit keeps its own windowed likelihood ratio for a link bias,
 ``(sum r_l)^2 / (2 sigma^2 sum P_ll)``; links above :attr:`EvidenceConfig.link_threshold` are reported.
-A node is never alarmed for a step on one or two of its links.
 
-Several faults: up to ``f`` nodes may be alarmed at once, several in one frame when they step together.
-The redundancy limit is ``f <= min(floor((N - 1) / 3), N - 5)`` for N nodes (:func:`max_alarms`): the
-honest nodes must stay a clear majority (the median of a node's innovations must come from honest links),
-and at least 5 of them must remain so that their fit keeps redundant links (``(N - f)(N - f - 1) / 2``
-ranges against ``2 (N - f) - 3`` coordinates) and each placed node has at least 4 ranges to them.
+Several faults: up to ``f`` nodes may be alarmed at once, several in one frame when they step together. The
+redundancy limit is ``f <= min(floor((N - 1) / 3), N - 5)`` for N nodes (:func:`max_alarms`).
 
-A gap longer than :attr:`EvidenceConfig.max_gap_s` between frames (or in a link's or node's history) clears
-the accumulated evidence and the release CUSUMs: windows and predictions never span a gap. Alarms are kept.
+A gap longer than :attr:`EvidenceConfig.max_gap_s` between frames clears the histories and windows; alarms
+are kept.
 
-Limits: a fault that grows slowly (a ramp over seconds) makes no step and is found only by the windowed
-likelihood ratio; the end of such a fault is a step down, which alarms the then healthy node until the
-release test clears it.
+The detector's state is a value: :meth:`EvidenceDetector.update` computes the next state from the last one
+and the frame, and detectors of one process handed the same frame object in the same state share that
+computation through the frame's memo (:attr:`FrameEvidence.memo`).
 """
 
 from __future__ import annotations
 
-import itertools
 import math
-import statistics
-from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
-from functools import lru_cache
-from itertools import accumulate, chain
-from operator import itemgetter
+from dataclasses import dataclass, field, replace
+from itertools import accumulate
 
 import numpy as np
 
@@ -80,80 +74,116 @@ __all__ = [
     "NodeEvidence",
     "frame_evidence",
     "max_alarms",
-    "node_link_llr",
-    "node_link_llr_batch",
 ]
-
-
-UNDO_SPREAD_S = 0.5
-"""A step back may spread over frames this long (seconds) and still count as one."""
 
 
 @dataclass(frozen=True)
 class EvidenceConfig:
-    """How evidence is accumulated. Log-likelihood ratios (LLR) are in natural units (``z^2 / 2``)."""
+    """How evidence is accumulated. Statistics are z-like (standard normal under no fault, before the
+    empirical null scale); log-likelihood ratios (LLR) are in natural units (``z^2 / 2``)."""
 
-    windows: tuple[int, ...] = (1, 2, 4, 8, 16)
-    """Window lengths in frames over which a shared bias is tested; the longest bounds the onset latency."""
-    onset: float | None = None
-    """LLR of a node fault over link faults, in some window, that alarms a node (e.g. 40); None leaves
-    onsets to steps alone. Off by default: NLOS on more than ``link_tolerance`` links of one node (4-5 of
-    7 links at times in the NLOS scenarios) reaches any useful level within seconds."""
+    step_threshold: float = 6.0
+    """z of a step shared by a node's links (their median innovation) that alarms or releases the node."""
+    step_spread: float = 3.0
+    """Largest robust spread of a node's link innovations around their median, in units of their noise,
+    for a step to be one step of the node (a node fault moves all its links by the same amount)."""
+    step_quorum: float = 0.5
+    """Share of a node's links that must have a usable innovation for its step statistic (at least 4)."""
+    step_lag_s: float = 0.25
+    """A link's newest measurement is compared with its measurements older than this (seconds): a step
+    reaches a node's links one measurement at a time, spread over one ranging period."""
+    step_history: int = 8
+    """Measurements of a link fitted by a line to predict its next one."""
+    step_min_history: int = 4
+    """Fewest measurements for a prediction."""
+    step_consistency: float = 4.5
+    """A link history with a point farther than this many noise units from its line is not used."""
+    settle_s: float = 0.8
+    """After a node's alarm or release: time during which its tracked bias grows to the full step and no
+    step of it is tested; then its link histories restart after the change (seconds)."""
+    level_windows: tuple[int, ...] = (1, 4, 16, 64)
+    """Window lengths in frames over which a node's common bias is tested."""
+    level_threshold: float = 7.0
+    """z of a node's common bias, in some window, that alarms it (faults without a step)."""
+
+    level_trim: int = 2
+    """``k``: links of a node that may be biased on their own (NLOS) without making a node fault: its level
+    statistic leaves out its ``k`` links of largest residual in each frame, and a level alarm needs a robust
+    placement with one common bias to leave at most ``k`` links in disagreement, and one without to leave
+    more."""
+    level_share: float = 0.8
+    """Least share of a level candidate's frames in which one common bias explains its links better than
+    non-line-of-sight on some of them does, for a level alarm (:func:`_common_bias`)."""
+    level_persistence: int = 10
+    """Consecutive frames a node's level must stay beyond the threshold, with one sign, to alarm it."""
     release: float = 3.0
     """CUSUM level of the LLR of "bias 0" against the tracked bias at which an alarmed node is released."""
-    link_tolerance: int = 2
-    """``k``: links of a node that may be individually biased (NLOS) without making it a node fault."""
+    release_step_cap: float = 1.0
+    """Largest contribution of one frame to the release CUSUM."""
+    min_release_information: float = 0.5
+    """Information on an alarmed node's bias (:attr:`AlarmedEvidence.information`) below which a frame's
+    release evidence is ignored: where the node can trade its bias for position, only a step back releases
+    it."""
+    bias_tracking: float = 0.2
+    """Weight of a new frame in the tracked bias of an alarmed node while its bias grows (0-1)."""
+    step_memory_s: float = 30.0
+    """How long a node's last fault is remembered: a step that cancels it within this time ends a fault
+    instead of starting one (seconds)."""
+    link_step: float = 4.0
+    """z of a step of one link on its own that marks it as in NLOS (left out of its nodes' level tests)."""
+    nlos_memory_s: float = 10.0
+    """How long a link stays marked as in NLOS without a step back (seconds)."""
+    link_windows: tuple[int, ...] = (1, 2, 4, 8, 16)
+    """Window lengths in frames of the per-link bias test."""
     link_threshold: float = 12.5
     """LLR of a bias on one link, in some window, above which the link is reported."""
     max_gap_s: float = 1.0
     """Evidence older than this before a frame, or across a gap between frames, is discarded (seconds)."""
     max_alarms: int | None = None
     """Most nodes alarmed at once; None allows :func:`max_alarms` of the swarm size."""
-    bias_tracking: float = 0.2
-    """Weight of a new frame in the tracked bias of an alarmed node while its bias grows (0-1)."""
-    jump_threshold: float = 6.0
-    """z of a step shared by a node's links (median innovation) that alarms or releases the node."""
-    jump_lag: int = 2
-    """Frames between the end of a link's range history and the range tested for a step (a step can
-    reach a node's links in two consecutive frames)."""
-    jump_history: int = 8
-    """Frames of a link's range history fitted by a line to predict its range."""
-    jump_min_history: int = 4
-    """Fewest history frames for a prediction."""
-    release_step_cap: float = 1.0
-    """Largest contribution of one frame to the release CUSUM."""
-    step_memory_s: float = 30.0
-    """How long a node's last alarmed step is remembered: a step that cancels it within this time ends a
-    fault (whose alarm may have been released early) instead of starting one."""
-    min_release_information: float = 0.5
-    """Information on an alarmed node's bias (:attr:`AlarmedEvidence.information`) below which a frame's
-    release evidence is ignored: where the node can trade its bias for position, only a step back shared
-    by its links releases it."""
+    null_samples: int = 2048
+    """Recent values of each statistic kept for its noise and empirical null scale."""
 
     def __post_init__(self) -> None:
-        windows = tuple(int(w) for w in self.windows)
-        if not windows or min(windows) < 1:
-            raise EstimationError(f"EvidenceConfig.windows must be positive frame counts, got {self.windows}")
-        object.__setattr__(self, "windows", tuple(sorted(set(windows))))
-        if self.onset is not None and not (math.isfinite(self.onset) and self.onset > 0):
-            raise EstimationError(
-                f"EvidenceConfig.onset must be positive and finite or None, got {self.onset!r}"
-            )
-        for name in ("release", "link_threshold", "max_gap_s"):
+        for name in ("level_windows", "link_windows"):
+            windows = tuple(sorted({int(w) for w in getattr(self, name)}))
+            if not windows or windows[0] < 1:
+                raise EstimationError(
+                    f"EvidenceConfig.{name} must be positive frame counts, got {getattr(self, name)}"
+                )
+            object.__setattr__(self, name, windows)
+        positive = (
+            "step_threshold",
+            "step_spread",
+            "step_lag_s",
+            "step_consistency",
+            "level_threshold",
+            "release",
+            "release_step_cap",
+            "link_threshold",
+            "max_gap_s",
+        )
+        for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise EstimationError(f"EvidenceConfig.{name} must be positive and finite, got {value!r}")
-        if self.link_tolerance < 0:
-            raise EstimationError(f"EvidenceConfig.link_tolerance must be >= 0, got {self.link_tolerance}")
-        if self.jump_lag < 1 or self.jump_min_history < 2 or self.jump_history < self.jump_min_history:
+        for name in ("settle_s", "min_release_information", "step_memory_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise EstimationError(f"EvidenceConfig.{name} must be finite and >= 0, got {value!r}")
+        if not 0.0 < self.step_quorum <= 1.0:
+            raise EstimationError(f"EvidenceConfig.step_quorum must be in (0, 1], got {self.step_quorum}")
+        if self.step_min_history < 2 or self.step_history < self.step_min_history:
             raise EstimationError(
-                "EvidenceConfig: need jump_lag >= 1 and 2 <= jump_min_history <= jump_history, got "
-                f"{self.jump_lag}, {self.jump_min_history}, {self.jump_history}"
+                "EvidenceConfig: need 2 <= step_min_history <= step_history, got "
+                f"{self.step_min_history}, {self.step_history}"
             )
         if not 0.0 < self.bias_tracking <= 1.0:
             raise EstimationError(f"EvidenceConfig.bias_tracking must be in (0, 1], got {self.bias_tracking}")
         if self.max_alarms is not None and self.max_alarms < 0:
             raise EstimationError(f"EvidenceConfig.max_alarms must be >= 0 or None, got {self.max_alarms}")
+        if self.null_samples < 16:
+            raise EstimationError(f"EvidenceConfig.null_samples must be >= 16, got {self.null_samples}")
 
 
 def max_alarms(n: int) -> int:
@@ -204,6 +234,13 @@ class FrameEvidence:
     """Range noise in metres."""
     ranges: dict[tuple[str, str], float] = field(default_factory=dict)
     """Measured range of every link of the frame (alarmed nodes' too), metres, keyed by ordered id pair."""
+    latest: dict[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
+    """``(time, range)`` of the newest single measurement of every link (:meth:`RangeTable.latest`), keyed
+    by ordered id pair; empty when not given, and the detector then takes :attr:`ranges` at the frame time."""
+    positions: dict[str, np.ndarray] = field(default_factory=dict)
+    """(2,) fitted position of every node of the fit, by node id."""
+    offset: float = 0.0
+    """Common range offset of the fit, metres."""
     memo: dict[tuple, object] = field(default_factory=dict, init=False, compare=False, repr=False)
     """What detectors computed from this frame, for the other detectors handed the same object (agents of
     one process sharing their frame evidence): each entry is keyed by everything it depends on (the
@@ -218,6 +255,24 @@ def _pair_key(a: str, b: str) -> tuple[str, str]:
     return (a, b) if natural_key(a) <= natural_key(b) else (b, a)
 
 
+def _latest_map(
+    ids: tuple[str, ...], latest: tuple[np.ndarray, np.ndarray] | None
+) -> dict[tuple[str, str], tuple[float, float]]:
+    """:attr:`FrameEvidence.latest` from (N, N) matrices of ranges and times."""
+    if latest is None:
+        return {}
+    values, times = (np.asarray(a, dtype=float) for a in latest)
+    n = len(ids)
+    if values.shape != (n, n) or times.shape != (n, n):
+        raise EstimationError(f"frame_evidence: latest {values.shape}, {times.shape} for {n} ids")
+    iu, ju = np.triu_indices(n, 1)
+    ok = np.isfinite(values[iu, ju]) & np.isfinite(times[iu, ju])
+    return {
+        _pair_key(ids[a], ids[b]): (float(times[a, b]), float(values[a, b]))
+        for a, b in zip(iu[ok].tolist(), ju[ok].tolist(), strict=True)
+    }
+
+
 def frame_evidence(
     dist: np.ndarray,
     ids: Sequence[str],
@@ -227,6 +282,7 @@ def frame_evidence(
     alarmed: Iterable[str] = (),
     bias_start: Mapping[str, float] | None = None,
     estimate_offset: bool = False,
+    latest: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> FrameEvidence:
     """One frame's evidence.
 
@@ -242,6 +298,8 @@ def frame_evidence(
             the alternative of its release test.
         estimate_offset: whether the offset is a free parameter of the fit (the projection then also
             removes the offset direction).
+        latest: ``(ranges, times)`` (N, N) of the newest single measurement of each pair
+            (:meth:`agent.estimation.RangeTable.latest`), NaN where none; what step detection compares.
 
     Raises:
         EstimationError: shapes do not match, sigma is not positive, or the ranges are unusable (negative or
@@ -265,7 +323,8 @@ def frame_evidence(
     iu, ju = np.triu_indices(n, 1)
     ok = np.isfinite(dist[iu, ju])
     ranges = {_pair_key(ids[a], ids[b]): float(dist[a, b]) for a, b in zip(iu[ok], ju[ok], strict=True)}
-    empty = FrameEvidence({}, {}, {}, float(sigma), ranges)
+    newest = _latest_map(ids, latest)
+    empty = FrameEvidence({}, {}, {}, float(sigma), ranges, newest)
     if len(nodes) < 4:
         return empty
     result = fit(
@@ -320,7 +379,10 @@ def frame_evidence(
         )
         if placed_node is not None:
             alarmed_ev[node] = placed_node
-    return FrameEvidence(node_ev, link_ev, alarmed_ev, float(sigma), ranges)
+    fitted = {ids[k]: pos[k].copy() for k in nodes}
+    return FrameEvidence(
+        node_ev, link_ev, alarmed_ev, float(sigma), ranges, newest, fitted, float(fitted_offset)
+    )
 
 
 def _gauss_newton_place(measured, anchors, x, free_bias):
@@ -380,383 +442,699 @@ def _place_with_bias(row, pos, nodes, offset, start, bias_ref, sigma) -> Alarmed
     return AlarmedEvidence(float(x[2]), max(info, 0.0), x[:2].copy(), float(release))
 
 
-# ------------------------------------------------------------------------------------- the statistics
+# --------------------------------------------------------------------------------- noise and null scales
+
+NULL_MIN_SAMPLES = 64
+"""Fewest recent values of a statistic before its empirical null scale is used (1 until then)."""
+
+PREVIOUS_FRAMES = 8
+"""Frames kept for :func:`_before`."""
 
 
-@lru_cache(maxsize=64)
-def _subsets(m: int, k: int) -> tuple[np.ndarray, ...]:
-    """Index arrays of every subset of ``range(m)`` of size 0..k, one (count, size) array per size."""
-    out = []
-    for size in range(k + 1):
-        combos = list(itertools.combinations(range(m), size))
-        out.append(np.array(combos, int).reshape(len(combos), size))
-    return tuple(out)
+def _before(frames: Sequence[FrameEvidence], t: float) -> FrameEvidence | None:
+    """The newest of ``frames`` whose ranges all precede ``t`` (its newest measurement, or its time), so that
+    its fit holds no part of a step that started after ``t``; None when none does."""
+    for ev in reversed(frames):
+        newest = max((tv[0] for tv in ev.latest.values()), default=None)
+        if newest is not None and newest <= t:
+            return ev
+    return None
 
 
-def _quadratic(score: np.ndarray, info: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched ``s^T F^{-1} s`` and ``F^{-1} s`` for score (B, p) and information (B, p, p).
+SIGMA_FRAMES = 256
+"""Recent frames whose fit noise is pooled (median) into the noise of the level and release tests."""
 
-    ``F`` gets a ridge of ``1e-9`` of its mean diagonal. Systems of up to three unknowns (all that the
-    node-over-links test forms with its default tolerance) are solved in closed form over the whole batch
-    (:func:`_quadratic_parts`).
-    """
-    p = info.shape[-1]
-    if p <= 3:
-        value, sol = _quadratic_parts(
-            [score[:, i] for i in range(p)], [[info[:, i, j] for j in range(p)] for i in range(p)]
-        )
-        return value, np.stack(sol, 1)
-    ridge = 1e-9 * (np.trace(info, axis1=1, axis2=2) / max(p, 1) + 1e-12)
-    f = info + ridge[:, None, None] * np.eye(p)
-    sol = np.linalg.solve(f, score[..., None])[..., 0]
-    return np.einsum("bp,bp->b", score, sol), sol
+_EMPTY = np.zeros(0)
 
 
-def _quadratic_parts(
-    s: Sequence[np.ndarray], f: Sequence[Sequence[np.ndarray]]
-) -> tuple[np.ndarray, list[np.ndarray]]:
-    """:func:`_quadratic` for p <= 3 unknowns given element by element: ``s[i]`` and ``f[i][j]`` are arrays
-    over the batch, of one shape (C-contiguous ones keep every step a single pass over memory).
-
-    No (B, p, p) arrays are formed, but every element goes through the floats of the stacked
-    computation: the trace summed in order from ``f[0][0]``, the ridge added to the diagonal and
-    ``0 * ridge`` to the rest, the adjugate solve (``np.linalg.solve`` of the rows where that is singular)
-    and ``s^T x`` as :func:`_dot_parts`.
-
-    Returns:
-        ``(value, x)``: ``s^T F^{-1} s`` and the p elements of ``F^{-1} s``.
-    """
-    p = len(s)
-    trace = f[0][0]  # the sign of a zero trace is lost to the ridge's 1e-12 anyway
-    for i in range(1, p):
-        trace = trace + f[i][i]
-    ridge = 1e-9 * (trace / p + 1e-12)
-    zero = ridge * 0.0
-    g = [[f[i][j] + (ridge if i == j else zero) for j in range(p)] for i in range(p)]
-    x = _solve_parts(g, s)
-    value = _dot_parts(s, x)
-    if not np.isfinite(value).all():  # a non-finite element of x makes the value non-finite
-        bad = ~np.isfinite(x[0])
-        for v in x[1:]:
-            bad |= ~np.isfinite(v)
-        if bad.any():
-            # x holds fresh arrays of the batch's shape (every operand of the solve had that shape)
-            rows = np.stack([np.stack([v[bad] for v in row], -1) for row in g], -2)
-            solved = np.linalg.solve(rows, np.stack([v[bad] for v in s], -1)[..., None])[..., 0]
-            for i in range(p):
-                x[i][bad] = solved[:, i]
-            value = _dot_parts(s, x)
-    return value, x
+def _push(ring: np.ndarray, values: np.ndarray, capacity: int) -> np.ndarray:
+    """The newest ``capacity`` values of ``ring`` followed by ``values`` (a new array)."""
+    if not len(values):
+        return ring
+    out = np.concatenate([ring, np.asarray(values, dtype=float)])
+    return out[-capacity:] if len(out) > capacity else out
 
 
-def _dot_parts(s: Sequence[np.ndarray], x: Sequence[np.ndarray]) -> np.ndarray:
-    """``s^T x`` for p <= 3 elements in the order of NumPy's vectorised dot product of short rows (x86
-    ``einsum``): ``s0 x0 + s2 x2`` first, then ``s1 x1``, plus 0 (a zero product counts as +0)."""
-    if len(s) == 1:
-        value = s[0] * x[0]
-    elif len(s) == 2:
-        value = s[0] * x[0] + s[1] * x[1]
-    else:
-        value = s[0] * x[0] + s[2] * x[2] + s[1] * x[1]
-    value += 0.0
-    return value
+def _null_scale(ring: np.ndarray) -> float:
+    """Empirical null scale of a z-like statistic: ``max(1, 1.4826 median |z|)`` over its recent values."""
+    if len(ring) < NULL_MIN_SAMPLES:
+        return 1.0
+    return max(1.0, 1.4826 * float(np.median(np.abs(ring))))
 
 
-def _solve_parts(f: Sequence[Sequence[np.ndarray]], s: Sequence[np.ndarray]) -> list[np.ndarray]:
-    """``f^{-1} s`` by the adjugate for p <= 3 unknowns given element by element (non-finite where
-    singular)."""
-    p = len(s)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        if p == 1:
-            return [s[0] / f[0][0]]
-        if p == 2:
-            (a, b), (c, d) = f
-            det = a * d - b * c
-            return [(d * s[0] - b * s[1]) / det, (a * s[1] - c * s[0]) / det]
-        (a, b, c), (d, e, g), (h, i, j) = f
-        c00, c01, c02 = e * j - g * i, g * h - d * j, d * i - e * h
-        c10, c11, c12 = c * i - b * j, a * j - c * h, b * h - a * i
-        c20, c21, c22 = b * g - c * e, c * d - a * g, a * e - b * d
-        det = a * c00 + b * c01 + c * c02
-        return [
-            (c00 * s[0] + c10 * s[1] + c20 * s[2]) / det,
-            (c01 * s[0] + c11 * s[1] + c21 * s[2]) / det,
-            (c02 * s[0] + c12 * s[1] + c22 * s[2]) / det,
-        ]
+def _spread(ring: np.ndarray, fallback: float) -> float:
+    """Robust standard deviation ``1.4826 median |x|`` of recent zero-mean values, or ``fallback``."""
+    if len(ring) < NULL_MIN_SAMPLES:
+        return fallback
+    return 1.4826 * float(np.median(np.abs(ring)))
 
 
-def node_link_llr(
-    score: np.ndarray, info: np.ndarray, sigma: float, link_tolerance: int
-) -> tuple[float, float, tuple[int, ...]]:
-    """Evidence for one bias on all of a node's links over up to ``link_tolerance`` biased links.
-
-    Args:
-        score: (m,) summed residuals of the node's links, metres.
-        info: (m, m) summed projection block of those links.
-        sigma: range noise, metres.
-        link_tolerance: ``k``, the most links that may be biased on their own.
-
-    Returns:
-        ``(llr, bias, links)``: ``max_S LLR(node + S) - max_S LLR(S)`` over ``|S| <= k`` (natural units),
-        the node's bias in the best node-plus-links model (metres), and the best link-only set ``S``
-        (indices into the links).
-    """
-    llr, bias, links = node_link_llr_batch(score[None], info[None], sigma, link_tolerance)
-    return float(llr[0]), float(bias[0]), links[0]
+# ------------------------------------------------------------------------------------------ link histories
 
 
-def node_link_llr_batch(
-    score: np.ndarray, info: np.ndarray, sigma: float, link_tolerance: int
-) -> tuple[np.ndarray, np.ndarray, list[tuple[int, ...]]]:
-    """:func:`node_link_llr` for B nodes (or windows) with the same number of links at once.
+@dataclass(frozen=True)
+class _Links:
+    """Measurement histories of the links, newest last, as (L, H) arrays (NaN where empty); a value."""
 
-    Args:
-        score: (B, m) summed residuals.
-        info: (B, m, m) summed projection blocks.
-        sigma: range noise, metres.
-        link_tolerance: the most links that may be biased on their own.
+    keys: tuple[tuple[str, str], ...] = ()
+    index: Mapping[tuple[str, str], int] = field(default_factory=dict)
+    t: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))
+    v: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))
 
-    Returns:
-        ``(llr (B,), bias (B,), links)`` with ``links`` one index tuple per row.
-    """
-    llr, bias, sizes, picks = _node_link_llr(score, info, sigma, link_tolerance)
-    if not len(sizes):
-        return llr, bias, [()] * len(llr)
-    subsets = _subsets(score.shape[1], max(0, min(link_tolerance, score.shape[1] - 3)))
-    links = [
-        tuple(int(i) for i in subsets[size][q]) if size else ()
-        for size, q in zip(sizes.tolist(), picks.tolist(), strict=True)
-    ]
-    return llr, bias, links
+    def recorded(
+        self, t_frame: float, evidence: FrameEvidence, depth: int
+    ) -> tuple[_Links, np.ndarray, np.ndarray]:
+        """The histories with the frame's new measurements appended, the rows of the frame's links, and
+        which of those rows got a new measurement.
 
-
-_CHUNK = 2048
-"""Systems solved per array operation of :func:`_node_link_llr` (rows are taken in chunks of about this
-many systems so that the temporaries stay in cache)."""
-
-
-def _subset_values(
-    total: np.ndarray,
-    grand: np.ndarray,
-    score: np.ndarray,
-    col_sums: np.ndarray,
-    row_sums: np.ndarray,
-    flat_info: np.ndarray,
-    subset: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """The node-plus-links model's ``s^T F^{-1} s`` and bias, and the link-only model's ``s^T F^{-1} s``
-    (None for the empty subset), per row and subset of at most 2 links: (B, count) arrays.
-
-    Args:
-        total: (B,) summed score of each row's links; ``grand`` (B,) its summed information.
-        score: (B, m) scores; ``col_sums``, ``row_sums`` (B, m) the information's column and row sums.
-        flat_info: (B, m * m) the information, each row flattened.
-        subset: (count, size) link subsets (:func:`_subsets`).
-    """
-    b_count, m = score.shape
-    count, size = subset.shape
-    # One C-contiguous (B, count) array per element of the models' scores and information.
-    cols = [subset[:, i] for i in range(size)]
-    s_all = [np.repeat(total, count).reshape(b_count, count)]
-    s_all += [np.take(score, c, axis=1) for c in cols]
-    f_all = [[np.repeat(grand, count).reshape(b_count, count)]]
-    f_all[0] += [np.take(col_sums, c, axis=1) for c in cols]
-    f_all += [
-        [np.take(row_sums, c, axis=1), *(np.take(flat_info, c * m + d, axis=1) for d in cols)] for c in cols
-    ]
-    value, sol = _quadratic_parts(s_all, f_all)
-    links = _quadratic_parts(s_all[1:], [row[1:] for row in f_all[1:]])[0] if size else None
-    return value, sol[0], links
-
-
-def _node_link_llr(
-    score: np.ndarray, info: np.ndarray, sigma: float, link_tolerance: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`node_link_llr_batch` with the best link-only set of each row as ``(size, index)`` into
-    :func:`_subsets` (size 0: no link beats the empty set); empty size and index arrays when m < 3."""
-    b_count, m = score.shape
-    k = max(0, min(link_tolerance, m - 3))
-    if m < 3:
-        return np.zeros(b_count), np.zeros(b_count), np.zeros(0, int), np.zeros(0, int)
-    best_links = np.zeros(b_count)
-    best_size = np.zeros(b_count, int)
-    best_pick = np.zeros(b_count, int)
-    best_node = np.full(b_count, -np.inf)
-    best_bias = np.zeros(b_count)
-    rows = np.arange(b_count)
-    # The models' design columns are "all links" and one column per link of the subset: their scores and
-    # information are sums and picks of the node's score and information.
-    total = score.sum(1)
-    grand = info.sum((1, 2))
-    col_sums = info.sum(1)  # (B, m): sum over rows, per column
-    row_sums = info.sum(2)
-    flat_info = info.reshape(b_count, m * m)
-    for subset in _subsets(m, k):
-        count, size = subset.shape
-        if count == 0:
-            continue
-        if size < 3:
-            value, bias = np.empty((b_count, count)), np.empty((b_count, count))
-            lv = np.empty((b_count, count)) if size else None
-            step = max(1, _CHUNK // count)
-            for lo in range(0, b_count, step):
-                part = slice(lo, lo + step)
-                v, b, lvp = _subset_values(
-                    total[part],
-                    grand[part],
-                    score[part],
-                    col_sums[part],
-                    row_sums[part],
-                    flat_info[part],
-                    subset,
-                )
-                value[part], bias[part] = v, b
-                if lv is not None:
-                    lv[part] = lvp
+        A link's measurement is new when it is later than the link's newest (with no
+        :attr:`FrameEvidence.latest`, when the frame's range differs from the newest, stamped ``t_frame``).
+        """
+        if evidence.latest:
+            items = [(key, tv[0], tv[1]) for key, tv in evidence.latest.items()]
         else:
-            s_all = np.empty((b_count, count, size + 1))
-            s_all[..., 0] = total[:, None]
-            f_all = np.empty((b_count, count, size + 1, size + 1))
-            f_all[..., 0, 0] = grand[:, None]
-            s_all[..., 1:] = score[:, subset]
-            f_all[..., 0, 1:] = col_sums[:, subset]
-            f_all[..., 1:, 0] = row_sums[:, subset]
-            f_all[..., 1:, 1:] = info[:, subset[:, :, None], subset[:, None, :]]
-            s_all = s_all.reshape(b_count * count, size + 1)
-            f_all = f_all.reshape(b_count * count, size + 1, size + 1)
-            value, sol = _quadratic(s_all, f_all)
-            value, bias = value.reshape(b_count, count), sol[:, 0].reshape(b_count, count)
-        q = np.argmax(value, axis=1)
-        better = value[rows, q] > best_node
-        best_node = np.where(better, value[rows, q], best_node)
-        best_bias = np.where(better, bias[rows, q], best_bias)
-        if size:
-            if size >= 3:
-                lv, _ = _quadratic(s_all[:, 1:], f_all[:, 1:, 1:])
-                lv = lv.reshape(b_count, count)
-            ql = np.argmax(lv, axis=1)
-            top = lv[rows, ql]
-            better = top > best_links
-            best_links = np.where(better, top, best_links)
-            best_size[better] = size
-            best_pick[better] = ql[better]
-    llr = np.maximum(0.0, best_node - best_links) / (2.0 * sigma**2)
-    return llr, best_bias, best_size, best_pick
+            items = [(key, t_frame, value) for key, value in evidence.ranges.items()]
+        keys, index, t, v = self.keys, self.index, self.t, self.v
+        if t.shape[1] != depth:
+            keys, index, t, v = (), {}, np.zeros((0, depth)), np.zeros((0, depth))
+        added = [key for key, _, _ in items if key not in index]
+        if added:
+            index = dict(index)
+            for key in added:
+                index[key] = len(index)
+            keys = keys + tuple(added)
+            t = np.vstack([t, np.full((len(added), depth), np.nan)])
+            v = np.vstack([v, np.full((len(added), depth), np.nan)])
+        if not items:
+            return _Links(keys, index, t, v), np.zeros(0, int), np.zeros(0, bool)
+        rows = np.fromiter((index[key] for key, _, _ in items), int, len(items))
+        tn = np.fromiter((x for _, x, _ in items), float, len(items))
+        vn = np.fromiter((x for _, _, x in items), float, len(items))
+        last_t, last_v = t[rows, -1], v[rows, -1]
+        if evidence.latest:
+            new = ~(tn <= last_t)  # NaN (empty) counts as older
+        else:
+            new = ~(vn == last_v)
+        fresh = rows[new]
+        if len(fresh):
+            t, v = t.copy(), v.copy()
+            t[fresh, :-1] = t[fresh, 1:]
+            v[fresh, :-1] = v[fresh, 1:]
+            t[fresh, -1] = tn[new]
+            v[fresh, -1] = vn[new]
+        return _Links(keys, index, t, v), rows, new
+
+    def restarted(self, rows: np.ndarray, before: float) -> _Links:
+        """The histories with the measurements of ``rows`` up to ``before`` dropped."""
+        if not len(rows):
+            return self
+        t, v = self.t.copy(), self.v.copy()
+        old = np.zeros(t.shape, bool)
+        old[rows] = t[rows] <= before
+        t[old] = np.nan
+        v[old] = np.nan
+        return _Links(self.keys, self.index, t, v)
+
+    def rows_of(self, node: str) -> np.ndarray:
+        """Rows of the links of ``node``."""
+        return np.array([k for k, key in enumerate(self.keys) if node in key], dtype=int)
 
 
-def _line_innovations(
-    t: float,
-    past_t: tuple[float, ...],
-    past_d: Sequence[tuple[float, ...]],
-    values: Sequence[float],
-    sigma: float,
-) -> tuple[list[float], float]:
-    """Measured minus predicted range at ``t`` of L links whose past ranges share the frame times ``past_t``,
-    each predicted by a line fitted to its past ranges, and the variance of those innovations.
+@dataclass(frozen=True)
+class _Innovations:
+    """One frame's innovations of the links it tested."""
 
-    Args:
-        t: time of the tested ranges, seconds.
-        past_t: (C,) times of the past ranges, oldest first.
-        past_d: L tuples of C past ranges, metres.
-        values: L tested ranges, metres.
-        sigma: range noise, metres.
-
-    Returns:
-        ``(innovations, variance)``: L innovations (metres) and their common variance (m^2).
-    """
-    count = len(past_t)
-    # Every sum runs in order from the oldest point (Python's sum; np.cumsum, not NumPy's pairwise sum,
-    # which rounds differently) and squares use Python's power (not always x * x to the last bit): each
-    # link gets the floats of a line fit of its own in plain Python.
-    t_mean = sum(past_t) / count
-    spread = sum((x - t_mean) ** 2 for x in past_t)
-    dt = t - t_mean
-    variance = sigma**2 * (1.0 + 1.0 / count + (dt**2 / spread if spread > 0 else 0.0))
-    ranges = np.array(past_d, dtype=float)
-    d_mean = np.cumsum(ranges, axis=1)[:, -1] / count
-    if spread > 0:
-        deviation = np.array([x - t_mean for x in past_t])
-        slope = np.cumsum(deviation * (ranges - d_mean[:, None]), axis=1)[:, -1] / spread
-        predicted = d_mean + slope * dt
-    else:
-        predicted = d_mean + 0.0 * dt
-    return (np.array(values, dtype=float) - predicted).tolist(), variance
+    rows: np.ndarray
+    """(T,) link rows tested."""
+    innovation: np.ndarray
+    """(T,) newest measurement minus its prediction, metres."""
+    factor: np.ndarray
+    """(T,) variance of each innovation in units of the noise variance."""
 
 
-# -------------------------------------------------------------------------------------------- detector
+def _innovations(
+    links: _Links, rows: np.ndarray, cutoff: np.ndarray, t_frame: float, config: EvidenceConfig, noise: float
+) -> _Innovations:
+    """Innovations of the links ``rows`` whose newest measurement is at most :attr:`step_lag_s` old: that
+    measurement minus a line fitted to the link's last measurements up to ``cutoff`` (per row), for links
+    with enough history that the line fits (no point beyond :attr:`step_consistency` noise units)."""
+    t_all, v_all = links.t[rows], links.v[rows]
+    t_new, v_new = t_all[:, -1], v_all[:, -1]
+    tested = t_new >= t_frame - config.step_lag_s
+    mask = np.isfinite(t_all) & (t_all <= cutoff[:, None])
+    mask[:, -1] = False
+    rank = np.cumsum(mask[:, ::-1], axis=1)[:, ::-1]
+    use = mask & (rank <= config.step_history)
+    count = use.sum(1)
+    ok = tested & (count >= config.step_min_history)
+    if not ok.any():
+        return _Innovations(np.zeros(0, int), _EMPTY, _EMPTY)
+    t_all, v_all, use, count = t_all[ok], v_all[ok], use[ok], count[ok].astype(float)
+    t_new, v_new = t_new[ok], v_new[ok]
+    dt = np.where(use, t_all - t_new[:, None], 0.0)
+    values = np.where(use, v_all, 0.0)
+    t_mean = dt.sum(1) / count
+    v_mean = values.sum(1) / count
+    dev = np.where(use, dt - t_mean[:, None], 0.0)
+    s_tt = (dev * dev).sum(1)
+    s_tv = (dev * np.where(use, values - v_mean[:, None], 0.0)).sum(1)
+    flat = s_tt <= 1e-12
+    slope = np.where(flat, 0.0, s_tv / np.where(flat, 1.0, s_tt))
+    fitted = v_mean[:, None] + slope[:, None] * dev
+    misfit = np.abs(np.where(use, values - fitted, 0.0)).max(1)
+    predicted = v_mean - slope * t_mean
+    factor = 1.0 + 1.0 / count + np.where(flat, 0.0, t_mean**2 / np.where(flat, 1.0, s_tt))
+    good = misfit <= config.step_consistency * noise
+    return _Innovations(rows[ok][good], (v_new - predicted)[good], factor[good])
 
 
-class _Track:
-    """Immutable per-frame history of one link, oldest first: frame times and up to two values per frame.
+@dataclass(frozen=True)
+class _Step:
+    """A node's step statistic in one frame."""
 
-    A value (equality and a hash computed once), so that the link histories of a detector can key a frame's
-    memo and be shared by the detectors in the same state (:meth:`EvidenceDetector._jumps`).
-    """
-
-    __slots__ = ("_hash", "info", "times", "values")
-
-    def __init__(
-        self, times: tuple[float, ...] = (), values: tuple[float, ...] = (), info: tuple[float, ...] = ()
-    ) -> None:
-        self.times = times
-        """Frame times, seconds."""
-        self.values = values
-        """The link's range (range history) or residual (link evidence), metres."""
-        self.info = info
-        """The link's projection diagonal (link evidence only)."""
-        self._hash = hash((times, values, info))
-
-    def __hash__(self) -> int:
-        return self._hash
-
-    def __eq__(self, other: object) -> bool:
-        if self is other:
-            return True
-        if not isinstance(other, _Track) or self._hash != other._hash:
-            return False
-        return self.times == other.times and self.values == other.values and self.info == other.info
+    z: float
+    """Median innovation over its standard error (before the empirical null scale)."""
+    size: float
+    """Median innovation, metres."""
+    spread: float
+    """Robust spread of the innovations around their median, in noise units."""
+    links: int
+    """Innovations the median is over."""
 
 
-def _link_llr(track: _Track, windows: Sequence[int], scale: float) -> float:
-    """The strongest windowed LLR of a bias on one link (``(sum r)^2 / max(sum p, 1e-9) / scale`` over the
-    window lengths that fit), its sums run from the newest frame back in plain floats."""
-    r_sums = list(accumulate(reversed(track.values)))
-    p_sums = list(accumulate(reversed(track.info)))
-    llr = 0.0
-    for w in windows:
-        if w > len(r_sums):
+def _node_steps(
+    links: _Links, innov: _Innovations, degree: Mapping[str, int], noise: float, config: EvidenceConfig
+) -> dict[str, _Step]:
+    """Per node with a quorum of tested links: its step statistic."""
+    per_node: dict[str, list[int]] = {}
+    keys = links.keys
+    for i, row in enumerate(innov.rows.tolist()):
+        a, b = keys[row]
+        per_node.setdefault(a, []).append(i)
+        per_node.setdefault(b, []).append(i)
+    out = {}
+    for node, members in per_node.items():
+        count = len(members)
+        if count < max(4, math.ceil(config.step_quorum * degree.get(node, count))):
+            continue
+        values = innov.innovation[members]
+        factor = float(innov.factor[members].mean())
+        median = float(np.median(values))
+        unit = noise * math.sqrt(factor)
+        spread = 1.4826 * float(np.median(np.abs(values - median))) / unit
+        z = median / (1.2533 * unit / math.sqrt(count))
+        out[node] = _Step(z, median, spread, count)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------- levels
+
+
+@dataclass(frozen=True)
+class _Level:
+    """A node's common-bias statistic over its strongest window."""
+
+    z: float
+    """Null-scaled z (signed)."""
+    bias: float
+    """Common bias over that window, metres."""
+    window: int
+    """Frames in that window."""
+
+
+@dataclass(frozen=True)
+class _LevelFrame:
+    """One frame's evidence on a node's common bias, with its most deviant links left out of the fit."""
+
+    peers: tuple[str, ...]
+    """The other end of each of the node's links."""
+    residuals: np.ndarray
+    """(m,) residuals of the node's links as a fit without the left-out links would leave them (0 on
+    those)."""
+    projection: np.ndarray
+    """(m, m) residual projection of the kept links with the left-out ones out of the fit (0 rows and
+    columns for those)."""
+    score: float
+    """``sum r`` over the kept links, metres."""
+    info: float
+    """``1^T P 1`` over the kept links."""
+
+
+def _level_frame(ev: NodeEvidence, trim: int, marked: frozenset[str] = frozenset()) -> _LevelFrame:
+    """The node's evidence with the links to ``marked`` peers (links in NLOS, seen by their own step) and
+    then its links of largest standardised residual, up to :attr:`EvidenceConfig.level_trim` in all, left
+    out: NLOS on one or two links, or a step that reached one link first, is no common bias. Least squares
+    spreads such a link's error over the others; leaving it out of the fit (the linearised refit
+    ``r_K - P_KD P_DD^-1 r_D``, with ``P_KK - P_KD P_DD^-1 P_DK`` for the kept links' projection) takes that
+    back. At least 4 links are kept."""
+    r, p = ev.residuals, ev.projection
+    m = len(r)
+    spread = np.sqrt(np.maximum(np.diag(p), 1e-12))
+    order = np.argsort(-np.abs(r) / spread)
+    first = [i for i, peer in enumerate(ev.peers) if peer in marked]
+    rest = [int(i) for i in order if int(i) not in first]
+    k = max(0, min(max(trim, len(first)), m - 4))
+    drop = np.array((first + rest)[:k], dtype=int)
+    if not k:
+        return _LevelFrame(ev.peers, r, p, float(r.sum()), float(p.sum()))
+    keep = np.ones(m, bool)
+    keep[drop] = False
+    kept = np.flatnonzero(keep)
+    p_dd = p[np.ix_(drop, drop)]
+    p_kd = p[np.ix_(kept, drop)]
+    try:
+        gain = np.linalg.solve(p_dd + 1e-12 * np.eye(k), p_kd.T).T  # P_KD P_DD^-1
+    except np.linalg.LinAlgError:
+        gain = np.zeros((len(kept), k))
+    residuals = np.zeros(m)
+    residuals[kept] = r[kept] - gain @ r[drop]
+    projection = np.zeros((m, m))
+    projection[np.ix_(kept, kept)] = p[np.ix_(kept, kept)] - gain @ p_kd.T
+    return _LevelFrame(ev.peers, residuals, projection, float(residuals.sum()), float(projection.sum()))
+
+
+def _level_sums(frames: Sequence[_LevelFrame], window: int) -> tuple[float, float]:
+    """``(sum 1^T r, sum 1^T P 1)`` over the kept links of the newest ``window`` frames."""
+    part = frames[-window:]
+    return sum(f.score for f in part), sum(f.info for f in part)
+
+
+TUKEY_C = 4.685
+"""Tukey biweight constant of the robust placement, in noise units (95 % efficiency under normal noise)."""
+
+INLIER = 3.0
+"""A link whose residual is within this many noise units of a robust placement agrees with it."""
+
+
+def _tukey_place(
+    measured: np.ndarray, anchors: np.ndarray, start: np.ndarray, free_bias: bool, sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Robust placement of one node against fixed ``anchors`` (m, 2) by iteratively reweighted
+    Gauss-Newton with Tukey's biweight: its position and, with ``free_bias``, a range bias on all its links
+    (``start`` (3,): x, y and the bias, fixed when not free). The first iterations are plain least squares
+    (a start far from the solution leaves every residual beyond the biweight's reach). Returns the solution
+    and the residuals."""
+    x = np.array(start, dtype=float)
+    size = 3 if free_bias else 2
+    scale = TUKEY_C * sigma
+    for iteration in range(30):
+        d_vec = x[:2] - anchors
+        d = np.maximum(np.sqrt(np.einsum("mi,mi->m", d_vec, d_vec)), 1e-9)
+        r = measured - d - x[2]
+        u = r / scale
+        if iteration < 5:
+            w = np.ones(len(r))
+        else:
+            w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        if np.count_nonzero(w) <= size:
             break
-        p_sum = p_sums[w - 1]
-        value = r_sums[w - 1] ** 2 / (1e-9 if p_sum < 1e-9 else p_sum) / scale  # max(p_sum, 1e-9)
-        if value > llr:
-            llr = value
-    return llr
+        jac = d_vec / d[:, None]
+        if free_bias:
+            jac = np.column_stack([jac, np.ones(len(d))])
+        normal = jac.T @ (w[:, None] * jac)
+        normal[np.diag_indices(size)] += 1e-9 * (np.trace(normal) + 1.0)
+        step = np.linalg.solve(normal, jac.T @ (w * r))
+        x[:size] += step
+        if iteration >= 5 and np.max(np.abs(step)) < 1e-6:
+            break
+    d = np.maximum(np.linalg.norm(x[:2] - anchors, axis=1), 1e-9)
+    return x, measured - d - x[2]
 
 
-_NO_TRACK = _Track()
-
-MEMO_SIZE = 64
-"""Most results kept in one frame's memo (:attr:`FrameEvidence.memo`); the oldest go first."""
+MAX_PLACEMENT_PAIRS = 120
+"""Most link pairs whose circle intersections are tried as a node's position (:func:`_place_frames`)."""
 
 
-def _remember(memo: dict, key: tuple, value):
-    """Store ``value`` under ``key`` in a frame's memo, dropping its oldest entry when it is full (a frame
-    object handed to detectors over and over, when the inputs do not change, must not grow without end);
-    returns ``value``."""
-    if len(memo) >= MEMO_SIZE:
-        del memo[next(iter(memo))]
-    memo[key] = value
-    return value
+def _placement_pairs(m: int) -> np.ndarray:
+    """(P, 2) pairs of link indices tried by :func:`_place_frames`: all pairs, or a fixed selection of
+    :data:`MAX_PLACEMENT_PAIRS` of them."""
+    iu, ju = np.triu_indices(m, 1)
+    pairs = np.column_stack([iu, ju])
+    if len(pairs) > MAX_PLACEMENT_PAIRS:
+        pick = np.random.default_rng(m).choice(len(pairs), MAX_PLACEMENT_PAIRS, replace=False)
+        pairs = pairs[np.sort(pick)]
+    return pairs
 
 
-@dataclass
+def _place_frames(
+    measured: np.ndarray,
+    anchors: np.ndarray,
+    mask: np.ndarray,
+    bias: float,
+    sigma: float,
+) -> np.ndarray:
+    """Robust placement of one node in W frames at once, its bias fixed at ``bias``: ``measured`` (W, m),
+    ``anchors`` (W, m, 2), ``mask`` (W, m) the links present. In each frame every pair of links gives the
+    intersections of their two circles (the nearest points where they do not meet); the candidate that the
+    most links agree with (within :data:`INLIER` noise units; then the smallest squared residuals) is
+    refined by least squares on those links. A few large NLOS errors cannot pull it, as they pull a
+    least-squares start. Returns the residuals (W, m) of every present link, NaN where a link is absent."""
+    w_count, m = mask.shape
+    radius = np.where(mask, measured - bias, 0.0)
+    pairs = _placement_pairs(m)
+    j, k = pairs[:, 0], pairs[:, 1]
+    c1, c2 = anchors[:, j], anchors[:, k]  # (W, P, 2)
+    r1, r2 = np.maximum(radius[:, j], 0.0), np.maximum(radius[:, k], 0.0)
+    delta = c2 - c1
+    d = np.maximum(np.linalg.norm(delta, axis=-1), 1e-9)
+    along = (r1**2 - r2**2 + d**2) / (2.0 * d)
+    height = np.sqrt(np.maximum(r1**2 - along**2, 0.0))
+    unit = delta / d[..., None]
+    normal = np.stack([-unit[..., 1], unit[..., 0]], axis=-1)
+    base = c1 + along[..., None] * unit
+    candidates = np.concatenate(
+        [base + height[..., None] * normal, base - height[..., None] * normal], axis=1
+    )  # (W, 2P, 2)
+    usable = np.concatenate([mask[:, j] & mask[:, k]] * 2, axis=1)
+    gap = np.linalg.norm(candidates[:, :, None, :] - anchors[:, None, :, :], axis=-1)  # (W, 2P, m)
+    resid = radius[:, None, :] - gap
+    inside = (np.abs(resid) <= INLIER * sigma) & mask[:, None, :]
+    agree = np.where(usable, inside.sum(-1), -1)
+    spread = np.where(inside, resid**2, 0.0).sum(-1)
+    best = np.lexsort((spread, -agree), axis=-1)[:, 0] if w_count else np.zeros(0, int)
+    rows = np.arange(w_count)
+    x = candidates[rows, best]
+    used = inside[rows, best]
+    used = np.where(used.sum(1, keepdims=True) >= 3, used, mask)
+    for iteration in range(12):
+        if iteration in (4, 8):
+            # the links within 2.5 noise units of the refined placement (a moderate NLOS error that the
+            # candidate's wider band took in no longer pulls it)
+            dd = np.maximum(np.linalg.norm(x[:, None, :] - anchors, axis=-1), 1e-9)
+            closer = mask & (np.abs(radius - dd) <= 2.5 * sigma)
+            used = np.where(closer.sum(1, keepdims=True) >= 3, closer, used)
+        d_vec = x[:, None, :] - anchors
+        dd = np.maximum(np.sqrt(np.einsum("wmi,wmi->wm", d_vec, d_vec)), 1e-9)
+        r = radius - dd
+        wt = used.astype(float)
+        jac = d_vec / dd[..., None]
+        normal_eq = np.einsum("wmi,wm,wmj->wij", jac, wt, jac)
+        normal_eq[:, [0, 1], [0, 1]] += 1e-9 * (np.trace(normal_eq, axis1=1, axis2=2) + 1.0)[:, None]
+        step = np.linalg.solve(normal_eq, np.einsum("wmi,wm->wi", jac, wt * r)[..., None])[..., 0]
+        x += step
+    dd = np.maximum(np.linalg.norm(x[:, None, :] - anchors, axis=-1), 1e-9)
+    return np.where(mask, radius - dd, np.nan)
+
+
+def _window_rows(
+    frames: Sequence[_Apart], node: str, marked: frozenset[str] = frozenset()
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """A node's newest single measurements (less the offset) to the others over ``frames``, with the
+    others' positions fitted without it and its own fitted position: ``(measured (W, m), anchors (W, m, 2),
+    mask (W, m), start (W, 2))`` over the union of its peers; None when it was in no fit."""
+    used = [f for f in frames if f.node == node and node in f.evidence.positions]
+    if not used:
+        return None
+    peers = sorted({p for f in used for p in f.others if p not in marked})
+    w, m = len(used), len(peers)
+    measured = np.zeros((w, m))
+    anchors = np.zeros((w, m, 2))
+    mask = np.zeros((w, m), bool)
+    start = np.array([f.evidence.positions[node] for f in used])
+    for f, apart in enumerate(used):
+        ev = apart.evidence
+        for j, other in enumerate(peers):
+            p = apart.others.get(other)
+            if p is None:
+                continue
+            key = _pair_key(node, other)
+            if ev.latest:
+                found = ev.latest.get(key)
+                value = None if found is None else found[1]
+            else:
+                value = ev.ranges.get(key)
+            if value is None:
+                continue
+            measured[f, j] = value - ev.offset
+            anchors[f, j] = p
+            mask[f, j] = True
+    return measured, anchors, mask, start
+
+
+@dataclass(frozen=True)
+class _Apart:
+    """One frame of a level candidate: the others' positions fitted without it."""
+
+    node: str
+    evidence: FrameEvidence
+    others: Mapping[str, np.ndarray]
+    """(2,) position of every other fitted node, fitted without the candidate's links."""
+
+
+def _fit_without(evidence: FrameEvidence, node: str) -> _Apart:
+    """The others' positions of the frame fitted again without ``node`` (a faulty node in the fit bends
+    everyone's positions; its own placement is judged against positions it did not bend)."""
+    others = [k for k in evidence.positions if k != node]
+    index = {k: i for i, k in enumerate(others)}
+    n = len(others)
+    dist = np.full((n, n), np.nan)
+    np.fill_diagonal(dist, 0.0)
+    for (a, b), value in evidence.ranges.items():
+        i, j = index.get(a), index.get(b)
+        if i is not None and j is not None:
+            dist[i, j] = dist[j, i] = value
+    start = np.array([evidence.positions[k] for k in others])
+    if n < 3:
+        return _Apart(node, evidence, dict(zip(others, start, strict=True)))
+    result = fit(dist, start, loss=Loss.LINEAR, offset=evidence.offset, max_iterations=5)
+    return _Apart(node, evidence, {k: result.positions[i] for i, k in enumerate(others)})
+
+
+def _common_bias(
+    frames: Sequence[_Apart],
+    node: str,
+    guess: float,
+    sigma: float,
+    tolerance: int,
+    floor: float,
+    share: float,
+    marked: frozenset[str] = frozenset(),
+) -> float | None:
+    """The common bias of a node over ``frames`` when, in most of them, one bias on all its links explains
+    them better than non-line-of-sight on some of them does; else None.
+
+    The node is placed robustly in every frame (positions free per frame), once with one common bias ``b``
+    (the window's, refined from ``guess``) and once without. Each frame's links are standardised by
+    ``sqrt(sigma^2 + floor^2)`` (``floor``: the links' static error, e.g. multipath on real links), and
+    the two explanations of the frame are compared by their squared standardised residuals, each link taken
+    as NLOS (which only lengthens ranges: reading long beyond 2) costing 2 instead:
+
+    - no node bias, and NLOS on any links of the frame, up to all but 4;
+    - the common bias, and NLOS on at most ``tolerance`` links.
+
+    A frame counts for a node fault when the second costs :data:`FRAME_MARGIN` less; the node is faulty
+    when at least ``share`` of the frames count. NLOS that comes and goes on a few links, or on many links
+    by different amounts (a robot behind an obstacle), or one bias that geometry hides (a node at the edge
+    that moves out instead), is then no node fault; judging frame by frame (not by sums over frames) keeps
+    errors that persist over frames, as static multipath does, from adding up.
+    """
+    rows = _window_rows(frames, node, marked)
+    if rows is None:
+        return None
+    measured, anchors, mask, start = rows
+    count = mask.sum(0)
+    links = count > 0
+    m = int(np.count_nonzero(links))
+    if m < 5:
+        return None
+    bias = float(guess)
+    for _ in range(3):
+        r = _place_frames(measured, anchors, mask, bias, sigma)
+        bias += float(np.median(np.nanmean(r[:, links], axis=0)))
+    scale = math.sqrt(sigma**2 + floor**2)
+    z_b = _place_frames(measured, anchors, mask, bias, sigma)[:, links] / scale
+    z_0 = _place_frames(measured, anchors, mask, 0.0, sigma)[:, links] / scale
+    present = mask[:, links]
+    node_fault = _frame_costs(z_b, present, tolerance)
+    links_only = _frame_costs(z_0, present, m - 4)
+    # ... and the common bias fits in itself: its frames' costs no more than about twice what noise leaves
+    # (a bias that only fits less badly than no bias, with the node placed far off, is no explanation).
+    fits = node_fault <= 2.0 * present.sum(1) + 4.0
+    wins = (node_fault + FRAME_MARGIN < links_only) & fits
+    import os
+
+    if os.environ.get("UWB_DEBUG"):
+        print(
+            "     cb",
+            node,
+            "W",
+            len(measured),
+            "bias",
+            round(bias, 3),
+            "wins",
+            np.round(np.mean(wins), 2),
+            "node",
+            np.round(node_fault, 0),
+            "links",
+            np.round(links_only, 0),
+        )
+    return bias if np.mean(wins) >= share else None
+
+
+FRAME_MARGIN = 2.0
+"""By how much (squared standardised residuals) one common bias must explain a frame of a node's links
+better than NLOS alone, for the frame to count for a node fault (:func:`_common_bias`)."""
+
+
+def _frame_costs(z: np.ndarray, present: np.ndarray, most_nlos: int) -> np.ndarray:
+    """Per frame (W,): squared standardised residuals of the present links, the ``most_nlos`` reading
+    longest beyond 2 taken as NLOS (each costing 2, as a parameter of its own)."""
+    z = np.where(present, z, 0.0)
+    order = np.sort(np.where(present, z, -np.inf), axis=1)[:, ::-1]  # longest first
+    top = order[:, :most_nlos] if most_nlos > 0 else order[:, :0]
+    nlos = np.isfinite(top) & (top > 2.0)
+    saved = np.where(nlos, top**2 - 2.0, 0.0)
+    return (z * z).sum(1) - saved.sum(1)
+
+
+def _outliers(
+    measured: np.ndarray, anchors: np.ndarray, starts: Iterable[np.ndarray], bias: float, sigma: float
+) -> int:
+    """Fewest links farther than :data:`INLIER` noise units from a robust placement of a node with its
+    bias fixed at ``bias``, over the placements from ``starts``."""
+    fewest = len(measured)
+    for origin in starts:
+        _, r = _tukey_place(measured, anchors, np.array([*origin, bias]), False, sigma)
+        fewest = min(fewest, int(np.count_nonzero(np.abs(r) > INLIER * sigma)))
+    return fewest
+
+
+def _step_direction(
+    previous: FrameEvidence | None,
+    links: _Links,
+    innov: _Innovations,
+    node: str,
+    size: float,
+    sigma: float,
+) -> int:
+    """Whether a node's step of ``size`` takes it to a bias (+1), back to none (-1), or cannot tell (0).
+
+    The node's links after the step (a link that has not stepped yet counts as its prediction plus the
+    step) are placed robustly against the others' positions of the previous frame, once with no bias and
+    once with the bias ``size``; the explanation whose squared standardised residuals (NLOS on up to 2
+    links allowed) are lower by 4 wins. A step that ends a fault the detector never alarmed must not open
+    one; where geometry cannot tell (a node at the edge can move instead), the caller decides."""
+    if previous is None or node not in previous.positions:
+        return 0
+    measured, anchors = [], []
+    for row, value in zip(innov.rows.tolist(), innov.innovation.tolist(), strict=True):
+        a, b = links.keys[row]
+        if node not in (a, b):
+            continue
+        other = previous.positions.get(b if a == node else a)
+        if other is None:
+            continue
+        newest = float(links.v[row, -1])
+        stepped = abs(value - size) <= 0.5 * abs(size)
+        measured.append((newest if stepped else newest - value + size) - previous.offset)
+        anchors.append(other)
+    if len(measured) < 5:
+        return 0
+    here = previous.positions[node]
+    measured_a, anchors_a = np.array(measured), np.array(anchors)
+    mask = np.ones((1, len(measured)), bool)
+    costs = []
+    for b in (0.0, size):
+        r, moved = _place_near(measured_a, anchors_a, here, b, sigma, STEP_REACH_M)
+        costs.append(float(_frame_costs((r / sigma)[None], mask, 2)[0]) + float(moved @ moved) / STEP_REACH_M**2)
+    if costs[1] + 9.0 < costs[0]:
+        return 1
+    if costs[0] + 9.0 < costs[1]:
+        return -1
+    return 0
+
+
+STEP_REACH_M = 0.15
+"""How far a node may move between two frames, metres (the spread of the position prior of
+:func:`_place_near`): robots move centimetres per frame, while a bias traded for position moves it by
+about the bias."""
+
+
+def _place_near(
+    measured: np.ndarray, anchors: np.ndarray, near: np.ndarray, bias: float, sigma: float, reach: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """One node placed against ``anchors`` (m, 2) with its bias fixed at ``bias`` and a Gaussian prior of
+    spread ``reach`` around ``near`` (2,) on its position (least squares, then Tukey's biweight). Returns
+    the residuals (m,) and the move from ``near`` (2,)."""
+    x = np.array(near, dtype=float)
+    scale = TUKEY_C * sigma
+    for iteration in range(20):
+        d_vec = x - anchors
+        d = np.maximum(np.linalg.norm(d_vec, axis=1), 1e-9)
+        r = measured - d - bias
+        if iteration < 4:
+            w = np.ones(len(r))
+        else:
+            u = r / scale
+            w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        jac = d_vec / d[:, None]
+        normal = jac.T @ (w[:, None] * jac) / sigma**2 + np.eye(2) / reach**2
+        grad = jac.T @ (w * r) / sigma**2 - (x - near) / reach**2
+        step = np.linalg.solve(normal, grad)
+        x += step
+        if np.max(np.abs(step)) < 1e-6 and iteration >= 4:
+            break
+    d = np.maximum(np.linalg.norm(x - anchors, axis=1), 1e-9)
+    return measured - d - bias, x - near
+
+
+# -------------------------------------------------------------------------------------------- the state
+
+
+@dataclass(frozen=True)
 class _Alarm:
     bias: float
     """Tracked bias, metres."""
-    weight: float
-    """Information behind the tracked bias."""
+    since: float
+    """Time of the alarm."""
     cusum: float = 0.0
-    since: float = 0.0
+    """Release CUSUM."""
+
+
+@dataclass(frozen=True)
+class _Settling:
+    """A node whose alarm or release is recent: its tracked bias grows, its step is not tested."""
+
+    change: float
+    """Time of the alarm or release."""
+    until: float
+    """End of the settling time; its link histories then restart after ``change``."""
+
+
+@dataclass(frozen=True)
+class _State:
+    """Everything a detector keeps between frames (a value: updates build a new one)."""
+
+    last_t: float | None = None
+    links: _Links = field(default_factory=_Links)
+    levels: Mapping[str, tuple[_LevelFrame, ...]] = field(default_factory=dict)
+    apart: tuple[_Apart, ...] = ()
+    """The frames in which the current level candidate was beyond the threshold, oldest first."""
+    previous: tuple[FrameEvidence, ...] = ()
+    """The last few frames, oldest first (their fits place nodes before a step that reaches a frame)."""
+    marks: Mapping[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
+    """Links in NLOS, seen by a step of their own: time and size of the step (:func:`_marked_links`)."""
+    level_streak: Mapping[str, int] = field(default_factory=dict)
+    """Per node: consecutive frames (signed by the bias) whose level is beyond the threshold."""
+    alarms: Mapping[str, _Alarm] = field(default_factory=dict)
+    settling: Mapping[str, _Settling] = field(default_factory=dict)
+    memory: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    """Per node: time and bias of its last fault (alarmed, or judged outside the detector)."""
+    innovations: np.ndarray = field(default_factory=lambda: _EMPTY)
+    """Recent innovations of fresh measurements, in noise units of their prediction (for the noise)."""
+    step_z: np.ndarray = field(default_factory=lambda: _EMPTY)
+    """Recent step statistics (for their empirical null)."""
+    level_z: Mapping[int, np.ndarray] = field(default_factory=dict)
+    """Recent level statistics per window length (for their empirical null)."""
+    sigmas: np.ndarray = field(default_factory=lambda: _EMPTY)
+    """Recent frames' fit noise (metres)."""
+    link_tracks: Mapping[tuple[str, str], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]] = (
+        field(default_factory=dict)
+    )
+    """Per link of the fit: frame times, residuals and projection diagonals of its recent frames."""
+
+
+_INITIAL = _State()
 
 
 @dataclass(frozen=True)
@@ -770,56 +1148,58 @@ class DetectorOutput:
     links: tuple[tuple[str, str], ...]
     """Links whose windowed evidence exceeds the link threshold (not links of alarmed nodes)."""
     scores: dict[str, float]
-    """Per node: ``sqrt(2 LLR)`` of its strongest window (z-like; higher is more suspicious)."""
+    """Per node: its strongest null-scaled step or level statistic (z-like; higher is more suspicious)."""
     new: tuple[str, ...] = ()
     """Nodes alarmed in this frame."""
     released: tuple[str, ...] = ()
     """Nodes released in this frame."""
 
 
-@dataclass
-class EvidenceDetector:
-    """Stateful per-node detector over :class:`FrameEvidence`; one :meth:`update` per frame, time given.
+MEMO_SIZE = 64
+"""Most results kept in one frame's memo (:attr:`FrameEvidence.memo`); the oldest go first."""
 
-    Detectors handed the same frame objects (the agents of one process, through a shared memo of frame
-    evidence) compute each frame's link and node statistics once: what one detector computed is kept in the
-    frame's :attr:`~FrameEvidence.memo` under its inputs, and a detector in the same state takes it. Each
-    detector still keeps and decides on its own state; a detector whose frames differed computes its own
-    until its histories equal the others' again.
+
+def _remember(memo: dict, key: tuple, value):
+    """Store ``value`` under ``key`` in a frame's memo, dropping its oldest entry when it is full."""
+    if len(memo) >= MEMO_SIZE:
+        del memo[next(iter(memo))]
+    memo[key] = value
+    return value
+
+
+class EvidenceDetector:
+    """Per-node detector over :class:`FrameEvidence`; one :meth:`update` per frame, time given.
+
+    The state is a value (:class:`_State`), and :meth:`update` is a function of the state and the frame:
+    detectors of one process handed the same frame object in the same state (agents that started together
+    and saw the same frames) compute it once, through the frame's :attr:`~FrameEvidence.memo`.
     """
 
-    config: EvidenceConfig = field(default_factory=EvidenceConfig)
-    """Thresholds and windows."""
-    _history: dict[str, deque] = field(default_factory=dict, init=False, repr=False)
-    # Link histories: mappings that are replaced, never changed in place (detectors may share one).
-    _links: Mapping[tuple[str, str], _Track] = field(default_factory=dict, init=False, repr=False)
-    _ranges: Mapping[tuple[str, str], _Track] = field(default_factory=dict, init=False, repr=False)
-    _settling: dict[str, int] = field(default_factory=dict, init=False, repr=False)
-    _alarms: dict[str, _Alarm] = field(default_factory=dict, init=False, repr=False)
-    _steps: dict[str, tuple[float, float]] = field(default_factory=dict, init=False, repr=False)
-    _undone: dict[str, tuple[float, float]] = field(default_factory=dict, init=False, repr=False)
-    _last_t: float | None = field(default=None, init=False, repr=False)
+    def __init__(self, config: EvidenceConfig | None = None) -> None:
+        self.config = config if config is not None else EvidenceConfig()
+        self._state = _INITIAL
 
     @property
     def alarmed(self) -> tuple[str, ...]:
         """Currently alarmed nodes, in the order they were alarmed."""
-        return tuple(self._alarms)
+        return tuple(self._state.alarms)
 
     def bias(self, node: str) -> float | None:
         """Tracked bias of an alarmed node (metres), None when it is not alarmed."""
-        alarm = self._alarms.get(node)
+        alarm = self._state.alarms.get(node)
         return None if alarm is None else alarm.bias
 
     def reset(self) -> None:
         """Forget all evidence and alarms."""
-        self._history.clear()
-        self._links = {}
-        self._ranges = {}
-        self._settling.clear()
-        self._alarms.clear()
-        self._steps.clear()
-        self._undone.clear()
-        self._last_t = None
+        self._state = _INITIAL
+
+    def remember(self, node: str, bias: float, t: float) -> None:
+        """Note that ``node`` was judged faulty with ``bias`` at ``t`` outside this detector (e.g. by a
+        plain one-frame test), so that the step back at the end of its fault ends it instead of being
+        taken for a new one."""
+        memory = dict(self._state.memory)
+        memory[node] = (float(t), float(bias))
+        self._state = replace(self._state, memory=memory)
 
     def update(self, t: float, evidence: FrameEvidence, n_nodes: int | None = None) -> DetectorOutput:
         """Add one frame's evidence at time ``t`` (seconds) and return the state after it.
@@ -831,431 +1211,369 @@ class EvidenceDetector:
             n_nodes: swarm size for the alarm limit (default: the nodes named in the evidence).
 
         Raises:
-            EstimationError: time went backwards.
+            EstimationError: time went backwards or is not finite.
         """
-        cfg = self.config
+        state = self._state
         if not math.isfinite(t):
             raise EstimationError(f"EvidenceDetector.update: time must be finite, got {t!r}")
-        if self._last_t is not None and t < self._last_t:
-            raise EstimationError(f"EvidenceDetector.update: time went back from {self._last_t} to {t}")
-        if self._last_t is not None and t - self._last_t > cfg.max_gap_s:
-            self._history.clear()
-            self._links = {}
-            self._ranges = {}
-            self._settling.clear()
-            for alarm in self._alarms.values():
-                alarm.cusum = 0.0
-        self._last_t = t
-        sigma = evidence.sigma
-        longest = max(cfg.windows)
+        if state.last_t is not None and t < state.last_t:
+            raise EstimationError(f"EvidenceDetector.update: time went back from {state.last_t} to {t}")
+        key = ("detector", id(state), float(t), n_nodes, self.config)
+        found = evidence.memo.get(key)
+        if found is not None and found[0] is state:
+            self._state = found[1]
+            return found[2]
+        new_state, output = _advance(state, float(t), evidence, n_nodes, self.config)
+        _remember(evidence.memo, key, (state, new_state, output))
+        self._state = new_state
+        return output
 
-        frozen = {node for node, left in self._settling.items() if left > 0}
-        jumps = self._jumps(t, evidence, frozen)
-        # Just after a step alarm the node's link histories are frozen at their pre-step values, so the
-        # step measured against them grows to the full bias (a range averages both directions, which can
-        # fall into two frames); then the histories restart.
-        for node in frozen:
-            self._settling[node] -= 1
-            alarm = self._alarms.get(node)
-            if alarm is not None and node in jumps and abs(jumps[node][1]) > abs(alarm.bias):
-                alarm.bias = jumps[node][1]
-            if self._settling[node] <= 0:
-                del self._settling[node]
-                self._forget_ranges(node)
 
-        # Release: a step back shared by the node's links, or a CUSUM of "bias 0" against the tracked bias.
-        released = []
-        for node, alarm in list(self._alarms.items()):
-            z_jump, step = (0.0, 0.0) if node in frozen else jumps.get(node, (0.0, 0.0))
-            if z_jump * math.copysign(1.0, alarm.bias) < -cfg.jump_threshold and abs(step) > 0.5 * abs(
-                alarm.bias
-            ):
-                self._release(node)
-                released.append(node)
-                continue
-            ev = evidence.alarmed.get(node)
-            if node in frozen or ev is None or ev.information < cfg.min_release_information:
-                continue
-            b_t, info = ev.bias, ev.information
-            # One frame's release evidence is capped: a single frame (e.g. a few links in NLOS) must not
-            # release a node on its own.
-            alarm.cusum = max(0.0, alarm.cusum + min(ev.release_llr, cfg.release_step_cap))
-            if alarm.cusum > cfg.release:
-                self._release(node)
-                released.append(node)
-                continue
-            if info >= 1.0 and abs(b_t) > abs(alarm.bias) and b_t * alarm.bias > 0:
-                alarm.bias += cfg.bias_tracking * (b_t - alarm.bias)
-            alarm.weight += info
+# ---------------------------------------------------------------------------------------------- the update
 
-        # Onset: windowed evidence of every fitted node.
-        scores: dict[str, float] = {}
-        best: tuple[float, str, float] | None = None
-        for node, ev in evidence.nodes.items():
-            hist = self._history.setdefault(node, deque(maxlen=longest))
-            if hist and t - hist[-1][0] > cfg.max_gap_s:
-                hist.clear()
-            hist.append((t, ev))
-        node_llrs = self._node_llrs({node: self._history[node] for node in evidence.nodes}, evidence)
-        for node in evidence.nodes:
-            llr, bias = node_llrs[node]
-            scores[node] = max(math.sqrt(2.0 * llr), abs(jumps.get(node, (0.0, 0.0))[0]))
-            if node in self._alarms:
-                continue
-            if cfg.onset is not None and llr > cfg.onset and (best is None or llr > best[0]):
-                best = (llr, node, bias)
-        for node, alarm in self._alarms.items():
-            scores[node] = max(scores.get(node, 0.0), cfg.jump_threshold, abs(alarm.bias) / sigma)
-        for node in [k for k in self._history if k not in evidence.nodes]:
-            if self._history[node] and t - self._history[node][-1][0] > cfg.max_gap_s:
-                del self._history[node]
-        seen = set(evidence.nodes) | set(evidence.alarmed) | {k for pair in evidence.ranges for k in pair}
-        n = n_nodes if n_nodes is not None else len(seen)
-        limit = max_alarms(n) if cfg.max_alarms is None else min(cfg.max_alarms, max_alarms(n))
-        new: list[str] = []
-        # A step shared by most links of a node at once is a node fault starting (NLOS comes link by link).
-        stepped = sorted(
-            (
-                (abs(z), node, step)
-                for node, (z, step) in jumps.items()
-                if abs(z) > cfg.jump_threshold and node not in self._alarms and node not in released
-            ),
-            reverse=True,
-        )
-        for _, node, step in stepped:
-            if len(self._alarms) >= limit:
+
+def _advance(
+    state: _State, t: float, evidence: FrameEvidence, n_nodes: int | None, cfg: EvidenceConfig
+) -> tuple[_State, DetectorOutput]:
+    """The detector's next state and output (pure)."""
+    depth = cfg.step_history + 8
+    if state.last_t is not None and t - state.last_t > cfg.max_gap_s:
+        state = replace(state, links=_Links(), levels={}, link_tracks={}, settling={})
+        state = replace(state, alarms={k: replace(a, cusum=0.0) for k, a in state.alarms.items()})
+    alarms = dict(state.alarms)
+    settling = dict(state.settling)
+    memory = {k: v for k, v in state.memory.items() if t - v[0] <= cfg.step_memory_s}
+    sigmas = _push(state.sigmas, [evidence.sigma], SIGMA_FRAMES)
+    fit_sigma = float(np.median(sigmas))
+
+    # Link histories, and the innovations of the links tested in this frame.
+    links, rows, new_rows = state.links.recorded(t, evidence, depth)
+    noise = _spread(state.innovations, 1.2 * fit_sigma)
+    noise = max(noise, 1e-3)
+    cutoff = np.full(len(rows), t - cfg.step_lag_s)
+    frozen = {node: s for node, s in settling.items() if t < s.until}
+    if frozen:
+        keys = links.keys
+        for i, row in enumerate(rows.tolist()):
+            for node in keys[row]:
+                s = frozen.get(node)
+                if s is not None and node in alarms:
+                    cutoff[i] = min(cutoff[i], s.change - cfg.step_lag_s)
+    innov = _innovations(links, rows, cutoff, t, cfg, noise)
+    degree: dict[str, int] = {}
+    for a, b in evidence.latest or evidence.ranges:
+        degree[a] = degree.get(a, 0) + 1
+        degree[b] = degree.get(b, 0) + 1
+    steps = _node_steps(links, innov, degree, noise, cfg)
+    fresh_rows = set(rows[new_rows].tolist())
+    pool = [
+        x / math.sqrt(f)
+        for r, x, f in zip(innov.rows.tolist(), innov.innovation.tolist(), innov.factor.tolist(), strict=True)
+        if r in fresh_rows
+    ]
+    innovations = _push(state.innovations, pool, cfg.null_samples)
+    step_null = _null_scale(state.step_z)
+    step_z = _push(
+        state.step_z,
+        [s.z for node, s in steps.items() if node not in alarms and node not in frozen],
+        cfg.null_samples,
+    )
+
+    marks = _marked_links(state.marks, links, innov, steps, noise, t, cfg)
+
+    def step_of(node: str) -> tuple[float, float] | None:
+        """Null-scaled z and size of a node's shared step, None without one."""
+        s = steps.get(node)
+        if s is None or s.spread > cfg.step_spread:
+            return None
+        return s.z / step_null, s.size
+
+    # Release: a step back shared by the node's links, or a CUSUM of "bias 0" against the tracked bias.
+    released: list[str] = []
+    stepped_back: set[str] = set()
+    for node, alarm in list(alarms.items()):
+        step = step_of(node)
+        if node in frozen:
+            if step is not None and abs(step[1]) > abs(alarm.bias) and step[1] * alarm.bias > 0:
+                alarms[node] = replace(alarm, bias=step[1])
+            continue
+        if (
+            step is not None
+            and step[0] * math.copysign(1.0, alarm.bias) < -cfg.step_threshold
+            and abs(step[1]) > 0.5 * abs(alarm.bias)
+        ):
+            released.append(node)
+            stepped_back.add(node)
+            continue
+        ev = evidence.alarmed.get(node)
+        if ev is None or ev.information < cfg.min_release_information:
+            continue
+        # the frame's release LLR is in units of its own noise estimate; the pooled one is steadier
+        llr = ev.release_llr * (evidence.sigma / fit_sigma) ** 2
+        cusum = max(0.0, alarm.cusum + min(llr, cfg.release_step_cap))
+        if cusum > cfg.release:
+            released.append(node)
+            continue
+        bias = alarm.bias
+        if ev.information >= 1.0 and abs(ev.bias) > abs(bias) and ev.bias * bias > 0:
+            bias += cfg.bias_tracking * (ev.bias - bias)
+        alarms[node] = replace(alarm, bias=bias, cusum=cusum)
+    for node in released:
+        # A step back ends the fault; a release on the CUSUM keeps the fault in memory, so that its step
+        # back, when it comes, ends it instead of opening a new one.
+        if node in stepped_back:
+            memory.pop(node, None)
+        else:
+            memory[node] = (t, alarms[node].bias)
+        del alarms[node]
+        settling[node] = _Settling(t, t + cfg.settle_s)
+
+    # Levels: every fitted node's common bias over its windows.
+    windows = cfg.level_windows
+    longest = windows[-1]
+    trim = cfg.level_trim
+
+    def peers_of(node: str) -> frozenset[str]:
+        """The other ends of a node's marked links."""
+        return frozenset(b if a == node else a for a, b in marks if node in (a, b))
+
+    # While a node settles, the snapshot still mixes ranges from before its change (a pair's ranges are
+    # kept for a while): the fit is in transition, and levels start again after it.
+    past_levels = {} if settling else state.levels
+    levels = {
+        node: (*past_levels.get(node, ())[-(longest - 1) :], _level_frame(ev, trim, peers_of(node)))
+        if longest > 1
+        else (_level_frame(ev, trim, peers_of(node)),)
+        for node, ev in evidence.nodes.items()
+    }
+    level_null = {w: _null_scale(state.level_z.get(w, _EMPTY)) for w in windows}
+    level_values: dict[int, list[float]] = {w: [] for w in windows}
+    node_levels: dict[str, _Level] = {}
+    for node, frames in levels.items():
+        best: _Level | None = None
+        for w in windows:
+            if w > len(frames):
                 break
-            if self._undoes_recent_step(node, step, t):
-                # The step back of a fault whose alarm was already released: the node is healthy again.
+            score, info = _level_sums(frames, w)
+            if info <= 1e-9:
                 continue
-            self._alarm(node, step, t)
-            self._settling[node] = self.config.jump_lag + 1
-            new.append(node)
-        if not new and best is not None and len(self._alarms) < limit and best[1] not in released:
-            llr, node, bias = best
-            self._alarm(node, bias, t)
-            self._forget_ranges(node)
-            new.append(node)
-        if new:
-            # The alarmed nodes' ranges were in the others' fits: their windows restart.
-            self._history.clear()
+            z = score / (fit_sigma * math.sqrt(info))
+            level_values[w].append(z)
+            scaled = z / level_null[w]
+            if best is None or abs(scaled) > abs(best.z):
+                best = _Level(scaled, score / info, w)
+        if best is not None:
+            node_levels[node] = best
+    level_z = {w: _push(state.level_z.get(w, _EMPTY), level_values[w], cfg.null_samples) for w in windows}
+    streak: dict[str, int] = {}
+    for node, lv in node_levels.items():
+        if abs(lv.z) > cfg.level_threshold:
+            before = state.level_streak.get(node, 0)
+            streak[node] = (
+                (before + 1 if before > 0 else 1) if lv.z > 0 else (before - 1 if before < 0 else -1)
+            )
 
-        links = self._update_links(t, evidence)
-        return DetectorOutput(
-            alarmed=self.alarmed,
-            biases={k: a.bias for k, a in self._alarms.items()},
-            links=links,
-            scores=scores,
-            new=tuple(new),
-            released=tuple(released),
-        )
+    # Onsets.
+    seen = set(evidence.nodes) | set(evidence.alarmed) | {k for pair in evidence.ranges for k in pair}
+    n = n_nodes if n_nodes is not None else len(seen)
+    limit = max_alarms(n) if cfg.max_alarms is None else min(cfg.max_alarms, max_alarms(n))
+    new: list[str] = []
+    candidates = []
+    for node in steps:
+        step = step_of(node)
+        if step is None or abs(step[0]) <= cfg.step_threshold:
+            continue
+        if node in alarms or node in released or node in frozen:
+            continue
+        candidates.append((abs(step[0]), node, step[1]))
+    ended: list[str] = []
+    for _, node, size in sorted(candidates, reverse=True):
+        last = memory.get(node)
+        if last is not None and abs(size + last[1]) <= 0.5 * abs(last[1]):
+            del memory[node]  # the step back of a fault whose alarm was released already
+            ended.append(node)
+            continue
+        direction = _step_direction(_before(state.previous, t - cfg.step_lag_s), links, innov, node, size, noise)
+        if direction < 0:
+            ended.append(node)  # back to no bias: a fault ending that was never alarmed
+            continue
+        if len(alarms) >= limit:
+            break
+        alarms[node] = _Alarm(size, t)
+        memory[node] = (t, size)
+        new.append(node)
+    # A common bias is a node fault only in a frame where no node is in the middle of a step: a step's
+    # first frames bend the fit of everyone until it is alarmed and settled.
+    quiet = (
+        not new
+        and not ended
+        and not settling
+        and not released
+        and not any(abs(s.z / step_null) > 0.5 * cfg.step_threshold for s in steps.values())
+    )
+    # The strongest level beyond the threshold is the candidate: its frames, with the others fitted without
+    # it, are kept while it stays one; after ``level_persistence`` of them, it is alarmed if one common
+    # bias explains its links over those frames (on the newest single measurements, whose noise the
+    # innovations measure, not inflated by the fault or by NLOS as the fit's residuals are).
+    apart: tuple[_Apart, ...] = ()
+    ranked = sorted(
+        (
+            (abs(lv.z), node, lv)
+            for node, lv in node_levels.items()
+            if node not in alarms and node not in frozen and abs(lv.z) > cfg.level_threshold
+        ),
+        reverse=True,
+    )
+    if quiet and ranked and len(alarms) < limit:
+        _, node, lv = ranked[0]
+        kept = tuple(f for f in state.apart if f.node == node)[-(longest - 1) :] if longest > 1 else ()
+        apart = (*kept, _fit_without(evidence, node))
+        if len(apart) >= cfg.level_persistence and abs(streak.get(node, 0)) >= cfg.level_persistence:
+            degree_now = sum(1 for other in evidence.positions if other != node)
+            tolerance = max(0, min(cfg.level_trim, degree_now - 4))
+            static = _static_error(state.link_tracks, fit_sigma, node)
+            bias = _common_bias(
+                apart, node, lv.bias, noise, tolerance, static, cfg.level_share, peers_of(node)
+            )
+            if bias is not None:
+                alarms[node] = _Alarm(bias, t)
+                memory[node] = (t, bias)
+                new.append(node)
+    for node in [*new, *ended]:
+        settling[node] = _Settling(t, t + cfg.settle_s)
+    if new or released:
+        # The alarmed nodes' ranges were in the others' fits (or now join them): their windows restart.
+        levels = {}
+    # Settled nodes: their link histories restart after the change.
+    for node, s in list(settling.items()):
+        if t >= s.until:
+            links = links.restarted(links.rows_of(node), s.change)
+            del settling[node]
 
-    def _alarm(self, node: str, bias: float, t: float) -> None:
-        self._alarms[node] = _Alarm(bias=bias, weight=0.0, since=t)
-        self._steps[node] = (t, bias)
+    scores: dict[str, float] = {}
+    for node in set(steps) | set(node_levels):
+        step = steps.get(node)
+        value = abs(step.z / step_null) if step is not None else 0.0
+        level = node_levels.get(node)
+        scores[node] = max(value, abs(level.z) if level is not None else 0.0)
+    for node, alarm in alarms.items():
+        scores[node] = max(scores.get(node, 0.0), cfg.step_threshold, abs(alarm.bias) / max(fit_sigma, 1e-3))
+    link_tracks, reported = _step_links(state.link_tracks, t, evidence, cfg)
+    new_state = _State(
+        last_t=t,
+        links=links,
+        levels=levels,
+        apart=apart if levels else (),
+        level_streak=streak if levels else {},
+        alarms=alarms,
+        settling=settling,
+        memory=memory,
+        innovations=innovations,
+        step_z=step_z,
+        level_z=level_z,
+        sigmas=sigmas,
+        link_tracks=link_tracks,
+        previous=(*state.previous[-(PREVIOUS_FRAMES - 1) :], evidence),
+        marks=marks,
+    )
+    output = DetectorOutput(
+        alarmed=tuple(alarms),
+        biases={k: a.bias for k, a in alarms.items()},
+        links=reported,
+        scores=scores,
+        new=tuple(new),
+        released=tuple(released),
+    )
+    return new_state, output
 
-    def remember(self, node: str, bias: float, t: float) -> None:
-        """Note that ``node`` was judged faulty with ``bias`` at ``t`` outside this detector (e.g. by a
-        plain one-frame test), so that the step back at the end of its fault ends it instead of being
-        taken for a new one."""
-        self._steps[node] = (t, bias)
 
-    def _undoes_recent_step(self, node: str, step: float, t: float) -> bool:
-        """True when ``step`` cancels (sign opposite, at least half the size) the node's last alarmed step
-        of the past :attr:`EvidenceConfig.step_memory_s`; that memory is then cleared."""
-        undone = self._undone.get(node)
-        if undone is not None and t - undone[0] <= UNDO_SPREAD_S and undone[1] * step > 0:
-            return True  # the same step back, spread over the next frame (ranges average two directions)
-        last = self._steps.get(node)
-        if last is None or t - last[0] > self.config.step_memory_s:
-            return False
-        if step * last[1] < 0 and abs(step) > 0.5 * abs(last[1]):
-            del self._steps[node]
-            self._undone[node] = (t, step)
-            # The link histories hold the fault (and, for a fault that grew slowly, its slope): predicted
-            # from them, the ranges after the step back would look like a second step.
-            self._forget_ranges(node)
-            return True
-        return False
+def _static_error(
+    tracks: Mapping[tuple[str, str], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]],
+    sigma: float,
+    apart: str,
+) -> float:
+    """The links' static error (metres): the robust spread of their mean residuals over their recent frames,
+    less what white noise of ``sigma`` leaves in such a mean (0 where links hold no error of their own);
+    the links of node ``apart`` (the one judged) left out."""
+    means = [
+        sum(values) / len(values)
+        for key, (_, values, _) in tracks.items()
+        if len(values) >= 8 and apart not in key
+    ]
+    if len(means) < 6:
+        return 0.0
+    spread = 1.4826 * float(np.median(np.abs(np.array(means))))
+    length = min(
+        len(values) for key, (_, values, _) in tracks.items() if len(values) >= 8 and apart not in key
+    )
+    return math.sqrt(max(0.0, spread**2 - sigma**2 / length))
 
-    def _release(self, node: str) -> None:
-        del self._alarms[node]
-        self._history.pop(node, None)
-        self._settling.pop(node, None)
-        self._forget_ranges(node)
 
-    def _forget_ranges(self, node: str) -> None:
-        """Restart the range histories of a node's links (a step inside a history would fake another)."""
-        if any(node in key for key in self._ranges):
-            self._ranges = {key: track for key, track in self._ranges.items() if node not in key}
+def _marked_links(
+    marks: Mapping[tuple[str, str], tuple[float, float]],
+    links: _Links,
+    innov: _Innovations,
+    steps: Mapping[str, _Step],
+    noise: float,
+    t: float,
+    cfg: EvidenceConfig,
+) -> dict[tuple[str, str], tuple[float, float]]:
+    """Links in NLOS, seen link by link: a link that steps up on its own (beyond
+    :attr:`EvidenceConfig.link_step` noise units, neither end stepping with its other links) is marked with
+    its step, until it steps back by about as much, or :attr:`EvidenceConfig.nlos_memory_s` has passed. A
+    node fault steps all of a node's links together; NLOS comes and goes link by link."""
+    out = {key: mark for key, mark in marks.items() if t - mark[0] <= cfg.nlos_memory_s}
+    shared = {
+        node for node, s in steps.items() if abs(s.z) > cfg.step_threshold and s.spread <= cfg.step_spread
+    }
+    for row, value, factor in zip(
+        innov.rows.tolist(), innov.innovation.tolist(), innov.factor.tolist(), strict=True
+    ):
+        key = links.keys[row]
+        if key[0] in shared or key[1] in shared:
+            continue
+        z = value / (noise * math.sqrt(factor))
+        mark = out.get(key)
+        if z > cfg.link_step and mark is None:
+            out[key] = (t, value)
+        elif mark is not None and z < -cfg.link_step and abs(value + mark[1]) < 0.5 * mark[1]:
+            del out[key]
+    return out
 
-    def _jumps(self, t: float, evidence: FrameEvidence, frozen: set[str]) -> dict[str, tuple[float, float]]:
-        """Per node: z and size of the median step of its links' ranges against their predictions.
 
-        The result and the new range histories are a function of the histories, ``t``, the frame and
-        ``frozen``: detectors given the same frame object with equal histories share them through the
-        frame's memo (the histories are values; the memo key holds them)."""
-        cfg = self.config
-        key = (
-            "jumps",
-            cfg.jump_history,
-            cfg.jump_lag,
-            cfg.jump_min_history,
-            cfg.max_gap_s,
-            t,
-            frozenset(frozen),
-            tuple(self._ranges.items()),
-        )
-        found = evidence.memo.get(key)
-        if found is None:
-            found = _remember(evidence.memo, key, self._step_ranges(t, evidence, frozen))
-        self._ranges = found[0]
-        return found[1]
+def _link_llr(values: Sequence[float], info: Sequence[float], windows: Sequence[int], scale: float) -> float:
+    """The strongest windowed LLR of a bias on one link: ``(sum r)^2 / max(sum p, 1e-9) / scale`` over the
+    window lengths that fit, the sums running from the newest frame back."""
+    r_sums = list(accumulate(reversed(values)))
+    p_sums = list(accumulate(reversed(info)))
+    llr = 0.0
+    for w in windows:
+        if w > len(r_sums):
+            break
+        llr = max(llr, r_sums[w - 1] ** 2 / max(p_sums[w - 1], 1e-9) / scale)
+    return llr
 
-    def _step_ranges(
-        self, t: float, evidence: FrameEvidence, frozen: set[str]
-    ) -> tuple[dict[tuple[str, str], _Track], dict[str, tuple[float, float]]]:
-        """The range histories after this frame, and :meth:`_jumps`' result."""
-        cfg = self.config
-        keep = cfg.jump_history + cfg.jump_lag
-        state = dict(self._ranges)
-        max_gap, lag, min_history = cfg.max_gap_s, cfg.jump_lag, cfg.jump_min_history
-        # Links whose past ranges were taken in the same frames share the time part of their line fits. Their
-        # time tuples are shared objects (each new one made once per old one), so links are grouped by the
-        # identity of their times first, and the groups merged by value after.
-        by_identity: dict[tuple[int, int], tuple[tuple[float, ...], list[int]]] = {}
-        extended: dict[int, tuple[float, ...]] = {}
-        fitted: list[tuple[tuple[str, str], float, tuple[float, ...]]] = []
-        for key, value in evidence.ranges.items():
-            track = state.get(key, _NO_TRACK)
-            times = track.times
-            if times and t - times[-1] > max_gap:
-                track = _NO_TRACK
-                times = track.times
-            held = bool(frozen) and (key[0] in frozen or key[1] in frozen)
-            count = len(times) if held else max(0, len(times) + 1 - lag)
-            if count >= min_history:
-                group = by_identity.get((id(times), count))
-                if group is None:
-                    group = by_identity[id(times), count] = (times[:count], [])
-                group[1].append(len(fitted))
-                fitted.append((key, value, track.values[:count]))
-            if not held:
-                new_times = extended.get(id(times))
-                if new_times is None:
-                    new_times = extended[id(times)] = (*times, t)[-keep:]
-                track = _Track(new_times, (*track.values, value)[-keep:])
+
+def _step_links(
+    tracks: Mapping[tuple[str, str], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]],
+    t: float,
+    evidence: FrameEvidence,
+    cfg: EvidenceConfig,
+) -> tuple[dict, tuple[tuple[str, str], ...]]:
+    """The link tracks after this frame, and the links whose windowed evidence exceeds the threshold."""
+    longest = cfg.link_windows[-1]
+    state = {}
+    for key, track in tracks.items():
+        if key not in evidence.links and track[0] and t - track[0][-1] <= cfg.max_gap_s:
             state[key] = track
-        groups: dict[tuple[float, ...], list[int]] = {}
-        for past_t, members in by_identity.values():
-            merged = groups.setdefault(past_t, [])
-            if merged:
-                merged.extend(members)
-                merged.sort()
-            else:
-                merged.extend(members)
-        if not fitted:
-            return state, {}
-        innovations = [0.0] * len(fitted)
-        variances = [0.0] * len(fitted)
-        sigma = evidence.sigma
-        for past_t, members in groups.items():
-            innovation, variance = _line_innovations(
-                t, past_t, [fitted[i][2] for i in members], [fitted[i][1] for i in members], sigma
-            )
-            for i, v in zip(members, innovation, strict=True):
-                innovations[i] = v
-                variances[i] = variance
-        per_node: dict[str, list[int]] = {}
-        for i, (key, _, _) in enumerate(fitted):
-            for node in key:
-                per_node.setdefault(node, []).append(i)
-        out = {}
-        for node, members in per_node.items():
-            if len(members) < 4:
-                continue
-            scale = 1.2533 * math.sqrt(sum(variances[i] for i in members) / len(members) / len(members))
-            step = statistics.median(innovations[i] for i in members)
-            out[node] = (step / scale, step)
-        return state, out
-
-    def _windows(self, frames: Sequence[NodeEvidence]) -> list[tuple[np.ndarray, np.ndarray]]:
-        """``(score, info)`` of a node's evidence, oldest first, summed over each window length that fits."""
-        lengths = [w for w in self.config.windows if w <= len(frames)]
-        if not lengths:
-            return []
-        longest = frames[-lengths[-1] :]
-        peers = longest[-1].peers
-        if all(ev.peers == peers for ev in longest):
-            # the same links throughout (the usual case): running sums from the newest frame back
-            score = np.cumsum(np.array([ev.residuals for ev in reversed(longest)]), axis=0)
-            info = np.cumsum(np.array([ev.projection for ev in reversed(longest)]), axis=0)
-            return [(score[w - 1], info[w - 1]) for w in lengths]
-        # Links came or went: running sums over the union of the longest window's links, each window
-        # then keeping the links it saw.
-        names = sorted({p for ev in longest for p in ev.peers})
-        index = {p: i for i, p in enumerate(names)}
-        m = len(names)
-        score = np.zeros((len(longest), m))
-        info = np.zeros((len(longest), m, m))
-        seen = np.zeros((len(longest), m), bool)
-        for f, ev in enumerate(reversed(longest)):
-            ix = np.array([index[p] for p in ev.peers], dtype=int)
-            score[f, ix] = ev.residuals
-            info[f, ix[:, None], ix[None, :]] = ev.projection
-            seen[f, ix] = True
-        score, info, seen = np.cumsum(score, 0), np.cumsum(info, 0), np.logical_or.accumulate(seen, 0)
-        out = []
-        for w in lengths:
-            keep = np.flatnonzero(seen[w - 1])
-            out.append((score[w - 1, keep], info[w - 1][np.ix_(keep, keep)]))
-        return out
-
-    def _windows_of(
-        self, histories: Iterable[Sequence[NodeEvidence]]
-    ) -> list[list[tuple[np.ndarray, np.ndarray]]]:
-        """:meth:`_windows` of several nodes' histories; those that kept the same links throughout their
-        longest window are summed together, one array operation per frame for all of them (the sums of
-        each window run from the newest frame back, in the floats of :meth:`_windows`)."""
-        histories = list(histories)
-        out: list[list[tuple[np.ndarray, np.ndarray]] | None] = [None] * len(histories)
-        groups: dict[tuple[int, int], list[int]] = {}
-        windows = self.config.windows
-        for i, frames in enumerate(histories):
-            lengths = [w for w in windows if w <= len(frames)]
-            if not lengths:
-                out[i] = []
-                continue
-            longest = frames[-lengths[-1] :]
-            peers = longest[-1].peers
-            if all(ev.peers == peers for ev in longest):
-                groups.setdefault((lengths[-1], len(peers)), []).append(i)
-            else:
-                out[i] = self._windows(frames)
-        for (span, _), members in groups.items():
-            lengths = [w for w in windows if w <= span]
-            # (frames back from the newest, node, ...) stacks, running sums over the first axis
-            residuals = np.array([[histories[i][-1 - f].residuals for i in members] for f in range(span)])
-            projections = np.array([[histories[i][-1 - f].projection for i in members] for f in range(span)])
-            score, info = residuals[0], projections[0]
-            sums = {}
-            for f in range(span):
-                if f:
-                    score, info = score + residuals[f], info + projections[f]
-                if f + 1 in lengths:
-                    sums[f + 1] = (score, info)
-            for g, i in enumerate(members):
-                out[i] = [(sums[w][0][g], sums[w][1][g]) for w in lengths]
-        return out  # type: ignore[return-value]
-
-    def _node_llrs(
-        self, histories: dict[str, deque], evidence: FrameEvidence
-    ) -> dict[str, tuple[float, float]]:
-        """Per node: the strongest windowed node-over-links LLR of its history, and its bias; the windows of
-        all nodes not found in the frame's memo are tested in one batch per link count."""
-        memo = evidence.memo
-        best: dict[str, tuple[float, float]] = {}
-        missing: dict[str, tuple[tuple, tuple[NodeEvidence, ...]]] = {}
-        for node, hist in histories.items():
-            frames = tuple(map(itemgetter(1), hist))
-            # The key names the evidence objects by identity; the memo holds them, so their ids stay theirs.
-            key = ("node_llr", self.config.windows, self.config.link_tolerance, tuple(map(id, frames)))
-            found = memo.get(key)
-            if found is not None:
-                best[node] = found[1]
-            else:
-                missing[node] = (key, frames)
-        if not missing:
-            return best
-        windows = self._windows_of(frames for _, frames in missing.values())
-        items = [
-            (node, *window)
-            for node, node_windows in zip(missing, windows, strict=True)
-            for window in node_windows
-        ]
-        by_size: dict[int, list[int]] = {}
-        for i, (_, score, _) in enumerate(items):
-            by_size.setdefault(len(score), []).append(i)
-        llrs = np.zeros(len(items))
-        biases = np.zeros(len(items))
-        for members in by_size.values():
-            llr, bias, _, _ = _node_link_llr(
-                np.array([items[i][1] for i in members]),
-                np.array([items[i][2] for i in members]),
-                evidence.sigma,
-                self.config.link_tolerance,
-            )
-            llrs[members], biases[members] = llr, bias
-        found = {node: (0.0, 0.0) for node in missing}
-        for i, (node, _, _) in enumerate(items):  # windows in increasing length: the first maximum wins
-            if llrs[i] > found[node][0]:
-                found[node] = (float(llrs[i]), float(biases[i]))
-        for node, (key, frames) in missing.items():
-            _remember(memo, key, (frames, found[node]))
-            best[node] = found[node]
-        return best
-
-    def _update_links(self, t: float, evidence: FrameEvidence) -> tuple[tuple[str, str], ...]:
-        """Add the frame's link evidence to the link histories; the links whose windowed evidence exceeds
-        the link threshold. Shared through the frame's memo as :meth:`_jumps`."""
-        cfg = self.config
-        key = ("links", cfg.windows, cfg.max_gap_s, cfg.link_threshold, t, tuple(self._links.items()))
-        found = evidence.memo.get(key)
-        if found is None:
-            found = _remember(evidence.memo, key, self._step_links(t, evidence))
-        self._links = found[0]
-        return found[1]
-
-    def _step_links(
-        self, t: float, evidence: FrameEvidence
-    ) -> tuple[dict[tuple[str, str], _Track], tuple[tuple[str, str], ...]]:
-        """The link histories after this frame, and :meth:`_update_links`' result."""
-        cfg = self.config
-        longest = max(cfg.windows)
-        state = dict(self._links)
-        max_gap = cfg.max_gap_s
-        extended: dict[int, tuple[float, ...]] = {}  # new time tuples, shared as in :meth:`_step_ranges`
-        for key, (r, p) in evidence.links.items():
-            track = state.get(key, _NO_TRACK)
-            times = track.times
-            if times and t - times[-1] > max_gap:
-                track = _NO_TRACK
-                times = track.times
-            new_times = extended.get(id(times))
-            if new_times is None:
-                new_times = extended[id(times)] = (*times, t)[-longest:]
-            state[key] = _Track(new_times, (*track.values, r)[-longest:], (*track.info, p)[-longest:])
-        scale = 2.0 * evidence.sigma**2
-        by_length: dict[int, list[tuple[str, str]]] = {}
-        for key in list(state):
-            track = state[key]
-            if key not in evidence.links:
-                if not track.times or t - track.times[-1] > cfg.max_gap_s:
-                    del state[key]
-                continue
-            by_length.setdefault(len(track.values), []).append(key)
-        reported = []
-        threshold = cfg.link_threshold
-        for count, keys in by_length.items():
-            lengths = [w for w in cfg.windows if w <= count]
-            if not lengths:
-                continue
-            # Running sums from the newest frame back over all links of this history length at once: the
-            # floats of :func:`_link_llr`'s sums; its squares (Python's power) may differ from r * r in the
-            # last bit, so a link whose windowed evidence is within 1e-9 of the threshold is decided by it.
-            size = len(keys) * count
-            values = np.fromiter(chain.from_iterable(state[key].values for key in keys), float, size)
-            info = np.fromiter(chain.from_iterable(state[key].info for key in keys), float, size)
-            values, info = values.reshape(len(keys), count), info.reshape(len(keys), count)
-            r_sum, p_sum = values[:, -1], info[:, -1]
-            llr = np.zeros(len(keys))
-            for w in range(1, lengths[-1] + 1):
-                if w > 1:
-                    r_sum, p_sum = r_sum + values[:, -w], p_sum + info[:, -w]
-                if w in lengths:
-                    llr = np.fmax(llr, r_sum * r_sum / np.where(p_sum < 1e-9, 1e-9, p_sum) / scale)
-            near = np.abs(llr - threshold) <= 1e-9 * threshold
-            for i in np.flatnonzero((llr > threshold) | near).tolist():
-                if not near[i] or _link_llr(state[keys[i]], cfg.windows, scale) > threshold:
-                    reported.append(keys[i])
-        return state, tuple(sorted(reported))
+    scale = 2.0 * evidence.sigma**2
+    reported = []
+    for key, (r, p) in evidence.links.items():
+        times, values, info = tracks.get(key, ((), (), ()))
+        if times and t - times[-1] > cfg.max_gap_s:
+            times, values, info = (), (), ()
+        track = ((*times, t)[-longest:], (*values, r)[-longest:], (*info, p)[-longest:])
+        state[key] = track
+        if _link_llr(track[1], track[2], cfg.link_windows, scale) > cfg.link_threshold:
+            reported.append(key)
+    return state, tuple(sorted(reported))
