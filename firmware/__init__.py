@@ -15,7 +15,7 @@ from firmware.faults import (
     SilentNode,
     fault_labels,
 )
-from firmware.radio import RadioConfig, RadioConfigError, RadioError, SimulatedRadio
+from firmware.radio import NlosBias, NlosModel, RadioConfig, RadioConfigError, RadioError, SimulatedRadio
 from firmware.twr import (
     COUNTER_BITS,
     METRES_PER_TICK,
@@ -45,6 +45,8 @@ __all__ = [
     "FirmwareError",
     "GarbageOutput",
     "LinkFault",
+    "NlosBias",
+    "NlosModel",
     "NodeClock",
     "RadioConfig",
     "RadioConfigError",

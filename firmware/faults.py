@@ -32,7 +32,9 @@ class ReplyTimingMode(Enum):
     CONSTANT = "constant"
     """The full bias for the whole window."""
     DRIFTING = "drifting"
-    """The bias ramps linearly from zero at ``start_s`` to ``bias_m`` at ``start_s + ramp_s``, then holds."""
+    """The bias ramps linearly from zero at ``start_s`` to ``bias_m`` at ``start_s + ramp_s``, then holds:
+    a rate of ``|bias_m| / ramp_s`` metres per second (:meth:`ReplyTimingFault.ramping` builds one from a
+    rate)."""
     INTERMITTENT = "intermittent"
     """The window is cut into slots of ``period_s``; each slot is on (full bias) with probability
     ``duty_cycle``, decided by a seeded hash of the slot index, and off (no bias) otherwise."""
@@ -119,6 +121,32 @@ class ReplyTimingFault:
     def from_error_s(cls, node: str, error_s: float, **kwargs: object) -> ReplyTimingFault:
         """The fault whose reply time is misreported by ``error_s`` seconds (positive: reads short)."""
         return cls(node=node, bias_m=error_s * SPEED_OF_LIGHT / 2.0, **kwargs)  # type: ignore[arg-type]
+
+    @classmethod
+    def ramping(cls, node: str, rate_m_s: float, bias_m: float, **kwargs: object) -> ReplyTimingFault:
+        """A ``DRIFTING`` fault whose bias grows by ``rate_m_s`` metres per second (in the direction of
+        ``bias_m``) from ``start_s`` until it reaches ``bias_m``: ``ramp_s = |bias_m| / rate_m_s``. A window
+        shorter than that ends the ramp early, at ``rate_m_s * (end_s - start_s)``.
+
+        Raises:
+            FaultConfigError: a rate that is not positive and finite, or a zero bias.
+        """
+        if not (math.isfinite(rate_m_s) and rate_m_s > 0):
+            raise FaultConfigError(f"ReplyTimingFault.ramping needs a positive finite rate, got {rate_m_s}")
+        if not (math.isfinite(bias_m) and bias_m != 0):
+            raise FaultConfigError(f"ReplyTimingFault.ramping needs a non-zero finite bias, got {bias_m}")
+        return cls(
+            node=node,
+            bias_m=bias_m,
+            mode=ReplyTimingMode.DRIFTING,
+            ramp_s=abs(bias_m) / rate_m_s,
+            **kwargs,  # type: ignore[arg-type]
+        )
+
+    @property
+    def ramp_rate_m_s(self) -> float | None:
+        """``DRIFTING``: how fast the bias grows, metres per second (``|bias_m| / ramp_s``); else None."""
+        return abs(self.bias_m) / self.ramp_s if self.mode is ReplyTimingMode.DRIFTING else None
 
     @property
     def error_s(self) -> float:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from enum import Enum, unique
 
 import numpy as np
 from numpy.typing import NDArray
@@ -49,6 +50,47 @@ class RadioConfigError(FirmwareError, ValueError):
 
 class RadioError(FirmwareError, ValueError):
     """A radio call got bad input (e.g. a missing or non-finite position)."""
+
+
+@unique
+class NlosModel(Enum):
+    """How links go in and out of non-line-of-sight (:attr:`RadioConfig.nlos_model`)."""
+
+    MARKOV = "markov"
+    """Each eligible link on its own enters NLOS at :attr:`RadioConfig.nlos_rate_hz` and stays an
+    exponential time of mean :attr:`RadioConfig.nlos_mean_duration_s`; off while the rate is 0."""
+    EPISODES = "episodes"
+    """Each eligible link on its own alternates line-of-sight and NLOS episodes whose lengths are uniform
+    in :attr:`RadioConfig.los_dwell_s` and :attr:`RadioConfig.nlos_dwell_s`; a new bias per episode."""
+    BLOCKED = "blocked"
+    """A robot behind an obstacle: each robot of :attr:`RadioConfig.nlos_nodes` (every robot when None)
+    alternates clear and blocked periods (lengths uniform in :attr:`RadioConfig.los_dwell_s` and
+    :attr:`RadioConfig.nlos_dwell_s`); a blocked period puts a share, uniform in
+    :attr:`RadioConfig.nlos_blocked_share`, of the robot's links in NLOS together, each with a bias of its
+    own. A link between two blocked robots carries both biases."""
+
+
+@unique
+class NlosBias(Enum):
+    """Distribution of the bias of one NLOS episode (:attr:`RadioConfig.nlos_bias_distribution`)."""
+
+    GAMMA = "gamma"
+    """Gamma with mean :attr:`RadioConfig.nlos_bias_mean_m` and standard deviation
+    :attr:`RadioConfig.nlos_bias_std_m` (narrow: a similar detour every time)."""
+    EXPONENTIAL = "exponential"
+    """Exponential with mean :attr:`RadioConfig.nlos_bias_mean_m` (heavy-tailed: mostly small detours,
+    now and then a long one); the standard deviation equals the mean, ``nlos_bias_std_m`` is ignored."""
+
+
+def _check_dwell(name: str, value: tuple[float, float], *, lower: float, upper: float) -> None:
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError) as exc:
+        raise RadioConfigError(f"RadioConfig.{name} must be a pair (low, high), got {value!r}") from exc
+    if not (math.isfinite(lo) and math.isfinite(hi) and lower <= lo <= hi <= upper and hi > 0):
+        raise RadioConfigError(
+            f"RadioConfig.{name} must satisfy {lower} <= low <= high <= {upper} with high > 0, got {value!r}"
+        )
 
 
 @dataclass(frozen=True)
@@ -95,6 +137,26 @@ class RadioConfig:
     """Links eligible for NLOS: ``None`` for every link, else only links touching one of these nodes."""
     dropout_probability: float = 0.0
     """Probability that one exchange fails and yields no measurement."""
+    nlos_model: NlosModel = NlosModel.MARKOV
+    """How links go in and out of NLOS. ``EPISODES`` and ``BLOCKED`` are on whenever chosen (they ignore
+    ``nlos_rate_hz`` and ``nlos_mean_duration_s``) and draw from a random stream of their own, so the
+    noise of every exchange is the same as without NLOS."""
+    nlos_bias_distribution: NlosBias = NlosBias.GAMMA
+    """Distribution of each NLOS episode's bias, in every model."""
+    nlos_dwell_s: tuple[float, float] = (1.0, 5.0)
+    """``EPISODES`` and ``BLOCKED``: an NLOS episode (a blocked period) lasts uniformly (low, high) s."""
+    los_dwell_s: tuple[float, float] = (3.0, 10.0)
+    """``EPISODES`` and ``BLOCKED``: line of sight between episodes lasts uniformly (low, high) s."""
+    nlos_blocked_share: tuple[float, float] = (0.6, 1.0)
+    """``BLOCKED``: share of a robot's links one blocked period puts in NLOS, uniform (low, high) in
+    [0, 1] (at least one link)."""
+    range_offset_m: float = 0.0
+    """A common offset added to every range, metres (0-0.4 m for modules whose antenna delays were never
+    calibrated). Modelled as extra time of flight on every exchange, which is how an antenna delay the
+    firmware does not know acts, so it is exact and the same on every pair. It is the simple explicit knob;
+    :attr:`antenna_delays_calibrated` = False is the physical mechanism (the nominal delay in the firmware,
+    the true delays :attr:`uncalibrated_offset_m` longer on average, with a per-unit spread, so a
+    common offset of about :attr:`uncalibrated_offset_m` plus a per-pair part). The two add up."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.scheme, TwrScheme):
@@ -136,6 +198,19 @@ class RadioConfig:
             raise RadioConfigError(
                 f"RadioConfig.dropout_probability must be in [0, 1], got {self.dropout_probability}"
             )
+        if not isinstance(self.nlos_model, NlosModel):
+            raise RadioConfigError(f"RadioConfig.nlos_model must be an NlosModel, got {self.nlos_model!r}")
+        if not isinstance(self.nlos_bias_distribution, NlosBias):
+            raise RadioConfigError(
+                f"RadioConfig.nlos_bias_distribution must be an NlosBias, got {self.nlos_bias_distribution!r}"
+            )
+        _check_dwell("nlos_dwell_s", self.nlos_dwell_s, lower=0.0, upper=math.inf)
+        _check_dwell("los_dwell_s", self.los_dwell_s, lower=0.0, upper=math.inf)
+        _check_dwell("nlos_blocked_share", self.nlos_blocked_share, lower=0.0, upper=1.0)
+        for name in ("nlos_dwell_s", "los_dwell_s", "nlos_blocked_share"):
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
+        if not math.isfinite(self.range_offset_m):
+            raise RadioConfigError(f"RadioConfig.range_offset_m must be finite, got {self.range_offset_m}")
         if self.nlos_nodes is not None:
             if isinstance(self.nlos_nodes, str):
                 raise RadioConfigError(
@@ -167,6 +242,12 @@ class RadioConfig:
         """Mean excess of each physical path delay over the nominal one, ticks."""
         return self.uncalibrated_offset_m / (2.0 * METRES_PER_TICK)
 
+    @property
+    def nlos_share(self) -> float:
+        """``EPISODES`` and ``BLOCKED``: long-run share of time in NLOS (mean dwell over mean cycle)."""
+        nlos = sum(self.nlos_dwell_s) / 2.0
+        return nlos / (nlos + sum(self.los_dwell_s) / 2.0)
+
 
 @dataclass
 class _NlosState:
@@ -176,6 +257,22 @@ class _NlosState:
     active: NDArray[np.bool_]
     bias_m: NDArray[np.float64]
     last_t: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
+    until: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
+    """``EPISODES``: end of each pair's current episode (NaN before its first measurement)."""
+
+
+@dataclass
+class _BlockedState:
+    """``BLOCKED`` model: per-robot blocked periods and the biases they put on the robot's links."""
+
+    nodes: NDArray[np.int64]
+    """Indices of the robots that can be blocked."""
+    on: NDArray[np.bool_]
+    """(N,) robot blocked now."""
+    until: NDArray[np.float64]
+    """(N,) end of each robot's current period (NaN before the first measurement)."""
+    bias_m: NDArray[np.float64]
+    """(N, P) bias each blocked robot adds to each pair (0 off its NLOS links)."""
 
 
 class SimulatedRadio:
@@ -241,17 +338,28 @@ class SimulatedRadio:
         self._pair_index = np.full((n, n), -1, dtype=np.int64)
         self._pair_index[iu, ju] = np.arange(iu.size)
         self._pair_index[ju, iu] = np.arange(iu.size)
+        marked = np.ones(n, dtype=bool)
         if cfg.nlos_nodes is None:
             eligible = np.ones(iu.size, dtype=bool)
         else:
             marked = np.zeros(n, dtype=bool)
             marked[[self._index[x] for x in cfg.nlos_nodes]] = True
             eligible = marked[iu] | marked[ju]
+        enabled = cfg.nlos_rate_hz > 0 if cfg.nlos_model is NlosModel.MARKOV else True
         self._nlos = _NlosState(
-            eligible=eligible & (cfg.nlos_rate_hz > 0),
+            eligible=eligible & enabled,
             active=np.zeros(iu.size, dtype=bool),
             bias_m=np.zeros(iu.size),
             last_t=np.full(iu.size, np.nan),
+            until=np.full(iu.size, np.nan),
+        )
+        # The episode models draw from a stream of their own: the noise stays that of a radio without NLOS.
+        self._nlos_rng = np.random.default_rng(np.random.SeedSequence([int(seed), 1]))
+        self._blocked = _BlockedState(
+            nodes=np.flatnonzero(marked).astype(np.int64),
+            on=np.zeros(n, dtype=bool),
+            until=np.full(n, np.nan),
+            bias_m=np.zeros((n, iu.size)),
         )
         self._round_index = 0
 
@@ -409,6 +517,11 @@ class SimulatedRadio:
 
     def _update_nlos(self, times: NDArray[np.float64], pair: NDArray[np.int64]) -> NDArray[np.float64]:
         """Advance the NLOS chain of each pair to its measurement time; returns ``(M,)`` biases, metres."""
+        model = self._config.nlos_model
+        if model is NlosModel.EPISODES:
+            return self._update_nlos_episodes(times, pair)
+        if model is NlosModel.BLOCKED:
+            return self._update_nlos_blocked(times, pair)
         cfg, st = self._config, self._nlos
         eligible = st.eligible[pair]
         if not eligible.any():
@@ -433,13 +546,105 @@ class SimulatedRadio:
         st.last_t[pair] = times
         return st.bias_m[pair]
 
-    def _draw_nlos_bias(self, size: int) -> NDArray[np.float64]:
+    def _draw_nlos_bias(self, size: int, rng: np.random.Generator | None = None) -> NDArray[np.float64]:
         cfg = self._config
+        rng = self._rng if rng is None else rng
         mean, std = cfg.nlos_bias_mean_m, cfg.nlos_bias_std_m
+        if cfg.nlos_bias_distribution is NlosBias.EXPONENTIAL:
+            return rng.exponential(mean, size) if mean > 0.0 else np.zeros(size)
         if mean == 0.0 or std == 0.0:
             return np.full(size, mean)
         shape = (mean / std) ** 2
-        return self._rng.gamma(shape, std * std / mean, size)
+        return rng.gamma(shape, std * std / mean, size)
+
+    def _dwell(self, nlos: NDArray[np.bool_]) -> NDArray[np.float64]:
+        """Length of a new episode, seconds: NLOS where ``nlos``, line of sight elsewhere."""
+        cfg, rng = self._config, self._nlos_rng
+        on = rng.uniform(*cfg.nlos_dwell_s, nlos.size)
+        off = rng.uniform(*cfg.los_dwell_s, nlos.size)
+        return np.maximum(np.where(nlos, on, off), 1e-9)
+
+    def _update_nlos_episodes(
+        self, times: NDArray[np.float64], pair: NDArray[np.int64]
+    ) -> NDArray[np.float64]:
+        """``EPISODES``: advance each measured pair through its episodes up to its measurement time."""
+        st, rng = self._nlos, self._nlos_rng
+        out = np.zeros(times.size)
+        eligible = st.eligible[pair]
+        if not eligible.any():
+            return out
+        if np.unique(pair).size != pair.size:  # the same link twice in one call: one at a time, in order
+            for k in range(pair.size):
+                out[k] = self._update_nlos_episodes(times[k : k + 1], pair[k : k + 1])[0]
+            return out
+        sel, t = pair[eligible], times[eligible]
+        first = np.isnan(st.until[sel])
+        if first.any():
+            start = sel[first]
+            on = rng.random(start.size) < self._config.nlos_share
+            st.active[start] = on
+            st.bias_m[start] = np.where(on, self._draw_nlos_bias(start.size, rng), 0.0)
+            st.until[start] = t[first] + rng.random(start.size) * self._dwell(on)
+        due = t >= st.until[sel]
+        while due.any():
+            switch = sel[due]
+            on = ~st.active[switch]
+            st.active[switch] = on
+            st.bias_m[switch] = np.where(on, self._draw_nlos_bias(switch.size, rng), 0.0)
+            st.until[switch] = st.until[switch] + self._dwell(on)
+            due = t >= st.until[sel]
+        st.last_t[sel] = t
+        out[eligible] = st.bias_m[sel]
+        return out
+
+    def _block(self, node: int) -> None:
+        """Start a blocked period of robot ``node``: a share of its links NLOS, each with its own bias."""
+        cfg, bs, rng = self._config, self._blocked, self._nlos_rng
+        n = len(self._ids)
+        links = self._pair_index[node, np.arange(n) != node]
+        count = max(1, round(rng.uniform(*cfg.nlos_blocked_share) * links.size))
+        chosen = rng.choice(links, size=count, replace=False)
+        bs.bias_m[node] = 0.0
+        bs.bias_m[node, chosen] = self._draw_nlos_bias(count, rng)
+
+    def _update_nlos_blocked(
+        self, times: NDArray[np.float64], pair: NDArray[np.int64]
+    ) -> NDArray[np.float64]:
+        """``BLOCKED``: advance every robot's blocked periods through the call's times, in time order."""
+        st, bs, rng = self._nlos, self._blocked, self._nlos_rng
+        out = np.zeros(times.size)
+        nodes = bs.nodes
+        if nodes.size == 0 or times.size == 0:
+            return out
+        if np.isnan(bs.until[nodes[0]]):
+            t0 = float(times.min())
+            on = rng.random(nodes.size) < self._config.nlos_share
+            for node in nodes[on].tolist():
+                self._block(node)
+            bs.on[nodes] = on
+            bs.until[nodes] = t0 + rng.random(nodes.size) * self._dwell(on)
+        pair_bias = bs.bias_m[bs.on].sum(axis=0)
+        pending = np.ones(times.size, dtype=bool)
+        while True:
+            k = int(np.argmin(bs.until[nodes]))
+            node, switch_t = int(nodes[k]), float(bs.until[nodes[k]])
+            now = pending & (times < switch_t)
+            out[now] = pair_bias[pair[now]]
+            pending &= ~now
+            if not pending.any():
+                break
+            blocked = not bs.on[node]
+            bs.on[node] = blocked
+            if blocked:
+                self._block(node)
+            else:
+                bs.bias_m[node] = 0.0
+            bs.until[node] = switch_t + float(self._dwell(np.array([blocked]))[0])
+            pair_bias = bs.bias_m[bs.on].sum(axis=0)
+        st.active[pair] = out > 0.0
+        st.bias_m[pair] = out
+        st.last_t[pair] = times
+        return out
 
     def _exchange(
         self,
@@ -454,6 +659,8 @@ class SimulatedRadio:
         m = times.size
 
         extra_m = self._update_nlos(times, pair)
+        if cfg.range_offset_m:
+            extra_m = extra_m + cfg.range_offset_m
         for p, lf in self._link_faults:
             sel = pair == p
             if sel.any():

@@ -40,7 +40,7 @@ Writing a scenario of your own: build a :class:`Scenario` (or derive one from a 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum, unique
 from typing import NamedTuple
@@ -58,7 +58,7 @@ from firmware.faults import (
 )
 from firmware.radio import RadioConfig, SimulatedRadio
 from protocol.types import is_valid_node_id
-from sim_harness.world import World, WorldConfig
+from sim_harness.world import World, WorldConfig, hull_depth
 
 __all__ = [
     "NLOS_NODE",
@@ -68,6 +68,7 @@ __all__ = [
     "BuiltScenario",
     "FaultKind",
     "FaultPlan",
+    "Placement",
     "Scenario",
     "ScenarioError",
     "SeedStream",
@@ -109,6 +110,42 @@ class FaultKind(Enum):
     """Nodes: a :class:`firmware.faults.ReplyTimingFault` on each chosen node (biases all its links)."""
     LINK = "link"
     """Links: a :class:`firmware.faults.LinkFault` on each chosen pair (biases that link only)."""
+
+
+@unique
+class Placement(Enum):
+    """Where a :class:`FaultPlan` node fault's node stands at the onset of its episode, relative to the
+    convex hull of the whole swarm's true positions then (:func:`sim_harness.world.hull_depth`)."""
+
+    ANY = "any"
+    """Any candidate."""
+    HULL = "hull"
+    """A candidate on the hull (a node at the edge of the swarm, which can absorb much of a bias by
+    appearing farther out); if none is, the candidate nearest to it."""
+    INSIDE = "inside"
+    """A candidate strictly inside the hull; if none is, the deepest candidate."""
+
+    def choices(
+        self, pool: Sequence[str], ids: Sequence[str], positions: np.ndarray, count: int
+    ) -> tuple[str, ...]:
+        """The candidates of ``pool`` this placement allows, in pool order (at least ``count`` of them,
+        the nearest to the wanted side when too few are on it); ``positions`` (N, 2) are those of ``ids``."""
+        if self is Placement.ANY:
+            return tuple(pool)
+        depth = hull_depth(positions)
+        index = {node: k for k, node in enumerate(ids)}
+        d = {node: float(depth[index[node]]) for node in pool}
+        on_hull = {node: d[node] <= _HULL_TOLERANCE_M for node in pool}
+        wanted = [n for n in pool if on_hull[n] == (self is Placement.HULL)]
+        if len(wanted) >= count:
+            return tuple(wanted)
+        ranked = sorted(pool, key=lambda n: d[n] if self is Placement.HULL else -d[n])
+        keep = set(ranked[:count])
+        return tuple(n for n in pool if n in keep)
+
+
+_HULL_TOLERANCE_M = 1e-6
+"""A node within this distance of the hull's boundary is on the hull."""
 
 
 @unique
@@ -178,6 +215,16 @@ class FaultPlan:
     """Nodes never chosen (e.g. a node that has another fault of its own)."""
     start_s: float = 0.0
     """Time the first (nominal) episode starts, seconds."""
+    starts_faulty: bool = False
+    """True: the first fault episode starts at :attr:`start_s` without a nominal episode before it (a
+    fault already there at the first frame); later episodes alternate as usual."""
+    ramp_rate_m_s: tuple[float, float] | None = None
+    """``NODE`` with ``DRIFTING`` only: each fault's ramp rate is drawn uniformly from (low, high) m/s and
+    its ramp lasts ``|bias| / rate`` (:meth:`firmware.faults.ReplyTimingFault.ramping`); None: every ramp
+    lasts :attr:`ramp_s`."""
+    placement: Placement = Placement.ANY
+    """``NODE`` only: where each faulty node stands at the onset of its episode (:class:`Placement`),
+    judged from the true positions; needs the positions (:meth:`generate`)."""
 
     def __post_init__(self) -> None:
         owner = type(self).__name__
@@ -205,6 +252,15 @@ class FaultPlan:
             raise ScenarioError(f"{owner}.duty_cycle must be in [0, 1], got {self.duty_cycle!r}")
         if not (math.isfinite(self.start_s) and self.start_s >= 0):
             raise ScenarioError(f"{owner}.start_s must be finite and >= 0, got {self.start_s!r}")
+        if not isinstance(self.starts_faulty, bool):
+            raise ScenarioError(f"{owner}.starts_faulty must be a bool, got {self.starts_faulty!r}")
+        if self.ramp_rate_m_s is not None:
+            _check_interval(owner, "ramp_rate_m_s", self.ramp_rate_m_s, lower=0.0)
+            if not float(self.ramp_rate_m_s[0]) > 0:
+                raise ScenarioError(f"{owner}.ramp_rate_m_s must be positive, got {self.ramp_rate_m_s!r}")
+            object.__setattr__(self, "ramp_rate_m_s", tuple(float(v) for v in self.ramp_rate_m_s))
+        if not isinstance(self.placement, Placement):
+            raise ScenarioError(f"{owner}.placement must be a Placement, got {self.placement!r}")
         for name in ("candidates", "exclude"):
             value = getattr(self, name)
             if value is None:
@@ -245,8 +301,12 @@ class FaultPlan:
         """The ``[start, end)`` windows of the fault episodes within ``[0, duration_s)``, in time order."""
         windows: list[tuple[float, float]] = []
         t = self.start_s
+        first = self.starts_faulty
         while t < duration_s:
-            t += rng.uniform(*self.nominal_s)
+            if first:
+                first = False
+            else:
+                t += rng.uniform(*self.nominal_s)
             length = rng.uniform(*self.fault_s)
             end = min(t + length, duration_s)
             if t < end:
@@ -255,14 +315,24 @@ class FaultPlan:
         return windows
 
     def generate(
-        self, ids: Sequence[str], static_ids: Sequence[str], duration_s: float, seed: int
+        self,
+        ids: Sequence[str],
+        static_ids: Sequence[str],
+        duration_s: float,
+        seed: int,
+        positions: Callable[[float], np.ndarray] | None = None,
     ) -> tuple[Fault, ...]:
         """The faults of every episode for a run of ``duration_s`` seconds, reproducibly from ``seed``.
+
+        ``positions(t)`` gives the (N, 2) true positions of ``ids`` at time ``t``; it is needed for a
+        :attr:`placement` other than ``ANY``.
 
         Raises:
             ScenarioError: the plan cannot be realised for these nodes.
         """
         pool = self.choices(ids, static_ids)
+        if self.placement is not Placement.ANY and self.kind is FaultKind.NODE and positions is None:
+            raise ScenarioError(f"FaultPlan with placement {self.placement.value!r} needs the positions")
         rng = np.random.default_rng(seed)
         faults: list[Fault] = []
         for start, end in self.episodes(duration_s, rng):
@@ -275,17 +345,27 @@ class FaultPlan:
                 signs = np.where(rng.random(self.n_faulty) < 0.5, -1.0, 1.0)
             biases = [float(b) for b in magnitudes * signs]
             if self.kind is FaultKind.NODE:
-                nodes = rng.choice(len(pool), size=self.n_faulty, replace=False)
+                placed = pool
+                if self.placement is not Placement.ANY:
+                    assert positions is not None
+                    placed = self.placement.choices(pool, ids, positions(start), self.n_faulty)
+                nodes = rng.choice(len(placed), size=self.n_faulty, replace=False)
                 pattern_seeds = rng.integers(0, 2**31, size=self.n_faulty)
-                for k, bias, pattern in zip(nodes.tolist(), biases, pattern_seeds.tolist(), strict=True):
+                ramps = [self.ramp_s] * self.n_faulty
+                if self.ramp_rate_m_s is not None and self.mode is ReplyTimingMode.DRIFTING:
+                    rates = rng.uniform(*self.ramp_rate_m_s, size=self.n_faulty)
+                    ramps = [max(abs(b), 1e-9) / float(r) for b, r in zip(biases, rates, strict=True)]
+                for k, bias, pattern, ramp in zip(
+                    nodes.tolist(), biases, pattern_seeds.tolist(), ramps, strict=True
+                ):
                     faults.append(
                         ReplyTimingFault(
-                            pool[k],
+                            placed[k],
                             bias,
                             mode=self.mode,
                             start_s=start,
                             end_s=end,
-                            ramp_s=self.ramp_s,
+                            ramp_s=ramp,
                             period_s=self.period_s,
                             duty_cycle=self.duty_cycle,
                             seed=int(pattern),
@@ -325,6 +405,9 @@ class Scenario:
     """Robots that never move."""
     max_speed: float = 0.3
     """Top speed of the moving robots, m/s."""
+    nlos_on_faulty: bool = False
+    """True: the links of every node with a reply-timing fault (fixed or from the plan) are eligible for
+    NLOS as well, for the whole run, on top of ``radio.nlos_nodes`` (no effect when every link is)."""
 
     def __post_init__(self) -> None:
         owner = f"Scenario {self.name!r}"
@@ -342,6 +425,8 @@ class Scenario:
             raise ScenarioError(f"{owner}: fault_plan must be a FaultPlan or None, got {self.fault_plan!r}")
         if not (isinstance(self.dirty_rows, int | float) and 0.0 <= self.dirty_rows < 1.0):
             raise ScenarioError(f"{owner}: dirty_rows must be in [0, 1), got {self.dirty_rows!r}")
+        if not isinstance(self.nlos_on_faulty, bool):
+            raise ScenarioError(f"{owner}: nlos_on_faulty must be a bool, got {self.nlos_on_faulty!r}")
         object.__setattr__(self, "faults", tuple(self.faults))
         object.__setattr__(self, "static_nodes", tuple(self.static_nodes))
         ids = set(self.ids)
@@ -420,9 +505,16 @@ def build(scenario: Scenario, seed: int) -> BuiltScenario:
     faults = scenario.faults
     if scenario.fault_plan is not None:
         faults = faults + scenario.fault_plan.generate(
-            world.ids, world.static_ids, scenario.duration_s, derive_seed(seed, SeedStream.FAULT_PLAN)
+            world.ids,
+            world.static_ids,
+            scenario.duration_s,
+            derive_seed(seed, SeedStream.FAULT_PLAN),
+            positions=world.position_array,
         )
     radio_config = replace(scenario.radio, round_rate_hz=scenario.round_rate_hz)
+    if scenario.nlos_on_faulty and radio_config.nlos_nodes is not None:
+        faulty = {f.node for f in faults if isinstance(f, ReplyTimingFault)}
+        radio_config = replace(radio_config, nlos_nodes=radio_config.nlos_nodes | faulty)
     radio = SimulatedRadio(world.ids, radio_config, faults, seed=derive_seed(seed, SeedStream.RADIO))
     return BuiltScenario(world, radio, faults)
 

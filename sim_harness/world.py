@@ -30,6 +30,8 @@ __all__ = [
     "WorldConfig",
     "WorldConfigError",
     "WorldError",
+    "convex_hull",
+    "hull_depth",
     "truth_rows",
 ]
 
@@ -419,3 +421,47 @@ def truth_rows(world: World, times: Iterable[float], ids: Sequence[str] | None =
         for k, t in enumerate(ts)
         for i, node in enumerate(nodes)
     ]
+
+
+def convex_hull(points: np.ndarray) -> np.ndarray:
+    """Indices of the vertices of the convex hull of (N, 2) points, counter-clockwise (Andrew's monotone
+    chain; points on an edge between two vertices are not vertices). Fewer than three distinct points, or
+    all on one line: the extreme points."""
+    p = np.asarray(points, dtype=float).reshape(-1, 2)
+    order = sorted(range(len(p)), key=lambda k: (p[k, 0], p[k, 1]))
+    if len(order) < 3:
+        return np.array(order, dtype=np.int64)
+
+    def cross(o: int, a: int, b: int) -> float:
+        return float((p[a, 0] - p[o, 0]) * (p[b, 1] - p[o, 1]) - (p[a, 1] - p[o, 1]) * (p[b, 0] - p[o, 0]))
+
+    def chain(indices: list[int]) -> list[int]:
+        out: list[int] = []
+        for k in indices:
+            while len(out) >= 2 and cross(out[-2], out[-1], k) <= 0.0:
+                out.pop()
+            out.append(k)
+        return out
+
+    lower, upper = chain(order), chain(order[::-1])
+    return np.array(lower[:-1] + upper[:-1], dtype=np.int64)
+
+
+def hull_depth(points: np.ndarray) -> np.ndarray:
+    """(N, 2) points -> (N,) distance in metres of each point to the boundary of the points' convex hull:
+    0 on the hull (its vertices and its edges), positive inside. A point with depth 0 is *on the hull* of
+    the swarm: it can move outwards with nothing beyond it."""
+    p = np.asarray(points, dtype=float).reshape(-1, 2)
+    hull = convex_hull(p)
+    if hull.size < 3:
+        return np.zeros(len(p))
+    a = p[hull]
+    b = p[np.roll(hull, -1)]
+    ab = b - a
+    length2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300)
+    ap = p[:, None, :] - a[None, :, :]
+    u = np.clip(np.einsum("nhj,hj->nh", ap, ab) / length2, 0.0, 1.0)
+    nearest = a[None, :, :] + u[..., None] * ab[None, :, :]
+    depth = np.min(np.hypot(*(p[:, None, :] - nearest).transpose(2, 0, 1)), axis=1)
+    depth[hull] = 0.0
+    return depth
