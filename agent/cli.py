@@ -129,6 +129,13 @@ def frame_config(args: argparse.Namespace):
     )
 
 
+def default_frame_config():
+    """The frame configuration ``uwb-swarm replay`` uses when given no estimation options."""
+    parser = argparse.ArgumentParser(add_help=False)
+    add_estimator_options(parser)
+    return frame_config(parser.parse_args([]))
+
+
 # ----------------------------------------------------------------------------------------------- replay
 
 

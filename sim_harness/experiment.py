@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.argtypes import non_negative_int, positive_float
+from agent.argtypes import non_negative_int, positive_float, positive_int
 from agent.estimation import EstimatorConfig, Method
 from protocol import logs
 from sim_harness.score import (
@@ -734,6 +734,10 @@ def run_experiment(args: argparse.Namespace) -> int:
     """Runner of ``uwb-swarm experiment``."""
     from agent.cli import CliError
 
+    if args.what == "stress":
+        from sim_harness import stress
+
+        return stress.run_cli(args)
     if args.what == "evidence":
         from sim_harness import evidence_study
 
@@ -775,18 +779,23 @@ def add_experiment(sub: Any) -> None:
     )
     p.add_argument(
         "what",
-        choices=["paper", "evidence"],
+        choices=["paper", "evidence", "stress"],
         help="paper: the paper's comparison; evidence: one-frame detection against evidence accumulated "
-        "over frames on several scenarios, with detection against bias/sigma (detection_vs_bias.png)",
+        "over frames on several scenarios, with detection against bias/sigma (detection_vs_bias.png); "
+        "stress: the detection stress matrix (both simulators, fault sizes, onsets, NLOS models, offsets, "
+        "swarm sizes; worst cell first; stress.csv, stress.json, stress.md, stress.png)",
     )
     p.add_argument(
         "--out",
         default=DEFAULT_OUT,
-        help="output directory (default experiment-paper or experiment-evidence)",
+        help="output directory (default experiment-paper, experiment-evidence or experiment-stress)",
     )
     p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
     p.add_argument(
-        "--duration", type=positive_float, default=None, help="length of the main run, s (default 60)"
+        "--duration",
+        type=positive_float,
+        default=None,
+        help="length of the main run, s (default 60); stress: of each run (default 40, 20 with --quick)",
     )
     p.add_argument("--quick", action="store_true", help="a short run and a small sweep (smoke test)")
     p.add_argument(
@@ -795,4 +804,17 @@ def add_experiment(sub: Any) -> None:
         help="estimate the range noise per frame instead of giving the scenario's 0.07 m",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    stress = p.add_argument_group("stress")
+    stress.add_argument(
+        "--processes", type=positive_int, default=2, help="worker processes for the cells (default 2)"
+    )
+    stress.add_argument(
+        "--cells", default=None, metavar="REGEX", help="run only the cells whose name matches REGEX"
+    )
+    stress.add_argument(
+        "--seeds", type=positive_int, default=None, help="runs per cell (default 3, 2 with --quick)"
+    )
+    stress.add_argument(
+        "--keep-runs", action="store_true", help="also write every run directory and its frames under runs/"
+    )
     p.set_defaults(run=run_experiment)
