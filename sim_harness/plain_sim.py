@@ -302,26 +302,27 @@ def _trajectory(config: PlainConfig, times: np.ndarray, rng: np.random.Generator
     dt = 1.0 / config.truth_rate_hz
     out = np.empty((times.size, n, 2))
     sep2 = config.min_separation_m**2
+    iu, ju = np.triu_indices(n, k=1)
+    shocks = rng.normal(0.0, config.acceleration_sd_m_s2 * dt, (times.size, n, 2)) * moving[None, :, None]
     for k in range(times.size):
         out[k] = pos
-        vel = vel + rng.normal(0.0, config.acceleration_sd_m_s2 * dt, (n, 2)) * moving[:, None]
+        vel = vel + shocks[k]
         norm = np.hypot(vel[:, 0], vel[:, 1])
         cap = np.where(norm > config.max_speed, config.max_speed / np.maximum(norm, 1e-12), 1.0)
         vel = vel * cap[:, None]
         pos = pos + vel * dt
-        for d in (0, 1):
-            low, high = pos[:, d] < lo[d], pos[:, d] > hi[d]
-            pos[low, d] = 2 * lo[d] - pos[low, d]
-            pos[high, d] = 2 * hi[d] - pos[high, d]
-            vel[low | high, d] *= -1.0
-        pos = np.clip(pos, lo, hi)
+        low, high = pos < lo, pos > hi
+        if low.any() or high.any():
+            pos = np.where(low, 2 * lo - pos, np.where(high, 2 * hi - pos, pos))
+            vel = np.where(low | high, -vel, vel)
+            pos = np.clip(pos, lo, hi)
         if sep2 > 0:
-            diff = pos[None, :, :] - pos[:, None, :]
-            close = np.argwhere(np.triu(np.einsum("ijk,ijk->ij", diff, diff) < sep2, k=1))
-            for i, j in close.tolist():
-                axis = diff[i, j] / max(float(np.hypot(*diff[i, j])), 1e-12)
-                approach = float(np.dot(vel[j] - vel[i], axis))
-                if approach >= 0:
+            diff = pos[ju] - pos[iu]
+            close = np.flatnonzero(np.einsum("pk,pk->p", diff, diff) < sep2)
+            for p in close.tolist():
+                i, j = int(iu[p]), int(ju[p])
+                axis = diff[p] / max(float(np.hypot(*diff[p])), 1e-12)
+                if float(np.dot(vel[j] - vel[i], axis)) >= 0:
                     continue
                 if moving[i] and moving[j]:
                     vi, vj = float(np.dot(vel[i], axis)), float(np.dot(vel[j], axis))
