@@ -153,9 +153,10 @@ class RadioConfig:
     range_offset_m: float = 0.0
     """A common offset added to every range, metres (0-0.4 m for modules whose antenna delays were never
     calibrated). Modelled as extra time of flight on every exchange, which is how an antenna delay the
-    firmware does not know acts, so it is exact and the same on every pair. It is the simple explicit knob;
-    :attr:`antenna_delays_calibrated` = False is the physical mechanism (the nominal delay in the firmware,
-    the true delays :attr:`uncalibrated_offset_m` longer on average, with a per-unit spread, so a
+    firmware does not know acts: the same on every pair and exact on average (a single range moves by up to
+    the timestamps' tick resolution, a few millimetres, as every range does). It is the simple explicit
+    knob; :attr:`antenna_delays_calibrated` = False is the physical mechanism (the nominal delay in the
+    firmware, the true delays :attr:`uncalibrated_offset_m` longer on average, with a per-unit spread, so a
     common offset of about :attr:`uncalibrated_offset_m` plus a per-pair part). The two add up."""
 
     def __post_init__(self) -> None:

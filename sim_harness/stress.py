@@ -917,8 +917,7 @@ def plot_heatmap(results: Sequence[CellResult], path: str | Path) -> Path:
     )
     height = max(2.5, 0.22 * len(results) + 1.4)
     fig, ax = plt.subplots(figsize=(11.5, height))
-    cmap = matplotlib.colormaps["RdYlGn"].copy()
-    cmap.set_bad("#dddddd")
+    cmap = matplotlib.colormaps["RdYlGn"].with_extremes(bad="#dddddd")
     ax.imshow(
         np.ma.masked_invalid(grid), cmap=cmap, vmin=-1.0, vmax=1.0, aspect="auto", interpolation="nearest"
     )
