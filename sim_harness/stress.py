@@ -553,6 +553,9 @@ class RunNumbers:
     """Median release latency in frames, when the score gives one."""
     seconds: float
     """Wall time of the run (simulation, replay and scoring)."""
+    cpu_seconds: float = 0.0
+    """Processor time of the run in its process, seconds (unlike the wall time, not stretched by other
+    work on the machine)."""
 
 
 def _count(pct: float | None, n: int) -> int:
@@ -621,6 +624,7 @@ def run_numbers(
     result: Any,
     frames: Sequence[logs.FrameRecord],
     seconds: float,
+    cpu_seconds: float = 0.0,
 ) -> RunNumbers:
     """Score one replayed run with :func:`sim_harness.score.score_frames` and keep its counts."""
     truth = logs.Truth.from_rows(result.truth_rows())
@@ -660,6 +664,7 @@ def run_numbers(
         crb_frames=overall.frames,
         release_frames=_release_frames(score),
         seconds=seconds,
+        cpu_seconds=cpu_seconds,
     )
 
 
@@ -677,7 +682,7 @@ def _run_job(job: _Job) -> RunNumbers:
     """Simulate, replay and score one run (in a worker process, or in this one)."""
     from agent.replay import replay
 
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     result = simulate_cell(job.cell, job.seed, job.duration_s)
     # Ranges as ranges.csv holds them (to 1e-6 m), so that replaying a kept run gives the same frames.
     measurements = [replace(m, range_m=float(f"{m.range_m:.6f}")) for m in result.measurements]
@@ -687,7 +692,15 @@ def _run_job(job: _Job) -> RunNumbers:
         directory = Path(job.keep_dir)
         _write_result(job.cell, result, directory)
         logs.write_frames(directory / "frames.jsonl", frames)
-    return run_numbers(job.cell, job.repetition, job.seed, result, frames, time.perf_counter() - started)
+    return run_numbers(
+        job.cell,
+        job.repetition,
+        job.seed,
+        result,
+        frames,
+        time.perf_counter() - started,
+        time.process_time() - cpu,
+    )
 
 
 def _init_worker() -> None:
@@ -757,7 +770,9 @@ class CellResult:
     misses: tuple[str, ...]
     """Metrics whose target the cell misses (keys of :data:`TARGETS`)."""
     seconds: float
-    """Compute time of all the cell's runs, seconds."""
+    """Wall time of all the cell's runs, seconds."""
+    cpu_seconds: float = 0.0
+    """Processor time of all the cell's runs, seconds."""
 
     def metric(self, key: str) -> float | None:
         """The value of a metric by its key (``fe_pct``, ``right_clear_pct``, ...)."""
@@ -814,6 +829,7 @@ def pool(cell: Cell, runs: Sequence[RunNumbers]) -> CellResult:
         release_frames=float(np.median(releases)) if releases else None,
         misses=_misses(values),
         seconds=sum(r.seconds for r in runs),
+        cpu_seconds=sum(r.cpu_seconds for r in runs),
         **values,
     )
 
@@ -949,6 +965,7 @@ def _csv_row(rank: int, r: CellResult) -> dict[str, Any]:
         onsets_detected=r.onsets_detected,
         misses=";".join(r.misses),
         seconds=round(r.seconds, 2),
+        cpu_seconds=round(r.cpu_seconds, 2),
     )
     row.update({f"axis_{k}": v for k, v in r.cell.axes().items()})
     return row
@@ -996,6 +1013,9 @@ class StressResult:
     """The Markdown table (worst first)."""
     elapsed_s: float
     """Wall time of the runs, seconds."""
+    cpu_s: float = 0.0
+    """Processor time of every run together, seconds (the wall time on K free cores is about this over
+    K)."""
     files: tuple[Path, ...] = field(default_factory=tuple)
     """Files written (empty until :func:`write_outputs`)."""
 
@@ -1012,12 +1032,14 @@ def write_outputs(result: StressResult, out_dir: str | Path) -> StressResult:
     s = result.settings
     header = (
         f"# Detection stress matrix: {len(result.results)} cells, {s.seeds} run(s) of {s.duration_s:g} s "
-        f"each, base seed {s.base_seed}; {result.elapsed_s:.0f} s on {s.processes} process(es)"
+        f"each, base seed {s.base_seed}; {result.elapsed_s:.0f} s on {s.processes} process(es), "
+        f"{result.cpu_s:.0f} s of processor time"
     )
     data = {
         "settings": asdict(s),
         "targets": {k: {"direction": d, "value": v} for k, (d, v) in TARGETS.items()},
         "elapsed_s": result.elapsed_s,
+        "cpu_s": result.cpu_s,
         "cells": [
             {**row, "axes": r.cell.axes(), "run_numbers": [asdict(x) for x in r.runs]}
             for row, r in zip(rows, result.results, strict=True)
@@ -1153,7 +1175,13 @@ def run_stress(
         quick=quick,
         frame_config=repr(config),
     )
-    result = StressResult(results=results, settings=settings, table=format_table(results), elapsed_s=elapsed)
+    result = StressResult(
+        results=results,
+        settings=settings,
+        table=format_table(results),
+        elapsed_s=elapsed,
+        cpu_s=sum(r.cpu_seconds for r in results),
+    )
     return result if out_dir is None else write_outputs(result, out_dir)
 
 
@@ -1227,7 +1255,8 @@ def run_cli(args: argparse.Namespace) -> int:
     missed = sum(1 for r in result.results if r.misses)
     print(
         f"{len(result.results)} cells ({missed} missing a target), {seeds} run(s) of {duration:g} s each, "
-        f"in {result.elapsed_s:.0f} s on {args.processes} process(es); wrote "
+        f"in {result.elapsed_s:.0f} s on {args.processes} process(es) ({result.cpu_s:.0f} s of processor "
+        "time); wrote "
         f"{', '.join(p.name for p in result.files)} to {out}"
     )
     return 0
