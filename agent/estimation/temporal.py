@@ -84,6 +84,9 @@ class EvidenceConfig:
 
     step_threshold: float = 6.0
     """z of a step shared by a node's links (their median innovation) that alarms or releases the node."""
+    weak_step: float = 3.5
+    """z of a shared step, short of :attr:`step_threshold`, that is remembered: a step back that cancels it
+    within :attr:`step_memory_s` ends a fault that started unseen."""
     step_spread: float = 3.0
     """Largest robust spread of a node's link innovations around their median, in units of their noise,
     for a step to be one step of the node (a node fault moves all its links by the same amount)."""
@@ -118,6 +121,14 @@ class EvidenceConfig:
     """Consecutive frames a node's level must stay beyond the threshold, with one sign, to alarm it."""
     release: float = 3.0
     """CUSUM level of the LLR of "bias 0" against the tracked bias at which an alarmed node is released."""
+    confirm: float = 3.0
+    """Frames that clearly favour the tracked bias over none (an LLR beyond :data:`CLEAR_LLR` from the
+    alarmed node's placements), less those that clearly favour none, that confirm a step alarm."""
+    confirm_s: float = 3.0
+    """A step alarm that geometry has not confirmed within this time is released (seconds): where a node can
+    trade its bias for position, a step alone cannot say whether it started a fault or ended one the
+    detector never saw, and an unconfirmed exclusion costs more than it saves (a bias that geometry hides
+    barely bends the others' positions). The fault stays in memory, so its step back ends it."""
     release_step_cap: float = 1.0
     """Largest contribution of one frame to the release CUSUM."""
     min_release_information: float = 0.5
@@ -432,14 +443,35 @@ def _place_with_bias(row, pos, nodes, offset, start, bias_ref, sigma) -> Alarmed
     x, unit = xs[best], units[best]
     if not np.isfinite(x).all():
         return None
+    # Robustly (Tukey's biweight from the least-squares solution): NLOS on a few of the node's links must
+    # neither confirm a bias it does not have nor hold one it no longer has.
+    x, r = _tukey_place(measured, anchors, x, True, sigma)
+    if not np.isfinite(x).all():
+        return None
+    inlier = np.abs(r) < TUKEY_C * sigma
     # The bias fixed at the tracked value and at 0, each from the start and from the free solution.
-    fixed_starts = [[*p, b] for b in (float(bias_ref), 0.0) for p in (start, x[:2])]
-    fixed_cost, _, _ = _gauss_newton_place(measured, anchors, fixed_starts, False)
-    release = (min(fixed_cost[:2]) - min(fixed_cost[2:])) / (2.0 * sigma**2)
-    q, _ = np.linalg.qr(unit)
-    ones = np.ones(len(peers))
-    info = float(ones @ ones - np.sum((q.T @ ones) ** 2))
+    fixed = {}
+    for b in (float(bias_ref), 0.0):
+        fixed[b] = min(
+            _tukey_cost(_tukey_place(measured, anchors, np.array([*p, b]), False, sigma)[1], sigma)
+            for p in (start, x[:2])
+        )
+    release = (fixed[float(bias_ref)] - fixed[0.0]) / sigma**2
+    d_vec = x[:2] - anchors[inlier]
+    unit = d_vec / np.maximum(np.linalg.norm(d_vec, axis=1), 1e-9)[:, None]
+    ones = np.ones(int(inlier.sum()))
+    info = 0.0
+    if len(ones) >= 3:
+        q, _ = np.linalg.qr(unit)
+        info = float(ones @ ones - np.sum((q.T @ ones) ** 2))
     return AlarmedEvidence(float(x[2]), max(info, 0.0), x[:2].copy(), float(release))
+
+
+def _tukey_cost(r: np.ndarray, sigma: float) -> float:
+    """Tukey's biweight loss of residuals ``r``, ``sum rho(r)`` (``rho(r) ~ r^2 / 2`` for small ``r``)."""
+    c = TUKEY_C * sigma
+    u = np.minimum((r / c) ** 2, 1.0)
+    return float(np.sum(c * c / 6.0 * (1.0 - (1.0 - u) ** 3)))
 
 
 # --------------------------------------------------------------------------------- noise and null scales
@@ -460,6 +492,9 @@ def _before(frames: Sequence[FrameEvidence], t: float) -> FrameEvidence | None:
             return ev
     return None
 
+
+CLEAR_LLR = 2.0
+"""A frame's LLR between the tracked bias and none that counts for or against an alarm's confirmation."""
 
 SIGMA_FRAMES = 256
 """Recent frames whose fit noise is pooled (median) into the noise of the level and release tests."""
@@ -637,14 +672,24 @@ def _node_steps(
         count = len(members)
         if count < max(4, math.ceil(config.step_quorum * degree.get(node, count))):
             continue
-        values = innov.innovation[members]
+        values = np.sort(innov.innovation[members])
         factor = float(innov.factor[members].mean())
         median = float(np.median(values))
         unit = noise * math.sqrt(factor)
         spread = 1.4826 * float(np.median(np.abs(values - median))) / unit
-        z = median / (1.2533 * unit / math.sqrt(count))
-        out[node] = _Step(z, median, spread, count)
+        # A trimmed mean (a fifth of the links off each end: NLOS switching on one or two of them, or
+        # another node's step on one) is nearly as efficient as the mean and as robust as the median.
+        cut = count // 5
+        kept = values[cut : count - cut]
+        size = float(kept.mean())
+        z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(len(kept)))
+        out[node] = _Step(z, size, spread, count)
     return out
+
+
+TRIMMED_MEAN_SPREAD = 1.1
+"""Standard error of :func:`_node_steps`' trimmed mean over that of a plain mean of as many values (its
+asymptotic efficiency for a fifth trimmed off each end of normal values is about 0.8-0.9)."""
 
 
 # ------------------------------------------------------------------------------------------------- levels
@@ -1089,6 +1134,8 @@ class _Alarm:
     """Time of the alarm."""
     cusum: float = 0.0
     """Release CUSUM."""
+    support: float = 0.0
+    """Evidence for the tracked bias against none so far (summed LLR, :attr:`EvidenceConfig.confirm`)."""
 
 
 @dataclass(frozen=True)
@@ -1112,6 +1159,8 @@ class _State:
     """The frames in which the current level candidate was beyond the threshold, oldest first."""
     previous: tuple[FrameEvidence, ...] = ()
     """The last few frames, oldest first (their fits place nodes before a step that reaches a frame)."""
+    weak: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    """Per node: time and size of its last shared step short of the threshold (:attr:`EvidenceConfig.weak_step`)."""
     marks: Mapping[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
     """Links in NLOS, seen by a step of their own: time and size of the step (:func:`_marked_links`)."""
     level_streak: Mapping[str, int] = field(default_factory=dict)
@@ -1306,18 +1355,31 @@ def _advance(
             stepped_back.add(node)
             continue
         ev = evidence.alarmed.get(node)
-        if ev is None or ev.information < cfg.min_release_information:
+        if ev is None:
+            if alarm.support < cfg.confirm and t - alarm.since > cfg.confirm_s:
+                released.append(node)  # a step that geometry never confirmed
             continue
         # the frame's release LLR is in units of its own noise estimate; the pooled one is steadier
         llr = ev.release_llr * (evidence.sigma / fit_sigma) ** 2
-        cusum = max(0.0, alarm.cusum + min(llr, cfg.release_step_cap))
+        cap = cfg.release_step_cap
+        support = alarm.support
+        if support < cfg.confirm:  # once confirmed, confirmed for good
+            # frames that clearly favour the tracked bias (or none) count, one each
+            support = min(cfg.confirm, support + (llr < -CLEAR_LLR) - (llr > CLEAR_LLR))
+        if support < cfg.confirm and t - alarm.since > cfg.confirm_s:
+            released.append(node)  # a step that geometry never confirmed
+            continue
+        if ev.information < cfg.min_release_information:
+            alarms[node] = replace(alarm, support=max(0.0, support))
+            continue
+        cusum = max(0.0, alarm.cusum + min(llr, cap))
         if cusum > cfg.release:
             released.append(node)
             continue
         bias = alarm.bias
         if ev.information >= 1.0 and abs(ev.bias) > abs(bias) and ev.bias * bias > 0:
             bias += cfg.bias_tracking * (ev.bias - bias)
-        alarms[node] = replace(alarm, bias=bias, cusum=cusum)
+        alarms[node] = replace(alarm, bias=bias, cusum=cusum, support=max(0.0, support))
     for node in released:
         # A step back ends the fault; a release on the CUSUM keeps the fault in memory, so that its step
         # back, when it comes, ends it instead of opening a new one.
@@ -1379,11 +1441,16 @@ def _advance(
     limit = max_alarms(n) if cfg.max_alarms is None else min(cfg.max_alarms, max_alarms(n))
     new: list[str] = []
     candidates = []
+    weak = {k: v for k, v in state.weak.items() if t - v[0] <= cfg.step_memory_s}
     for node in steps:
         step = step_of(node)
-        if step is None or abs(step[0]) <= cfg.step_threshold:
+        if step is None or node in alarms or node in released or node in frozen:
             continue
-        if node in alarms or node in released or node in frozen:
+        if abs(step[0]) <= cfg.step_threshold:
+            # A shared step short of the threshold is remembered: if a fault starts with it unseen, the
+            # step back that ends it may cross the threshold, and must end it, not open a new one.
+            if abs(step[0]) > cfg.weak_step and (node not in weak or abs(step[1]) > abs(weak[node][1])):
+                weak[node] = (t, step[1])
             continue
         candidates.append((abs(step[0]), node, step[1]))
     ended: list[str] = []
@@ -1391,6 +1458,11 @@ def _advance(
         last = memory.get(node)
         if last is not None and abs(size + last[1]) <= 0.5 * abs(last[1]):
             del memory[node]  # the step back of a fault whose alarm was released already
+            ended.append(node)
+            continue
+        faint = weak.get(node)
+        if faint is not None and abs(size + faint[1]) <= 0.5 * abs(size):
+            del weak[node]  # the step back of a fault whose start was short of the threshold
             ended.append(node)
             continue
         direction = _step_direction(_before(state.previous, t - cfg.step_lag_s), links, innov, node, size, noise)
@@ -1416,6 +1488,7 @@ def _advance(
     # bias explains its links over those frames (on the newest single measurements, whose noise the
     # innovations measure, not inflated by the fault or by NLOS as the fit's residuals are).
     apart: tuple[_Apart, ...] = ()
+    level_alarms: set[str] = set()
     ranked = sorted(
         (
             (abs(lv.z), node, lv)
@@ -1436,11 +1509,13 @@ def _advance(
                 apart, node, lv.bias, noise, tolerance, static, cfg.level_share, peers_of(node)
             )
             if bias is not None:
-                alarms[node] = _Alarm(bias, t)
+                alarms[node] = _Alarm(bias, t, support=cfg.confirm)
                 memory[node] = (t, bias)
                 new.append(node)
+                level_alarms.add(node)
     for node in [*new, *ended]:
-        settling[node] = _Settling(t, t + cfg.settle_s)
+        if node not in level_alarms:  # a level alarm makes no step to settle
+            settling[node] = _Settling(t, t + cfg.settle_s)
     if new or released:
         # The alarmed nodes' ranges were in the others' fits (or now join them): their windows restart.
         levels = {}
@@ -1475,6 +1550,7 @@ def _advance(
         link_tracks=link_tracks,
         previous=(*state.previous[-(PREVIOUS_FRAMES - 1) :], evidence),
         marks=marks,
+        weak=weak,
     )
     output = DetectorOutput(
         alarmed=tuple(alarms),
