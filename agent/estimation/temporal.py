@@ -114,7 +114,7 @@ class EvidenceConfig:
     statistic leaves out its ``k`` links of largest residual in each frame, and a level alarm needs a robust
     placement with one common bias to leave at most ``k`` links in disagreement, and one without to leave
     more."""
-    level_share: float = 0.8
+    level_share: float = 0.9
     """Least share of a level candidate's frames in which one common bias explains its links better than
     non-line-of-sight on some of them does, for a level alarm (:func:`_common_bias`)."""
     level_persistence: int = 10
@@ -833,7 +833,8 @@ def _place_frames(
     intersections of their two circles (the nearest points where they do not meet); the candidate that the
     most links agree with (within :data:`INLIER` noise units; then the smallest squared residuals) is
     refined by least squares on those links. A few large NLOS errors cannot pull it, as they pull a
-    least-squares start. Returns the residuals (W, m) of every present link, NaN where a link is absent."""
+    least-squares start. Returns the residuals (W, m) of every present link, NaN where a link is absent,
+    and the positions (W, 2)."""
     w_count, m = mask.shape
     radius = np.where(mask, measured - bias, 0.0)
     pairs = _placement_pairs(m)
@@ -878,7 +879,7 @@ def _place_frames(
         step = np.linalg.solve(normal_eq, np.einsum("wmi,wm->wi", jac, wt * r)[..., None])[..., 0]
         x += step
     dd = np.maximum(np.linalg.norm(x[:, None, :] - anchors, axis=-1), 1e-9)
-    return np.where(mask, radius - dd, np.nan)
+    return np.where(mask, radius - dd, np.nan), x
 
 
 def _window_rows(
@@ -984,11 +985,12 @@ def _common_bias(
         return None
     bias = float(guess)
     for _ in range(3):
-        r = _place_frames(measured, anchors, mask, bias, sigma)
+        r, _ = _place_frames(measured, anchors, mask, bias, sigma)
         bias += float(np.median(np.nanmean(r[:, links], axis=0)))
     scale = math.sqrt(sigma**2 + floor**2)
-    z_b = _place_frames(measured, anchors, mask, bias, sigma)[:, links] / scale
-    z_0 = _place_frames(measured, anchors, mask, 0.0, sigma)[:, links] / scale
+    r_b, _ = _place_frames(measured, anchors, mask, bias, sigma)
+    r_0, _ = _place_frames(measured, anchors, mask, 0.0, sigma)
+    z_b, z_0 = r_b[:, links] / scale, r_0[:, links] / scale
     present = mask[:, links]
     node_fault = _frame_costs(z_b, present, tolerance)
     links_only = _frame_costs(z_0, present, m - 4)
@@ -1146,6 +1148,9 @@ class _Settling:
     """Time of the alarm or release."""
     until: float
     """End of the settling time; its link histories then restart after ``change``."""
+    blocking: bool = True
+    """Whether its steps are left untested meanwhile (False after a step short of the threshold: only its
+    histories restart, so that a step inside them fakes no step back)."""
 
 
 @dataclass(frozen=True)
@@ -1300,7 +1305,7 @@ def _advance(
     noise = _spread(state.innovations, 1.2 * fit_sigma)
     noise = max(noise, 1e-3)
     cutoff = np.full(len(rows), t - cfg.step_lag_s)
-    frozen = {node: s for node, s in settling.items() if t < s.until}
+    frozen = {node: s for node, s in settling.items() if t < s.until and s.blocking}
     if frozen:
         keys = links.keys
         for i, row in enumerate(rows.tolist()):
@@ -1442,6 +1447,7 @@ def _advance(
     new: list[str] = []
     candidates = []
     weak = {k: v for k, v in state.weak.items() if t - v[0] <= cfg.step_memory_s}
+    ended: list[str] = []
     for node in steps:
         step = step_of(node)
         if step is None or node in alarms or node in released or node in frozen:
@@ -1449,11 +1455,22 @@ def _advance(
         if abs(step[0]) <= cfg.step_threshold:
             # A shared step short of the threshold is remembered: if a fault starts with it unseen, the
             # step back that ends it may cross the threshold, and must end it, not open a new one.
-            if abs(step[0]) > cfg.weak_step and (node not in weak or abs(step[1]) > abs(weak[node][1])):
-                weak[node] = (t, step[1])
+            if abs(step[0]) > cfg.weak_step:
+                faint = weak.get(node)
+                if faint is not None and faint[1] * step[1] < 0 and node in settling:
+                    continue  # the weak step's echo in histories that still hold it
+                if faint is not None and abs(step[1] + faint[1]) <= 0.5 * abs(step[1]):
+                    del weak[node]  # the step back already: the unseen fault has ended
+                    ended.append(node)
+                elif faint is None or faint[1] * step[1] < 0 or abs(step[1]) > abs(faint[1]):
+                    weak[node] = (t, step[1])
+                    if node not in settling:  # its histories restart after it
+                        settling[node] = _Settling(t, t + cfg.settle_s, blocking=False)
             continue
+        faint = weak.get(node)
+        if faint is not None and faint[1] * step[1] < 0 and node in settling and not settling[node].blocking:
+            continue  # the weak step's echo
         candidates.append((abs(step[0]), node, step[1]))
-    ended: list[str] = []
     for _, node, size in sorted(candidates, reverse=True):
         last = memory.get(node)
         if last is not None and abs(size + last[1]) <= 0.5 * abs(last[1]):
