@@ -84,6 +84,8 @@ class EvidenceConfig:
 
     step_threshold: float = 6.0
     """z of a step shared by a node's links (their median innovation) that alarms or releases the node."""
+    step_relative_spread: float = 0.3
+    """Largest robust spread of a node's link innovations, as a share of the step, for a shared step."""
     weak_step: float = 3.5
     """z of a shared step, short of :attr:`step_threshold`, that is remembered: a step back that cancels it
     within :attr:`step_memory_s` ends a fault that started unseen."""
@@ -653,6 +655,8 @@ class _Step:
     """Median innovation, metres."""
     spread: float
     """Robust spread of the innovations around their median, in noise units."""
+    spread_m: float
+    """The same in metres."""
     links: int
     """Innovations the median is over."""
 
@@ -683,8 +687,18 @@ def _node_steps(
         kept = values[cut : count - cut]
         size = float(kept.mean())
         z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(len(kept)))
-        out[node] = _Step(z, size, spread, count)
+        out[node] = _Step(z, size, spread, spread * unit, count)
     return out
+
+
+def _shared(step: _Step, cfg: EvidenceConfig, onset: bool = True) -> bool:
+    """Whether a node's step is one step of all its links: their innovations spread around the step by
+    no more than noise (:attr:`EvidenceConfig.step_spread`) and by little against the step itself
+    (:attr:`EvidenceConfig.step_relative_spread`; links of a robot driving behind an obstacle change by
+    amounts as different as NLOS biases are)."""
+    if step.spread > cfg.step_spread:
+        return False
+    return not onset or step.spread_m <= cfg.step_relative_spread * abs(step.size)
 
 
 TRIMMED_MEAN_SPREAD = 1.1
@@ -1335,10 +1349,11 @@ def _advance(
 
     marks = _marked_links(state.marks, links, innov, steps, noise, t, cfg)
 
-    def step_of(node: str) -> tuple[float, float] | None:
-        """Null-scaled z and size of a node's shared step, None without one."""
+    def step_of(node: str, onset: bool = True) -> tuple[float, float] | None:
+        """Null-scaled z and size of a node's shared step, None without one (a step back that releases
+        an alarmed node need not be as uniform as one that alarms it: NLOS may come and go meanwhile)."""
         s = steps.get(node)
-        if s is None or s.spread > cfg.step_spread:
+        if s is None or not _shared(s, cfg, onset):
             return None
         return s.z / step_null, s.size
 
@@ -1346,7 +1361,7 @@ def _advance(
     released: list[str] = []
     stepped_back: set[str] = set()
     for node, alarm in list(alarms.items()):
-        step = step_of(node)
+        step = step_of(node, onset=False)
         if node in frozen:
             if step is not None and abs(step[1]) > abs(alarm.bias) and step[1] * alarm.bias > 0:
                 alarms[node] = replace(alarm, bias=step[1])
@@ -1617,7 +1632,7 @@ def _marked_links(
     node fault steps all of a node's links together; NLOS comes and goes link by link."""
     out = {key: mark for key, mark in marks.items() if t - mark[0] <= cfg.nlos_memory_s}
     shared = {
-        node for node, s in steps.items() if abs(s.z) > cfg.step_threshold and s.spread <= cfg.step_spread
+        node for node, s in steps.items() if abs(s.z) > cfg.step_threshold and _shared(s, cfg)
     }
     for row, value, factor in zip(
         innov.rows.tolist(), innov.innovation.tolist(), innov.factor.tolist(), strict=True
