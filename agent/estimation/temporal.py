@@ -698,7 +698,14 @@ def _shared(step: _Step, cfg: EvidenceConfig, onset: bool = True) -> bool:
     amounts as different as NLOS biases are)."""
     if step.spread > cfg.step_spread:
         return False
-    return not onset or step.spread_m <= cfg.step_relative_spread * abs(step.size)
+    # (beyond noise as well: a small step's links spread by noise alone)
+    uneven = step.spread > RELATIVE_SPREAD_FLOOR and step.spread_m > cfg.step_relative_spread * abs(step.size)
+    return not (onset and uneven)
+
+
+RELATIVE_SPREAD_FLOOR = 1.5
+"""Spread of a step's links in noise units below which :attr:`EvidenceConfig.step_relative_spread` is not
+applied (noise alone spreads them that much)."""
 
 
 TRIMMED_MEAN_SPREAD = 1.1
