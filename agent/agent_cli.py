@@ -411,8 +411,10 @@ def run_query(args: argparse.Namespace) -> int:
     from protocol.errors import KeySchemeError
     from protocol.keys import SwarmKeys
 
-    if not args.connect and not args.multicast:
-        raise _cli_error("give --connect EP (an agent's endpoint) or --multicast to find the swarm")
+    if not args.connect and not args.multicast and not args.zenoh_config:
+        raise _cli_error(
+            "give --connect EP (an agent's endpoint), --multicast or --zenoh-config FILE to find the swarm"
+        )
     try:
         keys = SwarmKeys(args.swarm, args.prefix)
         if args.id is not None:

@@ -6,6 +6,11 @@ opens stall for half a second) and listening on ``tcp/127.0.0.1:0`` (an ephemera
 port actually bound can be read back with :func:`bound_locators`). On real robots turn multicast scouting
 on (``--multicast``) or give the seeds with ``--connect``, and listen on a reachable interface.
 
+With a configuration file (``--zenoh-config``) the file is the configuration: these defaults are not
+applied, and only the options actually given (a flag on the command line, a field that is not None) are
+set on top of it. What the file leaves out gets Zenoh's own default (note: Zenoh's default turns multicast
+scouting on).
+
 Every session the project opens goes through :func:`open_session` and :func:`close_session`, which keep a
 registry of open sessions: a session left open with callback entities makes the interpreter hang at exit,
 and the test suite fails any test that leaves one behind (:func:`open_sessions`).
@@ -47,28 +52,29 @@ class Mode(Enum):
 class ZenohOptions:
     """How to open a Zenoh session."""
 
-    mode: Mode = Mode.PEER
-    """Session mode."""
-    connect: tuple[str, ...] = ()
-    """Endpoints to connect to (seeds), e.g. ``tcp/127.0.0.1:7447``."""
+    mode: Mode | None = None
+    """Session mode; None: peer, or what the configuration file says."""
+    connect: tuple[str, ...] | None = None
+    """Endpoints to connect to (seeds), e.g. ``tcp/127.0.0.1:7447``; None: none, or the file's."""
     listen: tuple[str, ...] | None = None
     """Endpoints to listen on; None means :data:`DEFAULT_LISTEN` for peers and routers, nothing for
-    clients."""
-    multicast_scouting: bool = False
-    """Discover peers by UDP multicast on the LAN (off by default)."""
-    gossip: bool = True
-    """Learn about other peers from the peers already connected."""
+    clients, or the file's endpoints."""
+    multicast_scouting: bool | None = None
+    """Discover peers by UDP multicast on the LAN; None: off, or what the file says."""
+    gossip: bool | None = None
+    """Learn about other peers from the peers already connected; None: on, or what the file says."""
     adminspace: bool = False
     """Answer admin-space queries (``@/<zid>/...``), needed to read back the bound port."""
     lease_ms: int | None = None
     """Transport lease in milliseconds (how soon a frozen peer is declared gone); None keeps Zenoh's
     default of 10 s."""
     config_file: Path | None = None
-    """A Zenoh JSON5 configuration file to start from; the other options are applied on top of it."""
+    """A Zenoh JSON5 configuration file to start from: the defaults above are then not applied, only the
+    options that are not None override what the file says."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.mode, Mode):
-            raise ZenohConfigError(f"mode must be a Mode, got {self.mode!r}")
+        if self.mode is not None and not isinstance(self.mode, Mode):
+            raise ZenohConfigError(f"mode must be a Mode or None, got {self.mode!r}")
         for name in ("connect", "listen"):
             value = getattr(self, name)
             if value is None:
@@ -85,14 +91,43 @@ class ZenohOptions:
 
     @property
     def listen_endpoints(self) -> tuple[str, ...]:
-        """The endpoints actually listened on."""
+        """The endpoints listened on without a configuration file."""
         if self.listen is not None:
             return self.listen
         return () if self.mode is Mode.CLIENT else (DEFAULT_LISTEN,)
 
+    def given(self) -> dict[str, object]:
+        """The Zenoh keys and values these options set on top of a configuration file: only those given."""
+        values: dict[str, object] = {}
+        if self.mode is not None:
+            values["mode"] = self.mode.value
+        if self.multicast_scouting is not None:
+            values["scouting/multicast/enabled"] = self.multicast_scouting
+        if self.gossip is not None:
+            values["scouting/gossip/enabled"] = self.gossip
+        if self.connect is not None:
+            values["connect/endpoints"] = list(self.connect)
+        if self.listen is not None:
+            values["listen/endpoints"] = list(self.listen)
+        return values
+
+    def defaults(self) -> dict[str, object]:
+        """The Zenoh keys and values set without a configuration file: the defaults and the options given."""
+        return {
+            "mode": (self.mode or Mode.PEER).value,
+            "scouting/multicast/enabled": bool(self.multicast_scouting),
+            "scouting/gossip/enabled": self.gossip is not False,
+            "scouting/delay": 0,
+            "connect/endpoints": list(self.connect or ()),
+            "listen/endpoints": list(self.listen_endpoints),
+        }
+
 
 def build_config(options: ZenohOptions | None = None) -> zenoh.Config:
     """A :class:`zenoh.Config` for ``options`` (defaults when None).
+
+    Without a configuration file: the project's defaults (see the module docstring) with the options given.
+    With one: the file, with only the options given set on top (:meth:`ZenohOptions.given`).
 
     Raises:
         ZenohConfigError: the file cannot be read or Zenoh rejects a value.
@@ -103,16 +138,10 @@ def build_config(options: ZenohOptions | None = None) -> zenoh.Config:
             config = zenoh.Config.from_file(str(options.config_file))
         except Exception as exc:  # zenoh raises its own ZError for unreadable or invalid files
             raise ZenohConfigError(f"cannot read Zenoh config {options.config_file}: {exc}") from exc
+        values = options.given()
     else:
         config = zenoh.Config()
-    values: dict[str, object] = {
-        "mode": options.mode.value,
-        "scouting/multicast/enabled": options.multicast_scouting,
-        "scouting/gossip/enabled": options.gossip,
-        "scouting/delay": 0,
-        "connect/endpoints": list(options.connect),
-        "listen/endpoints": list(options.listen_endpoints),
-    }
+        values = options.defaults()
     if options.adminspace:
         values["adminspace/enabled"] = True
     if options.lease_ms is not None:
@@ -181,12 +210,12 @@ def add_zenoh_options(parser: argparse.ArgumentParser, *, with_listen: bool = Tr
     """The shared Zenoh flags: ``--mode --connect --listen --multicast --no-gossip --zenoh-config``."""
     group = parser.add_argument_group("zenoh")
     group.add_argument(
-        "--mode", choices=[m.value for m in Mode], default=Mode.PEER.value, help="session mode (default peer)"
+        "--mode", choices=[m.value for m in Mode], default=None, help="session mode (default peer)"
     )
     group.add_argument(
         "--connect",
         action="append",
-        default=[],
+        default=None,
         metavar="EP",
         help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)",
     )
@@ -201,27 +230,35 @@ def add_zenoh_options(parser: argparse.ArgumentParser, *, with_listen: bool = Tr
     group.add_argument(
         "--multicast",
         action="store_true",
+        default=None,
         help="discover peers by UDP multicast scouting on the LAN (off by default)",
     )
-    group.add_argument("--no-gossip", action="store_true", help="do not learn peers from connected peers")
+    group.add_argument(
+        "--no-gossip",
+        dest="gossip",
+        action="store_false",
+        default=None,
+        help="do not learn peers from connected peers",
+    )
     group.add_argument(
         "--zenoh-config",
         "--config",
         dest="zenoh_config",
         default=None,
         metavar="FILE",
-        help="Zenoh JSON5 configuration file to start from; the flags above are applied on top",
+        help="Zenoh JSON5 configuration file (TLS, access control, ...): it is the configuration, and only "
+        "the flags above that are given override it; the defaults named above then do not apply",
     )
 
 
 def options_from_args(args: argparse.Namespace, *, listen: Sequence[str] | None = None) -> ZenohOptions:
-    """The :class:`ZenohOptions` that :func:`add_zenoh_options` flags describe."""
+    """The :class:`ZenohOptions` that :func:`add_zenoh_options` flags describe: a flag not given is None."""
     chosen = getattr(args, "listen", None)
     return ZenohOptions(
-        mode=Mode(args.mode),
-        connect=tuple(args.connect),
+        mode=Mode(args.mode) if args.mode is not None else None,
+        connect=tuple(args.connect) if args.connect is not None else None,
         listen=tuple(chosen) if chosen is not None else (tuple(listen) if listen is not None else None),
-        multicast_scouting=bool(args.multicast),
-        gossip=not args.no_gossip,
+        multicast_scouting=args.multicast,
+        gossip=args.gossip,
         config_file=Path(args.zenoh_config) if args.zenoh_config else None,
     )
