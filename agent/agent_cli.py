@@ -127,6 +127,7 @@ async def _agent_main(args: argparse.Namespace) -> int:
     except ZenohConfigError as exc:
         raise _cli_error(str(exc)) from exc
     config = _agent_config(args, sigma)
+    files, sealer, verifier, security_line = _security_from_args(args)
     stop = _stop_event()
     try:
         agent = Agent(
@@ -137,6 +138,8 @@ async def _agent_main(args: argparse.Namespace) -> int:
             config=config,
             keys_prefix=args.prefix,
             clock=clock,
+            sealer=sealer,
+            verifier=verifier,
         )
     except (KeySchemeError, ValueError) as exc:
         raise _cli_error(str(exc)) from exc
@@ -146,8 +149,16 @@ async def _agent_main(args: argparse.Namespace) -> int:
                 f"agent {args.id} up: swarm {args.swarm!r}, keys {agent.keys.root}/..., source {args.source}",
                 flush=True,
             )
-            with frozen_heap():
-                await _serve_until(agent, args, stop)
+            print(f"agent {args.id}: {security_line}", flush=True)
+            watcher = _watch_security(agent, args, files)
+            try:
+                with frozen_heap():
+                    await _serve_until(agent, args, stop)
+            finally:
+                if watcher is not None:
+                    watcher.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await watcher
     except AgentError as exc:
         raise _cli_error(str(exc)) from exc
     print(f"agent {args.id} stopped", flush=True)
@@ -193,8 +204,131 @@ def add_agent(sub) -> None:
         "--status-every", type=float, default=0.0, metavar="S", help="print a status line every S seconds"
     )
     add_zenoh_options(p)
+    _add_security_options(p)
     _add_agent_options(p)
     p.set_defaults(run=run_agent)
+
+
+# ------------------------------------------------------------------------------- signed swarms, keygen
+
+
+def _add_security_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("signed swarm")
+    group.add_argument(
+        "--key",
+        default=None,
+        metavar="FILE",
+        help="this robot's Ed25519 private key (uwb-swarm keygen): every report and ballot is signed",
+    )
+    group.add_argument(
+        "--roster",
+        default=None,
+        metavar="FILE",
+        help="the swarm's roster (TOML: node id -> public keys, roles): only messages signed by its members "
+        "are accepted; re-read when the file changes or on SIGHUP. Without it the swarm is open",
+    )
+
+
+def _check_roster(roster, args: argparse.Namespace, key) -> None:
+    """Raises CliError when ``roster`` cannot serve this agent (another swarm, not listing its key)."""
+    if roster.swarm is not None and roster.swarm != args.swarm:
+        raise _cli_error(f"roster {args.roster} is for swarm {roster.swarm!r}, not {args.swarm!r}")
+    entry = roster.entries.get(args.id)
+    if entry is None:
+        raise _cli_error(f"roster {args.roster} does not list node {args.id!r}")
+    if key is not None and key.public_raw not in entry.keys:
+        raise _cli_error(f"roster {args.roster} does not list the key in {args.key} for node {args.id!r}")
+
+
+def _security_from_args(args: argparse.Namespace):
+    """``(files, sealer, verifier, line)``: what ``--key`` and ``--roster`` ask for, and the start-up line
+    that says how the swarm runs."""
+    import time
+
+    from agent.roster import SecurityFileError, SecurityFiles
+    from protocol.signing import Sealer, Verifier
+
+    if args.roster is not None and args.key is None:
+        raise _cli_error("--roster needs --key FILE: the peers would refuse this agent's unsigned messages")
+    if args.roster is None and args.key is None:
+        line = "OPEN swarm (no --roster): messages are neither signed nor verified; anyone who reaches the "
+        return None, None, None, line + "network can publish as any node"
+    files = SecurityFiles(
+        Path(args.roster) if args.roster is not None else None, Path(args.key) if args.key else None
+    )
+    try:
+        roster, key = files.load()
+    except SecurityFileError as exc:
+        raise _cli_error(str(exc)) from exc
+    sealer = Sealer(args.id, args.swarm, key, time.time_ns() // 1000)
+    if roster is None:
+        line = f"signing with key {key.kid.hex()}, OPEN swarm (no --roster): nothing received is verified"
+        return files, sealer, None, line
+    _check_roster(roster, args, key)
+    voters = len(roster.voters)
+    line = (
+        f"signed swarm: roster {args.roster} ({len(roster.entries)} members, {voters} voters), "
+        f"key {key.kid.hex()}; unsigned and unknown senders are dropped"
+    )
+    return files, sealer, Verifier(args.swarm, roster), line
+
+
+def _watch_security(agent, args: argparse.Namespace, files) -> asyncio.Task | None:
+    """Re-read the roster and key files when they change and on SIGHUP (None: nothing to watch)."""
+    from agent.roster import watch_security
+
+    if files is None:
+        return None
+    reload_now = asyncio.Event()
+    with contextlib.suppress(NotImplementedError, RuntimeError, AttributeError):
+        asyncio.get_running_loop().add_signal_handler(signal.SIGHUP, reload_now.set)
+
+    def apply(roster, key) -> None:
+        if roster is not None:
+            try:
+                _check_roster(roster, args, key or agent.core.signing_key)
+            except Exception as exc:
+                log.error("agent %s: new roster refused (keeping the previous one): %s", args.id, exc)
+            else:
+                if agent.core.signed:
+                    agent.core.set_roster(roster)
+                log.info("agent %s: roster reloaded: %d members", args.id, len(roster.entries))
+        if key is not None:
+            agent.core.set_signing_key(key)
+            log.info("agent %s: signing with key %s", args.id, key.kid.hex())
+
+    watcher = watch_security(files, apply, 1.0, reload_now)
+    return asyncio.create_task(watcher, name=f"agent-{args.id}-security")
+
+
+def run_keygen(args: argparse.Namespace) -> int:
+    from agent.roster import SecurityFileError, roster_toml, write_key_pair
+    from protocol.signing import SigningKey
+    from protocol.types import is_valid_node_id
+
+    if not is_valid_node_id(args.id):
+        raise _cli_error(f"invalid node id {args.id!r}: use 1-32 of A-Z a-z 0-9 _ . -")
+    key = SigningKey.generate()
+    try:
+        private_path, public_path = write_key_pair(args.out, args.id, key)
+    except SecurityFileError as exc:
+        raise _cli_error(str(exc)) from exc
+    print(f"wrote {private_path} (private, keep it on robot {args.id}) and {public_path}")
+    print(f"key id {key.kid.hex()}; roster entry:\n")
+    print(roster_toml({args.id: ([key.public_text], None)}), end="")
+    return 0
+
+
+def add_keygen(sub) -> None:
+    p = sub.add_parser(
+        "keygen",
+        help="make a robot's Ed25519 key pair for a signed swarm",
+        description="Write DIR/node-ID.key (the private key, PKCS#8 PEM, mode 0600) and DIR/node-ID.pub "
+        "(ed25519:<base64>), and print the roster entry to add to the swarm's roster file.",
+    )
+    p.add_argument("--id", required=True, help="the robot's node id")
+    p.add_argument("--out", required=True, metavar="DIR", help="directory to write the key files into")
+    p.set_defaults(run=run_keygen)
 
 
 # -------------------------------------------------------------------------------------------- sim, demo

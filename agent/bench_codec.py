@@ -10,6 +10,12 @@ already-built wire structure, so ``dec/unp`` and ``enc/pack`` say how much valid
 classes add on top of the floor. Each of the ``--frames`` rounds (default 30) times :data:`CALLS_PER_ROUND`
 calls of each of the four functions of every message in turn, so that load from other processes falls on
 all of them alike; the table shows medians over the rounds.
+
+A second table times signed envelopes (:mod:`protocol.signing`) of the range reports and the ballot:
+``seal`` (sign on the sender), ``open`` (every check and the signature on a receiver, as an agent of a
+signed swarm does before decoding), ``open+dec`` (that and :func:`protocol.codec.decode` of the message
+inside), ``decode`` alone again as the baseline, and what signing adds per message: on the sender
+(``seal``), on each receiver (``open``) and both together.
 """
 
 from __future__ import annotations
@@ -23,7 +29,9 @@ from dataclasses import dataclass
 import msgpack
 
 from protocol.codec import MAX_MEASUREMENTS, _unpack, decode, encode
+from protocol.keys import Channel, SwarmKeys
 from protocol.messages import AgentState, Ballot, Measurement, Message, RangeReport, Suspect
+from protocol.signing import Roster, RosterEntry, Sealer, SigningKey, Verifier
 
 ESTIMATION_DEFAULT_SIZES = "4,8,16,32,64"
 """The bench parser's shared ``--sizes`` default (the estimation benchmark's); codec sizes then default
@@ -136,6 +144,91 @@ def measure(
     ]
 
 
+@dataclass(frozen=True)
+class SignedBenchRow:
+    """Timings of one message in a signed envelope."""
+
+    message: str
+    """What was timed."""
+    size_bytes: int
+    """Size of the signed envelope."""
+    overhead_bytes: int
+    """Bytes the envelope adds to the message."""
+    seal_us: float
+    """Median microseconds per :meth:`protocol.signing.Sealer.seal` (encoding not included)."""
+    open_us: float
+    """Median microseconds per :meth:`protocol.signing.Verifier.open` (every check and the signature)."""
+    open_decode_us: float
+    """Median microseconds per open and decode of the message inside."""
+    decode_us: float
+    """Median microseconds per decode of the unsigned message (the baseline)."""
+
+
+def measure_signed(
+    messages: list[tuple[str, Message]], rounds: int, calls: int = CALLS_PER_ROUND
+) -> list[SignedBenchRow]:
+    """Time seal, open, open + decode and decode alone of the range reports and ballots in ``messages``.
+
+    Each open gets an envelope with a new sequence number (a receiver refuses replays), all sealed before
+    the timing starts.
+
+    Raises:
+        AssertionError: an envelope does not open to its message.
+    """
+    keys = SwarmKeys("bench")
+    key = SigningKey.from_seed(bytes(range(32)))
+    roster = Roster.of([RosterEntry("1", (key.public_raw,))])
+    cases = []
+    for label, msg in messages:
+        if not isinstance(msg, RangeReport | Ballot):
+            continue
+        channel = Channel.RANGES if isinstance(msg, RangeReport) else Channel.BALLOT
+        key_expr = keys.key("1", channel)
+        inner = encode(msg)
+        sealer = Sealer("1", "bench", key, boot=1_700_000_000_000_000)
+        envelopes = iter([sealer.seal(inner, key_expr) for _ in range((2 * max(rounds, 1) + 1) * calls)])
+        verifier = Verifier("bench", roster)
+        first = next(envelopes)
+        if decode(verifier.open(first, key_expr, "1", channel, 0.0), type(msg)) != msg:
+            raise AssertionError(f"{label}: the signed envelope does not open to its message")
+        cls = type(msg)
+        functions = (
+            lambda inner=inner, s=sealer, k=key_expr: s.seal(inner, k),
+            lambda v=verifier, e=envelopes, k=key_expr, c=channel: v.open(next(e), k, "1", c, 0.0),
+            lambda v=verifier, e=envelopes, k=key_expr, c=channel, cls=cls: decode(
+                v.open(next(e), k, "1", c, 0.0), cls
+            ),
+            lambda inner=inner, cls=cls: decode(inner, cls),
+        )
+        cases.append((label, len(first), len(first) - len(inner), functions, [[] for _ in functions]))
+    for _ in range(max(rounds, 1)):
+        for *_, functions, times in cases:
+            for fn, out in zip(functions, times, strict=True):
+                out.append(_round_us(fn, calls))
+    return [
+        SignedBenchRow(label, size, extra, *(statistics.median(t) for t in times))
+        for label, size, extra, _, times in cases
+    ]
+
+
+def format_signed_rows(rows: list[SignedBenchRow]) -> str:
+    """The signed-envelope table."""
+    head = (
+        f"{'signed message':<22} {'bytes':>5} {'+bytes':>6} {'seal us':>7} {'open us':>7} "
+        f"{'open+dec us':>11} {'decode us':>9} {'x decode':>8} "
+        f"{'added: sender':>13} {'receiver':>8} {'both':>6}"
+    )
+    lines = [head]
+    for r in rows:
+        lines.append(
+            f"{r.message:<22} {r.size_bytes:>5} {r.overhead_bytes:>6} {r.seal_us:>7.1f} {r.open_us:>7.1f} "
+            f"{r.open_decode_us:>11.1f} {r.decode_us:>9.1f} {r.open_decode_us / r.decode_us:>8.1f} "
+            f"{r.seal_us:>13.1f} {r.open_decode_us - r.decode_us:>8.1f} "
+            f"{r.seal_us + r.open_decode_us - r.decode_us:>6.1f}"
+        )
+    return "\n".join(lines)
+
+
 def format_rows(rows: list[CodecBenchRow]) -> str:
     """The benchmark table."""
     head = (
@@ -176,4 +269,10 @@ def main(args: argparse.Namespace) -> int:
         "unpackb/packb: msgpack alone (the floor)"
     )
     print(format_rows(measure(bench_messages(sizes), rounds)))
+    print()
+    print(
+        "signed envelopes (Ed25519, cryptography): seal on the sender, open (checks and signature) on each "
+        "receiver; added = what signing costs per message, microseconds"
+    )
+    print(format_signed_rows(measure_signed(bench_messages(sizes), rounds)))
     return 0

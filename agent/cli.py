@@ -335,7 +335,7 @@ def add_experiment(sub) -> None:
     add(sub)
 
 
-from agent.agent_cli import add_agent, add_demo, add_query, add_sim  # noqa: E402 (the agents' subcommands)
+from agent.agent_cli import add_agent, add_demo, add_keygen, add_query, add_sim  # noqa: E402 (the agents')
 
 COMMANDS: tuple[Callable, ...] = (
     add_replay,
@@ -348,6 +348,7 @@ COMMANDS: tuple[Callable, ...] = (
     add_sim,
     add_query,
     add_demo,
+    add_keygen,
 )
 
 

@@ -88,6 +88,7 @@ from protocol.errors import ProtocolError
 from protocol.keys import Channel, SwarmKeys
 from protocol.logs import FrameRecord, natural_key
 from protocol.messages import AgentState, Ballot, Measurement, Message, RangeReport, Suspect
+from protocol.signing import Roster, Sealer, SigningKey, Verifier, is_signed, unwrap_unverified
 from protocol.types import MAX_RANGE_M, RangeMeasurement, is_valid_node_id
 
 _FRAME_ERRORS = (EstimationError, np.linalg.LinAlgError, ValueError, FloatingPointError)
@@ -459,6 +460,22 @@ class AgentCore:
             :class:`SharedEstimates` in an in-process swarm).
         decoder: the payload decoder (default :func:`protocol.codec.decode`; a shared
             :class:`protocol.codec.DecodeMemo` in an in-process swarm).
+        sealer: signs this agent's reports and ballots (:mod:`protocol.signing`); None: sent unsigned.
+        verifier: checks every received report and ballot against the swarm's roster before it is decoded,
+            and keeps members and voters to the roster; None: an open swarm (signed messages from signing
+            peers are taken unverified, as unsigned ones).
+
+    Signed swarms
+    =============
+
+    With a verifier, a received payload is taken apart in this order, each failure counted as
+    ``invalid.<reason>`` and dropped: the key (``bad_key``), the signed envelope and its signature
+    (:meth:`protocol.signing.Verifier.open`: ``unsigned``, ``unknown_signer``, ``signer_mismatch``,
+    ``not_permitted``, ``unknown_key``, ``stale_boot``, ``replayed``, ``stale``, ``bad_signature``, ...),
+    then the message inside (:func:`protocol.codec.decode`); a ballot for an epoch too old to count
+    (older than the open epoch less ``voting.stand_epochs``) is ``stale_epoch``. Liveliness tokens of
+    nodes not on the roster are ignored (``invalid.not_in_roster``), and only the roster's voters are
+    voters.
 
     Raises:
         AgentConfigError: ``node_id`` is not a valid node id.
@@ -474,6 +491,8 @@ class AgentCore:
         timer: Callable[[], float] = time.perf_counter,
         estimator: EstimateFn | None = None,
         decoder: Callable[..., Message] | None = None,
+        sealer: Sealer | None = None,
+        verifier: Verifier | None = None,
     ) -> None:
         if not is_valid_node_id(node_id):
             raise AgentConfigError(f"invalid node id {node_id!r}")
@@ -501,6 +520,12 @@ class AgentCore:
         self._counters: Counter[str] = Counter()
         self._senders: dict[str, tuple[str, Channel | None]] = {}
         self._members: set[str] = {node_id}
+        self._tokens: set[str] = set()
+        """Nodes whose liveliness token is present, on the roster or not."""
+        self._sealer = sealer
+        self._verifier = verifier
+        self._ranges_key = keys.ranges(node_id)
+        self._ballot_key = keys.ballot(node_id)
         self._last_seen: dict[str, float] = {}
         self._starts = WarmStarts()
         self._frame_ms: deque[float] = deque(maxlen=cfg.frame_stats_window)
@@ -553,7 +578,7 @@ class AgentCore:
         epoch = self._pending_close
         if epoch is None or self._ready_at is not None:
             return
-        if self.tally.holds_ballots_from(epoch, self._members - self.tally.excluded):
+        if self.tally.holds_ballots_from(epoch, self._voters() - self.tally.excluded):
             self._ready_at = now
 
     # -- views ------------------------------------------------------------------------------------------
@@ -595,6 +620,69 @@ class AgentCore:
     def count(self, name: str, n: int = 1) -> None:
         """Add ``n`` to counter ``name`` (for events the shell sees, e.g. transport drops)."""
         self._counters[name] += n
+
+    @property
+    def signed(self) -> bool:
+        """Whether received messages are verified against a roster (else the swarm is open)."""
+        return self._verifier is not None
+
+    @property
+    def roster(self) -> Roster | None:
+        """The roster in force (None: an open swarm)."""
+        return self._verifier.roster if self._verifier is not None else None
+
+    def set_roster(self, roster: Roster) -> None:
+        """Verify against ``roster`` from now on (a reloaded roster file): members and voters follow it.
+
+        Raises:
+            AgentConfigError: the core has no verifier (an open swarm stays open).
+        """
+        if self._verifier is None:
+            raise AgentConfigError("an open agent has no roster to replace: start it with one")
+        self._verifier.set_roster(roster)
+        self._members = {self.node} | (self._tokens & roster.nodes)
+        self._counters["roster.reloaded"] += 1
+
+    @property
+    def signing_key(self) -> SigningKey | None:
+        """The key this agent signs with (None: it signs nothing)."""
+        return self._sealer.key if self._sealer is not None else None
+
+    def set_signing_key(self, key: SigningKey) -> None:
+        """Sign with ``key`` from now on (key rotation).
+
+        Raises:
+            AgentConfigError: the core signs nothing.
+        """
+        if self._sealer is None:
+            raise AgentConfigError("an agent without a key cannot change it: start it with one")
+        self._sealer.rekey(key)
+        self._counters["key.reloaded"] += 1
+
+    def _voters(self) -> set[str]:
+        """Live members that may vote (with a roster: its voters only)."""
+        if self._verifier is None:
+            return self._members
+        return self._members & self._verifier.roster.voters
+
+    def _seal(self, payload: bytes, key: str) -> bytes:
+        return payload if self._sealer is None else self._sealer.seal(payload, key)
+
+    def _open(self, payload: bytes, key: str, node: str, channel: Channel, now: float) -> bytes | None:
+        """The encoded message in ``payload``, verified when the swarm has a roster; None when dropped
+        (the reason is counted)."""
+        try:
+            if self._verifier is not None:
+                inner = self._verifier.open(payload, key, node, channel, now)
+                self._counters["rx.verified"] += 1
+                return inner
+            if is_signed(payload):
+                self._counters["rx.unverified"] += 1
+                return unwrap_unverified(payload)
+        except ProtocolError as exc:
+            self._rejected(exc)
+            return None
+        return payload
 
     def frame_times_ms(self) -> tuple[float, ...]:
         """Compute times of the last ``frame_stats_window`` frames, milliseconds, oldest first."""
@@ -638,9 +726,13 @@ class AgentCore:
     # -- inputs -----------------------------------------------------------------------------------------
 
     def on_member_joined(self, node: str, now: float) -> None:
-        """A liveliness token of ``node`` appeared."""
+        """A liveliness token of ``node`` appeared (ignored, and counted, for a node not on the roster)."""
         if not is_valid_node_id(node):
             self._counters["invalid.member"] += 1
+            return
+        self._tokens.add(node)
+        if self._verifier is not None and node not in self._verifier.roster.entries:
+            self._counters["invalid.not_in_roster"] += 1
             return
         if node not in self._members:
             self._members.add(node)
@@ -649,6 +741,7 @@ class AgentCore:
 
     def on_member_left(self, node: str, now: float) -> None:
         """The liveliness token of ``node`` went away (never removes this node itself)."""
+        self._tokens.discard(node)
         if node == self.node or node not in self._members:
             return
         self._members.discard(node)
@@ -704,7 +797,7 @@ class AgentCore:
         self._seq += 1
         report = RangeReport(node=self.node, seq=self._seq, t=float(now), measurements=tuple(kept))
         try:
-            payload = encode(report)
+            payload = self._seal(encode(report), self._ranges_key)
         except ProtocolError as exc:
             self._counters[f"own.{exc.reason.value}"] += 1
             return None
@@ -740,14 +833,27 @@ class AgentCore:
             The accepted report, or None when it was dropped (the reason is counted).
         """
         self._counters["rx.ranges.bytes"] += len(payload) if isinstance(payload, (bytes, bytearray)) else 0
-        try:
-            report = self._decode(payload, RangeReport)
-        except ProtocolError as exc:
-            self._rejected(exc)
-            return None
-        sender = self._sender(key, Channel.RANGES)
-        if sender is None:
-            return None
+        if self._verifier is not None or is_signed(payload):  # the key first: it names the signer
+            sender = self._sender(key, Channel.RANGES)
+            if sender is None:
+                return None
+            inner = self._open(payload, key, sender, Channel.RANGES, now)
+            if inner is None:
+                return None
+            try:
+                report = self._decode(inner, RangeReport)
+            except ProtocolError as exc:
+                self._rejected(exc)
+                return None
+        else:
+            try:
+                report = self._decode(payload, RangeReport)
+            except ProtocolError as exc:
+                self._rejected(exc)
+                return None
+            sender = self._sender(key, Channel.RANGES)
+            if sender is None:
+                return None
         if report.node != sender:
             self._counters["invalid.key_mismatch"] += 1
             return None
@@ -783,19 +889,36 @@ class AgentCore:
         Returns:
             What the tally did with the ballot, or None when it was dropped before (the reason is counted).
         """
-        try:
-            ballot = self._decode(payload, Ballot)
-        except ProtocolError as exc:
-            self._rejected(exc)
-            return None
-        sender = self._sender(key, Channel.BALLOT)
-        if sender is None:
-            return None
+        if self._verifier is not None or is_signed(payload):  # the key first: it names the signer
+            sender = self._sender(key, Channel.BALLOT)
+            if sender is None:
+                return None
+            inner = self._open(payload, key, sender, Channel.BALLOT, now)
+            if inner is None:
+                return None
+            try:
+                ballot = self._decode(inner, Ballot)
+            except ProtocolError as exc:
+                self._rejected(exc)
+                return None
+        else:
+            try:
+                ballot = self._decode(payload, Ballot)
+            except ProtocolError as exc:
+                self._rejected(exc)
+                return None
+            sender = self._sender(key, Channel.BALLOT)
+            if sender is None:
+                return None
         if ballot.voter != sender:
             self._counters["invalid.key_mismatch"] += 1
             return None
         if sender == self.node:
             self._counters["rx.self"] += 1
+            return None
+        oldest = self.tally.open_epoch - self.config.voting.stand_epochs
+        if self._verifier is not None and ballot.epoch < oldest:
+            self._counters["invalid.stale_epoch"] += 1
             return None
         self._counters["rx.ballots"] += 1
         disposition = self.tally.add_ballot(ballot)
@@ -862,7 +985,7 @@ class AgentCore:
         self._pending_close = None
         self._ready_at = None
         self._last_ballots = self.tally.ballots(epoch)
-        verdict = self.tally.close_epoch(epoch, frozenset(self._members))
+        verdict = self.tally.close_epoch(epoch, frozenset(self._voters()))
         self._counters["epochs.closed"] += 1
         if verdict.newly_excluded:
             self._counters["verdict.excluded"] += len(verdict.newly_excluded)
@@ -907,7 +1030,7 @@ class AgentCore:
                 self._counters["tx.ballots_unchanged"] += 1
             else:
                 try:
-                    payload = encode(ballot)
+                    payload = self._seal(encode(ballot), self._ballot_key)
                 except ProtocolError as exc:
                     self._counters[f"own.{exc.reason.value}"] += 1
                 else:

@@ -71,6 +71,7 @@ from protocol.codec import encode
 from protocol.errors import ProtocolError
 from protocol.keys import SwarmKeys
 from protocol.messages import AgentState
+from protocol.signing import Sealer, Verifier
 
 if TYPE_CHECKING:
     from agent.estimate_pool import EstimatePool
@@ -267,6 +268,9 @@ class Agent:
         estimate_pool: worker processes that compute the frames' estimates into ``estimator`` (its
             :class:`agent.estimate_pool.EstimatePool`): a due frame is prepared, its estimate asked for, and
             the frame runs once the estimate is held, while messages keep being handled.
+        sealer: signs the agent's reports and ballots (:class:`protocol.signing.Sealer`); None: unsigned.
+        verifier: verifies every received report and ballot against the swarm's roster
+            (:class:`protocol.signing.Verifier`); None: an open swarm. Both are handed to the core.
     """
 
     def __init__(
@@ -288,6 +292,8 @@ class Agent:
         session: zenoh.Session | SharedSession | None = None,
         decoder: Callable[..., Any] | None = None,
         estimate_pool: EstimatePool | None = None,
+        sealer: Sealer | None = None,
+        verifier: Verifier | None = None,
     ) -> None:
         if not 0.0 <= drop_probability <= 1.0:
             raise ValueError(f"drop_probability must be in [0, 1], got {drop_probability!r}")
@@ -300,7 +306,14 @@ class Agent:
         self._bus = session if isinstance(session, SharedSession) else None
         self._given_session = session.session if isinstance(session, SharedSession) else session
         self.core = AgentCore(
-            node_id, self.config, self.clock.now(), keys=self.keys, estimator=estimator, decoder=decoder
+            node_id,
+            self.config,
+            self.clock.now(),
+            keys=self.keys,
+            estimator=estimator,
+            decoder=decoder,
+            sealer=sealer,
+            verifier=verifier,
         )
         self._ranges_key, self._ballot_key = self.keys.ranges(node_id), self.keys.ballot(node_id)
         self._own_keys = frozenset((self._ranges_key, self._ballot_key))

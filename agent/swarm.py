@@ -38,7 +38,7 @@ import logging
 import math
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TextIO
@@ -59,6 +59,7 @@ from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close
 from firmware.faults import GarbageOutput, ReplyTimingFault, fault_labels, fault_nodes
 from protocol.codec import DecodeMemo
 from protocol.logs import FrameRecord, FrameWriter, natural_key, write_labels, write_range_log, write_truth
+from protocol.signing import Roster, Sealer, SigningKey, Verifier, VerifyMemo
 from protocol.types import RangeMeasurement
 
 log = logging.getLogger(__name__)
@@ -449,6 +450,11 @@ class Swarm(SwarmRun):
             agents subscribe through one :class:`agent.node.SharedSession` (one subscriber per key
             expression for all of them); every agent still declares its own queryable, liveliness token
             and publishers.
+        roster: sign every agent's messages and verify every received one against this roster
+            (:mod:`protocol.signing`; each agent's key from ``signing_keys``); None: an open swarm. With
+            ``share_estimates`` the signatures are verified once per process
+            (:class:`protocol.signing.VerifyMemo`); each agent still checks its own replay state.
+        signing_keys: node -> its signing key, for every agent here (with ``roster``).
         estimate_workers: with ``share_estimates``, compute the shared estimates (and the frame evidence
             of frames with evidence over frames) in this many worker processes
             (:class:`agent.estimate_pool.EstimatePool`) while the agents' event loop goes on; 0 computes
@@ -476,8 +482,18 @@ class Swarm(SwarmRun):
         reference: str | None = None,
         share_session: bool = False,
         estimate_workers: int = 0,
+        roster: Roster | None = None,
+        signing_keys: Mapping[str, SigningKey] | None = None,
     ) -> None:
         super().__init__(scenario, seed, agent_ids, config)
+        missing = [a for a in self.agent_ids if roster is not None and a not in (signing_keys or {})]
+        if missing:
+            raise SwarmError(f"a signed swarm needs a signing key for every agent: none for {missing}")
+        self.roster = roster
+        """The roster every agent verifies against (None: an open swarm)."""
+        self.signing_keys = dict(signing_keys or {})
+        self.verify_memo = VerifyMemo() if roster is not None and share_estimates else None
+        """Signatures verified once for the agents of this process (None: each agent verifies all)."""
         workers = estimate_workers
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
             raise SwarmError(f"estimate_workers must be an integer >= 0, got {estimate_workers!r}")
@@ -649,6 +665,14 @@ class Swarm(SwarmRun):
             estimator=self.shared,
             estimate_pool=self.pool,
             decoder=self.decoder,
+            sealer=(
+                Sealer(node, self.swarm, self.signing_keys[node], time.time_ns() // 1000)
+                if self.roster is not None
+                else None
+            ),
+            verifier=(
+                Verifier(self.swarm, self.roster, memo=self.verify_memo) if self.roster is not None else None
+            ),
         )
 
     async def wait_for_mesh(self, peers: int | None = None, timeout_s: float | None = None) -> None:

@@ -56,6 +56,22 @@ class ProtocolErrorReason(Enum):
     """The sequence number is older than the last one accepted from this sender."""
     REPLAYED = "replayed"
     """The sequence number equals the last one accepted from this sender."""
+    UNSIGNED = "unsigned"
+    """An unsigned message where the swarm's roster requires signed envelopes (:mod:`protocol.signing`)."""
+    UNKNOWN_SIGNER = "unknown_signer"
+    """The signed envelope names a signer that is not on the roster."""
+    SIGNER_MISMATCH = "signer_mismatch"
+    """The signer is a member, but not the node in the key the envelope was published on."""
+    NOT_PERMITTED = "not_permitted"
+    """The signer's roster roles do not allow it to publish on this channel."""
+    UNKNOWN_KEY = "unknown_key"
+    """The envelope's key id is not one of the signer's keys on the roster (e.g. a rotated-out key)."""
+    BAD_SIGNATURE = "bad_signature"
+    """The Ed25519 signature does not hold for the envelope, its key and the signer's key."""
+    STALE_BOOT = "stale_boot"
+    """The envelope's boot id is older than the signer's last accepted one (a replay from an earlier run)."""
+    STALE_EPOCH = "stale_epoch"
+    """A signed ballot for an epoch too old to count any more (a replay)."""
 
 
 class ProtocolError(ValueError):

@@ -453,7 +453,17 @@ def test_error_message_should_name_reason_field_and_value() -> None:
 
 def test_every_rejection_reason_should_be_exercised() -> None:
     covered = {c[2] for c in REJECTIONS} | {R.UNEXPECTED_TYPE, R.STALE, R.REPLAYED}  # tested below/above
-    assert covered == set(ProtocolErrorReason)
+    signing = {  # tested in test_signing.py
+        R.UNSIGNED,
+        R.UNKNOWN_SIGNER,
+        R.SIGNER_MISMATCH,
+        R.NOT_PERMITTED,
+        R.UNKNOWN_KEY,
+        R.BAD_SIGNATURE,
+        R.STALE_BOOT,
+        R.STALE_EPOCH,
+    }
+    assert covered | signing == set(ProtocolErrorReason)
 
 
 def test_encode_should_reject_invalid_messages_with_the_decoding_rules() -> None:
