@@ -114,7 +114,13 @@ def test_bench_codec_should_print_a_row_per_message_with_its_encoded_size(capsys
     from protocol.codec import encode
 
     assert main(["bench", "codec", "--frames", "1", "--sizes", "3"]) == 0
-    rows = {line[:22].strip(): line[22:].split() for line in capsys.readouterr().out.splitlines()[2:]}
+    plain, signed = capsys.readouterr().out.split("\n\n")
+    rows = {line[:22].strip(): line[22:].split() for line in plain.splitlines()[2:]}
+    signed_rows = {line[:22].strip(): line[22:].split() for line in signed.splitlines()[2:]}
+    assert set(signed_rows) == {"RangeReport 2 meas", "Ballot 2 suspects"}
+    for label, values in signed_rows.items():
+        assert all(float(v) > 0 for v in values), label
+        assert int(values[0]) > int(rows[label][0])  # the envelope adds its bytes
     messages = {
         "RangeReport 2 meas": range_report(3),
         "Ballot 2 suspects": ballot(),
