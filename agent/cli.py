@@ -287,6 +287,10 @@ def run_bench(args: argparse.Namespace) -> int:
         from agent import bench_swarm
 
         return bench_swarm.main(args)
+    if args.what == "soak":
+        from agent import bench_soak
+
+        return bench_soak.main(args)
     from agent import bench
 
     return bench.main(args)
@@ -300,13 +304,15 @@ def add_bench(sub) -> None:
         "a straightforward implementation (Python loops over layouts, scipy least squares with numeric "
         "derivatives) measured in the same run. swarm: N = 8, 16, 32 agents over Zenoh on loopback, in one "
         "and in two processes (frame compute, frames missed, CPU, decision latency, traffic); each run lasts "
-        "at least 300 frame periods. codec: encode and decode time and size of every message.",
+        "at least 300 frame periods. codec: encode and decode time and size of every message, and of signed "
+        "envelopes. soak: a signed swarm of 8 agents (--sizes N) for 30 minutes (--frames F periods): "
+        "memory, tasks, file descriptors and missed frames.",
     )
     p.add_argument(
         "what",
         nargs="?",
         default="estimation",
-        choices=["estimation", "swarm", "codec"],
+        choices=["estimation", "swarm", "codec", "soak"],
         help="what to benchmark",
     )
     p.add_argument("--sizes", default="4,8,16,32,64", help="comma-separated node counts")
