@@ -70,6 +70,9 @@ class ProtocolErrorReason(Enum):
     """The Ed25519 signature does not hold for the envelope, its key and the signer's key."""
     STALE_BOOT = "stale_boot"
     """The envelope's boot id is older than the signer's last accepted one (a replay from an earlier run)."""
+    RATE_LIMITED = "rate_limited"
+    """Signatures on this key failed too often lately: the envelope was dropped without a signature check
+    (a flood of forged envelopes costs a bounded amount of verification)."""
     STALE_EPOCH = "stale_epoch"
     """A signed ballot for an epoch too old to count any more (a replay)."""
 

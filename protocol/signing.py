@@ -33,8 +33,17 @@ the envelope (the message inside stays bytes) and its field types; the signer on
 (``unknown_signer``), the signer equal to the key's node (``signer_mismatch``), the signer's role
 allowing the channel (``not_permitted``), the key id on the signer's roster entry (``unknown_key``); the
 boot and sequence number newer than the last accepted ones for the key (``stale_boot``, ``replayed``,
-``stale``); only then the signature (``bad_signature``, about 0.13 ms). The replay state is updated only
-for an envelope whose signature holds, so forged envelopes cannot move it.
+``stale``); the key's budget of failed signatures (``rate_limited``, below); only then the signature
+(``bad_signature``, about 0.13 ms). The replay state is updated only for an envelope whose signature holds,
+so forged envelopes cannot move it.
+
+Floods of forged envelopes: every failed signature on a key spends one of that key's
+``failure_budget`` tokens (refilled at ``failure_budget`` per second, at most ``failure_budget`` held);
+with none left, envelopes on the key are dropped without a signature check until a token is back. A
+flood of well-formed forgeries under every member's keys then costs at most ``failure_budget`` checks per
+second per key, while an honest signer's envelopes, which never fail, spend nothing; during such a flood
+the attacked keys' honest envelopes may be dropped too (the agreement rule treats that voter as silent).
+Floods are for the router's access control to stop (see README).
 
 Replays and restarts: per key, a receiver keeps the last accepted ``(boot, seq)``. A greater boot id is
 a restart of the signer and is accepted whatever its sequence number; within one boot the sequence
@@ -405,13 +414,26 @@ class Verifier:
         roster: the members (:meth:`set_roster` replaces it).
         forget_after_s: a key with nothing accepted for this long is forgotten, seconds (> 0).
         memo: signatures verified by other receivers in this process (optional).
+        failure_budget: failed signature checks allowed per key and second, and at most at once (>= 1).
     """
 
     def __init__(
-        self, swarm: str, roster: Roster, *, forget_after_s: float = 300.0, memo: VerifyMemo | None = None
+        self,
+        swarm: str,
+        roster: Roster,
+        *,
+        forget_after_s: float = 300.0,
+        memo: VerifyMemo | None = None,
+        failure_budget: float = 20.0,
     ) -> None:
         if not (math.isfinite(forget_after_s) and forget_after_s > 0):
             raise ValueError(f"forget_after_s must be positive and finite, got {forget_after_s!r}")
+        if not (math.isfinite(failure_budget) and failure_budget >= 1):
+            raise ValueError(f"failure_budget must be finite and >= 1, got {failure_budget!r}")
+        self.failure_budget = failure_budget
+        self._tokens: dict[str, tuple[float, float]] = {}
+        """Key expression -> failed-signature tokens left and when they were counted (only keys whose
+        signatures failed)."""
         self.swarm = swarm
         self.roster = roster
         self.forget_after_s = forget_after_s
@@ -427,6 +449,7 @@ class Verifier:
         self.roster = roster
         keep = roster.nodes
         self._last = {k: v for k, v in self._last.items() if k.rsplit("/", 2)[-2] in keep}
+        self._tokens = {k: v for k, v in self._tokens.items() if k.rsplit("/", 2)[-2] in keep}
 
     def open(self, data: bytes, key_expr: str, node: str, channel: Channel, now: float) -> bytes:
         """The encoded message inside ``data``, received on ``key_expr`` (whose node and channel the caller
@@ -462,6 +485,21 @@ class Verifier:
                 reason = R.REPLAYED if env.seq == seq else R.STALE
                 raise ProtocolError(reason, "signed.seq", f"sequence number {env.seq}, last accepted {seq}")
         raw, public = found
+        tokens = self._tokens.get(key_expr)
+        if tokens is not None:
+            budget = self.failure_budget
+            left = min(budget, tokens[0] + (now - tokens[1]) * budget)
+            if left < 1.0:
+                self._tokens[key_expr] = (left, now)
+                raise ProtocolError(
+                    R.RATE_LIMITED, "signed.sig", f"too many failed signatures on {key_expr} lately"
+                )
+            if left >= budget:
+                del self._tokens[key_expr]
+                tokens = None
+            else:
+                tokens = (left, now)
+                self._tokens[key_expr] = tokens
         memo = self.memo
         if memo is None or not memo.verified(data, key_expr, raw):
             prefix = self._prefixes.get(key_expr)
@@ -472,6 +510,8 @@ class Verifier:
             try:
                 public.verify(env.sig, prefix + env.head)
             except InvalidSignature:
+                left = tokens[0] if tokens is not None else self.failure_budget
+                self._tokens[key_expr] = (left - 1.0, now)
                 raise ProtocolError(
                     R.BAD_SIGNATURE, "signed.sig", f"signature does not hold for {signer!r}"
                 ) from None

@@ -462,6 +462,7 @@ def test_every_rejection_reason_should_be_exercised() -> None:
         R.BAD_SIGNATURE,
         R.STALE_BOOT,
         R.STALE_EPOCH,
+        R.RATE_LIMITED,
     }
     assert covered | signing == set(ProtocolErrorReason)
 

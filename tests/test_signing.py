@@ -184,6 +184,32 @@ def test_replays_should_be_refused_and_a_restart_with_a_newer_boot_accepted():
     assert verifier.open(later_old, key, "2", Channel.RANGES, 62.0)
 
 
+def test_forged_signatures_should_spend_a_budget_per_key_after_which_the_key_is_dropped_unchecked():
+    key = KEYS.ballot("2")
+    verifier = Verifier(SWARM, roster_of(), failure_budget=5.0)
+    forger = Sealer("2", SWARM, node_key("2"), 100)
+    honest = sealer("2", boot=10)
+
+    def forged() -> bytes:
+        data = bytearray(forger.seal(ballot("2", 1), key))
+        data[-1] ^= 0xFF
+        return bytes(data)
+
+    reasons = [rejected(verifier, forged(), key, "2", Channel.BALLOT, 1.0) for _ in range(8)]
+    assert reasons == [R.BAD_SIGNATURE] * 5 + [R.RATE_LIMITED] * 3
+    # other keys are not affected; this one gets a token back every 1 / budget seconds
+    other = sealer("3").seal(ballot("3", 1), KEYS.ballot("3"))
+    assert verifier.open(other, KEYS.ballot("3"), "3", Channel.BALLOT, 1.0)
+    assert (
+        rejected(verifier, honest.seal(ballot("2", 2), key), key, "2", Channel.BALLOT, 1.1) is R.RATE_LIMITED
+    )
+    assert verifier.open(honest.seal(ballot("2", 3), key), key, "2", Channel.BALLOT, 1.5)
+    assert verifier.open(
+        honest.seal(ballot("2", 4), key), key, "2", Channel.BALLOT, 1.5
+    )  # good ones are free
+    assert rejected(verifier, forged(), key, "2", Channel.BALLOT, 1.5) is R.BAD_SIGNATURE
+
+
 def test_a_shared_memo_should_verify_each_envelope_once_and_every_receiver_keep_its_own_replay_state():
     memo = VerifyMemo(maxsize=4)
     receivers = [Verifier(SWARM, roster_of(), memo=memo) for _ in range(3)]
