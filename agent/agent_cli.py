@@ -172,10 +172,12 @@ async def _serve_until(agent, args: argparse.Namespace, stop: asyncio.Event) -> 
             await asyncio.wait_for(stop.wait(), timeout=args.status_every or None)
         if args.status_every and not stop.is_set():
             s = agent.state()
+            alone = len(s.members) <= 1 and s.counters.get("members.left", 0) > 0
             print(
                 f"agent {args.id}: members {','.join(s.members)}  "
                 f"excluded {','.join(s.excluded) or '-'}  "
-                f"frames {s.counters.get('frames', 0)}  p99 {s.frame_ms.get('p99', 0.0):.1f} ms",
+                f"frames {s.counters.get('frames', 0)}  p99 {s.frame_ms.get('p99', 0.0):.1f} ms"
+                + ("  PARTITIONED: no peer in sight, estimating from own ranges" if alone else ""),
                 flush=True,
             )
         if agent.failure is not None:

@@ -18,7 +18,10 @@ few fault onsets per run: 30 s at 10 Hz, 60 s at 5 Hz):
 - for 16 agents and more, ``shared`` in one process with the shared estimates computed in a worker process
   (``ew`` 1; :class:`agent.estimate_pool.EstimatePool`) while the agents' event loop goes on;
 - for 32 agents and more, ``shared`` at 5 Hz (frames and ranging rounds) in one and in two processes, and
-  in one with an estimate worker.
+  in one with an estimate worker;
+- for 8 and 16 agents, ``shared`` in one process with every message signed and verified (``sig`` on:
+  :mod:`protocol.signing`, a roster made for the run; the signatures are checked once per process,
+  :class:`protocol.signing.VerifyMemo`, and every agent signs its own messages and checks its replay state).
 
 Reported per run: per-agent frame compute time on the agents' event loop (median and p99 over all agents'
 frames; an estimate computed by a worker is not in it), frames missed and the frame rate the agents kept,
@@ -115,6 +118,8 @@ class SwarmBenchRow:
     """Messages received per second per agent."""
     estimate_workers: int = 0
     """Worker processes computing the shared estimates (0: on the agents' event loop)."""
+    signed: bool = False
+    """Every message signed and verified against a roster (:mod:`protocol.signing`)."""
 
 
 def _sizes(args: argparse.Namespace) -> tuple[int, ...]:
@@ -134,6 +139,7 @@ async def run_one(
     share_session: bool = False,
     evidence: bool = False,
     estimate_workers: int = 0,
+    signed: bool = False,
 ) -> SwarmBenchRow:
     """Run the paper-like scenario with ``n`` agents for ``duration_s`` seconds, frames and ranging rounds at
     ``rate_hz``, each agent judging every frame alone or (``evidence``) accumulating evidence over frames,
@@ -144,6 +150,7 @@ async def run_one(
     from agent.swarm import Swarm
     from agent.swarm_processes import ProcessSwarm
     from agent.tracker import FrameConfig
+    from protocol.signing import Roster, RosterEntry, SigningKey
     from sim_harness.scenarios import get_scenario
 
     scenario = replace(
@@ -170,6 +177,12 @@ async def run_one(
     }
     if processes > 1:
         swarm = ProcessSwarm(scenario, seed, processes=processes, tick_s=None, **common)
+    elif signed:
+        keys = {f"{i}": SigningKey.from_seed(bytes([i % 256]) * 32) for i in range(1, n + 1)}
+        roster = Roster.of(RosterEntry(node, (key.public_raw,)) for node, key in keys.items())
+        swarm = Swarm(
+            scenario, seed, estimate_workers=estimate_workers, roster=roster, signing_keys=keys, **common
+        )
     else:
         swarm = Swarm(scenario, seed, estimate_workers=estimate_workers, **common)
     async with swarm:
@@ -219,13 +232,15 @@ async def run_one(
         tx_bytes=sum(c.get("tx.bytes", 0) for c in counters) / per_agent,
         rx_msgs=rx / per_agent,
         estimate_workers=estimate_workers,
+        signed=signed,
     )
 
 
 def format_rows(rows: list[SwarmBenchRow]) -> str:
     """The benchmark table."""
     head = (
-        f"{'N':>3} {'mode':>6} {'ev':>3} {'procs':>5} {'sess':>5} {'ew':>2} {'rate':>4} {'frame med ms':>12} "
+        f"{'N':>3} {'mode':>6} {'ev':>3} {'procs':>5} {'sess':>5} {'ew':>2} {'sig':>3} {'rate':>4} "
+        f"{'frame med ms':>12} "
         f"{'p99 ms':>7} {'missed %':>8} {'Hz':>5} {'stale %':>7} {'cores':>5} {'cpu %':>5} {'agreed':>7} "
         f"{'lat frames':>10} {'lat s':>5} {'det agreed':>10} {'det frames':>10} "
         f"{'tx msg/s':>8} {'tx B/s':>7} {'rx msg/s':>8}"
@@ -237,7 +252,7 @@ def format_rows(rows: list[SwarmBenchRow]) -> str:
         det_f = f"{r.detectable_latency_frames:g}" if r.detectable_latency_frames is not None else "-"
         lines.append(
             f"{r.n:>3} {r.mode:>6} {'on' if r.evidence else 'off':>3} {r.processes:>5} {r.session:>5} "
-            f"{r.estimate_workers:>2} "
+            f"{r.estimate_workers:>2} {'on' if r.signed else 'off':>3} "
             f"{r.rate_hz:>4g} "
             f"{r.frame_median_ms:>12.2f} {r.frame_p99_ms:>7.1f} {r.missed_pct:>8.1f} {r.frame_hz:>5.2f} "
             f"{r.stale_pct:>7.1f} {r.cpu_cores:>5.2f} {r.cpu_pct:>5.0f} {f'{r.agreed}/{r.onsets}':>7} "
@@ -259,6 +274,15 @@ def configurations(sizes: tuple[int, ...]) -> list[tuple[int, str, int, float, b
     return sorted(runs, key=lambda r: (r[0], r[1] == "own", -r[3], r[5], r[2], r[6]))
 
 
+SIGNED_SIZES = (8, 16)
+"""Swarm sizes also run with every message signed and verified."""
+
+
+def signed_configurations(sizes: tuple[int, ...]) -> list[tuple[int, str, int, float, bool, bool, int]]:
+    """The runs repeated with signatures on: ``shared`` in one process at 10 Hz for 8 and 16 agents."""
+    return [(n, "shared", 1, 10.0, True, False, 0) for n in sizes if n in SIGNED_SIZES]
+
+
 def main(args: argparse.Namespace) -> int:
     """Run the benchmark and print its table."""
     sizes = _sizes(args)
@@ -266,7 +290,10 @@ def main(args: argparse.Namespace) -> int:
 
     async def run_all() -> list[SwarmBenchRow]:
         rows = []
-        for n, mode, processes, rate, share_session, evidence, workers in configurations(sizes):
+        runs = [(*r, False) for r in configurations(sizes)] + [
+            (*r, True) for r in signed_configurations(sizes)
+        ]
+        for n, mode, processes, rate, share_session, evidence, workers, signed in runs:
             row = await run_one(
                 n,
                 mode,
@@ -276,6 +303,7 @@ def main(args: argparse.Namespace) -> int:
                 share_session=share_session,
                 evidence=evidence,
                 estimate_workers=workers,
+                signed=signed,
             )
             print(format_rows([row]).splitlines()[1], flush=True)
             rows.append(row)
@@ -284,8 +312,8 @@ def main(args: argparse.Namespace) -> int:
     print(
         f"swarm benchmark: paper-like scenario, {frames} frames per run, {os.cpu_count()} cores; procs ="
         f" worker processes (1: every agent in this process); sess = one Zenoh session per agent or per"
-        f" process; ew = processes computing the shared estimates (0: the agents' event loop); rate = frames"
-        f" and ranging rounds per second"
+        f" process; ew = processes computing the shared estimates (0: the agents' event loop); sig = messages"
+        f" signed and verified; rate = frames and ranging rounds per second"
     )
     print(format_rows([]), flush=True)
     rows = asyncio.run(run_all())

@@ -600,8 +600,11 @@ class AgentCore:
 
     @property
     def counters(self) -> dict[str, int]:
-        """Event counters, including the tally's ballot dispositions as ``ballots.<disposition>``."""
+        """Event counters, including the tally's ballot dispositions as ``ballots.<disposition>`` and, in a
+        signed swarm, ``signed.reboots`` (peers' restarts seen: envelopes with a newer boot id)."""
         merged = dict(self._counters)
+        if self._verifier is not None and self._verifier.reboots:
+            merged["signed.reboots"] = self._verifier.reboots
         for disposition, n in self.tally.counters.items():
             if n:
                 merged[f"ballots.{disposition.value}"] = n

@@ -135,7 +135,7 @@ def test_bench_codec_should_print_a_row_per_message_with_its_encoded_size(capsys
 
 
 def test_bench_swarm_table_should_cover_every_configuration_and_show_both_latencies():
-    from agent.bench_swarm import SwarmBenchRow, configurations, format_rows
+    from agent.bench_swarm import SwarmBenchRow, configurations, format_rows, signed_configurations
 
     runs = configurations((8, 32))
     assert (8, "shared", 1, 10.0, True, False, 0) in runs and (8, "own", 1, 10.0, False, False, 0) in runs
@@ -144,6 +144,7 @@ def test_bench_swarm_table_should_cover_every_configuration_and_show_both_latenc
     assert (32, "shared", 1, 10.0, True, False, 1) in runs and not any(r[0] == 8 and r[6] for r in runs)
     assert not any(n == 8 and rate == 5.0 for n, _, _, rate, *_ in runs)
     assert len(runs) == len(set(runs)) == 2 * 3 + 1 + 2 + 1 + 1
+    assert signed_configurations((8, 16, 32)) == [(n, "shared", 1, 10.0, True, False, 0) for n in (8, 16)]
     row = SwarmBenchRow(
         n=8, mode="shared", processes=1, rate_hz=10.0, evidence=True, session="proc", duration_s=30.0,
         frame_median_ms=1.5, frame_p99_ms=20.0, missed_pct=0.5, frame_hz=9.9, stale_pct=0.0, cpu_cores=0.4,
@@ -153,6 +154,6 @@ def test_bench_swarm_table_should_cover_every_configuration_and_show_both_latenc
     head, line = format_rows([row]).splitlines()
     assert "det agreed" in head and "det frames" in head
     assert line.split() == [
-        "8", "shared", "on", "1", "proc", "0", "10", "1.50", "20.0", "0.5", "9.90", "0.0", "0.40", "20",
-        "2/3", "4", "0.41", "1/1", "2", "11.0", "900", "77.0",
+        "8", "shared", "on", "1", "proc", "0", "off", "10", "1.50", "20.0", "0.5", "9.90", "0.0", "0.40",
+        "20", "2/3", "4", "0.41", "1/1", "2", "11.0", "900", "77.0",
     ]  # fmt: skip
