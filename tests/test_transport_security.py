@@ -260,6 +260,7 @@ async def test_mtls_and_router_acl_should_let_each_robot_publish_only_under_its_
             build_config(ZenohOptions(config_file=client_file(pki, endpoint, "3", tmp_path / "r.json5"))),
         )
         sessions.append(rogue)
+        fake = rogue.liveliness().declare_token(keys.alive("9"))  # a made-up node, under keys not its own
         # a client without a certificate is refused by mutual TLS
         with pytest.raises(zenoh.ZError):
             bare = await asyncio.to_thread(
@@ -289,6 +290,7 @@ async def test_mtls_and_router_acl_should_let_each_robot_publish_only_under_its_
             got = list(seen)
         ballots = {a.node: a.core.tally.ballots(a.core.tally.open_epoch) for a in agents}
         members = {a.node: a.core.members for a in agents}
+        fake.undeclare()
     finally:
         for agent in agents:
             await agent.close()
@@ -297,6 +299,7 @@ async def test_mtls_and_router_acl_should_let_each_robot_publish_only_under_its_
         await asyncio.to_thread(close_session, router)
     # the agents heard each other through the router over mutual TLS
     assert all(set(AGENTS) <= m for m in members.values()), members
+    assert not any("9" in m for m in members.values()), members  # the router dropped the forged token
     # what robot 3's certificate publishes under its own keys goes through, under robot 1's keys never
     on = [key for key, _ in got]
     assert on.count(keys.ballot("3")) >= 20 and {keys.ballot(n) for n in AGENTS} <= set(on), sorted(set(on))
