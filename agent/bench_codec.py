@@ -9,7 +9,10 @@ Baseline, measured in the same run: msgpack alone. ``unpackb`` is the msgpack st
 already-built wire structure, so ``dec/unp`` and ``enc/pack`` say how much validation and the message
 classes add on top of the floor. Each of the ``--frames`` rounds (default 30) times :data:`CALLS_PER_ROUND`
 calls of each of the four functions of every message in turn, so that load from other processes falls on
-all of them alike; the table shows medians over the rounds.
+all of them alike; the table shows medians over the rounds. Times are the benchmark thread's CPU time
+(:func:`time.thread_time`): on a machine busy with other processes, wall time also counts the time the
+thread waited for a core, more for longer calls (a round of signature checks spans several of the
+scheduler's time slices, a round of decodes of a small message often none).
 
 A second table times signed envelopes (:mod:`protocol.signing`) of the range reports and the ballot:
 ``seal`` (sign on the sender), ``open`` (every check and the signature on a receiver, as an agent of a
@@ -99,10 +102,10 @@ def bench_messages(sizes: tuple[int, ...] = CODEC_SIZES) -> list[tuple[str, Mess
 
 
 def _round_us(fn: Callable[[], object], calls: int) -> float:
-    start = time.perf_counter()
+    start = time.thread_time()
     for _ in range(calls):
         fn()
-    return (time.perf_counter() - start) / calls * 1e6
+    return (time.thread_time() - start) / calls * 1e6
 
 
 def _functions(msg: Message, data: bytes) -> tuple[Callable[[], object], ...]:
