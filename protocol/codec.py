@@ -64,6 +64,10 @@ Example: a RangeReport from node ``"1"``, seq 7, t 12.5, one measurement to ``"2
     cb 40 0a 00 00 00 00 00 00   range_m 3.25,
     cb 40 28 cc cc cc cc cc cd   t 12.4]
 
+A signed swarm wraps these payloads in signed envelopes (``[16, 1, ...]``, an array of 8: see
+:mod:`protocol.signing`); :func:`decode` does not read them (``bad_envelope``), the envelope is opened and
+its signature checked first and the payload inside is then decoded here.
+
 Every violation of this layout raises :class:`~protocol.errors.ProtocolError` with a
 :class:`~protocol.errors.ProtocolErrorReason` and the path of the offending field; :func:`decode` never
 raises any other exception, whatever bytes it is given. :func:`encode` validates with the same rules,

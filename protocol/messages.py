@@ -13,6 +13,9 @@ Three messages make up the protocol:
 - :class:`AgentState` (type 3) — an agent's view of the swarm, the reply to a query on
   ``.../<node>/state``.
 
+In a signed swarm every range report and ballot travels inside a signed envelope (type code 16,
+:mod:`protocol.signing`) around its unchanged encoding.
+
 There is deliberately no ``Hello`` and no ``Verdict`` message. Membership is carried by Zenoh
 liveliness tokens (``.../<node>/alive``): a token appears when a node joins and disappears when it
 leaves or its session dies, which a hello message would only duplicate less reliably. Verdicts are not
