@@ -9,6 +9,9 @@ Every ``SAMPLE_S`` seconds it samples the process: resident memory (``VmRSS``), 
 descriptors, threads, and the frame slots run and missed by all agents. After a warm-up of ``WARMUP_S``
 it reports resident memory against its value at the end of the warm-up (growth and the largest excursion),
 the spread of tasks, descriptors and threads, and the share of frame slots missed over the whole run.
+The simulated world's motion for the whole run is integrated before it starts (otherwise the world's
+trajectory grows by about 2.5 kB a second from the 10th minute on, which is the simulator's, not the
+agents'); the swarm's list of decisions (a few hundred bytes per exclusion) is kept as in any run.
 """
 
 from __future__ import annotations
@@ -113,6 +116,10 @@ async def soak(n: int, frames: int, seed: int = 0, on_sample=None) -> tuple[list
         signing_keys=keys,
         mesh_timeout_s=30.0,
     ) as swarm:
+        # The simulated world integrates its robots' motion in chunks as the run reaches them (the swarm
+        # integrates the first 10 minutes before it starts): integrate all of it now, so that its growing
+        # trajectory is not counted as the agents' memory.
+        swarm.built.world.positions(float(scenario.duration_s) + 1.0)
         t0 = time.monotonic()
 
         def on_tick(s) -> None:
