@@ -108,6 +108,8 @@ async def _agent_main(args: argparse.Namespace) -> int:
     sigma = None
     if args.source == "sim":
         scenario = _scenario(args.scenario)
+        if args.nodes is not None:
+            scenario = replace(scenario, n_nodes=args.nodes)
         if args.id not in scenario.ids:
             raise _cli_error(
                 f"node {args.id!r} is not in scenario {scenario.name} (nodes {', '.join(scenario.ids)})"
@@ -201,6 +203,12 @@ def add_agent(sub) -> None:
     p.add_argument("--source", default="sim", help="sim (default) or replay:FILE (ranges.csv or a ROS 2 bag)")
     p.add_argument("--scenario", default="nominal", help="scenario of the sim source (default nominal)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sim source (default 0)")
+    p.add_argument(
+        "--nodes",
+        type=positive_int,
+        default=None,
+        help="robots in the sim source's world (default: the scenario's), e.g. as many as there are agents",
+    )
     p.add_argument("--t0", type=float, default=0.0, help="wall-clock time of the sim's time zero (default 0)")
     p.add_argument(
         "--status-every", type=float, default=0.0, metavar="S", help="print a status line every S seconds"

@@ -89,6 +89,7 @@ from protocol.keys import Channel, SwarmKeys
 from protocol.logs import FrameRecord, natural_key
 from protocol.messages import AgentState, Ballot, Measurement, Message, RangeReport, Suspect
 from protocol.signing import Roster, Sealer, SigningKey, Verifier, is_signed, unwrap_unverified
+from protocol.signing import screen as screen_envelope
 from protocol.types import MAX_RANGE_M, RangeMeasurement, is_valid_node_id
 
 _FRAME_ERRORS = (EstimationError, np.linalg.LinAlgError, ValueError, FloatingPointError)
@@ -661,6 +662,16 @@ class AgentCore:
             raise AgentConfigError("an agent without a key cannot change it: start it with one")
         self._sealer.rekey(key)
         self._counters["key.reloaded"] += 1
+
+    def screen(self, payload: object) -> str | None:
+        """The counter a received report or ballot would be dropped under, judged from its size and first
+        and last bytes alone (in a signed swarm: not a signed envelope), or None. Reads only immutable
+        state: the shell may call it on the thread that received the payload, to drop a flood of garbage
+        there (it then counts it with :meth:`count`)."""
+        if self._verifier is None:
+            return None
+        reason = screen_envelope(payload)
+        return None if reason is None else f"invalid.{reason.value}"
 
     def _voters(self) -> set[str]:
         """Live members that may vote (with a roster: its voters only)."""

@@ -331,6 +331,8 @@ class Agent:
         self._inbox_lock = threading.Lock()
         self._wake_pending = False
         self._overflow = 0
+        self._screened: dict[str, int] = {}
+        """Payloads dropped on the receiving thread (:meth:`AgentCore.screen`) and not counted yet."""
         self._inbox_ready: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: set[asyncio.Task] = set()
@@ -462,10 +464,19 @@ class Agent:
             self._wake_failed()
 
     def _enqueue(self, kind: str, key: str, payload: Any) -> bool:
-        """Add a received item to the inbox; True when the loop must be woken for it (none pending yet)."""
+        """Add a received item to the inbox; True when the loop must be woken for it (none pending yet).
+
+        In a signed swarm a report or ballot that cannot be a signed envelope (its size and first and last
+        bytes: :meth:`AgentCore.screen`) is dropped here, on the receiving thread, and only counted."""
         loop = self._loop
         if loop is None or self._closing or loop.is_closed():
             return False
+        if kind in (_RANGES, _BALLOT):
+            dropped = self.core.screen(payload)
+            if dropped is not None:
+                with self._inbox_lock:
+                    self._screened[dropped] = self._screened.get(dropped, 0) + 1
+                return False
         with self._inbox_lock:
             if len(self._inbox) >= self._queue_size:
                 self._overflow += 1
@@ -503,8 +514,13 @@ class Agent:
         with lock:
             self._wake_pending = False
             overflow, self._overflow = self._overflow, 0
+            screened = self._screened
+            if screened:
+                self._screened = {}
         if overflow:
             core.count("rx.overflow", overflow)
+        for name, n in screened.items():
+            core.count(name, n)
         due = None
         while not self._closing:
             if due is None:

@@ -318,6 +318,22 @@ def is_signed(data: object) -> bool:
     return type(data) is bytes and data[:3] == _HEAD
 
 
+def screen(data: object) -> R | None:
+    """Why ``data`` cannot be a signed envelope, from its size and first and last bytes alone (None: it may
+    be one). The first of :func:`parse_envelope`'s checks, cheap enough for the thread that receives the
+    bytes: a flood of garbage is dropped there, before it costs the agent's event loop anything."""
+    if type(data) is not bytes:
+        return R.WRONG_TYPE
+    size = len(data)
+    if size > MAX_PAYLOAD_BYTES:
+        return R.OVERSIZE
+    if data[:3] != _HEAD:
+        return R.UNSIGNED if size and data[0] == _UNSIGNED_HEAD else R.BAD_ENVELOPE
+    if size < _MIN_BYTES or data[-SIGNATURE_BYTES - 2 : -SIGNATURE_BYTES] != _SIG_HEADER:
+        return R.BAD_ENVELOPE
+    return None
+
+
 def parse_envelope(data: object) -> Envelope:
     """Take a signed envelope apart without verifying it: size, first bytes, one unpack, field types.
 

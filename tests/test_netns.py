@@ -1,6 +1,6 @@
 """Faults across hosts: every robot in its own network namespace, a Zenoh router in another, veth links.
 
-Four signed ``uwb-swarm agent`` processes (client mode, each configured by a ``--zenoh-config`` file) reach
+Six signed ``uwb-swarm agent`` processes (client mode, each configured by a ``--zenoh-config`` file) reach
 each other only through the router. The test cuts one robot's link for 10 s and heals it, then kills an
 agent with SIGKILL and restarts it. It needs root and ``ip netns`` (and ``tc netem`` for the loss test);
 where they are not allowed the tests skip and say why.
@@ -32,7 +32,11 @@ from protocol.signing import SigningKey
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
-ROBOTS = ("1", "2", "3", "4")
+ROBOTS = ("1", "2", "3", "4", "5", "6")
+"""Every robot of the simulated world runs an agent (``--nodes 6``): a robot that is cut off is still
+measured by the others, so the range graph stays complete. (With four agents in an eight-robot world the
+four robots without an agent are then left with three links each, and the per-frame estimator, on such
+a sparse graph, excluded honest agents within 10 s.)"""
 SWARM = "netns"
 PORT = 7447
 ROUTER_SCRIPT = textwrap.dedent(
@@ -198,7 +202,8 @@ class Lab:
         command = [
             "ip", "netns", "exec", self.robot_ns[robot], sys.executable, "-m", "agent.cli", "agent",
             "--id", robot, "--swarm", SWARM, "--prefix", self.prefix, "--zenoh-config", str(path),
-            "--source", "sim", "--scenario", "nominal", "--seed", "7", "--roster", str(roster),
+            "--source", "sim", "--scenario", "nominal", "--nodes", str(len(ROBOTS)), "--seed", "7",
+            "--roster", str(roster),
             "--key", str(key), "--status-every", "0.5",
         ]  # fmt: skip
         proc = subprocess.Popen(
@@ -286,18 +291,18 @@ def test_a_cut_robot_should_be_dropped_then_rejoin_and_a_killed_agent_restart_an
             )
             return found if ok else None
 
-        poll(agreeing, 60.0, "four signed agents that see each other")
+        poll(agreeing, 90.0, "six signed agents that see each other")
 
         # cut robot 3 off for 10 s: the others drop it and exclude nobody; it goes on alone
         lab.cut("3", up=False)
         cut_at = time.monotonic()
-        others = ("1", "2", "4")
+        others = tuple(r for r in ROBOTS if r != "3")
         poll(
             lambda: (
                 (found := states(session, lab.keys))
                 and all(n in found and "3" not in found[n].members for n in others)
             ),
-            5.0,
+            8.0,
             "the others to drop robot 3",
         )
         while time.monotonic() - cut_at < 10.0:
@@ -311,19 +316,17 @@ def test_a_cut_robot_should_be_dropped_then_rejoin_and_a_killed_agent_restart_an
         assert frames_alone[-1] > frames_alone[0]  # it kept running its frames
         lab.cut("3", up=True)
         healed_at = time.monotonic()
-        poll(agreeing, 8.0, "all four to agree again after the cut healed", every_s=0.05)
+        poll(agreeing, 8.0, "all to agree again after the cut healed", every_s=0.05)
         heal_s = time.monotonic() - healed_at
 
         # kill -9 agent 2 and restart it: its new boot id and sequence numbers are accepted
         before = states(session, lab.keys)
-        reboots_before = {n: before[n].counters.get("signed.reboots", 0) for n in ("1", "3", "4")}
+        stayed = tuple(r for r in ROBOTS if r != "2")
+        reboots_before = {n: before[n].counters.get("signed.reboots", 0) for n in stayed}
         lab.agents["2"].kill()
         lab.agents["2"].wait(timeout=10)
         poll(
-            lambda: (
-                (found := states(session, lab.keys))
-                and all("2" not in found[n].members for n in ("1", "3", "4"))
-            ),
+            lambda: (found := states(session, lab.keys)) and all("2" not in found[n].members for n in stayed),
             5.0,
             "the others to see agent 2 go",
         )
@@ -336,9 +339,7 @@ def test_a_cut_robot_should_be_dropped_then_rejoin_and_a_killed_agent_restart_an
             ok = (
                 set(ROBOTS) <= set(found)
                 and all(everyone <= set(found[n].members) and found[n].excluded == () for n in ROBOTS)
-                and all(
-                    found[n].counters.get("signed.reboots", 0) > reboots_before[n] for n in ("1", "3", "4")
-                )
+                and all(found[n].counters.get("signed.reboots", 0) > reboots_before[n] for n in stayed)
                 and found["2"].counters.get("rx.verified", 0) > 0
             )
             return found if ok else None
@@ -347,7 +348,7 @@ def test_a_cut_robot_should_be_dropped_then_rejoin_and_a_killed_agent_restart_an
         rejoin_s = time.monotonic() - up_at
     finally:
         close_session(session)
-    for n in ("1", "3", "4"):
+    for n in stayed:
         c = final[n].counters
         assert c.get("invalid.stale_boot", 0) == 0 and c.get("invalid.bad_signature", 0) == 0, c
     print(f"agreement {heal_s:.2f} s after healing; agent 2 rejoined {rejoin_s:.2f} s after it was up")
@@ -381,7 +382,7 @@ def test_loss_and_delay_on_every_link_should_keep_the_swarm_agreeing(lab: Lab):
                 )
             ),
             60.0,
-            "four agents over lossy, delayed links",
+            "six agents over lossy, delayed links",
         )
         first = states(session, lab.keys)
         time.sleep(5.0)

@@ -44,6 +44,7 @@ from protocol.signing import (
     key_id,
     parse_envelope,
     parse_public_key,
+    screen,
 )
 from protocol.types import RangeMeasurement
 
@@ -103,6 +104,7 @@ def test_an_envelope_should_open_to_its_message_on_its_key_and_nowhere_else():
     )  # 3 + signer 2 + kid 10 + boot 3 + seq 1 + bin 2 + 66
     verifier = Verifier(SWARM, roster_of())
     assert verifier.open(data, KEYS.ballot("2"), "2", Channel.BALLOT, 0.0) == inner
+    assert screen(data) is None and screen(inner) is R.UNSIGNED and screen(b"\x00") is R.BAD_ENVELOPE
     # the signature covers the key and the swarm name: moved anywhere else it does not hold
     assert (
         rejected(Verifier(SWARM, roster_of()), data, KEYS.ranges("2"), "2", Channel.RANGES) is R.BAD_SIGNATURE
@@ -234,6 +236,12 @@ def test_random_bytes_should_only_ever_raise_protocol_errors(data):
     ):
         with contextlib.suppress(ProtocolError):
             verifier.open(payload, KEYS.ballot("2"), "2", Channel.BALLOT, 0.0)
+        # the receiving thread's screen never drops what the full check would take, and names its reason
+        reason = screen(payload)
+        if reason is not None:
+            with pytest.raises(ProtocolError) as info:
+                parse_envelope(payload)
+            assert info.value.reason is reason
 
 
 def test_a_well_formed_envelope_with_wrong_field_types_should_be_a_bad_envelope():
