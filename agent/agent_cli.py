@@ -118,6 +118,8 @@ async def _agent_main(args: argparse.Namespace) -> int:
     sigma = None
     if args.source == "sim":
         scenario = _scenario(args.scenario)
+        if args.nodes is not None:
+            scenario = replace(scenario, n_nodes=args.nodes)
         if args.id not in scenario.ids:
             raise _cli_error(
                 f"node {args.id!r} is not in scenario {scenario.name} (nodes {', '.join(scenario.ids)})"
@@ -144,6 +146,7 @@ async def _agent_main(args: argparse.Namespace) -> int:
     except ZenohConfigError as exc:
         raise _cli_error(str(exc)) from exc
     config = _agent_config(args, sigma)
+    files, sealer, verifier, security_line = _security_from_args(args)
     stop = _stop_event()
     try:
         agent = Agent(
@@ -154,6 +157,8 @@ async def _agent_main(args: argparse.Namespace) -> int:
             config=config,
             keys_prefix=args.prefix,
             clock=clock,
+            sealer=sealer,
+            verifier=verifier,
         )
     except (KeySchemeError, ValueError) as exc:
         raise _cli_error(str(exc)) from exc
@@ -165,8 +170,16 @@ async def _agent_main(args: argparse.Namespace) -> int:
                 f"agent {args.id} up: swarm {args.swarm!r}, keys {agent.keys.root}/..., source {args.source}",
                 flush=True,
             )
-            with frozen_heap():
-                await _serve_until(agent, args, stop)
+            print(f"agent {args.id}: {security_line}", flush=True)
+            watcher = _watch_security(agent, args, files)
+            try:
+                with frozen_heap():
+                    await _serve_until(agent, args, stop)
+            finally:
+                if watcher is not None:
+                    watcher.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await watcher
     except AgentError as exc:
         raise _cli_error(str(exc)) from exc
     finally:
@@ -210,10 +223,12 @@ async def _serve_until(agent, args: argparse.Namespace, stop: asyncio.Event) -> 
             await asyncio.wait_for(stop.wait(), timeout=args.status_every or None)
         if args.status_every and not stop.is_set():
             s = agent.state()
+            alone = len(s.members) <= 1 and s.counters.get("members.left", 0) > 0
             print(
                 f"agent {args.id}: members {','.join(s.members)}  "
                 f"excluded {','.join(s.excluded) or '-'}  "
-                f"frames {s.counters.get('frames', 0)}  p99 {s.frame_ms.get('p99', 0.0):.1f} ms",
+                f"frames {s.counters.get('frames', 0)}  p99 {s.frame_ms.get('p99', 0.0):.1f} ms"
+                + ("  PARTITIONED: no peer in sight, estimating from own ranges" if alone else ""),
                 flush=True,
             )
         if agent.failure is not None:
@@ -243,6 +258,12 @@ def add_agent(sub) -> None:
     )
     p.add_argument("--scenario", default="nominal", help="scenario of the sim source (default nominal)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sim source (default 0)")
+    p.add_argument(
+        "--nodes",
+        type=positive_int,
+        default=None,
+        help="robots in the sim source's world (default: the scenario's), e.g. as many as there are agents",
+    )
     p.add_argument("--t0", type=float, default=0.0, help="wall-clock time of the sim's time zero (default 0)")
     p.add_argument(
         "--status-every", type=float, default=0.0, metavar="S", help="print a status line every S seconds"
@@ -255,6 +276,7 @@ def add_agent(sub) -> None:
         "messages; uwb-swarm replay FILE.mcap reads the ranges back)",
     )
     add_zenoh_options(p)
+    _add_security_options(p)
     _add_agent_options(p)
     p.add_argument(
         "--config",
@@ -269,6 +291,128 @@ def add_agent(sub) -> None:
     )
     p.set_defaults(run=run_agent)
     make_configurable(p)  # the options the parser has when it parses, including ones added after this
+
+
+# ------------------------------------------------------------------------------- signed swarms, keygen
+
+
+def _add_security_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("signed swarm")
+    group.add_argument(
+        "--key",
+        default=None,
+        metavar="FILE",
+        help="this robot's Ed25519 private key (uwb-swarm keygen): every report and ballot is signed",
+    )
+    group.add_argument(
+        "--roster",
+        default=None,
+        metavar="FILE",
+        help="the swarm's roster (TOML: node id -> public keys, roles): only messages signed by its members "
+        "are accepted; re-read when the file changes or on SIGHUP. Without it the swarm is open",
+    )
+
+
+def _check_roster(roster, args: argparse.Namespace, key) -> None:
+    """Raises CliError when ``roster`` cannot serve this agent (another swarm, not listing its key)."""
+    if roster.swarm is not None and roster.swarm != args.swarm:
+        raise _cli_error(f"roster {args.roster} is for swarm {roster.swarm!r}, not {args.swarm!r}")
+    entry = roster.entries.get(args.id)
+    if entry is None:
+        raise _cli_error(f"roster {args.roster} does not list node {args.id!r}")
+    if key is not None and key.public_raw not in entry.keys:
+        raise _cli_error(f"roster {args.roster} does not list the key in {args.key} for node {args.id!r}")
+
+
+def _security_from_args(args: argparse.Namespace):
+    """``(files, sealer, verifier, line)``: what ``--key`` and ``--roster`` ask for, and the start-up line
+    that says how the swarm runs."""
+    import time
+
+    from agent.roster import SecurityFileError, SecurityFiles
+    from protocol.signing import Sealer, Verifier
+
+    if args.roster is not None and args.key is None:
+        raise _cli_error("--roster needs --key FILE: the peers would refuse this agent's unsigned messages")
+    if args.roster is None and args.key is None:
+        line = "OPEN swarm (no --roster): messages are neither signed nor verified; anyone who reaches the "
+        return None, None, None, line + "network can publish as any node"
+    files = SecurityFiles(
+        Path(args.roster) if args.roster is not None else None, Path(args.key) if args.key else None
+    )
+    try:
+        roster, key = files.load()
+    except SecurityFileError as exc:
+        raise _cli_error(str(exc)) from exc
+    sealer = Sealer(args.id, args.swarm, key, time.time_ns() // 1000)
+    if roster is None:
+        line = f"signing with key {key.kid.hex()}, OPEN swarm (no --roster): nothing received is verified"
+        return files, sealer, None, line
+    _check_roster(roster, args, key)
+    voters = len(roster.voters)
+    line = (
+        f"signed swarm: roster {args.roster} ({len(roster.entries)} members, {voters} voters), "
+        f"key {key.kid.hex()}; unsigned and unknown senders are dropped"
+    )
+    return files, sealer, Verifier(args.swarm, roster), line
+
+
+def _watch_security(agent, args: argparse.Namespace, files) -> asyncio.Task | None:
+    """Re-read the roster and key files when they change and on SIGHUP (None: nothing to watch)."""
+    from agent.roster import watch_security
+
+    if files is None:
+        return None
+    reload_now = asyncio.Event()
+    with contextlib.suppress(NotImplementedError, RuntimeError, AttributeError):
+        asyncio.get_running_loop().add_signal_handler(signal.SIGHUP, reload_now.set)
+
+    def apply(roster, key) -> None:
+        if roster is not None:
+            try:
+                _check_roster(roster, args, key or agent.core.signing_key)
+            except Exception as exc:
+                log.error("agent %s: new roster refused (keeping the previous one): %s", args.id, exc)
+            else:
+                if agent.core.signed:
+                    agent.core.set_roster(roster)
+                log.info("agent %s: roster reloaded: %d members", args.id, len(roster.entries))
+        if key is not None:
+            agent.core.set_signing_key(key)
+            log.info("agent %s: signing with key %s", args.id, key.kid.hex())
+
+    watcher = watch_security(files, apply, 1.0, reload_now)
+    return asyncio.create_task(watcher, name=f"agent-{args.id}-security")
+
+
+def run_keygen(args: argparse.Namespace) -> int:
+    from agent.roster import SecurityFileError, roster_toml, write_key_pair
+    from protocol.signing import SigningKey
+    from protocol.types import is_valid_node_id
+
+    if not is_valid_node_id(args.id):
+        raise _cli_error(f"invalid node id {args.id!r}: use 1-32 of A-Z a-z 0-9 _ . -")
+    key = SigningKey.generate()
+    try:
+        private_path, public_path = write_key_pair(args.out, args.id, key)
+    except SecurityFileError as exc:
+        raise _cli_error(str(exc)) from exc
+    print(f"wrote {private_path} (private, keep it on robot {args.id}) and {public_path}")
+    print(f"key id {key.kid.hex()}; roster entry:\n")
+    print(roster_toml({args.id: ([key.public_text], None)}), end="")
+    return 0
+
+
+def add_keygen(sub) -> None:
+    p = sub.add_parser(
+        "keygen",
+        help="make a robot's Ed25519 key pair for a signed swarm",
+        description="Write DIR/node-ID.key (the private key, PKCS#8 PEM, mode 0600) and DIR/node-ID.pub "
+        "(ed25519:<base64>), and print the roster entry to add to the swarm's roster file.",
+    )
+    p.add_argument("--id", required=True, help="the robot's node id")
+    p.add_argument("--out", required=True, metavar="DIR", help="directory to write the key files into")
+    p.set_defaults(run=run_keygen)
 
 
 # -------------------------------------------------------------------------------------------- sim, demo
@@ -600,8 +744,10 @@ def run_query(args: argparse.Namespace) -> int:
     from protocol.errors import KeySchemeError
     from protocol.keys import SwarmKeys
 
-    if not args.connect and not args.multicast:
-        raise _cli_error("give --connect EP (an agent's endpoint) or --multicast to find the swarm")
+    if not args.connect and not args.multicast and not args.zenoh_config:
+        raise _cli_error(
+            "give --connect EP (an agent's endpoint), --multicast or --zenoh-config FILE to find the swarm"
+        )
     try:
         keys = SwarmKeys(args.swarm, args.prefix)
         if args.id is not None:

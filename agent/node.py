@@ -71,6 +71,7 @@ from protocol.codec import encode
 from protocol.errors import ProtocolError
 from protocol.keys import SwarmKeys
 from protocol.messages import AgentState
+from protocol.signing import Sealer, Verifier
 
 if TYPE_CHECKING:
     from agent.estimate_pool import EstimatePool
@@ -267,6 +268,9 @@ class Agent:
         estimate_pool: worker processes that compute the frames' estimates into ``estimator`` (its
             :class:`agent.estimate_pool.EstimatePool`): a due frame is prepared, its estimate asked for, and
             the frame runs once the estimate is held, while messages keep being handled.
+        sealer: signs the agent's reports and ballots (:class:`protocol.signing.Sealer`); None: unsigned.
+        verifier: verifies every received report and ballot against the swarm's roster
+            (:class:`protocol.signing.Verifier`); None: an open swarm. Both are handed to the core.
     """
 
     def __init__(
@@ -288,6 +292,8 @@ class Agent:
         session: zenoh.Session | SharedSession | None = None,
         decoder: Callable[..., Any] | None = None,
         estimate_pool: EstimatePool | None = None,
+        sealer: Sealer | None = None,
+        verifier: Verifier | None = None,
     ) -> None:
         if not 0.0 <= drop_probability <= 1.0:
             raise ValueError(f"drop_probability must be in [0, 1], got {drop_probability!r}")
@@ -300,7 +306,14 @@ class Agent:
         self._bus = session if isinstance(session, SharedSession) else None
         self._given_session = session.session if isinstance(session, SharedSession) else session
         self.core = AgentCore(
-            node_id, self.config, self.clock.now(), keys=self.keys, estimator=estimator, decoder=decoder
+            node_id,
+            self.config,
+            self.clock.now(),
+            keys=self.keys,
+            estimator=estimator,
+            decoder=decoder,
+            sealer=sealer,
+            verifier=verifier,
         )
         self._ranges_key, self._ballot_key = self.keys.ranges(node_id), self.keys.ballot(node_id)
         self._own_keys = frozenset((self._ranges_key, self._ballot_key))
@@ -318,6 +331,8 @@ class Agent:
         self._inbox_lock = threading.Lock()
         self._wake_pending = False
         self._overflow = 0
+        self._screened: dict[str, int] = {}
+        """Payloads dropped on the receiving thread (:meth:`AgentCore.screen`) and not counted yet."""
         self._inbox_ready: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: set[asyncio.Task] = set()
@@ -449,10 +464,19 @@ class Agent:
             self._wake_failed()
 
     def _enqueue(self, kind: str, key: str, payload: Any) -> bool:
-        """Add a received item to the inbox; True when the loop must be woken for it (none pending yet)."""
+        """Add a received item to the inbox; True when the loop must be woken for it (none pending yet).
+
+        In a signed swarm a report or ballot that cannot be a signed envelope (its size and first and last
+        bytes: :meth:`AgentCore.screen`) is dropped here, on the receiving thread, and only counted."""
         loop = self._loop
         if loop is None or self._closing or loop.is_closed():
             return False
+        if kind in (_RANGES, _BALLOT):
+            dropped = self.core.screen(payload)
+            if dropped is not None:
+                with self._inbox_lock:
+                    self._screened[dropped] = self._screened.get(dropped, 0) + 1
+                return False
         with self._inbox_lock:
             if len(self._inbox) >= self._queue_size:
                 self._overflow += 1
@@ -490,8 +514,13 @@ class Agent:
         with lock:
             self._wake_pending = False
             overflow, self._overflow = self._overflow, 0
+            screened = self._screened
+            if screened:
+                self._screened = {}
         if overflow:
             core.count("rx.overflow", overflow)
+        for name, n in screened.items():
+            core.count(name, n)
         due = None
         while not self._closing:
             if due is None:
