@@ -353,6 +353,7 @@ class SharedEstimates:
         bias_start=None,
         estimate_offset: bool = False,
         latest: tuple[np.ndarray, np.ndarray] | None = None,
+        hypotheses: dict[str, tuple[float, float]] | None = None,
     ) -> tuple:
         """The memo key of a :meth:`frame_evidence` call: its exact inputs."""
         newest = (
@@ -371,6 +372,7 @@ class SharedEstimates:
             tuple(sorted((bias_start or {}).items())),
             bool(estimate_offset),
             newest,
+            tuple(sorted((hypotheses or {}).items())),
         )
 
     def holds(self, key: tuple) -> bool:
@@ -411,11 +413,12 @@ class SharedEstimates:
         bias_start=None,
         estimate_offset: bool = False,
         latest: tuple[np.ndarray, np.ndarray] | None = None,
+        hypotheses: dict[str, tuple[float, float]] | None = None,
     ) -> FrameEvidence:
         """:func:`agent.estimation.temporal.frame_evidence` memoised on its exact inputs (agents with the
         same frame and the same alarms share it; each agent's detector keeps its own state)."""
         key = self.evidence_key(
-            dist, ids, positions, offset, sigma, alarmed, bias_start, estimate_offset, latest
+            dist, ids, positions, offset, sigma, alarmed, bias_start, estimate_offset, latest, hypotheses
         )
         return self._remembered(
             key,
@@ -429,6 +432,7 @@ class SharedEstimates:
                 bias_start,
                 estimate_offset=estimate_offset,
                 latest=latest,
+                hypotheses=hypotheses,
             ),
         )
 

@@ -123,11 +123,16 @@ def evidence_arguments(
         for node, tracked in zip(call.alarmed, call.tracked, strict=True)
     }
     positional = (dist, ids, result.positions, result.offset, sigma)
+    scores = result.scores.tolist()
+    hypotheses = {
+        node: (float(scores[ids.index(node)]), bias) for node, bias in sorted(result.hypotheses.items())
+    }
     keywords = {
         "alarmed": alarmed,
         "bias_start": bias_start,
         "estimate_offset": call.estimate_offset,
         "latest": call.latest,
+        "hypotheses": hypotheses,
     }
     return positional, keywords
 
@@ -243,9 +248,9 @@ class FrameEstimator:
         if self._derived is None or self._derived[0] is not self.config:
             strong = self.config.strong_false_alarm
             if strong is None:
-                derived = replace(self.config.estimator, max_exclusions=0)
+                derived = replace(self.config.estimator, max_exclusions=0, score_hypotheses=True)
             else:
-                derived = replace(self.config.estimator, false_alarm=strong)
+                derived = replace(self.config.estimator, false_alarm=strong, score_hypotheses=True)
             self._derived = (self.config, derived)
         return self._derived[1]
 

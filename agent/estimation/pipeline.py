@@ -92,6 +92,10 @@ class EstimatorConfig:
     """``gd``: gradient-descent iterations."""
     gd_step: float = 0.02
     """``gd``: gradient-descent step size."""
+    score_hypotheses: bool = False
+    """``mlat+refine``: where no (further) exclusion is allowed but the frame looks anomalous, still test the
+    candidates with exact refits and report their scores (:attr:`Estimate.hypotheses`): evidence over
+    frames judges them."""
 
 
 @dataclass(frozen=True)
@@ -116,6 +120,9 @@ class Estimate:
     """Estimated range bias of excluded nodes (metres)."""
     method: Method = Method.MLAT_REFINE
     """Method that produced the estimate."""
+    hypotheses: dict[str, float] = field(default_factory=dict)
+    """With :attr:`EstimatorConfig.score_hypotheses`: the fitted bias of every node whose exact node-bias
+    test was computed (its exact z is in :attr:`scores`), in metres."""
 
     def position_map(self) -> dict[str, tuple[float, float]]:
         """Placed nodes only, as plain tuples."""
@@ -406,6 +413,7 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
     sigma = config.sigma if config.sigma is not None else robust_sigma(result.residuals, params)
     threshold = node_threshold(len(active), config.false_alarm)
     scores = np.zeros(n)
+    hypotheses: dict[str, float] = {}
     flagged: set[tuple[int, int]] = set()
     limit = min(_default_max_exclusions(n, config) + len(excluded), max(0, len(active) - 5))
     for _ in range(limit + 1):
@@ -414,11 +422,17 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
         dof = len(result.pairs) - (2 * len(result_nodes(result)) - 3) - int(auto)
         suspicious = dof > 0 and result.rss / sigma**2 > rss_threshold(dof, config.false_alarm)
         if len(excluded) >= limit or not (suspicious or z.max(initial=0.0) > threshold):
+            if config.score_hypotheses and (suspicious or z.max(initial=0.0) > threshold):
+                # no exclusion allowed, but a detector over frames judges the exact tests' scores
+                _, _, z, tested = _best_node_hypothesis(
+                    z, result, fault_free_bias, sigma, config.candidates
+                )
+                hypotheses = {ids[k]: bias for k, bias in tested.items()}
             scores = np.where(np.isin(np.arange(n), excluded), scores, z)
             break
         # The linearised test ranks the candidates; exact refits with each candidate's own bias decide,
         # since a node at the edge can hide its bias from the linearisation by moving outward.
-        worst, node_fit, z = _best_node_hypothesis(z, result, fault_free_bias, sigma, config.candidates)
+        worst, node_fit, z, _ = _best_node_hypothesis(z, result, fault_free_bias, sigma, config.candidates)
         scores = np.where(np.isin(np.arange(n), excluded), scores, z)
         if worst is None or z[worst] <= threshold:
             break
@@ -482,26 +496,29 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
         links=tuple(sorted((ids[a], ids[b]) for a, b in links)),
         biases=biases,
         method=config.method,
+        hypotheses=hypotheses,
     )
 
 
 def _best_node_hypothesis(z, result, fault_free_bias, sigma, candidates):
     """Exact likelihood-ratio test of the ``candidates`` nodes ranked highest by the linearised test.
 
-    Returns the node whose own bias explains the most, its fit, and ``z`` with the exact signed-root
-    likelihood ratios filled in for the candidates.
+    Returns the node whose own bias explains the most, its fit, ``z`` with the exact signed-root
+    likelihood ratios filled in for the candidates, and each candidate's fitted bias.
     """
     z = z.copy()
     ranked = [int(k) for k in np.argsort(-z)[:candidates] if z[k] > 0]
     if not ranked:
-        return None, None, z
+        return None, None, z, {}
     trials = fault_free_bias(result_nodes(result), np.array(ranked), result.positions, result.offset)
     best = (None, None)
+    biases: dict[int, float] = {}
     for k, trial in zip(ranked, trials, strict=True):
         z[k] = float(np.sqrt(max(result.rss - trial.rss, 0.0)) / sigma)
+        biases[k] = float(trial.biases.get(k, 0.0))
         if best[1] is None or trial.rss < best[1].rss:
             best = (k, trial)
-    return best[0], best[1], z
+    return best[0], best[1], z, biases
 
 
 @lru_cache(maxsize=1024)

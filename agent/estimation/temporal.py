@@ -252,6 +252,9 @@ class FrameEvidence:
     by ordered id pair; empty when not given, and the detector then takes :attr:`ranges` at the frame time."""
     positions: dict[str, np.ndarray] = field(default_factory=dict)
     """(2,) fitted position of every node of the fit, by node id."""
+    hypotheses: dict[str, tuple[float, float]] = field(default_factory=dict)
+    """Per node tested by the frame's exact node-bias test (:attr:`agent.estimation.Estimate.hypotheses`):
+    its z (in units of :attr:`sigma`) and fitted bias in metres."""
     offset: float = 0.0
     """Common range offset of the fit, metres."""
     memo: dict[tuple, object] = field(default_factory=dict, init=False, compare=False, repr=False)
@@ -296,6 +299,7 @@ def frame_evidence(
     bias_start: Mapping[str, float] | None = None,
     estimate_offset: bool = False,
     latest: tuple[np.ndarray, np.ndarray] | None = None,
+    hypotheses: Mapping[str, tuple[float, float]] | None = None,
 ) -> FrameEvidence:
     """One frame's evidence.
 
@@ -313,6 +317,7 @@ def frame_evidence(
             removes the offset direction).
         latest: ``(ranges, times)`` (N, N) of the newest single measurement of each pair
             (:meth:`agent.estimation.RangeTable.latest`), NaN where none; what step detection compares.
+        hypotheses: the frame's exact node-bias tests, node -> (z, bias) (:attr:`FrameEvidence.hypotheses`).
 
     Raises:
         EstimationError: shapes do not match, sigma is not positive, or the ranges are unusable (negative or
@@ -337,7 +342,8 @@ def frame_evidence(
     ok = np.isfinite(dist[iu, ju])
     ranges = {_pair_key(ids[a], ids[b]): float(dist[a, b]) for a, b in zip(iu[ok], ju[ok], strict=True)}
     newest = _latest_map(ids, latest)
-    empty = FrameEvidence({}, {}, {}, float(sigma), ranges, newest)
+    tested = dict(hypotheses or {})
+    empty = FrameEvidence({}, {}, {}, float(sigma), ranges, newest, hypotheses=tested)
     if len(nodes) < 4:
         return empty
     result = fit(
@@ -394,7 +400,7 @@ def frame_evidence(
             alarmed_ev[node] = placed_node
     fitted = {ids[k]: pos[k].copy() for k in nodes}
     return FrameEvidence(
-        node_ev, link_ev, alarmed_ev, float(sigma), ranges, newest, fitted, float(fitted_offset)
+        node_ev, link_ev, alarmed_ev, float(sigma), ranges, newest, fitted, tested, float(fitted_offset)
     )
 
 
@@ -1454,6 +1460,15 @@ def _advance(
         if best is not None:
             node_levels[node] = best
     level_z = {w: _push(state.level_z.get(w, _EMPTY), level_values[w], cfg.null_samples) for w in windows}
+    # The frame's exact node-bias tests (refits with the node's own bias: a node at the edge that moved out
+    # to hide its bias leaves the linearised level near zero, not the refit).
+    for node, (z_exact, bias) in evidence.hypotheses.items():
+        if node not in evidence.nodes or not math.isfinite(z_exact) or bias == 0.0:
+            continue
+        scaled = z_exact * evidence.sigma / fit_sigma / level_null[windows[0]]
+        lv = node_levels.get(node)
+        if lv is None or scaled > abs(lv.z):
+            node_levels[node] = _Level(math.copysign(scaled, bias), bias, windows[0])
     streak: dict[str, int] = {}
     for node, lv in node_levels.items():
         if abs(lv.z) > cfg.level_threshold:
