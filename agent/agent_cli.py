@@ -96,62 +96,128 @@ def run_agent(args: argparse.Namespace) -> int:
 
 async def _agent_main(args: argparse.Namespace) -> int:
     from agent.node import Agent, AgentError, frozen_heap
-    from agent.sources import ReplaySource, SimulatedSource, WallClock
-    from agent.zenoh_config import ZenohConfigError, options_from_args
+    from agent.sources import SourceContext, SourceError, WallClock, needs_session, open_source, source_kind
+    from agent.zenoh_config import (
+        ZenohConfigError,
+        build_config,
+        close_session,
+        open_session,
+        options_from_args,
+    )
     from protocol.errors import KeySchemeError
-    from protocol.logs import LogError
     from protocol.types import is_valid_node_id
 
     if not is_valid_node_id(args.id):
         raise _cli_error(f"invalid node id {args.id!r}: use 1-32 of A-Z a-z 0-9 _ . -")
     clock = WallClock()
     sigma = None
-    if args.source == "sim":
+    options: dict[str, object] = {"seed": args.seed, "t0": args.t0}
+    if source_kind(args.source) == "sim":
         scenario = _scenario(args.scenario)
-        if args.id not in scenario.ids:
-            raise _cli_error(
-                f"node {args.id!r} is not in scenario {scenario.name} (nodes {', '.join(scenario.ids)})"
-            )
-        source = SimulatedSource.standalone(scenario, args.seed, args.id, clock, t0=args.t0)
+        options["scenario"] = scenario
         sigma = scenario.sigma
-    elif args.source.startswith("replay:"):
-        path = args.source.removeprefix("replay:")
-        try:
-            source = ReplaySource(path, args.id, clock)
-        except (LogError, ValueError, OSError) as exc:
-            raise _cli_error(str(exc)) from exc
-    else:
-        raise _cli_error(f"unknown source {args.source!r}: use sim or replay:FILE")
+    ros_out = args.ros_out if args.ros_out is not None else source_kind(args.source) == "ros2"
+    ros = _ros_options(args) if ros_out or needs_session(args.source) else None
+    if ros is not None:
+        options["ros_domain"] = ros.domain
     try:
-        options = options_from_args(args)
+        zenoh_options = options_from_args(args)
+        # sources that subscribe (ROS 2) share the agent's session: one set of links for the swarm and ROS
+        session = (
+            await asyncio.to_thread(open_session, build_config(zenoh_options))
+            if needs_session(args.source) or ros_out
+            else None
+        )
     except ZenohConfigError as exc:
         raise _cli_error(str(exc)) from exc
-    config = _agent_config(args, sigma)
-    stop = _stop_event()
+    except Exception as exc:
+        raise _cli_error(f"cannot open a Zenoh session: {exc}") from exc
+    ros_node = None
     try:
-        agent = Agent(
-            args.id,
-            args.swarm,
-            source=source,
-            zenoh_config=options,
-            config=config,
-            keys_prefix=args.prefix,
-            clock=clock,
-        )
-    except (KeySchemeError, ValueError) as exc:
-        raise _cli_error(str(exc)) from exc
-    try:
-        async with agent:
-            print(
-                f"agent {args.id} up: swarm {args.swarm!r}, keys {agent.keys.root}/..., source {args.source}",
-                flush=True,
+        if session is not None and ros is not None:
+            from agent.ros2.graph import RosNode
+            from agent.ros2.sink import NODE_NAME, agent_namespace
+
+            ros_node = RosNode(
+                session, NODE_NAME, namespace=agent_namespace(args.id, ros.prefix), domain=ros.domain
             )
-            with frozen_heap():
-                await _serve_until(agent, args, stop)
-    except AgentError as exc:
-        raise _cli_error(str(exc)) from exc
+            options["ros_node"] = ros_node
+        try:
+            source = open_source(args.source, SourceContext(args.id, clock, session, options))
+        except SourceError as exc:
+            raise _cli_error(str(exc)) from exc
+        outputs = _agent_outputs(args, ros if ros_out else None, ros_node)
+        config = _agent_config(args, sigma)
+        stop = _stop_event()
+        try:
+            agent = Agent(
+                args.id,
+                args.swarm,
+                source=source,
+                zenoh_config=zenoh_options,
+                session=session,
+                config=config,
+                keys_prefix=args.prefix,
+                clock=clock,
+                outputs=outputs,
+            )
+        except (KeySchemeError, ValueError) as exc:
+            source.close()
+            raise _cli_error(str(exc)) from exc
+        try:
+            async with agent:
+                print(
+                    f"agent {args.id} up: swarm {args.swarm!r}, keys {agent.keys.root}/..., "
+                    f"source {args.source}",
+                    flush=True,
+                )
+                for sink in outputs:
+                    print(f"agent {args.id}: {_describe_output(sink)}", flush=True)
+                with frozen_heap():
+                    await _serve_until(agent, args, stop)
+        except AgentError as exc:
+            raise _cli_error(str(exc)) from exc
+    finally:
+        if ros_node is not None:
+            ros_node.close()
+        if session is not None:
+            await asyncio.to_thread(close_session, session)
     print(f"agent {args.id} stopped", flush=True)
     return 0
+
+
+def _ros_options(args: argparse.Namespace):
+    from agent.ros2.messages import RosDistro
+    from agent.ros2.rmw import RmwError
+    from agent.ros2.sink import Ros2Options
+
+    domain = args.ros_domain
+    if domain is None:
+        raw = os.environ.get("ROS_DOMAIN_ID", "").strip()
+        if raw and not raw.isdigit():
+            raise _cli_error(f"ROS_DOMAIN_ID must be an integer, got {raw!r}")
+        domain = int(raw) if raw else 0
+    try:
+        return Ros2Options(domain=domain, distro=RosDistro(args.ros_distro))
+    except RmwError as exc:
+        raise _cli_error(str(exc)) from exc
+
+
+def _agent_outputs(args: argparse.Namespace, ros, ros_node) -> tuple:
+    """The sinks of a standalone agent: ROS 2 topics (``ros``: options, or None)."""
+    sinks: list = []
+    if ros is not None:
+        from agent.ros2.sink import Ros2Sink
+
+        sinks.append(Ros2Sink(ros, node=ros_node))
+    return tuple(sinks)
+
+
+def _describe_output(sink) -> str:
+    poses = getattr(sink, "poses", None)
+    diagnostics = getattr(sink, "diagnostics", None)
+    topics = ", ".join(p.topic for p in (poses, diagnostics) if p is not None)
+    return f"ROS 2 topics {topics} (domain {sink.options.domain}, {sink.options.distro.value})"
 
 
 async def _serve_until(agent, args: argparse.Namespace, stop: asyncio.Event) -> None:
@@ -185,7 +251,13 @@ def add_agent(sub) -> None:
     p.add_argument("--id", required=True, help="this robot's node id")
     p.add_argument("--swarm", default="swarm", help="swarm name (default swarm)")
     p.add_argument("--prefix", default="uwb", help="key prefix (default uwb)")
-    p.add_argument("--source", default="sim", help="sim (default) or replay:FILE (ranges.csv or a ROS 2 bag)")
+    p.add_argument(
+        "--source",
+        default="sim",
+        help="sim (default), replay:FILE (ranges.csv or a ROS 2 bag) or ros2[:REGEX] (sensor_msgs/msg/Range "
+        "topics over rmw_zenoh whose names match REGEX, with named groups src and dst; default "
+        r"^/uwb/tof/n_(?P<src>[^/]+)/n_(?P<dst>[^/]+)/distance$)",
+    )
     p.add_argument("--scenario", default="nominal", help="scenario of the sim source (default nominal)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sim source (default 0)")
     p.add_argument("--t0", type=float, default=0.0, help="wall-clock time of the sim's time zero (default 0)")
@@ -193,8 +265,34 @@ def add_agent(sub) -> None:
         "--status-every", type=float, default=0.0, metavar="S", help="print a status line every S seconds"
     )
     add_zenoh_options(p)
+    _add_ros_options(p)
     _add_agent_options(p)
     p.set_defaults(run=run_agent)
+
+
+def _add_ros_options(p: argparse.ArgumentParser) -> None:
+    group = p.add_argument_group("ROS 2 over rmw_zenoh")
+    group.add_argument(
+        "--ros-domain",
+        type=int,
+        default=None,
+        metavar="ID",
+        help="ROS domain id of the ros2 source and the ROS 2 outputs (default: $ROS_DOMAIN_ID, else 0)",
+    )
+    group.add_argument(
+        "--ros-out",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="publish every frame's poses (geometry_msgs/msg/PoseArray on /uwb/n_<id>/poses) and the swarm's "
+        "verdict (diagnostic_msgs/msg/DiagnosticArray on /uwb/n_<id>/diagnostics) as ROS 2 topics "
+        "(default: on with --source ros2)",
+    )
+    group.add_argument(
+        "--ros-distro",
+        choices=["humble", "jazzy", "kilted"],
+        default="jazzy",
+        help="ROS 2 release whose message definitions and type hashes the outputs use (default jazzy)",
+    )
 
 
 # -------------------------------------------------------------------------------------------- sim, demo

@@ -51,7 +51,7 @@ import math
 import random
 import threading
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import zenoh
@@ -65,6 +65,7 @@ from agent.core import (
     PublishRanges,
     VerdictReached,
 )
+from agent.outputs import FrameOutput, FrameSink
 from agent.sources import Clock, RangeSource, WallClock
 from agent.zenoh_config import ZenohOptions, build_config, close_session, open_session
 from protocol.codec import encode
@@ -267,6 +268,9 @@ class Agent:
         estimate_pool: worker processes that compute the frames' estimates into ``estimator`` (its
             :class:`agent.estimate_pool.EstimatePool`): a due frame is prepared, its estimate asked for, and
             the frame runs once the estimate is held, while messages keep being handled.
+        outputs: where every frame also goes (:class:`agent.outputs.FrameSink`: ROS 2 topics, a Foxglove
+            view), opened once the session is up and closed before it closes. Each frame is handed to them
+            as one :class:`agent.outputs.FrameOutput`; they publish it off the event loop.
     """
 
     def __init__(
@@ -288,6 +292,7 @@ class Agent:
         session: zenoh.Session | SharedSession | None = None,
         decoder: Callable[..., Any] | None = None,
         estimate_pool: EstimatePool | None = None,
+        outputs: Sequence[FrameSink] = (),
     ) -> None:
         if not 0.0 <= drop_probability <= 1.0:
             raise ValueError(f"drop_probability must be in [0, 1], got {drop_probability!r}")
@@ -325,6 +330,12 @@ class Agent:
         self._pool = estimate_pool
         self._landing: asyncio.Future | None = None
         """The estimate of the prepared frame, on its way from the pool."""
+        self._outputs = tuple(outputs)
+        self._opened_outputs: list[FrameSink] = []
+        self._support: dict[str, tuple[int, int]] = {}
+        """The last closed epoch's support per node (for the outputs)."""
+        self._voters: frozenset[str] = frozenset()
+        """Voters whose ballots counted in the last closed epoch (for the outputs)."""
         self._closing = False
         self.failure: BaseException | None = None
         """The exception that stopped one of the agent's tasks, if any."""
@@ -370,6 +381,15 @@ class Agent:
         except Exception as exc:
             await self.close()
             raise AgentError(f"agent {self.node}: cannot declare Zenoh entities: {exc}") from exc
+        for sink in self._outputs:
+            try:
+                sink.open(self)
+            except Exception as exc:
+                await self.close()
+                raise AgentError(
+                    f"agent {self.node}: cannot open output {type(sink).__name__}: {exc}"
+                ) from exc
+            self._opened_outputs.append(sink)
         for name, coro in (("ingest", self._ingest()), ("radio", self._radio()), ("clock", self._clock())):
             task = asyncio.create_task(coro, name=f"agent-{self.node}-{name}")
             self._tasks.add(task)
@@ -417,6 +437,12 @@ class Agent:
         self._drop_inbox()
         with contextlib.suppress(Exception):
             self.source.close()
+        sinks, self._opened_outputs = self._opened_outputs, []
+        for sink in sinks:  # they publish what is queued on the session, then withdraw what they declared
+            try:
+                await asyncio.to_thread(sink.close)
+            except Exception:
+                log.exception("agent %s: closing output %s failed", self.node, type(sink).__name__)
         session, self.session = self.session, None
         try:
             for entity in reversed(self._entities):
@@ -657,8 +683,34 @@ class Agent:
         elif isinstance(action, FrameDone):
             if self.on_frame is not None:
                 self._call(self.on_frame, action)
-        elif isinstance(action, VerdictReached) and self.on_verdict is not None:
-            self._call(self.on_verdict, action)
+            if self._opened_outputs:
+                self._emit(action)
+        elif isinstance(action, VerdictReached):
+            self._support, self._voters = action.verdict.support, action.verdict.counted_voters
+            if self.on_verdict is not None:
+                self._call(self.on_verdict, action)
+
+    def _emit(self, done: FrameDone) -> None:
+        """Hand the frame to the outputs (each only queues it)."""
+        estimate = done.estimate
+        frame = FrameOutput(
+            agent=self.node,
+            swarm=self.keys.swarm,
+            t=done.t,
+            epoch=done.epoch,
+            ids=estimate.ids,
+            record=done.record,
+            estimator_excluded=estimate.excluded,
+            support=self._support,
+            voters=self._voters,
+            compute_ms=done.compute_ms,
+        )
+        for sink in self._opened_outputs:
+            try:
+                sink.submit(frame)
+            except Exception:
+                self.core.count("output.failed")
+                log.exception("agent %s: output %s failed", self.node, type(sink).__name__)
 
     def _put(self, publisher: zenoh.Publisher | None, key: str, payload: bytes) -> None:
         if publisher is None or self._closing:

@@ -12,6 +12,11 @@ A :class:`RangeSource` yields batches of :class:`protocol.types.RangeMeasurement
   what separate radios would do anyway.)
 - :class:`ReplaySource` — the rows of a range log in which the node takes part, paced in real time.
 
+- :class:`agent.ros2.source.Ros2RangeSource` — ``sensor_msgs/msg/Range`` topics of a ROS 2 graph over
+  rmw_zenoh.
+
+``--source KIND[:ARG]`` names one through a small registry (:func:`open_source`, :func:`register_source`).
+
 A driver for real DWM1001-class modules on a serial port fits the same interface: its ``measurements()``
 would read the module's range lines from the port (in a thread, or through an asyncio stream), stamp them
 with :meth:`Clock.now`, and yield them per ranging round; ``close()`` releases the port. It is not part of
@@ -26,8 +31,9 @@ import logging
 import math
 import time
 from collections.abc import AsyncIterator, Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -336,3 +342,114 @@ class ReplaySource(RangeSource):
     def close(self) -> None:
         """Stop yielding."""
         self._closed = True
+
+
+# ---------------------------------------------------------------------------------------------- registry
+
+
+class SourceError(ValueError):
+    """A ``--source`` specification that cannot be opened (unknown kind, bad argument, missing file)."""
+
+
+@dataclass(frozen=True)
+class SourceContext:
+    """What a source factory may use besides its own argument."""
+
+    node: str
+    """The agent's node id."""
+    clock: Clock
+    """The agent's time base."""
+    session: Any = None
+    """The agent's open Zenoh session, for sources that subscribe (ROS 2), or None."""
+    options: Mapping[str, Any] = field(default_factory=dict)
+    """Further settings by name (``scenario``, ``seed``, ``t0`` of the simulated source; ``ros_domain``,
+    ``ros_node`` of the ROS 2 source)."""
+
+
+SourceFactory = Callable[[str, SourceContext], RangeSource]
+"""``(argument after the colon, context) -> source``; raises :class:`SourceError`."""
+
+_SOURCES: dict[str, tuple[SourceFactory, str]] = {}
+_SESSION_SOURCES: set[str] = set()
+
+
+def register_source(kind: str, factory: SourceFactory, usage: str, *, needs_session: bool = False) -> None:
+    """Make ``--source KIND[:ARG]`` open ``factory(ARG, context)``; ``usage`` is shown in errors and help."""
+    _SOURCES[kind] = (factory, usage)
+    if needs_session:
+        _SESSION_SOURCES.add(kind)
+
+
+def source_kinds() -> dict[str, str]:
+    """Every registered kind and its usage."""
+    return {kind: usage for kind, (_, usage) in _SOURCES.items()}
+
+
+def source_kind(spec: str) -> str:
+    """The kind of a ``--source`` specification (``ros2`` of ``ros2:^/a/(?P<src>.)...``)."""
+    return spec.partition(":")[0]
+
+
+def needs_session(spec: str) -> bool:
+    """Whether the source of ``spec`` subscribes on the agent's Zenoh session."""
+    return source_kind(spec) in _SESSION_SOURCES
+
+
+def open_source(spec: str, context: SourceContext) -> RangeSource:
+    """The source a ``--source`` specification names.
+
+    Raises:
+        SourceError: unknown kind, or the factory refused its argument.
+    """
+    kind, _, arg = spec.partition(":")
+    entry = _SOURCES.get(kind)
+    if entry is None:
+        kinds = ", ".join(source_kinds().values())
+        raise SourceError(f"unknown source {spec!r}: use {kinds}")
+    factory, _ = entry
+    try:
+        return factory(arg, context)
+    except SourceError:
+        raise
+    except (ValueError, OSError) as exc:  # LogError, ScenarioError and bad patterns are ValueErrors
+        raise SourceError(f"source {spec!r}: {exc}") from exc
+
+
+def _sim_source(arg: str, ctx: SourceContext) -> RangeSource:
+    from sim_harness.scenarios import get_scenario
+
+    scenario = ctx.options.get("scenario") or get_scenario(arg or "nominal")
+    if ctx.node not in scenario.ids:
+        raise SourceError(
+            f"node {ctx.node!r} is not in scenario {scenario.name} (nodes {', '.join(scenario.ids)})"
+        )
+    return SimulatedSource.standalone(
+        scenario, int(ctx.options.get("seed", 0)), ctx.node, ctx.clock, t0=float(ctx.options.get("t0", 0.0))
+    )
+
+
+def _replay_source(arg: str, ctx: SourceContext) -> RangeSource:
+    if not arg:
+        raise SourceError("replay needs a file: replay:FILE")
+    return ReplaySource(arg, ctx.node, ctx.clock)
+
+
+def _ros2_source(arg: str, ctx: SourceContext) -> RangeSource:
+    from agent.ros2.source import Ros2RangeSource
+    from protocol.logs import DEFAULT_RANGE_TOPIC
+
+    if ctx.session is None:
+        raise SourceError("the ros2 source needs the agent's Zenoh session")
+    return Ros2RangeSource(
+        ctx.session,
+        ctx.node,
+        ctx.clock,
+        domain=int(ctx.options.get("ros_domain", 0)),
+        topic_pattern=arg or DEFAULT_RANGE_TOPIC,
+        ros_node=ctx.options.get("ros_node"),
+    )
+
+
+register_source("sim", _sim_source, "sim")
+register_source("replay", _replay_source, "replay:FILE")
+register_source("ros2", _ros2_source, "ros2[:REGEX]", needs_session=True)

@@ -54,6 +54,7 @@ from agent.estimation import (
     fault_observability,
 )
 from agent.node import Agent, SharedSession, frozen_heap
+from agent.outputs import OutputSet, OutputSpec
 from agent.sources import MonotonicClock, SimulatedWorld
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
 from firmware.faults import GarbageOutput, ReplyTimingFault, fault_labels, fault_nodes
@@ -453,6 +454,8 @@ class Swarm(SwarmRun):
             of frames with evidence over frames) in this many worker processes
             (:class:`agent.estimate_pool.EstimatePool`) while the agents' event loop goes on; 0 computes
             them on the loop. Each agent's evidence detector updates on the loop.
+        outputs: what the agents here also publish (:class:`agent.outputs.OutputSpec`: every agent's ROS 2
+            topics, a Foxglove view of the reference agent with the true positions when it runs here).
     """
 
     def __init__(
@@ -476,6 +479,7 @@ class Swarm(SwarmRun):
         reference: str | None = None,
         share_session: bool = False,
         estimate_workers: int = 0,
+        outputs: OutputSpec | None = None,
     ) -> None:
         super().__init__(scenario, seed, agent_ids, config)
         workers = estimate_workers
@@ -515,6 +519,10 @@ class Swarm(SwarmRun):
         """The worker processes computing the shared estimates (None: computed on the event loop)."""
         self.decoder = DecodeMemo() if share_estimates else None
         """The decoder shared by the agents (None when every agent decodes every message itself)."""
+        self.outputs = (
+            OutputSet(outputs, reference=self.reference, truth=self.latest_truth) if outputs else None
+        )
+        """The agents' sinks (None: no outputs)."""
         self.agents: dict[str, Agent] = {}
         self.endpoint: str | None = None
         """The endpoint the agents connect to (the first agent's, or ``connect``): other sessions (queries,
@@ -649,6 +657,7 @@ class Swarm(SwarmRun):
             estimator=self.shared,
             estimate_pool=self.pool,
             decoder=self.decoder,
+            outputs=self.outputs.sinks_for(node) if self.outputs is not None else (),
         )
 
     async def wait_for_mesh(self, peers: int | None = None, timeout_s: float | None = None) -> None:
@@ -749,6 +758,8 @@ class Swarm(SwarmRun):
                 await asyncio.to_thread(close_session, session)
             if self.pool is not None:
                 await self.pool.close()
+            if self.outputs is not None:
+                self.outputs.close()
 
     # -- recording --------------------------------------------------------------------------------------
 
@@ -781,6 +792,15 @@ class Swarm(SwarmRun):
     def recording(self) -> Recording:
         """What was recorded so far."""
         return self._rec
+
+    def latest_truth(self) -> tuple[dict[str, tuple[float, float]], frozenset[str]] | None:
+        """The true positions of the latest recorded round and the nodes faulty then (None before the
+        first round, or when not recording). Safe to call from another thread."""
+        rec = self._rec
+        rows, labels = rec.truth[-len(self.ids) :], rec.labels[-1:]
+        if len(rows) < len(self.ids) or not labels or len({r[0] for r in rows}) != 1:
+            return None
+        return {node: (x, y) for _, node, x, y in rows}, labels[0][1]
 
     # -- views ------------------------------------------------------------------------------------------
 

@@ -45,6 +45,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from agent.core import AgentConfig
+from agent.outputs import OutputSpec
 from agent.sources import MonotonicClock
 from agent.swarm import AgentSnapshot, Decision, Recording, Swarm, SwarmError, SwarmRun
 
@@ -94,6 +95,8 @@ class WorkerSpec:
     """``time.monotonic()`` value of the swarm clock's zero."""
     tick_s: float | None
     """Send a snapshot of the agents this often (None: never)."""
+    outputs: OutputSpec | None = None
+    """What this worker's agents also publish (a Foxglove view where the reference agent runs)."""
 
 
 @dataclass
@@ -233,6 +236,7 @@ async def _work(conn, spec: WorkerSpec) -> None:
             connect=connect,
             members=spec.members,
             reference=spec.reference,
+            outputs=spec.outputs,
         )
         await control.unless_stopped(swarm.start_agents())
         if spec.index == 0:
@@ -343,6 +347,8 @@ class ProcessSwarm(SwarmRun):
         startup_timeout_s: how long a worker may take to start (interpreter, imports) on top of the mesh.
         tick_s: how often workers send snapshots for the live table (None: never; then :meth:`snapshot` is
             empty until the results are in).
+        outputs: what the workers' agents also publish (the Foxglove view is served by the worker that runs
+            the reference agent).
     """
 
     def __init__(
@@ -365,6 +371,7 @@ class ProcessSwarm(SwarmRun):
         start_method: str = "spawn",
         startup_timeout_s: float = 60.0,
         tick_s: float | None = 1.0,
+        outputs: OutputSpec | None = None,
     ) -> None:
         super().__init__(scenario, seed, agent_ids, config)
         if start_method not in ("spawn", "forkserver"):
@@ -384,6 +391,7 @@ class ProcessSwarm(SwarmRun):
         self.start_method = start_method
         self.startup_timeout_s = startup_timeout_s
         self.tick_s = tick_s
+        self.outputs = outputs
         self.endpoint: str | None = None
         """Worker 0's first agent's endpoint: other sessions (queries, tests) connect here."""
         self.cpu_s = 0.0
@@ -431,6 +439,7 @@ class ProcessSwarm(SwarmRun):
             mesh_timeout_s=self.mesh_timeout_s,
             clock_origin=origin,
             tick_s=self.tick_s,
+            outputs=self.outputs,
         )
 
     async def open(self) -> None:
