@@ -204,16 +204,24 @@ def _ros_options(args: argparse.Namespace):
 
 
 def _agent_outputs(args: argparse.Namespace, ros, ros_node) -> tuple:
-    """The sinks of a standalone agent: ROS 2 topics (``ros``: options, or None)."""
+    """The sinks of a standalone agent: ROS 2 topics (``ros``: options, or None) and a Foxglove server."""
     sinks: list = []
     if ros is not None:
         from agent.ros2.sink import Ros2Sink
 
         sinks.append(Ros2Sink(ros, node=ros_node))
+    if args.foxglove is not None:
+        from agent.foxglove import FoxgloveSink
+
+        sinks.append(FoxgloveSink(args.foxglove))
     return tuple(sinks)
 
 
 def _describe_output(sink) -> str:
+    from agent.foxglove import FoxgloveSink
+
+    if isinstance(sink, FoxgloveSink):
+        return f"Foxglove view on {sink.url} (open Foxglove, Open connection, Foxglove WebSocket)"
     poses = getattr(sink, "poses", None)
     diagnostics = getattr(sink, "diagnostics", None)
     topics = ", ".join(p.topic for p in (poses, diagnostics) if p is not None)
@@ -266,6 +274,7 @@ def add_agent(sub) -> None:
     )
     add_zenoh_options(p)
     _add_ros_options(p)
+    _add_foxglove_option(p, "this agent's view")
     _add_agent_options(p)
     p.set_defaults(run=run_agent)
 
@@ -292,6 +301,30 @@ def _add_ros_options(p: argparse.ArgumentParser) -> None:
         choices=["humble", "jazzy", "kilted"],
         default="jazzy",
         help="ROS 2 release whose message definitions and type hashes the outputs use (default jazzy)",
+    )
+
+
+def _foxglove_address(value: str):
+    from agent.foxglove import FoxgloveAddress, FoxgloveError
+
+    try:
+        return FoxgloveAddress.parse(value)
+    except FoxgloveError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
+def _add_foxglove_option(p: argparse.ArgumentParser, what: str) -> None:
+    from agent.foxglove import FoxgloveAddress
+
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        type=_foxglove_address,
+        const=FoxgloveAddress(),
+        default=None,
+        metavar="HOST:PORT",
+        help=f"serve {what} over the Foxglove WebSocket protocol (default address 127.0.0.1:8765); in "
+        "Foxglove: Open connection, Foxglove WebSocket, ws://HOST:PORT",
     )
 
 
@@ -333,7 +366,11 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
             print(format_decision(swarm, decision), flush=True)
             table.forget()
 
+    from agent.outputs import OutputSpec
+
+    outputs = OutputSpec(foxglove=args.foxglove)
     common = {
+        "outputs": outputs if outputs else None,
         "agent_ids": agent_ids,
         "swarm": args.swarm,
         "prefix": args.prefix,
@@ -357,6 +394,12 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
         f"agent {swarm.reference}",
         flush=True,
     )
+    if args.foxglove is not None:
+        print(
+            f"Foxglove view of agent {swarm.reference} with the true positions on {args.foxglove.url()} "
+            "(open Foxglove, Open connection, Foxglove WebSocket)",
+            flush=True,
+        )
     stop = _stop_event()
     try:
         async with swarm:
@@ -452,6 +495,7 @@ def _add_sim_options(p: argparse.ArgumentParser, *, scenario: str, duration: flo
         "frame evidence) in W worker processes while their event loop goes on (a frame with a fault then "
         "holds up no other agent; uses another core); default 0: on the loop",
     )
+    _add_foxglove_option(p, "the reference agent's view, with the true positions,")
     _add_agent_options(p)
     # In one process the agents share one interpreter: per-frame estimation lets identical frames be
     # computed once (agent.core.SharedEstimates) and keeps 10 Hz; evidence accumulated over frames is

@@ -3,7 +3,7 @@
 An :class:`agent.node.Agent` given ``outputs`` (:class:`FrameSink`) builds one :class:`FrameOutput` per
 frame from what the frame already holds (its record, the estimator's exclusions, the last verdict's
 support) and hands it to every sink with :meth:`FrameSink.submit`, which returns at once. The sinks here
-(:class:`agent.ros2.sink.Ros2Sink`) queue the frame on an
+(:class:`agent.ros2.sink.Ros2Sink`, :class:`agent.foxglove.FoxgloveSink`) queue the frame on an
 :class:`Offload`: one thread per process that serialises and publishes, in order, while the loop goes on
 with the next frame. The queue keeps the newest frames: a consumer that cannot keep up loses old frames
 (counted in :attr:`Offload.dropped`), it never holds up the agents.
@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 from protocol.logs import FrameRecord, natural_key
 
 if TYPE_CHECKING:
+    from agent.foxglove import FoxgloveAddress
     from agent.ros2.sink import Ros2Options
 
 log = logging.getLogger(__name__)
@@ -277,13 +278,15 @@ class OutputSpec:
 
     ros2: Ros2Options | None = None
     """Publish every agent's poses and diagnostics as ROS 2 topics over rmw_zenoh (None: no)."""
+    foxglove: FoxgloveAddress | None = None
+    """Serve the reference agent's view on this Foxglove WebSocket address (None: no)."""
 
     def __bool__(self) -> bool:
-        return self.ros2 is not None
+        return self.ros2 is not None or self.foxglove is not None
 
     def describe(self) -> str:
-        """``ros2`` or ``-``."""
-        return "ros2" if self.ros2 is not None else "-"
+        """``ros2``, ``foxglove``, ``ros2+foxglove`` or ``-``."""
+        return "+".join(n for n, v in (("ros2", self.ros2), ("foxglove", self.foxglove)) if v) or "-"
 
 
 class OutputSet:
@@ -300,6 +303,8 @@ class OutputSet:
         self.reference = reference
         self.truth = truth
         self.offload = Offload()
+        self.sinks: dict[str, tuple[FrameSink, ...]] = {}
+        """The sinks built, by agent."""
 
     def sinks_for(self, node: str) -> tuple[FrameSink, ...]:
         """New sinks for agent ``node``."""
@@ -308,7 +313,12 @@ class OutputSet:
             from agent.ros2.sink import Ros2Sink
 
             sinks.append(Ros2Sink(self.spec.ros2, offload=self.offload))
-        return tuple(sinks)
+        if self.spec.foxglove is not None and node == self.reference:
+            from agent.foxglove import FoxgloveSink
+
+            sinks.append(FoxgloveSink(self.spec.foxglove, offload=self.offload, truth=self.truth))
+        self.sinks[node] = tuple(sinks)
+        return self.sinks[node]
 
     def close(self) -> None:
         """Stop the shared thread (after the agents closed their sinks)."""
