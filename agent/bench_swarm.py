@@ -20,6 +20,12 @@ few fault onsets per run: 30 s at 10 Hz, 60 s at 5 Hz):
 - for 32 agents and more, ``shared`` at 5 Hz (frames and ranging rounds) in one and in two processes, and
   in one with an estimate worker.
 
+With ``--outputs ros2``, ``foxglove`` or ``ros2+foxglove`` it runs instead the one-process ``shared``
+configurations (each frame alone, and with evidence over frames) without and with those outputs on,
+alternating: every agent publishing its poses and diagnostics on rmw_zenoh keys, read by a Zenoh subscriber
+of the benchmark's own; the reference agent serving its Foxglove view, read by a WebSocket client that
+subscribes to every channel (column ``out``; ``out msg/s``: messages those consumers received per second).
+
 Reported per run: per-agent frame compute time on the agents' event loop (median and p99 over all agents'
 frames; an estimate computed by a worker is not in it), frames missed and the frame rate the agents kept,
 the share of own measurements refused as stale (the world fell behind), CPU use (process time of every
@@ -115,6 +121,10 @@ class SwarmBenchRow:
     """Messages received per second per agent."""
     estimate_workers: int = 0
     """Worker processes computing the shared estimates (0: on the agents' event loop)."""
+    outputs: str = "-"
+    """Outputs on (``ros2``, ``foxglove``, ``ros2+foxglove``; ``-``: none)."""
+    out_msgs: float = 0.0
+    """Messages per second the outputs' consumers received."""
 
 
 def _sizes(args: argparse.Namespace) -> tuple[int, ...]:
@@ -134,10 +144,11 @@ async def run_one(
     share_session: bool = False,
     evidence: bool = False,
     estimate_workers: int = 0,
+    outputs: str | None = None,
 ) -> SwarmBenchRow:
     """Run the paper-like scenario with ``n`` agents for ``duration_s`` seconds, frames and ranging rounds at
     ``rate_hz``, each agent judging every frame alone or (``evidence``) accumulating evidence over frames,
-    and measure it."""
+    and measure it; with ``outputs`` (``ros2``, ``foxglove``, ``ros2+foxglove``) on, and read by consumers."""
     from agent.core import AgentConfig
     from agent.estimation import EstimatorConfig
     from agent.estimation.temporal import EvidenceConfig
@@ -168,12 +179,18 @@ async def run_one(
         "share_session": share_session,
         "mesh_timeout_s": 30.0,
     }
+    spec = output_spec(outputs, prefix)
     if processes > 1:
+        if spec:
+            raise ValueError("outputs are measured with every agent in one process")
         swarm = ProcessSwarm(scenario, seed, processes=processes, tick_s=None, **common)
     else:
-        swarm = Swarm(scenario, seed, estimate_workers=estimate_workers, **common)
+        swarm = Swarm(scenario, seed, estimate_workers=estimate_workers, outputs=spec, **common)
+    consumed = 0
     async with swarm:
-        await swarm.run()
+        async with _Consumers(swarm, spec) as consumers:
+            await swarm.run()
+        consumed = consumers.received
         times_by_agent = swarm.agent_frame_times()
         counters = list(swarm.agent_counters().values())
         end = swarm.t_end if swarm.t_end is not None else float("inf")
@@ -219,7 +236,92 @@ async def run_one(
         tx_bytes=sum(c.get("tx.bytes", 0) for c in counters) / per_agent,
         rx_msgs=rx / per_agent,
         estimate_workers=estimate_workers,
+        outputs=spec.describe() if spec else "-",
+        out_msgs=consumed / max(wall, 1e-9),
     )
+
+
+def output_spec(outputs: str | None, prefix: str = "/uwb"):
+    """The :class:`agent.outputs.OutputSpec` of ``--outputs`` (None for none): ROS 2 topics under a
+    namespace of this run, and a Foxglove server on a free port."""
+    from agent.foxglove import FoxgloveAddress
+    from agent.outputs import OutputSpec
+    from agent.ros2.sink import Ros2Options
+
+    if not outputs:
+        return None
+    names = set(outputs.split("+"))
+    unknown = names - {"ros2", "foxglove"}
+    if unknown:
+        raise ValueError(f"outputs are ros2, foxglove or ros2+foxglove, got {outputs!r}")
+    ros = Ros2Options(prefix="/" + prefix.replace("/", "_").strip("_")) if "ros2" in names else None
+    return OutputSpec(ros2=ros, foxglove=FoxgloveAddress(port=0) if "foxglove" in names else None)
+
+
+class _Consumers:
+    """What reads a benchmarked swarm's outputs: a Zenoh subscriber on its ROS 2 topics and a Foxglove
+    WebSocket client subscribed to every channel (in a thread); :attr:`received` counts their messages."""
+
+    def __init__(self, swarm, spec) -> None:
+        self.swarm = swarm
+        self.spec = spec
+        self.received = 0
+        self._session = None
+        self._thread = None
+        self._stop = None
+
+    async def __aenter__(self):
+        if not self.spec:
+            return self
+        import threading
+
+        from agent.zenoh_config import ZenohOptions, build_config, open_session
+
+        if self.spec.ros2 is not None:
+            config = build_config(ZenohOptions(connect=(self.swarm.endpoint,), listen=()))
+            self._session = await asyncio.to_thread(open_session, config)
+            ros = self.spec.ros2
+            self._session.declare_subscriber(f"{ros.domain}/{ros.prefix.strip('/')}/**", self._count)
+        if self.spec.foxglove is not None:
+            (sink,) = [s for s in self.swarm.outputs.sinks[self.swarm.reference] if hasattr(s, "url")]
+            self._stop = threading.Event()
+            self._thread = threading.Thread(target=self._watch, args=(sink.url,), daemon=True)
+            self._thread.start()
+        await asyncio.sleep(0.3)
+        return self
+
+    def _count(self, _sample) -> None:
+        self.received += 1
+
+    def _watch(self, url: str) -> None:
+        import json
+
+        from websockets.sync.client import connect
+
+        with connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]) as ws:
+            next_id = 1
+            while not self._stop.is_set():
+                try:
+                    msg = ws.recv(timeout=0.2)
+                except TimeoutError:
+                    continue
+                if isinstance(msg, bytes):
+                    self.received += 1
+                    continue
+                op = json.loads(msg)
+                if op.get("op") == "advertise":
+                    subs = [{"id": next_id + k, "channelId": c["id"]} for k, c in enumerate(op["channels"])]
+                    next_id += len(subs)
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+
+    async def __aexit__(self, *exc_info) -> None:
+        from agent.zenoh_config import close_session
+
+        if self._thread is not None:
+            self._stop.set()
+            await asyncio.to_thread(self._thread.join, 5.0)
+        if self._session is not None:
+            await asyncio.to_thread(close_session, self._session)
 
 
 def format_rows(rows: list[SwarmBenchRow]) -> str:
@@ -228,7 +330,7 @@ def format_rows(rows: list[SwarmBenchRow]) -> str:
         f"{'N':>3} {'mode':>6} {'ev':>3} {'procs':>5} {'sess':>5} {'ew':>2} {'rate':>4} {'frame med ms':>12} "
         f"{'p99 ms':>7} {'missed %':>8} {'Hz':>5} {'stale %':>7} {'cores':>5} {'cpu %':>5} {'agreed':>7} "
         f"{'lat frames':>10} {'lat s':>5} {'det agreed':>10} {'det frames':>10} "
-        f"{'tx msg/s':>8} {'tx B/s':>7} {'rx msg/s':>8}"
+        f"{'tx msg/s':>8} {'tx B/s':>7} {'rx msg/s':>8} {'out':>13} {'out msg/s':>9}"
     )
     lines = [head]
     for r in rows:
@@ -242,7 +344,7 @@ def format_rows(rows: list[SwarmBenchRow]) -> str:
             f"{r.frame_median_ms:>12.2f} {r.frame_p99_ms:>7.1f} {r.missed_pct:>8.1f} {r.frame_hz:>5.2f} "
             f"{r.stale_pct:>7.1f} {r.cpu_cores:>5.2f} {r.cpu_pct:>5.0f} {f'{r.agreed}/{r.onsets}':>7} "
             f"{lat_f:>10} {lat_s:>5} {f'{r.detectable_agreed}/{r.detectable}':>10} {det_f:>10} "
-            f"{r.tx_msgs:>8.1f} {r.tx_bytes:>7.0f} {r.rx_msgs:>8.1f}"
+            f"{r.tx_msgs:>8.1f} {r.tx_bytes:>7.0f} {r.rx_msgs:>8.1f} {r.outputs:>13} {r.out_msgs:>9.0f}"
         )
     return "\n".join(lines)
 
@@ -263,10 +365,22 @@ def main(args: argparse.Namespace) -> int:
     """Run the benchmark and print its table."""
     sizes = _sizes(args)
     frames = max(MIN_FRAMES, int(getattr(args, "frames", MIN_FRAMES)))
+    outputs = getattr(args, "outputs", None)
+    if outputs:
+        output_spec(outputs)  # refuse a bad name before any run
+        sizes = tuple(n for n in sizes if n <= EVIDENCE_MAX_N) if _sizes(args) != SWARM_SIZES else (8, 16)
+        runs = [
+            (n, "shared", 1, 10.0, True, evidence, 0, out)
+            for n in sizes
+            for evidence in (False, True)
+            for out in (None, outputs)
+        ]
+    else:
+        runs = [(*c, None) for c in configurations(sizes)]
 
     async def run_all() -> list[SwarmBenchRow]:
         rows = []
-        for n, mode, processes, rate, share_session, evidence, workers in configurations(sizes):
+        for n, mode, processes, rate, share_session, evidence, workers, out in runs:
             row = await run_one(
                 n,
                 mode,
@@ -276,6 +390,7 @@ def main(args: argparse.Namespace) -> int:
                 share_session=share_session,
                 evidence=evidence,
                 estimate_workers=workers,
+                outputs=out,
             )
             print(format_rows([row]).splitlines()[1], flush=True)
             rows.append(row)

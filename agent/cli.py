@@ -317,6 +317,13 @@ def add_bench(sub) -> None:
         help="estimation: frames per size and method (default 30); swarm: frame periods per run "
         "(at least 300)",
     )
+    p.add_argument(
+        "--outputs",
+        choices=["ros2", "foxglove", "ros2+foxglove"],
+        default=None,
+        help="swarm: run 8 and 16 agents in one process without and with these outputs on, alternating, each "
+        "read by a consumer (a Zenoh subscriber of the ROS 2 topics, a Foxglove WebSocket client)",
+    )
     p.set_defaults(run=run_bench)
 
 

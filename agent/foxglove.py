@@ -408,6 +408,8 @@ class FoxgloveSink(OffloadedSink):
         self.port = int(self.server.port)
         self._scene = SceneUpdateChannel(SCENE_TOPIC, context=self._context)
         self._verdict = self._json_channel(VERDICT_TOPIC, "uwb.Verdict", VERDICT_SCHEMA)
+        # import and build once now, not on the output thread during the first frames
+        _scene_update(SceneView((NodeView("a", (0.0, 0.0), NodeStatus.OK, (0.0, 0.0)),), (("a", "a"),)), 0)
 
     def _json_channel(self, topic: str, name: str, schema: dict[str, Any]) -> Any:
         import foxglove

@@ -18,7 +18,10 @@ from __future__ import annotations
 
 import asyncio
 import math
+import signal
 import struct
+import subprocess
+import sys
 import time
 from collections import Counter
 from pathlib import Path
@@ -32,6 +35,7 @@ from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig
 from agent.node import Agent
 from agent.outputs import FrameOutput, NodeStatus, OutputSpec
+from agent.query import query_states
 from agent.ros2.graph import RosNode
 from agent.ros2.messages import (
     DIAGNOSTIC_ARRAY,
@@ -63,6 +67,7 @@ from agent.sources import MonotonicClock, SourceContext, SourceError, open_sourc
 from agent.swarm import Swarm
 from agent.tracker import FrameConfig
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
+from protocol.keys import SwarmKeys
 from protocol.logs import FrameRecord, read_rosbag_ranges
 from sim_harness.scenarios import Scenario
 
@@ -85,7 +90,8 @@ PUBLISHED = {
     "diagnostic_msgs/msg/KeyValue": "RIHS01_d68081eaa540288c5440753baecef0c4e16e81a5f78ad68902ded5100413bb42",
 }
 
-BAG = Path(__file__).resolve().parents[1] / "sim_harness" / "data" / "tiers-uwb-relloc-case4" / "test1"
+ROOT = Path(__file__).resolve().parents[1]
+BAG = ROOT / "sim_harness" / "data" / "tiers-uwb-relloc-case4" / "test1"
 
 DOMAIN = 42
 """ROS domain of these tests (no other test publishes there)."""
@@ -259,11 +265,16 @@ class RangePublisher:
         self.distro = distro
         self.publishers = {}
 
+    def declare(self, topics) -> None:
+        """Declare the publishers of ``topics`` now (a declaration holds the interpreter lock a while: not
+        while the agents of the test run)."""
+        for topic in topics:
+            if topic not in self.publishers:
+                self.publishers[topic] = self.node.publisher(topic, self.distro.ros_type(RANGE))
+
     def publish(self, topic: str, payload: bytes) -> None:
-        pub = self.publishers.get(topic)
-        if pub is None:
-            pub = self.publishers[topic] = self.node.publisher(topic, self.distro.ros_type(RANGE))
-        pub.put(payload)
+        self.declare((topic,))
+        self.publishers[topic].put(payload)
 
 
 @realtime
@@ -380,19 +391,43 @@ async def test_agents_should_publish_poses_and_diagnostics_on_rmw_zenoh_keys_wit
     assert swarm.outputs is not None and swarm.outputs.offload.failed == 0
 
 
-@realtime
-async def test_a_recorded_bag_republished_on_rmw_zenoh_keys_should_feed_agents_through_their_ros2_sources():
+def bag_messages(window_s: float) -> list[tuple[float, str, bytes]]:
+    """``(bag time, topic, raw CDR)`` of the bundled bag's ranges in its first ``window_s`` seconds."""
     from rosbags.highlevel import AnyReader
 
-    window_s, speed = 3.0, 3.0
-    messages = []  # (bag time, topic, raw CDR) of the first window_s seconds of ranges
+    messages = []
     with AnyReader([BAG], default_typestore=RosDistro.HUMBLE.typestore) as reader:
         conns = [c for c in reader.connections if c.msgtype == RANGE]
         for conn, t, raw in reader.messages(connections=conns):
             messages.append((t * 1e-9, conn.topic, bytes(raw)))
     messages.sort()
-    t0 = messages[0][0]
-    messages = [m for m in messages if m[0] - t0 < window_s]
+    return [m for m in messages if m[0] - messages[0][0] < window_s]
+
+
+def play(player: RangePublisher, messages, speed: float) -> None:
+    """Publish the messages as recorded, ``speed`` times faster (blocking)."""
+    start, t0 = time.monotonic(), messages[0][0]
+    for t, topic, raw in messages:
+        delay = (t - t0) / speed - (time.monotonic() - start)
+        if delay > 0:
+            time.sleep(delay)
+        player.publish(topic, raw)
+
+
+def rows_per_node(messages) -> Counter[str]:
+    """How many messages of the bag's topics involve each node."""
+    rows: Counter[str] = Counter()
+    for _, topic, _ in messages:
+        src, dst = (chunk[2:] for chunk in topic.split("/")[3:5])
+        rows[src] += 1
+        rows[dst] += 1
+    return rows
+
+
+@realtime
+async def test_a_recorded_bag_republished_on_rmw_zenoh_keys_should_feed_agents_through_their_ros2_sources():
+    window_s, speed = 3.0, 3.0
+    messages = bag_messages(window_s)
     expected = read_rosbag_ranges(BAG, keep_both_directions=True)
     ids = sorted(expected.ids, key=int)
     assert ids == [str(i) for i in range(1, 9)]
@@ -401,42 +436,53 @@ async def test_a_recorded_bag_republished_on_rmw_zenoh_keys_should_feed_agents_t
     endpoint = next(loc for loc in await asyncio.to_thread(bound_locators, hub) if loc.startswith("tcp/"))
     sessions = [await asyncio.to_thread(open_session, peer_config((endpoint,))) for _ in ids]
     agents: list[Agent] = []
+    records: list[FrameRecord] = []
     try:
+        # the bag's (Humble-era) messages as they are, under the key a Humble rmw_zenoh would use
+        player = RangePublisher(hub, RosDistro.HUMBLE)
+        player.declare(sorted({topic for _, topic, _ in messages}))
         clock = MonotonicClock()
-        config = AgentConfig(frame=FrameConfig(estimator=EstimatorConfig(range_offset="auto")))
+        # eight agents, their sessions and the player share one interpreter here: give stale ranges time
+        config = AgentConfig(frame=FrameConfig(max_age_s=2.0, estimator=EstimatorConfig(range_offset="auto")))
         for node, session in zip(ids, sessions, strict=True):
             source = open_source("ros2", SourceContext(node, clock, session, {"ros_domain": DOMAIN}))
-            agents.append(Agent(node, "bag", source=source, session=session, config=config, clock=clock))
+            agents.append(
+                Agent(
+                    node,
+                    "bag",
+                    source=source,
+                    session=session,
+                    config=config,
+                    clock=clock,
+                    on_frame=(lambda a, done: records.append(done.record)) if node == "1" else None,
+                )
+            )
         for agent in agents:
             await agent.start()
         await wait_until(lambda: all(len(a.core.members) == len(ids) for a in agents), 10.0)
         await asyncio.sleep(0.3)
-        # the bag's (Humble-era) messages as they are, under the key a Humble rmw_zenoh would use
-        player = RangePublisher(hub, RosDistro.HUMBLE)
-
-        def play() -> None:
-            start = time.monotonic()
-            for t, topic, raw in messages:
-                delay = (t - t0) / speed - (time.monotonic() - start)
-                if delay > 0:
-                    time.sleep(delay)
-                player.publish(topic, raw)
-
-        await asyncio.to_thread(play)
+        play_start = clock.now()
+        await asyncio.to_thread(play, player, messages, speed)
+        played_at = clock.now()
         await asyncio.sleep(0.5)
-        bag_rows: Counter[str] = Counter()
-        for _, topic, _ in messages:
-            src, dst = (chunk[2:] for chunk in topic.split("/")[3:5])
-            bag_rows[src] += 1
-            bag_rows[dst] += 1
+        bag_rows = rows_per_node(messages)
         for agent in agents:
             assert isinstance(agent.source, Ros2RangeSource) and not agent.source.dropped
-            # every message of the node's topics reached its agent, and went into its range reports
-            assert agent.core.counters.get("own.ranges", 0) == bag_rows[agent.node], agent.node
+            # every message of the node's topics reached its agent and went into its range reports (a report
+            # holds at most 31: a batch grown larger while the shared loop was busy is cut, and counted)
+            own = {k: v for k, v in agent.core.counters.items() if k.startswith("own")}
+            assert own.get("own.ranges", 0) + own.get("own.truncated", 0) == bag_rows[agent.node], (
+                agent.node,
+                own,
+            )
+            assert own.get("own.ranges", 0) >= 0.9 * bag_rows[agent.node]
             assert agent.core.counters.get("tx.ranges", 0) <= window_s / speed / 0.1 + 3  # one report a batch
-        record = agents[0].core.last_record
-        assert record is not None and set(record.positions) == set(ids)
-        assert not record.excluded
+        # the frames taken while the bag played placed every robot (a frame the shared loop took late can miss
+        # the pairs whose latest range arrived after the frame's time)
+        placed = [(round(r.t - play_start, 2), len(r.positions)) for r in records if r.t <= played_at]
+        placed = [(t, n) for t, n in placed if t >= 0.3]  # once every pair was measured and reported
+        assert len(placed) >= 4 and sum(n == len(ids) for _, n in placed) >= 0.7 * len(placed), placed
+        assert all(not r.excluded for r in records if r.t <= played_at)
         player.node.close()
     finally:
         for agent in agents:
@@ -444,3 +490,55 @@ async def test_a_recorded_bag_republished_on_rmw_zenoh_keys_should_feed_agents_t
         for session in sessions:
             await asyncio.to_thread(close_session, session)
         await asyncio.to_thread(close_session, hub)
+
+
+@realtime
+def test_uwb_swarm_agent_with_source_ros2_should_join_the_ros_graph_and_take_the_bags_ranges(key_prefix):
+    messages = bag_messages(1.5)
+    hub = open_session(peer_config())
+    proc = None
+    try:
+        endpoint = next(loc for loc in bound_locators(hub) if loc.startswith("tcp/"))
+        command = [sys.executable, "-m", "agent.cli", "agent", "--id", "1", "--swarm", "bagcli",
+                   "--prefix", key_prefix, "--connect", endpoint, "--source", "ros2",
+                   "--ros-domain", str(DOMAIN)]  # fmt: skip
+        proc = subprocess.Popen(
+            command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        keys = SwarmKeys("bagcli", key_prefix)
+
+        def graph() -> list[str]:
+            return [
+                str(r.ok.key_expr) for r in hub.liveliness().get(f"@ros2_lv/{DOMAIN}/**", timeout=0.5) if r.ok
+            ]
+
+        deadline = time.monotonic() + 30.0
+        while not any("/uwb_swarm_agent" in t and "/NN/" in t for t in graph()):
+            assert time.monotonic() < deadline and proc.poll() is None, "the agent did not join the ROS graph"
+            time.sleep(0.2)
+        time.sleep(0.3)
+        player = RangePublisher(hub, RosDistro.HUMBLE)
+        player.declare(sorted({topic for _, topic, _ in messages}))
+        time.sleep(0.3)
+        play(player, messages, speed=3.0)
+        time.sleep(0.5)
+        (state,) = query_states(hub, keys, "1", timeout_s=2.0).states
+        assert state.counters.get("own.ranges") == rows_per_node(messages)["1"]
+        tokens = graph()
+        mine = [t for t in tokens if "/%uwb%n_1/uwb_swarm_agent" in t]
+        assert {t.split("/")[5] for t in mine} == {"NN", "MP", "MS"}
+        topics = {topic for _, topic, _ in messages if "/n_1/" in topic}  # both directions of 1-2 ... 1-8
+        assert sum("/MP/" in t for t in mine) == 2 and sum("/MS/" in t for t in mine) == len(topics) == 14
+        player.node.close()
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=15)
+        assert proc.returncode == 0, out
+        assert "ROS 2 topics /uwb/n_1/poses, /uwb/n_1/diagnostics (domain 42, jazzy)" in out
+        assert "agent 1 stopped" in out
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+        if proc is not None and proc.stdout is not None:
+            proc.stdout.close()
+        close_session(hub)

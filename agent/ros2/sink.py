@@ -90,6 +90,7 @@ class Ros2Sink(OffloadedSink):
         except Exception as exc:
             self.stop()
             raise OutputError(f"agent {agent.node}: cannot declare its ROS 2 publishers: {exc}") from exc
+        warm_up(opts.distro)
 
     def handle(self, frame: FrameOutput) -> None:
         """Serialise and put the frame's two messages."""
@@ -108,3 +109,15 @@ class Ros2Sink(OffloadedSink):
         if self._own_node and self.node is not None:
             self.node.close()
             self.node = None
+
+
+def warm_up(distro: RosDistro) -> None:
+    """Serialise a frame once, so that :mod:`rosbags` builds its serialisers now (on the loop, before a run)
+    rather than on the output thread during the first frames, holding the interpreter lock for tens of
+    milliseconds."""
+    from protocol.logs import FrameRecord
+
+    record = FrameRecord(t=0.0, positions={"a": (0.0, 0.0)}, scores={"a": 0.0}, links=(("a", "b"),))
+    frame = FrameOutput("a", "s", 0.0, 0, ("a", "b"), record, (), {}, 0.0)
+    pose_array(frame, distro)
+    diagnostics(frame, distro)
