@@ -279,15 +279,20 @@ class _Consumers:
 
         if self.spec.ros2 is not None:
             config = build_config(ZenohOptions(connect=(self.swarm.endpoint,), listen=()))
-            self._session = await asyncio.to_thread(open_session, config)
             ros = self.spec.ros2
-            self._session.declare_subscriber(f"{ros.domain}/{ros.prefix.strip('/')}/**", self._count)
+
+            def subscribe():
+                session = open_session(config)
+                session.declare_subscriber(f"{ros.domain}/{ros.prefix.strip('/')}/**", self._count)
+                return session
+
+            self._session = await asyncio.to_thread(subscribe)
         if self.spec.foxglove is not None:
             (sink,) = [s for s in self.swarm.outputs.sinks[self.swarm.reference] if hasattr(s, "url")]
             self._stop = threading.Event()
             self._thread = threading.Thread(target=self._watch, args=(sink.url,), daemon=True)
             self._thread.start()
-        await asyncio.sleep(0.3)
+        await asyncio.sleep(1.0)  # the consumers' set-up settles before the run
         return self
 
     def _count(self, _sample) -> None:

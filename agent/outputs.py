@@ -218,6 +218,9 @@ class Offload:
                 with self._cond:
                     self._busy = False
                     self._cond.notify_all()
+            # Let go of the interpreter lock between jobs: a thread waiting for it (the agents' event loop)
+            # gets it now, instead of after the 5 ms switch interval while this thread runs the next job.
+            time.sleep(0)
 
 
 class OffloadedSink(abc.ABC):

@@ -15,6 +15,7 @@ not on the agents' event loop.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -97,6 +98,7 @@ class Ros2Sink(OffloadedSink):
         distro = self.options.distro
         if self.poses is not None:
             self.poses.put(pose_array(frame, distro))
+        time.sleep(0)  # let the event loop have the interpreter lock between the two (see Offload)
         if self.diagnostics is not None:
             self.diagnostics.put(diagnostics(frame, distro))
 

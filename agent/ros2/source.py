@@ -40,6 +40,9 @@ RANGE_DDS_NAME = "sensor_msgs::msg::dds_::Range_"
 INBOX_SIZE = 65536
 """Most samples waiting for the next batch; beyond it new ones are dropped (``overflow``)."""
 
+MAX_TOPICS = 4096
+"""Most topic names whose match is remembered (the memo starts again when full)."""
+
 
 class Ros2SourceError(ValueError):
     """The source cannot be set up (bad topic pattern)."""
@@ -130,6 +133,8 @@ class Ros2RangeSource(RangeSource):
         """The ``(src, dst)`` of a topic this node takes part in (None otherwise), memoised per topic."""
         if topic in self._topics:
             return self._topics[topic]
+        if len(self._topics) >= MAX_TOPICS:  # a publisher inventing topic names cannot grow the memo
+            self._topics.clear()
         match = self.pattern.search(topic)
         pair = None
         if match is not None:
