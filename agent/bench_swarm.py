@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import os
 import statistics
 import uuid
@@ -184,18 +185,26 @@ async def run_one(
         if spec:
             raise ValueError("outputs are measured with every agent in one process")
         swarm = ProcessSwarm(scenario, seed, processes=processes, tick_s=None, **common)
-    else:
-        swarm = Swarm(scenario, seed, estimate_workers=estimate_workers, outputs=spec, **common)
-    consumed = 0
-    async with swarm:
-        async with _Consumers(swarm, spec) as consumers:
-            await swarm.run()
-        consumed = consumers.received
-        times_by_agent = swarm.agent_frame_times()
-        counters = list(swarm.agent_counters().values())
-        end = swarm.t_end if swarm.t_end is not None else float("inf")
-        outcomes = [o for o in swarm.outcomes() if end - o.onset.t >= ONSET_MARGIN_S]
-        wall, cpu = swarm.wall_s, swarm.cpu_s
+    consumers = _Consumers(spec)
+    try:
+        if processes == 1:
+            # the consumer's session is opened before the agents run: opening one holds the interpreter lock
+            # for a few hundred milliseconds, which the agents would see as missed frames
+            endpoint = await consumers.open()
+            swarm = Swarm(
+                scenario, seed, estimate_workers=estimate_workers, outputs=spec, connect=endpoint, **common
+            )
+        async with swarm:
+            async with consumers.reading(swarm):
+                await swarm.run()
+            times_by_agent = swarm.agent_frame_times()
+            counters = list(swarm.agent_counters().values())
+            end = swarm.t_end if swarm.t_end is not None else float("inf")
+            outcomes = [o for o in swarm.outcomes() if end - o.onset.t >= ONSET_MARGIN_S]
+            wall, cpu = swarm.wall_s, swarm.cpu_s
+    finally:
+        await consumers.close()
+    consumed = consumers.received
     times = np.concatenate([np.asarray(t, dtype=float) for t in times_by_agent.values()] or [np.zeros(0)])
     frames = sum(c.get("frames", 0) for c in counters)
     missed = sum(c.get("frames.missed", 0) for c in counters)
@@ -259,53 +268,72 @@ def output_spec(outputs: str | None, prefix: str = "/uwb"):
 
 
 class _Consumers:
-    """What reads a benchmarked swarm's outputs: a Zenoh subscriber on its ROS 2 topics and a Foxglove
-    WebSocket client subscribed to every channel (in a thread); :attr:`received` counts their messages."""
+    """What reads a benchmarked swarm's outputs: a Zenoh session subscribed to its ROS 2 topics (the swarm
+    connects to it) and a Foxglove WebSocket client subscribed to every channel (in a thread);
+    :attr:`received` counts their messages. Both are set up before the swarm runs."""
 
-    def __init__(self, swarm, spec) -> None:
-        self.swarm = swarm
+    def __init__(self, spec) -> None:
         self.spec = spec
         self.received = 0
         self._session = None
-        self._thread = None
-        self._stop = None
+        if spec:
+            import websockets.sync.client  # noqa: F401 (imported now, not in the client's thread)
 
-    async def __aenter__(self):
-        if not self.spec:
-            return self
+    async def open(self) -> str | None:
+        """Open the ROS 2 consumer's session (listening on loopback); returns its endpoint (None: no ROS 2
+        output)."""
+        if not self.spec or self.spec.ros2 is None:
+            return None
+        from agent.zenoh_config import ZenohOptions, bound_locators, build_config, open_session
+
+        ros = self.spec.ros2
+
+        def subscribe():
+            session = open_session(build_config(ZenohOptions(adminspace=True)))
+            session.declare_subscriber(f"{ros.domain}/{ros.prefix.strip('/')}/**", self._count)
+            return session
+
+        self._session = await asyncio.to_thread(subscribe)
+        locators = await asyncio.to_thread(bound_locators, self._session)
+        return next(loc for loc in locators if loc.startswith("tcp/"))
+
+    async def close(self) -> None:
+        from agent.zenoh_config import close_session
+
+        session, self._session = self._session, None
+        if session is not None:
+            await asyncio.to_thread(close_session, session)
+
+    @contextlib.asynccontextmanager
+    async def reading(self, swarm):
+        """Read the Foxglove view of ``swarm`` while the block runs."""
         import threading
 
-        from agent.zenoh_config import ZenohOptions, build_config, open_session
-
-        if self.spec.ros2 is not None:
-            config = build_config(ZenohOptions(connect=(self.swarm.endpoint,), listen=()))
-            ros = self.spec.ros2
-
-            def subscribe():
-                session = open_session(config)
-                session.declare_subscriber(f"{ros.domain}/{ros.prefix.strip('/')}/**", self._count)
-                return session
-
-            self._session = await asyncio.to_thread(subscribe)
-        if self.spec.foxglove is not None:
-            (sink,) = [s for s in self.swarm.outputs.sinks[self.swarm.reference] if hasattr(s, "url")]
-            self._stop = threading.Event()
-            self._thread = threading.Thread(target=self._watch, args=(sink.url,), daemon=True)
-            self._thread.start()
-        await asyncio.sleep(1.0)  # the consumers' set-up settles before the run
-        return self
+        thread, stop = None, threading.Event()
+        try:
+            if self.spec and self.spec.foxglove is not None:
+                (sink,) = [s for s in swarm.outputs.sinks[swarm.reference] if hasattr(s, "url")]
+                thread = threading.Thread(target=self._watch, args=(sink.url, stop), daemon=True)
+                thread.start()
+            if self.spec:
+                await asyncio.sleep(1.0)  # the consumers' set-up settles before the run
+            yield self
+        finally:
+            stop.set()
+            if thread is not None:
+                await asyncio.to_thread(thread.join, 5.0)
 
     def _count(self, _sample) -> None:
         self.received += 1
 
-    def _watch(self, url: str) -> None:
+    def _watch(self, url: str, stop) -> None:
         import json
 
         from websockets.sync.client import connect
 
         with connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]) as ws:
             next_id = 1
-            while not self._stop.is_set():
+            while not stop.is_set():
                 try:
                     msg = ws.recv(timeout=0.2)
                 except TimeoutError:
@@ -318,15 +346,6 @@ class _Consumers:
                     subs = [{"id": next_id + k, "channelId": c["id"]} for k, c in enumerate(op["channels"])]
                     next_id += len(subs)
                     ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-
-    async def __aexit__(self, *exc_info) -> None:
-        from agent.zenoh_config import close_session
-
-        if self._thread is not None:
-            self._stop.set()
-            await asyncio.to_thread(self._thread.join, 5.0)
-        if self._session is not None:
-            await asyncio.to_thread(close_session, self._session)
 
 
 def format_rows(rows: list[SwarmBenchRow]) -> str:

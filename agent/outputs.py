@@ -308,6 +308,15 @@ class OutputSet:
         self.offload = Offload()
         self.sinks: dict[str, tuple[FrameSink, ...]] = {}
         """The sinks built, by agent."""
+        if spec.ros2 is not None:
+            # load the message definitions and build the serialisers now, before any agent runs: the first
+            # sink to start would otherwise stall the agents already running for a quarter of a second
+            from agent.ros2.messages import DIAGNOSTIC_ARRAY, POSE_ARRAY
+            from agent.ros2.sink import warm_up
+
+            for name in (POSE_ARRAY, DIAGNOSTIC_ARRAY):
+                spec.ros2.distro.ros_type(name)
+            warm_up(spec.ros2.distro)
 
     def sinks_for(self, node: str) -> tuple[FrameSink, ...]:
         """New sinks for agent ``node``."""
