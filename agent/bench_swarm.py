@@ -348,13 +348,15 @@ class _Consumers:
                     ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
 
 
-def format_rows(rows: list[SwarmBenchRow]) -> str:
-    """The benchmark table."""
+def format_rows(rows: list[SwarmBenchRow], outputs: bool | None = None) -> str:
+    """The benchmark table (with the ``out`` columns when ``outputs``, by default when a row has outputs)."""
+    outputs = any(r.outputs != "-" for r in rows) if outputs is None else outputs
     head = (
         f"{'N':>3} {'mode':>6} {'ev':>3} {'procs':>5} {'sess':>5} {'ew':>2} {'rate':>4} {'frame med ms':>12} "
         f"{'p99 ms':>7} {'missed %':>8} {'Hz':>5} {'stale %':>7} {'cores':>5} {'cpu %':>5} {'agreed':>7} "
         f"{'lat frames':>10} {'lat s':>5} {'det agreed':>10} {'det frames':>10} "
-        f"{'tx msg/s':>8} {'tx B/s':>7} {'rx msg/s':>8} {'out':>13} {'out msg/s':>9}"
+        f"{'tx msg/s':>8} {'tx B/s':>7} {'rx msg/s':>8}"
+        + (f" {'out':>13} {'out msg/s':>9}" if outputs else "")
     )
     lines = [head]
     for r in rows:
@@ -368,7 +370,8 @@ def format_rows(rows: list[SwarmBenchRow]) -> str:
             f"{r.frame_median_ms:>12.2f} {r.frame_p99_ms:>7.1f} {r.missed_pct:>8.1f} {r.frame_hz:>5.2f} "
             f"{r.stale_pct:>7.1f} {r.cpu_cores:>5.2f} {r.cpu_pct:>5.0f} {f'{r.agreed}/{r.onsets}':>7} "
             f"{lat_f:>10} {lat_s:>5} {f'{r.detectable_agreed}/{r.detectable}':>10} {det_f:>10} "
-            f"{r.tx_msgs:>8.1f} {r.tx_bytes:>7.0f} {r.rx_msgs:>8.1f} {r.outputs:>13} {r.out_msgs:>9.0f}"
+            f"{r.tx_msgs:>8.1f} {r.tx_bytes:>7.0f} {r.rx_msgs:>8.1f}"
+            + (f" {r.outputs:>13} {r.out_msgs:>9.0f}" if outputs else "")
         )
     return "\n".join(lines)
 
@@ -416,7 +419,7 @@ def main(args: argparse.Namespace) -> int:
                 estimate_workers=workers,
                 outputs=out,
             )
-            print(format_rows([row]).splitlines()[1], flush=True)
+            print(format_rows([row], bool(outputs)).splitlines()[1], flush=True)
             rows.append(row)
         return rows
 
@@ -426,8 +429,8 @@ def main(args: argparse.Namespace) -> int:
         f" process; ew = processes computing the shared estimates (0: the agents' event loop); rate = frames"
         f" and ranging rounds per second"
     )
-    print(format_rows([]), flush=True)
+    print(format_rows([], bool(outputs)), flush=True)
     rows = asyncio.run(run_all())
     print()
-    print(format_rows(rows))
+    print(format_rows(rows, bool(outputs)))
     return 0

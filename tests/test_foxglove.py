@@ -218,3 +218,14 @@ async def test_a_simulated_swarm_should_show_the_reference_agents_view_with_the_
     assert scenes and all(b"truth" in p for p in scenes)
     verdicts = [json.loads(p) for topic, p in got if topic == VERDICT_TOPIC]
     assert verdicts and all(v["faulty"] == [] and v["agent"] == swarm.reference for v in verdicts)
+
+
+def test_bench_outputs_should_name_a_namespace_of_the_run_and_a_free_port():
+    from agent.bench_swarm import output_spec
+
+    spec = output_spec("ros2+foxglove", "bench/abc123/uwb")
+    assert spec.ros2.prefix == "/bench_abc123_uwb" and spec.foxglove.port == 0
+    assert spec.describe() == "ros2+foxglove" and output_spec("foxglove").ros2 is None
+    assert output_spec(None) is None
+    with pytest.raises(ValueError):
+        output_spec("ros2+mcap")
