@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 import struct
@@ -114,7 +115,8 @@ def read_until(ws, want, timeout_s: float = 5.0):
     deadline = time.monotonic() + timeout_s
     while not want(got):
         left = deadline - time.monotonic()
-        assert left > 0, f"not received in time: {[g if isinstance(g, dict) else g[0] for g in got]}"
+        if left <= 0:
+            raise TimeoutError(f"not received in time: {[g if isinstance(g, dict) else g[0] for g in got]}")
         msg = ws.recv(timeout=left)
         if isinstance(msg, bytes):
             assert msg[0] == 0x01  # message data
@@ -156,20 +158,26 @@ def test_a_websocket_client_should_see_the_channels_and_decode_the_frames_messag
             sink.submit(frame)  # advertises the per-node score channels
             more = read_until(ws, lambda g: {f"/uwb/score/n_{n}" for n in "123"} <= set(channels_of(g)))
             chans |= channels_of(more)
-            subs = {i: topic for i, topic in enumerate(sorted(chans), start=1)}
-            ws.send(
-                json.dumps(
-                    {
-                        "op": "subscribe",
-                        "subscriptions": [{"id": i, "channelId": chans[t]["id"]} for i, t in subs.items()],
-                    }
-                )
-            )
-            time.sleep(0.3)
-            sink.submit(frame)
-            data = read_until(
-                ws, lambda g: {subs[m[0]] for m in g if isinstance(m, tuple)} >= set(subs.values())
-            )
+            subs: dict[int, str] = {}
+            data: list = []
+            deadline = time.monotonic() + 10.0
+            while (seen := {subs[m[0]] for m in data if isinstance(m, tuple)}) < set(chans):
+                assert time.monotonic() < deadline, (sorted(seen), [m for m in data if isinstance(m, dict)])
+                # (re)subscribe to what has not come yet: a subscription sent right after a channel's
+                # advertisement can be refused as an unknown channel
+                wanted = [t for t in sorted(chans) if t not in seen and t not in subs.values()]
+                if any(isinstance(m, dict) and m.get("op") == "status" for m in data):
+                    wanted = [t for t in sorted(chans) if t not in seen]
+                    data = [m for m in data if not isinstance(m, dict)]
+                new = {len(subs) + 1 + k: t for k, t in enumerate(wanted)}
+                if new:
+                    request = [{"id": i, "channelId": chans[t]["id"]} for i, t in new.items()]
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": request}))
+                    subs |= new
+                time.sleep(0.1)
+                sink.submit(frame)
+                with contextlib.suppress(TimeoutError):
+                    data += read_until(ws, lambda g: len(g) >= len(chans), timeout_s=0.5)
         by_topic = {subs[sub]: payload for sub, payload in (m for m in data if isinstance(m, tuple))}
         score = json.loads(by_topic["/uwb/score/n_3"])
         assert score == {

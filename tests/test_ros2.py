@@ -309,7 +309,8 @@ async def test_ros2_source_should_take_this_nodes_range_topics_from_a_ros_publis
         await asyncio.sleep(0.25)
         taken = sorted((m.src, m.dst, m.range_m) for b in batches for m in b)
         assert taken == [("1", "2", 2.5), ("3", "1", 4.75)]
-        assert all(abs(m.t - clock.now()) < 5.0 for b in batches for m in b)  # stamped on arrival
+        # stamped with the start of the 0.1 s round of their arrival
+        assert all(0.0 <= clock.now() - m.t < 5.0 and round(m.t * 10, 6) % 1 == 0 for b in batches for m in b)
         assert source.dropped == Counter({"undecodable": 1, "self_range": 1})
         tokens = [
             str(r.ok.key_expr) for r in hub.liveliness().get(f"@ros2_lv/{DOMAIN}/**", timeout=1.0) if r.ok

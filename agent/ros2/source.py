@@ -5,9 +5,12 @@
 matches a regular expression with named groups ``src`` and ``dst`` (default: the TIERS layout
 ``/uwb/tof/n_<src>/n_<dst>/distance``, as ``replay --topic``) and that involve the agent's node. Like the
 replay source it hands the agent a batch every ``batch_s`` (one ranging round), so the agent sends one range
-report per round. Measurements are stamped with their arrival time on the agent's clock: robots whose clocks
-are not synchronised, or a bag played back later, still give fresh ranges. The first sample of each topic
-declares the subscription's graph token (``ros2 topic info`` then counts the agent as a subscriber).
+report per round. Measurements are stamped on the agent's clock with the start of the round (the multiple of
+``batch_s``) in which they arrived, as the simulated radio stamps a round: robots whose clocks are not
+synchronised, or a bag played back later, still give fresh ranges, and a frame the agent takes late still
+counts a range that arrived after the frame's time as of its round, rather than as newer than the frame.
+The first sample of each topic declares the subscription's graph token (``ros2 topic info`` then counts
+the agent as a subscriber).
 
 Nothing a publisher sends can stop the source: a payload that is no Range message, a topic with invalid ids
 and a range outside the message's own ``[min_range, max_range]`` (when it gives one) are counted in
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import re
 import threading
 from collections import Counter, deque
@@ -176,7 +180,9 @@ class Ros2RangeSource(RangeSource):
             if high > low and not low <= range_m <= high:
                 self.dropped["out_of_limits"] += 1
                 continue
-            batch.append(RangeMeasurement(arrived, src, dst, range_m))
+            batch.append(
+                RangeMeasurement(math.floor(arrived / self.batch_s) * self.batch_s, src, dst, range_m)
+            )
         return batch
 
     async def measurements(self) -> AsyncIterator[list[RangeMeasurement]]:
