@@ -106,84 +106,109 @@ def run_agent(args: argparse.Namespace) -> int:
 
 async def _agent_main(args: argparse.Namespace) -> int:
     from agent.node import Agent, AgentError, frozen_heap
-    from agent.sources import ReplaySource, SimulatedSource, WallClock
-    from agent.zenoh_config import ZenohConfigError, options_from_args
+    from agent.sources import SourceContext, SourceError, WallClock, needs_session, open_source, source_kind
+    from agent.zenoh_config import (
+        ZenohConfigError,
+        build_config,
+        close_session,
+        open_session,
+        options_from_args,
+    )
     from protocol.errors import KeySchemeError
-    from protocol.logs import LogError
     from protocol.types import is_valid_node_id
 
     if not is_valid_node_id(args.id):
         raise _cli_error(f"invalid node id {args.id!r}: use 1-32 of A-Z a-z 0-9 _ . -")
     clock = WallClock()
     sigma = None
-    if args.source == "sim":
+    options: dict[str, object] = {"seed": args.seed, "t0": args.t0}
+    if source_kind(args.source) == "sim":
         scenario = _scenario(args.scenario)
         if args.nodes is not None:
             scenario = replace(scenario, n_nodes=args.nodes)
-        if args.id not in scenario.ids:
-            raise _cli_error(
-                f"node {args.id!r} is not in scenario {scenario.name} (nodes {', '.join(scenario.ids)})"
-            )
-        source = SimulatedSource.standalone(scenario, args.seed, args.id, clock, t0=args.t0)
+        options["scenario"] = scenario
         sigma = scenario.sigma
-    elif args.source.startswith("replay:"):
-        path = args.source.removeprefix("replay:")
-        try:
-            source = ReplaySource(path, args.id, clock)
-        except (LogError, ValueError, OSError) as exc:
-            raise _cli_error(str(exc)) from exc
-    elif args.source.startswith("serial:"):
-        from agent.serial_source import SerialSource, SerialSourceError, SerialSpec
-
-        try:
-            source = SerialSource(SerialSpec.parse(args.source), args.id, clock)
-        except SerialSourceError as exc:
-            raise _cli_error(str(exc)) from exc
-    else:
-        raise _cli_error(f"unknown source {args.source!r}: use sim, replay:FILE or serial:PORT")
+    ros_out = args.ros_out if args.ros_out is not None else source_kind(args.source) == "ros2"
+    ros = _ros_options(args) if ros_out or needs_session(args.source) else None
+    if ros is not None:
+        options["ros_domain"] = ros.domain
     try:
-        options = options_from_args(args)
+        zenoh_options = options_from_args(args)
+        # sources that subscribe (ROS 2) share the agent's session: one set of links for the swarm and ROS
+        session = (
+            await asyncio.to_thread(open_session, build_config(zenoh_options))
+            if needs_session(args.source) or ros_out
+            else None
+        )
     except ZenohConfigError as exc:
         raise _cli_error(str(exc)) from exc
-    config = _agent_config(args, sigma)
-    files, sealer, verifier, security_line = _security_from_args(args)
-    stop = _stop_event()
+    except Exception as exc:
+        raise _cli_error(f"cannot open a Zenoh session: {exc}") from exc
+    ros_node = None
+    recorder = None
     try:
-        agent = Agent(
-            args.id,
-            args.swarm,
-            source=source,
-            zenoh_config=options,
-            config=config,
-            keys_prefix=args.prefix,
-            clock=clock,
-            sealer=sealer,
-            verifier=verifier,
-        )
-    except (KeySchemeError, ValueError) as exc:
-        raise _cli_error(str(exc)) from exc
-    recorder = _recorder(args.record)
-    recording = _recording(agent, recorder)  # before the agent starts: it wraps the agent's source
-    try:
-        async with agent, recording:
-            print(
-                f"agent {args.id} up: swarm {args.swarm!r}, keys {agent.keys.root}/..., source {args.source}",
-                flush=True,
+        if session is not None and ros is not None:
+            from agent.ros2.graph import RosNode
+            from agent.ros2.sink import NODE_NAME, agent_namespace
+
+            ros_node = RosNode(
+                session, NODE_NAME, namespace=agent_namespace(args.id, ros.prefix), domain=ros.domain
             )
-            print(f"agent {args.id}: {security_line}", flush=True)
-            watcher = _watch_security(agent, args, files)
-            try:
-                with frozen_heap():
-                    await _serve_until(agent, args, stop)
-            finally:
-                if watcher is not None:
-                    watcher.cancel()
-                    with contextlib.suppress(asyncio.CancelledError):
-                        await watcher
-    except AgentError as exc:
-        raise _cli_error(str(exc)) from exc
+            options["ros_node"] = ros_node
+        try:
+            source = open_source(args.source, SourceContext(args.id, clock, session, options))
+        except SourceError as exc:
+            raise _cli_error(str(exc)) from exc
+        outputs = _agent_outputs(args, ros if ros_out else None, ros_node)
+        config = _agent_config(args, sigma)
+        files, sealer, verifier, security_line = _security_from_args(args)
+        stop = _stop_event()
+        try:
+            agent = Agent(
+                args.id,
+                args.swarm,
+                source=source,
+                zenoh_config=zenoh_options,
+                session=session,
+                config=config,
+                keys_prefix=args.prefix,
+                clock=clock,
+                outputs=outputs,
+                sealer=sealer,
+                verifier=verifier,
+            )
+        except (KeySchemeError, ValueError) as exc:
+            source.close()
+            raise _cli_error(str(exc)) from exc
+        recorder = _recorder(args.record)
+        recording = _recording(agent, recorder)  # before the agent starts: it wraps the agent's source
+        try:
+            async with agent, recording:
+                print(
+                    f"agent {args.id} up: swarm {args.swarm!r}, keys {agent.keys.root}/..., "
+                    f"source {args.source}",
+                    flush=True,
+                )
+                print(f"agent {args.id}: {security_line}", flush=True)
+                for sink in outputs:
+                    print(f"agent {args.id}: {_describe_output(sink)}", flush=True)
+                watcher = _watch_security(agent, args, files)
+                try:
+                    with frozen_heap():
+                        await _serve_until(agent, args, stop)
+                finally:
+                    if watcher is not None:
+                        watcher.cancel()
+                        with contextlib.suppress(asyncio.CancelledError):
+                            await watcher
+        except AgentError as exc:
+            raise _cli_error(str(exc)) from exc
     finally:
         _close_recorder(recorder)
+        if ros_node is not None:
+            ros_node.close()
+        if session is not None:
+            await asyncio.to_thread(close_session, session)
     print(f"agent {args.id} stopped", flush=True)
     return 0
 
@@ -214,6 +239,48 @@ def _close_recorder(recorder) -> None:
     done = ", ".join(f"{counts.get(k, 0)} {k}" for k in ("ranges", "frames", "ballots"))
     lost = ", ".join(f"{counts[k]} {k}" for k in ("dropped", "invalid", "errors") if counts.get(k))
     print(f"recorded {recorder.path}: {done}" + (f" ({lost})" if lost else ""), flush=True)
+
+
+def _ros_options(args: argparse.Namespace):
+    from agent.ros2.messages import RosDistro
+    from agent.ros2.rmw import RmwError
+    from agent.ros2.sink import Ros2Options
+
+    domain = args.ros_domain
+    if domain is None:
+        raw = os.environ.get("ROS_DOMAIN_ID", "").strip()
+        if raw and not raw.isdigit():
+            raise _cli_error(f"ROS_DOMAIN_ID must be an integer, got {raw!r}")
+        domain = int(raw) if raw else 0
+    try:
+        return Ros2Options(domain=domain, distro=RosDistro(args.ros_distro))
+    except RmwError as exc:
+        raise _cli_error(str(exc)) from exc
+
+
+def _agent_outputs(args: argparse.Namespace, ros, ros_node) -> tuple:
+    """The sinks of a standalone agent: ROS 2 topics (``ros``: options, or None) and a Foxglove server."""
+    sinks: list = []
+    if ros is not None:
+        from agent.ros2.sink import Ros2Sink
+
+        sinks.append(Ros2Sink(ros, node=ros_node))
+    if args.foxglove is not None:
+        from agent.foxglove import FoxgloveSink
+
+        sinks.append(FoxgloveSink(args.foxglove))
+    return tuple(sinks)
+
+
+def _describe_output(sink) -> str:
+    from agent.foxglove import FoxgloveSink
+
+    if isinstance(sink, FoxgloveSink):
+        return f"Foxglove view on {sink.url} (open Foxglove, Open connection, Foxglove WebSocket)"
+    poses = getattr(sink, "poses", None)
+    diagnostics = getattr(sink, "diagnostics", None)
+    topics = ", ".join(p.topic for p in (poses, diagnostics) if p is not None)
+    return f"ROS 2 topics {topics} (domain {sink.options.domain}, {sink.options.distro.value})"
 
 
 async def _serve_until(agent, args: argparse.Namespace, stop: asyncio.Event) -> None:
@@ -253,8 +320,10 @@ def add_agent(sub) -> None:
     p.add_argument(
         "--source",
         default="sim",
-        help="sim (default), replay:FILE (ranges.csv, a ROS 2 bag or .mcap) or "
-        "serial:PORT[?baud=115200&format=plain|qorvo-cli] (a UWB module's range lines)",
+        help="sim (default), replay:FILE (ranges.csv, a ROS 2 bag or .mcap), "
+        "serial:PORT[?baud=115200&format=plain|qorvo-cli] (a UWB module's range lines) or ros2[:REGEX] "
+        "(sensor_msgs/msg/Range topics over rmw_zenoh whose names match REGEX, with named groups src and "
+        r"dst; default ^/uwb/tof/n_(?P<src>[^/]+)/n_(?P<dst>[^/]+)/distance$)",
     )
     p.add_argument("--scenario", default="nominal", help="scenario of the sim source (default nominal)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sim source (default 0)")
@@ -277,6 +346,8 @@ def add_agent(sub) -> None:
     )
     add_zenoh_options(p)
     _add_security_options(p)
+    _add_ros_options(p)
+    _add_foxglove_option(p, "this agent's view")
     _add_agent_options(p)
     p.add_argument(
         "--config",
@@ -415,6 +486,55 @@ def add_keygen(sub) -> None:
     p.set_defaults(run=run_keygen)
 
 
+def _add_ros_options(p: argparse.ArgumentParser) -> None:
+    group = p.add_argument_group("ROS 2 over rmw_zenoh")
+    group.add_argument(
+        "--ros-domain",
+        type=int,
+        default=None,
+        metavar="ID",
+        help="ROS domain id of the ros2 source and the ROS 2 outputs (default: $ROS_DOMAIN_ID, else 0)",
+    )
+    group.add_argument(
+        "--ros-out",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="publish every frame's poses (geometry_msgs/msg/PoseArray on /uwb/n_<id>/poses) and the swarm's "
+        "verdict (diagnostic_msgs/msg/DiagnosticArray on /uwb/n_<id>/diagnostics) as ROS 2 topics "
+        "(default: on with --source ros2)",
+    )
+    group.add_argument(
+        "--ros-distro",
+        choices=["humble", "jazzy", "kilted"],
+        default="jazzy",
+        help="ROS 2 release whose message definitions and type hashes the outputs use (default jazzy)",
+    )
+
+
+def _foxglove_address(value: str):
+    from agent.foxglove import FoxgloveAddress, FoxgloveError
+
+    try:
+        return FoxgloveAddress.parse(value)
+    except FoxgloveError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
+def _add_foxglove_option(p: argparse.ArgumentParser, what: str) -> None:
+    from agent.foxglove import FoxgloveAddress
+
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        type=_foxglove_address,
+        const=FoxgloveAddress(),
+        default=None,
+        metavar="HOST:PORT",
+        help=f"serve {what} over the Foxglove WebSocket protocol (default address 127.0.0.1:8765); in "
+        "Foxglove: Open connection, Foxglove WebSocket, ws://HOST:PORT",
+    )
+
+
 # -------------------------------------------------------------------------------------------- sim, demo
 
 
@@ -458,7 +578,11 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
             print(format_decision(swarm, decision), flush=True)
             table.forget()
 
+    from agent.outputs import OutputSpec
+
+    outputs = OutputSpec(foxglove=args.foxglove)
     common = {
+        "outputs": outputs if outputs else None,
         "agent_ids": agent_ids,
         "swarm": args.swarm,
         "prefix": args.prefix,
@@ -484,6 +608,12 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
         f"agent {swarm.reference}",
         flush=True,
     )
+    if args.foxglove is not None:
+        print(
+            f"Foxglove view of agent {swarm.reference} with the true positions on {args.foxglove.url()} "
+            "(open Foxglove, Open connection, Foxglove WebSocket)",
+            flush=True,
+        )
     stop = _stop_event()
     try:
         async with swarm:
@@ -667,6 +797,7 @@ def _add_sim_options(p: argparse.ArgumentParser, *, scenario: str, duration: flo
         "frame evidence) in W worker processes while their event loop goes on (a frame with a fault then "
         "holds up no other agent; uses another core); default 0: on the loop",
     )
+    _add_foxglove_option(p, "the reference agent's view, with the true positions,")
     _add_agent_options(p)
     # In one process the agents share one interpreter: per-frame estimation lets identical frames be
     # computed once (agent.core.SharedEstimates) and keeps 10 Hz; evidence accumulated over frames is

@@ -23,6 +23,12 @@ few fault onsets per run: 30 s at 10 Hz, 60 s at 5 Hz):
   :mod:`protocol.signing`, a roster made for the run; the signatures are checked once per process,
   :class:`protocol.signing.VerifyMemo`, and every agent signs its own messages and checks its replay state).
 
+With ``--outputs ros2``, ``foxglove`` or ``ros2+foxglove`` it runs instead the one-process ``shared``
+configurations (each frame alone, and with evidence over frames) without and with those outputs on,
+alternating: every agent publishing its poses and diagnostics on rmw_zenoh keys, read by a Zenoh subscriber
+of the benchmark's own; the reference agent serving its Foxglove view, read by a WebSocket client that
+subscribes to every channel (column ``out``; ``out msg/s``: messages those consumers received per second).
+
 Reported per run: per-agent frame compute time on the agents' event loop (median and p99 over all agents'
 frames; an estimate computed by a worker is not in it), frames missed and the frame rate the agents kept,
 the share of own measurements refused as stale (the world fell behind), CPU use (process time of every
@@ -36,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import os
 import statistics
 import uuid
@@ -120,6 +127,10 @@ class SwarmBenchRow:
     """Worker processes computing the shared estimates (0: on the agents' event loop)."""
     signed: bool = False
     """Every message signed and verified against a roster (:mod:`protocol.signing`)."""
+    outputs: str = "-"
+    """Outputs on (``ros2``, ``foxglove``, ``ros2+foxglove``; ``-``: none)."""
+    out_msgs: float = 0.0
+    """Messages per second the outputs' consumers received."""
 
 
 def _sizes(args: argparse.Namespace) -> tuple[int, ...]:
@@ -140,10 +151,11 @@ async def run_one(
     evidence: bool = False,
     estimate_workers: int = 0,
     signed: bool = False,
+    outputs: str | None = None,
 ) -> SwarmBenchRow:
     """Run the paper-like scenario with ``n`` agents for ``duration_s`` seconds, frames and ranging rounds at
     ``rate_hz``, each agent judging every frame alone or (``evidence``) accumulating evidence over frames,
-    and measure it."""
+    and measure it; with ``outputs`` (``ros2``, ``foxglove``, ``ros2+foxglove``) on, and read by consumers."""
     from agent.core import AgentConfig
     from agent.estimation import EstimatorConfig
     from agent.estimation.temporal import EvidenceConfig
@@ -175,23 +187,42 @@ async def run_one(
         "share_session": share_session,
         "mesh_timeout_s": 30.0,
     }
+    spec = output_spec(outputs, prefix)
     if processes > 1:
+        if spec:
+            raise ValueError("outputs are measured with every agent in one process")
         swarm = ProcessSwarm(scenario, seed, processes=processes, tick_s=None, **common)
-    elif signed:
-        keys = {f"{i}": SigningKey.from_seed(bytes([i % 256]) * 32) for i in range(1, n + 1)}
-        roster = Roster.of(RosterEntry(node, (key.public_raw,)) for node, key in keys.items())
-        swarm = Swarm(
-            scenario, seed, estimate_workers=estimate_workers, roster=roster, signing_keys=keys, **common
-        )
-    else:
-        swarm = Swarm(scenario, seed, estimate_workers=estimate_workers, **common)
-    async with swarm:
-        await swarm.run()
-        times_by_agent = swarm.agent_frame_times()
-        counters = list(swarm.agent_counters().values())
-        end = swarm.t_end if swarm.t_end is not None else float("inf")
-        outcomes = [o for o in swarm.outcomes() if end - o.onset.t >= ONSET_MARGIN_S]
-        wall, cpu = swarm.wall_s, swarm.cpu_s
+    consumers = _Consumers(spec)
+    try:
+        if processes == 1:
+            # the consumer's session is opened before the agents run: opening one holds the interpreter lock
+            # for a few hundred milliseconds, which the agents would see as missed frames
+            endpoint = await consumers.open()
+            signing: dict = {}
+            if signed:
+                keys = {f"{i}": SigningKey.from_seed(bytes([i % 256]) * 32) for i in range(1, n + 1)}
+                roster = Roster.of(RosterEntry(node, (key.public_raw,)) for node, key in keys.items())
+                signing = {"roster": roster, "signing_keys": keys}
+            swarm = Swarm(
+                scenario,
+                seed,
+                estimate_workers=estimate_workers,
+                outputs=spec,
+                connect=endpoint,
+                **signing,
+                **common,
+            )
+        async with swarm:
+            async with consumers.reading(swarm):
+                await swarm.run()
+            times_by_agent = swarm.agent_frame_times()
+            counters = list(swarm.agent_counters().values())
+            end = swarm.t_end if swarm.t_end is not None else float("inf")
+            outcomes = [o for o in swarm.outcomes() if end - o.onset.t >= ONSET_MARGIN_S]
+            wall, cpu = swarm.wall_s, swarm.cpu_s
+    finally:
+        await consumers.close()
+    consumed = consumers.received
     times = np.concatenate([np.asarray(t, dtype=float) for t in times_by_agent.values()] or [np.zeros(0)])
     frames = sum(c.get("frames", 0) for c in counters)
     missed = sum(c.get("frames.missed", 0) for c in counters)
@@ -233,17 +264,119 @@ async def run_one(
         rx_msgs=rx / per_agent,
         estimate_workers=estimate_workers,
         signed=signed,
+        outputs=spec.describe() if spec else "-",
+        out_msgs=consumed / max(wall, 1e-9),
     )
 
 
-def format_rows(rows: list[SwarmBenchRow]) -> str:
-    """The benchmark table."""
+def output_spec(outputs: str | None, prefix: str = "/uwb"):
+    """The :class:`agent.outputs.OutputSpec` of ``--outputs`` (None for none): ROS 2 topics under a
+    namespace of this run, and a Foxglove server on a free port."""
+    from agent.foxglove import FoxgloveAddress
+    from agent.outputs import OutputSpec
+    from agent.ros2.sink import Ros2Options
+
+    if not outputs:
+        return None
+    names = set(outputs.split("+"))
+    unknown = names - {"ros2", "foxglove"}
+    if unknown:
+        raise ValueError(f"outputs are ros2, foxglove or ros2+foxglove, got {outputs!r}")
+    ros = Ros2Options(prefix="/" + prefix.replace("/", "_").strip("_")) if "ros2" in names else None
+    return OutputSpec(ros2=ros, foxglove=FoxgloveAddress(port=0) if "foxglove" in names else None)
+
+
+class _Consumers:
+    """What reads a benchmarked swarm's outputs: a Zenoh session subscribed to its ROS 2 topics (the swarm
+    connects to it) and a Foxglove WebSocket client subscribed to every channel (in a thread);
+    :attr:`received` counts their messages. Both are set up before the swarm runs."""
+
+    def __init__(self, spec) -> None:
+        self.spec = spec
+        self.received = 0
+        self._session = None
+        if spec:
+            import websockets.sync.client  # noqa: F401 (imported now, not in the client's thread)
+
+    async def open(self) -> str | None:
+        """Open the ROS 2 consumer's session (listening on loopback); returns its endpoint (None: no ROS 2
+        output)."""
+        if not self.spec or self.spec.ros2 is None:
+            return None
+        from agent.zenoh_config import ZenohOptions, bound_locators, build_config, open_session
+
+        ros = self.spec.ros2
+
+        def subscribe():
+            session = open_session(build_config(ZenohOptions(adminspace=True)))
+            session.declare_subscriber(f"{ros.domain}/{ros.prefix.strip('/')}/**", self._count)
+            return session
+
+        self._session = await asyncio.to_thread(subscribe)
+        locators = await asyncio.to_thread(bound_locators, self._session)
+        return next(loc for loc in locators if loc.startswith("tcp/"))
+
+    async def close(self) -> None:
+        from agent.zenoh_config import close_session
+
+        session, self._session = self._session, None
+        if session is not None:
+            await asyncio.to_thread(close_session, session)
+
+    @contextlib.asynccontextmanager
+    async def reading(self, swarm):
+        """Read the Foxglove view of ``swarm`` while the block runs."""
+        import threading
+
+        thread, stop = None, threading.Event()
+        try:
+            if self.spec and self.spec.foxglove is not None:
+                (sink,) = [s for s in swarm.outputs.sinks[swarm.reference] if hasattr(s, "url")]
+                thread = threading.Thread(target=self._watch, args=(sink.url, stop), daemon=True)
+                thread.start()
+            if self.spec:
+                await asyncio.sleep(1.0)  # the consumers' set-up settles before the run
+            yield self
+        finally:
+            stop.set()
+            if thread is not None:
+                await asyncio.to_thread(thread.join, 5.0)
+
+    def _count(self, _sample) -> None:
+        self.received += 1
+
+    def _watch(self, url: str, stop) -> None:
+        import json
+
+        from websockets.sync.client import connect
+
+        with connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]) as ws:
+            next_id = 1
+            while not stop.is_set():
+                try:
+                    msg = ws.recv(timeout=0.2)
+                except TimeoutError:
+                    continue
+                if isinstance(msg, bytes):
+                    self.received += 1
+                    continue
+                op = json.loads(msg)
+                if op.get("op") == "advertise":
+                    subs = [{"id": next_id + k, "channelId": c["id"]} for k, c in enumerate(op["channels"])]
+                    next_id += len(subs)
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+
+
+def format_rows(rows: list[SwarmBenchRow], outputs: bool | None = None) -> str:
+    """The benchmark table (with the ``out`` columns when ``outputs``, by default when a row has outputs)."""
+    outputs = any(r.outputs != "-" for r in rows) if outputs is None else outputs
     head = (
         f"{'N':>3} {'mode':>6} {'ev':>3} {'procs':>5} {'sess':>5} {'ew':>2} {'sig':>3} {'rate':>4} "
         f"{'frame med ms':>12} "
         f"{'p99 ms':>7} {'missed %':>8} {'Hz':>5} {'stale %':>7} {'cores':>5} {'cpu %':>5} {'agreed':>7} "
         f"{'lat frames':>10} {'lat s':>5} {'det agreed':>10} {'det frames':>10} "
         f"{'tx msg/s':>8} {'tx B/s':>7} {'rx msg/s':>8}"
+        + (f" {'out':>13} {'out msg/s':>9}" if outputs else "")
     )
     lines = [head]
     for r in rows:
@@ -258,6 +391,7 @@ def format_rows(rows: list[SwarmBenchRow]) -> str:
             f"{r.stale_pct:>7.1f} {r.cpu_cores:>5.2f} {r.cpu_pct:>5.0f} {f'{r.agreed}/{r.onsets}':>7} "
             f"{lat_f:>10} {lat_s:>5} {f'{r.detectable_agreed}/{r.detectable}':>10} {det_f:>10} "
             f"{r.tx_msgs:>8.1f} {r.tx_bytes:>7.0f} {r.rx_msgs:>8.1f}"
+            + (f" {r.outputs:>13} {r.out_msgs:>9.0f}" if outputs else "")
         )
     return "\n".join(lines)
 
@@ -287,13 +421,23 @@ def main(args: argparse.Namespace) -> int:
     """Run the benchmark and print its table."""
     sizes = _sizes(args)
     frames = max(MIN_FRAMES, int(getattr(args, "frames", MIN_FRAMES)))
+    outputs = getattr(args, "outputs", None)
+    if outputs:
+        output_spec(outputs)  # refuse a bad name before any run
+        sizes = tuple(n for n in sizes if n <= EVIDENCE_MAX_N) if _sizes(args) != SWARM_SIZES else (8, 16)
+        runs = [
+            (n, "shared", 1, 10.0, True, evidence, 0, out, False)
+            for n in sizes
+            for evidence in (False, True)
+            for out in (None, outputs)
+        ]
+    else:
+        runs = [(*c, None, False) for c in configurations(sizes)]
+        runs += [(*c, None, True) for c in signed_configurations(sizes)]
 
     async def run_all() -> list[SwarmBenchRow]:
         rows = []
-        runs = [(*r, False) for r in configurations(sizes)] + [
-            (*r, True) for r in signed_configurations(sizes)
-        ]
-        for n, mode, processes, rate, share_session, evidence, workers, signed in runs:
+        for n, mode, processes, rate, share_session, evidence, workers, out, signed in runs:
             row = await run_one(
                 n,
                 mode,
@@ -304,8 +448,9 @@ def main(args: argparse.Namespace) -> int:
                 evidence=evidence,
                 estimate_workers=workers,
                 signed=signed,
+                outputs=out,
             )
-            print(format_rows([row]).splitlines()[1], flush=True)
+            print(format_rows([row], bool(outputs)).splitlines()[1], flush=True)
             rows.append(row)
         return rows
 
@@ -315,8 +460,8 @@ def main(args: argparse.Namespace) -> int:
         f" process; ew = processes computing the shared estimates (0: the agents' event loop); sig = messages"
         f" signed and verified; rate = frames and ranging rounds per second"
     )
-    print(format_rows([]), flush=True)
+    print(format_rows([], bool(outputs)), flush=True)
     rows = asyncio.run(run_all())
     print()
-    print(format_rows(rows))
+    print(format_rows(rows, bool(outputs)))
     return 0
