@@ -221,19 +221,20 @@ class FrameEstimator:
         ``exclude`` names nodes excluded from outside (e.g. by the swarm's vote), passed to
         :func:`~agent.estimation.estimate` together with the nodes the evidence detector has alarmed.
         ``dist`` is the range table's snapshot for ``ids`` at ``now`` when the caller already took it, and
-        ``latest`` its newest measurements (:meth:`~agent.estimation.RangeTable.latest`) likewise.
+        ``latest`` its newest measurements (:meth:`~agent.estimation.RangeTable.latest`) likewise (taken
+        from the table only with the snapshot; a caller's snapshot without them is judged on itself).
         """
         if ids is None:
             ids = sorted(self.table.nodes, key=natural_key)
         ids = tuple(ids)
         if dist is None:
             dist = self.table.snapshot(now, self.config.max_age_s, ids)
+            if self.detector is not None and latest is None:
+                latest = self.table.latest(now, self.config.max_age_s, ids)
         init, gauge = canonical_start(self._starts.start(ids))
         if self.detector is None:
             result = self._estimate(dist, ids, self.config.estimator, init, tuple(exclude))
         else:
-            if latest is None:
-                latest = self.table.latest(now, self.config.max_age_s, ids)
             result = self._frame_with_evidence(now, dist, ids, init, exclude, latest)
         if gauge is not None:
             result = gauge.restore(result)

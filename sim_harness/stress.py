@@ -630,9 +630,10 @@ def run_numbers(
     truth = logs.Truth.from_rows(result.truth_rows())
     labels = logs.Labels.from_rows(result.label_rows())
     observability = dict(result.observability)
-    # The firmware simulator labels each round by the faults at its start, so a change is recorded up to
-    # one round late; the plain simulator labels the change times themselves.
-    lag = 1.0 / float(result.scenario.round_rate_hz) if cell.simulator is Simulator.FIRMWARE else 0.0
+    # Both simulators label their rounds (the plain one its grid) by the faults at the start, so a change
+    # is recorded up to one round late, as ``score`` takes it from meta.json.
+    rate = result.scenario.round_rate_hz if cell.simulator is Simulator.FIRMWARE else result.config.grid_rate_hz
+    lag = 1.0 / float(rate)
     score = score_frames(frames, truth, labels, result.sigma, observability=observability, label_lag_s=lag)
     ordered = sorted(frames, key=lambda f: f.t)
     times = [float(f.t) for f in ordered]

@@ -14,6 +14,7 @@ import pytest
 from websockets.sync.client import connect
 
 from agent.cli import build_parser
+from agent.config_file import apply_config
 from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig
 from agent.foxglove import (
@@ -71,7 +72,7 @@ def test_an_address_should_parse_from_host_port_host_or_port():
     assert parser.parse_args(["sim", "--foxglove"]).foxglove == FoxgloveAddress()
     assert parser.parse_args(["demo", "--foxglove", ":9100"]).foxglove.port == 9100
     assert parser.parse_args(["agent", "--id", "1", "--foxglove", "0.0.0.0:9"]).foxglove.host == "0.0.0.0"
-    assert parser.parse_args(["agent", "--id", "1"]).foxglove is None
+    assert apply_config(parser.parse_args(["agent", "--id", "1"])).foxglove is None
 
 
 def test_a_link_should_be_drawn_as_dashes_along_it():

@@ -203,7 +203,7 @@ def test_write_run_should_give_a_run_directory_that_replay_and_score_read(tmp_pa
     frames = list(replay(log, default_frame_config()))
     logs.write_frames(tmp_path / "frames.jsonl", frames)
     score = score_run(files.directory, tmp_path / "frames.jsonl")
-    assert score.frames == len(frames) > 50
+    assert score.frames + score.left_out_frames == len(frames) > 50
     assert score.fault_frames > 0 and score.nominal_frames > 0
     assert score.observability is not None and score.observability.frames > 0
 

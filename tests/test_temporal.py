@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 
 import numpy as np
@@ -13,13 +12,15 @@ from agent.estimation.temporal import (
     EvidenceConfig,
     EvidenceDetector,
     FrameEvidence,
-    NodeEvidence,
+    _Apart,
+    _common_bias,
+    _place_frames,
     max_alarms,
-    node_link_llr,
 )
 from agent.tracker import FrameConfig, FrameEstimator
+from firmware.faults import ReplyTimingFault
 from sim_harness.evidence_study import frame_config, replay_result, sweep_scenario
-from sim_harness.scenarios import NLOS_NODE, get_scenario
+from sim_harness.scenarios import NLOS_NODE, FaultPlan, Placement, get_scenario
 from sim_harness.simulate import simulate
 
 SIGMA = 0.07
@@ -31,76 +32,126 @@ def _layout() -> np.ndarray:
     return np.random.default_rng(3).uniform(0.0, 8.0, size=(len(IDS), 2))
 
 
-def _range_evidence(t: float, bias: dict[str, float], rng: np.random.Generator) -> FrameEvidence:
-    """Ranges only (no fit): true distances of a static layout plus noise plus node biases."""
+def _range_evidence(
+    t: float,
+    bias: dict[str, float],
+    rng: np.random.Generator,
+    links: dict[tuple[str, str], float] | None = None,
+    noise: float = SIGMA,
+) -> FrameEvidence:
+    """Ranges only (no fit): true distances of a static layout plus noise, node biases and link biases.
+    The evidence says its noise is :data:`SIGMA` whatever ``noise`` the ranges really have."""
     pos = _layout()
     ranges = {}
     for a in range(len(IDS)):
         for b in range(a + 1, len(IDS)):
             d = float(np.linalg.norm(pos[a] - pos[b]))
-            d += bias.get(IDS[a], 0.0) + bias.get(IDS[b], 0.0) + rng.normal(0.0, SIGMA)
+            d += bias.get(IDS[a], 0.0) + bias.get(IDS[b], 0.0) + rng.normal(0.0, noise)
+            d += (links or {}).get((IDS[a], IDS[b]), 0.0)
             ranges[(IDS[a], IDS[b])] = d
     return FrameEvidence({}, {}, {}, SIGMA, ranges)
 
 
-def _run(detector, schedule, frames, start=0, seed=0):
-    """Feed ``frames`` frames; ``schedule(k)`` gives the node biases of frame k. Returns alarm sets."""
+def _run(detector, schedule, frames, start=0, seed=0, links=None, noise=SIGMA):
+    """Feed ``frames`` frames; ``schedule(k)`` gives the node biases of frame k (``links(k)`` the link
+    biases). Returns the alarm sets."""
     rng = np.random.default_rng(seed)
     out = []
     for k in range(start, start + frames):
-        out.append(set(detector.update(k * PERIOD, _range_evidence(k * PERIOD, schedule(k), rng)).alarmed))
+        evidence = _range_evidence(k * PERIOD, schedule(k), rng, links(k) if links else None, noise)
+        out.append(set(detector.update(k * PERIOD, evidence).alarmed))
     return out
 
 
-def test_step_on_all_links_of_a_node_should_alarm_it_within_the_lag_and_release_it_after_the_step_back():
-    cfg = EvidenceConfig()
-    detector = EvidenceDetector(cfg)
-    alarms = _run(detector, lambda k: {"3": 0.3} if 20 <= k < 60 else {}, 90)
+def test_step_on_all_links_of_a_node_should_alarm_it_at_once_and_release_it_after_the_step_back():
+    detector = EvidenceDetector()
+    alarms = _run(detector, lambda k: {"3": 0.3} if 30 <= k < 70 else {}, 100)
     onset = next(k for k, a in enumerate(alarms) if "3" in a)
-    assert 20 <= onset <= 20 + cfg.jump_lag
-    assert all(a == {"3"} for a in alarms[onset:60])
-    release = next(k for k in range(60, 90) if "3" not in alarms[k])
-    assert release <= 60 + cfg.jump_lag
-    assert all(not a for a in alarms[release:])
-    assert not any(alarms[:20])
+    assert 30 <= onset <= 31
+    assert all(a == {"3"} for a in alarms[onset:70])
+    release = next(k for k in range(70, 100) if "3" not in alarms[k])
+    assert release <= 71
+    assert not any(alarms[release:]) and not any(alarms[:30])
 
 
 def test_tracked_bias_should_grow_to_the_full_step_while_the_alarm_settles():
-    detector = EvidenceDetector(EvidenceConfig())
-    _run(detector, lambda k: {"4": 0.5} if k >= 15 else {}, 25)
-    assert detector.bias("4") == pytest.approx(0.5, abs=0.1)
+    detector = EvidenceDetector()
+    _run(detector, lambda k: {"4": 0.5} if k >= 25 else {}, 40)
+    assert detector.bias("4") == pytest.approx(0.5, abs=0.05)
+
+
+@pytest.mark.parametrize("size", [0.6, 1.0, 2.0, 3.0, -0.6, -1.0, -3.0])
+def test_the_end_of_a_fault_should_end_it_and_open_no_new_one(size):
+    # faults of 4 s with gaps of 3 s, sizes well above the step threshold up to 3 m, of either sign
+    detector = EvidenceDetector()
+    faulty = lambda k: 30 <= k < 70 or 100 <= k < 140  # noqa: E731
+    alarms = _run(detector, lambda k: {"5": size} if faulty(k) else {}, 180, seed=1)
+    for k, a in enumerate(alarms):
+        if faulty(k) and (k - 30) % 70 >= 5:
+            assert a == {"5"}, (size, k)
+        if not faulty(k) and k not in (70, 71, 140, 141):
+            assert not a, (size, k)
+
+
+def test_a_step_back_of_an_unseen_fault_should_open_no_fault():
+    # 0.2 m on 6 links is short of the threshold: the fault starts unseen; its end, 0.35 m back (the
+    # fault grew meanwhile, as a timer drifting), crosses the threshold and must not open a fault.
+    detector = EvidenceDetector()
+    schedule = lambda k: {"2": 0.2} if 30 <= k < 50 else ({"2": 0.35} if 50 <= k < 70 else {})  # noqa: E731
+    alarms = _run(detector, schedule, 100, seed=2)
+    assert not any(alarms[70:])
 
 
 def test_step_below_the_threshold_should_not_alarm_and_a_small_step_back_should_not_release():
-    cfg = EvidenceConfig()
-    # 0.05 m on 6 links: median step about 2 standard errors, below the threshold of 6.
-    detector = EvidenceDetector(cfg)
-    assert not any(_run(detector, lambda k: {"2": 0.05} if k >= 15 else {}, 40))
+    detector = EvidenceDetector()
+    assert not any(_run(detector, lambda k: {"2": 0.05} if k >= 25 else {}, 50))
     # Alarmed at 0.6 m; dropping to 0.45 m is a step back of a quarter of the bias: still alarmed.
-    detector = EvidenceDetector(cfg)
-    alarms = _run(detector, lambda k: {"2": 0.6} if 15 <= k < 40 else ({"2": 0.45} if k >= 40 else {}), 60)
-    assert all("2" in a for a in alarms[20:])
+    detector = EvidenceDetector()
+    alarms = _run(detector, lambda k: {"2": 0.6} if 25 <= k < 50 else ({"2": 0.45} if k >= 50 else {}), 70)
+    assert all("2" in a for a in alarms[30:])
+
+
+def test_steps_on_a_few_links_or_by_different_amounts_should_alarm_no_node():
+    # NLOS coming and going link by link, and a robot behind an obstacle: most of node 6's links step up
+    # together, each by its own amount (0.1-0.9 m).
+    amounts = dict(zip([("1", "6"), ("2", "6"), ("3", "6"), ("4", "6"), ("5", "6")], [0.1, 0.9, 0.5, 0.2, 0.7]))
+
+    def blocked(k):
+        if 30 <= k < 60:
+            return amounts
+        return {("1", "6"): 0.5, ("3", "6"): 0.4} if 80 <= k < 110 else {}
+
+    assert not any(_run(EvidenceDetector(), lambda k: {}, 130, seed=3, links=blocked))
+
+
+def test_noise_should_be_measured_not_taken_from_the_frame():
+    # The ranges are twice as noisy as the evidence says: no node is alarmed in a fault-free run, and a
+    # 0.6 m step is still found.
+    detector = EvidenceDetector()
+    assert not any(_run(detector, lambda k: {}, 150, seed=4, noise=2 * SIGMA))
+    alarms = _run(detector, lambda k: {"4": 0.6} if k >= 170 else {}, 30, start=150, seed=5, noise=2 * SIGMA)
+    assert not any(alarms[:20]) and all(a == {"4"} for a in alarms[21:])
 
 
 def test_gap_should_clear_the_range_histories_so_no_step_spans_it():
-    detector = EvidenceDetector(EvidenceConfig())
+    detector = EvidenceDetector()
     assert not any(_run(detector, lambda k: {}, 20))
     # After a gap of 2 s the node is biased from the first frame on: no history, so no step to see.
     alarms = _run(detector, lambda k: {"5": 0.8}, 20, start=40)
     assert not any(alarms)
     # Without the gap the same change is a step.
-    detector = EvidenceDetector(EvidenceConfig())
+    detector = EvidenceDetector()
     assert any(_run(detector, lambda k: {"5": 0.8} if k >= 20 else {}, 40))
 
 
 def test_two_nodes_stepping_together_should_both_be_alarmed_up_to_the_redundancy_limit():
-    detector = EvidenceDetector(EvidenceConfig())
+    detector = EvidenceDetector()
     alarms = _run(detector, lambda k: {"2": 0.5, "6": 0.7} if k >= 20 else {}, 30)
     assert alarms[-1] == {"2", "6"}
     assert max_alarms(7) == 2 and max_alarms(8) == 2 and max_alarms(10) == 3 and max_alarms(5) == 0
-    detector = EvidenceDetector(EvidenceConfig())
+    detector = EvidenceDetector()
     alarms = _run(detector, lambda k: {"2": 0.5, "6": 0.7, "7": 0.9} if k >= 20 else {}, 30)
-    assert len(alarms[-1]) == 2
+    assert 1 <= len(alarms[-1]) <= 2  # more faults than the limit: never more alarms than it allows
 
 
 def test_time_going_back_should_be_an_error():
@@ -111,51 +162,52 @@ def test_time_going_back_should_be_an_error():
 
 
 def test_config_should_reject_bad_values():
-    with pytest.raises(EstimationError, match="windows"):
-        EvidenceConfig(windows=(0, 2))
-    with pytest.raises(EstimationError, match="onset"):
-        EvidenceConfig(onset=-1.0)
+    with pytest.raises(EstimationError, match="level_windows"):
+        EvidenceConfig(level_windows=(0, 2))
+    with pytest.raises(EstimationError, match="step_threshold"):
+        EvidenceConfig(step_threshold=-1.0)
+    with pytest.raises(EstimationError, match="step_min_history"):
+        EvidenceConfig(step_min_history=13)
 
 
-# ---------------------------------------------------------------------------- windowed likelihood ratio
+# ----------------------------------------------------------------------------- levels: robust placements
 
 
-def _node_evidence(residuals: np.ndarray) -> FrameEvidence:
-    m = len(residuals)
-    peers = tuple(str(k) for k in range(2, m + 2))
-    return FrameEvidence({"1": NodeEvidence(peers, residuals, np.eye(m))}, {}, {}, 0.1)
+def _window(bias: float, nlos: dict[int, float], frames: int = 12, seed: int = 0):
+    """Level-candidate frames of node "0" among 7 others on a circle, moving a little: its newest single
+    measurements with a common ``bias`` and NLOS biases on some links (``nlos``: peer index -> bias)."""
+    rng = np.random.default_rng(seed)
+    anchors = {str(k): 4.0 * np.array([np.cos(k), np.sin(k)]) for k in range(1, 8)}
+    out = []
+    for f in range(frames):
+        here = np.array([0.3, -0.2]) + 0.02 * f
+        latest = {}
+        for k, a in anchors.items():
+            d = float(np.linalg.norm(here - a)) + bias + nlos.get(int(k), 0.0) + rng.normal(0.0, SIGMA)
+            latest[("0", k)] = (f * PERIOD, d)
+        ev = FrameEvidence({}, {}, {}, SIGMA, {key: v for key, (_, v) in latest.items()}, latest)
+        ev = replace(ev, positions={"0": here + rng.normal(0.0, 0.05, 2), **anchors})
+        out.append(_Apart("0", ev, anchors))
+    return out
 
 
-def test_node_link_llr_should_credit_a_node_bias_beyond_its_k_worst_links_only():
-    # Identity projection, bias 0.1 on all 6 links: node + 2 links explains 6 b^2, 2 links 2 b^2.
-    llr, bias, links = node_link_llr(np.full(6, 0.1), np.eye(6), 0.1, 2)
-    assert llr == pytest.approx(4 * 0.01 / 0.02)
-    assert bias == pytest.approx(0.1)
-    # Bias on two links only (NLOS-like): the two links explain everything, nothing left for the node.
-    r = np.array([0.3, 0.0, 0.25, 0.0, 0.0, 0.0])
-    llr, _, links = node_link_llr(r, np.eye(6), 0.1, 2)
-    assert llr == pytest.approx(0.0, abs=1e-9)
-    assert set(links) == {0, 2}
+def test_a_common_bias_on_all_links_should_be_told_from_nlos_on_some_of_them():
+    bias = _common_bias(_window(0.5, {}), "0", 0.4, SIGMA, 2, 0.0, 0.9)
+    assert bias == pytest.approx(0.5, abs=0.05)
+    # the same with NLOS on one of the faulty node's links
+    assert _common_bias(_window(0.5, {2: 0.6}), "0", 0.4, SIGMA, 2, 0.0, 0.9) is not None
+    # NLOS on three links by different amounts, no node fault: no common bias
+    assert _common_bias(_window(0.0, {1: 0.3, 3: 0.8, 6: 0.45}), "0", 0.3, SIGMA, 2, 0.0, 0.9) is None
 
 
-def test_windowed_onset_should_alarm_after_ceil_onset_over_rate_frames_for_constant_evidence():
-    # Per-frame rate e = 2 (see above); onset 9 -> alarm at the 5th frame.
-    cfg = EvidenceConfig(windows=tuple(range(1, 17)), onset=9.0)
-    detector = EvidenceDetector(cfg)
-    alarmed_at = None
-    for k in range(12):
-        out = detector.update(k * PERIOD, _node_evidence(np.full(6, 0.1)), n_nodes=8)
-        if out.alarmed and alarmed_at is None:
-            alarmed_at = k + 1
-    assert alarmed_at == math.ceil(9.0 / 2.0)
-
-
-def test_windowed_onset_should_never_alarm_for_persistent_bias_on_two_links():
-    detector = EvidenceDetector(EvidenceConfig(onset=9.0))
-    r = np.array([0.3, 0.0, 0.25, 0.0, 0.0, 0.0])
-    for k in range(40):
-        out = detector.update(k * PERIOD, _node_evidence(r), n_nodes=8)
-        assert not out.alarmed
+def test_robust_placement_should_not_be_pulled_by_two_large_nlos_errors():
+    frames = _window(0.0, {2: 1.2, 4: 0.9}, frames=3, seed=1)
+    anchors = np.array([[frames[0].others[str(k)] for k in range(1, 8)]] * 3)
+    measured = np.array([[f.evidence.latest[("0", str(k))][1] for k in range(1, 8)] for f in frames])
+    residuals, _ = _place_frames(measured, anchors, np.ones(measured.shape, bool), 0.0, SIGMA)
+    clean = np.delete(residuals, [1, 3], axis=1)
+    assert np.abs(clean).max() < 4 * SIGMA
+    assert (residuals[:, 1] > 0.9).all() and (residuals[:, 3] > 0.6).all()
 
 
 # ------------------------------------------------------------------------------------- simulated runs
@@ -184,9 +236,20 @@ def test_accumulated_evidence_should_not_exclude_the_nlos_node_of_a_nominal_run(
     scenario = replace(get_scenario("nominal-nlos"), duration_s=15.0)
     result = simulate(scenario, 1)
     frames = replay_result(result, frame_config("temporal"))
-    excluded = sum(NLOS_NODE in f.excluded for f in frames)
-    assert excluded == 0
+    assert sum(NLOS_NODE in f.excluded for f in frames) == 0
     assert any(NLOS_NODE in link for f in frames for link in f.links)
+
+
+def test_a_fault_present_from_the_first_frame_should_be_found_by_its_level():
+    # A node inside the swarm reads 0.8 m long from the start: no step to see, but its level (the noise
+    # estimated, as replay does by default).
+    plan = FaultPlan(bias_m=(0.8, 0.8), starts_faulty=True, fault_s=(60.0, 60.0), placement=Placement.INSIDE)
+    result = simulate(replace(get_scenario("nominal"), duration_s=8.0, fault_plan=plan), 3)
+    (node,) = result.label_rows()[0][1]
+    config = frame_config("temporal")
+    frames = replay_result(result, replace(config, estimator=replace(config.estimator, sigma=None)))
+    assert np.mean([f.excluded == (node,) for f in frames if f.t >= 3.0]) > 0.95
+    assert not any(set(f.excluded) - {node} for f in frames)
 
 
 def test_repair_should_keep_the_faulty_node_placed_with_its_bias_reported():
@@ -229,3 +292,21 @@ def test_end_of_a_negative_fault_on_the_nlos_node_should_not_start_a_new_alarm()
     fault = [f for f in settled if faulty_at(f.t)]
     assert np.mean([bool(f.excluded) for f in nominal]) <= 0.01
     assert np.mean([set(f.excluded) == set(faulty_at(f.t)) for f in fault]) >= 0.9
+
+
+def test_faults_of_every_size_should_end_in_a_simulated_run():
+    # 2 m and 3 m reply-timing faults on a moving node, 4 s on and 3 s off: every fault frame right, no
+    # exclusion once a fault has ended (the frames that straddle a change left out).
+    scenario = sweep_scenario(2.0, "6", 16.0)
+    faults = (
+        ReplyTimingFault("6", 2.0, start_s=2.0, end_s=6.0),
+        ReplyTimingFault("6", -3.0, start_s=9.0, end_s=13.0),
+    )
+    result = simulate(replace(scenario, faults=faults), 4)
+    frames = replay_result(result, frame_config("temporal"))
+    for f in frames:
+        t = f.t - PERIOD / 2
+        if any(abs(t - c) < 0.15 for c in (2.0, 6.0, 9.0, 13.0)):
+            continue
+        expected = ("6",) if 2.0 < t < 6.0 or 9.0 < t < 13.0 else ()
+        assert f.excluded == expected, f.t

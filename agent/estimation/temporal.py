@@ -94,10 +94,10 @@ class EvidenceConfig:
     for a step to be one step of the node (a node fault moves all its links by the same amount)."""
     step_quorum: float = 0.5
     """Share of a node's links that must have a usable innovation for its step statistic (at least 4)."""
-    step_lag_s: float = 0.25
+    step_lag_s: float = 0.2
     """A link's newest measurement is compared with its measurements older than this (seconds): a step
     reaches a node's links one measurement at a time, spread over one ranging period."""
-    step_history: int = 8
+    step_history: int = 12
     """Measurements of a link fitted by a line to predict its next one."""
     step_min_history: int = 4
     """Fewest measurements for a prediction."""
@@ -854,12 +854,14 @@ def _place_frames(
     mask: np.ndarray,
     bias: float,
     sigma: float,
-) -> np.ndarray:
+    start: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Robust placement of one node in W frames at once, its bias fixed at ``bias``: ``measured`` (W, m),
     ``anchors`` (W, m, 2), ``mask`` (W, m) the links present. In each frame every pair of links gives the
-    intersections of their two circles (the nearest points where they do not meet); the candidate that the
-    most links agree with (within :data:`INLIER` noise units; then the smallest squared residuals) is
-    refined by least squares on those links. A few large NLOS errors cannot pull it, as they pull a
+    intersections of their two circles (the nearest points where they do not meet), and ``start`` (W, 2)
+    when given, are candidates; the one of least robust cost (squared residuals in units of
+    :data:`INLIER` noise units, each capped at 1) is refined by least squares on the links that agree with
+    it. A few large NLOS errors cannot pull it, as they pull a
     least-squares start. Returns the residuals (W, m) of every present link, NaN where a link is absent,
     and the positions (W, 2)."""
     w_count, m = mask.shape
@@ -875,16 +877,20 @@ def _place_frames(
     unit = delta / d[..., None]
     normal = np.stack([-unit[..., 1], unit[..., 0]], axis=-1)
     base = c1 + along[..., None] * unit
-    candidates = np.concatenate(
-        [base + height[..., None] * normal, base - height[..., None] * normal], axis=1
-    )  # (W, 2P, 2)
-    usable = np.concatenate([mask[:, j] & mask[:, k]] * 2, axis=1)
+    parts = [base + height[..., None] * normal, base - height[..., None] * normal]
+    usable = [mask[:, j] & mask[:, k]] * 2
+    if start is not None:
+        parts.append(np.asarray(start, dtype=float)[:, None, :])
+        usable.append(np.ones((w_count, 1), bool))
+    candidates = np.concatenate(parts, axis=1)  # (W, 2P [+ 1], 2)
+    usable_all = np.concatenate(usable, axis=1)
     gap = np.linalg.norm(candidates[:, :, None, :] - anchors[:, None, :, :], axis=-1)  # (W, 2P, m)
     resid = radius[:, None, :] - gap
     inside = (np.abs(resid) <= INLIER * sigma) & mask[:, None, :]
-    agree = np.where(usable, inside.sum(-1), -1)
-    spread = np.where(inside, resid**2, 0.0).sum(-1)
-    best = np.lexsort((spread, -agree), axis=-1)[:, 0] if w_count else np.zeros(0, int)
+    # the candidate of least robust cost: each link's squared residual in units of the inlier band, capped
+    cost = np.where(mask[:, None, :], np.minimum((resid / (INLIER * sigma)) ** 2, 1.0), 0.0).sum(-1)
+    cost = np.where(usable_all, cost, np.inf)
+    best = np.argmin(cost, axis=1) if w_count else np.zeros(0, int)
     rows = np.arange(w_count)
     x = candidates[rows, best]
     used = inside[rows, best]
@@ -1012,15 +1018,15 @@ def _common_bias(
         return None
     bias = float(guess)
     for _ in range(3):
-        r, _ = _place_frames(measured, anchors, mask, bias, sigma)
+        r, _ = _place_frames(measured, anchors, mask, bias, sigma, start)
         bias += float(np.median(np.nanmean(r[:, links], axis=0)))
     scale = math.sqrt(sigma**2 + floor**2)
-    r_b, _ = _place_frames(measured, anchors, mask, bias, sigma)
-    r_0, _ = _place_frames(measured, anchors, mask, 0.0, sigma)
+    r_b, _ = _place_frames(measured, anchors, mask, bias, sigma, start)
+    r_0, _ = _place_frames(measured, anchors, mask, 0.0, sigma, start)
     z_b, z_0 = r_b[:, links] / scale, r_0[:, links] / scale
     present = mask[:, links]
     node_fault = _frame_costs(z_b, present, tolerance)
-    links_only = _frame_costs(z_0, present, m - 4)
+    links_only = _frame_costs(z_0, present, tolerance)
     # ... and the common bias fits in itself: its frames' costs no more than about twice what noise leaves
     # (a bias that only fits less badly than no bias, with the node placed far off, is no explanation).
     fits = node_fault <= 2.0 * present.sum(1) + 4.0
@@ -1329,6 +1335,11 @@ def _advance(
 
     # Link histories, and the innovations of the links tested in this frame.
     links, rows, new_rows = state.links.recorded(t, evidence, depth)
+    # Settled nodes: their link histories restart after the change.
+    for node, s in list(settling.items()):
+        if t >= s.until:
+            links = links.restarted(links.rows_of(node), s.change)
+            del settling[node]
     noise = _spread(state.innovations, 1.2 * fit_sigma)
     noise = max(noise, 1e-3)
     cutoff = np.full(len(rows), t - cfg.step_lag_s)
@@ -1373,6 +1384,9 @@ def _advance(
     # Release: a step back shared by the node's links, or a CUSUM of "bias 0" against the tracked bias.
     released: list[str] = []
     stepped_back: set[str] = set()
+    # Nodes whose link histories restart after this frame (a step back, an end, a step short of the
+    # threshold): the step must not stay inside them, where a line fitted across it fakes one the other way.
+    restart: set[str] = set()
     for node, alarm in list(alarms.items()):
         step = step_of(node, onset=False)
         if node in frozen:
@@ -1388,9 +1402,7 @@ def _advance(
             stepped_back.add(node)
             continue
         ev = evidence.alarmed.get(node)
-        if ev is None:
-            if alarm.support < cfg.confirm and t - alarm.since > cfg.confirm_s:
-                released.append(node)  # a step that geometry never confirmed
+        if ev is None:  # the node could not be placed: geometry says nothing either way
             continue
         # the frame's release LLR is in units of its own noise estimate; the pooled one is steadier
         llr = ev.release_llr * (evidence.sigma / fit_sigma) ** 2
@@ -1421,7 +1433,7 @@ def _advance(
         else:
             memory[node] = (t, alarms[node].bias)
         del alarms[node]
-        settling[node] = _Settling(t, t + cfg.settle_s)
+        restart.add(node)
 
     # Levels: every fitted node's common bias over its windows.
     windows = cfg.level_windows
@@ -1494,19 +1506,13 @@ def _advance(
             # step back that ends it may cross the threshold, and must end it, not open a new one.
             if abs(step[0]) > cfg.weak_step:
                 faint = weak.get(node)
-                if faint is not None and faint[1] * step[1] < 0 and node in settling:
-                    continue  # the weak step's echo in histories that still hold it
                 if faint is not None and abs(step[1] + faint[1]) <= 0.5 * abs(step[1]):
                     del weak[node]  # the step back already: the unseen fault has ended
                     ended.append(node)
                 elif faint is None or faint[1] * step[1] < 0 or abs(step[1]) > abs(faint[1]):
                     weak[node] = (t, step[1])
-                    if node not in settling:  # its histories restart after it
-                        settling[node] = _Settling(t, t + cfg.settle_s, blocking=False)
+                    restart.add(node)  # its histories restart after it
             continue
-        faint = weak.get(node)
-        if faint is not None and faint[1] * step[1] < 0 and node in settling and not settling[node].blocking:
-            continue  # the weak step's echo
         candidates.append((abs(step[0]), node, step[1]))
     for _, node, size in sorted(candidates, reverse=True):
         last = memory.get(node)
@@ -1567,18 +1573,17 @@ def _advance(
                 memory[node] = (t, bias)
                 new.append(node)
                 level_alarms.add(node)
-    for node in [*new, *ended]:
+    for node in new:
         if node not in level_alarms:  # a level alarm makes no step to settle
             settling[node] = _Settling(t, t + cfg.settle_s)
+    restart.update(ended)
+    for node in restart:
+        links = links.restarted(links.rows_of(node), t)
+        # its ranges in the snapshot are still mixed for a while: the levels wait
+        settling[node] = _Settling(t, t + cfg.settle_s, blocking=False)
     if new or released:
         # The alarmed nodes' ranges were in the others' fits (or now join them): their windows restart.
         levels = {}
-    # Settled nodes: their link histories restart after the change.
-    for node, s in list(settling.items()):
-        if t >= s.until:
-            links = links.restarted(links.rows_of(node), s.change)
-            del settling[node]
-
     scores: dict[str, float] = {}
     for node in set(steps) | set(node_levels):
         step = steps.get(node)
