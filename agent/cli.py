@@ -45,50 +45,58 @@ def _offset(value: str) -> float | str:
 
 
 def add_estimator_options(parser: argparse.ArgumentParser) -> None:
-    """Options shared by every command that estimates frames."""
+    """Options shared by every command that estimates frames; their defaults are those of
+    :class:`agent.estimation.EstimatorConfig` and :class:`agent.tracker.FrameConfig`."""
+    from agent.tracker import FrameConfig
+
+    est, frame = EstimatorConfig(), FrameConfig()
     group = parser.add_argument_group("estimation")
     group.add_argument(
         "--method",
         choices=[m.value for m in Method],
-        default=Method.MLAT_REFINE.value,
-        help="mlat: the paper's multilateration and dispersion test; mlat+refine (default): least squares "
-        "with a per-node bias test; gd: the paper's gradient-descent baseline",
+        default=est.method.value,
+        help="mlat: the paper's multilateration and dispersion test; mlat+refine: least squares with a "
+        "per-node bias test; glrt: that test alone, without telling a node from a few bad links; gd: the "
+        f"paper's gradient-descent baseline (default {est.method.value})",
     )
     group.add_argument(
-        "--period", type=positive_float, default=0.1, help="frame period in seconds (default 0.1)"
+        "--period",
+        type=positive_float,
+        default=frame.period_s,
+        help=f"frame period in seconds (default {frame.period_s})",
     )
     group.add_argument(
         "--max-age",
         type=positive_float,
-        default=0.5,
-        help="use a pair's latest range while it is at most this old, seconds (default 0.5)",
+        default=frame.max_age_s,
+        help=f"use a pair's latest range while it is at most this old, seconds (default {frame.max_age_s})",
     )
     group.add_argument(
         "--sigma",
         type=positive_float,
-        default=None,
-        help="range noise standard deviation in metres (default: estimated from each frame)",
+        default=est.sigma,
+        help="range noise standard deviation in metres (default: estimated from the data)",
     )
     group.add_argument(
         "--range-offset",
         type=_offset,
-        default=0.0,
-        help="common range offset in metres subtracted from every range, or 'auto' to estimate it "
-        "(uncalibrated antenna delays read long on every pair); default 0",
+        default=est.range_offset,
+        help="common range offset in metres subtracted from every range, or 'auto' to estimate it with the "
+        f"positions (uncalibrated antenna delays read long on every pair); default {est.range_offset}",
     )
     group.add_argument(
         "--loss",
         choices=[x.value for x in Loss],
-        default=Loss.HUBER.value,
-        help="robust loss of the final refinement (default huber)",
+        default=est.loss.value,
+        help=f"robust loss of the final refinement (default {est.loss.value})",
     )
     group.add_argument(
         "--evidence",
         choices=["on", "off"],
         default=DEFAULT_EVIDENCE,
-        help="on: accumulate evidence over frames (a node whose links all step by one bias at once is "
-        "alarmed; catches faults one frame cannot see); off: every frame decides alone "
-        f"(default {DEFAULT_EVIDENCE})",
+        help="on: accumulate evidence over frames (a node whose links all step by one bias at once, or "
+        "that reads long or short on all its links, is alarmed; catches faults one frame cannot see); "
+        f"off: every frame decides alone (default {DEFAULT_EVIDENCE})",
     )
     group.add_argument(
         "--repair",
@@ -99,8 +107,8 @@ def add_estimator_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--false-alarm",
         type=positive_float,
-        default=1e-3,
-        help="per-frame false-exclusion probability of the node-bias test (default 0.0001)",
+        default=est.false_alarm,
+        help=f"per-frame false-exclusion probability of the node-bias test (default {est.false_alarm})",
     )
 
 

@@ -632,7 +632,8 @@ def run_numbers(
     observability = dict(result.observability)
     # Both simulators label their rounds (the plain one its grid) by the faults at the start, so a change
     # is recorded up to one round late, as ``score`` takes it from meta.json.
-    rate = result.scenario.round_rate_hz if cell.simulator is Simulator.FIRMWARE else result.config.grid_rate_hz
+    firmware = cell.simulator is Simulator.FIRMWARE
+    rate = result.scenario.round_rate_hz if firmware else result.config.grid_rate_hz
     lag = 1.0 / float(rate)
     score = score_frames(frames, truth, labels, result.sigma, observability=observability, label_lag_s=lag)
     ordered = sorted(frames, key=lambda f: f.t)

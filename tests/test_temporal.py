@@ -114,7 +114,8 @@ def test_step_below_the_threshold_should_not_alarm_and_a_small_step_back_should_
 def test_steps_on_a_few_links_or_by_different_amounts_should_alarm_no_node():
     # NLOS coming and going link by link, and a robot behind an obstacle: most of node 6's links step up
     # together, each by its own amount (0.1-0.9 m).
-    amounts = dict(zip([("1", "6"), ("2", "6"), ("3", "6"), ("4", "6"), ("5", "6")], [0.1, 0.9, 0.5, 0.2, 0.7]))
+    pairs = [("1", "6"), ("2", "6"), ("3", "6"), ("4", "6"), ("5", "6")]
+    amounts = dict(zip(pairs, [0.1, 0.9, 0.5, 0.2, 0.7], strict=True))
 
     def blocked(k):
         if 30 <= k < 60:

@@ -1,14 +1,12 @@
-"""The evidence detector's fast paths: detectors sharing frame objects, and the batched statistics.
+"""The evidence detector's fast paths: detectors sharing frame objects, frame evidence, warm starts.
 
 Agents of one process hand their detectors the same :class:`FrameEvidence` objects; a detector then takes
 what another detector in the same state computed from the frame's memo. These tests check that this never
-changes a detector's output, that detectors whose inputs diverged for a while share again, and that the
-vectorised statistics give the floats of their plain definitions.
+changes a detector's output.
 """
 
 from __future__ import annotations
 
-import platform
 from dataclasses import replace
 
 import numpy as np
@@ -22,13 +20,7 @@ from agent.estimation.temporal import (
     EvidenceConfig,
     EvidenceDetector,
     FrameEvidence,
-    _line_innovations,
-    _link_llr,
-    _quadratic,
-    _Track,
     frame_evidence,
-    node_link_llr,
-    node_link_llr_batch,
 )
 from agent.tracker import (
     WARM_START_GRID_M,
@@ -88,7 +80,7 @@ def test_detectors_sharing_frames_should_decide_as_detectors_with_frames_of_thei
     cfg = EvidenceConfig()
     first, second, alone = EvidenceDetector(cfg), EvidenceDetector(cfg), EvidenceDetector(cfg)
     # Another configuration handed the same objects must not take results computed for the first one.
-    strict = EvidenceDetector(replace(cfg, jump_threshold=4.0, link_threshold=6.0))
+    strict = EvidenceDetector(replace(cfg, step_threshold=4.0, link_threshold=6.0))
     strict_alone = EvidenceDetector(strict.config)
     seen_new, seen_released = set(), set()
     for t, evidence, n in recorded:
@@ -99,26 +91,20 @@ def test_detectors_sharing_frames_should_decide_as_detectors_with_frames_of_thei
         seen_new.update(a.new)
         seen_released.update(a.released)
     assert "4" in seen_new and "4" in seen_released
-    # The second detector took the first one's link histories instead of building its own.
-    assert second._ranges is first._ranges and second._links is first._links
-    assert alone._ranges is not first._ranges and alone._ranges == first._ranges
+    # The second detector took the first one's state instead of computing its own.
+    assert second._state is first._state and alone._state is not first._state
 
 
-def test_a_detector_whose_frames_differed_for_a_while_should_share_again_with_the_same_outputs(recorded):
+def test_a_detector_whose_state_diverged_should_decide_as_a_twin_with_frames_of_its_own(recorded):
     cfg = EvidenceConfig()
-    first, drifted, twin = EvidenceDetector(cfg), EvidenceDetector(cfg), EvidenceDetector(cfg)
-    rng = np.random.default_rng(5)
+    first, diverged, twin = EvidenceDetector(cfg), EvidenceDetector(cfg), EvidenceDetector(cfg)
     for k, (t, evidence, n) in enumerate(recorded):
+        if k == 5:  # judged faulty outside the detector (a plain one-frame test)
+            diverged.remember("2", 0.5, t)
+            twin.remember("2", 0.5, t)
         first.update(t, evidence, n)
-        mine = evidence
-        if 10 <= k < 13:
-            # a few ranges of this agent's frame differ (reports that reached it late)
-            ranges = {key: value + float(rng.normal(0.0, 0.02)) for key, value in evidence.ranges.items()}
-            mine = replace(evidence, ranges=ranges)
-        assert _outputs(drifted.update(t, mine, n)) == _outputs(twin.update(t, _copy(mine), n))
-        if 13 <= k < 13 + cfg.jump_history + cfg.jump_lag:
-            assert drifted._ranges is not first._ranges  # the changed ranges are still in its histories
-    assert drifted._ranges is first._ranges and drifted._links is first._links
+        assert _outputs(diverged.update(t, evidence, n)) == _outputs(twin.update(t, _copy(evidence), n))
+    assert diverged._state is not first._state
 
 
 def test_a_frame_object_handed_over_again_and_again_should_keep_a_bounded_memo(recorded):
@@ -128,60 +114,6 @@ def test_a_frame_object_handed_over_again_and_again_should_keep_a_bounded_memo(r
         t = k * PERIOD
         assert _outputs(shared.update(t, evidence, n)) == _outputs(alone.update(t, _copy(evidence), n))
         assert len(evidence.memo) <= MEMO_SIZE
-
-
-def _scalar_innovation(t, past_t, past_d, value, sigma):
-    """The line fit of one link in plain Python floats (the definition)."""
-    count = len(past_t)
-    t_mean = sum(past_t) / count
-    d_mean = sum(past_d) / count
-    spread = sum((x - t_mean) ** 2 for x in past_t)
-    slope = (
-        sum((x - t_mean) * (d - d_mean) for x, d in zip(past_t, past_d, strict=True)) / spread
-        if spread > 0
-        else 0.0
-    )
-    dt = t - t_mean
-    variance = sigma**2 * (1.0 + 1.0 / count + (dt**2 / spread if spread > 0 else 0.0))
-    return value - (d_mean + slope * dt), variance
-
-
-@pytest.mark.parametrize("count", [4, 6, 8])
-def test_line_innovations_should_equal_a_plain_float_line_fit_to_the_last_bit(count):
-    rng = np.random.default_rng(count)
-    for trial in range(40):
-        start = float(rng.uniform(0.0, 5000.0))
-        if trial == 0:
-            past_t = (start,) * count  # no spread: the prediction is the mean
-        else:
-            past_t = tuple(start + k * PERIOD + float(rng.normal(0.0, 1e-3)) for k in range(count))
-        t = past_t[-1] + 2 * PERIOD
-        links = int(rng.integers(1, 30))
-        base = rng.uniform(0.5, 12.0, links)
-        past_d = [tuple((b + rng.normal(0.0, 0.07, count)).tolist()) for b in base]
-        values = (base + rng.normal(0.0, 0.07, links)).tolist()
-        innovations, variance = _line_innovations(t, past_t, past_d, values, 0.07)
-        for d, v, got in zip(past_d, values, innovations, strict=True):
-            assert (got, variance) == _scalar_innovation(t, past_t, d, v, 0.07)
-
-
-@pytest.mark.parametrize("m", [4, 6, 7])
-def test_node_link_llr_batch_rows_should_not_depend_on_the_rest_of_the_batch(m):
-    rng = np.random.default_rng(m)
-    b = 11
-    jac = rng.normal(size=(b, m, 2))
-    info = np.eye(m) - jac @ np.linalg.pinv(jac)  # residual projections, as a node's windows hold
-    raw = rng.normal(0.0, 0.07, (b, m))
-    raw[0] += 0.5  # a node bias on every link
-    raw[1, :2] += 0.5  # two biased links
-    score = np.einsum("bij,bj->bi", info, raw)
-    llr, bias, links = node_link_llr_batch(score, info, 0.07, 2)
-    for r in range(b):
-        one = node_link_llr(score[r], info[r], 0.07, 2)
-        assert (llr[r], bias[r], links[r]) == one
-        half_llr, half_bias, half_links = node_link_llr_batch(score[r:], info[r:], 0.07, 2)
-        assert (half_llr[0], half_bias[0], half_links[0]) == one
-    assert llr[0] > llr[1] and len(set(links)) > 1
 
 
 def test_frame_evidence_should_symmetrise_the_distance_matrix_it_is_given():
@@ -310,103 +242,3 @@ def test_agents_whose_frames_differ_by_a_rigid_motion_should_share_the_next_fram
         if k == 1:
             moved = replace(second, positions=second.positions @ turn.T + shift)
             agents[1]._starts.keep(moved)
-
-
-def _stacked_quadratic(score, info):
-    """``s^T F^{-1} s`` and ``F^{-1} s`` on stacked (B, p) and (B, p, p) arrays, F with its ridge (the
-    definition): NumPy's trace, the adjugate over the stacked matrices, ``np.linalg.solve`` where that is
-    singular, NumPy's ``einsum``."""
-    p = info.shape[-1]
-    with np.errstate(all="ignore"):
-        ridge = 1e-9 * (np.trace(info, axis1=1, axis2=2) / p + 1e-12)
-        f = info + ridge[:, None, None] * np.eye(p)
-        if p == 1:
-            sol = score / f[:, 0]
-        elif p == 2:
-            a, b, c, d = f[:, 0, 0], f[:, 0, 1], f[:, 1, 0], f[:, 1, 1]
-            det = a * d - b * c
-            sol = np.stack([d * score[:, 0] - b * score[:, 1], a * score[:, 1] - c * score[:, 0]], 1)
-            sol = sol / det[:, None]
-        else:
-            cof = np.empty_like(f)
-            for i in range(3):
-                for j in range(3):
-                    r, c = [k for k in range(3) if k != i], [k for k in range(3) if k != j]
-                    cof[:, i, j] = f[:, r[0], c[0]] * f[:, r[1], c[1]] - f[:, r[0], c[1]] * f[:, r[1], c[0]]
-            # the adjugate's signs, in the operand order of the closed form
-            c00, c01, c02 = cof[:, 0, 0], -cof[:, 0, 1], cof[:, 0, 2]
-            c10, c11, c12 = -cof[:, 1, 0], cof[:, 1, 1], -cof[:, 1, 2]
-            c20, c21, c22 = cof[:, 2, 0], -cof[:, 2, 1], cof[:, 2, 2]
-            det = f[:, 0, 0] * c00 + f[:, 0, 1] * c01 + f[:, 0, 2] * c02
-            s0, s1, s2 = score[:, 0], score[:, 1], score[:, 2]
-            sol = np.stack(
-                [
-                    (c00 * s0 + c10 * s1 + c20 * s2) / det,
-                    (c01 * s0 + c11 * s1 + c21 * s2) / det,
-                    (c02 * s0 + c12 * s1 + c22 * s2) / det,
-                ],
-                1,
-            )
-    bad = ~np.isfinite(sol).all(1)
-    if bad.any():
-        sol[bad] = np.linalg.solve(f[bad], score[bad][..., None])[..., 0]
-    return np.einsum("bp,bp->b", score, sol), sol
-
-
-def _bits(values: np.ndarray) -> bytes:
-    """The bytes of an array, NaNs as one pattern (their sign and payload carry no value)."""
-    return np.where(np.isnan(values), np.nan, values).tobytes()
-
-
-@pytest.mark.skipif(
-    platform.machine().lower() not in ("x86_64", "amd64"),
-    reason="the order of einsum's short dot products is that of NumPy's x86 vector code",
-)
-@pytest.mark.parametrize("p", [1, 2, 3])
-def test_quadratic_by_elements_should_give_the_floats_of_the_stacked_computation(p):
-    rng = np.random.default_rng(20 + p)
-    for trial in range(30):
-        b = int(rng.integers(1, 400))
-        score = rng.normal(0.0, 0.1, (b, p)) * 10.0 ** rng.uniform(-3, 3, (b, 1))
-        if trial % 3:
-            jac = rng.normal(size=(b, p + 3, 2))
-            info = (np.eye(p + 3) - jac @ np.linalg.pinv(jac))[:, :p, :p] * rng.uniform(1, 16, (b, 1, 1))
-        else:
-            info = rng.normal(size=(b, p, p))
-        if trial % 5 == 1:
-            info[:, :, 0] = info[:, :1, 0]  # singular rows: the linear solve
-            score[rng.random(b) < 0.3] = -0.0
-        if trial % 5 == 2:
-            info[rng.random(info.shape) < 0.05] = np.inf
-        expected_value, expected_sol = _stacked_quadratic(score, info)
-        with np.errstate(all="ignore"):
-            value, sol = _quadratic(score, info)
-        assert _bits(value) == _bits(expected_value), trial
-        assert _bits(sol) == _bits(expected_sol), trial
-
-
-def test_reported_links_should_be_those_whose_plain_float_evidence_exceeds_the_threshold(recorded):
-    detector = EvidenceDetector()
-    checked = 0
-    for t, evidence, n in recorded:
-        detector.update(t, _copy(evidence), n)
-        scale = 2.0 * evidence.sigma**2
-        tracks = detector._links
-        llrs = {key: _link_llr(tracks[key], detector.config.windows, scale) for key in evidence.links}
-        for threshold in sorted(llrs.values())[-3:]:
-            # a threshold at a link's own evidence, and just below it: the comparisons closest to a tie
-            for level in (threshold, np.nextafter(threshold, 0.0)):
-                if not level > 0.0:
-                    continue
-                probe = EvidenceDetector(replace(detector.config, link_threshold=float(level)))
-                probe._links = {
-                    key: _Track(track.times[:-1], track.values[:-1], track.info[:-1])
-                    for key, track in tracks.items()
-                    if key in evidence.links and len(track.times) > 1
-                }
-                if len(probe._links) != len(evidence.links):
-                    continue
-                _, reported = probe._step_links(t, evidence)
-                assert reported == tuple(sorted(k for k, v in llrs.items() if v > level))
-                checked += 1
-    assert checked > 100

@@ -55,8 +55,10 @@ class EstimatorConfig:
     """Estimation and detection method."""
     sigma: float | None = None
     """Range noise standard deviation in metres; None estimates it from each frame's residuals."""
-    range_offset: float | str = 0.0
-    """Common range offset subtracted from every range (metres), or ``"auto"`` to estimate it."""
+    range_offset: float | str = "auto"
+    """Common range offset subtracted from every range (metres), or ``"auto"`` to estimate it with the
+    positions (uncalibrated antenna delays read long on every pair; the node-bias tests then tell a node
+    that reads long from all of them reading long)."""
     false_alarm: float = 1e-4
     """Per-frame probability of excluding a node of a fault-free swarm (``mlat+refine``)."""
     max_exclusions: int | None = None
@@ -410,7 +412,7 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
         return _trivial(dist, ids, config, 0.0 if auto else float(config.range_offset))
     result = fault_free(remaining)
     params = 2 * len(remaining) - 3 + int(auto)
-    sigma = config.sigma if config.sigma is not None else robust_sigma(result.residuals, params)
+    sigma = config.sigma if config.sigma is not None else _frame_sigma(result, params, auto)
     threshold = node_threshold(len(active), config.false_alarm)
     scores = np.zeros(n)
     hypotheses: dict[str, float] = {}
@@ -422,11 +424,24 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
         dof = len(result.pairs) - (2 * len(result_nodes(result)) - 3) - int(auto)
         suspicious = dof > 0 and result.rss / sigma**2 > rss_threshold(dof, config.false_alarm)
         if len(excluded) >= limit or not (suspicious or z.max(initial=0.0) > threshold):
-            if config.score_hypotheses and (suspicious or z.max(initial=0.0) > threshold):
-                # no exclusion allowed, but a detector over frames judges the exact tests' scores
-                _, _, z, tested = _best_node_hypothesis(
-                    z, result, fault_free_bias, sigma, config.candidates
+            loose = (
+                config.score_hypotheses
+                and dof > 0
+                and (
+                    result.rss / sigma**2 > rss_threshold(dof, HYPOTHESIS_FALSE_ALARM)
+                    or z.max(initial=0.0) > node_threshold(len(active), HYPOTHESIS_FALSE_ALARM)
                 )
+            )
+            if config.score_hypotheses:
+                # No exclusion allowed, but a detector over frames judges the exact tests' scores: those
+                # of the candidates when the frame looks anomalous, else of a few nodes probed in turn (a
+                # node at the edge that moved out to hide a bias it has had from the start leaves the
+                # frame looking clean).
+                ranking = z if loose else _probes(dist, result_nodes(result), excluded, n)
+                _, _, tested_z, tested = _best_node_hypothesis(
+                    ranking, result, fault_free_bias, sigma, config.candidates if loose else PROBES
+                )
+                z = np.where(np.isin(np.arange(n), list(tested)), tested_z, z)
                 hypotheses = {ids[k]: bias for k, bias in tested.items()}
             scores = np.where(np.isin(np.arange(n), excluded), scores, z)
             break
@@ -500,6 +515,46 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
     )
 
 
+PROBES = 2
+"""Nodes a clean-looking frame tests exactly, with :attr:`EstimatorConfig.score_hypotheses`."""
+
+
+def _probes(dist: np.ndarray, nodes: list[int], excluded: list[int], n: int) -> np.ndarray:
+    """A ranking (n,) that puts :data:`PROBES` of the fitted, non-excluded ``nodes`` first, chosen from the
+    frame's ranges (so agents holding the same ranges probe the same nodes, and consecutive frames other
+    ones)."""
+    pool = [k for k in nodes if k not in excluded]
+    ranking = np.zeros(n)
+    if not pool:
+        return ranking
+    finite = dist[np.isfinite(dist)]
+    start = int(np.floor(float(finite.sum()) * 1e4)) % len(pool) if len(finite) else 0
+    for i in range(min(PROBES, len(pool))):
+        ranking[pool[(start + i) % len(pool)]] = 1.0
+    return ranking
+
+
+HYPOTHESIS_FALSE_ALARM = 1e-2
+"""With :attr:`EstimatorConfig.score_hypotheses`: the per-frame false-alarm rate of the gate on the exact
+node-bias tests (they exclude nobody; the detector over frames that judges them asks for persistence)."""
+
+
+def _frame_sigma(result: Fit, params: int, estimated_offset: bool) -> float:
+    """The frame's range noise from its fault-free fit: the robust spread of the residuals, and of those
+    left once the links of the node with the strongest linearised bias are set aside, whichever is lower
+    (a faulty node's links, a quarter of all in a swarm of 8, would otherwise inflate the noise and so
+    hide the fault itself)."""
+    sigma = robust_sigma(result.residuals, params)
+    z = np.abs(np.nan_to_num(node_bias_test(result, sigma, estimated_offset).z))
+    if not len(z) or z.max() <= 0.0:
+        return sigma
+    top = int(np.argmax(z))
+    keep = ~(result.pairs == top).any(1)
+    if keep.sum() < 6:
+        return sigma
+    return min(sigma, robust_sigma(result.residuals[keep], max(0, params - 2)))
+
+
 def _best_node_hypothesis(z, result, fault_free_bias, sigma, candidates):
     """Exact likelihood-ratio test of the ``candidates`` nodes ranked highest by the linearised test.
 
@@ -513,8 +568,12 @@ def _best_node_hypothesis(z, result, fault_free_bias, sigma, candidates):
     trials = fault_free_bias(result_nodes(result), np.array(ranked), result.positions, result.offset)
     best = (None, None)
     biases: dict[int, float] = {}
+    params = 2 * len(result_nodes(result)) - 3 + 1
     for k, trial in zip(ranked, trials, strict=True):
-        z[k] = float(np.sqrt(max(result.rss - trial.rss, 0.0)) / sigma)
+        # the noise as the alternative leaves it, when lower: a node bias that the fault-free fit spread
+        # over every link (through the common offset, say) inflates the fault-free residuals
+        scale = min(sigma, robust_sigma(trial.residuals, params))
+        z[k] = float(np.sqrt(max(result.rss - trial.rss, 0.0)) / scale)
         biases[k] = float(trial.biases.get(k, 0.0))
         if best[1] is None or trial.rss < best[1].rss:
             best = (k, trial)

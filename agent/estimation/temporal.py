@@ -15,8 +15,8 @@ innovations around that median tells one shared step (a node fault) from many li
 amounts (a robot driving behind an obstacle). Geometry cannot hide a step, which is why steps catch faults
 no single frame shows.
 
-Levels. For faults that make no step (present from the first frame, or ramping up slowly), every fitted node's
-common bias is tested on the frame fit's residuals, summed over windows of :attr:`EvidenceConfig.level_windows`
+Levels. For faults that make no step (present from the first frame, or ramping up slowly), every fitted
+node's common bias is tested on the frame fit's residuals, summed over windows of :attr:`EvidenceConfig.level_windows`
 frames (positions free per frame): ``z = sum(1^T r) / (sigma sqrt(sum 1^T P 1))`` with ``P`` the residual
 projection. A node is alarmed when ``z`` is beyond :attr:`EvidenceConfig.level_threshold` and its common bias
 explains at least :attr:`EvidenceConfig.level_share` of what independent biases on each of its links would
@@ -119,8 +119,11 @@ class EvidenceConfig:
     level_share: float = 0.9
     """Least share of a level candidate's frames in which one common bias explains its links better than
     non-line-of-sight on some of them does, for a level alarm (:func:`_common_bias`)."""
-    level_persistence: int = 10
-    """Consecutive frames a node's level must stay beyond the threshold, with one sign, to alarm it."""
+    level_span_s: float = 1.5
+    """The recent past over which a node's level tests must be persistently beyond the threshold (s)."""
+    level_persistence: int = 5
+    """Fewest tests of one kind beyond the threshold, with one sign, within :attr:`level_span_s` (and at
+    least :attr:`level_share` of those of that kind) that make a node a level candidate."""
     release: float = 3.0
     """CUSUM level of the LLR of "bias 0" against the tracked bias at which an alarmed node is released."""
     confirm: float = 3.0
@@ -574,10 +577,8 @@ class _Links:
         tn = np.fromiter((x for _, x, _ in items), float, len(items))
         vn = np.fromiter((x for _, _, x in items), float, len(items))
         last_t, last_v = t[rows, -1], v[rows, -1]
-        if evidence.latest:
-            new = ~(tn <= last_t)  # NaN (empty) counts as older
-        else:
-            new = ~(vn == last_v)
+        # NaN (empty) counts as older
+        new = ~(tn <= last_t) if evidence.latest else ~(vn == last_v)
         fresh = rows[new]
         if len(fresh):
             t, v = t.copy(), v.copy()
@@ -814,10 +815,7 @@ def _tukey_place(
         d = np.maximum(np.sqrt(np.einsum("mi,mi->m", d_vec, d_vec)), 1e-9)
         r = measured - d - x[2]
         u = r / scale
-        if iteration < 5:
-            w = np.ones(len(r))
-        else:
-            w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        w = np.ones(len(r)) if iteration < 5 else np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
         if np.count_nonzero(w) <= size:
             break
         jac = d_vec / d[:, None]
@@ -958,9 +956,11 @@ class _Apart:
     evidence: FrameEvidence
     others: Mapping[str, np.ndarray]
     """(2,) position of every other fitted node, fitted without the candidate's links."""
+    evidence_t: float = 0.0
+    """The frame's time."""
 
 
-def _fit_without(evidence: FrameEvidence, node: str) -> _Apart:
+def _fit_without(evidence: FrameEvidence, node: str, t: float = 0.0) -> _Apart:
     """The others' positions of the frame fitted again without ``node`` (a faulty node in the fit bends
     everyone's positions; its own placement is judged against positions it did not bend)."""
     others = [k for k in evidence.positions if k != node]
@@ -974,9 +974,9 @@ def _fit_without(evidence: FrameEvidence, node: str) -> _Apart:
             dist[i, j] = dist[j, i] = value
     start = np.array([evidence.positions[k] for k in others])
     if n < 3:
-        return _Apart(node, evidence, dict(zip(others, start, strict=True)))
+        return _Apart(node, evidence, dict(zip(others, start, strict=True)), t)
     result = fit(dist, start, loss=Loss.LINEAR, offset=evidence.offset, max_iterations=5)
-    return _Apart(node, evidence, {k: result.positions[i] for i, k in enumerate(others)})
+    return _Apart(node, evidence, {k: result.positions[i] for i, k in enumerate(others)}, t)
 
 
 def _common_bias(
@@ -1031,23 +1031,6 @@ def _common_bias(
     # (a bias that only fits less badly than no bias, with the node placed far off, is no explanation).
     fits = node_fault <= 2.0 * present.sum(1) + 4.0
     wins = (node_fault + FRAME_MARGIN < links_only) & fits
-    import os
-
-    if os.environ.get("UWB_DEBUG"):
-        print(
-            "     cb",
-            node,
-            "W",
-            len(measured),
-            "bias",
-            round(bias, 3),
-            "wins",
-            np.round(np.mean(wins), 2),
-            "node",
-            np.round(node_fault, 0),
-            "links",
-            np.round(links_only, 0),
-        )
     return bias if np.mean(wins) >= share else None
 
 
@@ -1116,7 +1099,8 @@ def _step_direction(
     costs = []
     for b in (0.0, size):
         r, moved = _place_near(measured_a, anchors_a, here, b, sigma, STEP_REACH_M)
-        costs.append(float(_frame_costs((r / sigma)[None], mask, 2)[0]) + float(moved @ moved) / STEP_REACH_M**2)
+        frame_cost = float(_frame_costs((r / sigma)[None], mask, 2)[0])
+        costs.append(frame_cost + float(moved @ moved) / STEP_REACH_M**2)
     if costs[1] + 9.0 < costs[0]:
         return 1
     if costs[0] + 9.0 < costs[1]:
@@ -1193,16 +1177,18 @@ class _State:
     last_t: float | None = None
     links: _Links = field(default_factory=_Links)
     levels: Mapping[str, tuple[_LevelFrame, ...]] = field(default_factory=dict)
-    apart: tuple[_Apart, ...] = ()
-    """The frames in which the current level candidate was beyond the threshold, oldest first."""
+    apart: Mapping[str, tuple[_Apart, ...]] = field(default_factory=dict)
+    """Per node: the recent frames in which its level was beyond the threshold, oldest first."""
     previous: tuple[FrameEvidence, ...] = ()
     """The last few frames, oldest first (their fits place nodes before a step that reaches a frame)."""
     weak: Mapping[str, tuple[float, float]] = field(default_factory=dict)
-    """Per node: time and size of its last shared step short of the threshold (:attr:`EvidenceConfig.weak_step`)."""
+    """Per node: time and size of its last shared step short of the threshold
+    (:attr:`EvidenceConfig.weak_step`)."""
     marks: Mapping[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
     """Links in NLOS, seen by a step of their own: time and size of the step (:func:`_marked_links`)."""
-    level_streak: Mapping[str, int] = field(default_factory=dict)
-    """Per node: consecutive frames (signed by the bias) whose level is beyond the threshold."""
+    level_tests: Mapping[str, tuple[tuple[float, int, int], ...]] = field(default_factory=dict)
+    """Per node: its recent level tests, ``(time, kind, sign)``: kind 0 the linearised level, 1 the exact
+    refit; sign that of a level beyond the threshold, 0 within it."""
     alarms: Mapping[str, _Alarm] = field(default_factory=dict)
     settling: Mapping[str, _Settling] = field(default_factory=dict)
     memory: Mapping[str, tuple[float, float]] = field(default_factory=dict)
@@ -1474,20 +1460,33 @@ def _advance(
     level_z = {w: _push(state.level_z.get(w, _EMPTY), level_values[w], cfg.null_samples) for w in windows}
     # The frame's exact node-bias tests (refits with the node's own bias: a node at the edge that moved out
     # to hide its bias leaves the linearised level near zero, not the refit).
+    exact: dict[str, _Level] = {}
     for node, (z_exact, bias) in evidence.hypotheses.items():
         if node not in evidence.nodes or not math.isfinite(z_exact) or bias == 0.0:
             continue
         scaled = z_exact * evidence.sigma / fit_sigma / level_null[windows[0]]
-        lv = node_levels.get(node)
-        if lv is None or scaled > abs(lv.z):
-            node_levels[node] = _Level(math.copysign(scaled, bias), bias, windows[0])
-    streak: dict[str, int] = {}
-    for node, lv in node_levels.items():
-        if abs(lv.z) > cfg.level_threshold:
-            before = state.level_streak.get(node, 0)
-            streak[node] = (
-                (before + 1 if before > 0 else 1) if lv.z > 0 else (before - 1 if before < 0 else -1)
-            )
+        exact[node] = _Level(math.copysign(scaled, bias), bias, windows[0])
+    # Each node's recent tests of either kind, with the sign of those beyond the threshold (0: within).
+    tests: dict[str, tuple[tuple[float, int, int], ...]] = {}
+    for node in set(state.level_tests) | set(node_levels) | set(exact):
+        kept = tuple(e for e in state.level_tests.get(node, ()) if t - e[0] <= cfg.level_span_s)
+        for kind, found in ((0, node_levels.get(node)), (1, exact.get(node))):
+            if found is not None:
+                beyond = abs(found.z) > cfg.level_threshold
+                kept += ((t, kind, int(math.copysign(1, found.z)) if beyond else 0),)
+        if kept:
+            tests[node] = kept
+
+    def persistent(node: str) -> bool:
+        """Whether one kind of a node's recent tests is beyond the threshold, with one sign, in at least
+        :attr:`EvidenceConfig.level_share` of them, and in at least :attr:`EvidenceConfig.level_persistence`."""
+        for kind in (0, 1):
+            signs = [e[2] for e in tests.get(node, ()) if e[1] == kind]
+            for sign in (-1, 1):
+                hits = signs.count(sign)
+                if hits >= cfg.level_persistence and hits >= cfg.level_share * len(signs):
+                    return True
+        return False
 
     # Onsets.
     seen = set(evidence.nodes) | set(evidence.alarmed) | {k for pair in evidence.ranges for k in pair}
@@ -1525,7 +1524,8 @@ def _advance(
             del weak[node]  # the step back of a fault whose start was short of the threshold
             ended.append(node)
             continue
-        direction = _step_direction(_before(state.previous, t - cfg.step_lag_s), links, innov, node, size, noise)
+        before = _before(state.previous, t - cfg.step_lag_s)
+        direction = _step_direction(before, links, innov, node, size, noise)
         if direction < 0:
             ended.append(node)  # back to no bias: a fault ending that was never alarmed
             continue
@@ -1543,30 +1543,35 @@ def _advance(
         and not released
         and not any(abs(s.z / step_null) > 0.5 * cfg.step_threshold for s in steps.values())
     )
-    # The strongest level beyond the threshold is the candidate: its frames, with the others fitted without
-    # it, are kept while it stays one; after ``level_persistence`` of them, it is alarmed if one common
-    # bias explains its links over those frames (on the newest single measurements, whose noise the
-    # innovations measure, not inflated by the fault or by NLOS as the fit's residuals are).
-    apart: tuple[_Apart, ...] = ()
+    # A node whose level is beyond the threshold keeps its frames, with the others fitted without it; once
+    # its tests are persistently beyond the threshold, it is alarmed if one common bias explains its links
+    # over those frames (on the newest single measurements, whose noise the innovations measure, not
+    # inflated by the fault or by NLOS as the fit's residuals are). The strongest candidate first.
+    apart: dict[str, tuple[_Apart, ...]] = {}
     level_alarms: set[str] = set()
-    ranked = sorted(
-        (
-            (abs(lv.z), node, lv)
-            for node, lv in node_levels.items()
-            if node not in alarms and node not in frozen and abs(lv.z) > cfg.level_threshold
-        ),
-        reverse=True,
-    )
-    if quiet and ranked and len(alarms) < limit:
-        _, node, lv = ranked[0]
-        kept = tuple(f for f in state.apart if f.node == node)[-(longest - 1) :] if longest > 1 else ()
-        apart = (*kept, _fit_without(evidence, node))
-        if len(apart) >= cfg.level_persistence and abs(streak.get(node, 0)) >= cfg.level_persistence:
+    ranked = []
+    for node in evidence.nodes:
+        found = [lv for lv in (node_levels.get(node), exact.get(node)) if lv is not None]
+        best = max(found, key=lambda lv: abs(lv.z), default=None)
+        if best is None or abs(best.z) <= cfg.level_threshold or node in alarms or node in frozen:
+            continue
+        ranked.append((abs(best.z), node, best))
+    for node, frames in state.apart.items():
+        if node in evidence.nodes and node not in alarms and frames and t - frames[-1].evidence_t <= cfg.level_span_s:
+            apart[node] = frames
+    if quiet and len(alarms) < limit:
+        for _, node, lv in sorted(ranked, reverse=True):
+            kept = apart.get(node, ())[-(longest - 1) :] if longest > 1 else ()
+            apart[node] = (*kept, _fit_without(evidence, node, t))
+            if len(level_alarms) or len(alarms) >= limit:
+                continue
+            if len(apart[node]) < cfg.level_persistence or not persistent(node):
+                continue
             degree_now = sum(1 for other in evidence.positions if other != node)
             tolerance = max(0, min(cfg.level_trim, degree_now - 4))
             static = _static_error(state.link_tracks, fit_sigma, node)
             bias = _common_bias(
-                apart, node, lv.bias, noise, tolerance, static, cfg.level_share, peers_of(node)
+                apart[node], node, lv.bias, noise, tolerance, static, cfg.level_share, peers_of(node)
             )
             if bias is not None:
                 alarms[node] = _Alarm(bias, t, support=cfg.confirm)
@@ -1597,8 +1602,8 @@ def _advance(
         last_t=t,
         links=links,
         levels=levels,
-        apart=apart if levels else (),
-        level_streak=streak if levels else {},
+        apart=apart if levels else {},
+        level_tests=tests if levels else {},
         alarms=alarms,
         settling=settling,
         memory=memory,
