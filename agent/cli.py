@@ -306,6 +306,10 @@ def run_bench(args: argparse.Namespace) -> int:
         from agent import bench_soak
 
         return bench_soak.main(args)
+    if args.what == "processes":
+        from agent import bench_processes
+
+        return bench_processes.main(args)
     from agent import bench
 
     return bench.main(args)
@@ -321,13 +325,15 @@ def add_bench(sub) -> None:
         "and in two processes (frame compute, frames missed, CPU, decision latency, traffic); each run lasts "
         "at least 300 frame periods. codec: encode and decode time and size of every message, and of signed "
         "envelopes. soak: a signed swarm of 8 agents (--sizes N) for 30 minutes (--frames F periods): "
-        "memory, tasks, file descriptors and missed frames.",
+        "memory, tasks, file descriptors and missed frames. processes: one uwb-swarm agent process per robot "
+        "(8, --sizes N) for 60 s (--frames F periods) in the nominal and paper-like scenarios: honest nodes "
+        "excluded, faults agreed, frames missed, frame time, CPU and memory per agent.",
     )
     p.add_argument(
         "what",
         nargs="?",
         default="estimation",
-        choices=["estimation", "swarm", "codec", "soak"],
+        choices=["estimation", "swarm", "codec", "soak", "processes"],
         help="what to benchmark",
     )
     p.add_argument("--sizes", default="4,8,16,32,64", help="comma-separated node counts")

@@ -77,6 +77,7 @@ from agent.tracker import (
     EstimateCall,
     FrameConfig,
     FrameEstimator,
+    OffsetPool,
     StartGauge,
     WarmStarts,
     canonical_start,
@@ -546,6 +547,7 @@ class AgentCore:
             else None
         )
         self.table = self._tracker.table if self._tracker is not None else RangeTable()
+        self._offsets = self._tracker.offsets if self._tracker is not None else OffsetPool()
         self._guard = SequenceGuard(
             restart_after_s=cfg.restart_after_s, forget_after_s=max(300.0, cfg.restart_after_s)
         )
@@ -1013,7 +1015,8 @@ class AgentCore:
             return actions, None
         if self._tracker is not None:
             return actions, self._tracker.prepare(inputs.ids, inputs.forced, inputs.dist, inputs.latest)
-        call = EstimateCall(inputs.dist, inputs.ids, self.config.frame.estimator, inputs.init, inputs.forced)
+        config = self._offsets.config(self.config.frame.estimator)
+        call = EstimateCall(inputs.dist, inputs.ids, config, inputs.init, inputs.forced)
         return actions, call
 
     def _close_if_due(self, now: float) -> list[Action]:
@@ -1145,7 +1148,8 @@ class AgentCore:
         ids, dist, forced = inputs.ids, inputs.dist, inputs.forced
         if self._tracker is not None:
             return self._estimate_with_evidence(now, ids, forced, dist, inputs.latest)
-        result = self._estimator(dist, ids, cfg.estimator, inputs.init, forced)
+        result = self._estimator(dist, ids, self._offsets.config(cfg.estimator), inputs.init, forced)
+        self._offsets.add(result, dist)
         if inputs.gauge is not None:
             result = inputs.gauge.restore(result)
         self._starts.keep(result)

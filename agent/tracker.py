@@ -17,6 +17,8 @@ their tracked bias; they are still reported as ``excluded`` (judged anomalous) w
 from __future__ import annotations
 
 import math
+import statistics
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 
@@ -54,6 +56,81 @@ class FrameConfig:
     repair: bool = False
     """With ``evidence``: keep alarmed nodes in the fit with their ranges corrected by their tracked bias,
     instead of excluding them."""
+
+
+OFFSET_FRAMES = 100
+"""Frames whose offset estimates :class:`OffsetPool` pools (10 s at 10 Hz)."""
+
+OFFSET_MIN_FRAMES = 10
+"""Frames an :class:`OffsetPool` estimates the offset in (as ``auto``) before it fixes the pooled one."""
+
+OFFSET_GRID_M = 1e-3
+"""The pooled offset is rounded to this grid, metres (agents with the same frames then share the same
+configuration, and their frames are computed once in one process)."""
+
+
+class OffsetPool:
+    """The common range offset of an ``auto`` configuration, pooled over frames.
+
+    A frame that estimates its own offset lets it take up part of any one node's bias (about a third of it
+    in a swarm of 6, where a node holds a third of the links), which hides the node's fault. The pool keeps
+    the median of the frames' offsets over the last :data:`OFFSET_FRAMES` frames and, from
+    :data:`OFFSET_MIN_FRAMES` on, fixes each frame's offset at it; a frame with the offset fixed adds the
+    trimmed mean of its links' residuals to it (robust to the links of one faulty node). The pooled offset
+    follows a slow drift of the antenna delays, not a node whose fault starts.
+    """
+
+    def __init__(self) -> None:
+        self._values: deque[float] = deque(maxlen=OFFSET_FRAMES)
+        self._configs: dict[tuple[int, float], EstimatorConfig] = {}
+
+    @property
+    def value(self) -> float | None:
+        """The pooled offset (metres), None while too few frames estimated one."""
+        if len(self._values) < OFFSET_MIN_FRAMES:
+            return None
+        return round(statistics.median(self._values) / OFFSET_GRID_M) * OFFSET_GRID_M + 0.0
+
+    def config(self, base: EstimatorConfig) -> EstimatorConfig:
+        """``base`` with the pooled offset fixed when ``base`` estimates it and the pool holds one."""
+        value = self.value
+        if base.range_offset != AUTO or value is None:
+            return base
+        key = (id(base), value)
+        found = self._configs.get(key)
+        if found is None:
+            if len(self._configs) > 64:
+                self._configs.clear()
+            found = self._configs[key] = replace(base, range_offset=value)
+        return found
+
+    def add(self, result: Estimate, dist: np.ndarray) -> None:
+        """Pool a frame's offset: the trimmed mean of ``d - |p_i - p_j|`` over the links between its placed,
+        non-excluded nodes (its own estimate, or the fixed one plus the mean residual)."""
+        if not np.isfinite(result.offset):
+            return
+        keep = np.isfinite(result.positions).all(1)
+        keep[[result.ids.index(node) for node in result.excluded if node in result.ids]] = False
+        nodes = np.flatnonzero(keep)
+        if len(nodes) < 4:
+            return
+        sub = np.asarray(dist, dtype=float)[np.ix_(nodes, nodes)]
+        pos = result.positions[nodes]
+        iu, ju = np.triu_indices(len(nodes), 1)
+        measured = np.where(np.isfinite(sub[iu, ju]), sub[iu, ju], sub[ju, iu])
+        ok = np.isfinite(measured)
+        if ok.sum() < 6:
+            return
+        fitted = np.linalg.norm(pos[iu[ok]] - pos[ju[ok]], axis=1)
+        self._values.append(_trimmed_mean(measured[ok] - fitted))
+
+
+def _trimmed_mean(values: np.ndarray, cut: float = 0.2) -> float:
+    """The mean of ``values`` with ``cut`` of them off each end (robust to one faulty node's links, nearly
+    as efficient as the mean)."""
+    values = np.sort(values)
+    k = int(cut * len(values))
+    return float(values[k : len(values) - k].mean())
 
 
 def estimate_frame(
@@ -197,7 +274,9 @@ class FrameEstimator:
         self.table = RangeTable()
         self._starts = WarmStarts()
         self.detector = EvidenceDetector(config.evidence) if config.evidence is not None else None
-        self._derived: tuple[FrameConfig, EstimatorConfig] | None = None
+        self._derived: tuple[EstimatorConfig, EstimatorConfig] | None = None
+        self.offsets = OffsetPool()
+        """The pooled common offset (:class:`OffsetPool`) when the estimator's is ``auto``."""
 
     def add(self, measurements: Iterable[RangeMeasurement]) -> None:
         """Record measurements; unusable ranges are refused and counted by the range table."""
@@ -233,26 +312,32 @@ class FrameEstimator:
                 latest = self.table.latest(now, self.config.max_age_s, ids)
         init, gauge = canonical_start(self._starts.start(ids))
         if self.detector is None:
-            result = self._estimate(dist, ids, self.config.estimator, init, tuple(exclude))
+            result = self._estimate(dist, ids, self._estimator_config(), init, tuple(exclude))
         else:
             result = self._frame_with_evidence(now, dist, ids, init, exclude, latest)
+        self.offsets.add(result, dist)
         if gauge is not None:
             result = gauge.restore(result)
         self._starts.keep(result)
         self.table.prune(now, self.config.max_age_s)
         return result
 
+    def _estimator_config(self) -> EstimatorConfig:
+        """The estimator configuration of a frame, with the pooled offset when the offset is ``auto``."""
+        return self.offsets.config(self.config.estimator)
+
     def _evidence_estimator_config(self) -> EstimatorConfig:
         """The estimator configuration of a frame with evidence: the per-frame exclusions switched off (or
         left to the strong one-frame test). Derived once per configuration: the same object every frame
         compares at once in a shared estimator's memo key."""
-        if self._derived is None or self._derived[0] is not self.config:
+        base = self._estimator_config()
+        if self._derived is None or self._derived[0] is not base:
             strong = self.config.strong_false_alarm
             if strong is None:
-                derived = replace(self.config.estimator, max_exclusions=0, score_hypotheses=True)
+                derived = replace(base, max_exclusions=0, score_hypotheses=True)
             else:
-                derived = replace(self.config.estimator, false_alarm=strong, score_hypotheses=True)
-            self._derived = (self.config, derived)
+                derived = replace(base, false_alarm=strong, score_hypotheses=True)
+            self._derived = (base, derived)
         return self._derived[1]
 
     def prepare(
@@ -269,7 +354,7 @@ class FrameEstimator:
         ids = tuple(ids)
         init, _ = canonical_start(self._starts.start(ids))
         if self.detector is None:
-            return EstimateCall(dist, ids, self.config.estimator, init, tuple(exclude))
+            return EstimateCall(dist, ids, self._estimator_config(), init, tuple(exclude))
         alarmed, outside = self._alarmed_and_outside(ids, exclude)
         if self.config.repair and alarmed and len(ids) >= 3:
             return None
@@ -296,7 +381,7 @@ class FrameEstimator:
             tuple(outside),
             tuple(self.detector.bias(node) for node in alarmed),
             self.config.estimator.sigma,
-            self.config.estimator.range_offset == AUTO,
+            self._estimator_config().range_offset == AUTO,
             latest,
         )
 

@@ -167,7 +167,9 @@ def test_honest_error_should_stay_close_to_the_cramer_rao_bound():
     ratios = []
     for _ in range(150):
         truth = random_layout(rng, 8)
-        result = estimate(noisy(pairwise_distances(truth), rng), ids_for(8), EstimatorConfig(sigma=SIGMA))
+        # the offset known (none), as the bound assumes: estimating it costs about 5 % more error
+        config = EstimatorConfig(sigma=SIGMA, range_offset=0.0)
+        result = estimate(noisy(pairwise_distances(truth), rng), ids_for(8), config)
         rmse = np.sqrt(np.mean(aligned_errors(result.positions, truth) ** 2))
         ratios.append((rmse**2, crb_position_rmse(truth, SIGMA) ** 2))
     mse, bound = np.sum(ratios, axis=0)

@@ -453,6 +453,9 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
             break
         link_explains = None
         tolerance = 0 if config.method is Method.GLRT else config.link_tolerance
+        # Links already dropped for this node count against its tolerance: one explanation of a few bad
+        # links after another would otherwise take every link of a faulty node for NLOS.
+        tolerance = max(0, tolerance - sum(1 for link in flagged if worst in link))
         reads_short = node_fit.biases.get(worst, 0.0) < -2.0 * sigma
         nodes_now = result_nodes(result)
         # Links to drop, by how many: any single link, not only the node's own (one bad link elsewhere

@@ -2,44 +2,46 @@
 
 One frame cannot always tell a faulty node from an honest one: a node at the edge of the swarm hides most of
 a common range bias by appearing farther out, and non-line-of-sight (NLOS) on a few of a node's links looks
-like a small node fault. Over time the two differ, and :class:`EvidenceDetector` uses three signals.
+like a small node fault. Over time the two differ, and :class:`EvidenceDetector` uses two signals.
 
-Steps. A node fault (a broken reply timer, a wrong antenna delay) starts and ends as one step of the same size
-on *all* links of the node at once, while NLOS comes and goes link by link, each link by its own amount. Each
-link keeps its last :attr:`EvidenceConfig.step_history` measurements (one per measurement, stamped with its
-own time, not one per frame: :attr:`FrameEvidence.latest`); its newest measurement is compared with a line
-fitted to the measurements older than :attr:`EvidenceConfig.step_lag_s`. A history that a line does not fit
-(a point beyond :attr:`EvidenceConfig.step_consistency` noise units: a step inside it) is not used. The median
-of a node's innovations over its standard error is the node's step statistic, and the robust spread of the
-innovations around that median tells one shared step (a node fault) from many links changing by different
-amounts (a robot driving behind an obstacle). Geometry cannot hide a step, which is why steps catch faults
-no single frame shows.
+Steps. A node fault (a broken reply timer, a wrong antenna delay) starts and ends as one step of the same
+size on *all* links of the node at once, while NLOS comes and goes link by link, each link by its own
+amount. Each link keeps its last :attr:`EvidenceConfig.step_history` measurements (one per measurement,
+stamped with its own time: :attr:`FrameEvidence.latest`); its newest measurement is compared with a line
+fitted to those older than :attr:`EvidenceConfig.step_lag_s` (a history the line does not fit, with a step
+inside it, is not used). A trimmed mean of a node's innovations over its standard error is the node's step
+statistic; their spread around it, against noise and against the step itself, tells one shared step (a node
+fault) from many links changing by different amounts (a robot driving behind an obstacle). Geometry cannot
+hide a step, which is why steps catch faults no single frame shows.
 
-Levels. For faults that make no step (present from the first frame, or ramping up slowly), every fitted
-node's common bias is tested on the frame fit's residuals, summed over windows of :attr:`EvidenceConfig.level_windows`
-frames (positions free per frame): ``z = sum(1^T r) / (sigma sqrt(sum 1^T P 1))`` with ``P`` the residual
-projection. A node is alarmed when ``z`` is beyond :attr:`EvidenceConfig.level_threshold` and its common bias
-explains at least :attr:`EvidenceConfig.level_share` of what independent biases on each of its links would
-explain (NLOS on most of a robot's links, each by its own amount, does not).
+Levels. For faults that make no step (present from the first frame, or growing slowly), every fitted node's
+common bias is tested on the frame fit's residuals over windows of :attr:`EvidenceConfig.level_windows`
+frames (positions free per frame, its most deviant links left out of the fit), and on the frame's exact
+node-bias refits (:attr:`FrameEvidence.hypotheses`). A node whose tests stay beyond
+:attr:`EvidenceConfig.level_threshold` is alarmed when, frame by frame, one common bias explains its links
+better than NLOS on some of them does (:func:`_common_bias`: robust placements against the others fitted
+without it).
 
 Noise, measured rather than assumed. Every statistic is scaled by what the data show: the innovation noise is
 the robust spread of all links' recent innovations (so both directions of a pair averaged or not, stale or
 quantised ranges, heavy tails, all calibrate themselves), and each statistic is divided by its *empirical
-null* scale, ``max(1, 1.4826 median |z|)`` over the recent values of every node (Efron's empirical null): with
-static multipath on real links, sums over many frames do not shrink their errors as white noise would, and the
-null scale takes that into account instead of turning it into alarms.
+null* scale, ``max(1, 1.4826 median |z|)`` over the recent values of every node (Efron's empirical null): on
+real links whose static multipath does not average out as white noise does, the null scale takes that into
+account instead of turning it into alarms.
 
-Release, and ends that end faults. An alarmed node leaves the fit and is placed against the others with a free
-bias, with its tracked bias and with bias 0; ``(RSS(b_ref) - RSS(0)) / (2 sigma^2)`` feeds a CUSUM that
-releases it above :attr:`EvidenceConfig.release` (frames with little information on its bias are skipped).
-A step back that cancels at least half of the tracked bias releases it at once. A step never opens a fault
-when it cancels the node's last fault (within :attr:`EvidenceConfig.step_memory_s`) or returns a node whose
-level was biased the other way to zero: the end of a fault is not a new one. After an alarm or a release
-the node's link histories restart from the measurements after the change, once
-:attr:`EvidenceConfig.settle_s` has passed, so a step never sits inside a history.
+Release, and ends that end faults. An alarmed node leaves the fit and is placed robustly against the others
+with a free bias, with its tracked bias and with bias 0: their likelihood ratio confirms a step alarm
+(:attr:`EvidenceConfig.confirm`; one geometry never confirms is released after
+:attr:`EvidenceConfig.confirm_s`) and feeds a CUSUM that releases it (:attr:`EvidenceConfig.release`). A
+step back that cancels at least half of the tracked bias releases it at once. A step never opens a fault
+when it cancels the node's last fault (within :attr:`EvidenceConfig.step_memory_s`), or a shared step short
+of the threshold that started one unseen, or takes the node back to no bias in the others' geometry: the
+end of a fault is not a new one. After a step the node's link histories restart, so that a step never sits
+inside them.
 
 Links apart from nodes: every link of the fit keeps its own windowed likelihood ratio for a link bias,
 ``(sum r_l)^2 / (2 sigma^2 sum P_ll)``; links above :attr:`EvidenceConfig.link_threshold` are reported.
+A link that steps up on its own is marked as in NLOS and left out of its nodes' level tests.
 
 Several faults: up to ``f`` nodes may be alarmed at once, several in one frame when they step together. The
 redundancy limit is ``f <= min(floor((N - 1) / 3), N - 5)`` for N nodes (:func:`max_alarms`).
@@ -1479,7 +1481,8 @@ def _advance(
 
     def persistent(node: str) -> bool:
         """Whether one kind of a node's recent tests is beyond the threshold, with one sign, in at least
-        :attr:`EvidenceConfig.level_share` of them, and in at least :attr:`EvidenceConfig.level_persistence`."""
+        :attr:`EvidenceConfig.level_share` of them, and in at least
+        :attr:`EvidenceConfig.level_persistence`."""
         for kind in (0, 1):
             signs = [e[2] for e in tests.get(node, ()) if e[1] == kind]
             for sign in (-1, 1):
@@ -1557,7 +1560,8 @@ def _advance(
             continue
         ranked.append((abs(best.z), node, best))
     for node, frames in state.apart.items():
-        if node in evidence.nodes and node not in alarms and frames and t - frames[-1].evidence_t <= cfg.level_span_s:
+        recent = frames and t - frames[-1].evidence_t <= cfg.level_span_s
+        if node in evidence.nodes and node not in alarms and recent:
             apart[node] = frames
     if quiet and len(alarms) < limit:
         for _, node, lv in sorted(ranked, reverse=True):
