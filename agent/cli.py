@@ -192,7 +192,7 @@ def add_replay(sub) -> None:
     p = sub.add_parser(
         "replay",
         help="estimate frames over a recorded range log",
-        description="Replay a range log (CSV per formats.md, or a ROS 2 bag directory whose "
+        description="Replay a range log (CSV per docs/formats.md, or a ROS 2 bag directory whose "
         "sensor_msgs/Range "
         "topics carry pairwise ranges) and write one estimate per frame as JSON lines. Without INPUT, the "
         "bundled real recording (8 static TurtleBots, TIERS dataset) is replayed.",
@@ -236,7 +236,7 @@ def add_simulate(sub) -> None:
         "simulate",
         help="simulate a named scenario and write its range log, truth and labels",
         description="Simulate robots in an arena ranging over a DW1000-style radio model with injected "
-        "faults, and write ranges.csv, truth.csv, labels.csv (formats.md) plus observability.csv, "
+        "faults, and write ranges.csv, truth.csv, labels.csv (docs/formats.md) plus observability.csv, "
         "links.csv and meta.json to DIR.",
     )
     p.add_argument("--scenario", default="paper-like", help="scenario name (default paper-like)")

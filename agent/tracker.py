@@ -429,7 +429,7 @@ class FrameEstimator:
 
 
 def to_record(t: float, result: Estimate) -> FrameRecord:
-    """The formats.md frame record of an estimate."""
+    """The docs/formats.md frame record of an estimate."""
     return FrameRecord(
         t=float(t),
         positions=result.position_map(),

@@ -1,4 +1,4 @@
-"""Reading and writing the interchange files of ``formats.md``.
+"""Reading and writing the interchange files of ``docs/formats.md``.
 
 - Range logs (``ranges.csv``): :func:`read_range_log`, :func:`read_range_rows`, :func:`write_range_log`, and
   ROS 2 / ROS 1 bags with :func:`read_rosbag_ranges` (rosbag2 directories, ``.db3`` and ``.mcap`` storage
@@ -348,7 +348,7 @@ class RangeLog:
 
 
 def read_range_rows(lines: Iterable[str] | str, source: str) -> RangeLog:
-    """Parse a range log (``formats.md``) from text lines.
+    """Parse a range log (``docs/formats.md``) from text lines.
 
     Args:
         lines: the lines of the file, with or without line endings (a single string is split into lines).
@@ -1118,7 +1118,7 @@ class FrameRecord:
         return d
 
     def to_json(self) -> str:
-        """One line of JSON (no newline) with the keys of ``formats.md``; never NaN or infinity."""
+        """One line of JSON (no newline) with the keys of ``docs/formats.md``; never NaN or infinity."""
         return json.dumps(self.to_dict(), separators=(",", ":"), allow_nan=False)
 
     @classmethod

@@ -6,7 +6,7 @@ import re
 from dataclasses import dataclass
 
 NODE_ID_PATTERN = re.compile(r"[A-Za-z0-9_.-]{1,32}")
-"""Valid node ids (formats.md): 1 to 32 characters of letters, digits, ``_``, ``.`` and ``-``."""
+"""Valid node ids (docs/formats.md): 1 to 32 characters of letters, digits, ``_``, ``.`` and ``-``."""
 
 MAX_RANGE_M = 1000.0
 """Ranges above this are physically absurd for UWB two-way ranging and rejected as bad input."""

@@ -4,7 +4,7 @@
 ground truth and every piece of fault truth); :func:`write_run` writes it to a directory; :func:`run_scenario`
 does both for a registered scenario name.
 
-Run directory (``formats.md`` for the interchange files):
+Run directory (``docs/formats.md`` for the interchange files):
 
 - ``ranges.csv`` — ``t,src,dst,range_m``, every measurement the radios produced, in time order. Ranges a
   :class:`firmware.faults.GarbageOutput` node corrupted are written as produced (``nan``, negative, huge),
