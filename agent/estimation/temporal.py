@@ -1569,14 +1569,15 @@ def _advance(
             apart[node] = (*kept, _fit_without(evidence, node, t))
             if len(level_alarms) or len(alarms) >= limit:
                 continue
-            if len(apart[node]) < cfg.level_persistence or not persistent(node):
+            # its frames of the recent past only: a fault that grows keeps about one bias over them
+            window = tuple(f for f in apart[node] if t - f.evidence_t <= cfg.level_span_s)
+            if len(window) < cfg.level_persistence or not persistent(node):
                 continue
             degree_now = sum(1 for other in evidence.positions if other != node)
             tolerance = max(0, min(cfg.level_trim, degree_now - 4))
             static = _static_error(state.link_tracks, fit_sigma, node)
-            bias = _common_bias(
-                apart[node], node, lv.bias, noise, tolerance, static, cfg.level_share, peers_of(node)
-            )
+            marked = peers_of(node)
+            bias = _common_bias(window, node, lv.bias, noise, tolerance, static, cfg.level_share, marked)
             if bias is not None:
                 alarms[node] = _Alarm(bias, t, support=cfg.confirm)
                 memory[node] = (t, bias)
