@@ -1,20 +1,28 @@
 """The ``uwb-swarm`` command line: one parser per subcommand, thin runners over the library.
 
-Known errors (bad input files, bad options) become one line on stderr and exit code 2; nothing here
-does estimation work itself.
+The robot's commands (``replay`` here; ``agent``, ``query`` and ``keygen`` in :mod:`agent.agent_cli`) are
+listed in :data:`COMMANDS`. Packages above the agent add theirs through the ``uwb_swarm.commands``
+entry-point group: each entry point names a :class:`CommandSet`. The test harness registers the
+simulation and evaluation commands so (:mod:`sim_harness.commands`); the agent never imports it.
+
+Only the command being run has its parser built (:func:`build_parser`), so ``uwb-swarm --help`` loads no
+numerical library. Known errors (bad input files, bad options) become one line on stderr and an exit
+code (:func:`exit_code`); nothing here does estimation work itself.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
-from agent.argtypes import non_negative_int, positive_float
-from agent.estimation import AUTO, EstimationError, EstimatorConfig, Loss, Method
+from agent.argtypes import positive_float
+from agent.threads import limit_blas_threads
 
 log = logging.getLogger("uwb_swarm")
 
@@ -36,6 +44,8 @@ class CliError(Exception):
 
 
 def _offset(value: str) -> float | str:
+    from agent.estimation import AUTO
+
     if value == AUTO:
         return AUTO
     try:
@@ -47,6 +57,7 @@ def _offset(value: str) -> float | str:
 def add_estimator_options(parser: argparse.ArgumentParser) -> None:
     """Options shared by every command that estimates frames; their defaults are those of
     :class:`agent.estimation.EstimatorConfig` and :class:`agent.tracker.FrameConfig`."""
+    from agent.estimation import EstimatorConfig, Loss, Method
     from agent.tracker import FrameConfig
 
     est, frame = EstimatorConfig(), FrameConfig()
@@ -112,8 +123,11 @@ def add_estimator_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def estimator_config(args: argparse.Namespace) -> EstimatorConfig:
-    """The estimator configuration the shared options describe."""
+def estimator_config(args: argparse.Namespace):
+    """The estimator configuration (:class:`agent.estimation.EstimatorConfig`) the shared options
+    describe."""
+    from agent.estimation import EstimatorConfig, Loss, Method
+
     return EstimatorConfig(
         method=Method(args.method),
         sigma=args.sigma,
@@ -191,7 +205,6 @@ def run_replay(args: argparse.Namespace) -> int:
 def add_replay(sub) -> None:
     p = sub.add_parser(
         "replay",
-        help="estimate frames over a recorded range log",
         description="Replay a range log (CSV per docs/formats.md, or a ROS 2 bag directory whose "
         "sensor_msgs/Range "
         "topics carry pairwise ranges) and write one estimate per frame as JSON lines. Without INPUT, the "
@@ -210,183 +223,86 @@ def add_replay(sub) -> None:
     p.set_defaults(run=run_replay)
 
 
-# ------------------------------------------------------------------------------------------- simulate
-
-
-def run_simulate(args: argparse.Namespace) -> int:
-    from sim_harness.scenarios import get_scenario
-    from sim_harness.simulate import simulate, write_run
-
-    try:
-        scenario = get_scenario(args.scenario)
-    except (KeyError, ValueError) as exc:
-        raise CliError(str(exc.args[0] if exc.args else exc)) from exc
-    if args.duration is not None:
-        import dataclasses
-
-        scenario = dataclasses.replace(scenario, duration_s=args.duration)
-    result = simulate(scenario, args.seed)
-    files = write_run(result, Path(args.out))
-    print(f"scenario {scenario.name} (seed {args.seed}): wrote {files.directory}")
-    return 0
-
-
-def add_simulate(sub) -> None:
-    p = sub.add_parser(
-        "simulate",
-        help="simulate a named scenario and write its range log, truth and labels",
-        description="Simulate robots in an arena ranging over a DW1000-style radio model with injected "
-        "faults, and write ranges.csv, truth.csv, labels.csv (docs/formats.md) plus observability.csv, "
-        "links.csv and meta.json to DIR.",
-    )
-    p.add_argument("--scenario", default="paper-like", help="scenario name (default paper-like)")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
-    p.add_argument(
-        "--duration", type=positive_float, default=None, help="override the scenario's duration (s)"
-    )
-    p.add_argument("--out", required=True, help="output directory")
-    p.set_defaults(run=run_simulate)
-
-
-# ---------------------------------------------------------------------------------------------- score
-
-
-def run_score(args: argparse.Namespace) -> int:
-    import json
-
-    from protocol.logs import LogError
-    from sim_harness.score import ScoreError, format_table, score_run
-    from sim_harness.simulate import LINKS_FILE, read_links
-
-    run_dir = Path(args.dir)
-    bad_links = None
-    if (run_dir / LINKS_FILE).exists():  # simulated runs record their true bad links (NLOS and faults)
-        bad_links = read_links(run_dir / LINKS_FILE).at
-    try:
-        score = score_run(run_dir, Path(args.frames), sigma=args.sigma, bad_links=bad_links)
-    except (LogError, ScoreError, FileNotFoundError) as exc:
-        raise CliError(str(exc)) from exc
-    if args.json:
-        print(json.dumps(score.to_dict(), indent=2))
-    else:
-        print(format_table(score))
-    return 0
-
-
-def add_score(sub) -> None:
-    p = sub.add_parser(
-        "score",
-        help="score estimated frames against a simulated or recorded run",
-        description="Score frames.jsonl against DIR/truth.csv and DIR/labels.csv: the paper's classes on "
-        "fault frames, false alarms, detection latency, honest nodes' position error after rigid alignment "
-        "(and over the Cramer-Rao bound), ROC AUC, and detection by observability of the fault.",
-    )
-    p.add_argument("dir", help="run directory with truth.csv and labels.csv")
-    p.add_argument("frames", help="frames.jsonl to score")
-    p.add_argument(
-        "--sigma", type=positive_float, default=None, help="range noise for the CRB (default meta.json)"
-    )
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    p.set_defaults(run=run_score)
-
-
-# ---------------------------------------------------------------------------------------------- bench
-
-
-def run_bench(args: argparse.Namespace) -> int:
-    if args.what == "codec":
-        from agent import bench_codec
-
-        return bench_codec.main(args)
-    if args.what == "swarm":
-        from agent import bench_swarm
-
-        return bench_swarm.main(args)
-    if args.what == "soak":
-        from agent import bench_soak
-
-        return bench_soak.main(args)
-    if args.what == "processes":
-        from agent import bench_processes
-
-        return bench_processes.main(args)
-    from agent import bench
-
-    return bench.main(args)
-
-
-def add_bench(sub) -> None:
-    p = sub.add_parser(
-        "bench",
-        help="benchmarks that print a table",
-        description="estimation: median per-frame time per method for N = 4..64 nodes, and the speed-up over "
-        "a straightforward implementation (Python loops over layouts, scipy least squares with numeric "
-        "derivatives) measured in the same run. swarm: N = 8, 16, 32 agents over Zenoh on loopback, in one "
-        "and in two processes (frame compute, frames missed, CPU, decision latency, traffic); each run lasts "
-        "at least 300 frame periods. codec: encode and decode time and size of every message, and of signed "
-        "envelopes. soak: a signed swarm of 8 agents (--sizes N) for 30 minutes (--frames F periods): "
-        "memory, tasks, file descriptors and missed frames. processes: one uwb-swarm agent process per robot "
-        "(8, --sizes N) for 60 s (--frames F periods) in the nominal and paper-like scenarios: honest nodes "
-        "excluded, faults agreed, frames missed, frame time, CPU and memory per agent.",
-    )
-    p.add_argument(
-        "what",
-        nargs="?",
-        default="estimation",
-        choices=["estimation", "swarm", "codec", "soak", "processes"],
-        help="what to benchmark",
-    )
-    p.add_argument("--sizes", default="4,8,16,32,64", help="comma-separated node counts")
-    p.add_argument(
-        "--frames",
-        type=int,
-        default=30,
-        help="estimation: frames per size and method (default 30); swarm: frame periods per run "
-        "(at least 300)",
-    )
-    p.add_argument(
-        "--outputs",
-        choices=["ros2", "foxglove", "ros2+foxglove"],
-        default=None,
-        help="swarm: run 8 and 16 agents in one process without and with these outputs on, alternating, each "
-        "read by a consumer (a Zenoh subscriber of the ROS 2 topics, a Foxglove WebSocket client)",
-    )
-    p.set_defaults(run=run_bench)
-
-
 # ----------------------------------------------------------------------------------------------- main
 
 
-def add_report(sub) -> None:
-    from sim_harness.report import add_report as add
+@dataclass(frozen=True)
+class Command:
+    """One subcommand: its name, its line in ``uwb-swarm --help``, and where its parser is declared."""
 
-    add(sub)
+    name: str
+    help: str
+    add: str
+    """``module:function``; the function takes the subparsers object and adds the command's parser (named
+    :attr:`name`, without ``help=``: it is taken from here) with its runner as the ``run`` default."""
+
+    def declare(self, sub) -> None:
+        """Add this command's full parser to ``sub``."""
+        module, _, function = self.add.partition(":")
+        getattr(importlib.import_module(module), function)(_WithHelp(sub, self.help))
 
 
-def add_experiment(sub) -> None:
-    from sim_harness.experiment import add_experiment as add
+class _WithHelp:
+    """A subparsers object whose ``add_parser`` gives the command's help line from its :class:`Command`."""
 
-    add(sub)
+    def __init__(self, sub, help: str) -> None:
+        self._sub, self._help = sub, help
+
+    def add_parser(self, name: str, **kwargs):
+        kwargs.setdefault("help", self._help)
+        return self._sub.add_parser(name, **kwargs)
 
 
-from agent.agent_cli import add_agent, add_demo, add_keygen, add_query, add_sim  # noqa: E402 (the agents')
+@dataclass(frozen=True)
+class CommandSet:
+    """What a package adds to ``uwb-swarm`` through the ``uwb_swarm.commands`` entry-point group: its
+    commands, and the exit code of each of its error classes (one line on stderr, as for the agent's)."""
 
-COMMANDS: tuple[Callable, ...] = (
-    add_replay,
-    add_simulate,
-    add_score,
-    add_report,
-    add_experiment,
-    add_bench,
-    add_agent,
-    add_sim,
-    add_query,
-    add_demo,
-    add_keygen,
+    commands: tuple[Command, ...]
+    exit_codes: Mapping[type[BaseException], int] = field(default_factory=dict)
+
+
+COMMANDS = CommandSet(
+    (
+        Command("replay", "estimate frames over a recorded range log", "agent.cli:add_replay"),
+        Command("agent", "run one robot's agent until SIGINT/SIGTERM", "agent.agent_cli:add_agent"),
+        Command("query", "ask running agents for their state", "agent.agent_cli:add_query"),
+        Command("keygen", "make a robot's Ed25519 key pair for a signed swarm", "agent.agent_cli:add_keygen"),
+    ),
 )
+"""The robot's own commands."""
+
+COMMANDS_GROUP = "uwb_swarm.commands"
+"""Entry-point group of the :class:`CommandSet` objects of other packages."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def command_sets() -> tuple[CommandSet, ...]:
+    """The agent's commands, then those of every installed package that registers some."""
+    from importlib.metadata import entry_points
+
+    sets = [COMMANDS]
+    for entry in sorted(entry_points(group=COMMANDS_GROUP), key=lambda e: e.name):
+        try:
+            sets.append(entry.load())
+        except ImportError as exc:  # a package that is not fully installed offers no commands
+            log.debug("commands of %s not loaded: %s", entry.value, exc)
+    return tuple(sets)
+
+
+def _command_name(argv: Sequence[str]) -> str | None:
+    """The subcommand ``argv`` runs: its first word that is not an option (None: no command given)."""
+    for word in argv:
+        if word == "--":
+            return None
+        if not word.startswith("-"):
+            return word
+    return None
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The ``uwb-swarm`` parser. Given ``argv``, only the command it runs gets its full parser (the others
+    are listed with their help line), so that parsing imports only what that command needs; without, every
+    command's parser is built."""
     parser = argparse.ArgumentParser(
         prog="uwb-swarm",
         description="Infrastructure-free UWB relative localization for robot swarms, with detection and "
@@ -394,36 +310,52 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in COMMANDS:
-        add(sub)
+    commands = [c for s in command_sets() for c in s.commands]
+    wanted = _command_name(argv) if argv is not None else None
+    full = argv is None
+    for command in commands:
+        if full or command.name == wanted:
+            command.declare(sub)
+        else:
+            sub.add_parser(command.name, help=command.help)
     return parser
 
 
-def limit_blas_threads() -> None:
-    """Run BLAS on one thread (``UWB_SWARM_BLAS_THREADS`` overrides).
+def known_errors() -> dict[type[BaseException], int]:
+    """The exit code of each known error of the agent's packages: a problem the user can fix, printed as
+    one line."""
+    from agent.estimation.errors import EstimationError  # imported once a command has run
 
-    Every matrix of a frame is small (a few hundred rows at most); a multi-threaded BLAS spends more on
-    waking threads than on arithmetic and, with one agent per core, competes with the other agents.
-    """
-    import os
+    return {CliError: 2, EstimationError: 2}
 
-    from threadpoolctl import threadpool_limits
 
-    threadpool_limits(limits=int(os.environ.get("UWB_SWARM_BLAS_THREADS", "1")), user_api="blas")
+def exit_code(exc: BaseException, sets: Sequence[CommandSet] = ()) -> int | None:
+    """The exit code of a known error (its most specific class that has one), None for an unknown one."""
+    table = known_errors()
+    for s in sets:
+        table.update(s.exit_codes)
+    for cls in type(exc).__mro__:
+        if cls in table:
+            return table[cls]
+    return None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    limit_blas_threads()
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
+    limit_blas_threads()
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
     try:
         return int(args.run(args) or 0)
-    except (CliError, EstimationError) as exc:
-        print(f"uwb-swarm {args.command}: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:
+        code = exit_code(exc, command_sets())
+        if code is None:
+            raise
+        print(f"uwb-swarm {args.command}: {exc}", file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":

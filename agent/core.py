@@ -55,7 +55,7 @@ on each agent's own evidence, not on the verdict feeding itself.
 
 A shell may split a tick in two (:meth:`AgentCore.prepare`, then :meth:`AgentCore.tick`): the frame's
 snapshot is taken and its estimator call handed out first, so that the estimate can be computed elsewhere
-(:class:`agent.estimate_pool.EstimatePool`) while messages keep being handled; the frame then runs from
+(:class:`sim_harness.estimate_pool.EstimatePool`) while messages keep being handled; the frame then runs from
 the inputs taken at ``prepare``, as it would have run at once.
 """
 
@@ -66,13 +66,13 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
-from agent.estimation import Estimate, EstimationError, EstimatorConfig, RangeTable, estimate
+from agent.estimation import Estimate, EstimationError, EstimatorConfig, RangeTable
 from agent.estimation.pipeline import node_threshold
 from agent.estimation.rangetable import ReportColumns
-from agent.estimation.temporal import FrameEvidence, frame_evidence
 from agent.tracker import (
     EstimateCall,
     FrameConfig,
@@ -254,11 +254,29 @@ class VerdictReached:
 Action = PublishRanges | PublishBallot | FrameDone | VerdictReached
 """Anything :meth:`AgentCore.tick` or :meth:`AgentCore.on_own_measurements` hands back."""
 
-EstimateFn = Callable[
-    [np.ndarray, tuple[str, ...], EstimatorConfig, "np.ndarray | None", tuple[str, ...]], Estimate
-]
-"""``(dist (N, N), ids, config, init (N, 2) or None, exclude) -> Estimate``, as
-:func:`agent.estimation.estimate`."""
+class Estimator(Protocol):
+    """What the core estimates its frames with: :func:`agent.tracker.estimate_frame` by default.
+
+    ``(dist (N, N), ids, config, init (N, 2) or None, exclude) -> Estimate``, as
+    :func:`agent.estimation.estimate`. An injected estimator may also have a ``frame_evidence`` method with
+    the signature of :func:`agent.estimation.temporal.frame_evidence`, which the core then uses for the
+    evidence over frames (a memo shared by the agents of one process:
+    :class:`sim_harness.shared_estimates.SharedEstimates`).
+    """
+
+    def __call__(
+        self,
+        dist: np.ndarray,
+        ids: tuple[str, ...],
+        config: EstimatorConfig,
+        init: np.ndarray | None,
+        exclude: tuple[str, ...] = (),
+        /,
+    ) -> Estimate: ...
+
+
+EstimateFn = Estimator
+"""The former name of :class:`Estimator`."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -284,158 +302,6 @@ class _Prepared:
     inputs: _FrameInputs | None
     error: Exception | None
     compute_ms: float
-
-
-class SharedEstimates:
-    """:func:`agent.estimation.estimate` memoised on its exact inputs, for many agents in one process.
-
-    Honest agents of an in-process swarm hold the same ranges, so most of their frames have bit-identical
-    inputs (distance matrix, ids, warm start, configuration) and therefore identical results; computing
-    each once lets one process simulate many robots in real time. Results are shared read-only values.
-    Warm starts are handed in canonical coordinates (:func:`agent.tracker.canonical_start`), so an agent
-    whose frame differed once (a report reached it late) shares again from the frame after its inputs
-    match again. Measured on 32 agents at 5 Hz in one process: 1.15 estimates computed per frame slot,
-    against 1.84 with warm starts in each agent's own frame and a memo that tolerated 1 mm of difference.
-    Agents on separate robots compute every frame themselves: :attr:`misses` counts the estimates actually
-    computed, :attr:`hits` the ones served from memory.
-
-    An :class:`agent.estimate_pool.EstimatePool` computes the estimates of prepared frames
-    (:meth:`AgentCore.prepare`) in worker processes and holds them here (:meth:`hold`), so that the
-    frames find them in memory.
-
-    Args:
-        maxsize: results remembered (the oldest dropped first).
-    """
-
-    def __init__(self, maxsize: int = 256) -> None:
-        self.maxsize = maxsize
-        self._memo: dict[tuple, Estimate | FrameEvidence] = {}
-        self.hits = 0
-        """Estimates served from memory."""
-        self.misses = 0
-        """Estimates computed (here, or elsewhere and then held: :meth:`hold`)."""
-
-    @staticmethod
-    def key(
-        dist: np.ndarray,
-        ids: tuple[str, ...],
-        config: EstimatorConfig,
-        init: np.ndarray | None,
-        exclude: tuple[str, ...] = (),
-    ) -> tuple:
-        """The memo key of an estimator call: its exact inputs."""
-        return (
-            ids,
-            config,
-            tuple(exclude),
-            np.ascontiguousarray(dist, dtype=float).tobytes(),
-            None if init is None else np.ascontiguousarray(init, dtype=float).tobytes(),
-        )
-
-    def __call__(
-        self,
-        dist: np.ndarray,
-        ids: tuple[str, ...],
-        config: EstimatorConfig,
-        init: np.ndarray | None,
-        exclude: tuple[str, ...] = (),
-    ) -> Estimate:
-        key = self.key(dist, ids, config, init, exclude)
-        return self._remembered(key, lambda: estimate(dist, ids, config, init=init, exclude=exclude))
-
-    @staticmethod
-    def evidence_key(
-        dist,
-        ids,
-        positions,
-        offset,
-        sigma,
-        alarmed=(),
-        bias_start=None,
-        estimate_offset: bool = False,
-        latest: tuple[np.ndarray, np.ndarray] | None = None,
-        hypotheses: dict[str, tuple[float, float]] | None = None,
-    ) -> tuple:
-        """The memo key of a :meth:`frame_evidence` call: its exact inputs."""
-        newest = (
-            None
-            if latest is None
-            else tuple(np.ascontiguousarray(a, dtype=float).tobytes() for a in latest)
-        )
-        return (
-            "evidence",
-            tuple(ids),
-            np.ascontiguousarray(dist, dtype=float).tobytes(),
-            np.ascontiguousarray(positions, dtype=float).tobytes(),
-            float(offset),
-            float(sigma),
-            tuple(alarmed),
-            tuple(sorted((bias_start or {}).items())),
-            bool(estimate_offset),
-            newest,
-            tuple(sorted((hypotheses or {}).items())),
-        )
-
-    def holds(self, key: tuple) -> bool:
-        """Whether the result for ``key`` is held."""
-        return key in self._memo
-
-    def hold(self, key: tuple, value: Estimate | FrameEvidence) -> None:
-        """Hold ``value``, computed elsewhere, as the result for ``key`` (counted as computed)."""
-        self.misses += 1
-        self._hold(key, value)
-
-    def _remembered(self, key: tuple, compute: Callable[[], Estimate | FrameEvidence]):
-        """The value held for ``key``, else ``compute()`` (held from then on; the oldest is dropped)."""
-        found = self._memo.get(key)
-        if found is not None:
-            self.hits += 1
-            return found
-        self.misses += 1
-        value = compute()
-        self._hold(key, value)
-        return value
-
-    def _hold(self, key: tuple, value: Estimate | FrameEvidence) -> None:
-        if key in self._memo:
-            return
-        if len(self._memo) >= self.maxsize:
-            self._memo.pop(next(iter(self._memo)))
-        self._memo[key] = value
-
-    def frame_evidence(
-        self,
-        dist: np.ndarray,
-        ids: tuple[str, ...],
-        positions: np.ndarray,
-        offset: float,
-        sigma: float,
-        alarmed=(),
-        bias_start=None,
-        estimate_offset: bool = False,
-        latest: tuple[np.ndarray, np.ndarray] | None = None,
-        hypotheses: dict[str, tuple[float, float]] | None = None,
-    ) -> FrameEvidence:
-        """:func:`agent.estimation.temporal.frame_evidence` memoised on its exact inputs (agents with the
-        same frame and the same alarms share it; each agent's detector keeps its own state)."""
-        key = self.evidence_key(
-            dist, ids, positions, offset, sigma, alarmed, bias_start, estimate_offset, latest, hypotheses
-        )
-        return self._remembered(
-            key,
-            lambda: frame_evidence(
-                dist,
-                ids,
-                positions,
-                offset,
-                sigma,
-                alarmed,
-                bias_start,
-                estimate_offset=estimate_offset,
-                latest=latest,
-                hypotheses=hypotheses,
-            ),
-        )
 
 
 # --------------------------------------------------------------------------------------------------- core
@@ -489,8 +355,8 @@ class AgentCore:
         now: current time, seconds, in the swarm's shared time base.
         keys: the swarm's key scheme, used to bind every message to the node in its key.
         timer: monotonic clock for measuring compute time only (never for scheduling).
-        estimator: the estimation function (default :func:`agent.estimation.estimate`; a
-            :class:`SharedEstimates` in an in-process swarm).
+        estimator: the estimation function (:class:`Estimator`; default :func:`agent.tracker.estimate_frame`;
+            a :class:`sim_harness.shared_estimates.SharedEstimates` in an in-process swarm).
         decoder: the payload decoder (default :func:`protocol.codec.decode`; a shared
             :class:`protocol.codec.DecodeMemo` in an in-process swarm).
         sealer: signs this agent's reports and ballots (:mod:`protocol.signing`); None: sent unsigned.

@@ -52,14 +52,14 @@ import random
 import threading
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import zenoh
 
 from agent.core import (
     AgentConfig,
     AgentCore,
-    EstimateFn,
+    Estimator,
     FrameDone,
     PublishBallot,
     PublishRanges,
@@ -67,15 +67,13 @@ from agent.core import (
 )
 from agent.outputs import FrameOutput, FrameSink
 from agent.sources import Clock, RangeSource, WallClock
+from agent.tracker import EstimateCall
 from agent.zenoh_config import ZenohOptions, build_config, close_session, open_session
 from protocol.codec import encode
 from protocol.errors import ProtocolError
 from protocol.keys import SwarmKeys
 from protocol.messages import AgentState
 from protocol.signing import Sealer, Verifier
-
-if TYPE_CHECKING:
-    from agent.estimate_pool import EstimatePool
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +97,16 @@ def frozen_heap() -> Iterator[None]:
         yield
     finally:
         gc.unfreeze()
+
+
+class EstimatePrefetcher(Protocol):
+    """Computes the estimates of prepared frames elsewhere, into the agent's estimator (an in-process
+    swarm's worker pool: :class:`sim_harness.estimate_pool.EstimatePool`)."""
+
+    def prefetch(self, call: EstimateCall) -> asyncio.Future | None:
+        """Start computing ``call``; the future to wait for, or None when its result is already held by the
+        estimator (or cannot be computed elsewhere: the frame then runs on the loop)."""
+        ...
 
 
 def _resolve(future: asyncio.Future) -> None:
@@ -259,16 +267,16 @@ class Agent:
         on_verdict: called with ``(agent, VerdictReached)`` after each closed epoch, on the event loop.
         queue_size: most received messages waiting in the inbox for the ingest task; beyond it new ones are
             dropped and counted as ``rx.overflow``.
-        estimator: estimation function handed to the core (e.g. a shared :class:`agent.core.SharedEstimates`
-            for agents in one process).
+        estimator: estimation function handed to the core (e.g. a shared
+            :class:`sim_harness.shared_estimates.SharedEstimates` for agents in one process).
         session: an open session to use instead of opening one (``zenoh_config`` is then ignored); agents
             of one process share one through a :class:`SharedSession` (their subscriptions shared too). It
             stays open when the agent closes; the agent undeclares only what it declared.
         decoder: payload decoder handed to the core (e.g. a :class:`protocol.codec.DecodeMemo` shared by the
             agents of one process).
         estimate_pool: worker processes that compute the frames' estimates into ``estimator`` (its
-            :class:`agent.estimate_pool.EstimatePool`): a due frame is prepared, its estimate asked for, and
-            the frame runs once the estimate is held, while messages keep being handled.
+            :class:`sim_harness.estimate_pool.EstimatePool`): a due frame is prepared, its estimate asked
+            for, and the frame runs once the estimate is held, while messages keep being handled.
         sealer: signs the agent's reports and ballots (:class:`protocol.signing.Sealer`); None: unsigned.
         verifier: verifies every received report and ballot against the swarm's roster
             (:class:`protocol.signing.Verifier`); None: an open swarm. Both are handed to the core.
@@ -292,10 +300,10 @@ class Agent:
         on_frame: Callable[[Agent, FrameDone], None] | None = None,
         on_verdict: Callable[[Agent, VerdictReached], None] | None = None,
         queue_size: int = 4096,
-        estimator: EstimateFn | None = None,
+        estimator: Estimator | None = None,
         session: zenoh.Session | SharedSession | None = None,
         decoder: Callable[..., Any] | None = None,
-        estimate_pool: EstimatePool | None = None,
+        estimate_pool: EstimatePrefetcher | None = None,
         sealer: Sealer | None = None,
         verifier: Verifier | None = None,
         outputs: Sequence[FrameSink] = (),

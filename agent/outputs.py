@@ -8,9 +8,9 @@ support) and hands it to every sink with :meth:`FrameSink.submit`, which returns
 with the next frame. The queue keeps the newest frames: a consumer that cannot keep up loses old frames
 (counted in :attr:`Offload.dropped`), it never holds up the agents.
 
-A swarm in one process (:class:`agent.swarm.Swarm`) takes an :class:`OutputSpec` (what to publish, picklable
-for worker processes) and builds each agent's sinks through one :class:`OutputSet`, which owns the shared
-:class:`Offload`.
+A swarm in one process (:class:`sim_harness.swarm.Swarm`) takes an :class:`OutputSpec` (what to publish,
+picklable for worker processes) and builds each agent's sinks through one :class:`OutputSet`, which owns the
+shared :class:`Offload`.
 """
 
 from __future__ import annotations

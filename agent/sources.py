@@ -3,21 +3,19 @@
 A :class:`RangeSource` yields batches of :class:`protocol.types.RangeMeasurement` in the agent's time base
 (:class:`Clock`). Implementations:
 
-- :class:`SimulatedSource` — one robot's view of a simulated world and radio (:class:`SimulatedWorld`). In
-  an in-process swarm all agents share one world: it runs one TDMA round per period over every pair and
-  hands each agent the measurements it initiated. A standalone agent process builds its own copy of the
-  same seeded scenario (:meth:`SimulatedSource.standalone`): the world is a pure function of seed and
-  time, and every process maps the shared wall clock onto the same world time, so separate processes see
-  the same robots moving; each keeps only its own measurements. (Radio noise is drawn per process, which is
-  what separate radios would do anyway.)
 - :class:`ReplaySource` — the rows of a range log in which the node takes part (or that it initiated),
   paced in real time.
 - :class:`agent.serial_source.SerialSource` — a UWB module's range lines on a serial port, read in a thread,
   stamped with :meth:`Clock.now` and yielded per read; ``close()`` releases the port.
 - :class:`agent.ros2.source.Ros2RangeSource` — ``sensor_msgs/msg/Range`` topics of a ROS 2 graph over
   rmw_zenoh.
+- ``sim`` — one robot's view of a simulated world and radio: :class:`sim_harness.sim_source.SimulatedSource`,
+  part of the test harness, which registers it here.
 
 ``--source KIND[:ARG]`` names one through a small registry (:func:`open_source`, :func:`register_source`).
+Packages above the agent add kinds through the ``uwb_swarm.sources`` entry-point group: each entry point
+names a module that calls :func:`register_source` when imported; the registry imports them the first time
+it is asked for a kind it does not know. The agent itself never imports them.
 """
 
 from __future__ import annotations
@@ -25,14 +23,11 @@ from __future__ import annotations
 import abc
 import asyncio
 import logging
-import math
 import time
-from collections.abc import AsyncIterator, Callable, Iterable, Mapping, Sequence
+from collections.abc import AsyncIterator, Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
-
-import numpy as np
 
 from protocol.types import RangeMeasurement
 
@@ -90,176 +85,16 @@ class MonotonicClock:
 class RangeSource(abc.ABC):
     """An agent's own ranging results, in batches (one per ranging round or per read)."""
 
+    noise_sigma: float | None = None
+    """The range noise standard deviation in metres, when the source knows it (a simulated radio); the agent
+    command uses it as the estimator's ``--sigma`` when none is given. None: estimated from the data."""
+
     @abc.abstractmethod
     def measurements(self) -> AsyncIterator[list[RangeMeasurement]]:
         """Batches of measurements in the agent's time base; ends when the source is exhausted."""
 
     def close(self) -> None:  # noqa: B027 (a no-op default is the right behaviour for most sources)
         """Release what the source holds. Idempotent."""
-
-
-RoundObserver = Callable[[float, Mapping[str, np.ndarray], Sequence[RangeMeasurement]], None]
-"""Called after each simulated round with its start time (agent time base), the true positions at that
-time and every measurement of the round."""
-
-
-class SimulatedWorld:
-    """A simulated world and radio stepping TDMA rounds on a clock, handing each node its measurements.
-
-    Round ``k`` covers ``[k / rate, (k + 1) / rate)`` of clock time and is delivered at its end. The world
-    is queried at ``world_time(t)``; measurement times are converted back to the clock's time base.
-    """
-
-    def __init__(
-        self,
-        world,
-        radio,
-        clock: Clock,
-        *,
-        round_rate_hz: float,
-        world_time: Callable[[float], float] | None = None,
-        queue_rounds: int = 8,
-    ) -> None:
-        """Args:
-        world: a :class:`sim_harness.world.World` (``positions(t)``).
-        radio: a :class:`firmware.radio.SimulatedRadio` over the world's nodes.
-        clock: the time base.
-        round_rate_hz: rounds per second.
-        world_time: maps clock time to world time (default: the same).
-        queue_rounds: rounds buffered per node before the oldest is dropped (a stalled agent).
-        """
-        if not (math.isfinite(round_rate_hz) and round_rate_hz > 0):
-            raise ValueError(f"round_rate_hz must be positive, got {round_rate_hz!r}")
-        self.world = world
-        self.radio = radio
-        self.clock = clock
-        self.rate = float(round_rate_hz)
-        self.world_time = world_time if world_time is not None else (lambda t: t)
-        self._queue_rounds = queue_rounds
-        self._queues: dict[str, asyncio.Queue[list[RangeMeasurement]]] = {}
-        self._observers: list[RoundObserver] = []
-        self._next_round: int | None = None
-        self.rounds = 0
-        """Rounds run so far."""
-        self.dropped_rounds = 0
-        """Per-node round batches dropped because the node's queue was full."""
-
-    @property
-    def ids(self) -> tuple[str, ...]:
-        """Node ids of the radio network."""
-        return tuple(self.radio.ids)
-
-    def source(self, node: str) -> SimulatedSource:
-        """The source of ``node``'s measurements (driven by :meth:`run` or :meth:`step` elsewhere)."""
-        return SimulatedSource(self, node)
-
-    def add_observer(self, observer: RoundObserver) -> None:
-        """Call ``observer`` after every round (recording, live tables)."""
-        self._observers.append(observer)
-
-    def _queue(self, node: str) -> asyncio.Queue[list[RangeMeasurement]]:
-        if node not in self.radio.ids:
-            raise ValueError(f"node {node!r} is not in the simulated radio network {list(self.radio.ids)}")
-        return self._queues.setdefault(node, asyncio.Queue(maxsize=self._queue_rounds))
-
-    def start_at(self, t: float) -> None:
-        """Make the first round start at the first round boundary at or after ``t``."""
-        self._next_round = math.ceil(t * self.rate - 1e-9)
-
-    async def step(self) -> float:
-        """Wait for the end of the next round, run it and deliver it; returns the round's start time."""
-        if self._next_round is None:
-            self.start_at(self.clock.now())
-        k = self._next_round
-        assert k is not None
-        self._next_round = k + 1
-        start, end = k / self.rate, (k + 1) / self.rate
-        await self.clock.sleep_until(end)
-        self.deliver(start)
-        return start
-
-    def deliver(self, start: float) -> list[RangeMeasurement]:
-        """Run the round starting at clock time ``start`` now and hand its measurements out."""
-        wt = self.world_time(start)
-        positions = self.world.positions(wt)
-        measured = self.radio.ranging_round(wt, positions, stamp_shift=start - wt)
-        self.rounds += 1
-        per_node: dict[str, list[RangeMeasurement]] = {}
-        for m in measured:
-            per_node.setdefault(m.src, []).append(m)
-        for node, queue in self._queues.items():
-            batch = per_node.get(node)
-            if not batch:
-                continue
-            if queue.full():
-                queue.get_nowait()
-                self.dropped_rounds += 1
-            queue.put_nowait(batch)
-        for observer in self._observers:
-            observer(start, positions, measured)
-        return measured
-
-    async def run(self, until: float | None = None) -> None:
-        """Step rounds until clock time ``until`` (forever when None)."""
-        while True:
-            if until is not None and self._next_round is not None and self._next_round / self.rate >= until:
-                return
-            await self.step()
-
-
-class SimulatedSource(RangeSource):
-    """One node's measurements from a :class:`SimulatedWorld` (the rounds it initiated)."""
-
-    def __init__(self, world: SimulatedWorld, node: str, *, drive: bool = False) -> None:
-        """Args:
-        world: the simulated world.
-        node: this node's id.
-        drive: step the world from this source (a standalone agent owning its world) instead of waiting
-            for rounds driven elsewhere (an in-process swarm).
-        """
-        self.world = world
-        self.node = node
-        self.drive = drive
-        self._queue = world._queue(node)
-        self._closed = False
-
-    @classmethod
-    def standalone(cls, scenario, seed: int, node: str, clock: Clock | None = None, *, t0: float = 0.0):
-        """A source owning its own copy of a named scenario's world and radio, for one agent process.
-
-        World time is ``(clock.now() - t0) mod scenario.duration_s``: every process with the same scenario,
-        seed and ``t0`` on a shared clock (default: wall clock) sees the same world; the scenario repeats.
-
-        Raises:
-            sim_harness.scenarios.ScenarioError: invalid seed; ValueError: ``node`` is not in the scenario.
-        """
-        from sim_harness.scenarios import build
-
-        clock = clock if clock is not None else WallClock()
-        built = build(scenario, seed)
-        duration = float(scenario.duration_s)
-        world = SimulatedWorld(
-            built.world,
-            built.radio,
-            clock,
-            round_rate_hz=scenario.round_rate_hz,
-            world_time=lambda t: (t - t0) % duration,
-        )
-        return cls(world, node, drive=True)
-
-    async def measurements(self) -> AsyncIterator[list[RangeMeasurement]]:
-        """This node's measurements of each round, at the end of the round."""
-        while not self._closed:
-            if self.drive:
-                await self.world.step()
-                while not self._queue.empty():
-                    yield self._queue.get_nowait()
-            else:
-                yield await self._queue.get()
-
-    def close(self) -> None:
-        """Stop yielding."""
-        self._closed = True
 
 
 class ReplaySource(RangeSource):
@@ -381,6 +216,24 @@ SourceFactory = Callable[[str, SourceContext], RangeSource]
 
 _SOURCES: dict[str, tuple[SourceFactory, str]] = {}
 _SESSION_SOURCES: set[str] = set()
+_PLUGINS_GROUP = "uwb_swarm.sources"
+"""Entry-point group of the modules that register further source kinds when imported."""
+_plugins_loaded = False
+
+
+def _load_plugins() -> None:
+    """Import the modules of the ``uwb_swarm.sources`` entry points (once); each registers its kinds."""
+    global _plugins_loaded
+    if _plugins_loaded:
+        return
+    _plugins_loaded = True
+    from importlib.metadata import entry_points
+
+    for entry in entry_points(group=_PLUGINS_GROUP):
+        try:
+            entry.load()
+        except ImportError as exc:  # a kind whose package is not installed is not offered
+            log.debug("source plug-in %s not loaded: %s", entry.value, exc)
 
 
 def register_source(kind: str, factory: SourceFactory, usage: str, *, needs_session: bool = False) -> None:
@@ -392,6 +245,7 @@ def register_source(kind: str, factory: SourceFactory, usage: str, *, needs_sess
 
 def source_kinds() -> dict[str, str]:
     """Every registered kind and its usage."""
+    _load_plugins()
     return {kind: usage for kind, (_, usage) in _SOURCES.items()}
 
 
@@ -402,6 +256,8 @@ def source_kind(spec: str) -> str:
 
 def needs_session(spec: str) -> bool:
     """Whether the source of ``spec`` subscribes on the agent's Zenoh session."""
+    if source_kind(spec) not in _SOURCES:
+        _load_plugins()
     return source_kind(spec) in _SESSION_SOURCES
 
 
@@ -412,6 +268,8 @@ def open_source(spec: str, context: SourceContext) -> RangeSource:
         SourceError: unknown kind, or the factory refused its argument.
     """
     kind, _, arg = spec.partition(":")
+    if kind not in _SOURCES:
+        _load_plugins()
     entry = _SOURCES.get(kind)
     if entry is None:
         kinds = ", ".join(source_kinds().values())
@@ -423,19 +281,6 @@ def open_source(spec: str, context: SourceContext) -> RangeSource:
         raise
     except (ValueError, OSError) as exc:  # LogError, ScenarioError and bad patterns are ValueErrors
         raise SourceError(f"source {spec!r}: {exc}") from exc
-
-
-def _sim_source(arg: str, ctx: SourceContext) -> RangeSource:
-    from sim_harness.scenarios import get_scenario
-
-    scenario = ctx.options.get("scenario") or get_scenario(arg or "nominal")
-    if ctx.node not in scenario.ids:
-        raise SourceError(
-            f"node {ctx.node!r} is not in scenario {scenario.name} (nodes {', '.join(scenario.ids)})"
-        )
-    return SimulatedSource.standalone(
-        scenario, int(ctx.options.get("seed", 0)), ctx.node, ctx.clock, t0=float(ctx.options.get("t0", 0.0))
-    )
 
 
 def _replay_source(arg: str, ctx: SourceContext) -> RangeSource:
@@ -469,7 +314,6 @@ def _serial_source(arg: str, ctx: SourceContext) -> RangeSource:
         raise SourceError(str(exc)) from exc
 
 
-register_source("sim", _sim_source, "sim")
 register_source("replay", _replay_source, "replay:FILE")
 register_source("serial", _serial_source, "serial:PORT[?baud=115200&format=NAME]")
 register_source("ros2", _ros2_source, "ros2[:REGEX]", needs_session=True)

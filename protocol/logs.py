@@ -37,7 +37,7 @@ from typing import IO, Any, TextIO
 
 import numpy as np
 
-from protocol.types import MAX_RANGE_M, RangeMeasurement, is_valid_node_id
+from protocol.types import MAX_RANGE_M, RangeMeasurement, is_valid_node_id, natural_key
 
 __all__ = [
     "BAG_SUFFIXES",
@@ -165,19 +165,6 @@ def _nothing_valid(
 
 # ---------------------------------------------------------------------------------------------------------
 # Node ids
-
-
-_ID_CHUNK = re.compile(r"([0-9]+)|([^0-9]+)")
-
-
-@functools.lru_cache(maxsize=4096)
-def natural_key(node_id: str) -> tuple[tuple[int, int, str], ...]:
-    """Sort key that orders digit runs by value: ``"2" < "10"``, ``"n2" < "n10"``, ``"2" < "2a"``.
-
-    Digit runs sort before letter runs; the id itself breaks ties (``"01" < "1"``), so the order is total.
-    """
-    chunks = tuple((0, int(d), "") if d else (1, 0, s) for d, s in _ID_CHUNK.findall(node_id))
-    return (*chunks, (-1, 0, node_id))
 
 
 def _sorted_ids(ids: Iterable[str]) -> tuple[str, ...]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 
@@ -54,3 +55,16 @@ class RangeMeasurement:
     def pair(self) -> tuple[str, str]:
         """The unordered pair as a sorted tuple."""
         return (self.src, self.dst) if self.src <= self.dst else (self.dst, self.src)
+
+
+_ID_CHUNK = re.compile(r"([0-9]+)|([^0-9]+)")
+
+
+@functools.lru_cache(maxsize=4096)
+def natural_key(node_id: str) -> tuple[tuple[int, int, str], ...]:
+    """Sort key that orders digit runs by value: ``"2" < "10"``, ``"n2" < "n10"``, ``"2" < "2a"``.
+
+    Digit runs sort before letter runs; the id itself breaks ties (``"01" < "1"``), so the order is total.
+    """
+    chunks = tuple((0, int(d), "") if d else (1, 0, s) for d, s in _ID_CHUNK.findall(node_id))
+    return (*chunks, (-1, 0, node_id))

@@ -39,6 +39,7 @@ import numpy as np
 from agent.argtypes import non_negative_int, positive_float, positive_int
 from agent.estimation import EstimatorConfig, Method
 from protocol import logs
+from sim_harness.errors import HarnessError
 from sim_harness.score import (
     CLEARLY_OBSERVABLE_SIGMA,
     OBSERVABLE_SIGMA,
@@ -108,7 +109,7 @@ PAPER_MEDIAN_ERROR_M = 0.4
 """The paper's median position error, metres (nominal and anomalous data alike)."""
 
 
-class ExperimentError(Exception):
+class ExperimentError(HarnessError):
     """The experiment could not run (bad arguments, a failed simulation, replay or scoring)."""
 
 
@@ -732,8 +733,6 @@ DEFAULT_OUT = "experiment-paper"
 
 def run_experiment(args: argparse.Namespace) -> int:
     """Runner of ``uwb-swarm experiment``."""
-    from agent.cli import CliError
-
     if args.what == "stress":
         from sim_harness import stress
 
@@ -748,17 +747,14 @@ def run_experiment(args: argparse.Namespace) -> int:
         if args.quick:
             argv += ["--duration", "15", "--sweep-repetitions", "1", "--scenarios", "paper-like"]
         return evidence_study.main(argv)
-    try:
-        result = run_paper_experiment(
-            args.out,
-            seed=args.seed,
-            duration_s=args.duration,
-            progress=not args.quiet,
-            quick=args.quick,
-            sigma_auto=args.sigma_auto,
-        )
-    except ExperimentError as exc:
-        raise CliError(str(exc)) from exc
+    result = run_paper_experiment(
+        args.out,
+        seed=args.seed,
+        duration_s=args.duration,
+        progress=not args.quiet,
+        quick=args.quick,
+        sigma_auto=args.sigma_auto,
+    )
     print(result.table)
     print()
     print(
@@ -772,7 +768,6 @@ def add_experiment(sub: Any) -> None:
     """Add the ``experiment`` subcommand to an argparse subparsers object."""
     p = sub.add_parser(
         "experiment",
-        help="reproduce the paper's evaluation in simulation",
         description="paper: simulate the paper-like scenario, replay it with mlat, mlat+refine and gd, score "
         "each, write the report figures, a sweep of detection against fault bias (detection_vs_bias.png), "
         "summary.json and summary.md, and print our confusion matrix and errors beside the paper's.",

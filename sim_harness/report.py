@@ -34,6 +34,7 @@ import numpy as np
 from agent.argtypes import positive_float
 from agent.estimation import DegenerateGeometryError, align_rigid
 from protocol import logs
+from sim_harness.errors import HarnessError
 from sim_harness.score import (
     MIN_NODES_FOR_ERROR,
     PAPER_REFERENCE,
@@ -92,7 +93,7 @@ PAPER_CONFUSION: Mapping[str, np.ndarray] = {
 """The paper's confusion matrices in % of all frames, laid out as :func:`confusion_matrix`."""
 
 
-class ReportError(Exception):
+class ReportError(HarnessError):
     """Base class of the errors raised while writing a report."""
 
 
@@ -776,19 +777,10 @@ def parse_frames_args(items: Sequence[str]) -> dict[str, Path]:
 
 def run_report(args: argparse.Namespace) -> int:
     """Runner of ``uwb-swarm report``."""
-    from agent.cli import CliError
-
-    try:
-        frames = parse_frames_args([*args.frames, *(args.labels_as or [])])
-        paths = write_report(
-            args.dir,
-            frames,
-            args.out,
-            sigma=args.sigma,
-            trajectory_methods=args.trajectory_method or None,
-        )
-    except ReportError as exc:
-        raise CliError(str(exc)) from exc
+    frames = parse_frames_args([*args.frames, *(args.labels_as or [])])
+    paths = write_report(
+        args.dir, frames, args.out, sigma=args.sigma, trajectory_methods=args.trajectory_method or None
+    )
     for path in paths:
         print(f"wrote {path}")
     return 0
@@ -798,7 +790,6 @@ def add_report(sub: Any) -> None:
     """Add the ``report`` subcommand to an argparse subparsers object."""
     p = sub.add_parser(
         "report",
-        help="write figures comparing methods on one run",
         description="Write PNG figures for a run directory (truth.csv, labels.csv) and one frames.jsonl per "
         "method: trajectories, position-error box plots per method and per node, the paper's confusion "
         "matrices beside ours, and anomaly scores over time. FRAMES are NAME=PATH pairs or plain paths "

@@ -709,7 +709,7 @@ def _run_job(job: _Job) -> RunNumbers:
 
 
 def _init_worker() -> None:
-    from agent.cli import limit_blas_threads
+    from agent.threads import limit_blas_threads
 
     limit_blas_threads()
 

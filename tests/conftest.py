@@ -16,7 +16,7 @@ import uuid
 import pytest
 from hypothesis import settings
 
-from agent.cli import limit_blas_threads
+from agent.threads import limit_blas_threads
 
 limit_blas_threads()
 settings.register_profile("deterministic", derandomize=True, database=None)

@@ -15,7 +15,6 @@ from agent.core import (
     FrameDone,
     PublishBallot,
     PublishRanges,
-    SharedEstimates,
     VerdictReached,
 )
 from agent.estimation import EstimatorConfig, aligned_errors
@@ -26,6 +25,7 @@ from protocol.codec import MAX_PAYLOAD_BYTES, decode, encode
 from protocol.keys import SwarmKeys
 from protocol.messages import AgentState, Ballot, Measurement, RangeReport, Suspect
 from protocol.types import RangeMeasurement
+from sim_harness.shared_estimates import SharedEstimates
 
 KEYS = SwarmKeys("core", "test/core/uwb")
 IDS = tuple(str(i) for i in range(1, 9))

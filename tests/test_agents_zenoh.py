@@ -15,7 +15,6 @@ from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig
 from agent.node import SharedSession, _Receiver, frozen_heap
 from agent.query import query_states, wait_for_peers
-from agent.swarm import DETECTABLE_SIGMA, Swarm, onset_observability
 from agent.tracker import FrameConfig
 from agent.zenoh_config import ZenohOptions, build_config, close_session, open_session
 from firmware.faults import ReplyTimingFault
@@ -23,6 +22,7 @@ from protocol.codec import encode
 from protocol.keys import SwarmKeys
 from protocol.messages import Ballot, Measurement, RangeReport, Suspect
 from sim_harness.scenarios import Scenario, build
+from sim_harness.swarm import DETECTABLE_SIGMA, Swarm, onset_observability
 
 # These tests run agents in real time; on a loaded machine one run may miss a frame deadline.
 pytestmark = pytest.mark.flaky(reruns=2, reruns_delay=1)

@@ -19,7 +19,6 @@ import pytest
 
 from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig
-from agent.swarm import Swarm
 from agent.tracker import FrameConfig
 from agent.zenoh_config import close_session
 from protocol.codec import encode
@@ -27,6 +26,7 @@ from protocol.keys import SwarmKeys
 from protocol.messages import Ballot, Suspect
 from protocol.signing import Roster, RosterEntry, Sealer, SigningKey
 from sim_harness.scenarios import Scenario
+from sim_harness.swarm import Swarm
 from tests.test_agents_zenoh import (
     SIGMA,
     assert_no_honest_exclusion,

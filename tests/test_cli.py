@@ -110,8 +110,8 @@ def test_replay_with_accumulated_evidence_should_catch_a_paper_like_fault(tmp_pa
 
 
 def test_bench_codec_should_print_a_row_per_message_with_its_encoded_size(capsys):
-    from agent.bench_codec import agent_state, ballot, range_report
     from protocol.codec import encode
+    from sim_harness.bench_codec import agent_state, ballot, range_report
 
     assert main(["bench", "codec", "--frames", "1", "--sizes", "3"]) == 0
     plain, signed = capsys.readouterr().out.split("\n\n")
@@ -135,7 +135,7 @@ def test_bench_codec_should_print_a_row_per_message_with_its_encoded_size(capsys
 
 
 def test_bench_swarm_table_should_cover_every_configuration_and_show_both_latencies():
-    from agent.bench_swarm import SwarmBenchRow, configurations, format_rows, signed_configurations
+    from sim_harness.bench_swarm import SwarmBenchRow, configurations, format_rows, signed_configurations
 
     runs = configurations((8, 32))
     assert (8, "shared", 1, 10.0, True, False, 0) in runs and (8, "own", 1, 10.0, False, False, 0) in runs

@@ -1,4 +1,4 @@
-"""Estimates computed in worker processes (:mod:`agent.estimate_pool`): the same results as on the loop,
+"""Estimates computed in worker processes (:mod:`sim_harness.estimate_pool`): the same results as on the loop,
 one computation per call however many agents ask, failures left to the frame, no worker left running."""
 
 from __future__ import annotations
@@ -8,11 +8,12 @@ import asyncio
 import numpy as np
 import pytest
 
-from agent.core import EstimateCall, SharedEstimates
-from agent.estimate_pool import EstimatePool
+from agent.core import EstimateCall
 from agent.estimation import EstimatorConfig
-from agent.swarm import Swarm
 from agent.tracker import estimate_frame
+from sim_harness.estimate_pool import EstimatePool
+from sim_harness.shared_estimates import SharedEstimates
+from sim_harness.swarm import Swarm
 from tests.test_agents_zenoh import BIAS_M, fault_scenario, paced_config
 
 IDS = tuple(str(i) for i in range(1, 9))
@@ -162,9 +163,9 @@ def test_sim_should_run_with_an_estimate_worker_and_refuse_it_with_worker_proces
 def test_a_prepared_frame_with_evidence_should_find_its_estimate_and_evidence_held():
     """What a frame with evidence over frames computes, computed ahead by the worker's function: the frame
     then computes nothing but its detector update, and every frame equals the one computed in place."""
-    from agent.estimate_pool import _timed_estimate
     from agent.estimation.temporal import EvidenceConfig
     from agent.tracker import FrameConfig, FrameEstimator
+    from sim_harness.estimate_pool import _timed_estimate
 
     config = FrameConfig(estimator=EstimatorConfig(sigma=0.07), evidence=EvidenceConfig())
     shared = SharedEstimates()
@@ -203,8 +204,8 @@ def test_a_script_that_starts_workers_unguarded_should_get_a_clear_error(tmp_pat
     script = tmp_path / "unguarded.py"
     script.write_text(
         "import asyncio\n"
-        "from agent.core import SharedEstimates\n"
-        "from agent.estimate_pool import EstimatePool, EstimatePoolError\n"
+        "from sim_harness.shared_estimates import SharedEstimates\n"
+        "from sim_harness.estimate_pool import EstimatePool, EstimatePoolError\n"
         "async def main():\n"
         "    try:\n"
         "        await EstimatePool(SharedEstimates()).start()\n"

@@ -29,10 +29,10 @@ from agent.foxglove import (
     scene_view,
 )
 from agent.outputs import FrameOutput, NodeStatus, OutputSpec
-from agent.swarm import Swarm
 from agent.tracker import FrameConfig
 from protocol.logs import FrameRecord
 from sim_harness.scenarios import Scenario
+from sim_harness.swarm import Swarm
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 
@@ -230,7 +230,7 @@ async def test_a_simulated_swarm_should_show_the_reference_agents_view_with_the_
 
 
 def test_bench_outputs_should_name_a_namespace_of_the_run_and_a_free_port():
-    from agent.bench_swarm import output_spec
+    from sim_harness.bench_swarm import output_spec
 
     spec = output_spec("ros2+foxglove", "bench/abc123/uwb")
     assert spec.ros2.prefix == "/bench_abc123_uwb" and spec.foxglove.port == 0

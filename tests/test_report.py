@@ -218,13 +218,13 @@ def test_report_command_should_write_the_figures(tmp_path: Path, capsys: pytest.
     assert "confusion.png" in capsys.readouterr().out
 
 
-def test_report_command_should_turn_bad_input_into_a_cli_error(tmp_path: Path) -> None:
-    from agent.cli import CliError
+def test_report_command_should_raise_a_harness_error_on_bad_input(tmp_path: Path) -> None:
+    from sim_harness.errors import HarnessError
 
     run, frames = _write_run(tmp_path)
     (run / "truth.csv").unlink()
     parser = argparse.ArgumentParser()
     add_report(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["report", str(run), str(frames["good"]), "--out", str(tmp_path / "o")])
-    with pytest.raises(CliError, match=r"truth\.csv"):
+    with pytest.raises(HarnessError, match=r"truth\.csv"):
         args.run(args)

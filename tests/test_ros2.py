@@ -64,12 +64,12 @@ from agent.ros2.sink import Ros2Options, agent_namespace
 from agent.ros2.source import Ros2RangeSource, Ros2SourceError
 from agent.ros2.typehash import type_description, type_hash
 from agent.sources import MonotonicClock, SourceContext, SourceError, open_source
-from agent.swarm import Swarm
 from agent.tracker import FrameConfig
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
 from protocol.keys import SwarmKeys
 from protocol.logs import FrameRecord, read_rosbag_ranges
 from sim_harness.scenarios import Scenario
+from sim_harness.swarm import Swarm
 
 PUBLISHED = {
     "std_msgs/msg/String": "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18",

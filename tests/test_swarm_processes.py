@@ -17,13 +17,14 @@ from test_agents_zenoh import BIAS_M, SIGMA, assert_no_honest_exclusion, fault_s
 from agent.cli import main
 from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig
-from agent.sources import MonotonicClock, SimulatedWorld
-from agent.swarm import SwarmError
-from agent.swarm_processes import ProcessSwarm, split_agents
+from agent.sources import MonotonicClock
 from agent.tracker import FrameConfig
 from firmware.faults import ReplyTimingFault
 from protocol.logs import read_frames
 from sim_harness.scenarios import Scenario, build, get_scenario
+from sim_harness.sim_source import SimulatedWorld
+from sim_harness.swarm import SwarmError
+from sim_harness.swarm_processes import ProcessSwarm, split_agents
 
 
 def measured_rounds(scenario, seed: int, t0: float, rounds: int) -> list[tuple]:

@@ -12,7 +12,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from agent.core import SharedEstimates
 from agent.estimation import Estimate, EstimationError
 from agent.estimation.pipeline import check_distances
 from agent.estimation.temporal import (
@@ -33,6 +32,7 @@ from agent.tracker import (
 )
 from firmware.faults import ReplyTimingFault
 from sim_harness.evidence_study import frame_config, sweep_scenario
+from sim_harness.shared_estimates import SharedEstimates
 from sim_harness.simulate import simulate
 
 PERIOD = 0.1

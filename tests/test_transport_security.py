@@ -24,12 +24,13 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from agent.node import Agent
-from agent.sources import SimulatedSource, WallClock
+from agent.sources import WallClock
 from agent.zenoh_config import ZenohOptions, build_config, close_session, open_session
 from protocol.codec import decode, encode
 from protocol.keys import SwarmKeys
 from protocol.messages import Ballot, Suspect
 from sim_harness.scenarios import Scenario
+from sim_harness.sim_source import SimulatedSource
 
 pytestmark = pytest.mark.flaky(reruns=2, reruns_delay=1)
 

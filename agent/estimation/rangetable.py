@@ -12,8 +12,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from protocol.logs import natural_key
-from protocol.types import MAX_RANGE_M, RangeMeasurement
+from protocol.types import MAX_RANGE_M, RangeMeasurement, natural_key
 
 _NONE = -math.inf
 """Time of a directed pair with no value held."""

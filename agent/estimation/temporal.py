@@ -271,7 +271,7 @@ class FrameEvidence:
 
 
 def _pair_key(a: str, b: str) -> tuple[str, str]:
-    from protocol.logs import natural_key
+    from protocol.types import natural_key
 
     return (a, b) if natural_key(a) <= natural_key(b) else (b, a)
 

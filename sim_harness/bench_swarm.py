@@ -4,19 +4,19 @@ For N = 8, 16, 32 (``--sizes``) the paper-like scenario (grown to N robots; one 
 reply-timing bias of 0.3-1.5 m, half of the time) runs for ``--frames`` frame periods (at least 300, for a
 few fault onsets per run: 30 s at 10 Hz, 60 s at 5 Hz):
 
-- ``shared``, ``sess`` proc, ``procs`` 1: every agent in this process (:class:`agent.swarm.Swarm`), sharing
-  one Zenoh session, identical frames computed once for all of them (:class:`agent.core.SharedEstimates`)
-  and each payload decoded once (:class:`protocol.codec.DecodeMemo`): what one machine needs to simulate
-  the swarm;
+- ``shared``, ``sess`` proc, ``procs`` 1: every agent in this process (:class:`sim_harness.swarm.Swarm`),
+  sharing one Zenoh session, identical frames computed once for all of them
+  (:class:`sim_harness.shared_estimates.SharedEstimates`) and each payload decoded once
+  (:class:`protocol.codec.DecodeMemo`): what one machine needs to simulate the swarm;
 - ``own``, ``sess`` agent: every agent with its own session, computing every frame and decoding every
   message itself: the frame compute time is what each robot spends on its own CPU (on one machine all N
   share its cores, so large N cannot keep up);
-- ``shared`` over two worker processes (:class:`agent.swarm_processes.ProcessSwarm`; each builds the same
-  world and feeds its own agents; traffic between them crosses loopback TCP);
+- ``shared`` over two worker processes (:class:`sim_harness.swarm_processes.ProcessSwarm`; each builds the
+  same world and feeds its own agents; traffic between them crosses loopback TCP);
 - for up to 16 agents, ``shared`` in one process with every agent accumulating evidence over frames
   (``ev`` on; the demo's detector; otherwise each agent judges every frame alone);
 - for 16 agents and more, ``shared`` in one process with the shared estimates computed in a worker process
-  (``ew`` 1; :class:`agent.estimate_pool.EstimatePool`) while the agents' event loop goes on;
+  (``ew`` 1; :class:`sim_harness.estimate_pool.EstimatePool`) while the agents' event loop goes on;
 - for 32 agents and more, ``shared`` at 5 Hz (frames and ranging rounds) in one and in two processes, and
   in one with an estimate worker;
 - for 8 and 16 agents, ``shared`` in one process with every message signed and verified (``sig`` on:
@@ -34,8 +34,8 @@ frames; an estimate computed by a worker is not in it), frames missed and the fr
 the share of own measurements refused as stale (the world fell behind), CPU use (process time of every
 process, the estimate workers' included, over wall time, and per core), frames from a fault's onset to
 swarm-wide exclusion (how many onsets the swarm agreed on, the median over those, and the same for the
-detectable onsets only: :data:`agent.swarm.DETECTABLE_SIGMA`; onsets in the last :data:`ONSET_MARGIN_S` of a
-run are left out), and messages and bytes per second sent and received per agent.
+detectable onsets only: :data:`sim_harness.swarm.DETECTABLE_SIGMA`; onsets in the last :data:`ONSET_MARGIN_S`
+of a run are left out), and messages and bytes per second sent and received per agent.
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ ONSET_MARGIN_S = 2.0
 run to judge it)."""
 POOL_MIN_N = 16
 """Swarms of this size and more are also run with their shared estimates computed in a worker process
-(``ew`` 1: :class:`agent.estimate_pool.EstimatePool`)."""
+(``ew`` 1: :class:`sim_harness.estimate_pool.EstimatePool`)."""
 EVIDENCE_MAX_N = 16
 """Swarms up to this size are also run with every agent accumulating evidence over frames."""
 MIN_FRAMES = 300
@@ -112,7 +112,7 @@ class SwarmBenchRow:
     latency_s: float | None
     """Median seconds from onset to swarm-wide exclusion."""
     detectable: int
-    """Onsets whose fault is detectable (:attr:`agent.swarm.OnsetOutcome.detectable`)."""
+    """Onsets whose fault is detectable (:attr:`sim_harness.swarm.OnsetOutcome.detectable`)."""
     detectable_agreed: int
     """Detectable onsets the swarm agreed on."""
     detectable_latency_frames: float | None
@@ -159,11 +159,11 @@ async def run_one(
     from agent.core import AgentConfig
     from agent.estimation import EstimatorConfig
     from agent.estimation.temporal import EvidenceConfig
-    from agent.swarm import Swarm
-    from agent.swarm_processes import ProcessSwarm
     from agent.tracker import FrameConfig
     from protocol.signing import Roster, RosterEntry, SigningKey
     from sim_harness.scenarios import get_scenario
+    from sim_harness.swarm import Swarm
+    from sim_harness.swarm_processes import ProcessSwarm
 
     scenario = replace(
         get_scenario("paper-like"),

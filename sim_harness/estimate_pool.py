@@ -1,10 +1,10 @@
 """Frames estimated in worker processes while the agents' event loop goes on.
 
-The agents of one process (an in-process swarm) share their estimates (:class:`agent.core.SharedEstimates`):
-the first agent to take a frame computes it and the others find it in memory. Computed on the event loop,
-that estimate holds up every agent of the process meanwhile: their messages wait, and so do their frames.
-A frame with a fault costs the estimator several times a clean one (a node-hypothesis search), and on a
-32-agent process those frames were the slots missed.
+The agents of one process (an in-process swarm) share their estimates
+(:class:`sim_harness.shared_estimates.SharedEstimates`): the first agent to take a frame computes it and the
+others find it in memory. Computed on the event loop, that estimate holds up every agent of the process
+meanwhile: their messages wait, and so do their frames. A frame with a fault costs the estimator several
+times a clean one (a node-hypothesis search), and on a 32-agent process those frames were the slots missed.
 
 :class:`EstimatePool` moves the computation to worker processes. An agent whose frame is due prepares it
 (:meth:`agent.core.AgentCore.prepare`: the snapshot is taken then), hands the estimator call to the pool
@@ -32,10 +32,11 @@ import time
 
 import numpy as np
 
-from agent.core import SharedEstimates
 from agent.estimation import Estimate, EstimatorConfig
 from agent.estimation.temporal import FrameEvidence, frame_evidence
+from agent.threads import limit_blas_threads
 from agent.tracker import EstimateCall, estimate_frame, evidence_arguments
+from sim_harness.shared_estimates import SharedEstimates
 
 log = logging.getLogger(__name__)
 
@@ -55,8 +56,6 @@ def _timed_estimate(call: EstimateCall) -> tuple[Estimate, tuple | None, FrameEv
 
 def _start_worker() -> None:
     """Set a worker up as the agents' process is: BLAS on one thread."""
-    from agent.cli import limit_blas_threads
-
     limit_blas_threads()
 
 

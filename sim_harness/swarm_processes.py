@@ -5,7 +5,7 @@ so a big swarm does not keep up in one process. :class:`ProcessSwarm` splits the
 processes (``uwb-swarm sim --processes K``, ``uwb-swarm bench swarm``):
 
 - Every worker builds the same world, radio and faults from ``(scenario, seed)`` and runs an in-process
-  :class:`agent.swarm.Swarm` of its share of the agents. All workers use one clock
+  :class:`sim_harness.swarm.Swarm` of its share of the agents. All workers use one clock
   (:class:`agent.sources.MonotonicClock` with the parent's origin: ``CLOCK_MONOTONIC`` is one clock for
   every process of a Linux host) and start their worlds at the same round boundary, so they step the same
   rounds in real time and draw bit-identical measurements; each feeds only its own agents. No world traffic
@@ -19,7 +19,7 @@ processes (``uwb-swarm sim --processes K``, ``uwb-swarm bench swarm``):
   go down (``connect``, ``start``, ``stop``, ``close``), and up come the first endpoint, readiness, every
   verdict change as it happens, a snapshot of the agents every ``tick_s`` (for the live table) and, at the
   end, the worker's result (counters, frame times, CPU time, and the recording when it holds the reference
-  agent). The parent holds what :class:`agent.swarm.SwarmRun` needs: the analysis (``outcomes``), the
+  agent). The parent holds what :class:`sim_harness.swarm.SwarmRun` needs: the analysis (``outcomes``), the
   recording (``write``) and the live table work as for an in-process swarm.
 - Workers are started with the ``spawn`` method (or ``forkserver``): Zenoh sessions and their threads do
   not survive ``fork``. (A script that opens a :class:`ProcessSwarm` therefore needs the usual
@@ -27,7 +27,7 @@ processes (``uwb-swarm sim --processes K``, ``uwb-swarm bench swarm``):
 - A worker closes its sessions on every way out (end of run, error, stop, SIGINT or SIGTERM, the parent
   going away); SIGINT and SIGTERM end a worker's run early and it still reports what it recorded. The
   parent never waits for a worker without a deadline and notices a worker that dies (its pipe closes): it
-  raises :class:`agent.swarm.SwarmError` naming the worker, its agents and its exit code, and stops the
+  raises :class:`sim_harness.swarm.SwarmError` naming the worker, its agents and its exit code, and stops the
   others.
 """
 
@@ -47,7 +47,8 @@ from typing import Any
 from agent.core import AgentConfig
 from agent.outputs import OutputSpec
 from agent.sources import MonotonicClock
-from agent.swarm import AgentSnapshot, Decision, Recording, Swarm, SwarmError, SwarmRun
+from agent.threads import limit_blas_threads
+from sim_harness.swarm import AgentSnapshot, Decision, Recording, Swarm, SwarmError, SwarmRun
 
 log = logging.getLogger(__name__)
 
@@ -272,8 +273,6 @@ def worker_main(conn, spec: WorkerSpec) -> None:
 
     Exits with code 1 after sending ``("error", text)`` when the run failed.
     """
-    from agent.cli import limit_blas_threads
-
     limit_blas_threads()
     code = 0
     try:
@@ -339,10 +338,10 @@ class ProcessSwarm(SwarmRun):
             worker holding the reference agent).
         all_frames: record every agent's frames; every worker then records the world too (the parent keeps
             the reference worker's copy), which shows that they all stepped the same world.
-        on_decision: called with each :class:`agent.swarm.Decision` as the parent receives it.
+        on_decision: called with each :class:`sim_harness.swarm.Decision` as the parent receives it.
         mesh_timeout_s: how long each worker waits for the full mesh.
         share_estimates: share identical frames among the agents of each worker.
-        share_session: the agents of each worker share one Zenoh session (:class:`agent.swarm.Swarm`).
+        share_session: the agents of each worker share one Zenoh session (:class:`sim_harness.swarm.Swarm`).
         start_method: ``spawn`` or ``forkserver`` (never ``fork``).
         startup_timeout_s: how long a worker may take to start (interpreter, imports) on top of the mesh.
         tick_s: how often workers send snapshots for the live table (None: never; then :meth:`snapshot` is

@@ -87,10 +87,10 @@ async def soak(n: int, frames: int, seed: int = 0, on_sample=None) -> tuple[list
     """Run the soak; returns the samples and the summed agent counters at the end."""
     from agent.core import AgentConfig
     from agent.estimation import EstimatorConfig
-    from agent.swarm import Swarm
     from agent.tracker import FrameConfig
     from protocol.signing import Roster, RosterEntry, SigningKey
     from sim_harness.scenarios import get_scenario
+    from sim_harness.swarm import Swarm
 
     rate = 10.0
     scenario = replace(

@@ -7,8 +7,8 @@ full mesh, and then steps the world in real time: every round, each agent receiv
 initiated, publishes them, and the agents estimate, vote and tally on their own.
 
 Frames with the same inputs (honest agents holding the same ranges) are computed once and shared
-(:class:`agent.core.SharedEstimates`), so that one process can keep up with many simulated robots; pass
-``share_estimates=False`` to make every agent compute every frame, as it would on its own robot.
+(:class:`sim_harness.shared_estimates.SharedEstimates`), so that one process can keep up with many simulated
+robots; pass ``share_estimates=False`` to make every agent compute every frame, as it would on its own robot.
 
 Time: every agent and the world use one :class:`agent.sources.MonotonicClock`. The scenario's time zero is
 the first round boundary after the mesh is up (:attr:`Swarm.t_start`); the recorded files use the clock's
@@ -21,12 +21,12 @@ whose node has no fault in the run — whose ``excluded`` is the swarm's verdict
 the frame's time (honest agents receive the same ballots and reach the same verdict, up to message
 timing). ``frames-<id>.jsonl`` holds every agent's frames when ``all_frames`` is set.
 
-A swarm can span processes (:mod:`agent.swarm_processes`): every process builds the same seeded world and
-runs a :class:`Swarm` of some of the agents, connected to one endpoint (``connect``), waiting for every agent
-of the whole swarm (``members``) and starting its world at one shared round boundary (``start_world(t0)``)
-on one shared clock. :class:`SwarmRun` holds what both kinds of swarm share: the analysis of the decisions
-(:meth:`SwarmRun.outcomes`), the recording (:meth:`SwarmRun.write`) and the per-agent views of the live
-table (:meth:`SwarmRun.snapshot`).
+A swarm can span processes (:mod:`sim_harness.swarm_processes`): every process builds the same seeded world
+and runs a :class:`Swarm` of some of the agents, connected to one endpoint (``connect``), waiting for every
+agent of the whole swarm (``members``) and starting its world at one shared round boundary
+(``start_world(t0)``) on one shared clock. :class:`SwarmRun` holds what both kinds of swarm share: the
+analysis of the decisions (:meth:`SwarmRun.outcomes`), the recording (:meth:`SwarmRun.write`) and the
+per-agent views of the live table (:meth:`SwarmRun.snapshot`).
 """
 
 from __future__ import annotations
@@ -46,8 +46,7 @@ from typing import TYPE_CHECKING, TextIO
 import numpy as np
 import zenoh
 
-from agent.core import AgentConfig, FrameDone, SharedEstimates, VerdictReached
-from agent.estimate_pool import EstimatePool
+from agent.core import AgentConfig, FrameDone, VerdictReached
 from agent.estimation import (
     EstimationError,
     aligned_errors,
@@ -55,8 +54,12 @@ from agent.estimation import (
 )
 from agent.node import Agent, SharedSession, frozen_heap
 from agent.outputs import OutputSet, OutputSpec
-from agent.sources import MonotonicClock, SimulatedWorld
+from agent.sources import MonotonicClock
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
+from sim_harness.estimate_pool import EstimatePool
+from sim_harness.scenarios import build
+from sim_harness.shared_estimates import SharedEstimates
+from sim_harness.sim_source import SimulatedWorld
 
 if TYPE_CHECKING:
     from agent.recording import McapRecorder
@@ -222,8 +225,6 @@ class SwarmRun:
     def __init__(
         self, scenario, seed: int, agent_ids: Sequence[str] | None, config: AgentConfig | None
     ) -> None:
-        from sim_harness.scenarios import build
-
         self.scenario = scenario
         self.seed = seed
         self.built = build(scenario, seed)
@@ -437,9 +438,10 @@ class Swarm(SwarmRun):
         all_frames: record every agent's frames, not only the reference agent's.
         on_decision: called with each :class:`Decision` (any agent) as it happens.
         mesh_timeout_s: how long to wait for the full mesh.
-        share_estimates: memoise identical frames across the agents (:class:`agent.core.SharedEstimates`)
-            and decode each payload once for all of them (:class:`protocol.codec.DecodeMemo`); off, every
-            agent computes every frame and decodes every message as it would on its own robot.
+        share_estimates: memoise identical frames across the agents
+            (:class:`sim_harness.shared_estimates.SharedEstimates`) and decode each payload once for all of
+            them (:class:`protocol.codec.DecodeMemo`); off, every agent computes every frame and decodes
+            every message as it would on its own robot.
         clock: the swarm's time base (default: a new :class:`agent.sources.MonotonicClock`); processes
             sharing a swarm pass clocks with one origin.
         connect: an endpoint of an agent elsewhere (another process) that every agent here connects to;
@@ -461,7 +463,7 @@ class Swarm(SwarmRun):
         signing_keys: node -> its signing key, for every agent here (with ``roster``).
         estimate_workers: with ``share_estimates``, compute the shared estimates (and the frame evidence
             of frames with evidence over frames) in this many worker processes
-            (:class:`agent.estimate_pool.EstimatePool`) while the agents' event loop goes on; 0 computes
+            (:class:`sim_harness.estimate_pool.EstimatePool`) while the agents' event loop goes on; 0 computes
             them on the loop. Each agent's evidence detector updates on the loop.
         recorder: an :class:`agent.recording.McapRecorder` that gets every measurement of the radio and
             every agent's frames and ballots (the caller closes it).

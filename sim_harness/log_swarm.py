@@ -30,10 +30,9 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-from agent.core import AgentConfig, FrameDone, SharedEstimates, VerdictReached
+from agent.core import AgentConfig, FrameDone, VerdictReached
 from agent.node import Agent, SharedSession, frozen_heap
 from agent.sources import MonotonicClock, RangeSource, ReplaySource
-from agent.swarm import Decision, SwarmError, _tcp_endpoint
 from agent.zenoh_config import ZenohOptions, build_config, close_session, open_session
 from protocol.codec import DecodeMemo
 from protocol.logs import (
@@ -51,6 +50,8 @@ from protocol.logs import (
     write_truth,
 )
 from protocol.types import RangeMeasurement
+from sim_harness.shared_estimates import SharedEstimates
+from sim_harness.swarm import Decision, SwarmError, _tcp_endpoint
 
 log = logging.getLogger(__name__)
 
@@ -107,8 +108,9 @@ class LogSwarm:
         duration_s: play only this much of the log (seconds of log time from its first row).
         topic: range topic pattern of a bag (default the TIERS layout).
         all_frames: keep every agent's frames, not only the reference agent's.
-        on_decision: called with each :class:`agent.swarm.Decision` (any agent).
-        share_estimates: frames with the same inputs computed once (:class:`agent.core.SharedEstimates`).
+        on_decision: called with each :class:`sim_harness.swarm.Decision` (any agent).
+        share_estimates: frames with the same inputs computed once
+        (:class:`sim_harness.shared_estimates.SharedEstimates`).
         share_session: the agents share one Zenoh session (:class:`agent.node.SharedSession`).
         mesh_timeout_s: how long to wait for the full mesh.
         recorder: an :class:`agent.recording.McapRecorder` for every agent's own ranges, frames and ballots.
