@@ -29,20 +29,28 @@ def cli_error(message: str) -> Exception:
 
 
 def add_agent_options(parser: argparse.ArgumentParser) -> None:
-    """The estimation and voting options of every command that runs agents."""
+    """The estimation and voting options of every command that runs agents; their defaults are those of
+    :class:`agent.voting.VotingConfig` and :class:`agent.core.AgentConfig`."""
+    from agent.core import AgentConfig
+    from agent.voting import VotingConfig
+
     add_estimator_options(parser)
+    voting, agent = VotingConfig(), AgentConfig()
     group = parser.add_argument_group("voting")
     group.add_argument(
         "--readmit-after",
         type=positive_int,
-        default=2,
-        help="clean epochs before an excluded node is re-admitted (default 2)",
+        default=voting.readmit_after,
+        help=f"clean epochs before an excluded node is re-admitted (default {voting.readmit_after})",
     )
+    hold = agent.suspect_hold_frames
     group.add_argument(
         "--hold-frames",
         type=positive_int,
-        default=1,
-        help="frames a node stays in this agent's ballots after its estimator last excluded it (default 1)",
+        default=hold,
+        help="frames a node stays in this agent's ballots after its estimator last excluded it (default "
+        + (f"{hold})" if hold is not None else "3 with --evidence off, 1 with --evidence on: evidence over "
+           "frames has its own hysteresis)"),
     )
 
 
@@ -93,7 +101,8 @@ def run_agent(args: argparse.Namespace) -> int:
 
 
 async def _agent_main(args: argparse.Namespace) -> int:
-    from agent.node import Agent, AgentError, frozen_heap
+    from agent.errors import AgentError
+    from agent.node import Agent, frozen_heap
     from agent.sources import SourceContext, SourceError, WallClock, needs_session, open_source, source_kind
     from agent.zenoh_config import (
         ZenohConfigError,
