@@ -22,6 +22,7 @@ from importlib import resources
 from pathlib import Path
 
 from agent.argtypes import positive_float
+from agent.errors import AgentError
 from agent.threads import limit_blas_threads
 
 log = logging.getLogger("uwb_swarm")
@@ -39,8 +40,8 @@ DEFAULT_EVIDENCE = "on"
 """Whether replay accumulates evidence over frames unless told otherwise."""
 
 
-class CliError(Exception):
-    """A problem the user can fix: printed as one line, exit code 2."""
+class CliError(AgentError):
+    """A problem the user can fix, found by the command line: printed as one line, exit code 2."""
 
 
 def _offset(value: str) -> float | str:
@@ -322,11 +323,32 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
 
 
 def known_errors() -> dict[type[BaseException], int]:
-    """The exit code of each known error of the agent's packages: a problem the user can fix, printed as
-    one line."""
-    from agent.estimation.errors import EstimationError  # imported once a command has run
+    """The exit code of each known error of the packages below the command line: a problem the user can
+    fix (a bad option, file, configuration or message), printed as one line.
 
-    return {CliError: 2, EstimationError: 2}
+    - 2: :class:`CliError` and every :class:`agent.errors.AgentError`;
+      :class:`agent.estimation.EstimationError`; :class:`protocol.errors.ProtocolError`,
+      :class:`protocol.errors.KeySchemeError`, :class:`protocol.logs.LogError`;
+      :class:`firmware.twr.FirmwareError`.
+
+    Packages that add commands add their errors (:attr:`CommandSet.exit_codes`; the harness's
+    :class:`sim_harness.errors.HarnessError` is 2). Other exit codes: 0 done, 1 a command that ran and
+    found nothing (``query`` with no answer), 130 interrupted (SIGINT); an unknown error is not caught.
+    """
+    from agent.estimation.errors import EstimationError  # imported once a command has run
+    from firmware.twr import FirmwareError
+    from protocol.errors import KeySchemeError, ProtocolError
+    from protocol.logs import LogError
+
+    return {
+        AgentError: 2,
+        CliError: 2,
+        EstimationError: 2,
+        ProtocolError: 2,
+        KeySchemeError: 2,
+        LogError: 2,
+        FirmwareError: 2,
+    }
 
 
 def exit_code(exc: BaseException, sets: Sequence[CommandSet] = ()) -> int | None:

@@ -30,8 +30,10 @@ from enum import Enum, unique
 from pathlib import Path
 from typing import Any
 
+from agent.errors import AgentError
 
-class ConfigFileError(ValueError):
+
+class ConfigFileError(AgentError, ValueError):
     """The configuration file cannot be used: unreadable, not TOML, an unknown key or a bad value."""
 
 

@@ -70,6 +70,7 @@ from typing import Protocol
 
 import numpy as np
 
+from agent.errors import AgentError
 from agent.estimation import Estimate, EstimationError, EstimatorConfig, RangeTable
 from agent.estimation.pipeline import node_threshold
 from agent.estimation.rangetable import ReportColumns
@@ -100,7 +101,7 @@ _MAX_KEYS_REMEMBERED = 4096
 """Most distinct message keys whose parse the core remembers (bounded against floods of made-up keys)."""
 
 
-class AgentConfigError(ValueError):
+class AgentConfigError(AgentError, ValueError):
     """An agent configuration value is out of its allowed range."""
 
 

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.errors import AgentError
 from agent.outputs import FrameOutput, NodeStatus, Offload, OffloadedSink, OutputError, Truth
 
 DEFAULT_HOST = "127.0.0.1"
@@ -89,7 +90,7 @@ VERDICT_SCHEMA = {
 }
 
 
-class FoxgloveError(ValueError):
+class FoxgloveError(AgentError, ValueError):
     """A bad ``HOST:PORT``."""
 
 

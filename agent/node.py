@@ -65,6 +65,7 @@ from agent.core import (
     PublishRanges,
     VerdictReached,
 )
+from agent.errors import AgentError
 from agent.outputs import FrameOutput, FrameSink
 from agent.sources import Clock, RangeSource, WallClock
 from agent.tracker import EstimateCall
@@ -245,7 +246,7 @@ class _Undeclare:
         self.undeclare = undeclare
 
 
-class AgentError(RuntimeError):
+class AgentRunError(AgentError, RuntimeError):
     """The agent could not start (Zenoh session, declarations)."""
 
 
@@ -381,15 +382,15 @@ class Agent:
         """Open the session, declare everything and start the tasks.
 
         Raises:
-            AgentError: the session could not be opened or an entity not declared (nothing is left open).
+            AgentRunError: the session could not be opened or an entity not declared (nothing is left open).
         """
         if self.session is not None:
-            raise AgentError(f"agent {self.node} is already started")
+            raise AgentRunError(f"agent {self.node} is already started")
         self._loop = asyncio.get_running_loop()
         self._inbox_ready = asyncio.Event()
         if self._given_session is not None:
             if self._given_session.is_closed():
-                raise AgentError(f"agent {self.node}: the session it was given is closed")
+                raise AgentRunError(f"agent {self.node}: the session it was given is closed")
             self.session = self._given_session
         else:
             cfg = self._zenoh_config
@@ -398,18 +399,18 @@ class Agent:
             try:
                 self.session = await asyncio.to_thread(open_session, cfg)
             except Exception as exc:
-                raise AgentError(f"agent {self.node}: cannot open a Zenoh session: {exc}") from exc
+                raise AgentRunError(f"agent {self.node}: cannot open a Zenoh session: {exc}") from exc
         try:
             self._declare()
         except Exception as exc:
             await self.close()
-            raise AgentError(f"agent {self.node}: cannot declare Zenoh entities: {exc}") from exc
+            raise AgentRunError(f"agent {self.node}: cannot declare Zenoh entities: {exc}") from exc
         for sink in self._outputs:
             try:
                 sink.open(self)
             except Exception as exc:
                 await self.close()
-                raise AgentError(
+                raise AgentRunError(
                     f"agent {self.node}: cannot open output {type(sink).__name__}: {exc}"
                 ) from exc
             self._opened_outputs.append(sink)

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from enum import Enum, unique
 from typing import TYPE_CHECKING, Any, Protocol
 
+from agent.errors import AgentError
 from protocol.logs import FrameRecord, natural_key
 
 if TYPE_CHECKING:
@@ -109,7 +110,7 @@ class FrameOutput:
         return tuple(link for link in self.record.links if node in link)
 
 
-class OutputError(RuntimeError):
+class OutputError(AgentError, RuntimeError):
     """An output could not be opened (a port in use, a declaration refused)."""
 
 

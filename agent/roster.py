@@ -52,6 +52,7 @@ from pathlib import Path
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
+from agent.errors import AgentError
 from protocol.signing import Role, Roster, RosterEntry, SigningKey, parse_public_key
 
 log = logging.getLogger(__name__)
@@ -59,7 +60,7 @@ log = logging.getLogger(__name__)
 _ROLES = {r.value: r for r in Role}
 
 
-class SecurityFileError(ValueError):
+class SecurityFileError(AgentError, ValueError):
     """A roster or key file cannot be read or is not valid; the message names the file and the problem."""
 
 

@@ -53,6 +53,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 from urllib.parse import parse_qsl
 
+from agent.errors import AgentError
 from agent.sources import Clock, RangeSource, WallClock
 from protocol.types import MAX_RANGE_M, RangeMeasurement, is_valid_node_id
 
@@ -62,7 +63,7 @@ MAX_LINE_BYTES = 1024
 """A line longer than this is dropped (:attr:`BadLine.TOO_LONG`): the port is sending garbage."""
 
 
-class SerialSourceError(ValueError):
+class SerialSourceError(AgentError, ValueError):
     """A ``serial:`` source description is invalid (unknown format or option, bad value)."""
 
 

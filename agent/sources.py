@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from agent.errors import AgentError
 from protocol.types import RangeMeasurement
 
 log = logging.getLogger(__name__)
@@ -192,7 +193,7 @@ class ReplaySource(RangeSource):
 # ---------------------------------------------------------------------------------------------- registry
 
 
-class SourceError(ValueError):
+class SourceError(AgentError, ValueError):
     """A ``--source`` specification that cannot be opened (unknown kind, bad argument, missing file)."""
 
 

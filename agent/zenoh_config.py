@@ -28,11 +28,13 @@ from pathlib import Path
 
 import zenoh
 
+from agent.errors import AgentError
+
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 """Endpoint a peer listens on unless told otherwise: an ephemeral port on loopback."""
 
 
-class ZenohConfigError(ValueError):
+class ZenohConfigError(AgentError, ValueError):
     """The Zenoh options cannot be turned into a configuration (bad endpoint, bad file, bad value)."""
 
 

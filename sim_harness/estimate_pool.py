@@ -36,6 +36,7 @@ from agent.estimation import Estimate, EstimatorConfig
 from agent.estimation.temporal import FrameEvidence, frame_evidence
 from agent.threads import limit_blas_threads
 from agent.tracker import EstimateCall, estimate_frame, evidence_arguments
+from sim_harness.errors import HarnessError
 from sim_harness.shared_estimates import SharedEstimates
 
 log = logging.getLogger(__name__)
@@ -68,7 +69,7 @@ def _warm_up() -> int:
     return 0
 
 
-class EstimatePoolError(RuntimeError):
+class EstimatePoolError(HarnessError, RuntimeError):
     """The estimate workers could not be started."""
 
 

@@ -58,6 +58,7 @@ from firmware.faults import (
 )
 from firmware.radio import RadioConfig, SimulatedRadio
 from protocol.types import is_valid_node_id
+from sim_harness.errors import HarnessError
 from sim_harness.world import World, WorldConfig, hull_depth
 
 __all__ = [
@@ -82,7 +83,7 @@ __all__ = [
 ]
 
 
-class ScenarioError(ValueError):
+class ScenarioError(HarnessError, ValueError):
     """A scenario, fault plan or seed is invalid."""
 
 

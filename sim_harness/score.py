@@ -69,6 +69,7 @@ import numpy as np
 
 from agent.estimation import EstimationError, align_rigid, crb_position_rmse
 from protocol import logs
+from sim_harness.errors import HarnessError
 
 __all__ = [
     "CLEARLY_OBSERVABLE_SIGMA",
@@ -120,7 +121,7 @@ PAPER_REFERENCE: Mapping[str, tuple[float, float, float]] = types.MappingProxyTy
 """The paper's confusion matrix on anomalous data: (right, other, none) in % of all frames, per method."""
 
 
-class ScoreError(Exception):
+class ScoreError(HarnessError):
     """Base class of the errors raised while scoring."""
 
 

@@ -56,6 +56,7 @@ from agent.node import Agent, SharedSession, frozen_heap
 from agent.outputs import OutputSet, OutputSpec
 from agent.sources import MonotonicClock
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
+from sim_harness.errors import HarnessError
 from sim_harness.estimate_pool import EstimatePool
 from sim_harness.scenarios import build
 from sim_harness.shared_estimates import SharedEstimates
@@ -76,7 +77,7 @@ PRECOMPUTE_S = 600.0
 """Seconds of robot motion a swarm integrates before its world starts (the rest as the run reaches it)."""
 
 
-class SwarmError(RuntimeError):
+class SwarmError(HarnessError, RuntimeError):
     """The in-process swarm could not be set up (mesh not formed, bad agent list)."""
 
 

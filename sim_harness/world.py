@@ -22,6 +22,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from sim_harness.errors import HarnessError
+
 __all__ = [
     "Arena",
     "TruthRow",
@@ -36,7 +38,7 @@ __all__ = [
 ]
 
 
-class WorldError(Exception):
+class WorldError(HarnessError):
     """Base class of the errors raised by the simulated world."""
 
 

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.errors import AgentError
 from agent.outputs import FrameOutput, NodeStatus
 from agent.ros2.rmw import NO_TYPE_HASH, RosType
 from agent.ros2.typehash import type_hash
@@ -84,7 +85,7 @@ def _ros_type(distro: RosDistro, name: str) -> RosType:
     return RosType(name, type_hash(distro.typestore, name) if distro.hashes else NO_TYPE_HASH)
 
 
-class RosMessageError(ValueError):
+class RosMessageError(AgentError, ValueError):
     """A payload is not a message of the expected type."""
 
 

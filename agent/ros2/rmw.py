@@ -29,6 +29,7 @@ from enum import Enum, unique
 
 import xxhash
 
+from agent.errors import AgentError
 from agent.ros2.typehash import RIHS01_PREFIX
 
 ADMIN_SPACE = "@ros2_lv"
@@ -52,7 +53,7 @@ MAX_DOMAIN_ID = 232
 _ROS_NAME_CHUNK = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
 
-class RmwError(ValueError):
+class RmwError(AgentError, ValueError):
     """A name, key or attachment that does not follow rmw_zenoh's conventions."""
 
 

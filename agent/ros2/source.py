@@ -30,6 +30,7 @@ from typing import Any
 
 import zenoh
 
+from agent.errors import AgentError
 from agent.ros2.graph import RosNode
 from agent.ros2.messages import RANGE, RosDistro, RosMessageError, decode_range
 from agent.ros2.rmw import RosType, parse_topic_key, topic_pattern
@@ -48,7 +49,7 @@ MAX_TOPICS = 4096
 """Most topic names whose match is remembered (the memo starts again when full)."""
 
 
-class Ros2SourceError(ValueError):
+class Ros2SourceError(AgentError, ValueError):
     """The source cannot be set up (bad topic pattern)."""
 
 

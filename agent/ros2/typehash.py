@@ -24,6 +24,8 @@ import hashlib
 import json
 from typing import Any
 
+from agent.errors import AgentError
+
 RIHS01_PREFIX = "RIHS01_"
 """Prefix of a version-1 ROS interface hash string."""
 
@@ -57,7 +59,7 @@ EMPTY_STRUCTURE_FIELD = "structure_needs_at_least_one_member"
 """The ``uint8`` member ROS 2 gives a message without fields (IDL structures cannot be empty)."""
 
 
-class TypeDescriptionError(ValueError):
+class TypeDescriptionError(AgentError, ValueError):
     """A type (or a type it refers to) is not in the type store, or uses a type REP-2011 cannot name."""
 
 
