@@ -28,8 +28,7 @@ is in, and at the latest ``ballot_wait_s`` after the epoch's first frame slot (d
 slot); the tally's verdict becomes the agent's excluded set. A verdict is first used by the frame after
 the close, so waiting until that frame costs no frame of latency, and it leaves every peer a whole period
 to publish its ballot: peers that take their frame late (a slow robot computer, a loaded machine running
-many agents) still reach the same verdict. Closing earlier splits verdicts instead: measured on 32 agents
-at 5 Hz in one process with a 60 ms wait, 10 of 154 epochs ended with agents excluding different nodes.
+many agents) still reach the same verdict. Closing earlier splits verdicts instead (README, Measured).
 
 One epoch per frame gives decisions right after the evidence: a fault that starts inside round ``k`` is in
 every range of round ``k + 1``; every honest agent names it at the frame after that round, and the epoch

@@ -90,8 +90,7 @@ def frozen_heap() -> Iterator[None]:
     (:func:`gc.freeze`; released at the end).
 
     What is set up before a run (modules, the world, the agents, their sessions) is never garbage, yet each
-    full collection scans it all: in a 32-agent process a full collection took about 100 ms, a missed frame
-    at 10 Hz, and 25 ms with the set-up frozen.
+    full collection scans it all; in a process of many agents that costs frames (README, Measured).
     """
     gc.freeze()
     try:
