@@ -22,8 +22,9 @@ class SharedEstimates:
     each once lets one process simulate many robots in real time. Results are shared read-only values.
     Warm starts are handed in canonical coordinates (:func:`agent.tracker.canonical_start`), so an agent
     whose frame differed once (a report reached it late) shares again from the frame after its inputs
-    match again (README, Measured, for how many estimates that saves). Agents on separate robots compute every frame themselves: :attr:`misses` counts the estimates actually
-    computed, :attr:`hits` the ones served from memory.
+    match again (README, Measured, for how many estimates that saves). Agents on separate robots compute
+    every frame themselves: :attr:`misses` counts the estimates actually computed, :attr:`hits` the ones
+    served from memory.
 
     An :class:`sim_harness.estimate_pool.EstimatePool` computes the estimates of prepared frames
     (:meth:`AgentCore.prepare`) in worker processes and holds them here (:meth:`hold`), so that the
