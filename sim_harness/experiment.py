@@ -405,12 +405,9 @@ def sweep_scenario(base: Any, bias_m: float, node: str, duration_s: float) -> An
 def plot_detection_vs_bias(points: Sequence[SweepPoint], path: str | Path, sigma: float) -> Path:
     """Write ``detection_vs_bias.png``: right-node detection against bias/sigma per method (all fault frames
     and observable ones), and the share of misses explained by observability."""
-    import matplotlib
+    from sim_harness.report import DPI, METHOD_COLOURS, pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from sim_harness.report import DPI, METHOD_COLOURS
+    plt = pyplot()
 
     methods = list(dict.fromkeys(p.method for p in points))
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12.5, 5.6))

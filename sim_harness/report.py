@@ -396,7 +396,7 @@ def write_report(
     )
     colours = node_colours(nodes)
 
-    plt = _pyplot()
+    plt = pyplot()
     drawers: dict[str, Callable[[], Figure]] = {
         "trajectories": lambda: _plot_trajectories({m: aligned[m] for m in chosen}, colours),
         "errors_by_method": lambda: _plot_errors_by_method(aligned, inputs.scores),
@@ -421,9 +421,27 @@ def write_report(
 # -- plotting ------------------------------------------------------------------------------------------------
 
 
-def _pyplot() -> Any:
-    """matplotlib.pyplot on the non-interactive Agg backend."""
-    import matplotlib
+PLOT_EXTRA = "plot"
+"""The optional dependencies that draw figures: ``pip install 'uwb-swarm[plot]'`` (a robot needs none)."""
+
+
+class PlottingUnavailableError(ReportError):
+    """matplotlib is not installed: figures cannot be drawn."""
+
+
+def pyplot() -> Any:
+    """matplotlib.pyplot on the non-interactive Agg backend.
+
+    Raises:
+        PlottingUnavailableError: matplotlib is not installed (it comes with the ``plot`` extra).
+    """
+    try:
+        import matplotlib
+    except ImportError as exc:
+        raise PlottingUnavailableError(
+            f"drawing figures needs matplotlib: install the {PLOT_EXTRA!r} extra "
+            f"(pip install 'uwb-swarm[{PLOT_EXTRA}]')"
+        ) from exc
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -433,6 +451,7 @@ def _pyplot() -> Any:
 
 def node_colours(nodes: Sequence[str]) -> dict[str, Any]:
     """A distinct colour per node (tab10, then tab20 for larger swarms), stable for a given node list."""
+    pyplot()  # matplotlib, or a clear error naming the extra
     import matplotlib
 
     cmap = matplotlib.colormaps["tab10" if len(nodes) <= 10 else "tab20"]
@@ -446,7 +465,7 @@ FAULT_COLOUR = "#dd8452"
 
 
 def _plot_trajectories(aligned: Mapping[str, AlignedFrames], colours: Mapping[str, Any]) -> Figure:
-    plt = _pyplot()
+    plt = pyplot()
     from matplotlib.lines import Line2D
 
     n = len(aligned)
@@ -522,7 +541,7 @@ def _box(
 
 
 def _plot_errors_by_method(aligned: Mapping[str, AlignedFrames], scores: Mapping[str, Score]) -> Figure:
-    plt = _pyplot()
+    plt = pyplot()
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
@@ -583,7 +602,7 @@ def _plot_errors_by_method(aligned: Mapping[str, AlignedFrames], scores: Mapping
 
 
 def _plot_errors_by_node(aligned: Mapping[str, AlignedFrames], nodes: Sequence[str]) -> Figure:
-    plt = _pyplot()
+    plt = pyplot()
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
@@ -656,7 +675,7 @@ def _confusion_panel(ax: Axes, matrix: np.ndarray, title: str, counts: np.ndarra
 
 
 def _plot_confusion(scores: Mapping[str, Score]) -> Figure:
-    plt = _pyplot()
+    plt = pyplot()
 
     panels: list[tuple[str, np.ndarray, np.ndarray | None]] = []
     for m, s in scores.items():
@@ -693,7 +712,7 @@ def _plot_confusion(scores: Mapping[str, Score]) -> Figure:
 def _plot_scores(
     frames: Mapping[str, Sequence[Any]], intervals: Sequence[FaultInterval], colours: Mapping[str, Any]
 ) -> Figure:
-    plt = _pyplot()
+    plt = pyplot()
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 

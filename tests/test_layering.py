@@ -55,3 +55,24 @@ def test_the_harness_should_register_its_commands_and_the_sim_source() -> None:
     assert names[:4] == ["replay", "agent", "query", "keygen"]
     assert {"simulate", "score", "report", "experiment", "bench", "sim", "demo"} <= set(names)
     assert "sim" in source_kinds()
+
+
+def test_a_plotting_command_without_matplotlib_should_name_the_plot_extra(tmp_path) -> None:
+    """A robot install has no matplotlib: figures then fail with one line that says what to install."""
+    from sim_harness.scenarios import get_scenario
+    from sim_harness.simulate import simulate, write_run
+
+    run = write_run(simulate(get_scenario("nominal"), 0), tmp_path / "run").directory
+    frames = tmp_path / "frames.jsonl"
+    replay = ["replay", str(run / "ranges.csv"), "--out", str(frames), "--quiet"]
+    assert subprocess.run([sys.executable, "-m", "agent.cli", *replay], capture_output=True).returncode == 0
+    blocked = (
+        "import sys; sys.modules['matplotlib'] = None\nfrom agent.cli import main\nraise SystemExit(main())"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", blocked, "report", str(run), str(frames), "--out", str(tmp_path / "fig")],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 2, done.stderr
+    assert "uwb-swarm[plot]" in done.stderr and len(done.stderr.strip().splitlines()) == 1
