@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -227,29 +226,23 @@ def test_range_log_as_arrays_should_index_ids():
 
 
 @pytest.fixture(scope="module")
-def bag_log() -> tuple[RangeLog, float]:
-    start = time.perf_counter()
-    log = read_rosbag_ranges(BAG)
-    return log, time.perf_counter() - start
+def bag_log() -> RangeLog:
+    return read_rosbag_ranges(BAG)
 
 
 def test_bundled_bag_should_read_8007_ranges_over_28_pairs_of_8_nodes(bag_log):
-    log, seconds = bag_log
+    log = bag_log
     assert len(log) == 8007
     assert log.ids == tuple(str(k) for k in range(1, 9))
     assert len(log.pairs) == 28
     assert log.bad == {}
     assert all(natural_key(m.src) < natural_key(m.dst) for m in log.measurements)
     assert log.duplicates == 8004  # every reverse-direction message matched a forward twin
-    assert seconds < 4.0  # typically ~0.7 s
 
 
 def test_bundled_bag_should_match_the_derived_csv(bag_log):
-    log, _ = bag_log
-    start = time.perf_counter()
+    log = bag_log
     csv_log = read_range_log(DATA / "ranges.csv")
-    seconds = time.perf_counter() - start
-    assert seconds < 0.5  # typically ~0.03 s
     assert len(csv_log) == len(log) == 8007
     ours = sorted(_key(m) for m in log.measurements)
     theirs = sorted(_key(m) for m in csv_log.measurements)

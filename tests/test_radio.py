@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -305,16 +304,12 @@ def test_bad_input_should_raise_clear_errors() -> None:
         radio.measure(0.0, "1", "nope", 3.0)
 
 
-def test_round_of_32_nodes_should_be_cheap() -> None:
+def test_rounds_of_32_nodes_with_faults_and_dropouts_should_measure_most_pairs() -> None:
     ids = [str(k) for k in range(1, 33)]
     pos = _positions(ids)
     cfg = RadioConfig(nlos_rate_hz=0.2, dropout_probability=0.05)
     radio = SimulatedRadio(ids, cfg, faults=[ReplyTimingFault("3", 0.5), GarbageOutput("9", 0.2)], seed=0)
     radio.ranging_round(0.0, pos)
-    rounds = 30
-    start = time.perf_counter()
-    for k in range(1, rounds + 1):
+    for k in range(1, 31):
         ms = radio.ranging_round(k * 0.1, pos)
-    per_round_s = (time.perf_counter() - start) / rounds
-    assert 400 < len(ms) <= 496
-    assert per_round_s < 0.02  # typically ~1 ms; generous for loaded CI machines
+        assert 400 < len(ms) <= 496

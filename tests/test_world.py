@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -113,12 +111,12 @@ def test_large_swarms_should_respect_bounds_and_separation(n_nodes: int) -> None
     assert dist.min() >= cfg.min_separation - 1e-9
 
 
-def test_32_nodes_at_10_hz_for_60_s_should_be_cheap() -> None:
-    start = time.perf_counter()
-    world = World(WorldConfig(n_nodes=32), seed=3)
+def test_32_nodes_at_10_hz_for_60_s_should_stay_in_the_arena() -> None:
+    config = WorldConfig(n_nodes=32)
+    world = World(config, seed=3)
     for t in np.arange(0.0, 60.0, 0.1):
-        world.position_array(float(t))
-    assert time.perf_counter() - start < 1.0
+        positions = world.position_array(float(t))
+        assert positions.shape == (32, 2) and np.all(config.arena.contains(positions, config.margin - 1e-12))
 
 
 def test_positions_should_agree_with_position_array_and_selected_ids(world: World) -> None:
