@@ -25,7 +25,8 @@ in time order (:meth:`Agent._serve`): when the loop is late for a frame (one pro
 what arrived after the period boundary that follows the frame's deadline waits until the frame has run, so
 a late frame sees the same round of ranges as a punctual one.
 
-Agents of one process may share a session (:class:`SharedSession`). They then subscribe through it, one
+Agents of one process may share a session through a :class:`SessionBus` (the in-process swarm's
+:class:`sim_harness.shared_session.SharedSession`). They then subscribe through it, one
 Zenoh subscriber per key expression for all of them: a sample from another process crosses from Zenoh
 into Python once (one callback thread, one copy of the payload) and joins every agent's inbox with one
 wake-up of the loop for all of them. What an agent publishes goes to the other processes through Zenoh
@@ -35,7 +36,7 @@ same bytes either way; every agent decodes and validates what it receives as fro
 
 Publishers are declared with ``allowed_destination=Locality.REMOTE`` (the agent's own subscribers do not
 need its own messages: delivering them locally cost a decode each and made every ``put`` wait for this
-session's subscriber threads; through a :class:`SharedSession` the agents here get them directly; only a
+session's subscriber threads; through a :class:`SessionBus` the agents here get them directly; only a
 plain session handed to several agents needs ``Locality.ANY``, and then each agent drops its own messages)
 and ``express=True`` (a report or ballot goes out at once instead of waiting in Zenoh's batching queue:
 lower latency for the few small messages of each frame).
@@ -114,128 +115,32 @@ def _resolve(future: asyncio.Future) -> None:
         future.set_result(None)
 
 
-class _Receiver(NamedTuple):
-    """One agent's subscription through a :class:`SharedSession`."""
+class Receiver(NamedTuple):
+    """One agent's subscription through a :class:`SessionBus`."""
 
     own_key: str
     """The agent's own key on this channel: samples on it are not handed to it."""
     enqueue: Callable[[str, bytes], bool]
     """Adds a sample to the agent's inbox; True when the agent's loop must be woken for it."""
     agent: Agent
-    """The agent (whose loop is woken)."""
+    """The agent (whose loop is woken: :attr:`Agent.event_loop`, :meth:`Agent.inbox_filled`)."""
 
 
-def _fan_out(receivers: tuple[_Receiver, ...], key: str, payload: bytes) -> list[Agent]:
-    """Hand a sample to every receiver but its publisher; returns the agents whose loop must be woken."""
-    return [r.agent for r in receivers if key != r.own_key and r.enqueue(key, payload)]
+class SessionBus(Protocol):
+    """A Zenoh session shared by the agents of one process, with one subscription per key expression for
+    all of them (the in-process swarm's :class:`sim_harness.shared_session.SharedSession`). An agent given
+    one subscribes through it and hands it every payload it publishes."""
 
+    session: zenoh.Session
+    """The open session under the bus (publishers, the queryable and liveliness are declared on it)."""
 
-class SharedSession:
-    """A Zenoh session shared by the agents of one process, with one subscriber per key expression for all.
-
-    Pass it as ``Agent(session=...)``. A sample from another session on a key expression the agents
-    subscribed to is taken from Zenoh once and handed to every agent that subscribed to it; the loop is
-    woken once per sample for all the agents that were idle. The agents publish with
-    ``Locality.REMOTE`` and hand each payload to :meth:`deliver`, which puts it into the inboxes of the
-    other agents here that subscribed to its key. No agent is handed the messages of its own key. The
-    caller owns the session and closes it after the agents.
-
-    Args:
-        session: the open session.
-    """
-
-    def __init__(self, session: zenoh.Session) -> None:
-        self.session = session
-        self._lock = threading.Lock()
-        self._routes: dict[str, tuple[Any, tuple[_Receiver, ...]]] = {}
-        self._matching: dict[str, tuple[str, ...]] = {}
-        """Concrete key -> the subscribed key expressions it matches (cleared on every change)."""
-
-    def subscribe(self, key_expr: str, receiver: _Receiver) -> Callable[[], None]:
+    def subscribe(self, key_expr: str, receiver: Receiver) -> Callable[[], None]:
         """Hand ``receiver`` the samples on ``key_expr``; returns the function that ends it."""
-        with self._lock:
-            route = self._routes.get(key_expr)
-            if route is None:
-                subscriber = self.session.declare_subscriber(key_expr, self._dispatcher(key_expr))
-                route = (subscriber, ())
-            self._routes[key_expr] = (route[0], (*route[1], receiver))
-            self._matching = {}
-
-        def unsubscribe() -> None:
-            with self._lock:
-                route = self._routes.get(key_expr)
-                if route is None or receiver not in route[1]:
-                    return
-                self._matching = {}
-                rest = tuple(r for r in route[1] if r is not receiver)
-                if rest:
-                    self._routes[key_expr] = (route[0], rest)
-                    return
-                del self._routes[key_expr]
-            with contextlib.suppress(Exception):
-                route[0].undeclare()
-
-        return unsubscribe
+        ...
 
     def deliver(self, key: str, payload: bytes) -> None:
-        """Hand a payload published on ``key`` by an agent here to the other agents here subscribed to it
-        (call on the agents' event loop)."""
-        routes = self._routes
-        matching = self._matching.get(key)
-        if matching is None:
-            concrete = zenoh.KeyExpr(key)
-            matching = tuple(k for k in list(routes) if zenoh.KeyExpr(k).intersects(concrete))
-            self._matching[key] = matching
-        woken: list[Agent] = []
-        for key_expr in matching:
-            route = routes.get(key_expr)
-            if route is not None:
-                woken += _fan_out(route[1], key, payload)
-        if not woken:
-            return
-        try:
-            current = asyncio.get_running_loop()
-        except RuntimeError:
-            current = None
-        here = [a for a in woken if a._loop is current]
-        _set_ready(here)
-        if len(here) < len(woken):
-            _wake_all([a for a in woken if a._loop is not current])
-
-    def _dispatcher(self, key_expr: str) -> Callable[[zenoh.Sample], None]:
-        routes = self._routes
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind != zenoh.SampleKind.PUT:
-                return
-            route = routes.get(key_expr)
-            if route is None:
-                return
-            woken = _fan_out(route[1], str(sample.key_expr), sample.payload.to_bytes())
-            if woken:
-                _wake_all(woken)
-
-        return on_sample
-
-
-def _wake_all(agents: list[Agent]) -> None:
-    """Wake the loops of ``agents`` (from a Zenoh thread): one call per loop."""
-    by_loop: dict[asyncio.AbstractEventLoop, list[Agent]] = {}
-    for agent in agents:
-        if agent._loop is not None:
-            by_loop.setdefault(agent._loop, []).append(agent)
-    for loop, group in by_loop.items():
-        try:
-            loop.call_soon_threadsafe(_set_ready, group)
-        except RuntimeError:  # the loop closed in between
-            for agent in group:
-                agent._wake_failed()
-
-
-def _set_ready(agents: list[Agent]) -> None:
-    for agent in agents:
-        if agent._inbox_ready is not None:
-            agent._inbox_ready.set()
+        """Hand a payload published on ``key`` by an agent here to the other agents here subscribed to it."""
+        ...
 
 
 class _Undeclare:
@@ -270,7 +175,7 @@ class Agent:
         estimator: estimation function handed to the core (e.g. a shared
             :class:`sim_harness.shared_estimates.SharedEstimates` for agents in one process).
         session: an open session to use instead of opening one (``zenoh_config`` is then ignored); agents
-            of one process share one through a :class:`SharedSession` (their subscriptions shared too). It
+            of one process share one through a :class:`SessionBus` (their subscriptions shared too). It
             stays open when the agent closes; the agent undeclares only what it declared.
         decoder: payload decoder handed to the core (e.g. a :class:`protocol.codec.DecodeMemo` shared by the
             agents of one process).
@@ -301,7 +206,7 @@ class Agent:
         on_verdict: Callable[[Agent, VerdictReached], None] | None = None,
         queue_size: int = 4096,
         estimator: Estimator | None = None,
-        session: zenoh.Session | SharedSession | None = None,
+        session: zenoh.Session | SessionBus | None = None,
         decoder: Callable[..., Any] | None = None,
         estimate_pool: EstimatePrefetcher | None = None,
         sealer: Sealer | None = None,
@@ -316,8 +221,8 @@ class Agent:
         self.clock: Clock = clock if clock is not None else WallClock()
         self.config = config if config is not None else AgentConfig()
         self._zenoh_config = zenoh_config
-        self._bus = session if isinstance(session, SharedSession) else None
-        self._given_session = session.session if isinstance(session, SharedSession) else session
+        self._bus: SessionBus | None = session if callable(getattr(session, "deliver", None)) else None
+        self._given_session = self._bus.session if self._bus is not None else session
         self.core = AgentCore(
             node_id,
             self.config,
@@ -427,7 +332,7 @@ class Agent:
             (_BALLOT, keys.all_ballots(), self._ballot_key),
         ):
             if self._bus is not None:
-                receiver = _Receiver(own, self._enqueuer(kind), self)
+                receiver = Receiver(own, self._enqueuer(kind), self)
                 self._entities.append(_Undeclare(self._bus.subscribe(key_expr, receiver)))
             else:
                 self._entities.append(s.declare_subscriber(key_expr, self._sample_handler(kind)))
@@ -435,7 +340,7 @@ class Agent:
         self._entities.append(
             s.liveliness().declare_subscriber(keys.all_alive(), self._on_liveliness, history=True)
         )
-        # The agent's messages only need to leave the process: in a shared session (SharedSession) they are
+        # The agent's messages only need to leave the process: through a session bus (SessionBus) they are
         # handed to the other agents here directly; a plain session given by the caller also delivers them
         # to the subscribers of the other agents declared on it.
         options = dict(_PUBLISHER_OPTIONS)
@@ -526,6 +431,20 @@ class Agent:
             return self._enqueue(kind, key, payload)
 
         return enqueue
+
+    @property
+    def event_loop(self) -> asyncio.AbstractEventLoop | None:
+        """The loop the agent runs on (None before :meth:`start`), for a :class:`SessionBus` to wake."""
+        return self._loop
+
+    def inbox_filled(self) -> None:
+        """Tell the ingest task that the inbox holds messages (call on the agent's loop)."""
+        if self._inbox_ready is not None:
+            self._inbox_ready.set()
+
+    def wake_failed(self) -> None:
+        """The agent's loop could not be woken (it closed): what waits in the inbox is dropped."""
+        self._wake_failed()
 
     def _wake_failed(self) -> None:
         with self._inbox_lock:

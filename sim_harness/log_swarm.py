@@ -31,7 +31,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from agent.core import AgentConfig, FrameDone, VerdictReached
-from agent.node import Agent, SharedSession, frozen_heap
+from agent.node import Agent, frozen_heap
 from agent.sources import MonotonicClock, RangeSource, ReplaySource
 from agent.zenoh_config import ZenohOptions, build_config, close_session, open_session
 from protocol.codec import DecodeMemo
@@ -51,6 +51,7 @@ from protocol.logs import (
 )
 from protocol.types import RangeMeasurement
 from sim_harness.shared_estimates import SharedEstimates
+from sim_harness.shared_session import SharedSession
 from sim_harness.swarm import Decision, SwarmError, _tcp_endpoint
 
 log = logging.getLogger(__name__)
@@ -111,7 +112,7 @@ class LogSwarm:
         on_decision: called with each :class:`sim_harness.swarm.Decision` (any agent).
         share_estimates: frames with the same inputs computed once
         (:class:`sim_harness.shared_estimates.SharedEstimates`).
-        share_session: the agents share one Zenoh session (:class:`agent.node.SharedSession`).
+        share_session: the agents share one Zenoh session (:class:`sim_harness.shared_session.SharedSession`).
         mesh_timeout_s: how long to wait for the full mesh.
         recorder: an :class:`agent.recording.McapRecorder` for every agent's own ranges, frames and ballots.
 

@@ -52,7 +52,7 @@ from agent.estimation import (
     aligned_errors,
     fault_observability,
 )
-from agent.node import Agent, SharedSession, frozen_heap
+from agent.node import Agent, frozen_heap
 from agent.outputs import OutputSet, OutputSpec
 from agent.sources import MonotonicClock
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
@@ -60,6 +60,7 @@ from sim_harness.errors import HarnessError
 from sim_harness.estimate_pool import EstimatePool
 from sim_harness.scenarios import build
 from sim_harness.shared_estimates import SharedEstimates
+from sim_harness.shared_session import SharedSession
 from sim_harness.sim_source import SimulatedWorld
 
 if TYPE_CHECKING:
@@ -454,9 +455,9 @@ class Swarm(SwarmRun):
         share_session: the agents here share one Zenoh session (listening on an ephemeral loopback port,
             or connected to ``connect``) instead of one each: messages between them are routed inside the
             session rather than over loopback TCP, which costs less than half as much per message, and the
-            agents subscribe through one :class:`agent.node.SharedSession` (one subscriber per key
-            expression for all of them); every agent still declares its own queryable, liveliness token
-            and publishers.
+            agents subscribe through one :class:`sim_harness.shared_session.SharedSession` (one subscriber
+            per key expression for all of them); every agent still declares its own queryable, liveliness
+            token and publishers.
         roster: sign every agent's messages and verify every received one against this roster
             (:mod:`protocol.signing`; each agent's key from ``signing_keys``); None: an open swarm. With
             ``share_estimates`` the signatures are verified once per process

@@ -13,7 +13,7 @@ import zenoh
 
 from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig
-from agent.node import SharedSession, _Receiver, frozen_heap
+from agent.node import Receiver, frozen_heap
 from agent.query import query_states, wait_for_peers
 from agent.tracker import FrameConfig
 from agent.zenoh_config import ZenohOptions, build_config, close_session, open_session
@@ -22,6 +22,7 @@ from protocol.codec import encode
 from protocol.keys import SwarmKeys
 from protocol.messages import Ballot, Measurement, RangeReport, Suspect
 from sim_harness.scenarios import Scenario, build
+from sim_harness.shared_session import SharedSession
 from sim_harness.swarm import DETECTABLE_SIGMA, Swarm, onset_observability
 
 # These tests run agents in real time; on a loaded machine one run may miss a frame deadline.
@@ -341,12 +342,12 @@ async def test_shared_session_should_hand_each_sample_to_every_subscriber_but_it
         bus, keys = SharedSession(session), SwarmKeys("bus", key_prefix)
         got: dict[str, list[tuple[str, bytes]]] = {"1": [], "2": []}
 
-        def receiver(node: str) -> _Receiver:
+        def receiver(node: str) -> Receiver:
             def enqueue(key: str, payload: bytes) -> bool:
                 got[node].append((key, payload))
                 return False  # nothing to wake
 
-            return _Receiver(keys.ranges(node), enqueue, None)
+            return Receiver(keys.ranges(node), enqueue, None)
 
         stops = [bus.subscribe(keys.all_ranges(), receiver(node)) for node in ("1", "2")]
         assert len(bus._routes) == 1  # one Zenoh subscriber for both
