@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import msgpack
 
+from agent.cli import CliError
 from protocol.codec import MAX_MEASUREMENTS, _unpack, decode, encode
 from protocol.keys import Channel, SwarmKeys
 from protocol.messages import AgentState, Ballot, Measurement, Message, RangeReport, Suspect
@@ -249,8 +250,6 @@ def format_rows(rows: list[CodecBenchRow]) -> str:
 
 
 def _sizes(args: argparse.Namespace) -> tuple[int, ...]:
-    from agent.cli import CliError
-
     raw = getattr(args, "sizes", None)
     if not raw or raw == ESTIMATION_DEFAULT_SIZES:
         return CODEC_SIZES

@@ -30,6 +30,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from agent.query import query_states
+from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
+from firmware.faults import ReplyTimingFault
+from protocol.keys import SwarmKeys
+from sim_harness.scenarios import build, get_scenario
+
 SAMPLE_S = 0.2
 """Seconds between state samples."""
 START_TIMEOUT_S = 60.0
@@ -119,12 +125,6 @@ def _cpu_and_rss(pid: int) -> tuple[float, float]:
 def run_one(scenario_name: str, n: int, frames: int) -> ProcessBenchRow:
     """Run ``n`` agent processes on ``scenario_name`` for ``frames`` frame periods and measure them."""
     from dataclasses import replace
-
-    from agent.query import query_states
-    from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
-    from firmware.faults import ReplyTimingFault
-    from protocol.keys import SwarmKeys
-    from sim_harness.scenarios import build, get_scenario
 
     scenario = get_scenario(scenario_name)
     duration = frames / 10.0

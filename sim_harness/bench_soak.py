@@ -26,6 +26,13 @@ import time
 import uuid
 from dataclasses import dataclass, replace
 
+from agent.core import AgentConfig
+from agent.estimation import EstimatorConfig
+from agent.tracker import FrameConfig
+from protocol.signing import Roster, RosterEntry, SigningKey
+from sim_harness.scenarios import get_scenario
+from sim_harness.swarm import Swarm
+
 SAMPLE_S = 10.0
 """Seconds between samples."""
 WARMUP_S = 120.0
@@ -85,13 +92,6 @@ def sample(swarm, t0: float) -> SoakSample:
 
 async def soak(n: int, frames: int, seed: int = 0, on_sample=None) -> tuple[list[SoakSample], dict[str, int]]:
     """Run the soak; returns the samples and the summed agent counters at the end."""
-    from agent.core import AgentConfig
-    from agent.estimation import EstimatorConfig
-    from agent.tracker import FrameConfig
-    from protocol.signing import Roster, RosterEntry, SigningKey
-    from sim_harness.scenarios import get_scenario
-    from sim_harness.swarm import Swarm
-
     rate = 10.0
     scenario = replace(
         get_scenario("paper-like"), name=f"soak-{n}", n_nodes=n, duration_s=frames / rate, round_rate_hz=rate

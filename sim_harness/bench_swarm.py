@@ -50,6 +50,19 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from agent.core import AgentConfig
+from agent.estimation import EstimatorConfig
+from agent.estimation.temporal import EvidenceConfig
+from agent.foxglove import FoxgloveAddress
+from agent.outputs import OutputSpec
+from agent.ros2.sink import Ros2Options
+from agent.tracker import FrameConfig
+from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
+from protocol.signing import Roster, RosterEntry, SigningKey
+from sim_harness.scenarios import get_scenario
+from sim_harness.swarm import Swarm
+from sim_harness.swarm_processes import ProcessSwarm
+
 ESTIMATION_DEFAULT_SIZES = "4,8,16,32,64"
 """The bench parser's shared ``--sizes`` default (the estimation benchmark's); swarm sizes then default to
 :data:`SWARM_SIZES`."""
@@ -156,15 +169,6 @@ async def run_one(
     """Run the paper-like scenario with ``n`` agents for ``duration_s`` seconds, frames and ranging rounds at
     ``rate_hz``, each agent judging every frame alone or (``evidence``) accumulating evidence over frames,
     and measure it; with ``outputs`` (``ros2``, ``foxglove``, ``ros2+foxglove``) on, and read by consumers."""
-    from agent.core import AgentConfig
-    from agent.estimation import EstimatorConfig
-    from agent.estimation.temporal import EvidenceConfig
-    from agent.tracker import FrameConfig
-    from protocol.signing import Roster, RosterEntry, SigningKey
-    from sim_harness.scenarios import get_scenario
-    from sim_harness.swarm import Swarm
-    from sim_harness.swarm_processes import ProcessSwarm
-
     scenario = replace(
         get_scenario("paper-like"),
         name=f"paper-like-{n}",
@@ -272,10 +276,6 @@ async def run_one(
 def output_spec(outputs: str | None, prefix: str = "/uwb"):
     """The :class:`agent.outputs.OutputSpec` of ``--outputs`` (None for none): ROS 2 topics under a
     namespace of this run, and a Foxglove server on a free port."""
-    from agent.foxglove import FoxgloveAddress
-    from agent.outputs import OutputSpec
-    from agent.ros2.sink import Ros2Options
-
     if not outputs:
         return None
     names = set(outputs.split("+"))
@@ -303,8 +303,6 @@ class _Consumers:
         output)."""
         if not self.spec or self.spec.ros2 is None:
             return None
-        from agent.zenoh_config import ZenohOptions, bound_locators, build_config, open_session
-
         ros = self.spec.ros2
 
         def subscribe():
@@ -317,8 +315,6 @@ class _Consumers:
         return next(loc for loc in locators if loc.startswith("tcp/"))
 
     async def close(self) -> None:
-        from agent.zenoh_config import close_session
-
         session, self._session = self._session, None
         if session is not None:
             await asyncio.to_thread(close_session, session)

@@ -32,6 +32,7 @@ from pathlib import Path
 
 from agent.core import AgentConfig, FrameDone, VerdictReached
 from agent.node import Agent, frozen_heap
+from agent.recording import RecordedSource
 from agent.sources import MonotonicClock, RangeSource, ReplaySource
 from agent.zenoh_config import ZenohOptions, build_config, close_session, open_session
 from protocol.codec import DecodeMemo
@@ -214,8 +215,6 @@ class LogSwarm:
         self.sources[node] = source
         held: RangeSource = _Held(source, self._go)
         if self.recorder is not None:
-            from agent.recording import RecordedSource
-
             held = RecordedSource(held, self.recorder.ranges)
         return Agent(
             node,

@@ -41,7 +41,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, TextIO
+from typing import TextIO
 
 import numpy as np
 import zenoh
@@ -49,27 +49,26 @@ import zenoh
 from agent.core import AgentConfig, FrameDone, VerdictReached
 from agent.estimation import (
     EstimationError,
+    align_rigid,
     aligned_errors,
     fault_observability,
 )
 from agent.node import Agent, frozen_heap
 from agent.outputs import OutputSet, OutputSpec
+from agent.recording import McapRecorder
 from agent.sources import MonotonicClock
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
+from firmware.faults import GarbageOutput, ReplyTimingFault, fault_labels, fault_nodes
+from protocol.codec import DecodeMemo
+from protocol.logs import FrameRecord, FrameWriter, natural_key, write_labels, write_range_log, write_truth
+from protocol.signing import Roster, Sealer, SigningKey, Verifier, VerifyMemo
+from protocol.types import RangeMeasurement
 from sim_harness.errors import HarnessError
 from sim_harness.estimate_pool import EstimatePool
 from sim_harness.scenarios import build
 from sim_harness.shared_estimates import SharedEstimates
 from sim_harness.shared_session import SharedSession
 from sim_harness.sim_source import SimulatedWorld
-
-if TYPE_CHECKING:
-    from agent.recording import McapRecorder
-from firmware.faults import GarbageOutput, ReplyTimingFault, fault_labels, fault_nodes
-from protocol.codec import DecodeMemo
-from protocol.logs import FrameRecord, FrameWriter, natural_key, write_labels, write_range_log, write_truth
-from protocol.signing import Roster, Sealer, SigningKey, Verifier, VerifyMemo
-from protocol.types import RangeMeasurement
 
 log = logging.getLogger(__name__)
 
@@ -413,8 +412,6 @@ def frame_position_errors(record: FrameRecord, world, faults: Sequence, world_t:
     try:
         if len(honest) >= 3:
             # align on the honest nodes only, then measure every node in that frame
-            from agent.estimation import align_rigid
-
             rot, trans = align_rigid(est[honest], tru[honest])
             errors = np.linalg.norm(est @ rot.T + trans - tru, axis=1)
         else:
