@@ -327,8 +327,8 @@ def known_errors() -> dict[type[BaseException], int]:
     fix (a bad option, file, configuration or message), printed as one line.
 
     - 2: :class:`CliError` and every :class:`agent.errors.AgentError`;
-      :class:`agent.estimation.EstimationError`; :class:`protocol.errors.ProtocolError`,
-      :class:`protocol.errors.KeySchemeError`, :class:`protocol.logs.LogError`;
+      :class:`agent.estimation.EstimationError`; :class:`protocol.errors.ProtocolError` (with
+      :class:`protocol.errors.KeySchemeError` and :class:`protocol.logs.LogError`);
       :class:`firmware.twr.FirmwareError`.
 
     Packages that add commands add their errors (:attr:`CommandSet.exit_codes`; the harness's
@@ -337,18 +337,9 @@ def known_errors() -> dict[type[BaseException], int]:
     """
     from agent.estimation.errors import EstimationError  # imported once a command has run
     from firmware.twr import FirmwareError
-    from protocol.errors import KeySchemeError, ProtocolError
-    from protocol.logs import LogError
+    from protocol.errors import ProtocolError
 
-    return {
-        AgentError: 2,
-        CliError: 2,
-        EstimationError: 2,
-        ProtocolError: 2,
-        KeySchemeError: 2,
-        LogError: 2,
-        FirmwareError: 2,
-    }
+    return {AgentError: 2, CliError: 2, EstimationError: 2, ProtocolError: 2, FirmwareError: 2}
 
 
 def exit_code(exc: BaseException, sets: Sequence[CommandSet] = ()) -> int | None:

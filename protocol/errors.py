@@ -1,13 +1,17 @@
-"""Errors raised by the wire contract.
+"""Errors raised by the protocol package, all under one root, :class:`ProtocolError`.
 
-Two errors, both :class:`ValueError` subclasses so that callers treating bad input generically still
-catch them:
+Every one is a :class:`ValueError` subclass, so that callers treating bad input generically still catch
+them:
 
-- :class:`ProtocolError`: a received payload (or a message about to be sent) violates the wire contract,
-  or a message fails a freshness check. It carries a machine-readable :class:`ProtocolErrorReason` so an
-  agent can count rejected messages by reason, and the path of the offending field.
+- :class:`ProtocolError`: the root, and what the wire contract raises itself: a received payload (or a
+  message about to be sent) violates the wire contract, or a message fails a freshness check. It carries a
+  machine-readable :class:`ProtocolErrorReason` so an agent can count rejected messages by reason, and the
+  path of the offending field.
 - :class:`KeySchemeError`: a swarm name, node id or key prefix cannot be used in the key-expression
   scheme of :mod:`protocol.keys`.
+- :class:`protocol.logs.LogError`: an interchange file cannot be used.
+
+The subclasses carry a message only (their :attr:`ProtocolError.reason` is None).
 """
 
 from __future__ import annotations
@@ -84,8 +88,9 @@ class ProtocolError(ValueError):
     ``"out_of_range: RangeReport.measurements[2].range_m: -0.5 is below 0"``.
     """
 
-    reason: ProtocolErrorReason
-    """Machine-readable cause, for counting rejected messages by reason."""
+    reason: ProtocolErrorReason | None
+    """Machine-readable cause, for counting rejected messages by reason (None for the subclasses that are
+    not about a message: :class:`KeySchemeError`, :class:`protocol.logs.LogError`)."""
     path: str
     """Where the problem is: a dotted/indexed field path such as ``RangeReport.measurements[2].peer``,
     or ``payload``/``envelope`` for problems above the message body."""
@@ -99,5 +104,11 @@ class ProtocolError(ValueError):
         self.detail = detail
 
 
-class KeySchemeError(ValueError):
+class KeySchemeError(ProtocolError):
     """A swarm name, node id or key prefix cannot be used to build or parse key expressions."""
+
+    def __init__(self, message: str) -> None:
+        ValueError.__init__(self, message)
+        self.reason = None
+        self.path = ""
+        self.detail = message

@@ -37,6 +37,7 @@ from typing import IO, Any, TextIO
 
 import numpy as np
 
+from protocol.errors import ProtocolError
 from protocol.types import MAX_RANGE_M, RangeMeasurement, is_valid_node_id, natural_key
 
 __all__ = [
@@ -101,11 +102,17 @@ _LABEL_SEPARATOR = ";"
 # Errors and bad-row accounting
 
 
-class LogError(ValueError):
+class LogError(ProtocolError):
     """An interchange file could not be used: unreadable, a required column missing, or nothing valid in it.
 
     The message always names the file (and the line, for a bad record).
     """
+
+    def __init__(self, message: str) -> None:
+        ValueError.__init__(self, message)
+        self.reason = None
+        self.path = ""
+        self.detail = message
 
 
 class RecordError(LogError):

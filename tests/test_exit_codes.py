@@ -9,7 +9,7 @@ from agent.errors import AgentError
 from agent.estimation import EstimationError
 from agent.sources import SourceError
 from firmware.twr import FirmwareError
-from protocol.errors import KeySchemeError
+from protocol.errors import KeySchemeError, ProtocolError
 from protocol.logs import LogError
 from sim_harness.errors import HarnessError
 from sim_harness.report import ReportError
@@ -55,6 +55,9 @@ def test_every_error_should_subclass_its_package_root() -> None:
         assert issubclass(cls, AgentError)
     for cls in (ReportError, ExperimentError, ScoreError, SwarmError, WorldError, ScenarioError):
         assert issubclass(cls, HarnessError)
+    for cls in (KeySchemeError, LogError):
+        assert issubclass(cls, ProtocolError) and issubclass(cls, ValueError)
+    assert str(LogError("ranges.csv: empty")) == "ranges.csv: empty" and LogError("x").reason is None
     assert issubclass(SourceError, ValueError) and issubclass(ScenarioError, ValueError)
 
 
