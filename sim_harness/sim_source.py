@@ -24,7 +24,7 @@ import numpy as np
 
 from agent.sources import Clock, RangeSource, SourceContext, SourceError, WallClock, register_source
 from protocol.types import RangeMeasurement
-from sim_harness.scenarios import build, get_scenario
+from sim_harness.scenarios import ScenarioError, build, get_scenario
 
 RoundObserver = Callable[[float, Mapping[str, np.ndarray], Sequence[RangeMeasurement]], None]
 """Called after each simulated round with its start time (agent time base), the true positions at that
@@ -199,7 +199,10 @@ def sim_source(arg: str, ctx: SourceContext) -> RangeSource:
     """
     scenario = ctx.options.get("scenario") or arg or "nominal"
     if isinstance(scenario, str):
-        scenario = get_scenario(scenario)
+        try:
+            scenario = get_scenario(scenario)
+        except ScenarioError as exc:
+            raise SourceError(str(exc)) from exc
     nodes = ctx.options.get("nodes")
     if nodes is not None:
         scenario = replace(scenario, n_nodes=int(nodes))
