@@ -19,8 +19,9 @@ deliver their rounds: a round that ends at ``k * P`` has reached every agent whe
 A voting epoch is ``epoch_frames`` consecutive slots (default 1): epoch ``e`` holds slots
 ``e * epoch_frames .. (e + 1) * epoch_frames - 1``. At its first frame in an epoch the agent casts its
 ballot for that epoch — the nodes its own estimator excluded in that frame or in the
-``suspect_hold_frames - 1`` frames before (default 3 frames in all: the estimator sometimes explains a
-large node fault as two or three bad links of that node for a frame or two) — into its own tally, and
+``suspect_hold_frames - 1`` frames before (default 1: that frame only; None holds 3 frames with
+per-frame estimation, whose estimator sometimes explains a large node fault as two or three bad links of
+that node for a frame or two) — into its own tally, and
 publishes it when the nodes it names changed or ``ballot_refresh_epochs`` epochs (default 5) passed since
 it last published one; in the epochs between, the peers count its last ballot for it (standing ballots,
 :mod:`agent.voting`). The epoch is closed as soon as a ballot for it from every live, non-excluded member
@@ -34,7 +35,7 @@ One epoch per frame gives decisions right after the evidence: a fault that start
 every range of round ``k + 1``; every honest agent names it at the frame after that round, and the epoch
 closes as soon as the ballots are in — two or three frame slots after the onset when that frame's
 estimator sees the fault. Re-admission takes ``suspect_hold_frames`` frames without local exclusion plus
-``voting.readmit_after`` clean epochs (about 0.6 s with the defaults) after the ranges turn clean.
+``voting.readmit_after`` clean epochs (about 0.3 s with the defaults) after the ranges turn clean.
 Ballots that arrive after the close count as late (:class:`agent.voting.BallotDisposition`) and only
 delay a decision.
 
@@ -117,11 +118,12 @@ class AgentConfig:
     ballot_wait_s: float | None = None
     """How long after an epoch's first frame slot the epoch is closed at the latest, seconds, at most one
     epoch; None: at the next frame slot (the latest that delays no frame's use of the verdict)."""
-    suspect_hold_frames: int | None = None
+    suspect_hold_frames: int | None = 1
     """A node stays in this agent's ballots until its estimator has not excluded it for this many frames
-    (>= 1; 1 names exactly the latest frame's exclusions). Absorbs frames in which a per-frame estimator
-    explains a node's fault as a few bad links of that node instead. None: 3 for per-frame estimation, 1
-    when ``frame.evidence`` accumulates evidence over frames (it has its own hysteresis)."""
+    (>= 1; 1, the default, names exactly the latest frame's exclusions). More absorbs frames in which a
+    per-frame estimator explains a node's fault as a few bad links of that node instead. None: 3 for
+    per-frame estimation, 1 when ``frame.evidence`` accumulates evidence over frames (it has its own
+    hysteresis)."""
     voting: VotingConfig = field(default_factory=VotingConfig)
     """The agreement rule's parameters (re-admission hysteresis, ballot buffer, standing ballots)."""
     ballot_refresh_epochs: int = 5

@@ -95,11 +95,15 @@ def max_tolerated_liars(voters: int) -> int:
     return max(0, (voters - 1) // 3)
 
 
+READMIT_AFTER = 2
+"""Consecutive clean epochs before an excluded node is re-admitted, unless configured otherwise."""
+
+
 @dataclass(frozen=True, slots=True)
 class VotingConfig:
     """Parameters of the agreement rule and of the ballot buffer of :class:`Tally`."""
 
-    readmit_after: int = 3
+    readmit_after: int = READMIT_AFTER
     """Consecutive clean epochs after which an excluded node is re-admitted (>= 1)."""
     future_epochs: int = 2
     """Ballots are kept for the open epoch and this many epochs after it (>= 0); later ones are dropped.
@@ -174,7 +178,7 @@ def decide(
     live: AbstractSet[str],
     excluded_before: AbstractSet[str] = frozenset(),
     clean_runs_before: Mapping[str, int] | None = None,
-    readmit_after: int = 3,
+    readmit_after: int = READMIT_AFTER,
 ) -> Verdict:
     """Apply the rule of the module docstring to one epoch.
 

@@ -26,12 +26,11 @@ import time
 import uuid
 from dataclasses import dataclass, replace
 
-from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig
 from agent.tracker import FrameConfig
 from protocol.signing import Roster, RosterEntry, SigningKey
 from sim_harness.scenarios import get_scenario
-from sim_harness.swarm import Swarm
+from sim_harness.swarm import Swarm, swarm_agent_config
 
 SAMPLE_S = 10.0
 """Seconds between samples."""
@@ -101,7 +100,7 @@ async def soak(n: int, frames: int, seed: int = 0, on_sample=None) -> tuple[list
         node: SigningKey.from_seed(hashlib.sha256(f"soak/{seed}/{node}".encode()).digest()) for node in ids
     }
     roster = Roster.of(RosterEntry(node, (key.public_raw,)) for node, key in keys.items())
-    config = AgentConfig(
+    config = swarm_agent_config(
         frame=FrameConfig(period_s=1.0 / rate, estimator=EstimatorConfig(sigma=scenario.sigma))
     )
     samples: list[SoakSample] = []

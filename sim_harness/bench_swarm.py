@@ -50,7 +50,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig
 from agent.estimation.temporal import EvidenceConfig
 from agent.foxglove import FoxgloveAddress
@@ -60,7 +59,7 @@ from agent.tracker import FrameConfig
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
 from protocol.signing import Roster, RosterEntry, SigningKey
 from sim_harness.scenarios import get_scenario
-from sim_harness.swarm import Swarm
+from sim_harness.swarm import Swarm, swarm_agent_config
 from sim_harness.swarm_processes import ProcessSwarm
 
 ESTIMATION_DEFAULT_SIZES = "4,8,16,32,64"
@@ -181,7 +180,7 @@ async def run_one(
         estimator=EstimatorConfig(sigma=scenario.sigma),
         evidence=EvidenceConfig() if evidence else None,
     )
-    config = AgentConfig(frame=frame)
+    config = swarm_agent_config(frame=frame)
     prefix = f"bench/{uuid.uuid4().hex[:12]}/uwb"
     common = {
         "prefix": prefix,

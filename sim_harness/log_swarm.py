@@ -53,7 +53,7 @@ from protocol.logs import (
 from protocol.types import RangeMeasurement
 from sim_harness.shared_estimates import SharedEstimates
 from sim_harness.shared_session import SharedSession
-from sim_harness.swarm import Decision, SwarmError, _tcp_endpoint
+from sim_harness.swarm import Decision, SwarmError, _tcp_endpoint, swarm_agent_config
 
 log = logging.getLogger(__name__)
 
@@ -151,7 +151,7 @@ class LogSwarm:
         self.t0 = self.rows[0].t
         self.t_last = max(m.t for m in self.rows)
         self.truth = read_log_truth(self.path)
-        self.config = config if config is not None else AgentConfig()
+        self.config = config if config is not None else swarm_agent_config()
         self.swarm = swarm
         self.prefix = prefix
         self.speed = float(speed)

@@ -57,6 +57,7 @@ from agent.node import Agent, frozen_heap
 from agent.outputs import OutputSet, OutputSpec
 from agent.recording import McapRecorder
 from agent.sources import MonotonicClock
+from agent.voting import VotingConfig
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
 from firmware.faults import GarbageOutput, ReplyTimingFault, fault_labels, fault_nodes
 from protocol.codec import DecodeMemo
@@ -75,6 +76,16 @@ log = logging.getLogger(__name__)
 
 PRECOMPUTE_S = 600.0
 """Seconds of robot motion a swarm integrates before its world starts (the rest as the run reaches it)."""
+
+
+def swarm_agent_config(**fields) -> AgentConfig:
+    """An :class:`agent.core.AgentConfig` with ``fields``, and otherwise the ballot hold and re-admission
+    the in-process swarms' tests and benchmarks are tuned and measured with: a node stays 3 frames in the
+    ballots of per-frame estimators (``suspect_hold_frames=None``) and is re-admitted after 3 clean epochs.
+    The agents' own defaults (``uwb-swarm agent``, ``sim``, ``demo``) are 1 frame and 2 epochs."""
+    fields.setdefault("suspect_hold_frames", None)
+    fields.setdefault("voting", VotingConfig(readmit_after=3))
+    return AgentConfig(**fields)
 
 
 class SwarmError(HarnessError, RuntimeError):
@@ -240,7 +251,7 @@ class SwarmRun:
         """Every node of the world (agents and nodes that only range)."""
         self.agent_ids = tuple(sorted(chosen, key=natural_key))
         """The nodes that run an agent here."""
-        self.config = config if config is not None else AgentConfig()
+        self.config = config if config is not None else swarm_agent_config()
         self.faults = tuple(self.built.faults)
         self.faulty_nodes = faulty_nodes_of(self.faults)
         self.reference = reference_agent(self.agent_ids, self.faulty_nodes)

@@ -188,12 +188,12 @@ def test_a_node_named_by_more_than_two_thirds_should_be_excluded_and_readmitted_
     assert by_epoch[1].newly_excluded == frozenset({"4"})
     assert core.excluded == frozenset({"4"})
     # epoch 3: the five stop naming "4" and send nothing after (their empty ballots stand): re-admitted at
-    # the end of the third clean epoch
+    # the end of the second clean epoch (VotingConfig.readmit_after)
     for voter in ("2", "3", "5", "6", "7"):
         core.on_ballot(ballot_bytes(voter, 3), KEYS.ballot(voter), 0.3)
     actions = run_until(core, 0.6 + 0.021)  # epoch 5 closes at the next frame slot
     readmitted = [a.verdict.epoch for a in actions if isinstance(a, VerdictReached) and a.verdict.readmitted]
-    assert readmitted == [5]
+    assert readmitted == [4]
     assert core.excluded == frozenset()
     assert core.state(0.6).excluded == ()
 

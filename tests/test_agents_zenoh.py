@@ -23,14 +23,14 @@ from protocol.keys import SwarmKeys
 from protocol.messages import Ballot, Measurement, RangeReport, Suspect
 from sim_harness.scenarios import Scenario, build
 from sim_harness.shared_session import SharedSession
-from sim_harness.swarm import DETECTABLE_SIGMA, Swarm, onset_observability
+from sim_harness.swarm import DETECTABLE_SIGMA, Swarm, onset_observability, swarm_agent_config
 
 # These tests run agents in real time; on a loaded machine one run may miss a frame deadline.
 pytestmark = pytest.mark.flaky(reruns=2, reruns_delay=1)
 
 SIGMA = 0.07
 BIAS_M = 1.2
-CONFIG = AgentConfig(frame=FrameConfig(estimator=EstimatorConfig(sigma=SIGMA)))
+CONFIG = swarm_agent_config(frame=FrameConfig(estimator=EstimatorConfig(sigma=SIGMA)))
 
 
 def observability(world, t: float, node: str, bias: float = BIAS_M) -> float:
@@ -113,7 +113,7 @@ def assert_no_honest_exclusion(swarm: Swarm) -> None:
 
 def paced_config(period: float, phase: float, ballot_wait: float) -> AgentConfig:
     """Agent parameters for frames (and ranging rounds) every ``period`` seconds."""
-    return AgentConfig(
+    return swarm_agent_config(
         frame=FrameConfig(period_s=period, estimator=EstimatorConfig(sigma=SIGMA)),
         frame_phase_s=phase,
         ballot_wait_s=ballot_wait,

@@ -17,7 +17,6 @@ from pathlib import Path
 
 import pytest
 
-from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig
 from agent.tracker import FrameConfig
 from agent.zenoh_config import close_session
@@ -26,7 +25,7 @@ from protocol.keys import SwarmKeys
 from protocol.messages import Ballot, Suspect
 from protocol.signing import Roster, RosterEntry, Sealer, SigningKey
 from sim_harness.scenarios import Scenario
-from sim_harness.swarm import Swarm
+from sim_harness.swarm import Swarm, swarm_agent_config
 from tests.test_agents_zenoh import (
     SIGMA,
     assert_no_honest_exclusion,
@@ -38,7 +37,7 @@ from tests.test_agents_zenoh import (
 pytestmark = pytest.mark.flaky(reruns=2, reruns_delay=1)
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIG = AgentConfig(frame=FrameConfig(estimator=EstimatorConfig(sigma=SIGMA)))
+CONFIG = swarm_agent_config(frame=FrameConfig(estimator=EstimatorConfig(sigma=SIGMA)))
 IDS = tuple(str(i) for i in range(1, 9))
 
 

@@ -14,7 +14,6 @@ import pytest
 from test_agents_zenoh import BIAS_M, SIGMA, assert_no_honest_exclusion, fault_scenario
 
 from agent.cli import main
-from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig
 from agent.sources import MonotonicClock
 from agent.tracker import FrameConfig
@@ -22,7 +21,7 @@ from firmware.faults import ReplyTimingFault
 from protocol.logs import read_frames
 from sim_harness.scenarios import Scenario, build, get_scenario
 from sim_harness.sim_source import SimulatedWorld
-from sim_harness.swarm import SwarmError
+from sim_harness.swarm import SwarmError, swarm_agent_config
 from sim_harness.swarm_processes import ProcessSwarm, split_agents
 
 
@@ -83,7 +82,7 @@ no missed slot at 5 Hz. The phase and ballot wait leave cross-process ballots 12
 
 async def test_two_processes_should_agree_on_faults_and_step_the_same_world(key_prefix):
     scenario = fault_scenario(seed=12, onsets=3, on_s=1.5, off_s=1.2, n_nodes=8, round_rate_hz=1 / PERIOD_S)
-    config = AgentConfig(
+    config = swarm_agent_config(
         frame=FrameConfig(period_s=PERIOD_S, estimator=EstimatorConfig(sigma=SIGMA)),
         frame_phase_s=0.04,
         ballot_wait_s=0.12,
