@@ -406,6 +406,7 @@ EVIDENCE_CONFIG = AgentConfig(
 )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("config", [CONFIG, EVIDENCE_CONFIG], ids=["one frame", "evidence over frames"])
 def test_a_frame_prepared_then_ticked_should_be_the_frame_ticked_at_once(config):
     runs = {}
@@ -475,6 +476,7 @@ def test_messages_between_prepare_and_tick_should_count_for_the_next_frame():
     assert not np.array_equal(following[True][0].estimate.positions, frames[True][0].estimate.positions)
 
 
+@pytest.mark.slow
 def test_wired_cores_with_evidence_over_frames_should_agree_on_a_small_bias_and_readmit_it():
     """0.3 m on a corner node, which no single frame shows (per-frame cores never agree on it in this run):
     each agent's own sequential test sees a step on all the node's links at once within a few frames, the

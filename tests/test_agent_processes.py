@@ -61,6 +61,7 @@ def states(session: zenoh.Session, keys: SwarmKeys) -> dict:
     return {s.node: s for s in query_states(session, keys, timeout_s=1.0).states}
 
 
+@pytest.mark.slow
 def test_agent_processes_should_answer_queries_notice_a_killed_peer_and_stop_cleanly(key_prefix):
     keys = SwarmKeys("procs", key_prefix)
     session = open_session(build_config(ZenohOptions(adminspace=True)))

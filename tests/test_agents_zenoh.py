@@ -126,6 +126,7 @@ machine: no slot of 1584 missed, a third of a core), but one of its six onsets t
 run (0.38 s, where at 5 Hz every onset takes at most 3 frames, 0.6 s): the criterion counts frames."""
 
 
+@pytest.mark.slow
 async def test_honest_agents_should_agree_on_a_faulty_node_within_three_frames_and_readmit_it(key_prefix):
     period = EIGHT_PERIOD_S
     scenario = fault_scenario(seed=12, onsets=6, on_s=1.6, off_s=1.4, round_rate_hz=1.0 / period)
@@ -154,6 +155,7 @@ frames because ballots delayed on the busy loop missed their epoch. At 4 Hz, wit
 170 ms for ballots, runs missed no slot, used 0.65 of a core and agreed within 1-2 frames."""
 
 
+@pytest.mark.slow
 async def test_sixteen_agents_should_agree_within_three_frames_exclude_nobody_in_nominal_time_and_readmit(
     key_prefix,
 ):
@@ -187,6 +189,7 @@ async def test_sixteen_agents_should_agree_within_three_frames_exclude_nobody_in
     assert missed <= 0.05 * slots, f"{missed} of {slots} frame slots missed"
 
 
+@pytest.mark.slow
 async def test_agents_sharing_one_session_should_hear_each_other_and_answer_queries(key_prefix):
     scenario = Scenario(name="agents-shared-session", description="test", n_nodes=6, duration_s=2.5)
     async with Swarm(
@@ -213,6 +216,7 @@ async def test_agents_sharing_one_session_should_hear_each_other_and_answer_quer
         assert not [k for k in c if k.startswith("invalid.")], (node, c)
 
 
+@pytest.mark.slow
 async def test_nominal_run_should_exclude_nobody_and_survive_malformed_messages_and_a_liar(key_prefix):
     scenario = Scenario(name="agents-nominal", description="test", n_nodes=8, duration_s=5.0)
     async with Swarm(
@@ -250,6 +254,7 @@ async def test_nominal_run_should_exclude_nobody_and_survive_malformed_messages_
         assert c["ballots.counted"] + c["ballots.standing"] >= 8 * 40, (node, c)
 
 
+@pytest.mark.slow
 async def test_an_excluded_liar_should_not_get_an_honest_node_excluded(key_prefix):
     seed = 16
     base = Scenario(name="agents-liar", description="test", n_nodes=8, duration_s=6.0)
@@ -306,6 +311,7 @@ async def test_an_excluded_liar_should_not_get_an_honest_node_excluded(key_prefi
         assert c["ballots.excluded_voter"] >= 20, (node, c)
 
 
+@pytest.mark.slow
 async def test_swarm_should_converge_with_a_fifth_of_range_reports_lost(key_prefix):
     """With reports lost, every agent holds a different range table, so no frame is shared and each of the
     8 agents estimates every frame itself; at 5 Hz that fits one 2-core process (at 10 Hz the fault frames

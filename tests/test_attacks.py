@@ -85,6 +85,7 @@ def totals(swarm: Swarm, prefix: str) -> dict[str, int]:
     return out
 
 
+@pytest.mark.slow
 async def test_an_outsider_impersonating_seven_of_eight_voters_should_exclude_nobody(key_prefix):
     """The issue's attack: ballots naming node 1 under the keys of every other voter, unsigned, signed with
     the outsider's own key in the voters' names, and signed as itself; plus liveliness tokens of made-up
@@ -127,6 +128,7 @@ async def test_an_outsider_impersonating_seven_of_eight_voters_should_exclude_no
     assert counted["ballots.accepted"] + counted.get("ballots.standing", 0) >= 8 * 7 * 20, counted
 
 
+@pytest.mark.slow
 async def test_a_member_publishing_under_another_members_key_should_be_rejected(key_prefix):
     """Member 9 (its key is on the roster, the test holds it) publishes ballots naming node 2 under node 3's
     key: signed as itself (``signer_mismatch``), in 3's name with its own key (``unknown_key``), and with
@@ -171,6 +173,7 @@ async def test_a_member_publishing_under_another_members_key_should_be_rejected(
     assert all(("9", ()) in h for h in held.values()), held
 
 
+@pytest.mark.slow
 async def test_replayed_signed_ballots_from_an_earlier_epoch_should_not_count(key_prefix):
     """The agents' own signed ballots naming a faulty node are recorded while the fault lasts and replayed
     (each many times) once it is over and the node is re-admitted: no agent excludes it again."""
@@ -217,6 +220,7 @@ async def test_replayed_signed_ballots_from_an_earlier_epoch_should_not_count(ke
     assert_no_honest_exclusion(swarm)
 
 
+@pytest.mark.slow
 async def test_a_member_lying_with_valid_signatures_should_be_bounded_by_the_agreement_rule(key_prefix):
     """Two roster members (f = 2 of 10 voters) vote against an honest node every epoch with valid
     signatures: their ballots count, and the node is never excluded."""
@@ -289,6 +293,7 @@ FLOODER = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 async def test_a_flood_of_garbage_should_keep_every_agent_at_nine_tenths_of_its_frame_rate(key_prefix):
     """2,000 garbage messages a second (random bytes, broken unsigned and signed envelopes, oversize) on every
     agent's keys, from another process, for 4 s: each agent drops them on the receiving thread, before

@@ -11,6 +11,7 @@ from agent.cli import bundled_path, main
 from protocol.logs import read_frames, read_truth
 
 
+@pytest.mark.slow
 def test_replay_of_the_bundled_real_log_should_place_every_node_in_every_frame(tmp_path, capsys):
     out = tmp_path / "frames.jsonl"
     assert main(["replay", "--out", str(out), "--range-offset", "auto", "--quiet"]) == 0
@@ -23,6 +24,7 @@ def test_replay_of_the_bundled_real_log_should_place_every_node_in_every_frame(t
     assert "8 nodes" in printed and "bad rows: none" in printed
 
 
+@pytest.mark.slow
 def test_replay_of_the_real_log_should_beat_fifteen_centimetres_median_error(tmp_path):
     from sim_harness.score import score_frames
 
@@ -65,6 +67,7 @@ def test_replay_should_skip_and_count_bad_rows(tmp_path, capsys):
     assert len(read_frames(out)) >= 30
 
 
+@pytest.mark.slow
 def test_simulate_then_score_should_report_the_paper_classes(tmp_path, capsys):
     run = tmp_path / "run"
     assert (
@@ -94,6 +97,7 @@ def test_every_subcommand_should_explain_itself(command, capsys):
     assert len(capsys.readouterr().out) > 200
 
 
+@pytest.mark.slow
 def test_replay_with_accumulated_evidence_should_catch_a_paper_like_fault(tmp_path, capsys):
     run = tmp_path / "run"
     simulate = ["simulate", "--scenario", "paper-like", "--seed", "1", "--duration", "20"]

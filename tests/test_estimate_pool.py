@@ -44,6 +44,7 @@ def bits(e) -> tuple:
     )
 
 
+@pytest.mark.slow
 async def test_a_pool_estimate_should_be_the_one_computed_on_the_loop_and_computed_once():
     shared = SharedEstimates()
     async with EstimatePool(shared) as pool:
@@ -65,6 +66,7 @@ async def test_a_pool_estimate_should_be_the_one_computed_on_the_loop_and_comput
         )
 
 
+@pytest.mark.slow
 async def test_a_failing_estimate_should_leave_nothing_held_and_the_pool_usable():
     shared = SharedEstimates()
     async with EstimatePool(shared) as pool:
@@ -79,6 +81,7 @@ async def test_a_failing_estimate_should_leave_nothing_held_and_the_pool_usable(
         assert pool.computed == 1 and pool.prefetch(good) is None
 
 
+@pytest.mark.slow
 async def test_a_dead_worker_should_leave_the_estimates_to_the_loop(caplog):
     shared = SharedEstimates()
     async with EstimatePool(shared) as pool:
@@ -99,6 +102,7 @@ def _args(call: EstimateCall) -> tuple:
     return call.dist, call.ids, call.config, call.init, call.exclude
 
 
+@pytest.mark.slow
 async def test_a_closed_pool_should_leave_no_worker_running_and_compute_nothing():
     pool = EstimatePool(SharedEstimates(), workers=2)
     await pool.start()
@@ -111,6 +115,7 @@ async def test_a_closed_pool_should_leave_no_worker_running_and_compute_nothing(
         EstimatePool(SharedEstimates(), workers=0)
 
 
+@pytest.mark.slow
 @pytest.mark.flaky(reruns=2, reruns_delay=1)
 async def test_agents_with_an_estimate_pool_should_agree_within_three_frames_on_the_pool_estimates(
     key_prefix,
@@ -144,6 +149,7 @@ async def test_agents_with_an_estimate_pool_should_agree_within_three_frames_on_
         Swarm(scenario, seed=12, prefix=key_prefix, share_estimates=False, estimate_workers=1)
 
 
+@pytest.mark.slow
 def test_sim_should_run_with_an_estimate_worker_and_refuse_it_with_worker_processes(
     tmp_path, capsys, key_prefix
 ):
@@ -160,6 +166,7 @@ def test_sim_should_run_with_an_estimate_worker_and_refuse_it_with_worker_proces
     assert "--estimate-workers" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_prepared_frame_with_evidence_should_find_its_estimate_and_evidence_held():
     """What a frame with evidence over frames computes, computed ahead by the worker's function: the frame
     then computes nothing but its detector update, and every frame equals the one computed in place."""
@@ -196,6 +203,7 @@ def test_a_prepared_frame_with_evidence_should_find_its_estimate_and_evidence_he
     assert alarms >= 5
 
 
+@pytest.mark.slow
 def test_a_script_that_starts_workers_unguarded_should_get_a_clear_error(tmp_path):
     import subprocess
     import sys

@@ -63,6 +63,7 @@ def ids_for(n: int) -> list[str]:
     return [str(k + 1) for k in range(n)]
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(4, 24))
 def test_noise_free_layouts_should_match_truth_up_to_a_rigid_motion(seed, n):
@@ -117,6 +118,7 @@ def detection_trials(seed: int, frames: int):
         yield ids[node], result, fault_observability(truth, faulty, SIGMA), truth
 
 
+@pytest.mark.slow
 def test_biased_node_should_be_flagged_in_clearly_observable_frames():
     outcomes = [
         (result.excluded[:1] == (node,), obs)
@@ -130,6 +132,7 @@ def test_biased_node_should_be_flagged_in_clearly_observable_frames():
     assert np.mean(observable) >= 0.8
 
 
+@pytest.mark.slow
 def test_nominal_frames_should_rarely_exclude_anyone():
     rng = np.random.default_rng(12)
     false_exclusions = 0
@@ -141,6 +144,7 @@ def test_nominal_frames_should_rarely_exclude_anyone():
     assert false_exclusions / frames <= 0.005
 
 
+@pytest.mark.slow
 def test_nlos_on_one_or_two_links_should_not_exclude_the_node():
     rng = np.random.default_rng(13)
     excluded = 0
@@ -162,6 +166,7 @@ def test_nlos_on_one_or_two_links_should_not_exclude_the_node():
     assert reported / frames >= 0.5  # the bad links are reported instead
 
 
+@pytest.mark.slow
 def test_honest_error_should_stay_close_to_the_cramer_rao_bound():
     rng = np.random.default_rng(14)
     ratios = []
@@ -418,6 +423,7 @@ def _report(rng, names, src, now, clean):
     ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("columns", [False, True], ids=["one-by-one", "columns"])
 def test_range_table_should_match_the_plain_contract_through_growth_forgetting_and_pruning(columns):
     rng = np.random.default_rng(24)

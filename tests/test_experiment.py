@@ -31,6 +31,7 @@ def quick(tmp_path_factory: pytest.TempPathFactory) -> ExperimentResult:
     return run_paper_experiment(tmp_path_factory.mktemp("paper"), seed=0, progress=False, quick=True)
 
 
+@pytest.mark.slow
 def test_quick_experiment_should_write_summary_with_every_method_and_the_paper(
     quick: ExperimentResult,
 ) -> None:

@@ -196,6 +196,7 @@ def test_a_websocket_client_should_see_the_channels_and_decode_the_frames_messag
     assert sink.offload.failed == 0
 
 
+@pytest.mark.slow
 @pytest.mark.flaky(reruns=2, reruns_delay=1)
 async def test_a_simulated_swarm_should_show_the_reference_agents_view_with_the_true_positions(key_prefix):
     scenario = Scenario(name="foxglove", description="test", n_nodes=5, duration_s=2.0)

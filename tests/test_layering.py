@@ -57,6 +57,7 @@ def test_the_harness_should_register_its_commands_and_the_sim_source() -> None:
     assert "sim" in source_kinds()
 
 
+@pytest.mark.slow
 def test_a_plotting_command_without_matplotlib_should_name_the_plot_extra(tmp_path) -> None:
     """A robot install has no matplotlib: figures then fail with one line that says what to install."""
     from sim_harness.scenarios import get_scenario

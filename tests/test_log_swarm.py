@@ -43,6 +43,7 @@ def fault_log(directory, seconds: float = 8.0):
     return rows
 
 
+@pytest.mark.slow
 def test_the_swarm_over_a_log_agrees_on_its_fault_and_scores_in_log_time(tmp_path, capsys):
     log_dir, out = tmp_path / "log", tmp_path / "out"
     log_dir.mkdir()

@@ -230,6 +230,7 @@ def bag_log() -> RangeLog:
     return read_rosbag_ranges(BAG)
 
 
+@pytest.mark.slow
 def test_bundled_bag_should_read_8007_ranges_over_28_pairs_of_8_nodes(bag_log):
     log = bag_log
     assert len(log) == 8007
@@ -252,6 +253,7 @@ def test_bundled_bag_should_match_the_derived_csv(bag_log):
     assert {k[3] for k in ours} <= {round(k[3], 2) for k in ours}  # float32 ranges restored to 0.01 m steps
 
 
+@pytest.mark.slow
 def test_bundled_bag_with_both_directions_should_keep_reverse_messages():
     log = read_rosbag_ranges(BAG, keep_both_directions=True)
     assert len(log) == 16011
@@ -273,6 +275,7 @@ def test_read_rosbag_ranges_with_pattern_matching_nothing_should_raise_listing_t
         read_rosbag_ranges(BAG.parent / "absent")
 
 
+@pytest.mark.slow
 def test_bundled_bag_truth_should_match_the_derived_gt_csv():
     bag_truth = read_rosbag_truth(BAG)
     csv_truth = read_truth(DATA / "truth.csv")

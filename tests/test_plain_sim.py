@@ -122,6 +122,7 @@ def test_pairs_beyond_the_maximum_range_should_measure_nothing() -> None:
     assert _true_distances(full).max() > 6.0  # the limit did remove pairs
 
 
+@pytest.mark.slow
 def test_a_fault_should_bias_every_range_of_its_node_and_label_its_window() -> None:
     fault = ReplyTimingFault("4", 0.5, start_s=5.0, end_s=12.0)
     result = simulate(PlainConfig(duration_s=15.0, faults=(fault,), range_offset_m=0.1), 2)
@@ -187,6 +188,7 @@ def test_nlos_on_faulty_should_put_the_faulty_nodes_links_in_nlos_too() -> None:
     assert without and all("5" in (r.a, r.b) for r in without)
 
 
+@pytest.mark.slow
 def test_write_run_should_give_a_run_directory_that_replay_and_score_read(tmp_path) -> None:
     plan = FaultPlan(bias_m=(1.0, 1.0), nominal_s=(1.0, 2.0), fault_s=(2.0, 3.0))
     config = PlainConfig(n_nodes=6, duration_s=6.0, nlos=PlainNlos.EPISODES, fault_plan=plan)

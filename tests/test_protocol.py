@@ -194,6 +194,7 @@ def test_ballot_names_should_list_suspected_nodes() -> None:
 # Round trips and sizes
 
 
+@pytest.mark.slow
 @given(messages)
 @settings(max_examples=150, suppress_health_check=[HealthCheck.too_slow])
 def test_decode_should_invert_encode_for_every_valid_message(msg: Any) -> None:
@@ -817,12 +818,14 @@ def test_decode_should_raise_only_protocol_errors_for_arbitrary_bytes(data: byte
     assert_only_protocol_errors(data)
 
 
+@pytest.mark.slow
 @given(msgpack_objects)
 @settings(max_examples=300, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 def test_decode_should_raise_only_protocol_errors_for_arbitrary_msgpack(obj: Any) -> None:
     assert_only_protocol_errors(_packable(obj))
 
 
+@pytest.mark.slow
 @given(st.sampled_from(sorted(MESSAGE_TYPES)), st.integers(0, 2), msgpack_objects)
 @settings(max_examples=300, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 def test_decode_should_raise_only_protocol_errors_for_garbage_bodies_in_valid_envelopes(
@@ -848,6 +851,7 @@ def _replace(obj: Any, path: tuple, value: Any) -> Any:
     return {k: _replace(v, rest, value) if k == head else v for k, v in obj.items()}
 
 
+@pytest.mark.slow
 @given(messages, st.data())
 @settings(max_examples=200, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 def test_decode_should_raise_only_protocol_errors_for_valid_messages_with_one_field_replaced(
@@ -859,6 +863,7 @@ def test_decode_should_raise_only_protocol_errors_for_valid_messages_with_one_fi
     assert_only_protocol_errors(_packable(_replace(structure, path, replacement)))
 
 
+@pytest.mark.slow
 @given(messages, st.data())
 @settings(max_examples=100, suppress_health_check=[HealthCheck.too_slow])
 def test_decode_should_reject_every_truncation_of_a_valid_encoding(msg: Any, data: st.DataObject) -> None:
@@ -876,6 +881,7 @@ def test_decode_should_reject_all_prefixes_of_an_eight_node_report() -> None:
             decode(encoded[:cut])
 
 
+@pytest.mark.slow
 @given(messages, st.data())
 @settings(max_examples=300, suppress_health_check=[HealthCheck.too_slow])
 def test_decode_should_raise_only_protocol_errors_for_bit_flipped_encodings(
@@ -1022,6 +1028,7 @@ prefixes = st.lists(st.from_regex(r"[A-Za-z0-9_.-]{1,12}", fullmatch=True), min_
 )
 
 
+@pytest.mark.slow
 @given(node_ids, node_ids, prefixes, st.sampled_from(list(Channel)))
 @settings(max_examples=150)
 def test_swarm_keys_should_parse_back_what_they_build_and_be_valid_zenoh_keys(

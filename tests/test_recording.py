@@ -24,6 +24,7 @@ from protocol.types import RangeMeasurement
 pytestmark = pytest.mark.flaky(reruns=2, reruns_delay=1)  # real-time agents on a shared machine
 
 
+@pytest.mark.slow
 def test_sim_recording_replays_to_the_same_ranges_and_holds_the_agents_outputs(tmp_path, capsys):
     run, mcap = tmp_path / "run", tmp_path / "run.mcap"
     argv = ["sim", "--scenario", "paper-like", "--agents", "4", "--duration", "3", "--seed", "2"]
@@ -72,6 +73,7 @@ def test_sim_recording_replays_to_the_same_ranges_and_holds_the_agents_outputs(t
         assert excluded == set(frame.excluded)
 
 
+@pytest.mark.slow
 async def test_a_recording_agent_records_its_own_and_its_peers_messages(tmp_path, key_prefix):
     ids = ("a", "b", "c")  # the two agents measure all three pairs
     spots = {"a": (0.0, 0.0), "b": (4.0, 0.0), "c": (4.0, 3.0)}

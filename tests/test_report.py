@@ -81,6 +81,7 @@ def _write_run(tmp_path: Path) -> tuple[Path, dict[str, Path]]:
     return run, paths
 
 
+@pytest.mark.slow
 def test_write_report_should_write_every_figure_as_a_valid_png(tmp_path: Path) -> None:
     run, frames = _write_run(tmp_path)
     written = write_report(run, frames, tmp_path / "fig")
@@ -93,6 +94,7 @@ def test_write_report_should_write_every_figure_as_a_valid_png(tmp_path: Path) -
         assert image.std() > 0.01, f"{path} looks blank"
 
 
+@pytest.mark.slow
 def test_write_report_should_draw_only_the_chosen_trajectory_method(tmp_path: Path) -> None:
     run, frames = _write_run(tmp_path)
     both = mpimg.imread(write_report(run, frames, tmp_path / "a")[0])
@@ -197,6 +199,7 @@ def test_parse_frames_args_should_accept_pairs_and_plain_paths(tmp_path: Path) -
         parse_frames_args(["=x.jsonl"])
 
 
+@pytest.mark.slow
 def test_report_command_should_write_the_figures(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     run, frames = _write_run(tmp_path)
     parser = argparse.ArgumentParser()

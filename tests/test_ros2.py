@@ -337,6 +337,7 @@ async def test_ros2_source_should_take_this_nodes_range_topics_from_a_ros_publis
         await asyncio.to_thread(close_session, hub)
 
 
+@pytest.mark.slow
 @realtime
 async def test_agents_should_publish_poses_and_diagnostics_on_rmw_zenoh_keys_with_graph_tokens(key_prefix):
     scenario = Scenario(name="ros2-out", description="test", n_nodes=4, duration_s=1.6)
@@ -425,6 +426,7 @@ def rows_per_node(messages) -> Counter[str]:
     return rows
 
 
+@pytest.mark.slow
 @realtime
 async def test_a_recorded_bag_republished_on_rmw_zenoh_keys_should_feed_agents_through_their_ros2_sources():
     window_s, speed = 3.0, 3.0
@@ -493,6 +495,7 @@ async def test_a_recorded_bag_republished_on_rmw_zenoh_keys_should_feed_agents_t
         await asyncio.to_thread(close_session, hub)
 
 
+@pytest.mark.slow
 @realtime
 def test_uwb_swarm_agent_with_source_ros2_should_join_the_ros_graph_and_take_the_bags_ranges(key_prefix):
     messages = bag_messages(1.5)

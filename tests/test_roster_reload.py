@@ -30,6 +30,7 @@ def node_key(node: str) -> SigningKey:
     return SigningKey.from_seed(hashlib.sha256(f"reload/{node}".encode()).digest())
 
 
+@pytest.mark.slow
 def test_an_agent_should_take_a_new_roster_on_sighup_and_then_accept_its_new_member(tmp_path, key_prefix):
     roster = tmp_path / "roster.toml"
     roster.write_text(roster_toml({"1": ([node_key("1").public_text], None)}, swarm="reload"))

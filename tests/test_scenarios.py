@@ -167,6 +167,7 @@ def test_fault_plan_with_either_sign_should_draw_both_signs() -> None:
     assert signs == {-1.0, 1.0}
 
 
+@pytest.mark.slow
 def test_two_faults_plan_should_make_two_distinct_nodes_faulty_at_once() -> None:
     result = simulate(_short("two-faults", 30.0), SEED)
     sizes = Counter(len(s) for s in result.faulty)
@@ -191,6 +192,7 @@ def test_drifting_scenario_should_ramp_each_bias_up_from_zero() -> None:
 # -- paper-like run ------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_paper_like_should_be_faulty_about_half_the_time_with_one_moving_node(
     paper_like: SimulationResult,
 ) -> None:
@@ -378,6 +380,7 @@ def test_dropouts_scenario_should_lose_a_fifth_and_silence_node_8(tmp_path: Path
     assert not any("8" in s for s in result.faulty)
 
 
+@pytest.mark.slow
 def test_run_scenario_should_write_a_directory_and_report_progress(tmp_path: Path) -> None:
     calls: list[tuple[int, int]] = []
     out = run_scenario(

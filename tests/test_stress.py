@@ -72,6 +72,7 @@ def test_range_offset_should_add_exactly_that_offset_to_every_range() -> None:
     np.testing.assert_allclose(b - a, 0.25, atol=5e-3)
 
 
+@pytest.mark.slow
 def test_nlos_episodes_should_alternate_with_uniform_dwells_and_leave_other_links_noise_alone() -> None:
     config = RadioConfig(
         nlos_model=NlosModel.EPISODES,
@@ -278,6 +279,7 @@ def test_pooling_should_sum_the_runs_and_the_worst_cell_should_come_first() -> N
 # -- end to end -----------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_cells_should_run_end_to_end_and_write_scoreable_runs(tmp_path) -> None:
     nominal = replace(BASE, fault_m=None, nlos=NlosCase.BLOCKED)
     plain = replace(BASE, simulator=Simulator.PLAIN, fault_m=1.5, gap_s=(1.0, 2.0), fault_s=(2.0, 3.0))
@@ -316,6 +318,7 @@ def test_run_stress_should_replay_with_the_frame_config_it_is_given() -> None:
     assert "period_s=0.5" in result.settings.frame_config
 
 
+@pytest.mark.slow
 def test_the_command_should_write_its_files_on_a_tiny_matrix(tmp_path, capsys) -> None:
     out = tmp_path / "stress"
     pattern = r"^(firmware|plain)/N6/nominal/nlos-gamma/off0$"

@@ -50,6 +50,7 @@ def measured_rounds(scenario, seed: int, t0: float, rounds: int) -> list[tuple]:
     return out
 
 
+@pytest.mark.slow
 def test_simulated_radio_should_measure_bit_identical_rounds_in_two_processes():
     # paper-like: NLOS, dropouts and a random fault plan, so every random stream of the radio is exercised
     scenario = replace(get_scenario("paper-like"), duration_s=10.0)
@@ -80,6 +81,7 @@ at 10 Hz on the loaded machine, 77 of 800 frame slots were missed and one onset 
 no missed slot at 5 Hz. The phase and ballot wait leave cross-process ballots 120 ms to arrive."""
 
 
+@pytest.mark.slow
 async def test_two_processes_should_agree_on_faults_and_step_the_same_world(key_prefix):
     scenario = fault_scenario(seed=12, onsets=3, on_s=1.5, off_s=1.2, n_nodes=8, round_rate_hz=1 / PERIOD_S)
     config = swarm_agent_config(
@@ -117,6 +119,7 @@ async def test_two_processes_should_agree_on_faults_and_step_the_same_world(key_
     assert {d.agent for d in swarm.decisions} >= set(swarm.honest_agents())  # from both workers
 
 
+@pytest.mark.slow
 async def test_a_dead_worker_should_be_named_and_the_others_stopped(key_prefix):
     scenario = Scenario(name="procs-kill", description="test", n_nodes=4, duration_s=30.0)
     swarm = ProcessSwarm(scenario, seed=1, processes=2, prefix=key_prefix, record=False, tick_s=None)
@@ -131,6 +134,7 @@ async def test_a_dead_worker_should_be_named_and_the_others_stopped(key_prefix):
     assert swarm.exit_codes == [0, -signal.SIGKILL]
 
 
+@pytest.mark.slow
 async def test_an_interrupted_worker_should_report_what_it_ran_and_close_its_sessions(key_prefix):
     scenario = Scenario(name="procs-sigint", description="test", n_nodes=4, duration_s=4.0)
     async with ProcessSwarm(scenario, seed=1, processes=2, prefix=key_prefix, tick_s=None) as swarm:
@@ -161,6 +165,7 @@ def test_a_fault_injected_in_a_worker_should_match_the_parents_onsets():
     assert swarm.honest_agents(101.5) == ("1", "3", "4", "5", "6")
 
 
+@pytest.mark.slow
 def test_sim_should_run_its_agents_in_worker_processes_and_write_a_scoreable_run(
     tmp_path, capsys, key_prefix
 ):

@@ -80,6 +80,7 @@ def test_tracked_bias_should_grow_to_the_full_step_while_the_alarm_settles():
     assert detector.bias("4") == pytest.approx(0.5, abs=0.05)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("size", [0.6, 1.0, 2.0, 3.0, -0.6, -1.0, -3.0])
 def test_the_end_of_a_fault_should_end_it_and_open_no_new_one(size):
     # faults of 4 s with gaps of 3 s, sizes well above the step threshold up to 3 m, of either sign
@@ -214,6 +215,7 @@ def test_robust_placement_should_not_be_pulled_by_two_large_nlos_errors():
 # ------------------------------------------------------------------------------------- simulated runs
 
 
+@pytest.mark.slow
 def test_accumulated_evidence_should_catch_a_peripheral_fault_that_per_frame_detection_misses():
     # Node 4 ranges 0.3 m long from 1.5 s; in this layout a fault-free fit hides it (about 1 sigma).
     result = simulate(sweep_scenario(0.3, "4", 4.0), 100)
@@ -233,6 +235,7 @@ def test_accumulated_evidence_should_catch_a_peripheral_fault_that_per_frame_det
     assert false_alarms == 0.0
 
 
+@pytest.mark.slow
 def test_accumulated_evidence_should_not_exclude_the_nlos_node_of_a_nominal_run():
     scenario = replace(get_scenario("nominal-nlos"), duration_s=15.0)
     result = simulate(scenario, 1)
@@ -241,6 +244,7 @@ def test_accumulated_evidence_should_not_exclude_the_nlos_node_of_a_nominal_run(
     assert any(NLOS_NODE in link for f in frames for link in f.links)
 
 
+@pytest.mark.slow
 def test_a_fault_present_from_the_first_frame_should_be_found_by_its_level():
     # A node inside the swarm reads 0.8 m long from the start: no step to see, but its level (the noise
     # estimated, as replay does by default).
@@ -272,6 +276,7 @@ def test_repair_should_keep_the_faulty_node_placed_with_its_bias_reported():
     assert np.isfinite(last.positions[result.ids.index("7")]).all()
 
 
+@pytest.mark.slow
 def test_end_of_a_negative_fault_on_the_nlos_node_should_not_start_a_new_alarm():
     # Node 5 (NLOS links) reads 0.5-1.5 m short from 29.4 s to 36.7 s in this run; the step back at the
     # end of the fault must end it, not be taken for a new positive fault.
@@ -295,6 +300,7 @@ def test_end_of_a_negative_fault_on_the_nlos_node_should_not_start_a_new_alarm()
     assert np.mean([set(f.excluded) == set(faulty_at(f.t)) for f in fault]) >= 0.9
 
 
+@pytest.mark.slow
 def test_faults_of_every_size_should_end_in_a_simulated_run():
     # 2 m and 3 m reply-timing faults on a moving node, 4 s on and 3 s off: every fault frame right, no
     # exclusion once a fault has ended (the frames that straddle a change left out).

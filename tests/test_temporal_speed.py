@@ -76,6 +76,7 @@ def _copy(evidence: FrameEvidence) -> FrameEvidence:
     return replace(evidence)
 
 
+@pytest.mark.slow
 def test_detectors_sharing_frames_should_decide_as_detectors_with_frames_of_their_own(recorded):
     cfg = EvidenceConfig()
     first, second, alone = EvidenceDetector(cfg), EvidenceDetector(cfg), EvidenceDetector(cfg)

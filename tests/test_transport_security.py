@@ -198,6 +198,7 @@ def client_file(pki: Path, endpoint: str, common_name: str | None, path: Path) -
     )
 
 
+@pytest.mark.slow
 async def test_mtls_and_router_acl_should_let_each_robot_publish_only_under_its_own_keys(
     tmp_path, key_prefix
 ):

@@ -367,6 +367,7 @@ def byzantine_runs(draw: st.DrawFn):
     return honest, epochs, readmit_after
 
 
+@pytest.mark.slow
 @given(byzantine_runs())
 @settings(max_examples=300, deadline=None)
 def test_at_most_f_liars_among_3f_plus_1_should_never_exclude_an_honest_node(run) -> None:
@@ -377,6 +378,7 @@ def test_at_most_f_liars_among_3f_plus_1_should_never_exclude_an_honest_node(run
         assert not (verdict.excluded & set(honest)), verdict
 
 
+@pytest.mark.slow
 @given(byzantine_runs())
 @settings(max_examples=200, deadline=None)
 def test_unanimous_honest_voters_should_exclude_a_liar_whatever_the_other_liars_do(run) -> None:
