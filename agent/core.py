@@ -277,10 +277,6 @@ class Estimator(Protocol):
     ) -> Estimate: ...
 
 
-EstimateFn = Estimator
-"""The former name of :class:`Estimator`."""
-
-
 @dataclass(frozen=True, slots=True)
 class _FrameInputs:
     """What a frame estimates from: its nodes and snapshot, the swarm's exclusions, the warm start."""
@@ -390,7 +386,7 @@ class AgentCore:
         *,
         keys: SwarmKeys,
         timer: Callable[[], float] = time.perf_counter,
-        estimator: EstimateFn | None = None,
+        estimator: Estimator | None = None,
         decoder: Callable[..., Message] | None = None,
         sealer: Sealer | None = None,
         verifier: Verifier | None = None,
@@ -401,7 +397,7 @@ class AgentCore:
         self.config = config if config is not None else AgentConfig()
         self.keys = keys
         self._timer = timer
-        self._estimator: EstimateFn = estimator if estimator is not None else estimate_frame
+        self._estimator: Estimator = estimator if estimator is not None else estimate_frame
         self._decode = decoder if decoder is not None else decode
         cfg = self.config
         evidence = getattr(cfg.frame, "evidence", None)
