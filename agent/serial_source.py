@@ -54,7 +54,7 @@ from typing import Protocol
 from urllib.parse import parse_qsl
 
 from agent.errors import AgentError
-from agent.sources import Clock, RangeSource, WallClock
+from agent.sources import Clock, RangeSource, SourceContext, SourceError, WallClock, register_source
 from protocol.types import MAX_RANGE_M, RangeMeasurement, is_valid_node_id
 
 log = logging.getLogger(__name__)
@@ -512,3 +512,13 @@ def _open_port(port: str, baud: int):
     import serial
 
     return serial.serial_for_url(port, baudrate=baud, timeout=0.1)
+
+
+def _serial_source(arg: str, ctx: SourceContext) -> RangeSource:
+    try:
+        return SerialSource(SerialSpec.parse(f"serial:{arg}"), ctx.node, ctx.clock)
+    except SerialSourceError as exc:
+        raise SourceError(str(exc)) from exc
+
+
+register_source("serial", _serial_source, "serial:PORT[?baud=115200&format=NAME]")

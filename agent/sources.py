@@ -10,12 +10,13 @@ A :class:`RangeSource` yields batches of :class:`protocol.types.RangeMeasurement
 - :class:`agent.ros2.source.Ros2RangeSource` — ``sensor_msgs/msg/Range`` topics of a ROS 2 graph over
   rmw_zenoh.
 - ``sim`` — one robot's view of a simulated world and radio: :class:`sim_harness.sim_source.SimulatedSource`,
-  part of the test harness, which registers it here.
+  part of the test harness.
 
 ``--source KIND[:ARG]`` names one through a small registry (:func:`open_source`, :func:`register_source`).
-Packages above the agent add kinds through the ``uwb_swarm.sources`` entry-point group: each entry point
-names a module that calls :func:`register_source` when imported; the registry imports them the first time
-it is asked for a kind it does not know. The agent itself never imports them.
+``replay`` is registered here; the other kinds through the ``uwb_swarm.sources`` entry-point group: each
+entry point names a module that calls :func:`register_source` when imported (``serial``, ``ros2`` and the
+harness's ``sim``), and the registry imports them the first time it is asked for a kind it does not know.
+So this module imports none of them: the sources depend on the registry, never the other way.
 """
 
 from __future__ import annotations
@@ -230,7 +231,7 @@ def _load_plugins() -> None:
     _plugins_loaded = True
     from importlib.metadata import entry_points
 
-    for entry in entry_points(group=_PLUGINS_GROUP):
+    for entry in sorted(entry_points(group=_PLUGINS_GROUP), key=lambda e: e.name):
         try:
             entry.load()
         except ImportError as exc:  # a kind whose package is not installed is not offered
@@ -290,31 +291,4 @@ def _replay_source(arg: str, ctx: SourceContext) -> RangeSource:
     return ReplaySource(arg, ctx.node, ctx.clock)
 
 
-def _ros2_source(arg: str, ctx: SourceContext) -> RangeSource:
-    from agent.ros2.source import Ros2RangeSource
-    from protocol.logs import DEFAULT_RANGE_TOPIC
-
-    if ctx.session is None:
-        raise SourceError("the ros2 source needs the agent's Zenoh session")
-    return Ros2RangeSource(
-        ctx.session,
-        ctx.node,
-        ctx.clock,
-        domain=int(ctx.options.get("ros_domain", 0)),
-        topic_pattern=arg or DEFAULT_RANGE_TOPIC,
-        ros_node=ctx.options.get("ros_node"),
-    )
-
-
-def _serial_source(arg: str, ctx: SourceContext) -> RangeSource:
-    from agent.serial_source import SerialSource, SerialSourceError, SerialSpec
-
-    try:
-        return SerialSource(SerialSpec.parse(f"serial:{arg}"), ctx.node, ctx.clock)
-    except SerialSourceError as exc:
-        raise SourceError(str(exc)) from exc
-
-
 register_source("replay", _replay_source, "replay:FILE")
-register_source("serial", _serial_source, "serial:PORT[?baud=115200&format=NAME]")
-register_source("ros2", _ros2_source, "ros2[:REGEX]", needs_session=True)

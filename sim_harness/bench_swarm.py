@@ -53,13 +53,13 @@ import numpy as np
 from agent.estimation import EstimatorConfig
 from agent.estimation.temporal import EvidenceConfig
 from agent.foxglove import FoxgloveAddress
-from agent.outputs import OutputSpec
 from agent.ros2.sink import Ros2Options
 from agent.tracker import FrameConfig
 from agent.zenoh_config import ZenohOptions, bound_locators, build_config, close_session, open_session
 from protocol.signing import Roster, RosterEntry, SigningKey
 from sim_harness.scenarios import get_scenario
 from sim_harness.swarm import Swarm, swarm_agent_config
+from sim_harness.swarm_outputs import OutputSpec
 from sim_harness.swarm_processes import ProcessSwarm
 
 ESTIMATION_DEFAULT_SIZES = "4,8,16,32,64"
@@ -273,8 +273,8 @@ async def run_one(
 
 
 def output_spec(outputs: str | None, prefix: str = "/uwb"):
-    """The :class:`agent.outputs.OutputSpec` of ``--outputs`` (None for none): ROS 2 topics under a
-    namespace of this run, and a Foxglove server on a free port."""
+    """The :class:`sim_harness.swarm_outputs.OutputSpec` of ``--outputs`` (None for none): ROS 2 topics under
+    a namespace of this run, and a Foxglove server on a free port."""
     if not outputs:
         return None
     names = set(outputs.split("+"))

@@ -1,6 +1,5 @@
-"""The test harness's subcommands of ``uwb-swarm``: ``simulate``, ``score``, ``bench``, ``sim`` and
-``demo`` (``report`` and ``experiment`` are declared in :mod:`sim_harness.report` and
-:mod:`sim_harness.experiment`).
+"""The test harness's subcommands of ``uwb-swarm``: ``simulate``, ``score``, ``experiment``, ``bench``,
+``sim`` and ``demo`` (``report`` is declared in :mod:`sim_harness.report`).
 
 :mod:`sim_harness.commands` lists them for the ``uwb_swarm.commands`` entry point; :mod:`agent.cli` builds
 a command's parser from here only when that command runs. The runners are thin: they build scenarios and
@@ -30,6 +29,7 @@ from agent.agent_cli import (
 )
 from agent.argtypes import non_negative_int, positive_float, positive_int
 from agent.cli import BUNDLED_LOG, bundled_path
+from sim_harness import experiment
 
 
 def _scenario(name: str, duration: float | None = None):
@@ -185,6 +185,96 @@ def add_bench(sub) -> None:
     p.set_defaults(run=run_bench)
 
 
+# ------------------------------------------------------------------------------------------- experiment
+
+
+DEFAULT_OUT = "experiment-paper"
+
+
+def run_experiment(args: argparse.Namespace) -> int:
+    """Runner of ``uwb-swarm experiment``."""
+    if args.what == "stress":
+        from sim_harness import stress  # the stress matrix and the evidence study load only when run
+
+        return stress.run_cli(args)
+    if args.what == "evidence":
+        from sim_harness import evidence_study
+
+        out = args.out if args.out != DEFAULT_OUT else "experiment-evidence"
+        argv = [str(out), "--seeds", str(args.seed)] if args.seed else [str(out)]
+        if args.duration is not None:
+            argv += ["--duration", str(args.duration)]
+        if args.quick:
+            argv += ["--duration", "15", "--sweep-repetitions", "1", "--scenarios", "paper-like"]
+        return evidence_study.main(argv)
+    result = experiment.run_paper_experiment(
+        args.out,
+        seed=args.seed,
+        duration_s=args.duration,
+        progress=not args.quiet,
+        quick=args.quick,
+        sigma_auto=args.sigma_auto,
+    )
+    print(result.table)
+    print()
+    print(
+        f"wrote {len(result.figures)} figures, {result.summary_json.name} and {result.summary_md.name} to "
+        f"{result.out_dir} in {result.elapsed_s:.1f} s"
+    )
+    return 0
+
+
+def add_experiment(sub) -> None:
+    """Add the ``experiment`` subcommand to an argparse subparsers object."""
+    p = sub.add_parser(
+        "experiment",
+        description="paper: simulate the paper-like scenario, replay it with mlat, mlat+refine and gd, score "
+        "each, write the report figures, a sweep of detection against fault bias (detection_vs_bias.png), "
+        "summary.json and summary.md, and print our confusion matrix and errors beside the paper's.",
+    )
+    p.add_argument(
+        "what",
+        choices=["paper", "evidence", "stress"],
+        help="paper: the paper's comparison; evidence: one-frame detection against evidence accumulated "
+        "over frames on several scenarios, with detection against bias/sigma (detection_vs_bias.png); "
+        "stress: the detection stress matrix (both simulators, fault sizes, onsets, NLOS models, offsets, "
+        "swarm sizes; worst cell first; stress.csv, stress.json, stress.md, stress.png)",
+    )
+    p.add_argument(
+        "--out",
+        default=DEFAULT_OUT,
+        help="output directory (default experiment-paper, experiment-evidence or experiment-stress)",
+    )
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
+    p.add_argument(
+        "--duration",
+        type=positive_float,
+        default=None,
+        help="length of the main run, s (default 60); stress: of each run (default 40, 20 with --quick)",
+    )
+    p.add_argument("--quick", action="store_true", help="a short run and a small sweep (smoke test)")
+    p.add_argument(
+        "--sigma-auto",
+        action="store_true",
+        help="estimate the range noise per frame instead of giving the scenario's 0.07 m",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    stress = p.add_argument_group("stress")
+    stress.add_argument(
+        "--processes", type=positive_int, default=2, help="worker processes for the cells (default 2)"
+    )
+    stress.add_argument(
+        "--cells", default=None, metavar="REGEX", help="run only the cells whose name matches REGEX"
+    )
+    stress.add_argument(
+        "--seeds", type=positive_int, default=None, help="runs per cell (default 3, 2 with --quick)"
+    )
+    stress.add_argument(
+        "--keep-runs", action="store_true", help="also write every run directory and its frames under runs/"
+    )
+    p.set_defaults(run=run_experiment)
+
+
 # -------------------------------------------------------------------------------------------- sim, demo
 
 
@@ -228,7 +318,7 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
             print(format_decision(swarm, decision), flush=True)
             table.forget()
 
-    from agent.outputs import OutputSpec
+    from sim_harness.swarm_outputs import OutputSpec
 
     outputs = OutputSpec(foxglove=args.foxglove)
     common = {

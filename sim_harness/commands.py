@@ -24,7 +24,7 @@ COMMANDS = CommandSet(
         Command(
             "experiment",
             "reproduce the paper's evaluation in simulation",
-            "sim_harness.experiment:add_experiment",
+            "sim_harness.cli:add_experiment",
         ),
         Command("bench", "benchmarks that print a table", "sim_harness.cli:add_bench"),
         Command(

@@ -54,7 +54,6 @@ from agent.estimation import (
     fault_observability,
 )
 from agent.node import Agent, frozen_heap
-from agent.outputs import OutputSet, OutputSpec
 from agent.recording import McapRecorder
 from agent.sources import MonotonicClock
 from agent.voting import VotingConfig
@@ -70,6 +69,7 @@ from sim_harness.scenarios import build
 from sim_harness.shared_estimates import SharedEstimates
 from sim_harness.shared_session import SharedSession
 from sim_harness.sim_source import SimulatedWorld
+from sim_harness.swarm_outputs import OutputSet, OutputSpec
 
 log = logging.getLogger(__name__)
 
@@ -477,8 +477,9 @@ class Swarm(SwarmRun):
             them on the loop. Each agent's evidence detector updates on the loop.
         recorder: an :class:`agent.recording.McapRecorder` that gets every measurement of the radio and
             every agent's frames and ballots (the caller closes it).
-        outputs: what the agents here also publish (:class:`agent.outputs.OutputSpec`: every agent's ROS 2
-            topics, a Foxglove view of the reference agent with the true positions when it runs here).
+        outputs: what the agents here also publish (:class:`sim_harness.swarm_outputs.OutputSpec`: every
+            agent's ROS 2 topics, a Foxglove view of the reference agent with the true positions when it runs
+            here).
     """
 
     def __init__(

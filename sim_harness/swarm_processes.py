@@ -45,10 +45,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from agent.core import AgentConfig
-from agent.outputs import OutputSpec
 from agent.sources import MonotonicClock
 from agent.threads import limit_blas_threads
 from sim_harness.swarm import AgentSnapshot, Decision, Recording, Swarm, SwarmError, SwarmRun
+from sim_harness.swarm_outputs import OutputSpec
 
 log = logging.getLogger(__name__)
 

@@ -9,12 +9,12 @@ from pathlib import Path
 import matplotlib.image as mpimg
 import pytest
 
+from sim_harness.cli import add_experiment
 from sim_harness.experiment import (
     METHODS,
     ExperimentError,
     ExperimentResult,
     SweepPoint,
-    add_experiment,
     format_summary,
     paper_rows,
     run_paper_experiment,

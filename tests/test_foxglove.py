@@ -28,11 +28,12 @@ from agent.foxglove import (
     dashes,
     scene_view,
 )
-from agent.outputs import FrameOutput, NodeStatus, OutputSpec
+from agent.outputs import FrameOutput, NodeStatus
 from agent.tracker import FrameConfig
 from protocol.logs import FrameRecord
 from sim_harness.scenarios import Scenario
 from sim_harness.swarm import Swarm
+from sim_harness.swarm_outputs import OutputSpec
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 

@@ -34,7 +34,7 @@ from zenoh.ext import Int64, z_serialize
 from agent.core import AgentConfig
 from agent.estimation import EstimatorConfig
 from agent.node import Agent
-from agent.outputs import FrameOutput, NodeStatus, OutputSpec
+from agent.outputs import FrameOutput, NodeStatus
 from agent.query import query_states
 from agent.ros2.graph import RosNode
 from agent.ros2.messages import (
@@ -70,6 +70,7 @@ from protocol.keys import SwarmKeys
 from protocol.logs import FrameRecord, read_rosbag_ranges
 from sim_harness.scenarios import Scenario
 from sim_harness.swarm import Swarm
+from sim_harness.swarm_outputs import OutputSpec
 
 PUBLISHED = {
     "std_msgs/msg/String": "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18",

@@ -34,7 +34,7 @@ from agent.errors import AgentError
 from agent.ros2.graph import RosNode
 from agent.ros2.messages import RANGE, RosDistro, RosMessageError, decode_range
 from agent.ros2.rmw import RosType, parse_topic_key, topic_pattern
-from agent.sources import Clock, RangeSource, WallClock
+from agent.sources import Clock, RangeSource, SourceContext, SourceError, WallClock, register_source
 from protocol.logs import DEFAULT_RANGE_TOPIC
 from protocol.types import RangeMeasurement, is_valid_node_id
 
@@ -218,3 +218,19 @@ def _range_type(hash_chunk: str) -> RosType:
         return RosType(RANGE, hash_chunk)
     except ValueError:  # a hash chunk of no known form: name the type as this release does
         return RosDistro.JAZZY.ros_type(RANGE)
+
+
+def _ros2_source(arg: str, ctx: SourceContext) -> RangeSource:
+    if ctx.session is None:
+        raise SourceError("the ros2 source needs the agent's Zenoh session")
+    return Ros2RangeSource(
+        ctx.session,
+        ctx.node,
+        ctx.clock,
+        domain=int(ctx.options.get("ros_domain", 0)),
+        topic_pattern=arg or DEFAULT_RANGE_TOPIC,
+        ros_node=ctx.options.get("ros_node"),
+    )
+
+
+register_source("ros2", _ros2_source, "ros2[:REGEX]", needs_session=True)
