@@ -50,6 +50,7 @@ def test_quick_experiment_should_write_summary_with_every_method_and_the_paper(
     assert data["sweep"]["points"], "the quick sweep has points"
 
 
+@pytest.mark.slow
 def test_quick_experiment_should_write_every_figure(quick: ExperimentResult) -> None:
     names = {p.name for p in quick.figures}
     assert names == {f"{n}.png" for n in FIGURE_NAMES} | {"detection_vs_bias.png"}
@@ -59,6 +60,7 @@ def test_quick_experiment_should_write_every_figure(quick: ExperimentResult) -> 
         assert mpimg.imread(path).shape[1] >= 400
 
 
+@pytest.mark.slow
 def test_quick_experiment_should_give_sane_numbers(quick: ExperimentResult) -> None:
     refine = quick.scores["mlat+refine"]
     assert refine.fault_frames > 0 and refine.nominal_frames > 0
@@ -78,6 +80,7 @@ def test_quick_experiment_should_give_sane_numbers(quick: ExperimentResult) -> N
     assert quick.replay_ms_per_frame.keys() == {m.value for m in METHODS}
 
 
+@pytest.mark.slow
 def test_sweep_point_should_pool_the_repetitions(quick: ExperimentResult) -> None:
     score = quick.scores["mlat+refine"]
     pooled = sweep_point("mlat+refine", 0.7, 0.07, [score, score])

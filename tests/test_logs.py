@@ -241,6 +241,7 @@ def test_bundled_bag_should_read_8007_ranges_over_28_pairs_of_8_nodes(bag_log):
     assert log.duplicates == 8004  # every reverse-direction message matched a forward twin
 
 
+@pytest.mark.slow
 def test_bundled_bag_should_match_the_derived_csv(bag_log):
     log = bag_log
     csv_log = read_range_log(DATA / "ranges.csv")

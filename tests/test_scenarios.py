@@ -176,6 +176,7 @@ def test_two_faults_plan_should_make_two_distinct_nodes_faulty_at_once() -> None
     assert set(windows.values()) == {2}
 
 
+@pytest.mark.slow
 def test_drifting_scenario_should_ramp_each_bias_up_from_zero() -> None:
     result = simulate(_short("drifting", 30.0), SEED)
     faults = [f for f in result.faults if isinstance(f, ReplyTimingFault)]
@@ -205,6 +206,7 @@ def test_paper_like_should_be_faulty_about_half_the_time_with_one_moving_node(
     assert biases.min() >= 0.3 and biases.max() <= 1.5
 
 
+@pytest.mark.slow
 def test_paper_like_ranges_should_carry_exactly_the_recorded_biases(paper_like: SimulationResult) -> None:
     errors, expected, ms = _range_errors(paper_like)
     residual = errors - expected
@@ -220,6 +222,7 @@ def test_paper_like_ranges_should_carry_exactly_the_recorded_biases(paper_like: 
     assert abs(errors[clean].mean()) < 0.01
 
 
+@pytest.mark.slow
 def test_paper_like_nlos_should_stay_on_node_5_with_a_few_links_at_a_time(
     paper_like: SimulationResult,
 ) -> None:
@@ -232,6 +235,7 @@ def test_paper_like_nlos_should_stay_on_node_5_with_a_few_links_at_a_time(
     assert 0.2 <= np.median(biases) <= 0.5
 
 
+@pytest.mark.slow
 def test_labels_should_match_the_injected_faults(paper_like: SimulationResult, tmp_path: Path) -> None:
     faults = [f for f in paper_like.faults if isinstance(f, ReplyTimingFault)]
     for t, labelled in zip(paper_like.round_times.tolist(), paper_like.faulty, strict=True):
@@ -245,6 +249,7 @@ def test_labels_should_match_the_injected_faults(paper_like: SimulationResult, t
         assert labels.faulty_at(t) == labelled
 
 
+@pytest.mark.slow
 def test_observability_should_be_recorded_for_fault_rounds_only(
     paper_like: SimulationResult, tmp_path: Path
 ) -> None:
@@ -318,6 +323,7 @@ def test_run_should_reproduce_files_from_the_seed(tmp_path: Path) -> None:
         assert (tmp_path / "a" / name).read_bytes() != (tmp_path / "c" / name).read_bytes(), name
 
 
+@pytest.mark.slow
 def test_dirty_scenario_should_count_bad_rows_by_reason_and_keep_every_good_row(tmp_path: Path) -> None:
     result = simulate(_short("dirty", 20.0), SEED)
     files = write_run(result, tmp_path)
@@ -368,6 +374,7 @@ def test_single_link_scenario_should_record_the_bad_link_but_label_no_node(tmp_p
     assert errors[on_link].mean() > 0.25
 
 
+@pytest.mark.slow
 def test_dropouts_scenario_should_lose_a_fifth_and_silence_node_8(tmp_path: Path) -> None:
     result = simulate(_short("dropouts", 25.0), SEED)
     n_pairs = 28

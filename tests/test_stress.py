@@ -106,6 +106,7 @@ def test_nlos_episodes_should_alternate_with_uniform_dwells_and_leave_other_link
     assert unique.std() / unique.mean() == pytest.approx(1.0, abs=0.25)  # exponential: sd = mean
 
 
+@pytest.mark.slow
 def test_a_blocked_robot_should_put_most_of_its_links_in_nlos_together() -> None:
     config = RadioConfig(nlos_model=NlosModel.BLOCKED, nlos_nodes=frozenset({"5"}))
     rounds = _rounds(SimulatedRadio(IDS, config, seed=3), 1500)

@@ -96,6 +96,7 @@ def test_detectors_sharing_frames_should_decide_as_detectors_with_frames_of_thei
     assert second._state is first._state and alone._state is not first._state
 
 
+@pytest.mark.slow
 def test_a_detector_whose_state_diverged_should_decide_as_a_twin_with_frames_of_its_own(recorded):
     cfg = EvidenceConfig()
     first, diverged, twin = EvidenceDetector(cfg), EvidenceDetector(cfg), EvidenceDetector(cfg)
@@ -108,6 +109,7 @@ def test_a_detector_whose_state_diverged_should_decide_as_a_twin_with_frames_of_
     assert diverged._state is not first._state
 
 
+@pytest.mark.slow
 def test_a_frame_object_handed_over_again_and_again_should_keep_a_bounded_memo(recorded):
     _, evidence, n = recorded[len(recorded) // 2]
     shared, alone = EvidenceDetector(), EvidenceDetector()

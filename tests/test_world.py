@@ -81,6 +81,7 @@ def test_heading_should_change_no_faster_than_the_turn_rate(world: World) -> Non
     assert turn[both_moving].max() <= cfg.max_turn_rate * cfg.time_step + 1e-9
 
 
+@pytest.mark.slow
 def test_world_should_be_deterministic_by_seed_and_independent_of_query_order() -> None:
     a = World(WorldConfig(), seed=11)
     b = World(WorldConfig(), seed=11)
