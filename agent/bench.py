@@ -3,7 +3,8 @@
 Prints medians over seeded random frames (8 m x 9 m arena, sigma 7 cm, one node biased by 1 m in every
 other frame) and the speed-up of the default method over a straightforward implementation measured in the
 same run: Python loops over layouts, alignment of each layout by its own SVD, and
-scipy.optimize.least_squares with numeric derivatives.
+scipy.optimize.least_squares with numeric derivatives; and the time of whole tracking frames with evidence
+over frames on. ``--profile`` prints where such a frame spends its time, stage by stage.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from agent.estimation import EstimatorConfig, Method, estimate, pairwise_distances
+from agent.tracker import FrameEstimator
+from protocol.types import RangeMeasurement
 
 
 def straightforward_estimate(dist: np.ndarray) -> np.ndarray:
@@ -104,6 +107,111 @@ def _warm_median_ms(frames, ids, config) -> float:
     return float(np.median(times) * 1e3)
 
 
+def _measurements(dist: np.ndarray, ids, t: float):
+    """The ranges of one frame as the radio reports them: one per pair, spread over the round before ``t``."""
+    iu, ju = np.triu_indices(len(ids), 1)
+    stamps = t - 0.1 + 0.1 * (np.arange(len(iu)) + 1) / (len(iu) + 1)
+    return [
+        RangeMeasurement(float(s), ids[a], ids[b], float(dist[a, b]))
+        for a, b, s in zip(iu.tolist(), ju.tolist(), stamps.tolist(), strict=True)
+    ]
+
+
+def evidence_frame_times(frames, ids, config) -> np.ndarray:
+    """Seconds per :meth:`FrameEstimator.frame` (evidence over frames on, as replay and the agents run it)
+    over consecutive 10 Hz ``frames``, the ranges recorded before each frame."""
+    tracker = FrameEstimator(config)
+    times = []
+    for k, dist in enumerate(frames):
+        t = 0.1 * (k + 1)
+        tracker.add(_measurements(dist, ids, t))
+        start = time.perf_counter()
+        tracker.frame(t, ids)
+        times.append(time.perf_counter() - start)
+    return np.array(times)
+
+
+STAGES = {
+    "fit": {("pipeline.py", "_start_positions"), ("pipeline.py", "fault_free")},
+    "node tests": {
+        ("pipeline.py", "node_bias_test"),
+        ("detect.py", "node_bias_test"),
+        ("pipeline.py", "_best_node_hypothesis"),
+        ("pipeline.py", "_probes"),
+    },
+    "link tests": {
+        ("pipeline.py", "link_trials"),
+        ("pipeline.py", "<lambda>"),
+        ("pipeline.py", "_worst_links"),
+        ("pipeline.py", "_global_worst_links"),
+    },
+    "evidence": {("temporal.py", "frame_evidence"), ("temporal.py", "update")},
+}
+"""Where a tracking frame spends its time: each stage by the functions that enter it."""
+
+
+def stage_profile(frames, ids, config) -> tuple[dict[str, float], float]:
+    """Milliseconds per frame in each of :data:`STAGES`, and in total, under :mod:`cProfile`.
+
+    A stage's time is the cumulative time of its functions when called from outside every stage (a stage
+    entered from inside another counts in the outer one); bookkeeping (range table, warm starts, voting of
+    the frame's result) is the rest of :meth:`FrameEstimator.frame`.
+    """
+    import cProfile
+    import os
+    import pstats
+
+    profiler = cProfile.Profile()
+    profiler.enable()
+    evidence_frame_times(frames, ids, config)
+    profiler.disable()
+    stats = pstats.Stats(profiler).stats  # type: ignore[attr-defined]
+
+    def key(func) -> tuple[str, str]:
+        return os.path.basename(func[0]), func[2]
+
+    inside = {entry for entries in STAGES.values() for entry in entries}
+    per_stage = dict.fromkeys(STAGES, 0.0)
+    total = 0.0
+    for func, (_, _, _, cumulative, callers) in stats.items():
+        name = key(func)
+        if name == ("tracker.py", "frame"):
+            total += cumulative
+        for stage, entries in STAGES.items():
+            if name in entries:
+                per_stage[stage] += sum(c[3] for caller, c in callers.items() if key(caller) not in inside)
+    count = len(frames)
+    result = {stage: 1e3 * t / count for stage, t in per_stage.items()}
+    result["bookkeeping"] = max(0.0, 1e3 * total / count - sum(result.values()))
+    return result, 1e3 * total / count
+
+
+def _profile(sizes, count) -> int:
+    from agent.cli import default_frame_config
+
+    config = default_frame_config()
+    names = [*STAGES, "bookkeeping"]
+    print(
+        f"where a tracking frame spends its time (evidence over frames on, replay's defaults), ms per frame "
+        f"under cProfile over {max(count, 100)} frames of a moving swarm"
+    )
+    header = f"{'N':>4} " + " ".join(f"{name:>12}" for name in names) + f" {'total':>9}"
+    print(header)
+    print("-" * len(header))
+    for n in sizes:
+        ids = [str(k + 1) for k in range(n)]
+        frames = list(_moving_frames(n, max(count, 100), seed=n))
+        stages, total = stage_profile(frames, ids, config)
+        print(f"{n:>4} " + " ".join(f"{stages[name]:12.2f}" for name in names) + f" {total:9.2f}")
+    print(
+        "fit: start positions and fault-free fits; node tests: node-bias tests, exact refits and probes; "
+        "link tests: refits without links; evidence: frame evidence and the detector over frames; "
+        "bookkeeping: the rest of a frame (range table, warm starts, offset pool). cProfile inflates every "
+        "figure; compare the stages with each other, not with the table of `bench estimation`"
+    )
+    return 0
+
+
 def _median_ms(fn, frames) -> float:
     times = []
     for dist in frames:
@@ -116,12 +224,17 @@ def _median_ms(fn, frames) -> float:
 def main(args: argparse.Namespace) -> int:
     sizes = [int(x) for x in str(args.sizes).split(",") if x.strip()]
     count = int(args.frames)
+    if getattr(args, "profile", False):
+        return _profile(sizes, count)
+    from agent.cli import default_frame_config
+
+    evidence_config = default_frame_config()
     print(f"median per-frame time in ms over {count} frames (sigma 7 cm; a 1 m fault in every other frame)")
     methods = [Method.MLAT_REFINE, Method.MLAT, Method.GD]
     header = (
         f"{'N':>4} "
         + " ".join(f"{m.value:>12}" for m in methods)
-        + f" {'baseline':>10} {'speed-up':>9} {'tracking':>9}"
+        + f" {'baseline':>10} {'speed-up':>9} {'tracking':>9} {'evidence':>9} {'ev. p99':>8}"
     )
     print(header)
     print("-" * len(header))
@@ -140,11 +253,20 @@ def main(args: argparse.Namespace) -> int:
             base_text, ratio = f"{'-':>10}", f"{'-':>9}"
         moving = list(_moving_frames(n, max(count, 30), seed=n))
         tracking = _warm_median_ms(moving, ids, EstimatorConfig(sigma=0.07))
-        print(f"{n:>4} " + " ".join(f"{v:12.2f}" for v in row) + f" {base_text} {ratio} {tracking:9.2f}")
+        consecutive = list(_moving_frames(n, max(count, 100), seed=n))
+        evidence = 1e3 * evidence_frame_times(consecutive, ids, evidence_config)
+        median, p99 = np.median(evidence), np.percentile(evidence, 99)
+        print(
+            f"{n:>4} "
+            + " ".join(f"{v:12.2f}" for v in row)
+            + f" {base_text} {ratio} {tracking:9.2f} {median:9.2f} {p99:8.2f}"
+        )
     print(
         "columns 2-4: independent frames (cold start); baseline: per-layout Python loops, per-layout SVD "
         "alignment, scipy least_squares with numeric derivatives; speed-up = baseline / mlat+refine on the "
         "same frames in the same run; tracking: mlat+refine on consecutive frames of a moving swarm, each "
-        "started from the previous one (how replay and the agents run it)"
+        "started from the previous one; evidence, ev. p99: a whole frame of a tracker with replay's defaults "
+        "(evidence over frames on, auto offset, sigma estimated; how replay and the agents run it), median "
+        "and 99th percentile over at least 100 consecutive frames"
     )
     return 0

@@ -345,6 +345,12 @@ def add_bench(sub) -> None:
         "(at least 300)",
     )
     p.add_argument(
+        "--profile",
+        action="store_true",
+        help="estimation: print where a tracking frame (evidence over frames on) spends its time, per stage "
+        "(fit, node tests, link tests, evidence, bookkeeping), instead of the timing table",
+    )
+    p.add_argument(
         "--outputs",
         choices=["ros2", "foxglove", "ros2+foxglove"],
         default=None,
