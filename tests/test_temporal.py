@@ -7,12 +7,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from agent.cli import default_frame_config
 from agent.estimation import EstimationError
 from agent.estimation.temporal import (
     EvidenceConfig,
     EvidenceDetector,
     FrameEvidence,
     _Apart,
+    _cancels_level,
     _common_bias,
     _place_frames,
     max_alarms,
@@ -311,3 +313,48 @@ def test_faults_of_every_size_should_end_in_a_simulated_run():
             continue
         expected = ("6",) if 2.0 < t < 6.0 or 9.0 < t < 13.0 else ()
         assert f.excluded == expected, f.t
+
+
+def test_a_step_that_a_frame_splits_should_alarm_when_the_next_frame_sees_it_whole():
+    # A frame taken in mid-round holds a third of the step (short of the threshold, a weak step); the next
+    # frame holds all of it, against histories from before it: the node is alarmed then.
+    detector = EvidenceDetector()
+    schedule = lambda k: {"4": 0.2} if k == 30 else ({"4": 0.6} if k > 30 else {})  # noqa: E731
+    alarms = _run(detector, schedule, 50, seed=4)
+    assert not any(alarms[:30])
+    onset = next(k for k, a in enumerate(alarms) if "4" in a)
+    assert onset <= 32
+    assert all(a == {"4"} for a in alarms[onset:])
+
+
+@pytest.mark.parametrize(
+    ("tests", "size", "ends"),
+    [
+        # three exact refits beyond the threshold saw +0.9 m: a step of -0.95 m ends it
+        (((1.0, 1, 1, 0.9), (1.1, 1, 1, 0.95), (1.2, 1, 1, 0.85)), -0.95, True),
+        # the same step the other way is no end
+        (((1.0, 1, 1, 0.9), (1.1, 1, 1, 0.95), (1.2, 1, 1, 0.85)), 0.95, False),
+        # a step of a third of the bias seen does not cancel it
+        (((1.0, 1, 1, 0.9), (1.1, 1, 1, 0.95), (1.2, 1, 1, 0.85)), -0.3, False),
+        # levels within the threshold, all on one side with about one bias (a node at the edge)
+        (tuple((1.0 + 0.1 * k, 0, 0, 0.8 + 0.02 * k) for k in range(5)), -0.85, True),
+        # ... but not when one of them is on the other side
+        (tuple((1.0 + 0.1 * k, 0, 0, 0.8 if k else -0.1) for k in range(5)), -0.85, False),
+        # ... nor from fewer than the persistence asks for
+        (tuple((1.0 + 0.1 * k, 0, 0, 0.8) for k in range(4)), -0.85, False),
+        # no test: no end
+        ((), -0.5, False),
+    ],
+)
+def test_a_step_should_end_a_bias_the_recent_level_tests_saw(tests, size, ends):
+    assert _cancels_level(tests, size, EvidenceConfig()) is ends
+
+
+def test_the_end_of_a_ramp_that_grew_unseen_should_open_no_fault():
+    # drifting faults grow over 5 s and end at once; seed 1's four ends were each taken for a new fault of
+    # the other sign before the step was judged against the levels the node had shown
+    result = simulate(get_scenario("drifting"), 1)
+    frames = replay_result(result, default_frame_config())
+    faulty = {round(t, 1): f for t, f in zip(result.round_times.tolist(), result.faulty, strict=True)}
+    wrong = [f.t for f in frames if set(f.excluded) - faulty.get(round(f.t - PERIOD, 1), frozenset())]
+    assert not wrong

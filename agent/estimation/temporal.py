@@ -86,7 +86,7 @@ class EvidenceConfig:
 
     step_threshold: float = 6.0
     """z of a step shared by a node's links (their median innovation) that alarms or releases the node."""
-    step_relative_spread: float = 0.3
+    step_relative_spread: float = 0.4
     """Largest robust spread of a node's link innovations, as a share of the step, for a shared step."""
     weak_step: float = 3.5
     """z of a shared step, short of :attr:`step_threshold`, that is remembered: a step back that cancels it
@@ -1170,6 +1170,10 @@ class _Settling:
     blocking: bool = True
     """Whether its steps are left untested meanwhile (False after a step short of the threshold: only its
     histories restart, so that a step inside them fakes no step back)."""
+    restart_after: float | None = None
+    """When set, its link histories restart after ``change`` at the first frame from this time on (a step
+    short of the threshold may be the first part of one that a frame taken in mid-round splits: the next
+    frame still sees it whole against the histories from before it)."""
 
 
 @dataclass(frozen=True)
@@ -1188,9 +1192,9 @@ class _State:
     (:attr:`EvidenceConfig.weak_step`)."""
     marks: Mapping[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
     """Links in NLOS, seen by a step of their own: time and size of the step (:func:`_marked_links`)."""
-    level_tests: Mapping[str, tuple[tuple[float, int, int], ...]] = field(default_factory=dict)
-    """Per node: its recent level tests, ``(time, kind, sign)``: kind 0 the linearised level, 1 the exact
-    refit; sign that of a level beyond the threshold, 0 within it."""
+    level_tests: Mapping[str, tuple[tuple[float, int, int, float], ...]] = field(default_factory=dict)
+    """Per node: its recent level tests, ``(time, kind, sign, bias)``: kind 0 the linearised level, 1 the
+    exact refit; sign that of a level beyond the threshold, 0 within it; bias the test's estimate, metres."""
     alarms: Mapping[str, _Alarm] = field(default_factory=dict)
     settling: Mapping[str, _Settling] = field(default_factory=dict)
     memory: Mapping[str, tuple[float, float]] = field(default_factory=dict)
@@ -1328,6 +1332,9 @@ def _advance(
         if t >= s.until:
             links = links.restarted(links.rows_of(node), s.change)
             del settling[node]
+        elif s.restart_after is not None and t >= s.restart_after:
+            links = links.restarted(links.rows_of(node), s.change)
+            settling[node] = replace(s, restart_after=None)
     noise = _spread(state.innovations, 1.2 * fit_sigma)
     noise = max(noise, 1e-3)
     cutoff = np.full(len(rows), t - cfg.step_lag_s)
@@ -1469,13 +1476,13 @@ def _advance(
         scaled = z_exact * evidence.sigma / fit_sigma / level_null[windows[0]]
         exact[node] = _Level(math.copysign(scaled, bias), bias, windows[0])
     # Each node's recent tests of either kind, with the sign of those beyond the threshold (0: within).
-    tests: dict[str, tuple[tuple[float, int, int], ...]] = {}
+    tests: dict[str, tuple[tuple[float, int, int, float], ...]] = {}
     for node in set(state.level_tests) | set(node_levels) | set(exact):
         kept = tuple(e for e in state.level_tests.get(node, ()) if t - e[0] <= cfg.level_span_s)
         for kind, found in ((0, node_levels.get(node)), (1, exact.get(node))):
             if found is not None:
                 beyond = abs(found.z) > cfg.level_threshold
-                kept += ((t, kind, int(math.copysign(1, found.z)) if beyond else 0),)
+                kept += ((t, kind, int(math.copysign(1, found.z)) if beyond else 0, found.bias),)
         if kept:
             tests[node] = kept
 
@@ -1499,6 +1506,7 @@ def _advance(
     candidates = []
     weak = {k: v for k, v in state.weak.items() if t - v[0] <= cfg.step_memory_s}
     ended: list[str] = []
+    deferred: set[str] = set()
     for node in steps:
         step = step_of(node)
         if step is None or node in alarms or node in released or node in frozen:
@@ -1513,7 +1521,7 @@ def _advance(
                     ended.append(node)
                 elif faint is None or faint[1] * step[1] < 0 or abs(step[1]) > abs(faint[1]):
                     weak[node] = (t, step[1])
-                    restart.add(node)  # its histories restart after it
+                    deferred.add(node)  # its histories restart after it, once the next frame has seen it
             continue
         candidates.append((abs(step[0]), node, step[1]))
     for _, node, size in sorted(candidates, reverse=True):
@@ -1526,6 +1534,9 @@ def _advance(
         if faint is not None and abs(size + faint[1]) <= 0.5 * abs(size):
             del weak[node]  # the step back of a fault whose start was short of the threshold
             ended.append(node)
+            continue
+        if _cancels_level(tests.get(node, ()), size, cfg):
+            ended.append(node)  # the end of a fault that grew unseen, or whose level was still persisting
             continue
         before = _before(state.previous, t - cfg.step_lag_s)
         direction = _step_direction(before, links, innov, node, size, noise)
@@ -1564,10 +1575,11 @@ def _advance(
         if node in evidence.nodes and node not in alarms and recent:
             apart[node] = frames
     if quiet and len(alarms) < limit:
+        undecided = False
         for _, node, lv in sorted(ranked, reverse=True):
             kept = apart.get(node, ())[-(longest - 1) :] if longest > 1 else ()
             apart[node] = (*kept, _fit_without(evidence, node, t))
-            if len(level_alarms) or len(alarms) >= limit:
+            if len(level_alarms) or len(alarms) >= limit or undecided:
                 continue
             # its frames of the recent past only: a fault that grows keeps about one bias over them
             window = tuple(f for f in apart[node] if t - f.evidence_t <= cfg.level_span_s)
@@ -1583,6 +1595,10 @@ def _advance(
                 memory[node] = (t, bias)
                 new.append(node)
                 level_alarms.add(node)
+            else:
+                # A stronger candidate whose links one bias does not explain leaves the weaker ones
+                # undecided: whatever bends its links bends theirs to it as well.
+                undecided = True
     for node in new:
         if node not in level_alarms:  # a level alarm makes no step to settle
             settling[node] = _Settling(t, t + cfg.settle_s)
@@ -1591,6 +1607,12 @@ def _advance(
         links = links.restarted(links.rows_of(node), t)
         # its ranges in the snapshot are still mixed for a while: the levels wait
         settling[node] = _Settling(t, t + cfg.settle_s, blocking=False)
+    for node in deferred - restart - set(new):
+        pending = settling.get(node)
+        if pending is not None and pending.restart_after is not None:
+            continue  # the restart already due keeps its time (the step is still in view)
+        later = t + 0.75 * cfg.step_lag_s
+        settling[node] = _Settling(t, t + cfg.settle_s, blocking=False, restart_after=later)
     if new or released:
         # The alarmed nodes' ranges were in the others' fits (or now join them): their windows restart.
         levels = {}
@@ -1630,6 +1652,36 @@ def _advance(
         released=tuple(released),
     )
     return new_state, output
+
+
+UNSEEN_LEVEL_TESTS = 3
+"""Recent level tests beyond the threshold, of the sign opposite to a step, by which
+:func:`_cancels_level` takes the step for the end of a fault that was never alarmed."""
+
+
+def _cancels_level(tests: Sequence[tuple[float, int, int, float]], size: float, cfg: EvidenceConfig) -> bool:
+    """Whether a step of ``size`` metres ends a bias that a node's recent level tests (``(time, kind, sign,
+    bias)``, :attr:`_State.level_tests`) saw: at least :data:`UNSEEN_LEVEL_TESTS` of them beyond the
+    threshold with the opposite sign, or all of its recent tests of one kind (at least
+    :attr:`EvidenceConfig.level_persistence` linearised levels, or :data:`UNSEEN_LEVEL_TESTS` exact refits)
+    on the opposite side, the step cancelling their median bias to within half of it. A fault that
+    grows slowly, or whose level alarm is still gathering its frames, makes no onset step; its end does,
+    and must not open a fault of the opposite sign (the node's fit absorbed the bias, so geometry alone
+    takes the step back for one)."""
+    def cancels(biases: list[float]) -> bool:
+        bias = float(np.median(biases))
+        return abs(size + bias) <= 0.5 * abs(bias)
+
+    beyond = [e[3] for e in tests if e[2] != 0 and e[2] * size < 0]
+    if len(beyond) >= UNSEEN_LEVEL_TESTS and cancels(beyond):
+        return True
+    # or every recent test of one kind, significant or not, on the other side with about one bias (a node
+    # at the edge that moved out with its bias keeps little information on it, but keeps it steadily)
+    for kind, least in ((0, cfg.level_persistence), (1, UNSEEN_LEVEL_TESTS)):
+        biases = [e[3] for e in tests if e[1] == kind]
+        if len(biases) >= least and all(b * size < 0 for b in biases) and cancels(biases):
+            return True
+    return False
 
 
 def _static_error(
