@@ -700,6 +700,24 @@ def _node_steps(
     return out
 
 
+def _steps_without(
+    links: _Links,
+    innov: _Innovations,
+    degree: Mapping[str, int],
+    noise: float,
+    config: EvidenceConfig,
+    node: str,
+    others: set[str],
+) -> _Step | None:
+    """``node``'s step statistic (:func:`_node_steps`) without its links to ``others``."""
+    keys = links.keys
+    mine = [i for i, row in enumerate(innov.rows.tolist()) if node in keys[row]]
+    kept = np.array([i for i in mine if not (set(keys[innov.rows[i]]) - {node}) & others], dtype=int)
+    subset = _Innovations(innov.rows[kept], innov.innovation[kept], innov.factor[kept])
+    fewer = {node: degree.get(node, len(mine)) - (len(mine) - len(kept))}
+    return _node_steps(links, subset, fewer, noise, config).get(node)
+
+
 def _shared(step: _Step, cfg: EvidenceConfig, onset: bool = True) -> bool:
     """Whether a node's step is one step of all its links: their innovations spread around the step by
     no more than noise (:attr:`EvidenceConfig.step_spread`) and by little against the step itself
@@ -1525,6 +1543,14 @@ def _advance(
             continue
         candidates.append((abs(step[0]), node, step[1]))
     for _, node, size in sorted(candidates, reverse=True):
+        stepping = (set(new) | set(frozen)) - {node}
+        if stepping:
+            # Its step without its links to nodes stepping themselves (alarmed in this frame, or settling
+            # after their alarm): two nodes stepping at once step a third one's links to both of them.
+            alone = _steps_without(links, innov, degree, noise, cfg, node, stepping)
+            if alone is None or not _shared(alone, cfg) or abs(alone.z / step_null) <= cfg.step_threshold:
+                continue
+            size = alone.size
         last = memory.get(node)
         if last is not None and abs(size + last[1]) <= 0.5 * abs(last[1]):
             del memory[node]  # the step back of a fault whose alarm was released already
