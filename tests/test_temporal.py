@@ -350,6 +350,7 @@ def test_a_step_should_end_a_bias_the_recent_level_tests_saw(tests, size, ends):
     assert _cancels_level(tests, size, EvidenceConfig()) is ends
 
 
+@pytest.mark.slow
 def test_the_end_of_a_ramp_that_grew_unseen_should_open_no_fault():
     # drifting faults grow over 5 s and end at once; seed 1's four ends were each taken for a new fault of
     # the other sign before the step was judged against the levels the node had shown
@@ -358,3 +359,15 @@ def test_the_end_of_a_ramp_that_grew_unseen_should_open_no_fault():
     faulty = {round(t, 1): f for t, f in zip(result.round_times.tolist(), result.faulty, strict=True)}
     wrong = [f.t for f in frames if set(f.excluded) - faulty.get(round(f.t - PERIOD, 1), frozenset())]
     assert not wrong
+
+
+@pytest.mark.slow
+def test_two_nodes_stepping_at_once_should_not_step_a_third_one():
+    # two-faults, seed 0: nodes 4 and 7 start at 42.7 s together; every other node has a link to each of
+    # them, and node 10 was alarmed with them for 3 s when its step kept those two links
+    result = simulate(get_scenario("two-faults"), 0)
+    frames = replay_result(result, default_frame_config())
+    faulty = {round(t, 1): f for t, f in zip(result.round_times.tolist(), result.faulty, strict=True)}
+    both = [f for f in frames if faulty.get(round(f.t - PERIOD, 1)) == frozenset({"4", "7"})]
+    assert both and all(set(f.excluded) <= {"4", "7"} for f in both)
+    assert sum(1 for f in both if set(f.excluded) == {"4", "7"}) >= 0.9 * len(both)
