@@ -371,3 +371,13 @@ def test_two_nodes_stepping_at_once_should_not_step_a_third_one():
     both = [f for f in frames if faulty.get(round(f.t - PERIOD, 1)) == frozenset({"4", "7"})]
     assert both and all(set(f.excluded) <= {"4", "7"} for f in both)
     assert sum(1 for f in both if set(f.excluded) == {"4", "7"}) >= 0.9 * len(both)
+
+
+def test_a_step_back_short_of_the_onset_threshold_should_still_release():
+    # alarmed at +0.35 m; the fault falls to 0.08 m: a step back of 0.27 m, beyond a weak step but short
+    # of an onset, cancels most of the tracked bias and ends the alarm at once
+    detector = EvidenceDetector()
+    schedule = lambda k: {"6": 0.35} if 30 <= k < 60 else ({"6": 0.08} if 60 <= k < 80 else {})  # noqa: E731
+    alarms = _run(detector, schedule, 90, seed=6)
+    assert all("6" in a for a in alarms[32:60])
+    assert not any("6" in a for a in alarms[62:])

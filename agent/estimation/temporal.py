@@ -730,7 +730,7 @@ def _shared(step: _Step, cfg: EvidenceConfig, onset: bool = True) -> bool:
     return not (onset and uneven)
 
 
-RELATIVE_SPREAD_FLOOR = 1.5
+RELATIVE_SPREAD_FLOOR = 1.2
 """Spread of a step's links in noise units below which :attr:`EvidenceConfig.step_relative_spread` is not
 applied (noise alone spreads them that much)."""
 
@@ -1408,7 +1408,7 @@ def _advance(
             continue
         if (
             step is not None
-            and step[0] * math.copysign(1.0, alarm.bias) < -cfg.step_threshold
+            and step[0] * math.copysign(1.0, alarm.bias) < -cfg.weak_step
             and abs(step[1]) > 0.5 * abs(alarm.bias)
         ):
             released.append(node)
