@@ -33,10 +33,11 @@ Release, and ends that end faults. An alarmed node leaves the fit and is placed 
 with a free bias, with its tracked bias and with bias 0: their likelihood ratio confirms a step alarm
 (:attr:`EvidenceConfig.confirm`; one geometry never confirms is released after
 :attr:`EvidenceConfig.confirm_s`) and feeds a CUSUM that releases it (:attr:`EvidenceConfig.release`). A
-step back that cancels at least half of the tracked bias releases it at once. A step never opens a fault
-when it cancels the node's last fault (within :attr:`EvidenceConfig.step_memory_s`), or a shared step short
-of the threshold that started one unseen, or takes the node back to no bias in the others' geometry: the
-end of a fault is not a new one. After a step the node's link histories restart, so that a step never sits
+step back (beyond :attr:`EvidenceConfig.weak_step`) that cancels at least half of the tracked bias releases
+it at once. A step never opens a fault when it cancels the node's last fault (within
+:attr:`EvidenceConfig.step_memory_s`), or a shared step short of the threshold that started one unseen, or
+the bias its recent level tests saw, or takes the node back to no bias in the others' geometry: the end of
+a fault is not a new one. After a step the node's link histories restart, so that a step never sits
 inside them.
 
 Links apart from nodes: every link of the fit keeps its own windowed likelihood ratio for a link bias,
@@ -85,12 +86,13 @@ class EvidenceConfig:
     empirical null scale); log-likelihood ratios (LLR) are in natural units (``z^2 / 2``)."""
 
     step_threshold: float = 6.0
-    """z of a step shared by a node's links (their median innovation) that alarms or releases the node."""
+    """z of a step shared by a node's links (their trimmed mean innovation) that alarms the node."""
     step_relative_spread: float = 0.4
     """Largest robust spread of a node's link innovations, as a share of the step, for a shared step."""
     weak_step: float = 3.5
-    """z of a shared step, short of :attr:`step_threshold`, that is remembered: a step back that cancels it
-    within :attr:`step_memory_s` ends a fault that started unseen."""
+    """z of a shared step, short of :attr:`step_threshold`, that is remembered (a step back that cancels it
+    within :attr:`step_memory_s` ends a fault that started unseen), and of a step back that releases an
+    alarmed node when it cancels at least half of its tracked bias."""
     step_spread: float = 3.0
     """Largest robust spread of a node's link innovations around their median, in units of their noise,
     for a step to be one step of the node (a node fault moves all its links by the same amount)."""
