@@ -296,7 +296,6 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
     if getattr(args, "source", "sim") != "sim":
         return await _log_sim_main(args)
     from sim_harness.scenarios import ScenarioError
-    from sim_harness.score import format_table, score_run
     from sim_harness.swarm import LiveTable, Swarm, SwarmError, format_decision, scenario_for_agents
     from sim_harness.swarm_processes import ProcessSwarm
 
@@ -387,26 +386,40 @@ async def _sim_main(args: argparse.Namespace, *, demo: bool) -> int:
             f"faults: {len(outcomes)} onsets, swarm-wide exclusion for {len(agreed)}; frames to agreement: "
             + (", ".join(str(o.latency_frames) for o in agreed) or "-")
         )
-    missed = sum(c.get("frames.missed", 0) for c in counters.values())
-    rejected = sum(v for c in counters.values() for k, v in c.items() if k.startswith("invalid."))
-    print(f"frames missed (all agents): {missed}; rejected messages: {rejected}")
-    try:
-        score = score_run(run_dir, frames)
-    except Exception as exc:  # a run too short to score is reported, not fatal
-        print(f"cannot score the run: {exc}")
+    _print_counters(counters)
+    if not _print_score(run_dir, frames):
         return 0
-    print(format_table(score))
-    print(f"re-score with: uwb-swarm score {run_dir} {frames}")
     if demo:
         _figures(run_dir, frames, Path(args.out))
     return 0
+
+
+def _print_counters(counters) -> None:
+    """The frames missed and the messages rejected by all agents of a run."""
+    missed = sum(c.get("frames.missed", 0) for c in counters.values())
+    rejected = sum(v for c in counters.values() for k, v in c.items() if k.startswith("invalid."))
+    print(f"frames missed (all agents): {missed}; rejected messages: {rejected}")
+
+
+def _print_score(run_dir, frames) -> bool:
+    """Score a run's frames and print the table; False when the run cannot be scored (reported, not fatal:
+    a run may be too short)."""
+    from sim_harness.score import format_table, score_run
+
+    try:
+        score = score_run(run_dir, frames)
+    except Exception as exc:
+        print(f"cannot score the run: {exc}")
+        return False
+    print(format_table(score))
+    print(f"re-score with: uwb-swarm score {run_dir} {frames}")
+    return True
 
 
 async def _log_sim_main(args: argparse.Namespace) -> int:
     """``sim --source replay:FILE``: one agent per node of a recorded log."""
     from protocol.logs import LogError, natural_key
     from sim_harness.log_swarm import LogSwarm, run_log_swarm, summary_lines
-    from sim_harness.score import format_table, score_run
     from sim_harness.swarm import SwarmError
 
     if not args.source.startswith("replay:"):
@@ -471,19 +484,11 @@ async def _log_sim_main(args: argparse.Namespace) -> int:
     print(f"wrote {run_dir} (ranges.csv, meta.json, frames.jsonl{', truth.csv' if swarm.truth else ''})")
     for line in summary_lines(swarm):
         print(line)
-    missed = sum(c.get("frames.missed", 0) for c in counters.values())
-    rejected = sum(v for c in counters.values() for k, v in c.items() if k.startswith("invalid."))
-    print(f"frames missed (all agents): {missed}; rejected messages: {rejected}")
+    _print_counters(counters)
     if swarm.truth is None:
         print("the log has no ground truth: frames written, not scored")
         return 0
-    try:
-        score = score_run(run_dir, frames)
-    except Exception as exc:  # a run too short to score is reported, not fatal
-        print(f"cannot score the run: {exc}")
-        return 0
-    print(format_table(score))
-    print(f"re-score with: uwb-swarm score {run_dir} {frames}")
+    _print_score(run_dir, frames)
     return 0
 
 
