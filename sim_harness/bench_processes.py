@@ -2,11 +2,15 @@
 
 N agents (``--sizes``, default 8) each run in a process of their own with their own simulated radio (the
 ``sim`` source of ``uwb-swarm agent``: every process builds the same seeded world on the wall clock, from the
-same ``--t0``), for ``--frames`` frame periods (default 600: 60 s at 10 Hz), in the ``nominal`` scenario (no
-fault: every exclusion is a false one) and in ``paper-like``. Unlike ``bench swarm``, nothing is shared: each
-agent takes its frames from the reports that reached it, when they reached it.
+same ``--t0``; the world repeats every scenario length), for ``--frames`` frame periods (default 600: 60 s at
+10 Hz), in the ``nominal`` scenario (no fault: every exclusion is a false one) and in ``paper-like``. Unlike
+``bench swarm``, nothing is shared: each agent takes its frames from the reports that reached it, when they
+reached it.
 
 Every :data:`SAMPLE_S` seconds the bench queries every agent's state over Zenoh and reports, per scenario:
+
+Samples are labelled with the faults of the world the agents simulate (:func:`scenario_faults`), repeated as
+it repeats (:func:`fault_windows`).
 
 - the share of agent samples in which the swarm's verdict (as that agent tallied it) excluded an honest node,
   and the share in which the agent's own ballot named one;
@@ -14,12 +18,14 @@ Every :data:`SAMPLE_S` seconds the bench queries every agent's state over Zenoh 
 - frames run and slots missed per agent, frame compute time (median and p99 over agents' medians and p99s),
   CPU per agent (a share of one core, from ``/proc``) and resident memory.
 
-The pure parts are :func:`sample_numbers` and :func:`format_rows`; the rest starts processes and queries.
+The pure parts are :func:`scenario_faults`, :func:`fault_windows`, :func:`sample_numbers` and
+:func:`format_rows`; the rest starts processes and queries.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import subprocess
@@ -27,7 +33,7 @@ import sys
 import time
 import uuid
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from agent.query import query_states
@@ -107,6 +113,31 @@ def sample_numbers(
     return 100.0 * verdict / len(samples), 100.0 * ballot / len(samples), len(episodes), agreed
 
 
+def scenario_faults(scenario_name: str, n: int) -> tuple[list[tuple[float, float, str]], float]:
+    """The node faults ``(start, end, node)`` of the world every agent's sim source builds for
+    ``scenario_name`` with ``n`` nodes at :data:`SEED`, and the length after which that world repeats."""
+    scenario = replace(get_scenario(scenario_name), n_nodes=n)
+    built = build(scenario, SEED)
+    faults = [(f.start_s, f.end_s, f.node) for f in built.faults if isinstance(f, ReplyTimingFault)]
+    return faults, float(scenario.duration_s)
+
+
+def fault_windows(
+    faults: Sequence[tuple[float, float, str]], period_s: float, t_from: float, t_to: float
+) -> list[tuple[float, float, str]]:
+    """The ``(start, end, node)`` windows of ``faults`` over world times ``[t_from, t_to)`` of a world that
+    repeats every ``period_s`` seconds, as the agents' sim source does (world time is wall time since
+    ``--t0`` modulo the scenario's length); each window is clipped to its period."""
+    windows = []
+    for k in range(math.floor(t_from / period_s), math.floor(t_to / period_s) + 1):
+        base = k * period_s
+        for start, end, node in faults:
+            a, b = base + max(0.0, start), base + min(period_s, end)
+            if a < b and b > t_from and a < t_to:
+                windows.append((a, b, node))
+    return sorted(windows)
+
+
 def _cpu_and_rss(pid: int) -> tuple[float, float]:
     """Processor seconds used so far and resident memory (MB) of a process, from ``/proc``."""
     try:
@@ -124,12 +155,8 @@ def _cpu_and_rss(pid: int) -> tuple[float, float]:
 
 def run_one(scenario_name: str, n: int, frames: int) -> ProcessBenchRow:
     """Run ``n`` agent processes on ``scenario_name`` for ``frames`` frame periods and measure them."""
-    from dataclasses import replace
-
-    scenario = get_scenario(scenario_name)
+    faults, period = scenario_faults(scenario_name, n)
     duration = frames / 10.0
-    scenario = replace(scenario, n_nodes=n, duration_s=max(scenario.duration_s, duration + 30.0))
-    faults = [f for f in build(scenario, SEED).faults if isinstance(f, ReplyTimingFault)]
     prefix = f"bench/{uuid.uuid4().hex[:12]}/uwb"
     keys = SwarmKeys("procs", prefix)
     agents = tuple(str(k) for k in range(1, n + 1))
@@ -176,13 +203,12 @@ def run_one(scenario_name: str, n: int, frames: int) -> ProcessBenchRow:
             except subprocess.TimeoutExpired:
                 p.kill()
         close_session(session)
-    world_end = elapsed + (start - t0)
+    windows = fault_windows(faults, period, start - t0, elapsed + (start - t0))
 
     def faulty_at(t: float) -> frozenset[str]:
-        return frozenset(f.node for f in faults if f.active(t))
+        return frozenset(node for a, b, node in windows if a <= t < b)
 
-    episodes = [(f.start_s, f.end_s, f.node) for f in faults if f.start_s >= 0 and f.end_s <= world_end - 2.0]
-    episodes = [e for e in episodes if e[0] >= start - t0]
+    episodes = [w for w in windows if w[0] >= start - t0 and w[1] <= elapsed + (start - t0) - 2.0]
     verdict_pct, ballot_pct, n_faults, agreed = sample_numbers(samples, faulty_at, episodes, agents)
     ran = [final[a].counters.get("frames", 0) - counters0[a].get("frames", 0) for a in final]
     missed = [final[a].counters.get("frames.missed", 0) - counters0[a].get("frames.missed", 0) for a in final]
@@ -239,4 +265,3 @@ def main(args: argparse.Namespace) -> int:
             rows.append(run_one(name, n, frames))
     print(format_rows(rows))
     return 0
-

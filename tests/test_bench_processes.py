@@ -1,0 +1,91 @@
+"""The labels of ``bench processes``: the faults of the world every agent process simulates, as it repeats."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent.sources import SourceContext
+from sim_harness.bench_processes import Sample, fault_windows, sample_numbers, scenario_faults
+from sim_harness.sim_source import sim_source
+
+
+class _Clock:
+    def __init__(self, t: float) -> None:
+        self.t = t
+
+    def now(self) -> float:
+        return self.t
+
+    async def sleep_until(self, t: float) -> None:  # pragma: no cover - never awaited here
+        self.t = t
+
+
+def test_windows_repeat_with_the_world_and_are_clipped_to_a_period():
+    faults = [(5.0, 8.0, "3"), (55.0, 70.0, "8"), (-2.0, 1.0, "2")]
+    windows = fault_windows(faults, 60.0, -3.0, 66.0)
+    assert windows == [
+        (-5.0, 0.0, "8"),
+        (0.0, 1.0, "2"),
+        (5.0, 8.0, "3"),
+        (55.0, 60.0, "8"),
+        (60.0, 61.0, "2"),
+        (65.0, 68.0, "3"),
+    ]
+
+
+def test_samples_scored_against_the_repeated_windows():
+    windows = fault_windows([(1.0, 3.0, "4")], 10.0, 0.0, 20.0)
+    agents = ("1", "2")
+
+    def faulty_at(t: float) -> frozenset[str]:
+        return frozenset(node for a, b, node in windows if a <= t < b)
+
+    samples = [
+        Sample(2.0, "1", ("4",), ("4",)),  # right, first period
+        Sample(12.0, "1", ("4",), ()),  # right, second period
+        Sample(12.0, "2", ("4",), ()),
+        Sample(15.0, "2", ("4",), ("4",)),  # still excluded after the repeat's end: honest exclusion
+    ]
+    verdict, ballot, n_faults, agreed = sample_numbers(samples, faulty_at, windows, agents)
+    assert n_faults == 2
+    assert agreed == 1  # only the second episode was named by both agents
+    assert verdict == pytest.approx(25.0)
+    assert ballot == pytest.approx(25.0)
+
+
+@pytest.mark.parametrize("scenario", ["paper-like"])
+def test_labels_name_the_node_whose_ranges_the_agents_sim_source_biases(scenario):
+    """The node the bench labels faulty at a wall time is the one whose simulated ranges read long, through
+    the world's repeat (an agent's sim source as ``uwb-swarm agent --source sim`` builds it)."""
+    n, t0 = 8, 1000.0
+    faults, period = scenario_faults(scenario, n)
+    assert faults, "the scenario draws node faults"
+    clock = _Clock(t0)
+    options = {"scenario": scenario, "nodes": n, "seed": 0, "t0": t0}
+    source = sim_source("", SourceContext(node="1", clock=clock, options=options))
+    seen: list[tuple[float, frozenset[str]]] = []
+
+    def observer(start, positions, measured):
+        bias: dict[str, list[float]] = {}
+        for m in measured:
+            true = float(np.linalg.norm(positions[m.src] - positions[m.dst]))
+            for node in (m.src, m.dst):
+                bias.setdefault(node, []).append(m.range_m - true)
+        medians = {node: float(np.median(v)) for node, v in bias.items()}
+        seen.append((start - t0, frozenset(k for k, v in medians.items() if v > 0.25)))
+
+    source.world.add_observer(observer)
+    windows = fault_windows(faults, period, 0.0, 2 * period)
+    long_windows = [w for w in windows if w[1] - w[0] >= 1.0]
+    assert len(long_windows) >= 2 * len(faults) - 2
+    for a, b, node in long_windows:
+        for t in (a + 0.3, (a + b) / 2, b - 0.3):
+            source.world.deliver(t0 + t)
+            assert node in seen[-1][1], (t, node, seen[-1][1])
+    # between faults no node reads long by a node fault's size
+    times = np.arange(0.25, 2 * period, 0.5)
+    quiet = [t for t in times if not any(a - 0.2 <= t < b + 0.2 for a, b, _ in windows)]
+    for t in quiet[::4]:
+        source.world.deliver(t0 + t)
+        assert not (seen[-1][1] - {"5"}), (t, seen[-1][1])  # node 5's links have NLOS in paper-like
