@@ -49,8 +49,11 @@ def add_agent_options(parser: argparse.ArgumentParser) -> None:
         type=positive_int,
         default=hold,
         help="frames a node stays in this agent's ballots after its estimator last excluded it (default "
-        + (f"{hold})" if hold is not None else "3 with --evidence off, 1 with --evidence on: evidence over "
-           "frames has its own hysteresis)"),
+        + (
+            f"{hold})"
+            if hold is not None
+            else "3 with --evidence off, 1 with --evidence on: evidence over frames has its own hysteresis)"
+        ),
     )
 
 
@@ -303,8 +306,8 @@ def add_agent(sub) -> None:
         description="Run one agent: it publishes its own ranges, estimates the swarm's layout every frame, "
         "votes on suspects and answers state queries. The simulated source (sim) comes from the test "
         "harness (sim_harness, installed with uwb-swarm): it builds the scenario's seeded world in every "
-        "process (world time = (wall clock - t0) mod duration), so agents started separately see the same "
-        "robots.",
+        "process (world time = wall clock - t0, looped forwards and backwards over the scenario's length), "
+        "so agents started separately see the same robots.",
     )
     p.add_argument("--id", required=True, help="this robot's node id (required: here or as id in --config)")
     p.add_argument("--swarm", default="swarm", help="swarm name (default swarm)")

@@ -2,15 +2,15 @@
 
 N agents (``--sizes``, default 8) each run in a process of their own with their own simulated radio (the
 ``sim`` source of ``uwb-swarm agent``: every process builds the same seeded world on the wall clock, from the
-same ``--t0``; the world repeats every scenario length), for ``--frames`` frame periods (default 600: 60 s at
+same ``--t0``; the world loops, forwards then backwards), for ``--frames`` frame periods (default 600: 60 s at
 10 Hz), in the ``nominal`` scenario (no fault: every exclusion is a false one) and in ``paper-like``. Unlike
 ``bench swarm``, nothing is shared: each agent takes its frames from the reports that reached it, when they
 reached it.
 
 Every :data:`SAMPLE_S` seconds the bench queries every agent's state over Zenoh and reports, per scenario:
 
-Samples are labelled with the faults of the world the agents simulate (:func:`scenario_faults`), repeated as
-it repeats (:func:`fault_windows`).
+Samples are labelled with the faults of the world the agents simulate (:func:`scenario_faults`), looped as
+it loops (:func:`fault_windows`).
 
 - the share of agent samples in which the swarm's verdict (as that agent tallied it) excluded an honest node,
   and the share in which the agent's own ballot named one;
@@ -115,7 +115,7 @@ def sample_numbers(
 
 def scenario_faults(scenario_name: str, n: int) -> tuple[list[tuple[float, float, str]], float]:
     """The node faults ``(start, end, node)`` of the world every agent's sim source builds for
-    ``scenario_name`` with ``n`` nodes at :data:`SEED`, and the length after which that world repeats."""
+    ``scenario_name`` with ``n`` nodes at :data:`SEED`, and that world's length."""
     scenario = replace(get_scenario(scenario_name), n_nodes=n)
     built = build(scenario, SEED)
     faults = [(f.start_s, f.end_s, f.node) for f in built.faults if isinstance(f, ReplyTimingFault)]
@@ -123,16 +123,20 @@ def scenario_faults(scenario_name: str, n: int) -> tuple[list[tuple[float, float
 
 
 def fault_windows(
-    faults: Sequence[tuple[float, float, str]], period_s: float, t_from: float, t_to: float
+    faults: Sequence[tuple[float, float, str]], duration_s: float, t_from: float, t_to: float
 ) -> list[tuple[float, float, str]]:
-    """The ``(start, end, node)`` windows of ``faults`` over world times ``[t_from, t_to)`` of a world that
-    repeats every ``period_s`` seconds, as the agents' sim source does (world time is wall time since
-    ``--t0`` modulo the scenario's length); each window is clipped to its period."""
+    """The ``(start, end, node)`` windows of ``faults`` over times ``[t_from, t_to)`` since world time 0 of a
+    scenario of ``duration_s`` seconds looped as the agents' sim source loops it
+    (:func:`sim_harness.sim_source.looped_time`: forwards, backwards, forwards ...); each window is clipped
+    to its pass."""
     windows = []
-    for k in range(math.floor(t_from / period_s), math.floor(t_to / period_s) + 1):
-        base = k * period_s
+    for k in range(math.floor(t_from / duration_s), math.floor(t_to / duration_s) + 1):
+        base = k * duration_s
         for start, end, node in faults:
-            a, b = base + max(0.0, start), base + min(period_s, end)
+            a, b = max(0.0, start), min(duration_s, end)
+            if k % 2:  # a backward pass: world time duration - (t - base)
+                a, b = duration_s - b, duration_s - a
+            a, b = base + a, base + b
             if a < b and b > t_from and a < t_to:
                 windows.append((a, b, node))
     return sorted(windows)

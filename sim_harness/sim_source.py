@@ -135,6 +135,15 @@ class SimulatedWorld:
             await self.step()
 
 
+def looped_time(t: float, duration: float) -> float:
+    """World time of a scenario of ``duration`` seconds at ``t`` seconds after its start, for a run as long
+    as you like: forwards over ``[0, duration]``, then backwards, then forwards again. Robots turn back at
+    either end instead of jumping to their start (a jump steps every moving robot's links at once, which
+    no robot does); times before 0 mirror the first period."""
+    phase = math.fmod(abs(t), 2.0 * duration)
+    return phase if phase <= duration else 2.0 * duration - phase
+
+
 class SimulatedSource(RangeSource):
     """One node's measurements from a :class:`SimulatedWorld` (the rounds it initiated)."""
 
@@ -155,8 +164,9 @@ class SimulatedSource(RangeSource):
     def standalone(cls, scenario, seed: int, node: str, clock: Clock | None = None, *, t0: float = 0.0):
         """A source owning its own copy of a named scenario's world and radio, for one agent process.
 
-        World time is ``(clock.now() - t0) mod scenario.duration_s``: every process with the same scenario,
-        seed and ``t0`` on a shared clock (default: wall clock) sees the same world; the scenario repeats.
+        World time is :func:`looped_time` of ``clock.now() - t0``: every process with the same scenario,
+        seed and ``t0`` on a shared clock (default: wall clock) sees the same world; past its end the
+        scenario plays backwards, then forwards again, so that no robot jumps.
 
         Raises:
             sim_harness.scenarios.ScenarioError: invalid seed; ValueError: ``node`` is not in the scenario.
@@ -169,7 +179,7 @@ class SimulatedSource(RangeSource):
             built.radio,
             clock,
             round_rate_hz=scenario.round_rate_hz,
-            world_time=lambda t: (t - t0) % duration,
+            world_time=lambda t: looped_time(t - t0, duration),
         )
         source = cls(world, node, drive=True)
         source.noise_sigma = scenario.sigma

@@ -1,4 +1,4 @@
-"""The labels of ``bench processes``: the faults of the world every agent process simulates, as it repeats."""
+"""The labels of ``bench processes``: the faults of the world every agent process simulates, as it loops."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 
 from agent.sources import SourceContext
 from sim_harness.bench_processes import Sample, fault_windows, sample_numbers, scenario_faults
-from sim_harness.sim_source import sim_source
+from sim_harness.sim_source import looped_time, sim_source
 
 
 class _Clock:
@@ -21,31 +21,45 @@ class _Clock:
         self.t = t
 
 
-def test_windows_repeat_with_the_world_and_are_clipped_to_a_period():
+def test_the_looped_world_turns_back_at_either_end_and_never_jumps():
+    assert [looped_time(t, 60.0) for t in (0.0, 59.0, 60.0, 61.0, 119.0, 121.0, -1.0)] == [
+        0.0, 59.0, 60.0, 59.0, 1.0, 1.0, 1.0
+    ]  # fmt: skip
+    times = np.arange(-130.0, 250.0, 0.05)
+    world = np.array([looped_time(t, 60.0) for t in times])
+    assert world.min() >= 0.0 and world.max() <= 60.0
+    assert np.abs(np.diff(world)).max() <= 0.05 + 1e-9
+
+
+def test_windows_follow_the_loop_and_are_clipped_to_a_pass():
     faults = [(5.0, 8.0, "3"), (55.0, 70.0, "8"), (-2.0, 1.0, "2")]
     windows = fault_windows(faults, 60.0, -3.0, 66.0)
     assert windows == [
-        (-5.0, 0.0, "8"),
+        (-1.0, 0.0, "2"),  # before 0 the first pass mirrored: world time 1..0
         (0.0, 1.0, "2"),
         (5.0, 8.0, "3"),
         (55.0, 60.0, "8"),
-        (60.0, 61.0, "2"),
-        (65.0, 68.0, "3"),
+        (60.0, 65.0, "8"),  # the backward pass: world time 60..55
     ]
+    for a, b, node in windows:
+        for t in np.linspace(a, b, 7)[1:-1]:
+            wt = looped_time(t, 60.0)
+            assert any(max(0.0, s) <= wt <= min(60.0, e) and n == node for s, e, n in faults), (t, node)
 
 
 def test_samples_scored_against_the_repeated_windows():
     windows = fault_windows([(1.0, 3.0, "4")], 10.0, 0.0, 20.0)
+    assert windows == [(1.0, 3.0, "4"), (17.0, 19.0, "4")]
     agents = ("1", "2")
 
     def faulty_at(t: float) -> frozenset[str]:
         return frozenset(node for a, b, node in windows if a <= t < b)
 
     samples = [
-        Sample(2.0, "1", ("4",), ("4",)),  # right, first period
-        Sample(12.0, "1", ("4",), ()),  # right, second period
-        Sample(12.0, "2", ("4",), ()),
-        Sample(15.0, "2", ("4",), ("4",)),  # still excluded after the repeat's end: honest exclusion
+        Sample(2.0, "1", ("4",), ("4",)),  # right, first pass
+        Sample(18.0, "1", ("4",), ()),  # right, the backward pass
+        Sample(18.0, "2", ("4",), ()),
+        Sample(15.0, "2", ("4",), ("4",)),  # before the fault of the backward pass: honest exclusion
     ]
     verdict, ballot, n_faults, agreed = sample_numbers(samples, faulty_at, windows, agents)
     assert n_faults == 2
@@ -57,7 +71,7 @@ def test_samples_scored_against_the_repeated_windows():
 @pytest.mark.parametrize("scenario", ["paper-like"])
 def test_labels_name_the_node_whose_ranges_the_agents_sim_source_biases(scenario):
     """The node the bench labels faulty at a wall time is the one whose simulated ranges read long, through
-    the world's repeat (an agent's sim source as ``uwb-swarm agent --source sim`` builds it)."""
+    the world's loop (an agent's sim source as ``uwb-swarm agent --source sim`` builds it)."""
     n, t0 = 8, 1000.0
     faults, period = scenario_faults(scenario, n)
     assert faults, "the scenario draws node faults"
