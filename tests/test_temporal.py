@@ -387,16 +387,3 @@ def test_a_step_back_short_of_the_onset_threshold_should_still_release():
     alarms = _run(detector, schedule, 90, seed=6)
     assert all("6" in a for a in alarms[32:60])
     assert not any("6" in a for a in alarms[62:])
-
-
-@pytest.mark.slow
-def test_a_step_alarm_that_geometry_cannot_judge_should_hold_until_the_step_back():
-    # Node 5 (NLOS links) reads 1.44 m long from 29.4 s to 36.7 s in this run; from 30.5 s on it can trade
-    # its bias for position (information 0.1), so geometry neither confirms nor refutes the alarm: it holds
-    # until the step back, and is not released after confirm_s.
-    result = simulate(get_scenario("paper-like"), 0)
-    frames = replay_result(result, default_frame_config())
-    during = [f for f in frames if 29.6 <= f.t - PERIOD / 2 < 36.6]
-    assert len(during) >= 65
-    assert all(f.excluded == ("5",) for f in during), [f.t for f in during if f.excluded != ("5",)]
-    assert not any(f.excluded for f in frames if 36.9 <= f.t < 42.6)

@@ -31,14 +31,14 @@ account instead of turning it into alarms.
 
 Release, and ends that end faults. An alarmed node leaves the fit and is placed robustly against the others
 with a free bias, with its tracked bias and with bias 0: their likelihood ratio confirms a step alarm
-(:attr:`EvidenceConfig.confirm`; one geometry could judge for :attr:`EvidenceConfig.confirm_s` and never
-confirmed is released; where geometry cannot judge it, only a step back ends it) and feeds a CUSUM that
-releases it (:attr:`EvidenceConfig.release`). A step back (beyond :attr:`EvidenceConfig.weak_step`) that
-cancels at least half of the tracked bias releases it at once. A step never opens a fault when it cancels
-the node's last fault (within :attr:`EvidenceConfig.step_memory_s`), or a shared step short of the threshold
-that started one unseen, or the bias its recent level tests saw, or takes the node back to no bias in the
-others' geometry: the end of a fault is not a new one. After a step the node's link histories restart, so
-that a step never sits inside them.
+(:attr:`EvidenceConfig.confirm`; one geometry never confirms is released after
+:attr:`EvidenceConfig.confirm_s`) and feeds a CUSUM that releases it (:attr:`EvidenceConfig.release`). A
+step back (beyond :attr:`EvidenceConfig.weak_step`) that cancels at least half of the tracked bias releases
+it at once. A step never opens a fault when it cancels the node's last fault (within
+:attr:`EvidenceConfig.step_memory_s`), or a shared step short of the threshold that started one unseen, or
+the bias its recent level tests saw, or takes the node back to no bias in the others' geometry: the end of
+a fault is not a new one. After a step the node's link histories restart, so that a step never sits
+inside them.
 
 Links apart from nodes: every link of the fit keeps its own windowed likelihood ratio for a link bias,
 ``(sum r_l)^2 / (2 sigma^2 sum P_ll)``; links above :attr:`EvidenceConfig.link_threshold` are reported.
@@ -134,12 +134,10 @@ class EvidenceConfig:
     """Frames that clearly favour the tracked bias over none (an LLR beyond :data:`CLEAR_LLR` from the
     alarmed node's placements), less those that clearly favour none, that confirm a step alarm."""
     confirm_s: float = 3.0
-    """A step alarm that geometry has not confirmed after this much time in frames that could judge it
-    (information at least :attr:`min_release_information`) is released (seconds): geometry that can weigh
-    the bias and does not back it says the step did not start a fault. The fault stays in memory, so its
-    step back ends it. Frames where the node trades its bias for position do not count: there a step is all
-    the evidence there is (a bias of 1.4 m on a node in NLOS that moved where geometry cannot see it stays
-    excluded until its step back)."""
+    """A step alarm that geometry has not confirmed within this time is released (seconds): where a node can
+    trade its bias for position, a step alone cannot say whether it started a fault or ended one the
+    detector never saw, and an unconfirmed exclusion costs more than it saves (a bias that geometry hides
+    barely bends the others' positions). The fault stays in memory, so its step back ends it."""
     release_step_cap: float = 1.0
     """Largest contribution of one frame to the release CUSUM."""
     min_release_information: float = 0.5
@@ -1179,8 +1177,6 @@ class _Alarm:
     """Release CUSUM."""
     support: float = 0.0
     """Evidence for the tracked bias against none so far (summed LLR, :attr:`EvidenceConfig.confirm`)."""
-    judged_s: float = 0.0
-    """Seconds so far in frames whose geometry could judge the alarm (:attr:`EvidenceConfig.confirm_s`)."""
 
 
 @dataclass(frozen=True)
@@ -1343,7 +1339,6 @@ def _advance(
     if state.last_t is not None and t - state.last_t > cfg.max_gap_s:
         state = replace(state, links=_Links(), levels={}, link_tracks={}, settling={})
         state = replace(state, alarms={k: replace(a, cusum=0.0) for k, a in state.alarms.items()})
-    frame_dt = 0.0 if state.last_t is None else min(cfg.max_gap_s, max(0.0, t - state.last_t))
     alarms = dict(state.alarms)
     settling = dict(state.settling)
     memory = {k: v for k, v in state.memory.items() if t - v[0] <= cfg.step_memory_s}
@@ -1431,12 +1426,10 @@ def _advance(
         if support < cfg.confirm:  # once confirmed, confirmed for good
             # frames that clearly favour the tracked bias (or none) count, one each
             support = min(cfg.confirm, support + (llr < -CLEAR_LLR) - (llr > CLEAR_LLR))
-        informative = ev.information >= cfg.min_release_information
-        judged = alarm.judged_s + (frame_dt if informative else 0.0)
-        if support < cfg.confirm and judged > cfg.confirm_s:
-            released.append(node)  # a step that geometry could judge and never confirmed
+        if support < cfg.confirm and t - alarm.since > cfg.confirm_s:
+            released.append(node)  # a step that geometry never confirmed
             continue
-        if not informative:
+        if ev.information < cfg.min_release_information:
             alarms[node] = replace(alarm, support=max(0.0, support))
             continue
         cusum = max(0.0, alarm.cusum + min(llr, cap))
@@ -1446,7 +1439,7 @@ def _advance(
         bias = alarm.bias
         if ev.information >= 1.0 and abs(ev.bias) > abs(bias) and ev.bias * bias > 0:
             bias += cfg.bias_tracking * (ev.bias - bias)
-        alarms[node] = replace(alarm, bias=bias, cusum=cusum, support=max(0.0, support), judged_s=judged)
+        alarms[node] = replace(alarm, bias=bias, cusum=cusum, support=max(0.0, support))
     for node in released:
         # A step back ends the fault; a release on the CUSUM keeps the fault in memory, so that its step
         # back, when it comes, ends it instead of opening a new one.
@@ -1703,7 +1696,6 @@ def _cancels_level(tests: Sequence[tuple[float, int, int, float]], size: float, 
     grows slowly, or whose level alarm is still gathering its frames, makes no onset step; its end does,
     and must not open a fault of the opposite sign (the node's fit absorbed the bias, so geometry alone
     takes the step back for one)."""
-
     def cancels(biases: list[float]) -> bool:
         bias = float(np.median(biases))
         return abs(size + bias) <= 0.5 * abs(bias)
@@ -1756,7 +1748,9 @@ def _marked_links(
     its step, until it steps back by about as much, or :attr:`EvidenceConfig.nlos_memory_s` has passed. A
     node fault steps all of a node's links together; NLOS comes and goes link by link."""
     out = {key: mark for key, mark in marks.items() if t - mark[0] <= cfg.nlos_memory_s}
-    shared = {node for node, s in steps.items() if abs(s.z) > cfg.step_threshold and _shared(s, cfg)}
+    shared = {
+        node for node, s in steps.items() if abs(s.z) > cfg.step_threshold and _shared(s, cfg)
+    }
     for row, value, factor in zip(
         innov.rows.tolist(), innov.innovation.tolist(), innov.factor.tolist(), strict=True
     ):
