@@ -10,6 +10,7 @@ import pytest
 from agent.cli import default_frame_config
 from agent.estimation import EstimationError
 from agent.estimation.temporal import (
+    AlarmedEvidence,
     EvidenceConfig,
     EvidenceDetector,
     FrameEvidence,
@@ -387,3 +388,25 @@ def test_a_step_back_short_of_the_onset_threshold_should_still_release():
     alarms = _run(detector, schedule, 90, seed=6)
     assert all("6" in a for a in alarms[32:60])
     assert not any("6" in a for a in alarms[62:])
+
+
+def test_a_step_back_should_end_a_fault_whose_tracked_bias_grew_past_it():
+    # Node 5 steps +1 m. Its placements (a node of weak geometry) put its bias at 2.8 m, where the tracked
+    # bias grows, then say nothing (information 0.05). The step back of 1 m cancels the step that started
+    # the fault though not half of the tracked bias: it ends the fault.
+    detector = EvidenceDetector()
+    rng = np.random.default_rng(5)
+    alarms = []
+    for k in range(100):
+        t = k * PERIOD
+        evidence = _range_evidence(t, {"5": 1.0} if 30 <= k < 70 else {}, rng)
+        if "5" in detector.alarmed:
+            weak = AlarmedEvidence(
+                2.8, 1.5 if k < 60 else 0.05, np.zeros(2), release_llr=-3.0 if k < 70 else 10.0
+            )
+            evidence = replace(evidence, alarmed={"5": weak})
+        alarms.append(set(detector.update(t, evidence).alarmed))
+        if k == 69:
+            assert detector.bias("5") > 2.0
+    assert all(a == {"5"} for a in alarms[31:70])
+    assert not any(alarms[72:])

@@ -33,11 +33,11 @@ Release, and ends that end faults. An alarmed node leaves the fit and is placed 
 with a free bias, with its tracked bias and with bias 0: their likelihood ratio confirms a step alarm
 (:attr:`EvidenceConfig.confirm`; one geometry never confirms is released after
 :attr:`EvidenceConfig.confirm_s`) and feeds a CUSUM that releases it (:attr:`EvidenceConfig.release`). A
-step back (beyond :attr:`EvidenceConfig.weak_step`) that cancels at least half of the tracked bias releases
-it at once. A step never opens a fault when it cancels the node's last fault (within
-:attr:`EvidenceConfig.step_memory_s`), or a shared step short of the threshold that started one unseen, or
-the bias its recent level tests saw, or takes the node back to no bias in the others' geometry: the end of
-a fault is not a new one. After a step the node's link histories restart, so that a step never sits
+step back (beyond :attr:`EvidenceConfig.weak_step`) that cancels at least half of the tracked bias, or of the
+step that started the fault, releases it at once. A step never opens a fault when it cancels the node's last
+fault (within :attr:`EvidenceConfig.step_memory_s`), or a shared step short of the threshold that started one
+unseen, or the bias its recent level tests saw, or takes the node back to no bias in the others' geometry:
+the end of a fault is not a new one. After a step the node's link histories restart, so that a step never sits
 inside them.
 
 Links apart from nodes: every link of the fit keeps its own windowed likelihood ratio for a link bias,
@@ -1177,6 +1177,9 @@ class _Alarm:
     """Release CUSUM."""
     support: float = 0.0
     """Evidence for the tracked bias against none so far (summed LLR, :attr:`EvidenceConfig.confirm`)."""
+    step: float | None = None
+    """The step that alarmed the node, grown to its full size while it settled (a level alarm: the bias it
+    was alarmed with); None: :attr:`bias`."""
 
 
 @dataclass(frozen=True)
@@ -1406,12 +1409,16 @@ def _advance(
         step = step_of(node, onset=False)
         if node in frozen:
             if step is not None and abs(step[1]) > abs(alarm.bias) and step[1] * alarm.bias > 0:
-                alarms[node] = replace(alarm, bias=step[1])
+                alarms[node] = replace(alarm, bias=step[1], step=step[1])
             continue
+        # A step back cancels the fault when it takes back half of the tracked bias, or half of the step that
+        # started it: where geometry is weak the tracked bias can grow past the fault (a 1 m step tracked
+        # at 2.8 m on a node of a swarm of 6), and its end must still end it.
+        onset = abs(alarm.bias) if alarm.step is None else min(abs(alarm.bias), abs(alarm.step))
         if (
             step is not None
             and step[0] * math.copysign(1.0, alarm.bias) < -cfg.weak_step
-            and abs(step[1]) > 0.5 * abs(alarm.bias)
+            and abs(step[1]) > 0.5 * onset
         ):
             released.append(node)
             stepped_back.add(node)
@@ -1573,7 +1580,7 @@ def _advance(
             continue
         if len(alarms) >= limit:
             break
-        alarms[node] = _Alarm(size, t)
+        alarms[node] = _Alarm(size, t, step=size)
         memory[node] = (t, size)
         new.append(node)
     # A common bias is a node fault only in a frame where no node is in the middle of a step: a step's
@@ -1619,7 +1626,7 @@ def _advance(
             marked = peers_of(node)
             bias = _common_bias(window, node, lv.bias, noise, tolerance, static, cfg.level_share, marked)
             if bias is not None:
-                alarms[node] = _Alarm(bias, t, support=cfg.confirm)
+                alarms[node] = _Alarm(bias, t, support=cfg.confirm, step=bias)
                 memory[node] = (t, bias)
                 new.append(node)
                 level_alarms.add(node)
@@ -1696,6 +1703,7 @@ def _cancels_level(tests: Sequence[tuple[float, int, int, float]], size: float, 
     grows slowly, or whose level alarm is still gathering its frames, makes no onset step; its end does,
     and must not open a fault of the opposite sign (the node's fit absorbed the bias, so geometry alone
     takes the step back for one)."""
+
     def cancels(biases: list[float]) -> bool:
         bias = float(np.median(biases))
         return abs(size + bias) <= 0.5 * abs(bias)
@@ -1748,9 +1756,7 @@ def _marked_links(
     its step, until it steps back by about as much, or :attr:`EvidenceConfig.nlos_memory_s` has passed. A
     node fault steps all of a node's links together; NLOS comes and goes link by link."""
     out = {key: mark for key, mark in marks.items() if t - mark[0] <= cfg.nlos_memory_s}
-    shared = {
-        node for node, s in steps.items() if abs(s.z) > cfg.step_threshold and _shared(s, cfg)
-    }
+    shared = {node for node, s in steps.items() if abs(s.z) > cfg.step_threshold and _shared(s, cfg)}
     for row, value, factor in zip(
         innov.rows.tolist(), innov.innovation.tolist(), innov.factor.tolist(), strict=True
     ):
