@@ -312,8 +312,10 @@ def add_agent(sub) -> None:
     p.add_argument(
         "--source",
         default="sim",
-        help="sim (default; the test harness's simulated world), replay:FILE (ranges.csv, a ROS 2 bag or "
-        ".mcap), "
+        help="sim (default; the test harness's simulated world), replay:FILE[?at=T&own=1&speed=X] "
+        "(ranges.csv, a ROS 2 bag or .mcap; at: Unix time at which the log's first row plays, default "
+        "when the agent starts; own=1: only the rows this node initiated, as agents replaying one log "
+        "together publish them), "
         "serial:PORT[?baud=115200&format=plain|qorvo-cli] (a UWB module's range lines) or ros2[:REGEX] "
         "(sensor_msgs/msg/Range topics over rmw_zenoh whose names match REGEX, with named groups src and "
         r"dst; default ^/uwb/tof/n_(?P<src>[^/]+)/n_(?P<dst>[^/]+)/distance$)",

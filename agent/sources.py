@@ -4,7 +4,8 @@ A :class:`RangeSource` yields batches of :class:`protocol.types.RangeMeasurement
 (:class:`Clock`). Implementations:
 
 - :class:`ReplaySource` — the rows of a range log in which the node takes part (or that it initiated),
-  paced in real time.
+  paced in real time; ``replay:FILE?at=T&own=1`` plays the log's first row at Unix time ``T`` and only the
+  rows the node initiated, so that agents started separately play one log together.
 - :class:`agent.serial_source.SerialSource` — a UWB module's range lines on a serial port, read in a thread,
   stamped with :meth:`Clock.now` and yielded per read; ``close()`` releases the port.
 - :class:`agent.ros2.source.Ros2RangeSource` — ``sensor_msgs/msg/Range`` topics of a ROS 2 graph over
@@ -24,6 +25,7 @@ from __future__ import annotations
 import abc
 import asyncio
 import logging
+import math
 import time
 from collections.abc import AsyncIterator, Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -285,10 +287,73 @@ def open_source(spec: str, context: SourceContext) -> RangeSource:
         raise SourceError(f"source {spec!r}: {exc}") from exc
 
 
+REPLAY_USAGE = "replay:FILE[?at=UNIX_TIME&own=1&speed=X]"
+"""The ``--source`` form of a replayed log (see :func:`parse_replay_spec`)."""
+
+
+@dataclass(frozen=True)
+class ReplaySpec:
+    """A ``replay:FILE[?at=T&own=1&speed=X]`` argument: the log, and how the agent plays it."""
+
+    path: str
+    at: float | None = None
+    """Clock time (Unix seconds) at which the log's first row plays, for every node: agents started
+    separately then play one log together. None: the node's first row plays when the agent starts."""
+    own: bool = False
+    """Only the rows the node initiated (``src``): agents replaying one log together each publish their own
+    measurements, so that every range reaches the swarm once."""
+    speed: float = 1.0
+    """Playback speed factor."""
+
+
+def parse_replay_spec(arg: str) -> ReplaySpec:
+    """Read the argument of ``replay:FILE[?at=UNIX_TIME&own=1&speed=X]`` (the part after ``replay:``).
+
+    Raises:
+        SourceError: no file, an unknown option or a bad value.
+    """
+    from urllib.parse import parse_qsl
+
+    path, _, query = arg.partition("?")
+    if not path:
+        raise SourceError(f"replay needs a file: {REPLAY_USAGE}")
+    values: dict[str, Any] = {}
+    for key, value in parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)):
+        if key not in ("at", "own", "speed"):
+            raise SourceError(f"replay source {path}: unknown option {key!r} (options: at, own, speed)")
+        if key == "own":
+            if value not in ("0", "1"):
+                raise SourceError(f"replay source {path}: own={value!r} must be 0 or 1")
+            values["own"] = value == "1"
+            continue
+        try:
+            number = float(value)
+        except ValueError:
+            raise SourceError(f"replay source {path}: {key}={value!r} is not a number") from None
+        if not math.isfinite(number) or (key == "speed" and number <= 0):
+            kind = "a positive number" if key == "speed" else "a finite number"
+            raise SourceError(f"replay source {path}: {key}={value!r} must be {kind}")
+        values[key] = number
+    return ReplaySpec(path, **values)
+
+
 def _replay_source(arg: str, ctx: SourceContext) -> RangeSource:
-    if not arg:
-        raise SourceError("replay needs a file: replay:FILE")
-    return ReplaySource(arg, ctx.node, ctx.clock)
+    try:
+        spec = parse_replay_spec(arg)
+    except ValueError as exc:  # strict parsing of a malformed query
+        if isinstance(exc, SourceError):
+            raise
+        raise SourceError(f"replay source {arg!r}: malformed options ({exc}); use {REPLAY_USAGE}") from exc
+    if spec.at is None:
+        return ReplaySource(spec.path, ctx.node, ctx.clock, speed=spec.speed, own_only=spec.own)
+    from protocol.logs import read_ranges
+
+    rows = read_ranges(Path(spec.path)).measurements
+    start = min((m.t for m in rows), default=None)
+    return ReplaySource(
+        spec.path, ctx.node, ctx.clock, origin=spec.at, speed=spec.speed, rows=rows, start=start,
+        own_only=spec.own,
+    )  # fmt: skip
 
 
-register_source("replay", _replay_source, "replay:FILE")
+register_source("replay", _replay_source, REPLAY_USAGE)
