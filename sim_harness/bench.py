@@ -21,8 +21,11 @@ from agent.tracker import FrameEstimator
 from protocol.types import RangeMeasurement
 
 
-def straightforward_estimate(dist: np.ndarray) -> np.ndarray:
-    """Reference implementation of layouts + alignment + refinement with per-layout Python loops."""
+def straightforward_multilateration(dist: np.ndarray) -> np.ndarray:
+    """The paper's multilateration as a new user writes it, with per-layout Python loops: for every base
+    pair (a, b), a at the origin, b on the x axis and every other node by the law of cosines, the sign of
+    its y chosen by consistency with the first node placed; then every layout aligned to their average
+    (Procrustes by its own SVD, reflections allowed) and averaged, three times. Returns ``(n, 2)``."""
     n = len(dist)
     layouts = []
     for a in range(n):
@@ -54,6 +57,14 @@ def straightforward_estimate(dist: np.ndarray) -> np.ndarray:
             u, _, vt = np.linalg.svd(pc.T @ ps)
             aligned.append(ps @ (u @ vt).T + consensus.mean(0))
         consensus = np.mean(aligned, axis=0)
+    return consensus
+
+
+def straightforward_estimate(dist: np.ndarray) -> np.ndarray:
+    """Reference implementation of layouts + alignment + refinement: :func:`straightforward_multilateration`
+    refined by scipy.optimize.least_squares with numeric derivatives."""
+    n = len(dist)
+    consensus = straightforward_multilateration(dist)
     iu, ju = np.triu_indices(n, 1)
 
     def residuals(theta):

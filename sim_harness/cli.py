@@ -142,6 +142,10 @@ def run_bench(args: argparse.Namespace) -> int:
         from sim_harness import bench_processes
 
         return bench_processes.main(args)
+    if args.what == "replay":
+        from sim_harness import bench_replay
+
+        return bench_replay.main(args)
     from sim_harness import bench
 
     return bench.main(args)
@@ -158,13 +162,17 @@ def add_bench(sub) -> None:
         "envelopes. soak: a signed swarm of 8 agents (--sizes N) for 30 minutes (--frames F periods): "
         "memory, tasks, file descriptors and missed frames. processes: one uwb-swarm agent process per robot "
         "(8, --sizes N) for 60 s (--frames F periods) in the nominal and paper-like scenarios: honest nodes "
-        "excluded, faults agreed, frames missed, frame time, CPU and memory per agent.",
+        "excluded, faults agreed, frames missed, frame time, CPU and memory per agent. replay: a simulated "
+        "paper-like log (16 nodes, --sizes N; 600 frames, --frames F) replayed by `uwb-swarm replay` as a "
+        "whole process and in process, against a plain implementation of the paper's multilateration over "
+        "the same log (latest range per pair each frame, every base pair's layout, Procrustes alignment, "
+        "average), medians of 3 alternating runs.",
     )
     p.add_argument(
         "what",
         nargs="?",
         default="estimation",
-        choices=["estimation", "swarm", "codec", "soak", "processes"],
+        choices=["estimation", "swarm", "codec", "soak", "processes", "replay"],
         help="what to benchmark",
     )
     p.add_argument("--sizes", default="4,8,16,32,64", help="comma-separated node counts")
