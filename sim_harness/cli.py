@@ -190,6 +190,14 @@ def add_bench(sub) -> None:
         "(fit, node tests, link tests, evidence, bookkeeping), instead of the timing table",
     )
     p.add_argument(
+        "--source",
+        choices=["sim", "replay", "both"],
+        default=None,
+        help="processes: where the agent processes' ranges come from: sim (each process simulates the "
+        "world), replay (the scenario simulated once and played by every process from one wall-clock "
+        "origin, as robots take ranges from their radios) or both (default)",
+    )
+    p.add_argument(
         "--outputs",
         choices=["ros2", "foxglove", "ros2+foxglove"],
         default=None,

@@ -89,3 +89,18 @@ def test_labels_name_the_node_whose_ranges_the_agents_sim_source_biases(scenario
     for t in quiet[::4]:
         source.world.deliver(t0 + t)
         assert not (seen[-1][1] - {"5"}), (t, seen[-1][1])  # node 5's links have NLOS in paper-like
+
+
+def test_label_rows_become_one_window_per_node_and_episode():
+    from sim_harness.bench_processes import label_windows
+
+    labels = [
+        (0.0, frozenset()),
+        (2.0, frozenset({"3"})),
+        (4.0, frozenset({"3", "5"})),
+        (5.0, frozenset({"5"})),
+        (7.0, frozenset()),
+        (9.0, frozenset({"2"})),
+    ]
+    assert label_windows(labels, 12.0) == [(2.0, 5.0, "3"), (4.0, 7.0, "5"), (9.0, 12.0, "2")]
+    assert label_windows([], 3.0) == []
