@@ -328,36 +328,61 @@ def run_one(scenario_name: str, n: int, frames: int, source: str = "sim") -> Pro
         run = run_agents(n, duration, args, world_time=lambda t: t - t0)
         w_start = run.start - t0
         windows = fault_windows(faults, period, w_start, w_start + run.elapsed)
-        return _row(scenario_name, source, n, run, windows, w_start)
+        return process_row(scenario_name, source, n, run, windows, w_start)
     if source != "replay":
         raise ValueError(f"source must be one of {', '.join(SOURCES)}, got {source!r}")
+    run, windows, w_start = replay_run(scenario_name, n, frames)
+    return process_row(scenario_name, source, n, run, windows, w_start)
+
+
+def replay_run(
+    scenario_name: str, n: int, frames: int, extra_args: Sequence[str] = ()
+) -> tuple[AgentRun, list[tuple[float, float, str]], float]:
+    """Simulate ``scenario_name`` with ``n`` robots once, write it as a log and run ``n`` agent processes
+    playing it from one wall-clock origin for ``frames`` frame periods (:func:`run_agents`). Returns the
+    run, the log's fault windows and the log time at which the measurement began (the samples' time line).
+
+    Raises:
+        RuntimeError: the agents did not come up, or came up so late that the log ended before the run.
+    """
     import tempfile
 
+    duration = frames / 10.0
     with tempfile.TemporaryDirectory(prefix="bench-processes-") as tmp:
         result, log = simulated_replay_log(scenario_name, n, duration + REPLAY_SLACK_S, Path(tmp) / "run")
         t_first = result.measurements[0].t
         t_last = result.measurements[-1].t
         at = time.time() + REPLAY_LEAD_S
         args = ["--source", f"replay:{log}?at={at:.3f}&own=1", "--sigma", repr(result.sigma)]
-        run = run_agents(n, duration, args, world_time=lambda t: t - at + t_first, measure_from=at + 1.0)
+        run = run_agents(
+            n, duration, args, world_time=lambda t: t - at + t_first, measure_from=at + 1.0,
+            extra_args=extra_args,
+        )  # fmt: skip
     w_start = run.start - at + t_first
     if w_start + run.elapsed > t_last:
         raise RuntimeError(
             f"the agents came up {run.start - at:.0f} s after the log began playing: it ended before the run"
         )
-    return _row(scenario_name, source, n, run, label_windows(result.label_rows(), t_last), w_start)
+    return run, label_windows(result.label_rows(), t_last), w_start
 
 
-def _row(scenario_name, source, n, run: AgentRun, windows, w_start: float) -> ProcessBenchRow:
-    """The table row of one run; ``windows`` are the faults in the samples' world time, ``w_start`` the
-    world time at which the measurement began."""
+def run_numbers(run: AgentRun, windows, w_start: float) -> tuple[float, float, int, int]:
+    """:func:`sample_numbers` of a run whose faults are ``windows`` (in the samples' world time) and whose
+    measurement began at world time ``w_start``: episodes wholly inside the run, ending at least 2 s
+    before its end."""
     w_end = w_start + run.elapsed
 
     def faulty_at(t: float) -> frozenset[str]:
         return frozenset(node for a, b, node in windows if a <= t < b)
 
     episodes = [w for w in windows if w[0] >= w_start and w[1] <= w_end - 2.0]
-    verdict_pct, ballot_pct, n_faults, agreed = sample_numbers(run.samples, faulty_at, episodes, run.agents)
+    return sample_numbers(run.samples, faulty_at, episodes, run.agents)
+
+
+def process_row(scenario_name, source, n, run: AgentRun, windows, w_start: float) -> ProcessBenchRow:
+    """The table row of one run; ``windows`` are the faults in the samples' world time, ``w_start`` the
+    world time at which the measurement began."""
+    verdict_pct, ballot_pct, n_faults, agreed = run_numbers(run, windows, w_start)
     ran, missed = list(run.frames.values()), list(run.missed.values())
     medians = [s.get("median", float("nan")) for s in run.frame_ms.values()]
     p99s = [s.get("p99", float("nan")) for s in run.frame_ms.values()]

@@ -19,6 +19,11 @@ few fault onsets per run: 30 s at 10 Hz, 60 s at 5 Hz):
   (``ew`` 1; :class:`sim_harness.estimate_pool.EstimatePool`) while the agents' event loop goes on;
 - for 32 agents and more, ``shared`` at 5 Hz (frames and ranging rounds) in one and in two processes, and
   in one with an estimate worker;
+- for 8 and 16 agents, agents one per process (``procs`` N, ``own``, ``ev`` on): N ``uwb-swarm agent``
+  processes at their defaults, each playing the paper-like scenario simulated once beforehand as a range
+  log from one wall-clock origin (the deployment shape: no process simulates the world;
+  :func:`sim_harness.bench_processes.replay_run`), with a second table of their per-agent CPU, memory and
+  frame-time median and p99 (:func:`run_processes`);
 - for 8 and 16 agents, ``shared`` in one process with every message signed and verified (``sig`` on:
   :mod:`protocol.signing`, a roster made for the run; the signatures are checked once per process,
   :class:`protocol.signing.VerifyMemo`, and every agent signs its own messages and checks its replay state).
@@ -403,6 +408,65 @@ def configurations(sizes: tuple[int, ...]) -> list[tuple[int, str, int, float, b
     return sorted(runs, key=lambda r: (r[0], r[1] == "own", -r[3], r[5], r[2], r[6]))
 
 
+PROCESS_SIZES = (8, 16)
+"""Swarm sizes also run as agents one per process (the deployment shape)."""
+
+
+def process_configurations(sizes: tuple[int, ...]) -> list[int]:
+    """The sizes run as ``uwb-swarm agent`` processes, one per robot, fed by a replayed log."""
+    return [n for n in sizes if n in PROCESS_SIZES]
+
+
+def run_processes(n: int, frames: int):
+    """``n`` ``uwb-swarm agent`` processes playing one simulated paper-like log for ``frames`` frame periods
+    (:func:`sim_harness.bench_processes.replay_run`, the launcher ``bench processes`` uses): the row of this
+    table and the per-agent row of ``bench processes``' table.
+
+    The table row's frame times are the median of the agents' medians and the largest of their p99s (an
+    agent answers with its statistics, not every frame); its agreement counts the fault episodes every
+    agent's verdict named at some state sample (0.2 s apart); it has no latency or detectability figures."""
+    from sim_harness import bench_processes
+
+    run, windows, w_start = bench_processes.replay_run("paper-like", n, frames)
+    proc = bench_processes.process_row("paper-like", "replay", n, run, windows, w_start)
+    _, _, onsets, agreed = bench_processes.run_numbers(run, windows, w_start)
+    counters = list(run.counters.values())
+    wall = max(run.elapsed, 1e-9)
+    per_agent = max(len(counters), 1) * wall
+    own = sum(c.get("own.ranges", 0) for c in counters)
+    stale = sum(c.get("own.rejected", 0) for c in counters)
+    tx = sum(c.get("tx.ranges", 0) + c.get("tx.ballots", 0) for c in counters)
+    rx = sum(c.get("rx.ranges", 0) + c.get("rx.ballots", 0) + c.get("rx.self", 0) for c in counters)
+    missed_share = proc.missed_pct / 100.0
+    row = SwarmBenchRow(
+        n=n,
+        mode="own",
+        processes=n,
+        rate_hz=10.0,
+        evidence=True,
+        session="agent",
+        duration_s=run.elapsed,
+        frame_median_ms=proc.frame_ms,
+        frame_p99_ms=proc.frame_p99_ms,
+        missed_pct=proc.missed_pct,
+        frame_hz=(1.0 - missed_share) * 10.0,
+        stale_pct=100.0 * stale / max(own + stale, 1),
+        cpu_cores=proc.cpu_total,
+        cpu_pct=100.0 * proc.cpu_total / (os.cpu_count() or 1),
+        onsets=onsets,
+        agreed=agreed,
+        latency_frames=None,
+        latency_s=None,
+        detectable=0,
+        detectable_agreed=0,
+        detectable_latency_frames=None,
+        tx_msgs=tx / per_agent,
+        tx_bytes=sum(c.get("tx.bytes", 0) for c in counters) / per_agent,
+        rx_msgs=rx / per_agent,
+    )
+    return row, proc
+
+
 SIGNED_SIZES = (8, 16)
 """Swarm sizes also run with every message signed and verified."""
 
@@ -457,6 +521,24 @@ def main(args: argparse.Namespace) -> int:
     )
     print(format_rows([], bool(outputs)), flush=True)
     rows = asyncio.run(run_all())
+    per_process = []
+    if not outputs:
+        for n in process_configurations(sizes):
+            row, proc = run_processes(n, frames)
+            print(format_rows([row]).splitlines()[1], flush=True)
+            rows.append(row)
+            per_process.append(proc)
     print()
     print(format_rows(rows, bool(outputs)))
+    if per_process:
+        from sim_harness.bench_processes import format_rows as format_process_rows
+
+        print()
+        print(
+            "agents one per process (procs = N: one uwb-swarm agent process per robot, evidence over frames "
+            "on, fed by one simulated paper-like log replayed from one wall-clock origin; frame ms: median "
+            "of the agents' medians / largest p99; agreed: episodes every agent's verdict named at a state "
+            "sample)"
+        )
+        print(format_process_rows(per_process))
     return 0

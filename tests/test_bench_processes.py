@@ -104,3 +104,10 @@ def test_label_rows_become_one_window_per_node_and_episode():
     ]
     assert label_windows(labels, 12.0) == [(2.0, 5.0, "3"), (4.0, 7.0, "5"), (9.0, 12.0, "2")]
     assert label_windows([], 3.0) == []
+
+
+def test_bench_swarm_runs_agents_one_per_process_at_8_and_16():
+    from sim_harness.bench_swarm import process_configurations
+
+    assert process_configurations((8, 16, 32)) == [8, 16]
+    assert process_configurations((32,)) == []
