@@ -108,6 +108,10 @@ class ProcessBenchRow:
     plays one log simulated beforehand)."""
     cpu_total: float = float("nan")
     """CPU of all the agent processes together, in cores."""
+    cpu_ms_per_frame: float = float("nan")
+    """Processor time of an agent process per frame it ran, ms (median over agents): what a frame costs
+    whole (taking in reports, estimating, voting), less sensitive to other work on the machine than the
+    frame rate kept; at 10 Hz, N agents need ``N * cpu_ms_per_frame / 100`` cores."""
 
 
 def sample_numbers(
@@ -404,6 +408,9 @@ def process_row(scenario_name, source, n, run: AgentRun, windows, w_start: float
         rss_mb=statistics.median(run.rss_mb[a] for a in run.agents),
         source=source,
         cpu_total=sum(cpu),
+        cpu_ms_per_frame=statistics.median(
+            1e3 * run.cpu[a] * run.elapsed / max(run.frames.get(a, 0), 1) for a in run.agents
+        ),
     )
 
 
@@ -412,7 +419,8 @@ def format_rows(rows: Sequence[ProcessBenchRow]) -> str:
     head = (
         f"{'scenario':<11} {'source':<6} {'N':>3} {'s':>5} {'samples':>7} "
         f"{'honest excl. (verdict/ballot) %':>31} {'agreed':>7} {'frames':>7} {'missed %':>8} "
-        f"{'frame ms (med/p99)':>18} {'cores/agent':>11} {'cores total':>11} {'RSS MB':>7}"
+        f"{'frame ms (med/p99)':>18} {'cores/agent':>11} {'cores total':>11} {'CPU ms/frame':>12} "
+        f"{'RSS MB':>7}"
     )
     lines = [head, "-" * len(head)]
     for r in rows:
@@ -420,7 +428,7 @@ def format_rows(rows: Sequence[ProcessBenchRow]) -> str:
             f"{r.scenario:<11} {r.source:<6} {r.agents:>3} {r.seconds:>5.0f} {r.samples:>7} "
             f"{r.honest_verdict_pct:>15.2f} / {r.honest_ballot_pct:<13.2f} {r.agreed:>3}/{r.faults:<3} "
             f"{r.frames:>7.0f} {r.missed_pct:>8.2f} {r.frame_ms:>8.2f} / {r.frame_p99_ms:<7.1f} "
-            f"{r.cpu_cores:>11.3f} {r.cpu_total:>11.3f} {r.rss_mb:>7.0f}"
+            f"{r.cpu_cores:>11.3f} {r.cpu_total:>11.3f} {r.cpu_ms_per_frame:>12.1f} {r.rss_mb:>7.0f}"
         )
     return "\n".join(lines)
 
@@ -454,6 +462,7 @@ def main(args: argparse.Namespace) -> int:
         "source sim: every agent process simulates the world (--source sim); replay: the scenario simulated "
         "once beforehand and played by every process from one wall-clock origin (--source "
         "replay:FILE?at=T&own=1), so no process simulates the world; cores/agent: median CPU of one agent "
-        "process; cores total: all of them together; RSS: median resident memory of one agent process"
+        "process; cores total: all of them together; CPU ms/frame: an agent process's processor time per "
+        "frame it ran (median); RSS: median resident memory of one agent process"
     )
     return 0
