@@ -297,10 +297,18 @@ def label_windows(
 
 SOURCES = ("sim", "replay")
 """How the agent processes get their ranges (``--source``)."""
-REPLAY_LEAD_S = 8.0
-"""Seconds after the launch at which the replayed log's first row plays (the agents start meanwhile)."""
-REPLAY_SLACK_S = 40.0
-"""Log seconds simulated beyond the measurement: the lead, and the agents' start-up if it takes longer."""
+REPLAY_LEAD_S = (2.0, 0.75)
+"""The replayed log's first row plays ``a + b * N`` seconds after N agents are launched (they start
+meanwhile: a few seconds each on a loaded 2-core machine, one after another)."""
+REPLAY_SLACK_S = START_TIMEOUT_S + 2.0
+"""Log seconds simulated beyond the lead and the measurement: the agents' start-up if it takes longer than
+the lead (up to :data:`START_TIMEOUT_S`); the measurement then begins once they are all up."""
+
+
+def replay_lead_s(n: int) -> float:
+    """Seconds from the launch of ``n`` agent processes to the replayed log's first row."""
+    a, b = REPLAY_LEAD_S
+    return a + b * n
 
 
 def simulated_replay_log(scenario_name: str, n: int, seconds: float, directory: Path):
@@ -353,10 +361,12 @@ def replay_run(
 
     duration = frames / 10.0
     with tempfile.TemporaryDirectory(prefix="bench-processes-") as tmp:
-        result, log = simulated_replay_log(scenario_name, n, duration + REPLAY_SLACK_S, Path(tmp) / "run")
+        lead = replay_lead_s(n)
+        seconds = lead + duration + REPLAY_SLACK_S
+        result, log = simulated_replay_log(scenario_name, n, seconds, Path(tmp) / "run")
         t_first = result.measurements[0].t
         t_last = result.measurements[-1].t
-        at = time.time() + REPLAY_LEAD_S
+        at = time.time() + lead
         args = ["--source", f"replay:{log}?at={at:.3f}&own=1", "--sigma", repr(result.sigma)]
         run = run_agents(
             n, duration, args, world_time=lambda t: t - at + t_first, measure_from=at + 1.0,
