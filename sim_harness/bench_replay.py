@@ -16,9 +16,10 @@ the rest, :func:`sim_harness.simulate.write_run`, as ``uwb-swarm simulate`` writ
 - ``in-process``: :func:`agent.replay.replay` over the log read by :func:`protocol.logs.read_ranges`, with
   replay's default frame configuration, in this process.
 
-Printed: the medians of the repeats and the ratios project / baseline (the issue's target: at most 0.25
-for the whole process on a 16-node log). The pure parts are :func:`baseline_replay`,
-:func:`latest_range_frames` and :func:`format_rows`.
+Printed: the medians of the repeats, of wall time and of processor time, and the ratios project /
+baseline (the issue's target: at most 0.25 for the whole process on a 16-node log). On a machine shared
+with other work the wall-time ratio moves with the load from run to run; the processor-time ratio less
+so. The pure parts are :func:`baseline_replay`, :func:`latest_range_frames` and :func:`format_rows`.
 """
 
 from __future__ import annotations
@@ -49,7 +50,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @dataclass(frozen=True)
 class ReplayBenchRow:
-    """One log's timings (medians over the repeats), seconds."""
+    """One log's timings (medians over the repeats), seconds: wall time, and processor time (this process's
+    for the baseline and the in-process replay, the child's for the whole process)."""
 
     log: str
     nodes: int
@@ -57,6 +59,9 @@ class ReplayBenchRow:
     baseline_s: float
     process_s: float
     inprocess_s: float
+    baseline_cpu_s: float = float("nan")
+    process_cpu_s: float = float("nan")
+    inprocess_cpu_s: float = float("nan")
 
     @property
     def process_ratio(self) -> float:
@@ -65,6 +70,14 @@ class ReplayBenchRow:
     @property
     def inprocess_ratio(self) -> float:
         return self.inprocess_s / self.baseline_s
+
+    @property
+    def process_cpu_ratio(self) -> float:
+        return self.process_cpu_s / self.baseline_cpu_s
+
+    @property
+    def inprocess_cpu_ratio(self) -> float:
+        return self.inprocess_cpu_s / self.baseline_cpu_s
 
 
 def read_plain_log(path: str | Path) -> list[tuple[float, str, str, float]]:
@@ -127,65 +140,87 @@ def simulated_log(n: int, frames: int, seed: int, directory: Path) -> Path:
     return write_run(simulate(scenario, seed), directory).ranges
 
 
-def _time_baseline(path: Path) -> float:
-    start = time.perf_counter()
-    baseline_replay(path)
-    return time.perf_counter() - start
+def _timed(fn) -> tuple[float, float]:
+    """Wall and processor seconds of ``fn()`` in this process."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - wall, time.process_time() - cpu
 
 
-def _time_process(path: Path, out: Path) -> float:
+def _time_baseline(path: Path) -> tuple[float, float]:
+    return _timed(lambda: baseline_replay(path))
+
+
+def _time_process(path: Path, out: Path) -> tuple[float, float]:
+    """Wall seconds of ``uwb-swarm replay`` as a subprocess, and its processor seconds."""
+    import resource
+
     command = [sys.executable, "-m", "agent.cli", "replay", str(path), "--out", str(out)]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     done = subprocess.run(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     elapsed = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode != 0:
         raise RuntimeError(f"uwb-swarm replay failed ({done.returncode}): {done.stderr.strip()[-500:]}")
-    return elapsed
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return elapsed, cpu
 
 
-def _time_inprocess(path: Path) -> float:
+def _time_inprocess(path: Path) -> tuple[float, float]:
     from agent.cli import default_frame_config
     from agent.replay import replay
     from protocol.logs import read_ranges
 
-    start = time.perf_counter()
-    for _ in replay(read_ranges(path), default_frame_config()):
-        pass
-    return time.perf_counter() - start
+    def run() -> None:
+        for _ in replay(read_ranges(path), default_frame_config()):
+            pass
+
+    return _timed(run)
 
 
 def run_one(n: int, frames: int, seed: int = 0, repeats: int = REPEATS) -> ReplayBenchRow:
     """Simulate one log and time the three replays of it, alternating, ``repeats`` times each."""
     with tempfile.TemporaryDirectory(prefix="bench-replay-") as tmp:
         path = simulated_log(n, frames, seed, Path(tmp) / "run")
-        times: dict[str, list[float]] = {"baseline": [], "process": [], "inprocess": []}
+        times: dict[str, list[tuple[float, float]]] = {"baseline": [], "process": [], "inprocess": []}
         for _ in range(repeats):
             times["baseline"].append(_time_baseline(path))
             times["process"].append(_time_process(path, Path(tmp) / "frames.jsonl"))
             times["inprocess"].append(_time_inprocess(path))
         count = sum(1 for _ in latest_range_frames(read_plain_log(path)))
+
+    def median(kind: str, k: int) -> float:
+        return statistics.median(t[k] for t in times[kind])
+
     return ReplayBenchRow(
         log=f"paper-like N={n} seed {seed}",
         nodes=n,
         frames=count,
-        baseline_s=statistics.median(times["baseline"]),
-        process_s=statistics.median(times["process"]),
-        inprocess_s=statistics.median(times["inprocess"]),
+        baseline_s=median("baseline", 0),
+        process_s=median("process", 0),
+        inprocess_s=median("inprocess", 0),
+        baseline_cpu_s=median("baseline", 1),
+        process_cpu_s=median("process", 1),
+        inprocess_cpu_s=median("inprocess", 1),
     )
 
 
 def format_rows(rows: Sequence[ReplayBenchRow]) -> str:
-    """The table ``bench replay`` prints."""
+    """The table ``bench replay`` prints: wall seconds and ratios, then processor seconds and ratios."""
     head = (
         f"{'log':<24} {'frames':>6} {'baseline s':>10} {'project s':>9} {'ratio':>6} "
-        f"{'in-process s':>12} {'ratio':>6} {'baseline ms/frame':>17} {'project ms/frame':>16}"
+        f"{'in-process s':>12} {'ratio':>6} {'baseline CPU s':>14} {'project CPU s':>13} {'ratio':>6} "
+        f"{'in-process CPU s':>16} {'ratio':>6} {'baseline ms/frame':>17} {'project ms/frame':>16}"
     )
     lines = [head, "-" * len(head)]
     for r in rows:
         per_frame = 1e3 / max(r.frames, 1)
         lines.append(
             f"{r.log:<24} {r.frames:>6} {r.baseline_s:>10.2f} {r.process_s:>9.2f} {r.process_ratio:>6.2f} "
-            f"{r.inprocess_s:>12.2f} {r.inprocess_ratio:>6.2f} {per_frame * r.baseline_s:>17.2f} "
+            f"{r.inprocess_s:>12.2f} {r.inprocess_ratio:>6.2f} {r.baseline_cpu_s:>14.2f} "
+            f"{r.process_cpu_s:>13.2f} {r.process_cpu_ratio:>6.2f} {r.inprocess_cpu_s:>16.2f} "
+            f"{r.inprocess_cpu_ratio:>6.2f} {per_frame * r.baseline_s:>17.2f} "
             f"{per_frame * r.process_s:>16.2f}"
         )
     return "\n".join(lines)
@@ -231,6 +266,8 @@ def main(args: argparse.Namespace) -> int:
         "cosines, Procrustes alignment with reflection, average) in plain numpy and Python loops; project: "
         "`uwb-swarm replay ranges.csv --out frames.jsonl` at its defaults as a whole process (wall time, "
         "interpreter start included); in-process: agent.replay.replay over the same log; ratio = project / "
-        "baseline (target: at most 0.25 for the whole process)"
+        "baseline (target: at most 0.25 for the whole process); CPU s: processor time (the baseline's and "
+        "the in-process replay's in this process, the whole process's its own), less sensitive to other "
+        "work on the machine; ms/frame: wall time per frame"
     )
     return 0

@@ -65,12 +65,17 @@ def test_plain_reader_skips_rows_that_do_not_parse(tmp_path):
 
 
 def test_table_shows_medians_and_ratios_against_the_baseline():
-    row = ReplayBenchRow("paper-like N=16 seed 0", 16, 599, baseline_s=8.0, process_s=2.0, inprocess_s=1.0)
+    row = ReplayBenchRow(
+        "paper-like N=16 seed 0", 16, 599, baseline_s=8.0, process_s=2.0, inprocess_s=1.0,
+        baseline_cpu_s=7.5, process_cpu_s=3.0, inprocess_cpu_s=1.5,
+    )  # fmt: skip
     table = format_rows([row])
     header, rule, line = table.splitlines()
-    assert "baseline s" in header and "ratio" in header and set(rule) == {"-"}
-    assert line.split()[:8] == ["paper-like", "N=16", "seed", "0", "599", "8.00", "2.00", "0.25"]
-    assert "0.12" in line.split()  # in-process ratio
+    assert "baseline s" in header and "baseline CPU s" in header and set(rule) == {"-"}
+    assert line.split() == [
+        "paper-like", "N=16", "seed", "0", "599", "8.00", "2.00", "0.25", "1.00", "0.12",
+        "7.50", "3.00", "0.40", "1.50", "0.20", "13.36", "3.34",
+    ]  # fmt: skip
 
 
 def test_sizes_refuse_what_is_not_a_swarm():
