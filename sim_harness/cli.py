@@ -154,19 +154,22 @@ def run_bench(args: argparse.Namespace) -> int:
 def add_bench(sub) -> None:
     p = sub.add_parser(
         "bench",
-        description="estimation: median per-frame time per method for N = 4..64 nodes, and the speed-up over "
-        "a straightforward implementation (Python loops over layouts, scipy least squares with numeric "
-        "derivatives) measured in the same run. swarm: N = 8, 16, 32 agents over Zenoh on loopback, in one "
-        "and in two processes (frame compute, frames missed, CPU, decision latency, traffic); each run lasts "
-        "at least 300 frame periods. codec: encode and decode time and size of every message, and of signed "
-        "envelopes. soak: a signed swarm of 8 agents (--sizes N) for 30 minutes (--frames F periods): "
-        "memory, tasks, file descriptors and missed frames. processes: one uwb-swarm agent process per robot "
-        "(8, --sizes N) for 60 s (--frames F periods) in the nominal and paper-like scenarios: honest nodes "
-        "excluded, faults agreed, frames missed, frame time, CPU and memory per agent. replay: a simulated "
-        "paper-like log (16 nodes, --sizes N; 600 frames, --frames F) replayed by `uwb-swarm replay` as a "
-        "whole process and in process, against a plain implementation of the paper's multilateration over "
-        "the same log (latest range per pair each frame, every base pair's layout, Procrustes alignment, "
-        "average), medians of 3 alternating runs.",
+        description="estimation: median per-frame time per method for N = 4..64 nodes, and the speed-up "
+        "over a straightforward implementation (Python loops over layouts, scipy least squares with numeric "
+        "derivatives) measured in the same run. swarm: N = 8, 16, 32 agents over Zenoh on loopback, in "
+        "one and in two processes (frame compute, frames missed, CPU, decision latency, traffic), and for"
+        " 8 and 16 as uwb-swarm agent processes, one per robot, fed by one replayed log (per-agent CPU, "
+        "memory and frame-time percentiles); each run lasts at least 300 frame periods. codec: encode and"
+        " decode time and size of every message, and of signed envelopes. soak: a signed swarm of 8 "
+        "agents (--sizes N) for 30 minutes (--frames F periods): memory, tasks, file descriptors and "
+        "missed frames. processes: one uwb-swarm agent process per robot (8, --sizes N) for 60 s "
+        "(--frames F periods) in the nominal and paper-like scenarios, each process simulating the world "
+        "or all playing one simulated log (--source): honest nodes excluded, faults agreed, frames "
+        "missed, frame time, CPU (per agent, in all, per frame) and memory per agent. replay: a simulated"
+        " paper-like log (16 nodes, --sizes N; 600 frames, --frames F) replayed by `uwb-swarm replay` as "
+        "a whole process and in process, against a plain implementation of the paper's multilateration "
+        "over the same log (latest range per pair each frame, every base pair's layout, Procrustes "
+        "alignment, average), medians of 3 alternating runs.",
     )
     p.add_argument(
         "what",
@@ -181,7 +184,8 @@ def add_bench(sub) -> None:
         type=int,
         default=30,
         help="estimation: frames per size and method (default 30); swarm: frame periods per run "
-        "(at least 300)",
+        "(at least 300); processes: frame periods per run (default 600, at least 100); replay: frames of "
+        "the simulated log (default 600, at least 10)",
     )
     p.add_argument(
         "--profile",
