@@ -111,3 +111,16 @@ def test_bench_swarm_runs_agents_one_per_process_at_8_and_16():
 
     assert process_configurations((8, 16, 32)) == [8, 16]
     assert process_configurations((32,)) == []
+
+
+@pytest.mark.slow
+def test_agent_processes_fed_by_one_replayed_log_run_frames_and_report_their_cost():
+    """Four real ``uwb-swarm agent`` processes on loopback, each playing one simulated log
+    (``--source replay:FILE?at=T&own=1``), measured for 10 s."""
+    from sim_harness.bench_processes import run_one
+
+    row = run_one("nominal", 4, 100, source="replay")
+    assert row.source == "replay" and row.agents == 4
+    assert row.samples > 0 and row.frames > 0
+    assert row.cpu_total > 0 and row.cpu_ms_per_frame > 0 and row.rss_mb > 0
+    assert row.faults == 0  # nominal: every exclusion would be an honest one
