@@ -126,6 +126,8 @@ def add_score(sub) -> None:
 
 
 def run_bench(args: argparse.Namespace) -> int:
+    if getattr(args, "source", None) and args.what != "processes":
+        raise cli_error(f"--source is an option of bench processes, not of bench {args.what}")
     if args.what == "codec":
         from sim_harness import bench_codec
 

@@ -84,3 +84,11 @@ def test_sizes_refuse_what_is_not_a_swarm():
     for bad in ("2", "eight", ""):
         with pytest.raises(CliError):
             parse_sizes(bad, (16,))
+
+
+def test_bench_refuses_options_of_another_bench(capsys):
+    from agent.cli import main
+
+    assert main(["bench", "replay", "--source", "sim"]) == 2
+    assert "--source is an option of bench processes" in capsys.readouterr().err
+    assert main(["bench", "replay", "--sizes", "2"]) == 2
