@@ -17,15 +17,16 @@ when they reached it. :func:`run_agents` starts and measures the processes (``be
 
 Every :data:`SAMPLE_S` seconds the bench queries every agent's state over Zenoh and reports, per scenario:
 
-Samples are labelled with the faults of the world the agents see: for ``sim``, those of the world every
-agent's sim source builds (:func:`scenario_faults`), repeated as it repeats (:func:`fault_windows`); for
-``replay``, the played log's own labels (:func:`label_windows`), on the log's time line.
-
 - the share of agent samples in which the swarm's verdict (as that agent tallied it) excluded an honest node,
   and the share in which the agent's own ballot named one;
 - the fault episodes agreed: those during which every agent's verdict named the faulty node at some sample;
 - frames run and slots missed per agent, frame compute time (median and p99 over agents' medians and p99s),
-  CPU per agent and of all of them (a share of one core, from ``/proc``) and resident memory.
+  CPU per agent and of all of them (a share of one core, from ``/proc``), processor time per frame run, and
+  resident memory.
+
+Samples are labelled with the faults of the world the agents see: for ``sim``, those of the world every
+agent's sim source builds (:func:`scenario_faults`), repeated as it repeats (:func:`fault_windows`); for
+``replay``, the played log's own labels (:func:`label_windows`), on the log's time line.
 
 The pure parts are :func:`scenario_faults`, :func:`fault_windows`, :func:`label_windows`,
 :func:`sample_numbers` and :func:`format_rows`; the rest starts processes and queries.
