@@ -242,7 +242,10 @@ def run_agents(
             time.sleep(0.2)
         if measure_from is not None and time.time() < measure_from:
             time.sleep(measure_from - time.time())
-            states = {s.node: s for s in query_states(session, keys, timeout_s=1.0).states}
+            for _ in range(5):  # the counters the measurement starts from, of every agent
+                states = {s.node: s for s in query_states(session, keys, timeout_s=1.0).states}
+                if set(states) == set(agents):
+                    break
         start = time.time()
         cpu0 = {node: _cpu_and_rss(p.pid)[0] for node, p in procs.items()}
         counters0 = {node: dict(s.counters) for node, s in states.items()}
