@@ -103,3 +103,38 @@ def test_labels_name_the_node_whose_ranges_the_agents_sim_source_biases(scenario
     for t in quiet[::4]:
         source.world.deliver(t0 + t)
         assert not (seen[-1][1] - {"5"}), (t, seen[-1][1])  # node 5's links have NLOS in paper-like
+
+
+def test_label_rows_become_one_window_per_node_and_episode():
+    from sim_harness.bench_processes import label_windows
+
+    labels = [
+        (0.0, frozenset()),
+        (2.0, frozenset({"3"})),
+        (4.0, frozenset({"3", "5"})),
+        (5.0, frozenset({"5"})),
+        (7.0, frozenset()),
+        (9.0, frozenset({"2"})),
+    ]
+    assert label_windows(labels, 12.0) == [(2.0, 5.0, "3"), (4.0, 7.0, "5"), (9.0, 12.0, "2")]
+    assert label_windows([], 3.0) == []
+
+
+def test_bench_swarm_runs_agents_one_per_process_at_8_and_16():
+    from sim_harness.bench_swarm import process_configurations
+
+    assert process_configurations((8, 16, 32)) == [8, 16]
+    assert process_configurations((32,)) == []
+
+
+@pytest.mark.slow
+def test_agent_processes_fed_by_one_replayed_log_run_frames_and_report_their_cost():
+    """Four real ``uwb-swarm agent`` processes on loopback, each playing one simulated log
+    (``--source replay:FILE?at=T&own=1``), measured for 10 s."""
+    from sim_harness.bench_processes import run_one
+
+    row = run_one("nominal", 4, 100, source="replay")
+    assert row.source == "replay" and row.agents == 4
+    assert row.samples > 0 and row.frames > 0
+    assert row.cpu_total > 0 and row.cpu_ms_per_frame > 0 and row.rss_mb > 0
+    assert row.faults == 0  # nominal: every exclusion would be an honest one
