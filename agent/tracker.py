@@ -56,6 +56,10 @@ class FrameConfig:
     repair: bool = False
     """With ``evidence``: keep alarmed nodes in the fit with their ranges corrected by their tracked bias,
     instead of excluding them."""
+    quiet_gate: bool = True
+    """With ``evidence``: a quiet frame (the detector quiet, :meth:`EvidenceDetector.quiet`) whose
+    fault-free fit looks clean skips the exact probes of node biases when they could not reach the level
+    threshold (:attr:`~agent.estimation.EstimatorConfig.probe_threshold`). False: probe in every frame."""
 
 
 OFFSET_FRAMES = 100
@@ -274,7 +278,7 @@ class FrameEstimator:
         self.table = RangeTable()
         self._starts = WarmStarts()
         self.detector = EvidenceDetector(config.evidence) if config.evidence is not None else None
-        self._derived: tuple[EstimatorConfig, EstimatorConfig] | None = None
+        self._derived: tuple[EstimatorConfig, EstimatorConfig, EstimatorConfig] | None = None
         self.offsets = OffsetPool()
         """The pooled common offset (:class:`OffsetPool`) when the estimator's is ``auto``."""
 
@@ -328,8 +332,9 @@ class FrameEstimator:
 
     def _evidence_estimator_config(self) -> EstimatorConfig:
         """The estimator configuration of a frame with evidence: the per-frame exclusions switched off (or
-        left to the strong one-frame test). Derived once per configuration: the same object every frame
-        compares at once in a shared estimator's memo key."""
+        left to the strong one-frame test); on a quiet frame (:attr:`FrameConfig.quiet_gate`) without
+        the probes of a clean-looking frame that cannot reach the level threshold. Derived once per
+        configuration: the same objects every frame compare at once in a shared estimator's memo key."""
         base = self._estimator_config()
         if self._derived is None or self._derived[0] is not base:
             strong = self.config.strong_false_alarm
@@ -337,8 +342,14 @@ class FrameEstimator:
                 derived = replace(base, max_exclusions=0, score_hypotheses=True)
             else:
                 derived = replace(base, false_alarm=strong, score_hypotheses=True)
-            self._derived = (base, derived)
-        return self._derived[1]
+            evidence = self.config.evidence
+            gated = derived
+            if self.config.quiet_gate and evidence is not None:
+                gated = replace(derived, probe_threshold=evidence.level_threshold)
+            self._derived = (base, derived, gated)
+        detector = self.detector
+        quiet = detector is not None and self.config.quiet_gate and detector.quiet()
+        return self._derived[2] if quiet else self._derived[1]
 
     def prepare(
         self,

@@ -98,6 +98,11 @@ class EstimatorConfig:
     """``mlat+refine``: where no (further) exclusion is allowed but the frame looks anomalous, still test the
     candidates with exact refits and report their scores (:attr:`Estimate.hypotheses`): evidence over
     frames judges them."""
+    probe_threshold: float | None = None
+    """With :attr:`score_hypotheses`: the z of the test the probes of a clean-looking frame feed (the
+    level threshold of evidence over frames), below which their result makes no decision; a frame probes
+    no node (:data:`PROBES`) when its fault-free fit cannot put one beyond it
+    (:func:`probes_could_reach`). None: every clean-looking frame probes."""
 
 
 @dataclass(frozen=True)
@@ -432,7 +437,10 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
                     or z.max(initial=0.0) > node_threshold(len(active), HYPOTHESIS_FALSE_ALARM)
                 )
             )
-            if config.score_hypotheses:
+            probe = config.probe_threshold is None or probes_could_reach(
+                result.rss / sigma**2, dof, config.probe_threshold
+            )
+            if config.score_hypotheses and (loose or probe):
                 # No exclusion allowed, but a detector over frames judges the exact tests' scores: those
                 # of the candidates when the frame looks anomalous, else of a few nodes probed in turn (a
                 # node at the edge that moved out to hide a bias it has had from the start leaves the
@@ -581,6 +589,28 @@ def _best_node_hypothesis(z, result, fault_free_bias, sigma, candidates):
         if best[1] is None or trial.rss < best[1].rss:
             best = (k, trial)
     return best[0], best[1], z, biases
+
+
+def probes_could_reach(rss: float, dof: int, z: float) -> bool:
+    """Whether an exact node-bias test of a fault-free fit with residual sum of squares ``rss`` (in sigma^2,
+    over ``dof`` degrees of freedom) could reach ``z``.
+
+    The test's z is ``sqrt(rss - rss_alt) / scale``, ``rss_alt`` that of the fit with the node's own bias
+    (``dof - 1`` degrees of freedom), ``scale`` the frame's noise (or the alternative's, when lower). With
+    no fault, ``rss_alt`` falls below its chi-square quantile at :data:`HYPOTHESIS_FALSE_ALARM` (the
+    false-alarm budget of the gate on the candidates' exact tests, :func:`rss_threshold`) in that share of
+    frames only, so the test reaches ``z`` only when ``rss`` exceeds that quantile plus ``z^2``. Below it
+    the probes are skipped: what they would report stays within the threshold (up to that budget, and to
+    a noise of the alternative below the frame's)."""
+    if dof <= 1:
+        return True
+    return rss > rss_floor(dof - 1, HYPOTHESIS_FALSE_ALARM) + z * z
+
+
+@lru_cache(maxsize=1024)
+def rss_floor(dof: int, false_alarm: float) -> float:
+    """Chi-square quantile that a fault-free fit's residual sum of squares (in sigma^2) falls below rarely."""
+    return float(chi2.ppf(false_alarm, dof))
 
 
 @lru_cache(maxsize=1024)

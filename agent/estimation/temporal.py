@@ -691,9 +691,9 @@ def _node_steps(
             continue
         values = np.sort(innov.innovation[members])
         factor = float(innov.factor[members].mean())
-        median = float(np.median(values))
+        median = _sorted_median(values)
         unit = noise * math.sqrt(factor)
-        spread = 1.4826 * float(np.median(np.abs(values - median))) / unit
+        spread = 1.4826 * _sorted_median(np.sort(np.abs(values - median))) / unit
         # A trimmed mean (a fifth of the links off each end: NLOS switching on one or two of them, or
         # another node's step on one) is nearly as efficient as the mean and as robust as the median.
         cut = count // 5
@@ -702,6 +702,14 @@ def _node_steps(
         z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(len(kept)))
         out[node] = _Step(z, size, spread, spread * unit, count)
     return out
+
+
+def _sorted_median(values: np.ndarray) -> float:
+    """The median of sorted ``values`` (the middle one, or the mean of the middle two: what
+    :func:`numpy.median` computes, without its overhead on a few values)."""
+    count = len(values)
+    half = count // 2
+    return float(values[half]) if count % 2 else float((values[half - 1] + values[half]) / 2.0)
 
 
 def _steps_without(
@@ -1281,6 +1289,25 @@ class EvidenceDetector:
     def __init__(self, config: EvidenceConfig | None = None) -> None:
         self.config = config if config is not None else EvidenceConfig()
         self._state = _INITIAL
+        self._strongest = 0.0
+
+    def quiet(self) -> bool:
+        """Whether nothing is under way that the exact probes of a clean-looking frame feed: no alarm, no
+        node settling after its alarm or release, no level candidate (no frames kept apart, no recent level
+        test beyond the threshold), and every node's score in the last frame (its strongest null-scaled
+        step or level statistic) at most half the level threshold. (A step short of the threshold, and the
+        restart of a node's histories after it, leave a frame quiet: the probes feed no step test.)"""
+        state = self._state
+        if state.last_t is None or state.alarms or state.apart:
+            return False
+        if any(s.blocking for s in state.settling.values()):
+            return False
+        if self._strongest > 0.5 * self.config.level_threshold:
+            return False
+        span = self.config.level_span_s
+        return not any(
+            e[2] != 0 and state.last_t - e[0] <= span for tests in state.level_tests.values() for e in tests
+        )
 
     @property
     def alarmed(self) -> tuple[str, ...]:
@@ -1295,6 +1322,7 @@ class EvidenceDetector:
     def reset(self) -> None:
         """Forget all evidence and alarms."""
         self._state = _INITIAL
+        self._strongest = 0.0
 
     def remember(self, node: str, bias: float, t: float) -> None:
         """Note that ``node`` was judged faulty with ``bias`` at ``t`` outside this detector (e.g. by a
@@ -1325,10 +1353,12 @@ class EvidenceDetector:
         found = evidence.memo.get(key)
         if found is not None and found[0] is state:
             self._state = found[1]
+            self._strongest = max(found[2].scores.values(), default=0.0)
             return found[2]
         new_state, output = _advance(state, float(t), evidence, n_nodes, self.config)
         _remember(evidence.memo, key, (state, new_state, output))
         self._state = new_state
+        self._strongest = max(output.scores.values(), default=0.0)
         return output
 
 
