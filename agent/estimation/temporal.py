@@ -467,12 +467,13 @@ def _place_with_bias(row, pos, nodes, offset, start, bias_ref, sigma) -> Alarmed
         return None
     inlier = np.abs(r) < TUKEY_C * sigma
     # The bias fixed at the tracked value and at 0, each from the start and from the free solution.
-    fixed = {}
-    for b in (float(bias_ref), 0.0):
-        fixed[b] = min(
-            _tukey_cost(_tukey_place(measured, anchors, np.array([*p, b]), False, sigma)[1], sigma)
-            for p in (start, x[:2])
-        )
+    # (one batch of the four placements: each row as :func:`_tukey_place` computes it on its own)
+    tried = (float(bias_ref), 0.0)
+    _, r_fixed = _tukey_place_rows(
+        measured, anchors, np.array([[*p, b] for b in tried for p in (start, x[:2])]), sigma
+    )
+    costs = [_tukey_cost(row, sigma) for row in r_fixed]
+    fixed = {b: min(costs[2 * i], costs[2 * i + 1]) for i, b in enumerate(tried)}
     release = (fixed[float(bias_ref)] - fixed[0.0]) / sigma**2
     d_vec = x[:2] - anchors[inlier]
     unit = d_vec / np.maximum(np.linalg.norm(d_vec, axis=1), 1e-9)[:, None]
@@ -861,6 +862,44 @@ def _tukey_place(
             break
     d = np.maximum(np.linalg.norm(x[:2] - anchors, axis=1), 1e-9)
     return x, measured - d - x[2]
+
+
+def _tukey_place_rows(
+    measured: np.ndarray, anchors: np.ndarray, starts: np.ndarray, sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_tukey_place` with the bias fixed, from each of the B ``starts`` (B, 3) at once: the same
+    iterations, each row stopping where it would stop on its own. Returns the solutions (B, 3) and the
+    residuals (B, m)."""
+    x = np.array(starts, dtype=float)
+    scale = TUKEY_C * sigma
+    moving = np.ones(len(x), bool)
+    diagonal = np.arange(2)
+    for iteration in range(30):
+        rows = np.flatnonzero(moving)
+        if not len(rows):
+            break
+        xs = x[rows]
+        d_vec = xs[:, None, :2] - anchors[None]
+        d = np.maximum(np.sqrt(np.einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
+        r = measured[None] - d - xs[:, 2:3]
+        u = r / scale
+        w = np.ones(r.shape) if iteration < 5 else np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        enough = np.count_nonzero(w, axis=1) > 2
+        moving[rows[~enough]] = False
+        if not enough.all():
+            rows, d_vec, d, r, w = rows[enough], d_vec[enough], d[enough], r[enough], w[enough]
+            if not len(rows):
+                break
+        jac = d_vec / d[..., None]
+        normal = np.matmul(jac.transpose(0, 2, 1), w[..., None] * jac)
+        normal[:, diagonal, diagonal] += 1e-9 * (np.trace(normal, axis1=1, axis2=2) + 1.0)[:, None]
+        rhs = np.matmul(jac.transpose(0, 2, 1), (w * r)[..., None])
+        step = np.linalg.solve(normal, rhs)[..., 0]
+        x[rows, :2] += step
+        if iteration >= 5:
+            moving[rows[np.max(np.abs(step), axis=1) < 1e-6]] = False
+    d = np.maximum(np.linalg.norm(x[:, None, :2] - anchors[None], axis=-1), 1e-9)
+    return x, measured[None] - d - x[:, 2:3]
 
 
 MAX_PLACEMENT_PAIRS = 120
