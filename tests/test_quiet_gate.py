@@ -1,0 +1,75 @@
+"""The quiet-frame gate (:attr:`agent.tracker.FrameConfig.quiet_gate`) changes no decision.
+
+On a quiet frame (:meth:`agent.estimation.temporal.EvidenceDetector.quiet`) whose fault-free fit could not
+put an exact node-bias test beyond the level threshold (:func:`agent.estimation.pipeline.probes_could_reach`),
+the estimator skips the probes of a clean-looking frame. Replays of the scenarios with the gate and without
+it must exclude the same nodes in every frame.
+
+Every scenario of the table, seeds 0 and 1, each cut to its first 12 s: the first node fault of every
+faulty run starts at 6-7 s, so each run holds quiet frames, an onset, alarmed frames and, in most, a
+release (single-link and nominal-nlos hold no node fault: only quiet frames and NLOS). Over the full-length
+runs (9982 frames) the gate changed no frame either; the cut keeps the test to about a minute.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+import agent.estimation.pipeline as pipeline
+from agent.cli import default_frame_config
+from sim_harness.evidence_study import replay_result
+from sim_harness.scenarios import get_scenario
+from sim_harness.simulate import simulate
+
+SCENARIOS = (
+    "paper-like",
+    "negative-bias",
+    "two-faults",
+    "dropouts",
+    "subtle-bias",
+    "drifting",
+    "nominal-nlos",
+    "single-link",
+    "swarm-16",
+)
+SEEDS = (0, 1)
+DURATION_S = 12.0
+
+DIFFERENCES: dict[tuple[str, int], tuple[float, ...]] = {}
+"""Frames (scenario, seed) -> times whose excluded sets may differ with the gate, each explained here.
+None so far."""
+
+
+def _replay(result, gate: bool, counter: list[int], monkeypatch) -> list[tuple[float, tuple[str, ...]]]:
+    probes = pipeline._probes
+
+    def counted(*args, **kwargs):
+        counter[0] += 1
+        return probes(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "_probes", counted)
+    config = replace(default_frame_config(), quiet_gate=gate)
+    frames = replay_result(result, config)
+    monkeypatch.setattr(pipeline, "_probes", probes)
+    return [(f.t, tuple(sorted(f.excluded))) for f in frames]
+
+
+@pytest.mark.slow
+def test_the_quiet_gate_should_leave_every_frames_excluded_set_as_it_is(monkeypatch) -> None:
+    probed = {True: [0], False: [0]}
+    excluded_frames = 0
+    for name in SCENARIOS:
+        scenario = replace(get_scenario(name), duration_s=DURATION_S)
+        for seed in SEEDS:
+            result = simulate(scenario, seed)
+            gated = _replay(result, True, probed[True], monkeypatch)
+            plain = _replay(result, False, probed[False], monkeypatch)
+            assert [t for t, _ in gated] == [t for t, _ in plain]
+            differing = tuple(t for (t, a), (_, b) in zip(gated, plain, strict=True) if a != b)
+            assert set(differing) <= set(DIFFERENCES.get((name, seed), ())), (name, seed, differing)
+            excluded_frames += sum(1 for _, a in plain if a)
+    # the runs hold faults the detector judged, and the gate skipped the probes of many frames
+    assert excluded_frames > 100
+    assert probed[True][0] < 0.7 * probed[False][0], probed
