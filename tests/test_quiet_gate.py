@@ -19,7 +19,8 @@ import pytest
 
 import agent.estimation.pipeline as pipeline
 from agent.cli import default_frame_config
-from sim_harness.evidence_study import replay_result
+from firmware.faults import ReplyTimingFault
+from sim_harness.evidence_study import frame_config, replay_result, sweep_scenario
 from sim_harness.scenarios import get_scenario
 from sim_harness.simulate import simulate
 
@@ -42,7 +43,9 @@ DIFFERENCES: dict[tuple[str, int], tuple[float, ...]] = {}
 None so far."""
 
 
-def _replay(result, gate: bool, counter: list[int], monkeypatch) -> list[tuple[float, tuple[str, ...]]]:
+def _replay(
+    result, gate: bool, counter: list[int], monkeypatch, base=None
+) -> list[tuple[float, tuple[str, ...]]]:
     probes = pipeline._probes
 
     def counted(*args, **kwargs):
@@ -50,7 +53,7 @@ def _replay(result, gate: bool, counter: list[int], monkeypatch) -> list[tuple[f
         return probes(*args, **kwargs)
 
     monkeypatch.setattr(pipeline, "_probes", counted)
-    config = replace(default_frame_config(), quiet_gate=gate)
+    config = replace(base or default_frame_config(), quiet_gate=gate)
     frames = replay_result(result, config)
     monkeypatch.setattr(pipeline, "_probes", probes)
     return [(f.t, tuple(sorted(f.excluded))) for f in frames]
@@ -73,3 +76,19 @@ def test_the_quiet_gate_should_leave_every_frames_excluded_set_as_it_is(monkeypa
     # the runs hold faults the detector judged, and the gate skipped the probes of many frames
     assert excluded_frames > 100
     assert probed[True][0] < 0.7 * probed[False][0], probed
+
+
+def test_a_fault_in_the_detectors_first_seconds_should_be_judged_as_without_the_gate(monkeypatch) -> None:
+    # Node 4 ranges 0.6 m long from 1.5 s to 4.5 s, the noise given. The detector's first frames start cold
+    # and their probes' biases stand among the recent tests that tell the end of a fault from a new one:
+    # gated from the second frame on, the onset was taken for the end of a fault and never alarmed. The
+    # gate waits until the detector has judged a full longest level window of frames.
+    scenario = replace(
+        sweep_scenario(0.6, "4", 7.0), faults=(ReplyTimingFault("4", 0.6, start_s=1.5, end_s=4.5),)
+    )
+    result = simulate(scenario, 7)
+    counter = [0]
+    gated = _replay(result, True, counter, monkeypatch, frame_config("temporal"))
+    plain = _replay(result, False, counter, monkeypatch, frame_config("temporal"))
+    assert gated == plain
+    assert any("4" in excluded for t, excluded in gated if 2.0 <= t <= 4.0)

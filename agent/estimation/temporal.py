@@ -60,6 +60,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from itertools import accumulate
 
 import numpy as np
@@ -280,6 +281,13 @@ def _pair_key(a: str, b: str) -> tuple[str, str]:
     return (a, b) if natural_key(a) <= natural_key(b) else (b, a)
 
 
+@lru_cache(maxsize=64)
+def _pair_keys(ids: tuple[str, ...]) -> tuple[tuple[tuple[str, str], ...], ...]:
+    """``keys[a][b]``: :func:`_pair_key` of ``ids[a]`` and ``ids[b]`` (the same ids every frame: computed
+    once)."""
+    return tuple(tuple(_pair_key(a, b) for b in ids) for a in ids)
+
+
 def _latest_map(
     ids: tuple[str, ...], latest: tuple[np.ndarray, np.ndarray] | None
 ) -> dict[tuple[str, str], tuple[float, float]]:
@@ -292,9 +300,13 @@ def _latest_map(
         raise EstimationError(f"frame_evidence: latest {values.shape}, {times.shape} for {n} ids")
     iu, ju = np.triu_indices(n, 1)
     ok = np.isfinite(values[iu, ju]) & np.isfinite(times[iu, ju])
+    keys = _pair_keys(ids)
+    a_ok, b_ok = iu[ok], ju[ok]
     return {
-        _pair_key(ids[a], ids[b]): (float(times[a, b]), float(values[a, b]))
-        for a, b in zip(iu[ok].tolist(), ju[ok].tolist(), strict=True)
+        keys[a][b]: (t, v)
+        for a, b, t, v in zip(
+            a_ok.tolist(), b_ok.tolist(), times[a_ok, b_ok].tolist(), values[a_ok, b_ok].tolist(), strict=True
+        )
     }
 
 
@@ -349,7 +361,11 @@ def frame_evidence(
     nodes = [k for k in range(n) if placed[k] and ids[k] not in alarmed]
     iu, ju = np.triu_indices(n, 1)
     ok = np.isfinite(dist[iu, ju])
-    ranges = {_pair_key(ids[a], ids[b]): float(dist[a, b]) for a, b in zip(iu[ok], ju[ok], strict=True)}
+    keys = _pair_keys(ids)
+    ranges = {
+        keys[a][b]: value
+        for a, b, value in zip(iu[ok].tolist(), ju[ok].tolist(), dist[iu[ok], ju[ok]].tolist(), strict=True)
+    }
     newest = _latest_map(ids, latest)
     tested = dict(hypotheses or {})
     empty = FrameEvidence({}, {}, {}, float(sigma), ranges, newest, hypotheses=tested)
@@ -385,15 +401,21 @@ def frame_evidence(
     proj = np.eye(m) - basis @ basis.T
     resid = result.residuals
     node_ev: dict[str, NodeEvidence] = {}
+    pair_list = pairs.tolist()
+    members: dict[int, list[int]] = {}
+    for q, (a, b) in enumerate(pair_list):
+        members.setdefault(a, []).append(q)
+        members.setdefault(b, []).append(q)
     for k in nodes:
-        mine = np.nonzero((pairs == k).any(1))[0]
-        if len(mine) == 0:
+        found = members.get(k)
+        if not found:
             continue
-        peers = tuple(ids[int(a if a != k else b)] for a, b in pairs[mine])
-        node_ev[ids[k]] = NodeEvidence(peers, resid[mine].copy(), proj[np.ix_(mine, mine)].copy())
+        mine = np.array(found)
+        peers = tuple(ids[b if a == k else a] for a, b in (pair_list[q] for q in found))
+        node_ev[ids[k]] = NodeEvidence(peers, resid[mine], proj[mine[:, None], mine])
     link_ev = {
-        _pair_key(ids[int(a)], ids[int(b)]): (float(resid[q]), float(proj[q, q]))
-        for q, (a, b) in enumerate(pairs)
+        keys[a][b]: (r, pp)
+        for (a, b), r, pp in zip(pair_list, resid.tolist(), np.diagonal(proj).tolist(), strict=True)
     }
     alarmed_ev: dict[str, AlarmedEvidence] = {}
     fitted_offset = result.offset
@@ -797,8 +819,8 @@ def _level_frame(ev: NodeEvidence, trim: int, marked: frozenset[str] = frozenset
     m = len(r)
     spread = np.sqrt(np.maximum(np.diag(p), 1e-12))
     order = np.argsort(-np.abs(r) / spread)
-    first = [i for i, peer in enumerate(ev.peers) if peer in marked]
-    rest = [int(i) for i in order if int(i) not in first]
+    first = [i for i, peer in enumerate(ev.peers) if peer in marked] if marked else []
+    rest = [i for i in order.tolist() if i not in first] if first else order.tolist()
     k = max(0, min(max(trim, len(first)), m - 4))
     drop = np.array((first + rest)[:k], dtype=int)
     if not k:
@@ -806,8 +828,8 @@ def _level_frame(ev: NodeEvidence, trim: int, marked: frozenset[str] = frozenset
     keep = np.ones(m, bool)
     keep[drop] = False
     kept = np.flatnonzero(keep)
-    p_dd = p[np.ix_(drop, drop)]
-    p_kd = p[np.ix_(kept, drop)]
+    p_dd = p[drop[:, None], drop]
+    p_kd = p[kept[:, None], drop]
     try:
         gain = np.linalg.solve(p_dd + 1e-12 * np.eye(k), p_kd.T).T  # P_KD P_DD^-1
     except np.linalg.LinAlgError:
@@ -815,7 +837,7 @@ def _level_frame(ev: NodeEvidence, trim: int, marked: frozenset[str] = frozenset
     residuals = np.zeros(m)
     residuals[kept] = r[kept] - gain @ r[drop]
     projection = np.zeros((m, m))
-    projection[np.ix_(kept, kept)] = p[np.ix_(kept, kept)] - gain @ p_kd.T
+    projection[kept[:, None], kept] = p[kept[:, None], kept] - gain @ p_kd.T
     return _LevelFrame(ev.peers, residuals, projection, float(residuals.sum()), float(projection.sum()))
 
 
@@ -1335,9 +1357,14 @@ class EvidenceDetector:
         node settling after its alarm or release, no level candidate (no frames kept apart, no recent level
         test beyond the threshold), and every node's score in the last frame (its strongest null-scaled
         step or level statistic) at most half the level threshold. (A step short of the threshold, and the
-        restart of a node's histories after it, leave a frame quiet: the probes feed no step test.)"""
+        restart of a node's histories after it, leave a frame quiet: the probes feed no step test.) Not
+        before the detector has judged as many frames as its longest level window holds: the first frames'
+        fits start cold, and their probes' biases still stand among the recent tests that tell the end of
+        a fault from a new one (:func:`_cancels_level`)."""
         state = self._state
         if state.last_t is None or state.alarms or state.apart:
+            return False
+        if len(state.sigmas) < min(self.config.level_windows[-1], SIGMA_FRAMES):
             return False
         if any(s.blocking for s in state.settling.values()):
             return False
