@@ -1894,13 +1894,39 @@ def _step_links(
         if key not in evidence.links and track[0] and t - track[0][-1] <= cfg.max_gap_s:
             state[key] = track
     scale = 2.0 * evidence.sigma**2
-    reported = []
+    by_length: dict[int, list[tuple[str, str]]] = {}
     for key, (r, p) in evidence.links.items():
         times, values, info = tracks.get(key, ((), (), ()))
         if times and t - times[-1] > cfg.max_gap_s:
             times, values, info = (), (), ()
         track = ((*times, t)[-longest:], (*values, r)[-longest:], (*info, p)[-longest:])
         state[key] = track
-        if _link_llr(track[1], track[2], cfg.link_windows, scale) > cfg.link_threshold:
-            reported.append(key)
+        by_length.setdefault(len(track[1]), []).append(key)
+    reported = []
+    for length, keys in by_length.items():
+        exceeds = _link_llr_exceeds(
+            np.array([state[key][1] for key in keys]),
+            np.array([state[key][2] for key in keys]),
+            [w for w in cfg.link_windows if w <= length],
+            scale,
+            cfg.link_threshold,
+        )
+        reported.extend(key for key, hit in zip(keys, exceeds.tolist(), strict=True) if hit)
     return state, tuple(sorted(reported))
+
+
+def _link_llr_exceeds(
+    values: np.ndarray, info: np.ndarray, windows: Sequence[int], scale: float, threshold: float
+) -> np.ndarray:
+    """Per row of ``values`` and ``info`` (L, H), the tracks of L links of one length: whether
+    :func:`_link_llr` exceeds ``threshold`` (the same sums, from the newest frame back, for every link
+    at once)."""
+    hit = np.zeros(len(values), bool)
+    if not len(values) or not windows:
+        return hit
+    r_sums = np.cumsum(values[:, ::-1], axis=1)
+    p_sums = np.cumsum(info[:, ::-1], axis=1)
+    for w in windows:
+        r = r_sums[:, w - 1]
+        hit |= r * r / np.maximum(p_sums[:, w - 1], 1e-9) / scale > threshold
+    return hit
