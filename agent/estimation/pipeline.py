@@ -350,7 +350,7 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
     auto = config.range_offset == AUTO
     offset_arg = None if auto else float(config.range_offset)
     start = _start_positions(dist, config, init)
-    active = _placeable(dist, [k for k in range(n) if np.isfinite(start[k]).all()])
+    active = _placeable(dist, np.flatnonzero(np.isfinite(start).all(1)).tolist())
     if len(active) < 3:
         return _trivial(dist, ids, config, 0.0 if auto else float(config.range_offset))
     scale_sigma = config.sigma if config.sigma is not None else 0.05
@@ -417,14 +417,15 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
         return _trivial(dist, ids, config, 0.0 if auto else float(config.range_offset))
     result = fault_free(remaining)
     params = 2 * len(remaining) - 3 + int(auto)
-    sigma = config.sigma if config.sigma is not None else _frame_sigma(result, params, auto)
+    unit_z = _UnitBiasTest(auto)
+    sigma = config.sigma if config.sigma is not None else _frame_sigma(result, params, auto, unit_z)
     threshold = node_threshold(len(active), config.false_alarm)
     scores = np.zeros(n)
     hypotheses: dict[str, float] = {}
     flagged: set[tuple[int, int]] = set()
     limit = min(_default_max_exclusions(n, config) + len(excluded), max(0, len(active) - 5))
     for _ in range(limit + 1):
-        z = np.abs(np.nan_to_num(node_bias_test(result, sigma, auto).z))
+        z = np.abs(np.nan_to_num(unit_z(result) / sigma))
         z[excluded] = 0.0
         dof = len(result.pairs) - (2 * len(result_nodes(result)) - 3) - int(auto)
         suspicious = dof > 0 and result.rss / sigma**2 > rss_threshold(dof, config.false_alarm)
@@ -550,13 +551,31 @@ HYPOTHESIS_FALSE_ALARM = 1e-2
 node-bias tests (they exclude nobody; the detector over frames that judges them asks for persistence)."""
 
 
-def _frame_sigma(result: Fit, params: int, estimated_offset: bool) -> float:
+class _UnitBiasTest:
+    """:func:`node_bias_test`'s z of a fit at unit noise, kept for the last fit asked about: the test at
+    noise ``sigma`` is that z divided by ``sigma``, the division the test itself ends with (bit for bit),
+    so the frame's noise estimate and its first test share one assembly."""
+
+    def __init__(self, estimated_offset: bool) -> None:
+        self.estimated_offset = estimated_offset
+        self._last: tuple[Fit, np.ndarray] | None = None
+
+    def __call__(self, result: Fit) -> np.ndarray:
+        if self._last is None or self._last[0] is not result:
+            self._last = (result, node_bias_test(result, 1.0, self.estimated_offset).z)
+        return self._last[1]
+
+
+def _frame_sigma(
+    result: Fit, params: int, estimated_offset: bool, unit_z: _UnitBiasTest | None = None
+) -> float:
     """The frame's range noise from its fault-free fit: the robust spread of the residuals, and of those
     left once the links of the node with the strongest linearised bias are set aside, whichever is lower
     (a faulty node's links, a quarter of all in a swarm of 8, would otherwise inflate the noise and so
     hide the fault itself)."""
     sigma = robust_sigma(result.residuals, params)
-    z = np.abs(np.nan_to_num(node_bias_test(result, sigma, estimated_offset).z))
+    unit_z = unit_z if unit_z is not None else _UnitBiasTest(estimated_offset)
+    z = np.abs(np.nan_to_num(unit_z(result) / sigma))
     if not len(z) or z.max() <= 0.0:
         return sigma
     top = int(np.argmax(z))
