@@ -231,7 +231,7 @@ def main(args: argparse.Namespace) -> int:
     header = (
         f"{'N':>4} "
         + " ".join(f"{m.value:>12}" for m in methods)
-        + f" {'baseline':>10} {'speed-up':>9} {'tracking':>9} {'evidence':>9} {'ev. p99':>8}"
+        + f" {'baseline':>10} {'speed-up':>9} {'tracking':>9} {'evidence':>9} {'ev. p99':>8} {'ev./tr.':>8}"
     )
     print(header)
     print("-" * len(header))
@@ -256,7 +256,7 @@ def main(args: argparse.Namespace) -> int:
         print(
             f"{n:>4} "
             + " ".join(f"{v:12.2f}" for v in row)
-            + f" {base_text} {ratio} {tracking:9.2f} {median:9.2f} {p99:8.2f}"
+            + f" {base_text} {ratio} {tracking:9.2f} {median:9.2f} {p99:8.2f} {median / tracking:7.1f}x"
         )
     print(
         "columns 2-4: independent frames (cold start); baseline: per-layout Python loops, per-layout SVD "
@@ -264,6 +264,7 @@ def main(args: argparse.Namespace) -> int:
         "same frames in the same run; tracking: mlat+refine on consecutive frames of a moving swarm, each "
         "started from the previous one; evidence, ev. p99: a whole frame of a tracker with replay's defaults "
         "(evidence over frames on, auto offset, sigma estimated; how replay and the agents run it), median "
-        "and 99th percentile over at least 100 consecutive frames"
+        "and 99th percentile over at least 100 consecutive frames; ev./tr. = evidence / tracking, both in "
+        "the same run"
     )
     return 0

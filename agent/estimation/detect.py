@@ -191,10 +191,24 @@ def _indicator_normal_equations(lp, n_nodes, unit, indicator, result: Fit, estim
     return normal, grad
 
 
+def median(values: np.ndarray) -> float:
+    """:func:`numpy.median` of 1-D ``values``, bit for bit, without its overhead: the middle order
+    statistic (the mean of the middle two for an even count) of one partition."""
+    values = np.asarray(values, dtype=float)
+    count = len(values)
+    if count == 0 or not np.isfinite(values).all():
+        return float(np.median(values))
+    half = count // 2
+    if count % 2:
+        return float(np.partition(values, half)[half])
+    part = np.partition(values, (half - 1, half))
+    return float((part[half - 1] + part[half]) / 2.0)
+
+
 def robust_sigma(residuals: np.ndarray, parameters: int, floor: float = 0.01) -> float:
     """Noise estimate from fit residuals: normalised median absolute deviation, corrected for dof."""
     m = len(residuals)
     if m <= parameters or m == 0:
         return floor
-    mad = 1.4826 * float(np.median(np.abs(residuals)))
+    mad = 1.4826 * median(np.abs(residuals))
     return max(floor, mad * float(np.sqrt(m / (m - parameters))))

@@ -65,6 +65,7 @@ from itertools import accumulate
 
 import numpy as np
 
+from .detect import median as _median
 from .errors import EstimationError
 from .pipeline import check_distances
 from .refine import Loss, fit
@@ -554,14 +555,14 @@ def _null_scale(ring: np.ndarray) -> float:
     """Empirical null scale of a z-like statistic: ``max(1, 1.4826 median |z|)`` over its recent values."""
     if len(ring) < NULL_MIN_SAMPLES:
         return 1.0
-    return max(1.0, 1.4826 * float(np.median(np.abs(ring))))
+    return max(1.0, 1.4826 * _median(np.abs(ring)))
 
 
 def _spread(ring: np.ndarray, fallback: float) -> float:
     """Robust standard deviation ``1.4826 median |x|`` of recent zero-mean values, or ``fallback``."""
     if len(ring) < NULL_MIN_SAMPLES:
         return fallback
-    return 1.4826 * float(np.median(np.abs(ring)))
+    return 1.4826 * _median(np.abs(ring))
 
 
 # ------------------------------------------------------------------------------------------ link histories
