@@ -228,6 +228,9 @@ class NodeEvidence:
     """(m,) measured minus fitted range of each link, metres."""
     projection: np.ndarray
     """(m, m) block of the residual projection ``I - J J^+`` for these links (dimensionless)."""
+    batch: tuple[dict, int] | None = field(default=None, compare=False, repr=False)
+    """``(shared, i)``: the links of every node of its frame (``shared["rows"]``, this node's at ``i``) and
+    what was computed for all of them at once (:func:`_level_frame`); None: computed node by node."""
 
 
 @dataclass(frozen=True)
@@ -402,6 +405,7 @@ def frame_evidence(
     proj = np.eye(m) - basis @ basis.T
     resid = result.residuals
     node_ev: dict[str, NodeEvidence] = {}
+    batch: dict = {"rows": []}
     pair_list = pairs.tolist()
     members: dict[int, list[int]] = {}
     for q, (a, b) in enumerate(pair_list):
@@ -413,7 +417,9 @@ def frame_evidence(
             continue
         mine = np.array(found)
         peers = tuple(ids[b if a == k else a] for a, b in (pair_list[q] for q in found))
-        node_ev[ids[k]] = NodeEvidence(peers, resid[mine], proj[mine[:, None], mine])
+        node_resid, node_proj = resid[mine], proj[mine[:, None], mine]
+        node_ev[ids[k]] = NodeEvidence(peers, node_resid, node_proj, (batch, len(batch["rows"])))
+        batch["rows"].append((peers, node_resid, node_proj))
     link_ev = {
         keys[a][b]: (r, pp)
         for (a, b), r, pp in zip(pair_list, resid.tolist(), np.diagonal(proj).tolist(), strict=True)
@@ -815,7 +821,17 @@ def _level_frame(ev: NodeEvidence, trim: int, marked: frozenset[str] = frozenset
     out: NLOS on one or two links, or a step that reached one link first, is no common bias. Least squares
     spreads such a link's error over the others; leaving it out of the fit (the linearised refit
     ``r_K - P_KD P_DD^-1 r_D``, with ``P_KK - P_KD P_DD^-1 P_DK`` for the kept links' projection) takes that
-    back. At least 4 links are kept."""
+    back. At least 4 links are kept.
+
+    A node of a frame's evidence without marked links takes its result from one batch over every node of
+    the frame with as many links (:func:`_level_frames`, the same arithmetic row by row)."""
+    if not marked and ev.batch is not None:
+        shared, i = ev.batch
+        done = shared.get(("level", trim))
+        if done is None:
+            done = shared[("level", trim)] = _level_frames(shared["rows"], trim)
+        if done[i] is not None:
+            return done[i]
     r, p = ev.residuals, ev.projection
     m = len(r)
     spread = np.sqrt(np.maximum(np.diag(p), 1e-12))
@@ -840,6 +856,49 @@ def _level_frame(ev: NodeEvidence, trim: int, marked: frozenset[str] = frozenset
     projection = np.zeros((m, m))
     projection[kept[:, None], kept] = p[kept[:, None], kept] - gain @ p_kd.T
     return _LevelFrame(ev.peers, residuals, projection, float(residuals.sum()), float(projection.sum()))
+
+
+def _level_frames(
+    rows: Sequence[tuple[tuple[str, ...], np.ndarray, np.ndarray]], trim: int
+) -> list[_LevelFrame | None]:
+    """:func:`_level_frame` without marked links for each of ``rows`` (peers, residuals, projection): the
+    nodes with as many links as one batch (per row the same sort, solve and products, bit for bit); None
+    where a node is left to itself (alone with its link count, nothing to leave out, a singular block)."""
+    groups: dict[int, list[int]] = {}
+    for i, (_, residuals, _) in enumerate(rows):
+        groups.setdefault(len(residuals), []).append(i)
+    out: list[_LevelFrame | None] = [None] * len(rows)
+    for m, members in groups.items():
+        k = max(0, min(trim, m - 4))
+        if not k or len(members) < 2:
+            continue
+        r = np.stack([rows[i][1] for i in members])
+        p = np.stack([rows[i][2] for i in members])
+        b = len(members)
+        spread = np.sqrt(np.maximum(np.diagonal(p, axis1=1, axis2=2), 1e-12))
+        order = np.argsort(-np.abs(r) / spread, axis=1)
+        drop = order[:, :k]
+        line = np.arange(b)[:, None]
+        keep = np.ones((b, m), bool)
+        keep[line, drop] = False
+        kept = np.nonzero(keep)[1].reshape(b, m - k)
+        block = np.arange(b)[:, None, None]
+        p_dd = p[block, drop[:, :, None], drop[:, None, :]]
+        p_kd = p[block, kept[:, :, None], drop[:, None, :]]
+        try:
+            gain = np.linalg.solve(p_dd + 1e-12 * np.eye(k), p_kd.transpose(0, 2, 1)).transpose(0, 2, 1)
+        except np.linalg.LinAlgError:
+            continue
+        residuals = np.zeros((b, m))
+        residuals[line, kept] = r[line, kept] - np.matmul(gain, r[line, drop][..., None])[..., 0]
+        projection = np.zeros((b, m, m))
+        inner = (block, kept[:, :, None], kept[:, None, :])
+        projection[inner] = p[inner] - np.matmul(gain, p_kd.transpose(0, 2, 1))
+        scores = residuals.sum(axis=1).tolist()
+        infos = projection.reshape(b, m * m).sum(axis=1).tolist()
+        for j, i in enumerate(members):
+            out[i] = _LevelFrame(rows[i][0], residuals[j], projection[j], scores[j], infos[j])
+    return out
 
 
 def _level_sums(frames: Sequence[_LevelFrame], window: int) -> tuple[float, float]:
