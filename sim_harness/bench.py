@@ -78,9 +78,11 @@ def _frames(n: int, count: int, seed: int):
         yield dist
 
 
-def _moving_frames(n: int, count: int, seed: int):
+def _moving_frames(n: int, count: int, seed: int, fault: tuple[int, int] | None = None):
     """Consecutive 10 Hz frames of a swarm moving at up to 0.3 m/s, one node biased by 1 m in the middle
-    third (the realistic case: each frame starts from the previous one)."""
+    third (or in frames ``fault`` = [start, end)) (the realistic case: each frame starts from the previous
+    one)."""
+    start, end = fault if fault is not None else (count // 3, 2 * count // 3)
     rng = np.random.default_rng(seed)
     pos = rng.uniform(0, 1, (n, 2)) * [8.0, 9.0]
     heading = rng.uniform(0, 2 * np.pi, n)
@@ -90,7 +92,7 @@ def _moving_frames(n: int, count: int, seed: int):
         dist = pairwise_distances(pos)
         noise = np.triu(rng.normal(0, 0.07, dist.shape), 1)
         dist = np.abs(dist + noise + noise.T)
-        if count // 3 <= k < 2 * count // 3:
+        if start <= k < end:
             dist[0, :] += 1.0
             dist[:, 0] += 1.0
         np.fill_diagonal(dist, 0.0)
@@ -130,6 +132,11 @@ def evidence_frame_times(frames, ids, config) -> np.ndarray:
         tracker.frame(t, ids)
         times.append(time.perf_counter() - start)
     return np.array(times)
+
+
+WARM_UP_FRAMES = 64
+"""Frames a tracker with evidence over frames runs before `warm` is timed: the detector's longest level
+window (:attr:`agent.estimation.temporal.EvidenceConfig.level_windows`), which the quiet gate waits for."""
 
 
 STAGES = {
@@ -232,6 +239,7 @@ def main(args: argparse.Namespace) -> int:
         f"{'N':>4} "
         + " ".join(f"{m.value:>12}" for m in methods)
         + f" {'baseline':>10} {'speed-up':>9} {'tracking':>9} {'evidence':>9} {'ev. p99':>8} {'ev./tr.':>8}"
+        + f" {'warm':>7} {'warm p99':>8} {'warm/tr.':>8}"
     )
     print(header)
     print("-" * len(header))
@@ -253,10 +261,19 @@ def main(args: argparse.Namespace) -> int:
         consecutive = list(_moving_frames(n, max(count, 100), seed=n))
         evidence = 1e3 * evidence_frame_times(consecutive, ids, evidence_config)
         median, p99 = np.median(evidence), np.percentile(evidence, 99)
+        # the same frames of a tracker past the detector's warm-up (its longest level window, which the
+        # quiet gate waits for): warm-up frames first, then as many timed as above with the fault in their
+        # middle third
+        timed = max(count, 100)
+        fault = (WARM_UP_FRAMES + timed // 3, WARM_UP_FRAMES + 2 * timed // 3)
+        longer = list(_moving_frames(n, WARM_UP_FRAMES + timed, seed=n, fault=fault))
+        warm = 1e3 * evidence_frame_times(longer, ids, evidence_config)[WARM_UP_FRAMES:]
+        warm_median, warm_p99 = np.median(warm), np.percentile(warm, 99)
         print(
             f"{n:>4} "
             + " ".join(f"{v:12.2f}" for v in row)
             + f" {base_text} {ratio} {tracking:9.2f} {median:9.2f} {p99:8.2f} {median / tracking:7.1f}x"
+            + f" {warm_median:7.2f} {warm_p99:8.2f} {warm_median / tracking:7.1f}x"
         )
     print(
         "columns 2-4: independent frames (cold start); baseline: per-layout Python loops, per-layout SVD "
@@ -265,6 +282,7 @@ def main(args: argparse.Namespace) -> int:
         "started from the previous one; evidence, ev. p99: a whole frame of a tracker with replay's defaults "
         "(evidence over frames on, auto offset, sigma estimated; how replay and the agents run it), median "
         "and 99th percentile over at least 100 consecutive frames; ev./tr. = evidence / tracking, both in "
-        "the same run"
+        "the same run; warm, warm p99, warm/tr.: the same over as many frames timed after 64 untimed ones "
+        "(the detector's warm-up), the fault in the middle third of the timed ones"
     )
     return 0
