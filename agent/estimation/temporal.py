@@ -1417,10 +1417,16 @@ class EvidenceDetector:
         node settling after its alarm or release, no level candidate (no frames kept apart, no recent level
         test beyond the threshold), and every node's score in the last frame (its strongest null-scaled
         step or level statistic) at most half the level threshold. (A step short of the threshold, and the
-        restart of a node's histories after it, leave a frame quiet: the probes feed no step test.) Not
-        before the detector has judged as many frames as its longest level window holds: the first frames'
-        fits start cold, and their probes' biases still stand among the recent tests that tell the end of
-        a fault from a new one (:func:`_cancels_level`)."""
+        restart of a node's histories after it, leave a frame quiet: the probes feed no step statistic.)
+        Not before the detector has judged as many frames as its longest level window holds.
+
+        A skipped probe also leaves its test, within the threshold, out of the node's recent level tests,
+        which weigh in where a step may end a fault instead of starting one (:func:`_cancels_level`: all of
+        a node's recent exact tests on the step's other side) and in a level candidate's persistence. In
+        steady state those tests are of noise and decide nothing; in the first frames, whose fits start
+        cold and whose exact tests are many (most frames look anomalous), a few tests left without the
+        probes' took a fault's onset for the end of one: hence the warm-up. The scenario replays with the
+        gate and without it exclude the same nodes in every frame (``tests/test_quiet_gate.py``)."""
         state = self._state
         if state.last_t is None or state.alarms or state.apart:
             return False
