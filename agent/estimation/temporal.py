@@ -60,10 +60,12 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from itertools import accumulate
 
 import numpy as np
 
+from .detect import median as _median
 from .errors import EstimationError
 from .pipeline import check_distances
 from .refine import Loss, fit
@@ -224,6 +226,9 @@ class NodeEvidence:
     """(m,) measured minus fitted range of each link, metres."""
     projection: np.ndarray
     """(m, m) block of the residual projection ``I - J J^+`` for these links (dimensionless)."""
+    batch: tuple[dict, int] | None = field(default=None, compare=False, repr=False)
+    """``(shared, i)``: the links of every node of its frame (``shared["rows"]``, this node's at ``i``) and
+    what was computed for all of them at once (:func:`_level_frame`); None: computed node by node."""
 
 
 @dataclass(frozen=True)
@@ -278,6 +283,13 @@ def _pair_key(a: str, b: str) -> tuple[str, str]:
     return (a, b) if natural_key(a) <= natural_key(b) else (b, a)
 
 
+@lru_cache(maxsize=64)
+def _pair_keys(ids: tuple[str, ...]) -> tuple[tuple[tuple[str, str], ...], ...]:
+    """``keys[a][b]``: :func:`_pair_key` of ``ids[a]`` and ``ids[b]`` (the same ids every frame: computed
+    once)."""
+    return tuple(tuple(_pair_key(a, b) for b in ids) for a in ids)
+
+
 def _latest_map(
     ids: tuple[str, ...], latest: tuple[np.ndarray, np.ndarray] | None
 ) -> dict[tuple[str, str], tuple[float, float]]:
@@ -290,9 +302,13 @@ def _latest_map(
         raise EstimationError(f"frame_evidence: latest {values.shape}, {times.shape} for {n} ids")
     iu, ju = np.triu_indices(n, 1)
     ok = np.isfinite(values[iu, ju]) & np.isfinite(times[iu, ju])
+    keys = _pair_keys(ids)
+    a_ok, b_ok = iu[ok], ju[ok]
     return {
-        _pair_key(ids[a], ids[b]): (float(times[a, b]), float(values[a, b]))
-        for a, b in zip(iu[ok].tolist(), ju[ok].tolist(), strict=True)
+        keys[a][b]: (t, v)
+        for a, b, t, v in zip(
+            a_ok.tolist(), b_ok.tolist(), times[a_ok, b_ok].tolist(), values[a_ok, b_ok].tolist(), strict=True
+        )
     }
 
 
@@ -347,7 +363,11 @@ def frame_evidence(
     nodes = [k for k in range(n) if placed[k] and ids[k] not in alarmed]
     iu, ju = np.triu_indices(n, 1)
     ok = np.isfinite(dist[iu, ju])
-    ranges = {_pair_key(ids[a], ids[b]): float(dist[a, b]) for a, b in zip(iu[ok], ju[ok], strict=True)}
+    keys = _pair_keys(ids)
+    ranges = {
+        keys[a][b]: value
+        for a, b, value in zip(iu[ok].tolist(), ju[ok].tolist(), dist[iu[ok], ju[ok]].tolist(), strict=True)
+    }
     newest = _latest_map(ids, latest)
     tested = dict(hypotheses or {})
     empty = FrameEvidence({}, {}, {}, float(sigma), ranges, newest, hypotheses=tested)
@@ -383,15 +403,24 @@ def frame_evidence(
     proj = np.eye(m) - basis @ basis.T
     resid = result.residuals
     node_ev: dict[str, NodeEvidence] = {}
+    batch: dict = {"rows": []}
+    pair_list = pairs.tolist()
+    members: dict[int, list[int]] = {}
+    for q, (a, b) in enumerate(pair_list):
+        members.setdefault(a, []).append(q)
+        members.setdefault(b, []).append(q)
     for k in nodes:
-        mine = np.nonzero((pairs == k).any(1))[0]
-        if len(mine) == 0:
+        found = members.get(k)
+        if not found:
             continue
-        peers = tuple(ids[int(a if a != k else b)] for a, b in pairs[mine])
-        node_ev[ids[k]] = NodeEvidence(peers, resid[mine].copy(), proj[np.ix_(mine, mine)].copy())
+        mine = np.array(found)
+        peers = tuple(ids[b if a == k else a] for a, b in (pair_list[q] for q in found))
+        node_resid, node_proj = resid[mine], proj[mine[:, None], mine]
+        node_ev[ids[k]] = NodeEvidence(peers, node_resid, node_proj, (batch, len(batch["rows"])))
+        batch["rows"].append((peers, node_resid, node_proj))
     link_ev = {
-        _pair_key(ids[int(a)], ids[int(b)]): (float(resid[q]), float(proj[q, q]))
-        for q, (a, b) in enumerate(pairs)
+        keys[a][b]: (r, pp)
+        for (a, b), r, pp in zip(pair_list, resid.tolist(), np.diagonal(proj).tolist(), strict=True)
     }
     alarmed_ev: dict[str, AlarmedEvidence] = {}
     fitted_offset = result.offset
@@ -465,12 +494,13 @@ def _place_with_bias(row, pos, nodes, offset, start, bias_ref, sigma) -> Alarmed
         return None
     inlier = np.abs(r) < TUKEY_C * sigma
     # The bias fixed at the tracked value and at 0, each from the start and from the free solution.
-    fixed = {}
-    for b in (float(bias_ref), 0.0):
-        fixed[b] = min(
-            _tukey_cost(_tukey_place(measured, anchors, np.array([*p, b]), False, sigma)[1], sigma)
-            for p in (start, x[:2])
-        )
+    # (one batch of the four placements: each row as :func:`_tukey_place` computes it on its own)
+    tried = (float(bias_ref), 0.0)
+    _, r_fixed = _tukey_place_rows(
+        measured, anchors, np.array([[*p, b] for b in tried for p in (start, x[:2])]), sigma
+    )
+    costs = [_tukey_cost(row, sigma) for row in r_fixed]
+    fixed = {b: min(costs[2 * i], costs[2 * i + 1]) for i, b in enumerate(tried)}
     release = (fixed[float(bias_ref)] - fixed[0.0]) / sigma**2
     d_vec = x[:2] - anchors[inlier]
     unit = d_vec / np.maximum(np.linalg.norm(d_vec, axis=1), 1e-9)[:, None]
@@ -529,14 +559,14 @@ def _null_scale(ring: np.ndarray) -> float:
     """Empirical null scale of a z-like statistic: ``max(1, 1.4826 median |z|)`` over its recent values."""
     if len(ring) < NULL_MIN_SAMPLES:
         return 1.0
-    return max(1.0, 1.4826 * float(np.median(np.abs(ring))))
+    return max(1.0, 1.4826 * _median(np.abs(ring)))
 
 
 def _spread(ring: np.ndarray, fallback: float) -> float:
     """Robust standard deviation ``1.4826 median |x|`` of recent zero-mean values, or ``fallback``."""
     if len(ring) < NULL_MIN_SAMPLES:
         return fallback
-    return 1.4826 * float(np.median(np.abs(ring)))
+    return 1.4826 * _median(np.abs(ring))
 
 
 # ------------------------------------------------------------------------------------------ link histories
@@ -689,9 +719,9 @@ def _node_steps(
             continue
         values = np.sort(innov.innovation[members])
         factor = float(innov.factor[members].mean())
-        median = float(np.median(values))
+        median = _sorted_median(values)
         unit = noise * math.sqrt(factor)
-        spread = 1.4826 * float(np.median(np.abs(values - median))) / unit
+        spread = 1.4826 * _sorted_median(np.sort(np.abs(values - median))) / unit
         # A trimmed mean (a fifth of the links off each end: NLOS switching on one or two of them, or
         # another node's step on one) is nearly as efficient as the mean and as robust as the median.
         cut = count // 5
@@ -700,6 +730,14 @@ def _node_steps(
         z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(len(kept)))
         out[node] = _Step(z, size, spread, spread * unit, count)
     return out
+
+
+def _sorted_median(values: np.ndarray) -> float:
+    """The median of sorted ``values`` (the middle one, or the mean of the middle two: what
+    :func:`numpy.median` computes, without its overhead on a few values)."""
+    count = len(values)
+    half = count // 2
+    return float(values[half]) if count % 2 else float((values[half - 1] + values[half]) / 2.0)
 
 
 def _steps_without(
@@ -781,13 +819,23 @@ def _level_frame(ev: NodeEvidence, trim: int, marked: frozenset[str] = frozenset
     out: NLOS on one or two links, or a step that reached one link first, is no common bias. Least squares
     spreads such a link's error over the others; leaving it out of the fit (the linearised refit
     ``r_K - P_KD P_DD^-1 r_D``, with ``P_KK - P_KD P_DD^-1 P_DK`` for the kept links' projection) takes that
-    back. At least 4 links are kept."""
+    back. At least 4 links are kept.
+
+    A node of a frame's evidence without marked links takes its result from one batch over every node of
+    the frame with as many links (:func:`_level_frames`, the same arithmetic row by row)."""
+    if not marked and ev.batch is not None:
+        shared, i = ev.batch
+        done = shared.get(("level", trim))
+        if done is None:
+            done = shared[("level", trim)] = _level_frames(shared["rows"], trim)
+        if done[i] is not None:
+            return done[i]
     r, p = ev.residuals, ev.projection
     m = len(r)
     spread = np.sqrt(np.maximum(np.diag(p), 1e-12))
     order = np.argsort(-np.abs(r) / spread)
-    first = [i for i, peer in enumerate(ev.peers) if peer in marked]
-    rest = [int(i) for i in order if int(i) not in first]
+    first = [i for i, peer in enumerate(ev.peers) if peer in marked] if marked else []
+    rest = [i for i in order.tolist() if i not in first] if first else order.tolist()
     k = max(0, min(max(trim, len(first)), m - 4))
     drop = np.array((first + rest)[:k], dtype=int)
     if not k:
@@ -795,8 +843,8 @@ def _level_frame(ev: NodeEvidence, trim: int, marked: frozenset[str] = frozenset
     keep = np.ones(m, bool)
     keep[drop] = False
     kept = np.flatnonzero(keep)
-    p_dd = p[np.ix_(drop, drop)]
-    p_kd = p[np.ix_(kept, drop)]
+    p_dd = p[drop[:, None], drop]
+    p_kd = p[kept[:, None], drop]
     try:
         gain = np.linalg.solve(p_dd + 1e-12 * np.eye(k), p_kd.T).T  # P_KD P_DD^-1
     except np.linalg.LinAlgError:
@@ -804,8 +852,51 @@ def _level_frame(ev: NodeEvidence, trim: int, marked: frozenset[str] = frozenset
     residuals = np.zeros(m)
     residuals[kept] = r[kept] - gain @ r[drop]
     projection = np.zeros((m, m))
-    projection[np.ix_(kept, kept)] = p[np.ix_(kept, kept)] - gain @ p_kd.T
+    projection[kept[:, None], kept] = p[kept[:, None], kept] - gain @ p_kd.T
     return _LevelFrame(ev.peers, residuals, projection, float(residuals.sum()), float(projection.sum()))
+
+
+def _level_frames(
+    rows: Sequence[tuple[tuple[str, ...], np.ndarray, np.ndarray]], trim: int
+) -> list[_LevelFrame | None]:
+    """:func:`_level_frame` without marked links for each of ``rows`` (peers, residuals, projection): the
+    nodes with as many links as one batch (per row the same sort, solve and products, bit for bit); None
+    where a node is left to itself (alone with its link count, nothing to leave out, a singular block)."""
+    groups: dict[int, list[int]] = {}
+    for i, (_, residuals, _) in enumerate(rows):
+        groups.setdefault(len(residuals), []).append(i)
+    out: list[_LevelFrame | None] = [None] * len(rows)
+    for m, members in groups.items():
+        k = max(0, min(trim, m - 4))
+        if not k or len(members) < 2:
+            continue
+        r = np.stack([rows[i][1] for i in members])
+        p = np.stack([rows[i][2] for i in members])
+        b = len(members)
+        spread = np.sqrt(np.maximum(np.diagonal(p, axis1=1, axis2=2), 1e-12))
+        order = np.argsort(-np.abs(r) / spread, axis=1)
+        drop = order[:, :k]
+        line = np.arange(b)[:, None]
+        keep = np.ones((b, m), bool)
+        keep[line, drop] = False
+        kept = np.nonzero(keep)[1].reshape(b, m - k)
+        block = np.arange(b)[:, None, None]
+        p_dd = p[block, drop[:, :, None], drop[:, None, :]]
+        p_kd = p[block, kept[:, :, None], drop[:, None, :]]
+        try:
+            gain = np.linalg.solve(p_dd + 1e-12 * np.eye(k), p_kd.transpose(0, 2, 1)).transpose(0, 2, 1)
+        except np.linalg.LinAlgError:
+            continue
+        residuals = np.zeros((b, m))
+        residuals[line, kept] = r[line, kept] - np.matmul(gain, r[line, drop][..., None])[..., 0]
+        projection = np.zeros((b, m, m))
+        inner = (block, kept[:, :, None], kept[:, None, :])
+        projection[inner] = p[inner] - np.matmul(gain, p_kd.transpose(0, 2, 1))
+        scores = residuals.sum(axis=1).tolist()
+        infos = projection.reshape(b, m * m).sum(axis=1).tolist()
+        for j, i in enumerate(members):
+            out[i] = _LevelFrame(rows[i][0], residuals[j], projection[j], scores[j], infos[j])
+    return out
 
 
 def _level_sums(frames: Sequence[_LevelFrame], window: int) -> tuple[float, float]:
@@ -851,6 +942,44 @@ def _tukey_place(
             break
     d = np.maximum(np.linalg.norm(x[:2] - anchors, axis=1), 1e-9)
     return x, measured - d - x[2]
+
+
+def _tukey_place_rows(
+    measured: np.ndarray, anchors: np.ndarray, starts: np.ndarray, sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_tukey_place` with the bias fixed, from each of the B ``starts`` (B, 3) at once: the same
+    iterations, each row stopping where it would stop on its own. Returns the solutions (B, 3) and the
+    residuals (B, m)."""
+    x = np.array(starts, dtype=float)
+    scale = TUKEY_C * sigma
+    moving = np.ones(len(x), bool)
+    diagonal = np.arange(2)
+    for iteration in range(30):
+        rows = np.flatnonzero(moving)
+        if not len(rows):
+            break
+        xs = x[rows]
+        d_vec = xs[:, None, :2] - anchors[None]
+        d = np.maximum(np.sqrt(np.einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
+        r = measured[None] - d - xs[:, 2:3]
+        u = r / scale
+        w = np.ones(r.shape) if iteration < 5 else np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        enough = np.count_nonzero(w, axis=1) > 2
+        moving[rows[~enough]] = False
+        if not enough.all():
+            rows, d_vec, d, r, w = rows[enough], d_vec[enough], d[enough], r[enough], w[enough]
+            if not len(rows):
+                break
+        jac = d_vec / d[..., None]
+        normal = np.matmul(jac.transpose(0, 2, 1), w[..., None] * jac)
+        normal[:, diagonal, diagonal] += 1e-9 * (np.trace(normal, axis1=1, axis2=2) + 1.0)[:, None]
+        rhs = np.matmul(jac.transpose(0, 2, 1), (w * r)[..., None])
+        step = np.linalg.solve(normal, rhs)[..., 0]
+        x[rows, :2] += step
+        if iteration >= 5:
+            moving[rows[np.max(np.abs(step), axis=1) < 1e-6]] = False
+    d = np.maximum(np.linalg.norm(x[:, None, :2] - anchors[None], axis=-1), 1e-9)
+    return x, measured[None] - d - x[:, 2:3]
 
 
 MAX_PLACEMENT_PAIRS = 120
@@ -1280,6 +1409,36 @@ class EvidenceDetector:
     def __init__(self, config: EvidenceConfig | None = None) -> None:
         self.config = config if config is not None else EvidenceConfig()
         self._state = _INITIAL
+        self._strongest = 0.0
+
+    def quiet(self) -> bool:
+        """Whether nothing is under way that the exact probes of a clean-looking frame feed: no alarm, no
+        node settling after its alarm or release, no level candidate (no frames kept apart, no recent level
+        test beyond the threshold), and every node's score in the last frame (its strongest null-scaled
+        step or level statistic) at most half the level threshold. (A step short of the threshold, and the
+        restart of a node's histories after it, leave a frame quiet: the probes feed no step statistic.)
+        Not before the detector has judged as many frames as its longest level window holds.
+
+        A skipped probe also leaves its test, within the threshold, out of the node's recent level tests,
+        which weigh in where a step may end a fault instead of starting one (:func:`_cancels_level`: all of
+        a node's recent exact tests on the step's other side) and in a level candidate's persistence. In
+        steady state those tests are of noise and decide nothing; in the first frames, whose fits start
+        cold and whose exact tests are many (most frames look anomalous), a few tests left without the
+        probes' took a fault's onset for the end of one: hence the warm-up. The scenario replays with the
+        gate and without it exclude the same nodes in every frame (``tests/test_quiet_gate.py``)."""
+        state = self._state
+        if state.last_t is None or state.alarms or state.apart:
+            return False
+        if len(state.sigmas) < min(self.config.level_windows[-1], SIGMA_FRAMES):
+            return False
+        if any(s.blocking for s in state.settling.values()):
+            return False
+        if self._strongest > 0.5 * self.config.level_threshold:
+            return False
+        span = self.config.level_span_s
+        return not any(
+            e[2] != 0 and state.last_t - e[0] <= span for tests in state.level_tests.values() for e in tests
+        )
 
     @property
     def alarmed(self) -> tuple[str, ...]:
@@ -1294,6 +1453,7 @@ class EvidenceDetector:
     def reset(self) -> None:
         """Forget all evidence and alarms."""
         self._state = _INITIAL
+        self._strongest = 0.0
 
     def remember(self, node: str, bias: float, t: float) -> None:
         """Note that ``node`` was judged faulty with ``bias`` at ``t`` outside this detector (e.g. by a
@@ -1324,10 +1484,12 @@ class EvidenceDetector:
         found = evidence.memo.get(key)
         if found is not None and found[0] is state:
             self._state = found[1]
+            self._strongest = max(found[2].scores.values(), default=0.0)
             return found[2]
         new_state, output = _advance(state, float(t), evidence, n_nodes, self.config)
         _remember(evidence.memo, key, (state, new_state, output))
         self._state = new_state
+        self._strongest = max(output.scores.values(), default=0.0)
         return output
 
 
@@ -1798,13 +1960,39 @@ def _step_links(
         if key not in evidence.links and track[0] and t - track[0][-1] <= cfg.max_gap_s:
             state[key] = track
     scale = 2.0 * evidence.sigma**2
-    reported = []
+    by_length: dict[int, list[tuple[str, str]]] = {}
     for key, (r, p) in evidence.links.items():
         times, values, info = tracks.get(key, ((), (), ()))
         if times and t - times[-1] > cfg.max_gap_s:
             times, values, info = (), (), ()
         track = ((*times, t)[-longest:], (*values, r)[-longest:], (*info, p)[-longest:])
         state[key] = track
-        if _link_llr(track[1], track[2], cfg.link_windows, scale) > cfg.link_threshold:
-            reported.append(key)
+        by_length.setdefault(len(track[1]), []).append(key)
+    reported = []
+    for length, keys in by_length.items():
+        exceeds = _link_llr_exceeds(
+            np.array([state[key][1] for key in keys]),
+            np.array([state[key][2] for key in keys]),
+            [w for w in cfg.link_windows if w <= length],
+            scale,
+            cfg.link_threshold,
+        )
+        reported.extend(key for key, hit in zip(keys, exceeds.tolist(), strict=True) if hit)
     return state, tuple(sorted(reported))
+
+
+def _link_llr_exceeds(
+    values: np.ndarray, info: np.ndarray, windows: Sequence[int], scale: float, threshold: float
+) -> np.ndarray:
+    """Per row of ``values`` and ``info`` (L, H), the tracks of L links of one length: whether
+    :func:`_link_llr` exceeds ``threshold`` (the same sums, from the newest frame back, for every link
+    at once)."""
+    hit = np.zeros(len(values), bool)
+    if not len(values) or not windows:
+        return hit
+    r_sums = np.cumsum(values[:, ::-1], axis=1)
+    p_sums = np.cumsum(info[:, ::-1], axis=1)
+    for w in windows:
+        r = r_sums[:, w - 1]
+        hit |= r * r / np.maximum(p_sums[:, w - 1], 1e-9) / scale > threshold
+    return hit
