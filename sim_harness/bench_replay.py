@@ -63,22 +63,6 @@ class ReplayBenchRow:
     process_cpu_s: float = float("nan")
     inprocess_cpu_s: float = float("nan")
 
-    @property
-    def process_ratio(self) -> float:
-        return self.process_s / self.baseline_s
-
-    @property
-    def inprocess_ratio(self) -> float:
-        return self.inprocess_s / self.baseline_s
-
-    @property
-    def process_cpu_ratio(self) -> float:
-        return self.process_cpu_s / self.baseline_cpu_s
-
-    @property
-    def inprocess_cpu_ratio(self) -> float:
-        return self.inprocess_cpu_s / self.baseline_cpu_s
-
 
 def read_plain_log(path: str | Path) -> list[tuple[float, str, str, float]]:
     """``(t, src, dst, range_m)`` rows of a ``ranges.csv``, read with the csv module as a new user would
@@ -217,10 +201,11 @@ def format_rows(rows: Sequence[ReplayBenchRow]) -> str:
     for r in rows:
         per_frame = 1e3 / max(r.frames, 1)
         lines.append(
-            f"{r.log:<24} {r.frames:>6} {r.baseline_s:>10.2f} {r.process_s:>9.2f} {r.process_ratio:>6.2f} "
-            f"{r.inprocess_s:>12.2f} {r.inprocess_ratio:>6.2f} {r.baseline_cpu_s:>14.2f} "
-            f"{r.process_cpu_s:>13.2f} {r.process_cpu_ratio:>6.2f} {r.inprocess_cpu_s:>16.2f} "
-            f"{r.inprocess_cpu_ratio:>6.2f} {per_frame * r.baseline_s:>17.2f} "
+            f"{r.log:<24} {r.frames:>6} {r.baseline_s:>10.2f} {r.process_s:>9.2f} "
+            f"{r.process_s / r.baseline_s:>6.2f} {r.inprocess_s:>12.2f} {r.inprocess_s / r.baseline_s:>6.2f} "
+            f"{r.baseline_cpu_s:>14.2f} {r.process_cpu_s:>13.2f} {r.process_cpu_s / r.baseline_cpu_s:>6.2f} "
+            f"{r.inprocess_cpu_s:>16.2f} {r.inprocess_cpu_s / r.baseline_cpu_s:>6.2f} "
+            f"{per_frame * r.baseline_s:>17.2f} "
             f"{per_frame * r.process_s:>16.2f}"
         )
     return "\n".join(lines)
