@@ -1302,13 +1302,13 @@ class _Alarm:
     """Tracked bias, metres."""
     since: float
     """Time of the alarm."""
+    step: float
+    """The step that alarmed the node, grown to its full size while it settled (a level alarm: the bias it
+    was alarmed with), metres."""
     cusum: float = 0.0
     """Release CUSUM."""
     support: float = 0.0
     """Evidence for the tracked bias against none so far (summed LLR, :attr:`EvidenceConfig.confirm`)."""
-    step: float | None = None
-    """The step that alarmed the node, grown to its full size while it settled (a level alarm: the bias it
-    was alarmed with); None: :attr:`bias`."""
 
 
 @dataclass(frozen=True)
@@ -1576,7 +1576,7 @@ def _advance(
         # A step back cancels the fault when it takes back half of the tracked bias, or half of the step that
         # started it: where geometry is weak the tracked bias can grow past the fault (a 1 m step tracked
         # at 2.8 m on a node of a swarm of 6), and its end must still end it.
-        onset = abs(alarm.bias) if alarm.step is None else min(abs(alarm.bias), abs(alarm.step))
+        onset = min(abs(alarm.bias), abs(alarm.step))
         if (
             step is not None
             and step[0] * math.copysign(1.0, alarm.bias) < -cfg.weak_step
@@ -1742,7 +1742,7 @@ def _advance(
             continue
         if len(alarms) >= limit:
             break
-        alarms[node] = _Alarm(size, t, step=size)
+        alarms[node] = _Alarm(size, t, size)
         memory[node] = (t, size)
         new.append(node)
     # A common bias is a node fault only in a frame where no node is in the middle of a step: a step's
@@ -1788,7 +1788,7 @@ def _advance(
             marked = peers_of(node)
             bias = _common_bias(window, node, lv.bias, noise, tolerance, static, cfg.level_share, marked)
             if bias is not None:
-                alarms[node] = _Alarm(bias, t, support=cfg.confirm, step=bias)
+                alarms[node] = _Alarm(bias, t, bias, support=cfg.confirm)
                 memory[node] = (t, bias)
                 new.append(node)
                 level_alarms.add(node)
