@@ -317,8 +317,12 @@ def parse_replay_spec(arg: str) -> ReplaySpec:
     path, _, query = arg.partition("?")
     if not path:
         raise SourceError(f"replay needs a file: {REPLAY_USAGE}")
+    try:
+        options = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
+    except ValueError as exc:  # a malformed query
+        raise SourceError(f"replay source {arg!r}: malformed options ({exc}); use {REPLAY_USAGE}") from exc
     values: dict[str, Any] = {}
-    for key, value in parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)):
+    for key, value in options:
         if key not in ("at", "own", "speed"):
             raise SourceError(f"replay source {path}: unknown option {key!r} (options: at, own, speed)")
         if key == "own":
@@ -338,12 +342,7 @@ def parse_replay_spec(arg: str) -> ReplaySpec:
 
 
 def _replay_source(arg: str, ctx: SourceContext) -> RangeSource:
-    try:
-        spec = parse_replay_spec(arg)
-    except ValueError as exc:  # strict parsing of a malformed query
-        if isinstance(exc, SourceError):
-            raise
-        raise SourceError(f"replay source {arg!r}: malformed options ({exc}); use {REPLAY_USAGE}") from exc
+    spec = parse_replay_spec(arg)
     if spec.at is None:
         return ReplaySource(spec.path, ctx.node, ctx.clock, speed=spec.speed, own_only=spec.own)
     from protocol.logs import read_ranges
