@@ -56,10 +56,12 @@ class FrameConfig:
     repair: bool = False
     """With ``evidence``: keep alarmed nodes in the fit with their ranges corrected by their tracked bias,
     instead of excluding them."""
-    quiet_gate: bool = True
+    quiet_gate: bool = False
     """With ``evidence``: a quiet frame (the detector quiet, :meth:`EvidenceDetector.quiet`) whose
     fault-free fit looks clean skips the exact probes of node biases when they could not reach the level
-    threshold (:attr:`~agent.estimation.EstimatorConfig.probe_threshold`). False: probe in every frame."""
+    threshold (:attr:`~agent.estimation.EstimatorConfig.probe_threshold`). False (the default): probe in
+    every frame. Off by default: over the stress matrix it changed one cell (`plain` N = 8, +1 m, no NLOS)
+    from no false exclusion to 7.1 %, though the scenario replays exclude the same nodes with it."""
 
 
 OFFSET_FRAMES = 100
