@@ -17,7 +17,10 @@ from agent.estimation.temporal import (
     _Apart,
     _cancels_level,
     _common_bias,
+    _frame_costs,
     _place_frames,
+    _shared,
+    _Step,
     max_alarms,
 )
 from agent.tracker import FrameConfig, FrameEstimator
@@ -205,6 +208,54 @@ def test_a_common_bias_on_all_links_should_be_told_from_nlos_on_some_of_them():
     assert _common_bias(_window(0.0, {1: 0.3, 3: 0.8, 6: 0.45}), "0", 0.3, SIGMA, 2, 0.0, 0.9) is None
 
 
+def test_nlos_on_many_of_a_big_swarms_links_should_make_no_common_bias():
+    # 15 peers, 7 of them in NLOS at about the narrow gamma model's 0.33 m: with NLOS allowed on two links
+    # only, a common bias of +0.15 m explains this node better than NLOS does
+    rng = np.random.default_rng(0)
+    anchors = {str(k): 6.0 * np.array([np.cos(0.4 * k), np.sin(0.4 * k)]) for k in range(1, 16)}
+    nlos = {
+        str(k): 0.33 + 0.07 * rng.standard_normal() for k in rng.choice(np.arange(1, 16), 7, replace=False)
+    }
+    frames = []
+    for f in range(12):
+        here = np.array([0.3, -0.2]) + 0.02 * f
+        latest = {}
+        for k, a in anchors.items():
+            d = float(np.linalg.norm(here - a)) + nlos.get(k, 0.0) + rng.normal(0.0, SIGMA)
+            latest[("0", k)] = (f * PERIOD, d)
+        ev = FrameEvidence({}, {}, {}, SIGMA, {key: v for key, (_, v) in latest.items()}, latest)
+        frames.append(_Apart("0", replace(ev, positions={"0": here, **anchors}), anchors))
+    assert _common_bias(frames, "0", 0.1, SIGMA, 2, 0.0, 0.9) is None
+
+
+def test_a_link_reading_short_against_a_bent_neighbour_should_cost_one_nlos_parameter():
+    # one link 10 sigma short (its other end placed too far by NLOS on its own links), the rest noise
+    z = np.array([[0.5, -0.3, 0.2, -10.0, 0.1, 0.4, -0.2]])
+    present = np.ones(z.shape, bool)
+    plain = _frame_costs(z, present, 2)
+    assert plain[0] == pytest.approx(float((z * z).sum()))  # NLOS only lengthens: no saving
+    bent = _frame_costs(z, present, 2, short=True)
+    assert bent[0] == pytest.approx(float((z * z).sum()) - 100.0 + 2.0)
+    # none may be taken as NLOS: the short link costs what it costs
+    assert _frame_costs(z, present, 0, short=True)[0] == pytest.approx(plain[0])
+    # a long one and the short one together, with two allowed
+    z2 = z.copy()
+    z2[0, 0] = 6.0
+    both = _frame_costs(z2, present, 2, short=True)
+    assert both[0] == pytest.approx(float((z2 * z2).sum()) - 36.0 - 100.0 + 4.0)
+
+
+def test_a_step_carried_by_two_links_should_not_be_a_shared_onset():
+    # node 5's links: two NLOS episodes end together (-1.1 m and -2.0 m), the other five barely move; the
+    # trimmed mean (-0.31 m) is carried by them and the median (-0.09 m) is not
+    carried = _Step(z=10.0, size=-0.31, spread=0.9, spread_m=0.084, links=7, median=-0.094)
+    assert not _shared(carried, EvidenceConfig())
+    # the same links as a step back of an alarmed node: uneven steps release (NLOS may come and go)
+    assert _shared(carried, EvidenceConfig(), onset=False)
+    # a step of every link
+    assert _shared(replace(carried, median=-0.3), EvidenceConfig())
+
+
 def test_robust_placement_should_not_be_pulled_by_two_large_nlos_errors():
     frames = _window(0.0, {2: 1.2, 4: 0.9}, frames=3, seed=1)
     anchors = np.array([[frames[0].others[str(k)] for k in range(1, 8)]] * 3)
@@ -338,17 +389,37 @@ def test_a_step_that_a_frame_splits_should_alarm_when_the_next_frame_sees_it_who
     ("tests", "size", "ends"),
     [
         # three exact refits beyond the threshold saw +0.9 m: a step of -0.95 m ends it
-        (((1.0, 1, 1, 0.9), (1.1, 1, 1, 0.95), (1.2, 1, 1, 0.85)), -0.95, True),
+        (((1.0, 1, 1, 0.9, 9.0), (1.1, 1, 1, 0.95, 9.5), (1.2, 1, 1, 0.85, 8.5)), -0.95, True),
         # the same step the other way is no end
-        (((1.0, 1, 1, 0.9), (1.1, 1, 1, 0.95), (1.2, 1, 1, 0.85)), 0.95, False),
+        (((1.0, 1, 1, 0.9, 9.0), (1.1, 1, 1, 0.95, 9.5), (1.2, 1, 1, 0.85, 8.5)), 0.95, False),
         # a step of a third of the bias seen does not cancel it
-        (((1.0, 1, 1, 0.9), (1.1, 1, 1, 0.95), (1.2, 1, 1, 0.85)), -0.3, False),
+        (((1.0, 1, 1, 0.9, 9.0), (1.1, 1, 1, 0.95, 9.5), (1.2, 1, 1, 0.85, 8.5)), -0.3, False),
+        # levels persistently beyond the threshold at -0.58 m, lagging a ramp that reached -1 m: its end, a
+        # step of +1.05 m, ends it ...
+        (tuple((1.0 + 0.1 * k, 0, -1, -0.58, 8.0) for k in range(6)), 1.05, True),
+        # ... but a step of 3 m is more than that level lags by
+        (tuple((1.0 + 0.1 * k, 0, -1, -0.58, 8.0) for k in range(6)), 3.0, False),
         # levels within the threshold, all on one side with about one bias (a node at the edge)
-        (tuple((1.0 + 0.1 * k, 0, 0, 0.8 + 0.02 * k) for k in range(5)), -0.85, True),
+        (tuple((1.0 + 0.1 * k, 0, 0, 0.8 + 0.02 * k, 3.0) for k in range(5)), -0.85, True),
         # ... but not when one of them is on the other side
-        (tuple((1.0 + 0.1 * k, 0, 0, 0.8 if k else -0.1) for k in range(5)), -0.85, False),
+        (tuple((1.0 + 0.1 * k, 0, 0, 0.8 if k else -0.1, 3.0) for k in range(5)), -0.85, False),
         # ... nor from fewer than the persistence asks for
-        (tuple((1.0 + 0.1 * k, 0, 0, 0.8) for k in range(4)), -0.85, False),
+        (tuple((1.0 + 0.1 * k, 0, 0, 0.8, 3.0) for k in range(4)), -0.85, False),
+        # ... nor when they are noise (a node of little information whose estimates wander by a metre)
+        (tuple((1.0 + 0.1 * k, 0, 0, 0.8 + 0.02 * k, 0.7) for k in range(5)), -0.85, False),
+        # exact refits within the threshold, steady at +1.6 m and well beyond noise: a drift that grew
+        # unseen, ended by a step of -0.97 m
+        (tuple((1.0 + 0.1 * k, 1, 0, 1.6, 5.0) for k in range(4)), -0.97, True),
+        # ... but exact refits of a node of little information, at about noise, end nothing
+        (tuple((1.0 + 0.1 * k, 1, 0, 0.9, 2.0) for k in range(4)), -0.58, False),
+        # steady linearised levels at +0.8 m lag a fault of +0.35 m; the exact refits saw it: a step of
+        # -0.33 m ends it
+        (
+            tuple((1.0 + 0.1 * k, 0, 0, 0.8, 4.3) for k in range(5))
+            + tuple((1.05 + 0.1 * k, 1, 0, 0.4, 2.9) for k in range(4)),
+            -0.33,
+            True,
+        ),
         # no test: no end
         ((), -0.5, False),
     ],
@@ -410,3 +481,32 @@ def test_a_step_back_should_end_a_fault_whose_tracked_bias_grew_past_it():
             assert detector.bias("5") > 2.0
     assert all(a == {"5"} for a in alarms[31:70])
     assert not any(alarms[72:])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("cell", "repetition"),
+    [
+        # an honest node at the edge level-alarmed at -1.7 m: one link read short against the blocked
+        # robot, whose own NLOS links had bent its position away
+        ("firmware/N8/+0.1m/mid/moving/nlos-blocked/off0", 0),
+        # a node of little information whose level estimates wandered around +1 m: the onset of its
+        # fault was taken for the end of that bias, and the fault's end for a new fault
+        ("firmware/N8/+1m/mid/moving-hull/nlos-gamma/off0", 1),
+        # a neighbour's links while a released node stepped back, with NLOS ending on another link
+        ("firmware/N8/+2m/mid/moving/nlos-blocked/off0", 1),
+        # two NLOS episodes of the NLOS robot ending together carried its trimmed-mean step
+        ("firmware/N8/+1m/mid/moving/nlos-exp0.5/off0", 0),
+        # the NLOS robot of a swarm of 16, in NLOS on many of its links at once
+        ("plain/N16/nominal/nlos-gamma/off0", 1),
+    ],
+)
+def test_stress_cells_that_once_excluded_an_honest_node_should_stay_within_the_budget(cell, repetition):
+    from sim_harness import stress
+
+    (chosen,) = [c for c in stress.matrix() if c.name == cell]
+    seed = stress.run_seed(chosen, repetition)
+    job = stress._Job(chosen, repetition, seed, stress.FULL_DURATION_S, default_frame_config(), None)
+    numbers = stress._run_job(job)
+    assert numbers.nominal_frames > 100
+    assert numbers.false_exclusions <= 0.01 * numbers.nominal_frames

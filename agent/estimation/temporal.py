@@ -691,15 +691,17 @@ class _Step:
     """A node's step statistic in one frame."""
 
     z: float
-    """Median innovation over its standard error (before the empirical null scale)."""
+    """:attr:`size` over its standard error (before the empirical null scale)."""
     size: float
-    """Median innovation, metres."""
+    """Trimmed mean of the node's link innovations (a fifth off each end), metres."""
     spread: float
     """Robust spread of the innovations around their median, in noise units."""
     spread_m: float
     """The same in metres."""
     links: int
-    """Innovations the median is over."""
+    """Innovations it is over."""
+    median: float = 0.0
+    """Median innovation, metres."""
 
 
 def _node_steps(
@@ -728,7 +730,7 @@ def _node_steps(
         kept = values[cut : count - cut]
         size = float(kept.mean())
         z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(len(kept)))
-        out[node] = _Step(z, size, spread, spread * unit, count)
+        out[node] = _Step(z, size, spread, spread * unit, count, median)
     return out
 
 
@@ -764,6 +766,9 @@ def _shared(step: _Step, cfg: EvidenceConfig, onset: bool = True) -> bool:
     (:attr:`EvidenceConfig.step_relative_spread`; links of a robot driving behind an obstacle change by
     amounts as different as NLOS biases are)."""
     if step.spread > cfg.step_spread:
+        return False
+    # the median with it (a trimmed mean that two large NLOS changes carry is no step of the node's)
+    if onset and (step.median * step.size <= 0.0 or abs(step.median) < 0.5 * abs(step.size)):
         return False
     # (beyond noise as well: a small step's links spread by noise alone)
     uneven = step.spread > RELATIVE_SPREAD_FLOOR and step.spread_m > cfg.step_relative_spread * abs(step.size)
@@ -1147,9 +1152,11 @@ def _common_bias(
     (the window's, refined from ``guess``) and once without. Each frame's links are standardised by
     ``sqrt(sigma^2 + floor^2)`` (``floor``: the links' static error, e.g. multipath on real links), and
     the two explanations of the frame are compared by their squared standardised residuals, each link taken
-    as NLOS (which only lengthens ranges: reading long beyond 2) costing 2 instead:
+    as NLOS (which only lengthens ranges: reading long beyond 2) costing 2 instead, and one of them reading
+    short instead (against a neighbour whose position its own NLOS links bent away, :func:`_frame_costs`):
 
-    - no node bias, and NLOS on any links of the frame, up to all but 4;
+    - no node bias, and NLOS on up to :data:`NLOS_LINK_SHARE` of the frame's links (at least
+      ``tolerance``);
     - the common bias, and NLOS on at most ``tolerance`` links.
 
     A frame counts for a node fault when the second costs :data:`FRAME_MARGIN` less; the node is faulty
@@ -1176,8 +1183,9 @@ def _common_bias(
     r_0, _ = _place_frames(measured, anchors, mask, 0.0, sigma, start)
     z_b, z_0 = r_b[:, links] / scale, r_0[:, links] / scale
     present = mask[:, links]
-    node_fault = _frame_costs(z_b, present, tolerance)
-    links_only = _frame_costs(z_0, present, tolerance)
+    node_fault = _frame_costs(z_b, present, tolerance, short=True)
+    most = np.maximum(tolerance, np.rint(NLOS_LINK_SHARE * present.sum(1)).astype(int))
+    links_only = _frame_costs(z_0, present, most, short=True)
     # ... and the common bias fits in itself: its frames' costs no more than about twice what noise leaves
     # (a bias that only fits less badly than no bias, with the node placed far off, is no explanation).
     fits = node_fault <= 2.0 * present.sum(1) + 4.0
@@ -1185,20 +1193,39 @@ def _common_bias(
     return bias if np.mean(wins) >= share else None
 
 
+NLOS_LINK_SHARE = 0.3
+"""Share of a node's links that the explanation by NLOS alone in :func:`_common_bias` may take as in NLOS
+at once (at least its tolerance): a robot in NLOS on a third of its links is common in a big swarm."""
+
 FRAME_MARGIN = 2.0
 """By how much (squared standardised residuals) one common bias must explain a frame of a node's links
 better than NLOS alone, for the frame to count for a node fault (:func:`_common_bias`)."""
 
 
-def _frame_costs(z: np.ndarray, present: np.ndarray, most_nlos: int) -> np.ndarray:
-    """Per frame (W,): squared standardised residuals of the present links, the ``most_nlos`` reading
-    longest beyond 2 taken as NLOS (each costing 2, as a parameter of its own)."""
+def _frame_costs(
+    z: np.ndarray, present: np.ndarray, most_nlos: int | np.ndarray, short: bool = False
+) -> np.ndarray:
+    """Per frame (W,): squared standardised residuals of the present links, the ``most_nlos`` (one count,
+    or one per frame) reading longest beyond 2 taken as NLOS, each costing 2 (a parameter of its own).
+
+    With ``short``, one of them may instead be the link reading shortest beyond -2: NLOS only lengthens
+    ranges, but against a neighbour whose own links are in NLOS, and whose fitted position they bent away,
+    a link reads short."""
     z = np.where(present, z, 0.0)
     order = np.sort(np.where(present, z, -np.inf), axis=1)[:, ::-1]  # longest first
-    top = order[:, :most_nlos] if most_nlos > 0 else order[:, :0]
-    nlos = np.isfinite(top) & (top > 2.0)
-    saved = np.where(nlos, top**2 - 2.0, 0.0)
-    return (z * z).sum(1) - saved.sum(1)
+    rank = np.arange(order.shape[1])[None, :]
+    most = np.reshape(most_nlos, (-1, 1))
+    nlos = (rank < most) & np.isfinite(order) & (order > 2.0)
+    cost = (z * z).sum(1) - np.where(nlos, order**2 - 2.0, 0.0).sum(1)
+    if not short or not np.any(most >= 1):
+        return cost
+    rows = np.arange(len(z))
+    low = np.argmin(np.where(present, z, np.inf), axis=1)
+    bent = np.where(present, z, np.inf)[rows, low] < -2.0
+    rest = present.copy()
+    rest[rows, low] = False
+    other = _frame_costs(z, rest, np.maximum(most[:, 0] - 1, 0)) + 2.0
+    return np.where(bent, np.minimum(cost, other), cost)
 
 
 def _outliers(
@@ -1344,9 +1371,10 @@ class _State:
     (:attr:`EvidenceConfig.weak_step`)."""
     marks: Mapping[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
     """Links in NLOS, seen by a step of their own: time and size of the step (:func:`_marked_links`)."""
-    level_tests: Mapping[str, tuple[tuple[float, int, int, float], ...]] = field(default_factory=dict)
-    """Per node: its recent level tests, ``(time, kind, sign, bias)``: kind 0 the linearised level, 1 the
-    exact refit; sign that of a level beyond the threshold, 0 within it; bias the test's estimate, metres."""
+    level_tests: Mapping[str, tuple[tuple[float, int, int, float, float], ...]] = field(default_factory=dict)
+    """Per node: its recent level tests, ``(time, kind, sign, bias, z)``: kind 0 the linearised level, 1 the
+    exact refit; sign that of a level beyond the threshold, 0 within it; bias the test's estimate, metres;
+    z its null-scaled statistic, in absolute value."""
     alarms: Mapping[str, _Alarm] = field(default_factory=dict)
     settling: Mapping[str, _Settling] = field(default_factory=dict)
     memory: Mapping[str, tuple[float, float]] = field(default_factory=dict)
@@ -1665,13 +1693,15 @@ def _advance(
         scaled = z_exact * evidence.sigma / fit_sigma / level_null[windows[0]]
         exact[node] = _Level(math.copysign(scaled, bias), bias, windows[0])
     # Each node's recent tests of either kind, with the sign of those beyond the threshold (0: within).
-    tests: dict[str, tuple[tuple[float, int, int, float], ...]] = {}
+    tests: dict[str, tuple[tuple[float, int, int, float, float], ...]] = {}
     for node in set(state.level_tests) | set(node_levels) | set(exact):
         kept = tuple(e for e in state.level_tests.get(node, ()) if t - e[0] <= cfg.level_span_s)
         for kind, found in ((0, node_levels.get(node)), (1, exact.get(node))):
             if found is not None:
                 beyond = abs(found.z) > cfg.level_threshold
-                kept += ((t, kind, int(math.copysign(1, found.z)) if beyond else 0, found.bias),)
+                kept += (
+                    (t, kind, int(math.copysign(1, found.z)) if beyond else 0, found.bias, abs(found.z)),
+                )
         if kept:
             tests[node] = kept
 
@@ -1714,10 +1744,11 @@ def _advance(
             continue
         candidates.append((abs(step[0]), node, step[1]))
     for _, node, size in sorted(candidates, reverse=True):
-        stepping = (set(new) | set(frozen)) - {node}
+        stepping = (set(new) | set(frozen) | stepped_back | set(ended)) - {node}
         if stepping:
-            # Its step without its links to nodes stepping themselves (alarmed in this frame, or settling
-            # after their alarm): two nodes stepping at once step a third one's links to both of them.
+            # Its step without its links to nodes stepping themselves (alarmed in this frame, settling after
+            # their alarm, stepping back out of one, or ending one never alarmed): two nodes stepping at
+            # once step a third one's links to both of them.
             alone = _steps_without(links, innov, degree, noise, cfg, node, stepping)
             if alone is None or not _shared(alone, cfg) or abs(alone.z / step_null) <= cfg.step_threshold:
                 continue
@@ -1851,20 +1882,44 @@ def _advance(
     return new_state, output
 
 
+UNSEEN_LEVEL_RATIO = 0.4
+"""A step whose opposite a node's persistent level tests saw (at least
+:attr:`EvidenceConfig.level_persistence` of them beyond the threshold) ends that bias when their median is
+within this ratio of the step either way (:func:`_cancels_level`)."""
+
+UNSEEN_LEVEL_Z = 2.0
+"""Least median null-scaled z of a node's recent linearised levels within the threshold, all on one side,
+for :func:`_cancels_level` to take a step that cancels their bias for the end of it."""
+
+UNSEEN_EXACT_Z = 3.0
+"""The same for a node's recent exact refits (on a node of little information their estimates wander less
+than the linearised levels do, but their z is larger)."""
+
 UNSEEN_LEVEL_TESTS = 3
 """Recent level tests beyond the threshold, of the sign opposite to a step, by which
 :func:`_cancels_level` takes the step for the end of a fault that was never alarmed."""
 
 
-def _cancels_level(tests: Sequence[tuple[float, int, int, float]], size: float, cfg: EvidenceConfig) -> bool:
+def _cancels_level(
+    tests: Sequence[tuple[float, int, int, float, float]], size: float, cfg: EvidenceConfig
+) -> bool:
     """Whether a step of ``size`` metres ends a bias that a node's recent level tests (``(time, kind, sign,
-    bias)``, :attr:`_State.level_tests`) saw: at least :data:`UNSEEN_LEVEL_TESTS` of them beyond the
-    threshold with the opposite sign, or all of its recent tests of one kind (at least
-    :attr:`EvidenceConfig.level_persistence` linearised levels, or :data:`UNSEEN_LEVEL_TESTS` exact refits)
-    on the opposite side, the step cancelling their median bias to within half of it. A fault that
-    grows slowly, or whose level alarm is still gathering its frames, makes no onset step; its end does,
-    and must not open a fault of the opposite sign (the node's fit absorbed the bias, so geometry alone
-    takes the step back for one)."""
+    bias, z)``, :attr:`_State.level_tests`) saw:
+
+    - at least :data:`UNSEEN_LEVEL_TESTS` of them beyond the threshold with the opposite sign, the step
+      cancelling their median bias to within half of it, or :attr:`EvidenceConfig.level_persistence` of
+      them whose median is within :data:`UNSEEN_LEVEL_RATIO` of the step either way (a windowed level
+      lags a bias that grows);
+    - or all of its recent linearised levels within the threshold (at least
+      :attr:`EvidenceConfig.level_persistence`) on the opposite side with a median z of at least
+      :data:`UNSEEN_LEVEL_Z`, the step cancelling their median bias, or that of its recent exact refits
+      (at least :data:`UNSEEN_LEVEL_TESTS`, all on that side), to within half of it;
+    - or all of its recent exact refits (at least :data:`UNSEEN_LEVEL_TESTS`) on the opposite side with a
+      median z of at least :data:`UNSEEN_EXACT_Z`, the step cancelling their median bias.
+
+    A fault that grows slowly, or whose level alarm is still gathering its frames, makes no onset step; its
+    end does, and must not open a fault of the opposite sign (the node's fit absorbed the bias, so geometry
+    alone takes the step back for one)."""
 
     def cancels(biases: list[float]) -> bool:
         bias = float(np.median(biases))
@@ -1873,13 +1928,34 @@ def _cancels_level(tests: Sequence[tuple[float, int, int, float]], size: float, 
     beyond = [e[3] for e in tests if e[2] != 0 and e[2] * size < 0]
     if len(beyond) >= UNSEEN_LEVEL_TESTS and cancels(beyond):
         return True
-    # or every recent test of one kind, significant or not, on the other side with about one bias (a node
-    # at the edge that moved out with its bias keeps little information on it, but keeps it steadily)
-    for kind, least in ((0, cfg.level_persistence), (1, UNSEEN_LEVEL_TESTS)):
-        biases = [e[3] for e in tests if e[1] == kind]
-        if len(biases) >= least and all(b * size < 0 for b in biases) and cancels(biases):
+    if len(beyond) >= cfg.level_persistence:
+        bias = float(np.median(beyond))
+        if bias * size < 0 and UNSEEN_LEVEL_RATIO * abs(size) <= abs(bias) <= abs(size) / UNSEEN_LEVEL_RATIO:
             return True
-    return False
+    # or all recent tests of one kind within the threshold, on the other side and beyond noise (a node at
+    # the edge that moved out with its bias keeps little information on it, but keeps it steadily; one of
+    # little information whose estimates wander by a metre says nothing), the step cancelling their bias
+    # (or, for steady linearised levels, that of the exact refits, all on that side as well)
+    level = [e for e in tests if e[1] == 0]
+    exact = [e for e in tests if e[1] == 1]
+
+    def steady(found: list, least: int, z: float) -> bool:
+        return (
+            len(found) >= least
+            and all(e[3] * size < 0 for e in found)
+            and float(np.median([e[4] for e in found])) >= z
+        )
+
+    if steady(level, cfg.level_persistence, UNSEEN_LEVEL_Z):
+        if cancels([e[3] for e in level]):
+            return True
+        if (
+            len(exact) >= UNSEEN_LEVEL_TESTS
+            and all(e[3] * size < 0 for e in exact)
+            and cancels([e[3] for e in exact])
+        ):
+            return True
+    return steady(exact, UNSEEN_LEVEL_TESTS, UNSEEN_EXACT_Z) and cancels([e[3] for e in exact])
 
 
 def _static_error(
