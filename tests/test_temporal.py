@@ -400,11 +400,11 @@ def test_a_step_that_a_frame_splits_should_alarm_when_the_next_frame_sees_it_who
         # ... but a step of 3 m is more than that level lags by
         (tuple((1.0 + 0.1 * k, 0, -1, -0.58, 8.0) for k in range(6)), 3.0, False),
         # levels within the threshold, all on one side with about one bias (a node at the edge)
-        (tuple((1.0 + 0.1 * k, 0, 0, 0.8 + 0.02 * k, 3.0) for k in range(5)), -0.85, True),
+        (tuple((1.0 + 0.1 * k, 0, 0, 0.8 + 0.02 * k, 3.5) for k in range(5)), -0.85, True),
         # ... but not when one of them is on the other side
-        (tuple((1.0 + 0.1 * k, 0, 0, 0.8 if k else -0.1, 3.0) for k in range(5)), -0.85, False),
+        (tuple((1.0 + 0.1 * k, 0, 0, 0.8 if k else -0.1, 3.5) for k in range(5)), -0.85, False),
         # ... nor from fewer than the persistence asks for
-        (tuple((1.0 + 0.1 * k, 0, 0, 0.8, 3.0) for k in range(4)), -0.85, False),
+        (tuple((1.0 + 0.1 * k, 0, 0, 0.8, 3.5) for k in range(4)), -0.85, False),
         # ... nor when they are noise (a node of little information whose estimates wander by a metre)
         (tuple((1.0 + 0.1 * k, 0, 0, 0.8 + 0.02 * k, 0.7) for k in range(5)), -0.85, False),
         # exact refits within the threshold, steady at +1.6 m and well beyond noise: a drift that grew

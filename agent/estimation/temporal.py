@@ -1763,7 +1763,8 @@ def _advance(
             del weak[node]  # the step back of a fault whose start was short of the threshold
             ended.append(node)
             continue
-        if _cancels_level(tests.get(node, ()), size, cfg):
+        # (the tests before this frame: this frame's already see the step)
+        if _cancels_level(tuple(e for e in tests.get(node, ()) if e[0] < t), size, cfg):
             ended.append(node)  # the end of a fault that grew unseen, or whose level was still persisting
             continue
         before = _before(state.previous, t - cfg.step_lag_s)
@@ -1892,8 +1893,9 @@ UNSEEN_LEVEL_Z = 2.0
 for :func:`_cancels_level` to take a step that cancels their bias for the end of it."""
 
 UNSEEN_EXACT_Z = 3.0
-"""The same for a node's recent exact refits (on a node of little information their estimates wander less
-than the linearised levels do, but their z is larger)."""
+"""The same for a node's recent exact refits, and for linearised levels whose step cancels the exact refits'
+bias instead of their own (a windowed level lags a bias that moves; on a node of little information the
+exact refits' z runs larger)."""
 
 UNSEEN_LEVEL_TESTS = 3
 """Recent level tests beyond the threshold, of the sign opposite to a step, by which
@@ -1912,8 +1914,9 @@ def _cancels_level(
       lags a bias that grows);
     - or all of its recent linearised levels within the threshold (at least
       :attr:`EvidenceConfig.level_persistence`) on the opposite side with a median z of at least
-      :data:`UNSEEN_LEVEL_Z`, the step cancelling their median bias, or that of its recent exact refits
-      (at least :data:`UNSEEN_LEVEL_TESTS`, all on that side), to within half of it;
+      :data:`UNSEEN_LEVEL_Z`, the step cancelling their median bias to within half of it, or, with a
+      median z of at least :data:`UNSEEN_EXACT_Z`, that of its recent exact refits (at least
+      :data:`UNSEEN_LEVEL_TESTS`, all on that side);
     - or all of its recent exact refits (at least :data:`UNSEEN_LEVEL_TESTS`) on the opposite side with a
       median z of at least :data:`UNSEEN_EXACT_Z`, the step cancelling their median bias.
 
@@ -1946,15 +1949,15 @@ def _cancels_level(
             and float(np.median([e[4] for e in found])) >= z
         )
 
-    if steady(level, cfg.level_persistence, UNSEEN_LEVEL_Z):
-        if cancels([e[3] for e in level]):
-            return True
-        if (
-            len(exact) >= UNSEEN_LEVEL_TESTS
-            and all(e[3] * size < 0 for e in exact)
-            and cancels([e[3] for e in exact])
-        ):
-            return True
+    if steady(level, cfg.level_persistence, UNSEEN_LEVEL_Z) and cancels([e[3] for e in level]):
+        return True
+    if (
+        steady(level, cfg.level_persistence, UNSEEN_EXACT_Z)
+        and len(exact) >= UNSEEN_LEVEL_TESTS
+        and all(e[3] * size < 0 for e in exact)
+        and cancels([e[3] for e in exact])
+    ):
+        return True
     return steady(exact, UNSEEN_LEVEL_TESTS, UNSEEN_EXACT_Z) and cancels([e[3] for e in exact])
 
 
