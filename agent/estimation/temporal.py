@@ -700,7 +700,7 @@ class _Step:
     """The same in metres."""
     links: int
     """Innovations it is over."""
-    median: float = 0.0
+    median: float
     """Median innovation, metres."""
 
 
@@ -1448,8 +1448,9 @@ class EvidenceDetector:
         Not before the detector has judged as many frames as its longest level window holds.
 
         A skipped probe also leaves its test, within the threshold, out of the node's recent level tests,
-        which weigh in where a step may end a fault instead of starting one (:func:`_cancels_level`: all of
-        a node's recent exact tests on the step's other side) and in a level candidate's persistence. In
+        which weigh in where a step may end a fault instead of starting one (:func:`_cancels_level`: a
+        node's recent tests of one kind all on the step's other side) and in a level candidate's
+        persistence. In
         steady state those tests are of noise and decide nothing; in the first frames, whose fits start
         cold and whose exact tests are many (most frames look anomalous), a few tests left without the
         probes' took a fault's onset for the end of one: hence the warm-up. The scenario replays with the
@@ -1935,30 +1936,26 @@ def _cancels_level(
         bias = float(np.median(beyond))
         if bias * size < 0 and UNSEEN_LEVEL_RATIO * abs(size) <= abs(bias) <= abs(size) / UNSEEN_LEVEL_RATIO:
             return True
+
     # or all recent tests of one kind within the threshold, on the other side and beyond noise (a node at
     # the edge that moved out with its bias keeps little information on it, but keeps it steadily; one of
     # little information whose estimates wander by a metre says nothing), the step cancelling their bias
     # (or, for steady linearised levels, that of the exact refits, all on that side as well)
-    level = [e for e in tests if e[1] == 0]
-    exact = [e for e in tests if e[1] == 1]
+    def one_side(kind: int, least: int) -> tuple[list[float], float] | None:
+        """The biases and median z of the recent tests of ``kind``, when there are ``least`` of them, all on
+        the step's other side."""
+        found = [e for e in tests if e[1] == kind]
+        if len(found) < least or any(e[3] * size >= 0 for e in found):
+            return None
+        return [e[3] for e in found], float(np.median([e[4] for e in found]))
 
-    def steady(found: list, least: int, z: float) -> bool:
-        return (
-            len(found) >= least
-            and all(e[3] * size < 0 for e in found)
-            and float(np.median([e[4] for e in found])) >= z
-        )
-
-    if steady(level, cfg.level_persistence, UNSEEN_LEVEL_Z) and cancels([e[3] for e in level]):
+    level = one_side(0, cfg.level_persistence)
+    exact = one_side(1, UNSEEN_LEVEL_TESTS)
+    if level is not None and level[1] >= UNSEEN_LEVEL_Z and cancels(level[0]):
         return True
-    if (
-        steady(level, cfg.level_persistence, UNSEEN_EXACT_Z)
-        and len(exact) >= UNSEEN_LEVEL_TESTS
-        and all(e[3] * size < 0 for e in exact)
-        and cancels([e[3] for e in exact])
-    ):
-        return True
-    return steady(exact, UNSEEN_LEVEL_TESTS, UNSEEN_EXACT_Z) and cancels([e[3] for e in exact])
+    if exact is None or not cancels(exact[0]):
+        return False
+    return exact[1] >= UNSEEN_EXACT_Z or (level is not None and level[1] >= UNSEEN_EXACT_Z)
 
 
 def _static_error(
