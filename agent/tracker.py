@@ -111,8 +111,12 @@ class OffsetPool:
         return found
 
     def add(self, result: Estimate, dist: np.ndarray) -> None:
-        """Pool a frame's offset: the trimmed mean of ``d - |p_i - p_j|`` over the links between its placed,
-        non-excluded nodes (its own estimate, or the fixed one plus the mean residual)."""
+        """Pool a frame's offset: the one fitted with the bias of a node the frame found biased
+        (:attr:`Estimate.node_offset`), else the trimmed mean of ``d - |p_i - p_j|`` over the links between
+        its placed, non-excluded nodes (its own estimate, or the fixed one plus the mean residual)."""
+        if result.node_offset is not None and np.isfinite(result.node_offset):
+            self._values.append(float(result.node_offset))
+            return
         if not np.isfinite(result.offset):
             return
         keep = np.isfinite(result.positions).all(1)

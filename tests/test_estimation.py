@@ -191,6 +191,20 @@ def test_common_offset_should_be_estimated_with_auto():
     assert np.max(aligned_errors(result.positions, truth)) < 0.25
 
 
+def test_offset_fitted_with_a_biased_node_should_not_take_up_its_bias():
+    rng = np.random.default_rng(15)
+    truth = random_layout(rng, 8)
+    dist = biased(noisy(pairwise_distances(truth), rng) + 0.2, 0, 1.0)
+    np.fill_diagonal(dist, 0.0)
+    config = EstimatorConfig(sigma=SIGMA, range_offset="auto", max_exclusions=0, score_hypotheses=True)
+    result = estimate(dist, ids_for(8), config)
+    assert result.offset > 0.25  # the fault-free fit lends the offset part of the node's bias
+    assert result.node_offset is not None and abs(result.node_offset - 0.2) < 0.05
+    clean = noisy(pairwise_distances(truth), rng) + 0.2
+    np.fill_diagonal(clean, 0.0)
+    assert estimate(clean, ids_for(8), config).node_offset is None  # no node beyond the threshold
+
+
 def test_numpy_and_scipy_solvers_should_agree():
     rng = np.random.default_rng(16)
     truth = random_layout(rng, 10)

@@ -510,3 +510,26 @@ def test_stress_cells_that_once_excluded_an_honest_node_should_stay_within_the_b
     numbers = stress._run_job(job)
     assert numbers.nominal_frames > 100
     assert numbers.false_exclusions <= 0.01 * numbers.nominal_frames
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_pooled_offset_should_not_take_up_a_bias_present_from_the_first_frame(seed):
+    # 8 nodes, no common offset, node 1 reading 1 m long from the first frame: the frames that estimate
+    # the offset (before the pool fixes it) fit it with that node's bias, not through the fault-free fit
+    # (which lends it about a quarter of the bias: +0.25 m)
+    from protocol.types import RangeMeasurement
+
+    rng = np.random.default_rng(seed)
+    ids = tuple(str(k) for k in range(1, 9))
+    pos = rng.uniform(0.0, 8.0, size=(len(ids), 2))
+    tracker = FrameEstimator(default_frame_config())
+    for k in range(30):
+        t = PERIOD * (k + 1)
+        batch = []
+        for a in range(len(ids)):
+            for b in range(a + 1, len(ids)):
+                d = float(np.linalg.norm(pos[a] - pos[b])) + rng.normal(0.0, SIGMA) + (1.0 if a == 0 else 0.0)
+                batch.append(RangeMeasurement(t - 0.05, ids[a], ids[b], d))
+        tracker.add(batch)
+        tracker.frame(t, ids)
+    assert tracker.offsets.value is not None and abs(tracker.offsets.value) < 0.03, tracker.offsets.value

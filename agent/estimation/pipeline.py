@@ -130,6 +130,11 @@ class Estimate:
     hypotheses: dict[str, float] = field(default_factory=dict)
     """With :attr:`EstimatorConfig.score_hypotheses`: the fitted bias of every node whose exact node-bias
     test was computed (its exact z is in :attr:`scores`), in metres."""
+    node_offset: float | None = None
+    """With an estimated offset and :attr:`EstimatorConfig.score_hypotheses`: the offset fitted jointly
+    with the bias of the node whose exact test explains the most, when that test is beyond the frame's node
+    threshold; None otherwise. The fault-free fit lends the offset part of any one node's bias (a quarter
+    of it in a swarm of 8, where a node holds a quarter of the links); this one does not."""
 
     def position_map(self) -> dict[str, tuple[float, float]]:
         """Placed nodes only, as plain tuples."""
@@ -422,6 +427,7 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
     threshold = node_threshold(len(active), config.false_alarm)
     scores = np.zeros(n)
     hypotheses: dict[str, float] = {}
+    node_offset: float | None = None
     flagged: set[tuple[int, int]] = set()
     limit = min(_default_max_exclusions(n, config) + len(excluded), max(0, len(active) - 5))
     for _ in range(limit + 1):
@@ -447,9 +453,11 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
                 # node at the edge that moved out to hide a bias it has had from the start leaves the
                 # frame looking clean).
                 ranking = z if loose else _probes(dist, result_nodes(result), excluded, n)
-                _, _, tested_z, tested = _best_node_hypothesis(
+                best, best_fit, tested_z, tested = _best_node_hypothesis(
                     ranking, result, fault_free_bias, sigma, config.candidates if loose else PROBES
                 )
+                if auto and best is not None and tested_z[best] > threshold:
+                    node_offset = float(best_fit.offset)
                 z = np.where(np.isin(np.arange(n), list(tested)), tested_z, z)
                 hypotheses = {ids[k]: bias for k, bias in tested.items()}
             scores = np.where(np.isin(np.arange(n), excluded), scores, z)
@@ -524,6 +532,7 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
         biases=biases,
         method=config.method,
         hypotheses=hypotheses,
+        node_offset=node_offset,
     )
 
 
