@@ -18,6 +18,7 @@ from agent.estimation.temporal import (
     _cancels_level,
     _common_bias,
     _frame_costs,
+    _onset_after_all,
     _place_frames,
     _shared,
     _Step,
@@ -428,6 +429,34 @@ def test_a_step_should_end_a_bias_the_recent_level_tests_saw(tests, size, ends):
     assert _cancels_level(tests, size, EvidenceConfig()) is ends
 
 
+def _levels_since(t0: float, biases: list[float]) -> tuple[tuple[float, int, int, float, float], ...]:
+    """Linearised level tests within the threshold, one per frame from ``t0`` on, with these biases."""
+    return tuple((t0 + PERIOD * (k + 1), 0, 0, b, 1.5) for k, b in enumerate(biases))
+
+
+@pytest.mark.parametrize(
+    ("end", "size", "tests", "ends"),
+    [
+        # a +0.58 m onset taken for an end; the node's levels stood at about +0.5 m since: its step back
+        # ends that fault
+        ((30.8, 0.58), -0.63, _levels_since(33.8, [0.55, 0.5, 0.6, 0.45, 0.5]), True),
+        # a true end (-3 m); the node's levels near zero since: the fault's recurrence opens a fault
+        ((25.4, -3.0), 3.0, _levels_since(28.5, [0.05, -0.1, 0.0, 0.1, -0.05]), False),
+        # no level test since (the node could not be placed): nothing says the end was an onset
+        ((25.4, -3.0), 3.0, (), False),
+        # a step that does not cancel the remembered one
+        ((30.8, 0.58), -0.2, _levels_since(33.8, [0.55, 0.5, 0.6]), False),
+        # levels of the other sign
+        ((30.8, 0.58), -0.6, _levels_since(33.8, [-0.5, -0.4, -0.6]), False),
+        # tests before the remembered step do not count
+        ((30.8, 0.58), -0.6, _levels_since(29.0, [0.5, 0.5, 0.5]), False),
+        (None, -0.6, _levels_since(33.8, [0.5, 0.5, 0.5]), False),
+    ],
+)
+def test_a_step_back_should_end_a_fault_whose_onset_was_taken_for_an_end(end, size, tests, ends):
+    assert _onset_after_all(end, size, tests) is ends
+
+
 @pytest.mark.slow
 def test_the_end_of_a_ramp_that_grew_unseen_should_open_no_fault():
     # drifting faults grow over 5 s and end at once; seed 1's four ends were each taken for a new fault of
@@ -499,6 +528,8 @@ def test_a_step_back_should_end_a_fault_whose_tracked_bias_grew_past_it():
         ("firmware/N8/+1m/mid/moving/nlos-exp0.5/off0", 0),
         # the NLOS robot of a swarm of 16, in NLOS on many of its links at once
         ("plain/N16/nominal/nlos-gamma/off0", 1),
+        # a fault's onset taken for the end of a bias the levels had shown, and its end for a new fault
+        ("plain/N8/+0.6m/mid/moving/nlos-exp+faulty/off0", 1),
     ],
 )
 def test_stress_cells_that_once_excluded_an_honest_node_should_stay_within_the_budget(cell, repetition):

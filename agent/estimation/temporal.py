@@ -1369,6 +1369,9 @@ class _State:
     weak: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     """Per node: time and size of its last shared step short of the threshold
     (:attr:`EvidenceConfig.weak_step`)."""
+    ends: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    """Per node: time and size of its last step judged the end of a fault never alarmed
+    (:func:`_onset_after_all`)."""
     marks: Mapping[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
     """Links in NLOS, seen by a step of their own: time and size of the step (:func:`_marked_links`)."""
     level_tests: Mapping[str, tuple[tuple[float, int, int, float, float], ...]] = field(default_factory=dict)
@@ -1725,6 +1728,7 @@ def _advance(
     new: list[str] = []
     candidates = []
     weak = {k: v for k, v in state.weak.items() if t - v[0] <= cfg.step_memory_s}
+    ends = {k: v for k, v in state.ends.items() if t - v[0] <= cfg.step_memory_s}
     ended: list[str] = []
     deferred: set[str] = set()
     for node in steps:
@@ -1765,13 +1769,20 @@ def _advance(
             ended.append(node)
             continue
         # (the tests before this frame: this frame's already see the step)
-        if _cancels_level(tuple(e for e in tests.get(node, ()) if e[0] < t), size, cfg):
+        before_now = tuple(e for e in tests.get(node, ()) if e[0] < t)
+        if _onset_after_all(ends.get(node), size, before_now):
+            del ends[node]  # the step back of a fault whose onset was taken for the end of another
+            ended.append(node)
+            continue
+        if _cancels_level(before_now, size, cfg):
             ended.append(node)  # the end of a fault that grew unseen, or whose level was still persisting
+            ends[node] = (t, size)
             continue
         before = _before(state.previous, t - cfg.step_lag_s)
         direction = _step_direction(before, links, innov, node, size, noise)
         if direction < 0:
             ended.append(node)  # back to no bias: a fault ending that was never alarmed
+            ends[node] = (t, size)
             continue
         if len(alarms) >= limit:
             break
@@ -1872,6 +1883,7 @@ def _advance(
         previous=(*state.previous[-(PREVIOUS_FRAMES - 1) :], evidence),
         marks=marks,
         weak=weak,
+        ends=ends,
     )
     output = DetectorOutput(
         alarmed=tuple(alarms),
@@ -1882,6 +1894,23 @@ def _advance(
         released=tuple(released),
     )
     return new_state, output
+
+
+def _onset_after_all(
+    end: tuple[float, float] | None, size: float, tests: Sequence[tuple[float, int, int, float, float]]
+) -> bool:
+    """Whether a step of ``size`` ends a fault whose onset, the step ``end`` (time, size), was judged the
+    end of another: it cancels that step, and the node's recent linearised level tests (``tests``, as
+    :attr:`_State.level_tests` keeps them) have stood at that step's bias since, their median on its side
+    and at least half its size. A node back at no bias after a true end shows levels near zero, and its
+    fault's recurrence (a step like the end's opposite) then opens a fault."""
+    if end is None or abs(size + end[1]) > 0.5 * abs(size):
+        return False
+    since = [e[3] for e in tests if e[1] == 0 and e[0] > end[0]]
+    if not since:
+        return False
+    median = float(np.median(since))
+    return median * end[1] > 0.0 and abs(median) >= 0.5 * abs(end[1])
 
 
 UNSEEN_LEVEL_RATIO = 0.4
