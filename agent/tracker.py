@@ -83,7 +83,10 @@ class OffsetPool:
     the median of the frames' offsets over the last :data:`OFFSET_FRAMES` frames and, from
     :data:`OFFSET_MIN_FRAMES` on, fixes each frame's offset at it; a frame with the offset fixed adds the
     trimmed mean of its links' residuals to it (robust to the links of one faulty node). The pooled offset
-    follows a slow drift of the antenna delays, not a node whose fault starts.
+    follows a slow drift of the antenna delays, not a node whose fault starts. A frame that estimates the
+    offset and finds a node biased gives the offset fitted with that node's bias
+    (:attr:`~agent.estimation.Estimate.node_offset`), so a fault present from the first frame does not go
+    into the pool either.
     """
 
     def __init__(self) -> None:
