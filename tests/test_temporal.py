@@ -543,6 +543,22 @@ def test_stress_cells_that_once_excluded_an_honest_node_should_stay_within_the_b
     assert numbers.false_exclusions <= 0.01 * numbers.nominal_frames
 
 
+@pytest.mark.slow
+def test_a_fault_recurring_after_an_end_judged_unseen_should_open_a_fault():
+    # node 7's -3 m fault from 18.5 s goes unseen (its short ranges read negative and are refused); its
+    # end at 25.4 s is judged the end of a fault never alarmed, and its recurrence at 30.2 s, a step
+    # cancelling that end, must still open a fault: the node's levels went back to zero in between
+    from sim_harness import stress
+
+    (chosen,) = [c for c in stress.matrix() if c.name == "firmware/N8/-3m/mid/moving/nlos-gamma/off0"]
+    seed = stress.run_seed(chosen, 1)
+    job = stress._Job(chosen, 1, seed, stress.FULL_DURATION_S, default_frame_config(), None)
+    numbers = stress._run_job(job)
+    assert len(numbers.onset_latencies) == 3
+    assert numbers.onset_latencies[-1] <= 1.0
+    assert numbers.false_exclusions == 0
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_pooled_offset_should_not_take_up_a_bias_present_from_the_first_frame(seed):
     # 8 nodes, no common offset, node 1 reading 1 m long from the first frame: the frames that estimate
