@@ -18,6 +18,9 @@ from agent.estimation.temporal import (
     _cancels_level,
     _common_bias,
     _frame_costs,
+    _Innovations,
+    _Links,
+    _marked_links,
     _onset_after_all,
     _place_frames,
     _shared,
@@ -455,6 +458,22 @@ def _levels_since(t0: float, biases: list[float]) -> tuple[tuple[float, int, int
 )
 def test_a_step_back_should_end_a_fault_whose_onset_was_taken_for_an_end(end, size, tests, ends):
     assert _onset_after_all(end, size, tests) is ends
+
+
+@pytest.mark.parametrize(("node_z", "marked"), [(5.7, False), (2.0, True)])
+def test_a_link_stepping_with_its_node_should_not_be_marked_as_nlos(node_z, marked):
+    # node 8's 0.3 m onset at 5.7 standard errors, short of the onset threshold (6): its link to node 3
+    # steps 0.38 m (4.5 noise units), beyond the link step (4), with the others; it is no NLOS of its own.
+    # With no step of node 8 (z 2), the same link stepping alone is marked
+    keys = tuple(("8", str(k)) for k in range(1, 8))
+    links = _Links(keys, {key: i for i, key in enumerate(keys)})
+    values = np.array([0.38, 0.3, 0.28, 0.31, 0.27, 0.29, 0.3])
+    innov = _Innovations(np.arange(7), values, np.ones(7))
+    step = _Step(z=node_z, size=0.3, spread=0.5, spread_m=0.05, links=7, median=0.3)
+    cfg = EvidenceConfig()
+    marks = _marked_links({}, links, innov, {"8": step}, 0.085, 5.0, cfg)
+    assert (("8", "1") in marks) is marked
+    assert all(key == ("8", "1") for key in marks)
 
 
 @pytest.mark.slow

@@ -2019,11 +2019,13 @@ def _marked_links(
     cfg: EvidenceConfig,
 ) -> dict[tuple[str, str], tuple[float, float]]:
     """Links in NLOS, seen link by link: a link that steps up on its own (beyond
-    :attr:`EvidenceConfig.link_step` noise units, neither end stepping with its other links) is marked with
+    :attr:`EvidenceConfig.link_step` noise units, neither end stepping with its other links, by a shared step
+    beyond :attr:`EvidenceConfig.weak_step`: a fault's onset short of the threshold is still no NLOS on the
+    links that step with it) is marked with
     its step, until it steps back by about as much, or :attr:`EvidenceConfig.nlos_memory_s` has passed. A
     node fault steps all of a node's links together; NLOS comes and goes link by link."""
     out = {key: mark for key, mark in marks.items() if t - mark[0] <= cfg.nlos_memory_s}
-    shared = {node for node, s in steps.items() if abs(s.z) > cfg.step_threshold and _shared(s, cfg)}
+    shared = {node for node, s in steps.items() if abs(s.z) > cfg.weak_step and _shared(s, cfg)}
     for row, value, factor in zip(
         innov.rows.tolist(), innov.innovation.tolist(), innov.factor.tolist(), strict=True
     ):
