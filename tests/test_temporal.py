@@ -578,6 +578,22 @@ def test_a_fault_recurring_after_an_end_judged_unseen_should_open_a_fault():
     assert numbers.false_exclusions == 0
 
 
+@pytest.mark.slow
+def test_a_step_alarm_should_stay_while_its_fault_lasts_when_the_step_overestimated_it():
+    # swarm of 6, node 3 +1 m from 20.7 s to 25.9 s: its step read 1.21 m, and judged against that bias
+    # the fault's frames (free-bias placements at about 0.7 m, little information) favoured none, which
+    # released it after 1.2 s; the tracked bias now comes back down to what the placements show
+    from sim_harness import stress
+
+    (chosen,) = [c for c in stress.matrix() if c.name == "plain/N6/+1m/mid/moving/nlos-gamma/off0"]
+    seed = stress.run_seed(chosen, 0)
+    job = stress._Job(chosen, 0, seed, stress.FULL_DURATION_S, default_frame_config(), None)
+    numbers = stress._run_job(job)
+    assert numbers.observable_frames > 150
+    assert numbers.right_observable >= 0.98 * numbers.observable_frames
+    assert numbers.false_exclusions == 0
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_pooled_offset_should_not_take_up_a_bias_present_from_the_first_frame(seed):
     # 8 nodes, no common offset, node 1 reading 1 m long from the first frame: the frames that estimate

@@ -1336,6 +1336,8 @@ class _Alarm:
     """Release CUSUM."""
     support: float = 0.0
     """Evidence for the tracked bias against none so far (summed LLR, :attr:`EvidenceConfig.confirm`)."""
+    level: bool = False
+    """Alarmed by its level (the bias one common bias explained over a window), not by a step."""
 
 
 @dataclass(frozen=True)
@@ -1638,7 +1640,16 @@ def _advance(
             released.append(node)
             continue
         bias = alarm.bias
-        if ev.information >= 1.0 and abs(ev.bias) > abs(bias) and ev.bias * bias > 0:
+        # The tracked bias follows a bias that grows, and comes back down to one a step overestimated (not
+        # below half of it: a node at the edge trades its bias for position, and the release test judges
+        # what remains): judged against too large a bias, a fault that persists looks like none. A level
+        # alarm's bias is one the window's frames agreed on: it only grows (NLOS that fades must not take
+        # it down and hold the node).
+        if (
+            ev.information >= 1.0
+            and ev.bias * bias > 0
+            and (abs(ev.bias) > abs(bias) or (not alarm.level and abs(ev.bias) >= 0.5 * abs(bias)))
+        ):
             bias += cfg.bias_tracking * (ev.bias - bias)
         alarms[node] = replace(alarm, bias=bias, cusum=cusum, support=max(0.0, support))
     for node in released:
@@ -1832,7 +1843,7 @@ def _advance(
             marked = peers_of(node)
             bias = _common_bias(window, node, lv.bias, noise, tolerance, static, cfg.level_share, marked)
             if bias is not None:
-                alarms[node] = _Alarm(bias, t, bias, support=cfg.confirm)
+                alarms[node] = _Alarm(bias, t, bias, support=cfg.confirm, level=True)
                 memory[node] = (t, bias)
                 new.append(node)
                 level_alarms.add(node)
