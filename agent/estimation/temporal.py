@@ -147,7 +147,8 @@ class EvidenceConfig:
     release evidence is ignored: where the node can trade its bias for position, only a step back releases
     it."""
     bias_tracking: float = 0.2
-    """Weight of a new frame in the tracked bias of an alarmed node while its bias grows (0-1)."""
+    """Weight of a new frame in the tracked bias of an alarmed node while its bias grows, or while a step
+    alarm's comes back down to what its placements show (0-1)."""
     step_memory_s: float = 30.0
     """How long a node's last fault is remembered: a step that cancels it within this time ends a fault
     instead of starting one (seconds)."""
