@@ -249,6 +249,16 @@ def test_a_link_reading_short_against_a_bent_neighbour_should_cost_one_nlos_para
     assert both[0] == pytest.approx(float((z2 * z2).sum()) - 36.0 - 100.0 + 4.0)
 
 
+def test_a_large_step_back_spread_over_its_links_should_still_release():
+    # a -3 m fault ending: its links step back by 2.65 m, spread by 0.61 m (6 noise units) where the fault
+    # had clipped short ranges; an onset that uneven is no node's step, a step back of that size still is
+    back = _Step(z=54.0, size=2.65, spread=6.1, spread_m=0.61, links=7, median=2.66)
+    assert _shared(back, EvidenceConfig(), onset=False)
+    assert not _shared(back, EvidenceConfig())
+    # spread by half of its size, it is none either way
+    assert not _shared(replace(back, spread=13.0, spread_m=1.3), EvidenceConfig(), onset=False)
+
+
 def test_a_step_carried_by_two_links_should_not_be_a_shared_onset():
     # node 5's links: two NLOS episodes end together (-1.1 m and -2.0 m), the other five barely move; the
     # trimmed mean (-0.31 m) is carried by them and the median (-0.09 m) is not
@@ -531,6 +541,17 @@ def test_a_step_back_should_end_a_fault_whose_tracked_bias_grew_past_it():
     assert not any(alarms[72:])
 
 
+def _stress_run(cell: str, repetition: int):
+    """One run of a stress-matrix cell, simulated, replayed at replay's defaults and scored
+    (:class:`sim_harness.stress.RunNumbers`)."""
+    from sim_harness import stress
+
+    (chosen,) = [c for c in stress.matrix() if c.name == cell]
+    seed = stress.run_seed(chosen, repetition)
+    job = stress._Job(chosen, repetition, seed, stress.FULL_DURATION_S, default_frame_config(), None)
+    return stress._run_job(job)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("cell", "repetition"),
@@ -552,12 +573,7 @@ def test_a_step_back_should_end_a_fault_whose_tracked_bias_grew_past_it():
     ],
 )
 def test_stress_cells_that_once_excluded_an_honest_node_should_stay_within_the_budget(cell, repetition):
-    from sim_harness import stress
-
-    (chosen,) = [c for c in stress.matrix() if c.name == cell]
-    seed = stress.run_seed(chosen, repetition)
-    job = stress._Job(chosen, repetition, seed, stress.FULL_DURATION_S, default_frame_config(), None)
-    numbers = stress._run_job(job)
+    numbers = _stress_run(cell, repetition)
     assert numbers.nominal_frames > 100
     assert numbers.false_exclusions <= 0.01 * numbers.nominal_frames
 
@@ -567,12 +583,7 @@ def test_a_fault_recurring_after_an_end_judged_unseen_should_open_a_fault():
     # node 7's -3 m fault from 18.5 s goes unseen (its short ranges read negative and are refused); its
     # end at 25.4 s is judged the end of a fault never alarmed, and its recurrence at 30.2 s, a step
     # cancelling that end, must still open a fault: the node's levels went back to zero in between
-    from sim_harness import stress
-
-    (chosen,) = [c for c in stress.matrix() if c.name == "firmware/N8/-3m/mid/moving/nlos-gamma/off0"]
-    seed = stress.run_seed(chosen, 1)
-    job = stress._Job(chosen, 1, seed, stress.FULL_DURATION_S, default_frame_config(), None)
-    numbers = stress._run_job(job)
+    numbers = _stress_run("firmware/N8/-3m/mid/moving/nlos-gamma/off0", 1)
     assert len(numbers.onset_latencies) == 3
     assert numbers.onset_latencies[-1] <= 1.0
     assert numbers.false_exclusions == 0
@@ -583,12 +594,7 @@ def test_a_step_alarm_should_stay_while_its_fault_lasts_when_the_step_overestima
     # swarm of 6, node 3 +1 m from 20.7 s to 25.9 s: its step read 1.21 m, and judged against that bias
     # the fault's frames (free-bias placements at about 0.7 m, little information) favoured none, which
     # released it after 1.2 s; the tracked bias now comes back down to what the placements show
-    from sim_harness import stress
-
-    (chosen,) = [c for c in stress.matrix() if c.name == "plain/N6/+1m/mid/moving/nlos-gamma/off0"]
-    seed = stress.run_seed(chosen, 0)
-    job = stress._Job(chosen, 0, seed, stress.FULL_DURATION_S, default_frame_config(), None)
-    numbers = stress._run_job(job)
+    numbers = _stress_run("plain/N6/+1m/mid/moving/nlos-gamma/off0", 0)
     assert numbers.observable_frames > 150
     assert numbers.right_observable >= 0.98 * numbers.observable_frames
     assert numbers.false_exclusions == 0

@@ -765,15 +765,16 @@ def _shared(step: _Step, cfg: EvidenceConfig, onset: bool = True) -> bool:
     """Whether a node's step is one step of all its links: their innovations spread around the step by
     no more than noise (:attr:`EvidenceConfig.step_spread`) and by little against the step itself
     (:attr:`EvidenceConfig.step_relative_spread`; links of a robot driving behind an obstacle change by
-    amounts as different as NLOS biases are)."""
-    if step.spread > cfg.step_spread:
+    amounts as different as NLOS biases are). A step back (not ``onset``) may spread by more than noise
+    when little against itself: a fault of a few metres ends most where it had clipped short ranges."""
+    uneven = step.spread_m > cfg.step_relative_spread * abs(step.size)
+    if step.spread > cfg.step_spread and (onset or uneven):
         return False
     # the median with it (a trimmed mean that two large NLOS changes carry is no step of the node's)
     if onset and (step.median * step.size <= 0.0 or abs(step.median) < 0.5 * abs(step.size)):
         return False
     # (beyond noise as well: a small step's links spread by noise alone)
-    uneven = step.spread > RELATIVE_SPREAD_FLOOR and step.spread_m > cfg.step_relative_spread * abs(step.size)
-    return not (onset and uneven)
+    return not (onset and uneven and step.spread > RELATIVE_SPREAD_FLOOR)
 
 
 RELATIVE_SPREAD_FLOOR = 1.2
@@ -2031,11 +2032,11 @@ def _marked_links(
     cfg: EvidenceConfig,
 ) -> dict[tuple[str, str], tuple[float, float]]:
     """Links in NLOS, seen link by link: a link that steps up on its own (beyond
-    :attr:`EvidenceConfig.link_step` noise units, neither end stepping with its other links, by a shared step
-    beyond :attr:`EvidenceConfig.weak_step`: a fault's onset short of the threshold is still no NLOS on the
-    links that step with it) is marked with
-    its step, until it steps back by about as much, or :attr:`EvidenceConfig.nlos_memory_s` has passed. A
-    node fault steps all of a node's links together; NLOS comes and goes link by link."""
+    :attr:`EvidenceConfig.link_step` noise units, neither end with a shared step beyond
+    :attr:`EvidenceConfig.weak_step`) is marked with its step, until it steps back by about as much, or
+    :attr:`EvidenceConfig.nlos_memory_s` has passed. A node fault steps all of a node's links together;
+    NLOS comes and goes link by link (a fault's onset short of the onset threshold is still no NLOS on the
+    links that step with it)."""
     out = {key: mark for key, mark in marks.items() if t - mark[0] <= cfg.nlos_memory_s}
     shared = {node for node, s in steps.items() if abs(s.z) > cfg.weak_step and _shared(s, cfg)}
     for row, value, factor in zip(
