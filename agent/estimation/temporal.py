@@ -1753,7 +1753,7 @@ def _advance(
             # step back that ends it may cross the threshold, and must end it, not open a new one.
             if abs(step[0]) > cfg.weak_step:
                 faint = weak.get(node)
-                if faint is not None and abs(step[1] + faint[1]) <= 0.5 * abs(step[1]):
+                if faint is not None and _cancels(step[1], faint[1], step[1]):
                     del weak[node]  # the step back already: the unseen fault has ended
                     ended.append(node)
                 elif faint is None or faint[1] * step[1] < 0 or abs(step[1]) > abs(faint[1]):
@@ -1772,12 +1772,12 @@ def _advance(
                 continue
             size = alone.size
         last = memory.get(node)
-        if last is not None and abs(size + last[1]) <= 0.5 * abs(last[1]):
+        if last is not None and _cancels(size, last[1], last[1]):
             del memory[node]  # the step back of a fault whose alarm was released already
             ended.append(node)
             continue
         faint = weak.get(node)
-        if faint is not None and abs(size + faint[1]) <= 0.5 * abs(size):
+        if faint is not None and _cancels(size, faint[1], size):
             del weak[node]  # the step back of a fault whose start was short of the threshold
             ended.append(node)
             continue
@@ -1909,6 +1909,12 @@ def _advance(
     return new_state, output
 
 
+def _cancels(step: float, earlier: float, of: float) -> bool:
+    """Whether ``step`` takes back ``earlier`` (a step, or a bias) to within half of ``of`` (one of the two:
+    the one whose size the cancelling is judged against), metres."""
+    return abs(step + earlier) <= 0.5 * abs(of)
+
+
 def _onset_after_all(
     end: tuple[float, float] | None, size: float, tests: Sequence[tuple[float, int, int, float, float]]
 ) -> bool:
@@ -1917,7 +1923,7 @@ def _onset_after_all(
     :attr:`_State.level_tests` keeps them) have stood at that step's bias since, their median on its side
     and at least half its size. A node back at no bias after a true end shows levels near zero, and its
     fault's recurrence (a step like the end's opposite) then opens a fault."""
-    if end is None or abs(size + end[1]) > 0.5 * abs(size):
+    if end is None or not _cancels(size, end[1], size):
         return False
     since = [e[3] for e in tests if e[1] == 0 and e[0] > end[0]]
     if not since:
@@ -1969,7 +1975,7 @@ def _cancels_level(
 
     def cancels(biases: list[float]) -> bool:
         bias = float(np.median(biases))
-        return abs(size + bias) <= 0.5 * abs(bias)
+        return _cancels(size, bias, bias)
 
     beyond = [e[3] for e in tests if e[2] != 0 and e[2] * size < 0]
     if len(beyond) >= UNSEEN_LEVEL_TESTS and cancels(beyond):
