@@ -1190,6 +1190,30 @@ def run_stress(
     return result if out_dir is None else write_outputs(result, out_dir)
 
 
+def run_repetition(
+    name: str,
+    repetition: int,
+    base_seed: int = 0,
+    duration_s: float = FULL_DURATION_S,
+    frame_config: Any = None,
+) -> RunNumbers:
+    """Simulate, replay and score repetition ``repetition`` of the cell named ``name`` alone, in this
+    process, as :func:`run_stress` runs it (the same seed, default frame configuration ``replay``'s).
+
+    Raises:
+        StressError: no cell of the matrix has that name.
+    """
+    chosen = [c for c in matrix() if c.name == name]
+    if not chosen:
+        raise StressError(f"no stress cell named {name!r}")
+    from agent.cli import default_frame_config
+
+    config = default_frame_config() if frame_config is None else frame_config
+    cell = chosen[0]
+    seed = run_seed(cell, repetition, base_seed)
+    return _run_job(_Job(cell, repetition, seed, float(duration_s), config, None))
+
+
 def _checked(job: _Job, call: Callable[[], RunNumbers]) -> RunNumbers:
     try:
         return call()

@@ -32,6 +32,7 @@ from sim_harness.stress import (
     matrix,
     onset_latencies,
     pool,
+    run_repetition,
     run_seed,
     run_stress,
     select_cells,
@@ -317,6 +318,17 @@ def test_run_stress_should_replay_with_the_frame_config_it_is_given() -> None:
     result = run_stress([cell], slow, seeds=1, duration_s=5.0, processes=1, progress=False)
     assert result.results[0].frames == 9
     assert "period_s=0.5" in result.settings.frame_config
+
+
+def test_one_repetition_should_run_alone_as_the_matrix_runs_it() -> None:
+    (cell,) = select_cells(matrix(), r"^plain/N6/\+1m/mid/moving/nlos-gamma/off0$")
+    pooled = run_stress([cell], seeds=2, duration_s=6.0, processes=1, progress=False).results[0]
+    alone = run_repetition(cell.name, 1, duration_s=6.0)
+    kept = ("seed", "frames", "fault_frames", "right", "wrong", "false_exclusions", "onset_latencies")
+    assert alone.seed == run_seed(cell, 1)
+    assert {k: getattr(alone, k) for k in kept} == {k: getattr(pooled.runs[1], k) for k in kept}
+    with pytest.raises(StressError, match="no stress cell named"):
+        run_repetition("plain/N6/no-such-cell", 0)
 
 
 @pytest.mark.slow

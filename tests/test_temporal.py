@@ -32,6 +32,7 @@ from firmware.faults import ReplyTimingFault
 from sim_harness.evidence_study import frame_config, replay_result, sweep_scenario
 from sim_harness.scenarios import NLOS_NODE, FaultPlan, Placement, get_scenario
 from sim_harness.simulate import simulate
+from sim_harness.stress import run_repetition
 
 SIGMA = 0.07
 IDS = tuple(str(k) for k in range(1, 8))
@@ -541,17 +542,6 @@ def test_a_step_back_should_end_a_fault_whose_tracked_bias_grew_past_it():
     assert not any(alarms[72:])
 
 
-def _stress_run(cell: str, repetition: int):
-    """One run of a stress-matrix cell, simulated, replayed at replay's defaults and scored
-    (:class:`sim_harness.stress.RunNumbers`)."""
-    from sim_harness import stress
-
-    (chosen,) = [c for c in stress.matrix() if c.name == cell]
-    seed = stress.run_seed(chosen, repetition)
-    job = stress._Job(chosen, repetition, seed, stress.FULL_DURATION_S, default_frame_config(), None)
-    return stress._run_job(job)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("cell", "repetition"),
@@ -573,7 +563,7 @@ def _stress_run(cell: str, repetition: int):
     ],
 )
 def test_stress_cells_that_once_excluded_an_honest_node_should_stay_within_the_budget(cell, repetition):
-    numbers = _stress_run(cell, repetition)
+    numbers = run_repetition(cell, repetition)
     assert numbers.nominal_frames > 100
     assert numbers.false_exclusions <= 0.01 * numbers.nominal_frames
 
@@ -583,7 +573,7 @@ def test_a_fault_recurring_after_an_end_judged_unseen_should_open_a_fault():
     # node 7's -3 m fault from 18.5 s goes unseen (its short ranges read negative and are refused); its
     # end at 25.4 s is judged the end of a fault never alarmed, and its recurrence at 30.2 s, a step
     # cancelling that end, must still open a fault: the node's levels went back to zero in between
-    numbers = _stress_run("firmware/N8/-3m/mid/moving/nlos-gamma/off0", 1)
+    numbers = run_repetition("firmware/N8/-3m/mid/moving/nlos-gamma/off0", 1)
     assert len(numbers.onset_latencies) == 3
     assert numbers.onset_latencies[-1] <= 1.0
     assert numbers.false_exclusions == 0
@@ -594,7 +584,7 @@ def test_a_step_alarm_should_stay_while_its_fault_lasts_when_the_step_overestima
     # swarm of 6, node 3 +1 m from 20.7 s to 25.9 s: its step read 1.21 m, and judged against that bias
     # the fault's frames (free-bias placements at about 0.7 m, little information) favoured none, which
     # released it after 1.2 s; the tracked bias now comes back down to what the placements show
-    numbers = _stress_run("plain/N6/+1m/mid/moving/nlos-gamma/off0", 0)
+    numbers = run_repetition("plain/N6/+1m/mid/moving/nlos-gamma/off0", 0)
     assert numbers.observable_frames > 150
     assert numbers.right_observable >= 0.98 * numbers.observable_frames
     assert numbers.false_exclusions == 0
