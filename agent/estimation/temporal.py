@@ -68,7 +68,7 @@ import numpy as np
 from .detect import median as _median
 from .errors import EstimationError
 from .pipeline import check_distances
-from .refine import Loss, fit
+from .refine import Loss, _upper_pairs, fit
 
 __all__ = [
     "AlarmedEvidence",
@@ -301,7 +301,7 @@ def _latest_map(
     n = len(ids)
     if values.shape != (n, n) or times.shape != (n, n):
         raise EstimationError(f"frame_evidence: latest {values.shape}, {times.shape} for {n} ids")
-    iu, ju = np.triu_indices(n, 1)
+    iu, ju = _upper_pairs(n)
     ok = np.isfinite(values[iu, ju]) & np.isfinite(times[iu, ju])
     keys = _pair_keys(ids)
     a_ok, b_ok = iu[ok], ju[ok]
@@ -362,7 +362,7 @@ def frame_evidence(
     bias_start = dict(bias_start or {})
     placed = np.isfinite(positions).all(1)
     nodes = [k for k in range(n) if placed[k] and ids[k] not in alarmed]
-    iu, ju = np.triu_indices(n, 1)
+    iu, ju = _upper_pairs(n)
     ok = np.isfinite(dist[iu, ju])
     keys = _pair_keys(ids)
     ranges = {
@@ -386,14 +386,15 @@ def frame_evidence(
     if len(pairs) == 0:
         return empty
     pos = result.positions
-    local = {k: i for i, k in enumerate(nodes)}
+    local = np.zeros(n, int)
+    local[nodes] = np.arange(len(nodes))
     diff = pos[pairs[:, 0]] - pos[pairs[:, 1]]
     unit = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-9)[:, None]
     m = len(pairs)
     jac = np.zeros((m, 2 * len(nodes) + int(estimate_offset)))
     rows = np.arange(m)
     for side, sign in ((0, 1.0), (1, -1.0)):
-        cols = np.array([2 * local[int(k)] for k in pairs[:, side]])
+        cols = 2 * local[pairs[:, side]]
         jac[rows, cols] = sign * unit[:, 0]
         jac[rows, cols + 1] = sign * unit[:, 1]
     if estimate_offset:
@@ -410,13 +411,23 @@ def frame_evidence(
     for q, (a, b) in enumerate(pair_list):
         members.setdefault(a, []).append(q)
         members.setdefault(b, []).append(q)
+    # each node's residuals and projection block, one fancy index for all the nodes with as many links
+    by_count: dict[int, list[int]] = {}
+    for k in nodes:
+        if k in members:
+            by_count.setdefault(len(members[k]), []).append(k)
+    blocks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for group in by_count.values():
+        mine = np.array([members[k] for k in group])
+        group_resid, group_proj = resid[mine], proj[mine[:, :, None], mine[:, None, :]]
+        for g, k in enumerate(group):
+            blocks[k] = (group_resid[g], group_proj[g])
     for k in nodes:
         found = members.get(k)
         if not found:
             continue
-        mine = np.array(found)
         peers = tuple(ids[b if a == k else a] for a, b in (pair_list[q] for q in found))
-        node_resid, node_proj = resid[mine], proj[mine[:, None], mine]
+        node_resid, node_proj = blocks[k]
         node_ev[ids[k]] = NodeEvidence(peers, node_resid, node_proj, (batch, len(batch["rows"])))
         batch["rows"].append((peers, node_resid, node_proj))
     link_ev = {
@@ -1544,7 +1555,7 @@ def _advance(
     settling = dict(state.settling)
     memory = {k: v for k, v in state.memory.items() if t - v[0] <= cfg.step_memory_s}
     sigmas = _push(state.sigmas, [evidence.sigma], SIGMA_FRAMES)
-    fit_sigma = float(np.median(sigmas))
+    fit_sigma = _median(sigmas)
 
     # Link histories, and the innovations of the links tested in this frame.
     links, rows, new_rows = state.links.recorded(t, evidence, depth)
