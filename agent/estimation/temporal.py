@@ -61,7 +61,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from itertools import accumulate
+from itertools import accumulate, chain
 
 import numpy as np
 
@@ -731,16 +731,20 @@ def _node_steps(
         count = len(members)
         if count < max(4, math.ceil(config.step_quorum * degree.get(node, count))):
             continue
-        values = np.sort(innov.innovation[members])
-        factor = float(innov.factor[members].mean())
+        index = np.array(members)
+        values = innov.innovation[index]
+        values.sort()
+        factor = float(innov.factor[index].sum()) / count  # (the mean, without its overhead)
         median = _sorted_median(values)
         unit = noise * math.sqrt(factor)
-        spread = 1.4826 * _sorted_median(np.sort(np.abs(values - median))) / unit
+        deviations = np.abs(values - median)
+        deviations.sort()
+        spread = 1.4826 * _sorted_median(deviations) / unit
         # A trimmed mean (a fifth of the links off each end: NLOS switching on one or two of them, or
         # another node's step on one) is nearly as efficient as the mean and as robust as the median.
         cut = count // 5
         kept = values[cut : count - cut]
-        size = float(kept.mean())
+        size = float(kept.sum()) / len(kept)
         z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(len(kept)))
         out[node] = _Step(z, size, spread, spread * unit, count, median)
     return out
@@ -945,18 +949,20 @@ def _tukey_place(
         d_vec = x[:2] - anchors
         d = np.maximum(np.sqrt(np.einsum("mi,mi->m", d_vec, d_vec)), 1e-9)
         r = measured - d - x[2]
-        u = r / scale
-        w = np.ones(len(r)) if iteration < 5 else np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
-        if np.count_nonzero(w) <= size:
+        robust = iteration >= 5  # (before: unit weights, which change no product)
+        if robust:
+            u = r / scale
+            w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        if (np.count_nonzero(w) if robust else len(r)) <= size:
             break
         jac = d_vec / d[:, None]
         if free_bias:
             jac = np.column_stack([jac, np.ones(len(d))])
-        normal = jac.T @ (w[:, None] * jac)
-        normal[np.diag_indices(size)] += 1e-9 * (np.trace(normal) + 1.0)
-        step = np.linalg.solve(normal, jac.T @ (w * r))
+        normal = jac.T @ (w[:, None] * jac if robust else jac)
+        normal.flat[:: size + 1] += 1e-9 * (normal.trace() + 1.0)
+        step = np.linalg.solve(normal, jac.T @ (w * r if robust else r))
         x[:size] += step
-        if iteration >= 5 and np.max(np.abs(step)) < 1e-6:
+        if robust and np.abs(step).max() < 1e-6:
             break
     d = np.maximum(np.linalg.norm(x[:2] - anchors, axis=1), 1e-9)
     return x, measured - d - x[2]
@@ -980,22 +986,29 @@ def _tukey_place_rows(
         d_vec = xs[:, None, :2] - anchors[None]
         d = np.maximum(np.sqrt(np.einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
         r = measured[None] - d - xs[:, 2:3]
-        u = r / scale
-        w = np.ones(r.shape) if iteration < 5 else np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
-        enough = np.count_nonzero(w, axis=1) > 2
-        moving[rows[~enough]] = False
+        robust = iteration >= 5  # (before: unit weights, which change no product)
+        if robust:
+            u = r / scale
+            w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+            enough = np.count_nonzero(w, axis=1) > 2
+        else:
+            enough = np.full(len(rows), r.shape[1] > 2)
         if not enough.all():
-            rows, d_vec, d, r, w = rows[enough], d_vec[enough], d[enough], r[enough], w[enough]
+            moving[rows[~enough]] = False
+            rows, d_vec, d, r = rows[enough], d_vec[enough], d[enough], r[enough]
+            if robust:
+                w = w[enough]
             if not len(rows):
                 break
         jac = d_vec / d[..., None]
-        normal = np.matmul(jac.transpose(0, 2, 1), w[..., None] * jac)
-        normal[:, diagonal, diagonal] += 1e-9 * (np.trace(normal, axis1=1, axis2=2) + 1.0)[:, None]
-        rhs = np.matmul(jac.transpose(0, 2, 1), (w * r)[..., None])
+        jac_t = jac.transpose(0, 2, 1)
+        normal = np.matmul(jac_t, w[..., None] * jac if robust else jac)
+        normal[:, diagonal, diagonal] += 1e-9 * (normal.trace(axis1=1, axis2=2) + 1.0)[:, None]
+        rhs = np.matmul(jac_t, (w * r if robust else r)[..., None])
         step = np.linalg.solve(normal, rhs)[..., 0]
         x[rows, :2] += step
-        if iteration >= 5:
-            moving[rows[np.max(np.abs(step), axis=1) < 1e-6]] = False
+        if robust:
+            moving[rows[np.abs(step).max(axis=1) < 1e-6]] = False
     d = np.maximum(np.linalg.norm(x[:, None, :2] - anchors[None], axis=-1), 1e-9)
     return x, measured[None] - d - x[:, 2:3]
 
@@ -2108,14 +2121,19 @@ def _step_links(
     reported = []
     for length, keys in by_length.items():
         exceeds = _link_llr_exceeds(
-            np.array([state[key][1] for key in keys]),
-            np.array([state[key][2] for key in keys]),
+            _track_rows([state[key][1] for key in keys], length),
+            _track_rows([state[key][2] for key in keys], length),
             [w for w in cfg.link_windows if w <= length],
             scale,
             cfg.link_threshold,
         )
         reported.extend(key for key, hit in zip(keys, exceeds.tolist(), strict=True) if hit)
     return state, tuple(sorted(reported))
+
+
+def _track_rows(tracks: Sequence[tuple[float, ...]], length: int) -> np.ndarray:
+    """``np.array(tracks)`` for L tracks of ``length`` values each, (L, length), without its overhead."""
+    return np.fromiter(chain.from_iterable(tracks), float, len(tracks) * length).reshape(len(tracks), length)
 
 
 def _link_llr_exceeds(
