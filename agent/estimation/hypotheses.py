@@ -110,13 +110,13 @@ def place_with_bias(
         ar[..., 3] = rb[run] - d - xr[:, 2:3]
         product = np.matmul((ar[..., :3] * wb[run]).transpose(0, 2, 1), ar)  # (R, 3, 4)
         normal = product[..., :3]
-        normal[:, diagonal, diagonal] += (1e-9 * np.trace(normal, axis1=1, axis2=2) + 1e-12)[:, None]
+        normal[:, diagonal, diagonal] += (1e-9 * normal.trace(axis1=1, axis2=2) + 1e-12)[:, None]
         step = np.linalg.solve(normal, product[..., 3:])[..., 0]
         norm = np.sqrt(np.einsum("bi,bi->b", step, step))
         # a poorly conditioned node trades bias for distance freely: bound the step
         step *= np.minimum(1.0, MAX_PLACEMENT_STEP_M / np.maximum(norm, 1e-300))[:, None]
         x[run] = xr + step
-        moving[run] = np.max(np.abs(step), axis=1) >= 1e-6
+        moving[run] = np.abs(step).max(axis=1) >= 1e-6
     x = x.reshape(-1, 2, 3)
     wg = w[:, None, :]  # (S, 1, N)
     ok = live & np.isfinite(x).all(-1) & (np.abs(x[..., 2]) <= 2 * BIAS_GRID_M[-1])
@@ -289,7 +289,7 @@ def fit_batch(
             break
         iterations[active] = it
         normal, grad = normal_equations(unit, resid, active)
-        reg = 1e-9 * np.trace(normal, axis1=1, axis2=2) / sizes[active] + 1e-12
+        reg = 1e-9 * normal.trace(axis1=1, axis2=2) / sizes[active] + 1e-12
         normal[:, diagonal, diagonal] += reg[:, None]
         step = np.linalg.solve(normal, grad[..., None])[..., 0]
         # Step halving on the cost, each fit on its own (six tries, as in the one-fit code).
@@ -315,7 +315,7 @@ def fit_batch(
         moved = active[keep]
         theta[moved] = trial[keep]
         current[moved] = cost_t[keep]
-        still = keep[np.max(np.abs(step[keep]), axis=1) >= tolerance]
+        still = keep[np.abs(step[keep]).max(axis=1) >= tolerance]
         active = active[still]
         unit, resid = unit_t[still], resid_t[still]
 

@@ -65,7 +65,7 @@ class Fit:
     @property
     def rss(self) -> float:
         """Plain sum of squared residuals."""
-        return float(np.sum(self.residuals**2))
+        return float((self.residuals**2).sum())
 
 
 @lru_cache(maxsize=64)
@@ -445,7 +445,7 @@ def _gauss_newton(predict, assemble, theta, measured, scale, loss, max_iteration
     it = 0
     for it in range(1, max_iterations + 1):  # noqa: B007
         normal, grad = assemble(unit, weights, resid)
-        normal.flat[:: size + 1] += 1e-9 * np.trace(normal) / size + 1e-12
+        normal.flat[:: size + 1] += 1e-9 * normal.trace() / size + 1e-12
         step = _solve_normal(normal, grad)
         for _ in range(6):
             trial = theta + step
@@ -459,7 +459,7 @@ def _gauss_newton(predict, assemble, theta, measured, scale, loss, max_iteration
             break
         theta, unit, resid, current = trial, unit_t, resid_t, c
         weights = robust_weights(resid / scale, loss)
-        if np.max(np.abs(step)) < tolerance:
+        if np.abs(step).max() < tolerance:
             break
     return theta, weights, it, resid
 
