@@ -20,6 +20,9 @@ MAX_PLACEMENT_STEP_M = 1.0
 """Longest Gauss-Newton step when placing one node with a bias (metres)."""
 PLACEMENT_ITERATIONS = 20
 """Gauss-Newton iterations at most when placing one node with a bias."""
+_GRID_COLUMN = BIAS_GRID_M[:, None]
+_DIAGONAL_3X4 = np.array([0, 5, 10])
+"""Flat indices of the diagonal of the 3 x 3 normal matrix in a row-major (3, 4) augmented system."""
 MAX_BATCH_PARAMETERS = 72
 """Largest parameter count (2 per node, plus offset and bias) solved as one dense batch; larger frames are
 tested one hypothesis at a time, where the sparse normal-equation assembly of :func:`fit` is cheaper."""
@@ -55,76 +58,77 @@ def place_with_bias(
         return placed, bias
     anchors_ok = np.isfinite(positions).all(1)
     rows = dist[nodes] - offset  # (K, N)
-    mask = anchors_ok[None, :] & np.isfinite(rows)
+    mask = anchors_ok & np.isfinite(rows)
     mask[np.arange(k_count), nodes] = False
-    enough = mask.sum(1) >= 3
-    if not enough.any():
-        return placed, bias
-    sel = np.nonzero(enough)[0]
-    mask, rows = mask[sel], np.where(mask[sel], rows[sel], 0.0)
+    enough = np.count_nonzero(mask, axis=1) >= 3
+    if not enough.all():
+        if not enough.any():
+            return placed, bias
+        sel = np.nonzero(enough)[0]
+        mask, rows, starts_guess = mask[sel], rows[sel], guesses[sel]
+    else:
+        sel, starts_guess = slice(None), guesses
+    s_count = len(mask)
+    each = np.arange(s_count)
+    rows = np.where(mask, rows, 0.0)
     anchors = np.where(anchors_ok[:, None], positions, 0.0)  # (N, 2)
     w = mask.astype(float)
     # Linear trilateration for every bias at once: |x - a_i|^2 = r_i^2, differenced against anchor 0.
     first = np.argmax(mask, axis=1)  # (S,) each node's first anchor
-    a0 = anchors[first]  # (S, 2)
-    radii = np.maximum(rows[:, None, :] - BIAS_GRID_M[None, :, None], 0.0)  # (S, G, N)
-    r0 = np.take_along_axis(radii, first[:, None, None].repeat(len(BIAS_GRID_M), 1), axis=2)  # (S, G, 1)
+    shifted = rows[:, None, :] - _GRID_COLUMN  # (S, G, N) ranges less each grid bias
+    radii2 = np.maximum(shifted, 0.0) ** 2
     wd = w.copy()
-    wd[np.arange(len(sel)), first] = 0.0
-    lhs = 2.0 * (anchors[None, :, :] - a0[:, None, :])  # (S, N, 2)
-    rhs = (r0**2 - radii**2) + (np.sum(anchors**2, 1)[None, None, :] - np.sum(a0**2, 1)[:, None, None])
+    wd[each, first] = 0.0
+    squares = np.einsum("ni,ni->n", anchors, anchors)
+    lhs = 2.0 * (anchors - anchors[first][:, None, :])  # (S, N, 2)
+    rhs = (radii2[each, :, first][..., None] - radii2) + (squares - squares[first][:, None])[:, None, :]
     weighted = lhs * wd[..., None]
     cand = _least_squares_2d(np.matmul(weighted.transpose(0, 2, 1), lhs), np.matmul(rhs, weighted))
-    diff = cand[:, :, None, :] - anchors[None, None]  # (S, G, N, 2)
-    resid = rows[:, None, :] - BIAS_GRID_M[None, :, None] - np.sqrt(np.einsum("sgni,sgni->sgn", diff, diff))
+    diff = cand[:, :, None, :] - anchors  # (S, G, N, 2)
+    resid = shifted - np.sqrt(np.einsum("sgni,sgni->sgn", diff, diff))
     best = np.argmin(np.sum(w[:, None, :] * resid**2, axis=2), axis=1)  # (S,)
-    grid_pos = cand[np.arange(len(sel)), best]
-    grid_bias = BIAS_GRID_M[best]
+    grid_pos, grid_bias = cand[each, best], BIAS_GRID_M[best]
 
     # Gauss-Newton over (x, y, bias) from two starts per node: the grid's best and the guess.
-    starts = np.stack(
-        [
-            np.column_stack([grid_pos, grid_bias]),
-            np.column_stack([guesses[sel], np.zeros(len(sel))]),
-        ],
-        axis=1,
-    )  # (S, 2, 3)
-    live = np.ones(starts.shape[:2], bool)
-    live[:, 1] = np.isfinite(guesses[sel]).all(1)
-    x = np.where(live[..., None], starts, 0.0).reshape(-1, 3)  # (B, 3), B = 2 S
+    x = np.zeros((s_count, 2, 3))
+    x[:, 0, :2] = grid_pos
+    x[:, 0, 2] = grid_bias
+    live = np.ones((s_count, 2), bool)
+    live[:, 1] = np.isfinite(starts_guess).all(1)
+    x[:, 1, :2] = np.where(live[:, 1:], starts_guess, 0.0)
+    x = x.reshape(-1, 3)  # (B, 3), B = 2 S
     wb = np.repeat(w, 2, axis=0)[..., None]  # (B, N, 1)
     rb = np.repeat(rows, 2, axis=0)  # (B, N)
     moving = live.reshape(-1).copy()
-    # Augmented Jacobian [d/dx, d/dy, d/dbias, residual]: one product gives J^T W J and J^T W r.
+    # Augmented Jacobian [d/dx, d/dy, d/dbias, residual]: one product gives J^T W J and J^T W r. Every
+    # start is computed on every iteration (the batch is small); only those still moving take their step.
     aug = np.ones((len(x), rows.shape[1], 4))
-    diagonal = np.arange(3)
     for _ in range(PLACEMENT_ITERATIONS):
-        run = np.nonzero(moving)[0]  # only the starts still moving are computed
-        if not len(run):
+        if not moving.any():
             break
-        xr = x[run]
-        diff = xr[:, None, :2] - anchors[None]  # (R, N, 2)
+        diff = x[:, None, :2] - anchors  # (B, N, 2)
         d = np.sqrt(np.einsum("bni,bni->bn", diff, diff))
-        ar = aug[: len(run)]
-        ar[..., :2] = diff / np.maximum(d, 1e-9)[..., None]
-        ar[..., 3] = rb[run] - d - xr[:, 2:3]
-        product = np.matmul((ar[..., :3] * wb[run]).transpose(0, 2, 1), ar)  # (R, 3, 4)
-        normal = product[..., :3]
-        normal[:, diagonal, diagonal] += (1e-9 * normal.trace(axis1=1, axis2=2) + 1e-12)[:, None]
-        step = np.linalg.solve(normal, product[..., 3:])[..., 0]
+        np.divide(diff, np.maximum(d, 1e-9)[..., None], out=aug[..., :2])
+        aug[..., 3] = rb - d - x[:, 2:3]
+        product = np.matmul((aug[..., :3] * wb).transpose(0, 2, 1), aug)  # (B, 3, 4)
+        flat = product.reshape(-1, 12)
+        trace = flat[:, 0] + flat[:, 5] + flat[:, 10]
+        flat[:, _DIAGONAL_3X4] += (1e-9 * trace + 1e-12)[:, None]
+        step = np.linalg.solve(product[..., :3], product[..., 3:])[..., 0]
         norm = np.sqrt(np.einsum("bi,bi->b", step, step))
         # a poorly conditioned node trades bias for distance freely: bound the step
         step *= np.minimum(1.0, MAX_PLACEMENT_STEP_M / np.maximum(norm, 1e-300))[:, None]
-        x[run] = xr + step
-        moving[run] = np.abs(step).max(axis=1) >= 1e-6
+        x = np.where(moving[:, None], x + step, x)
+        moving &= np.abs(step).max(axis=1) >= 1e-6
     x = x.reshape(-1, 2, 3)
-    wg = w[:, None, :]  # (S, 1, N)
     ok = live & np.isfinite(x).all(-1) & (np.abs(x[..., 2]) <= 2 * BIAS_GRID_M[-1])
-    span = np.linalg.norm(np.where(ok[..., None], x, 0.0)[..., None, :2] - anchors[None, None], axis=-1)
-    cost = np.sum(wg * (rows[:, None, :] - span - np.where(ok, x[..., 2], 0.0)[..., None]) ** 2, axis=-1)
+    xo = np.where(ok[..., None], x, 0.0)
+    diff = xo[..., None, :2] - anchors  # (S, 2, N, 2)
+    span = np.sqrt(np.einsum("sjni,sjni->sjn", diff, diff))
+    cost = np.sum(w[:, None, :] * (rows[:, None, :] - span - xo[..., 2:3]) ** 2, axis=-1)
     cost = np.where(ok, cost, np.inf)
     pick = np.argmin(cost, axis=1)  # ties keep the grid start, as the first of the two
-    chosen = x[np.arange(len(sel)), pick]
+    chosen = x[each, pick]
     found = ok.any(1)
     placed[sel] = np.where(found[:, None], chosen[:, :2], grid_pos)
     bias[sel] = np.where(found, chosen[:, 2], grid_bias)
@@ -134,16 +138,18 @@ def place_with_bias(
 def _least_squares_2d(normal: np.ndarray, proj: np.ndarray) -> np.ndarray:
     """Minimum-norm solutions of ``normal[s] @ x = proj[s, g]`` for symmetric (S, 2, 2) ``normal`` (the
     normal equations of a linear least-squares problem); (S, G, 2)."""
-    a, b, c = normal[:, 0, 0], normal[:, 0, 1], normal[:, 1, 1]
+    flat = normal.reshape(-1, 4)
+    a, b, c = flat[:, 0], flat[:, 1], flat[:, 3]
     det = a * c - b * b
     regular = det > 1e-12 * (a + c) ** 2
-    inverse = (
-        np.stack([np.stack([c, -b], -1), np.stack([-b, a], -1)], -2)
-        / np.where(regular, det, 1.0)[:, None, None]
-    )
+    # the adjugate [[c, -b], [-b, a]]: the matrix reversed on both axes, off-diagonal signs flipped
+    inverse = normal[:, ::-1, ::-1] * _ADJUGATE_SIGNS / np.where(regular, det, 1.0)[:, None, None]
     if not regular.all():  # collinear anchors: the pseudo-inverse gives lstsq's minimum-norm solution
         inverse[~regular] = np.linalg.pinv(normal[~regular])
     return np.matmul(proj, inverse)  # inverse is symmetric
+
+
+_ADJUGATE_SIGNS = np.array([[1.0, -1.0], [-1.0, 1.0]])
 
 
 def batch_fits(n_fitted: int, offset_estimated: bool) -> bool:
