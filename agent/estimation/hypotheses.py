@@ -150,6 +150,8 @@ def _least_squares_2d(normal: np.ndarray, proj: np.ndarray) -> np.ndarray:
 
 
 _ADJUGATE_SIGNS = np.array([[1.0, -1.0], [-1.0, 1.0]])
+_LINK_SIGNS = np.array([[1.0], [-1.0]])
+"""A link's Jacobian entries on its first and its second node, times its unit vector."""
 
 
 def batch_fits(n_fitted: int, offset_estimated: bool) -> bool:
@@ -229,7 +231,8 @@ def fit_batch(
     pi, pj = lp[:, 0], lp[:, 1]
     m = len(pairs)
     weights = np.ones((k_count, m))
-    if drops is not None:
+    dropping = drops is not None and any(drops)  # without drops every weight is 1 and goes unused
+    if dropping:
         codes = pairs[:, 0] * n + pairs[:, 1]
         for k, drop in enumerate(drops):
             if drop:
@@ -255,32 +258,35 @@ def fit_batch(
         if estimate_offset:
             jac[:, :, n_pos] = 1.0
         jac[:, :, -1] = touches
-        rows = np.arange(m) * size
-        jac_index = np.concatenate([rows + 2 * pi, rows + 2 * pi + 1, rows + 2 * pj, rows + 2 * pj + 1])
-        jac_flat = jac.reshape(k_count, m * size)
+        # each link's entries (ux, uy) at its first node's columns, (-ux, -uy) at its second's
+        ends = np.stack([2 * pi, 2 * pj], axis=1)  # (M, 2)
+        jac_index = ((np.arange(m) * size)[:, None, None] + ends[..., None] + np.arange(2)).reshape(-1)
 
         def normal_equations(unit, resid, active):
-            ux, uy = unit[..., 0], unit[..., 1]
-            jac_flat[np.ix_(active, jac_index)] = np.concatenate([ux, uy, -ux, -uy], 1)
-            ja = jac[active]
-            weighted = ja * weights[active][..., None]
+            count = len(active)
+            ja = jac if count == k_count else jac[active]  # the unit columns are rewritten each time
+            ja.reshape(count, m * size)[:, jac_index] = (unit[:, :, None, :] * _LINK_SIGNS).reshape(count, -1)
+            weighted = ja * weights[active][..., None] if dropping else ja
             return np.matmul(weighted.transpose(0, 2, 1), ja), np.einsum("kmp,km->kp", weighted, resid)
 
     else:
         normal_equations = _scattered_normal_equations(pi, pj, n_pos, size, touches, estimate_offset, weights)
 
+    ends_flat = np.concatenate([pi, pj])
+
     def predict(params, which):
-        pos = params[:, :n_pos].reshape(len(which), -1, 2)
-        diff = pos.take(pi, axis=1)
-        diff -= pos.take(pj, axis=1)
+        ends = params[:, :n_pos].reshape(len(which), -1, 2).take(ends_flat, axis=1)
+        diff = ends[:, :m] - ends[:, m:]
         d = np.sqrt(np.einsum("kmi,kmi->km", diff, diff))
         diff /= np.where(d > 1e-12, d, 1.0)[..., None]
-        pred = d + params[:, -1:] * touches.take(which, axis=0)
+        pred = d + params[:, -1:] * (touches if len(which) == k_count else touches.take(which, axis=0))
         if estimate_offset:
             pred += params[:, n_pos : n_pos + 1]
         return pred, diff
 
     def cost(resid, which):
+        if not dropping:
+            return np.einsum("km,km->k", resid, resid)
         return np.einsum("km,km,km->k", resid, resid, weights[which])
 
     diagonal = np.arange(size)
