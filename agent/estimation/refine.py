@@ -284,13 +284,16 @@ class NormalAssembler:
             return
         self.link_sums = link_sums(pairs, n_nodes, extra.shape[1])
 
-    def __call__(self, unit: np.ndarray, weights: np.ndarray, resid: np.ndarray):
+    def __call__(self, unit: np.ndarray, weights: np.ndarray | None, resid: np.ndarray):
+        """``J^T W J`` and ``J^T W r``; ``weights`` None: every link of weight 1."""
         if self.dense:
             jac = self.jac
             ux, uy = unit[:, 0], unit[:, 1]
             jac.flat[self.jac_index] = np.concatenate([ux, uy, -ux, -uy])
-            weighted = jac.T * weights
+            weighted = jac.T if weights is None else jac.T * weights
             return weighted @ jac, weighted @ resid
+        if weights is None:
+            weights = np.ones(len(resid))
         n2, size, extra = self.n2, self.size, self.extra
         normal = np.zeros((size, size))
         grad = np.zeros(size)
@@ -362,15 +365,19 @@ def fit(
 
     extra = _extra_columns(lp, len(bias_nodes), bias_index, estimate_offset)
 
-    pair_i, pair_j = lp[:, 0], lp[:, 1]
+    m = len(lp)
+    pair_ends = np.concatenate([lp[:, 0], lp[:, 1]])
     has_extra = extra.shape[1] > 0
+    offset_only = estimate_offset and not bias_nodes  # the one extra column is all ones
 
     def predict(params):
         pos = params[:n_pos].reshape(-1, 2)
-        diff = pos.take(pair_i, axis=0)
-        diff -= pos.take(pair_j, axis=0)
+        ends = pos.take(pair_ends, axis=0)
+        diff = ends[:m] - ends[m:]
         d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
         diff /= np.where(d > 1e-12, d, 1.0)[:, None]
+        if offset_only:
+            return d + params[n_pos], pos, diff
         return (d + extra @ params[n_pos:] if has_extra else d), pos, diff
 
     iterations = 0
@@ -412,8 +419,8 @@ def fit(
     return Fit(positions, fitted_offset, biases, pairs, resid, weights, iterations)
 
 
-def _robust_cost(resid, scale, loss):
-    z = resid / scale
+def _robust_cost(z, loss):
+    """The robust cost of standardised residuals ``z`` (residual / scale)."""
     if loss is Loss.LINEAR:
         return float(np.dot(z, z))
     if loss is Loss.HUBER:
@@ -439,26 +446,30 @@ def _gauss_newton(predict, assemble, theta, measured, scale, loss, max_iteration
     """
     pred, _, unit = predict(theta)
     resid = measured - pred
-    current = _robust_cost(resid, scale, loss)
-    weights = robust_weights(resid / scale, loss)
+    z = resid / scale
+    current = _robust_cost(z, loss)
+    weights = robust_weights(z, loss)
+    linear = loss is Loss.LINEAR  # unit weights throughout
     size = len(theta)
     it = 0
     for it in range(1, max_iterations + 1):  # noqa: B007
-        normal, grad = assemble(unit, weights, resid)
+        normal, grad = assemble(unit, None if linear else weights, resid)
         normal.flat[:: size + 1] += 1e-9 * normal.trace() / size + 1e-12
         step = _solve_normal(normal, grad)
         for _ in range(6):
             trial = theta + step
             pred_t, _, unit_t = predict(trial)
             resid_t = measured - pred_t
-            c = _robust_cost(resid_t, scale, loss)
+            z = resid_t / scale
+            c = _robust_cost(z, loss)
             if c <= current * (1 + 1e-12):
                 break
             step = step * 0.5
         else:
             break
         theta, unit, resid, current = trial, unit_t, resid_t, c
-        weights = robust_weights(resid / scale, loss)
+        if not linear:
+            weights = robust_weights(z, loss)
         if np.abs(step).max() < tolerance:
             break
     return theta, weights, it, resid
