@@ -154,7 +154,7 @@ def check_distances(dist: np.ndarray, ids: Sequence[str]) -> np.ndarray:
     Raises:
         EstimationError: wrong shape, duplicate ids, negative or infinite ranges.
     """
-    dist = np.array(dist, dtype=float)
+    dist = np.asarray(dist, dtype=float)
     n = len(ids)
     if dist.shape != (n, n):
         raise EstimationError(f"distance matrix has shape {dist.shape}, expected ({n}, {n}) for {n} ids")
@@ -164,9 +164,9 @@ def check_distances(dist: np.ndarray, ids: Sequence[str]) -> np.ndarray:
         raise EstimationError("distance matrix contains infinite ranges")
     if (dist < 0).any():
         raise EstimationError("distance matrix contains negative ranges")
-    both = np.stack([dist, dist.T])
-    ok = ~np.isnan(both)
-    sym = np.where(ok.any(0), np.where(ok, both, 0.0).sum(0) / np.maximum(ok.sum(0), 1), np.nan)
+    # the mean of the two directions where both were measured, else the one that was (a new array)
+    missing = np.isnan(dist)
+    sym = np.where(missing, dist.T, np.where(missing.T, dist, (dist + dist.T) / 2.0))
     np.fill_diagonal(sym, 0.0)
     return sym
 
@@ -458,14 +458,14 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
                 )
                 if auto and best is not None and tested_z[best] > threshold:
                     node_offset = float(best_fit.offset)
-                z = np.where(np.isin(np.arange(n), list(tested)), tested_z, z)
+                z = np.where(_members(n, tested), tested_z, z)
                 hypotheses = {ids[k]: bias for k, bias in tested.items()}
-            scores = np.where(np.isin(np.arange(n), excluded), scores, z)
+            scores = np.where(_members(n, excluded), scores, z)
             break
         # The linearised test ranks the candidates; exact refits with each candidate's own bias decide,
         # since a node at the edge can hide its bias from the linearisation by moving outward.
         worst, node_fit, z, _ = _best_node_hypothesis(z, result, fault_free_bias, sigma, config.candidates)
-        scores = np.where(np.isin(np.arange(n), excluded), scores, z)
+        scores = np.where(_members(n, excluded), scores, z)
         if worst is None or z[worst] <= threshold:
             break
         link_explains = None
@@ -534,6 +534,13 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
         hypotheses=hypotheses,
         node_offset=node_offset,
     )
+
+
+def _members(n: int, nodes) -> np.ndarray:
+    """(n,) mask of the node indices in ``nodes``."""
+    mask = np.zeros(n, bool)
+    mask[list(nodes)] = True
+    return mask
 
 
 PROBES = 2
