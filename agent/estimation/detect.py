@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .layouts import Alignment, Layouts, align_layouts
-from .refine import _DENSE_MAX_SIZE, Fit, _extra_columns, _unit_vectors, link_sums, normal_equations
+from .refine import _DENSE_MAX_SIZE, Fit, _unit_vectors, link_sums, normal_equations
 
 
 @dataclass(frozen=True)
@@ -121,30 +121,48 @@ def node_bias_test(result: Fit, sigma: float, estimated_offset: bool) -> BiasTes
     bias = np.full(n, np.nan)
     if len(pairs) == 0:
         return BiasTest(z, bias)
-    nodes = np.unique(pairs)
+    present = np.zeros(n, bool)
+    present[pairs.reshape(-1)] = True
+    nodes = np.flatnonzero(present)  # np.unique(pairs)
     local = np.full(n, -1)
     local[nodes] = np.arange(len(nodes))
     lp = local[pairs]
     pos = result.positions[nodes]
     _, unit = _unit_vectors(pos, lp)
-    indicator = _extra_columns(lp, len(nodes), np.arange(len(nodes)), estimated_offset)
+    indicator = _indicator_columns(lp, len(nodes), estimated_offset)
     if 2 * len(nodes) + indicator.shape[1] <= _DENSE_MAX_SIZE:
         normal, grad = normal_equations(pos, lp, unit, indicator, result.weights, result.residuals)
     else:
         normal, grad = _indicator_normal_equations(lp, len(nodes), unit, indicator, result, estimated_offset)
     k0 = 2 * len(nodes) + int(estimated_offset)
     h = normal[:k0, :k0].copy()
-    h[np.diag_indices_from(h)] += 1e-9 * np.trace(h) / k0 + 1e-12
+    h.flat[:: k0 + 1] += 1e-9 * h.trace() / k0 + 1e-12
     cross = normal[:k0, k0:]
     explained = np.einsum("ij,ij->j", cross, np.linalg.solve(h, cross))
-    info = np.diag(normal[k0:, k0:]) - explained
+    own = normal[k0:, k0:].diagonal()
+    info = own - explained
     score = grad[k0:]
-    ok = info > 1e-9 * np.max(np.diag(normal[k0:, k0:]), initial=1.0)
+    ok = info > 1e-9 * own.max(initial=1.0)
     b = np.where(ok, score / np.where(ok, info, 1.0), 0.0)
     zz = np.where(ok, b * np.sqrt(np.where(ok, info, 0.0)) / sigma, 0.0)
     z[nodes] = zz
     bias[nodes] = b
     return BiasTest(z, bias)
+
+
+def _indicator_columns(lp: np.ndarray, n_nodes: int, estimated_offset: bool) -> np.ndarray:
+    """(M, k) Jacobian columns of the offset (when estimated) and of one bias per node: the columns
+    ``_extra_columns(lp, n_nodes, np.arange(n_nodes), estimated_offset)`` of the refit, each link's two
+    ends set directly."""
+    m = len(lp)
+    first = int(estimated_offset)
+    columns = np.zeros((m, first + n_nodes))
+    if first:
+        columns[:, 0] = 1.0
+    rows = np.arange(m)
+    columns[rows, first + lp[:, 0]] = 1.0
+    columns[rows, first + lp[:, 1]] = 1.0
+    return columns
 
 
 def _indicator_normal_equations(lp, n_nodes, unit, indicator, result: Fit, estimated_offset: bool):
