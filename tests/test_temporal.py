@@ -590,6 +590,17 @@ def test_a_step_alarm_should_stay_while_its_fault_lasts_when_the_step_overestima
     assert numbers.false_exclusions == 0
 
 
+@pytest.mark.slow
+def test_a_step_alarm_that_the_frames_refute_should_be_released_before_confirm_s():
+    # node 4 ramps to +0.53 m unseen (its position takes up the bias) and its end at 17.1 s steps back
+    # by 0.49 m: geometry takes the step for an onset. The frames after it favour no bias clearly (LLR 2-7
+    # with little information, 0.16-0.35), and three of them net now release it, at 18.3 s, where
+    # confirm_s held it until 20.2 s (31 frames)
+    numbers = run_repetition("plain/N8/+1m@0.05m/s/mid/moving/nlos-gamma/off0/fault10-20s", 1)
+    assert numbers.nominal_frames > 100
+    assert numbers.false_exclusions <= 14
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_pooled_offset_should_not_take_up_a_bias_present_from_the_first_frame(seed):
     # 8 nodes, no common offset, node 1 reading 1 m long from the first frame: the frames that estimate

@@ -134,7 +134,8 @@ class EvidenceConfig:
     """CUSUM level of the LLR of "bias 0" against the tracked bias at which an alarmed node is released."""
     confirm: float = 3.0
     """Frames that clearly favour the tracked bias over none (an LLR beyond :data:`CLEAR_LLR` from the
-    alarmed node's placements), less those that clearly favour none, that confirm a step alarm."""
+    alarmed node's placements), less those that clearly favour none, that confirm a step alarm; as many
+    net frames the other way (of information at least :data:`REFUTE_INFORMATION`) refute and release it."""
     confirm_s: float = 3.0
     """A step alarm that geometry has not confirmed within this time is released (seconds): where a node can
     trade its bias for position, a step alone cannot say whether it started a fault or ended one the
@@ -541,6 +542,12 @@ def _before(frames: Sequence[FrameEvidence], t: float) -> FrameEvidence | None:
 
 CLEAR_LLR = 2.0
 """A frame's LLR between the tracked bias and none that counts for or against an alarm's confirmation."""
+
+REFUTE_INFORMATION = 0.1
+"""Least information on an alarmed node's bias (:attr:`AlarmedEvidence.information`) of a frame that counts
+against an unconfirmed step alarm: with less, the node's placements with the tracked bias and with none
+differ by how far the node moves, not by what its links say (a +3 m fault whose node kept 0.01-0.02 favoured
+none by an LLR of 10)."""
 
 SIGMA_FRAMES = 256
 """Recent frames whose fit noise is pooled (median) into the noise of the level and release tests."""
@@ -1337,7 +1344,8 @@ class _Alarm:
     cusum: float = 0.0
     """Release CUSUM."""
     support: float = 0.0
-    """Evidence for the tracked bias against none so far (summed LLR, :attr:`EvidenceConfig.confirm`)."""
+    """Frames that clearly favoured the tracked bias, less those that clearly favoured none
+    (:attr:`EvidenceConfig.confirm`): confirmed at ``confirm``, refuted at ``-confirm``."""
     level: bool = False
     """Alarmed by its level (the bias one common bias explained over a window), not by a step."""
 
@@ -1630,12 +1638,13 @@ def _advance(
         support = alarm.support
         if support < cfg.confirm:  # once confirmed, confirmed for good
             # frames that clearly favour the tracked bias (or none) count, one each
-            support = min(cfg.confirm, support + (llr < -CLEAR_LLR) - (llr > CLEAR_LLR))
-        if support < cfg.confirm and t - alarm.since > cfg.confirm_s:
-            released.append(node)  # a step that geometry never confirmed
+            refutes = llr > CLEAR_LLR and ev.information >= REFUTE_INFORMATION
+            support = min(cfg.confirm, support + (llr < -CLEAR_LLR) - refutes)
+        if support < cfg.confirm and (t - alarm.since > cfg.confirm_s or support <= -cfg.confirm):
+            released.append(node)  # a step that geometry never confirmed, or refuted
             continue
         if ev.information < cfg.min_release_information:
-            alarms[node] = replace(alarm, support=max(0.0, support))
+            alarms[node] = replace(alarm, support=support)
             continue
         cusum = max(0.0, alarm.cusum + min(llr, cap))
         if cusum > cfg.release:
@@ -1653,7 +1662,7 @@ def _advance(
             and (abs(ev.bias) > abs(bias) or (not alarm.level and abs(ev.bias) >= 0.5 * abs(bias)))
         ):
             bias += cfg.bias_tracking * (ev.bias - bias)
-        alarms[node] = replace(alarm, bias=bias, cusum=cusum, support=max(0.0, support))
+        alarms[node] = replace(alarm, bias=bias, cusum=cusum, support=support)
     for node in released:
         # A step back ends the fault; a release on the CUSUM keeps the fault in memory, so that its step
         # back, when it comes, ends it instead of opening a new one.
