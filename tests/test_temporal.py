@@ -25,6 +25,7 @@ from agent.estimation.temporal import (
     _place_frames,
     _shared,
     _Step,
+    _step_seen_twice,
     max_alarms,
 )
 from agent.tracker import FrameConfig, FrameEstimator
@@ -258,6 +259,23 @@ def test_a_large_step_back_spread_over_its_links_should_still_release():
     assert not _shared(back, EvidenceConfig())
     # spread by half of its size, it is none either way
     assert not _shared(replace(back, spread=13.0, spread_m=1.3), EvidenceConfig(), onset=False)
+
+
+def test_a_step_short_of_the_threshold_seen_in_two_frames_should_reach_it_jointly():
+    # a 0.3 m onset at 7 cm of noise: z 5.74 and 5.60 in its two frames, each short of 6; the innovations
+    # share their prediction's error (variance factor 1.47: rho 0.32), jointly z 6.9
+    cfg = EvidenceConfig()
+    first = (4.61, 0.304, 5.74, 1.47)
+    joint = _step_seen_twice(first, 4.71, 5.60, 0.302, 1.47, cfg)
+    assert joint == pytest.approx((5.74 + 5.60) / np.sqrt(2.0 * (1.0 + 0.47 / 1.47)))
+    assert joint > cfg.step_threshold
+    # not the same step: a frame too late, the other sign, or a size that differs by more than half
+    assert _step_seen_twice(first, 4.91, 5.60, 0.302, 1.47, cfg) is None
+    assert _step_seen_twice(first, 4.71, -5.60, -0.302, 1.47, cfg) is None
+    assert _step_seen_twice(first, 4.71, 5.60, 0.14, 1.47, cfg) is None
+    assert _step_seen_twice(None, 4.71, 5.60, 0.302, 1.47, cfg) is None
+    # jointly still short of the threshold (z 4.98 and 4.46: 5.8)
+    assert _step_seen_twice((24.0, 0.268, 4.98, 1.44), 24.1, 4.46, 0.241, 1.43, cfg) is None
 
 
 def test_a_step_carried_by_two_links_should_not_be_a_shared_onset():
@@ -599,6 +617,27 @@ def test_a_step_alarm_that_the_frames_refute_should_be_released_before_confirm_s
     numbers = run_repetition("plain/N8/+1m@0.05m/s/mid/moving/nlos-gamma/off0/fault10-20s", 1)
     assert numbers.nominal_frames > 100
     assert numbers.false_exclusions <= 14
+
+
+@pytest.mark.slow
+def test_a_small_onset_seen_in_two_frames_should_alarm_at_once():
+    # node 8 +0.3 m from 4.61 s: its step reads z 5.74 and 5.60 in its two frames, short of the onset
+    # threshold in each; jointly beyond it, the node is excluded from the second frame on (a level alarm
+    # took 3.5 s before)
+    numbers = run_repetition("plain/N8/+0.3m/mid/moving/nlos-gamma/off0", 0)
+    assert numbers.onset_latencies == (1.0,)
+    assert numbers.right_observable == numbers.observable_frames > 40
+    assert numbers.false_exclusions == 0
+
+
+@pytest.mark.slow
+def test_the_end_of_a_fault_released_on_its_cusum_should_not_open_one():
+    # node 7 +0.3 m from 6.4 s to 14.4 s with exponential NLOS: its tracked bias grew to 1.04 m and the
+    # CUSUM released it at 7.9 s; the fault's end (-0.27 m) takes back its onset step (+0.35 m), not that
+    # bias, and must end the fault instead of opening a new one (held 3 s)
+    numbers = run_repetition("plain/N8/+0.3m/mid/moving/nlos-exp/off0", 0)
+    assert numbers.nominal_frames > 150
+    assert numbers.false_exclusions == 0
 
 
 @pytest.mark.parametrize("seed", [0, 1])

@@ -710,6 +710,8 @@ class _Step:
     """Innovations it is over."""
     median: float
     """Median innovation, metres."""
+    factor: float = 1.0
+    """Mean variance of its innovations in units of the noise variance (:attr:`_Innovations.factor`)."""
 
 
 def _node_steps(
@@ -738,7 +740,7 @@ def _node_steps(
         kept = values[cut : count - cut]
         size = float(kept.mean())
         z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(len(kept)))
-        out[node] = _Step(z, size, spread, spread * unit, count, median)
+        out[node] = _Step(z, size, spread, spread * unit, count, median, factor)
     return out
 
 
@@ -1378,9 +1380,9 @@ class _State:
     """Per node: the recent frames in which its level was beyond the threshold, oldest first."""
     previous: tuple[FrameEvidence, ...] = ()
     """The last few frames, oldest first (their fits place nodes before a step that reaches a frame)."""
-    weak: Mapping[str, tuple[float, float]] = field(default_factory=dict)
-    """Per node: time and size of its last shared step short of the threshold
-    (:attr:`EvidenceConfig.weak_step`)."""
+    weak: Mapping[str, tuple[float, float, float, float]] = field(default_factory=dict)
+    """Per node: time, size, null-scaled z and innovation variance factor of its last shared step short of
+    the threshold (:attr:`EvidenceConfig.weak_step`)."""
     ends: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     """Per node: time and size of its last step judged the end of a fault never alarmed
     (:func:`_onset_after_all`)."""
@@ -1392,8 +1394,9 @@ class _State:
     z its null-scaled statistic, in absolute value."""
     alarms: Mapping[str, _Alarm] = field(default_factory=dict)
     settling: Mapping[str, _Settling] = field(default_factory=dict)
-    memory: Mapping[str, tuple[float, float]] = field(default_factory=dict)
-    """Per node: time and bias of its last fault (alarmed, or judged outside the detector)."""
+    memory: Mapping[str, tuple[float, float, float]] = field(default_factory=dict)
+    """Per node: time, bias and onset step of its last fault (alarmed, or judged outside the detector; the
+    step is the bias where none was seen)."""
     innovations: np.ndarray = field(default_factory=lambda: _EMPTY)
     """Recent innovations of fresh measurements, in noise units of their prediction (for the noise)."""
     step_z: np.ndarray = field(default_factory=lambda: _EMPTY)
@@ -1504,7 +1507,7 @@ class EvidenceDetector:
         plain one-frame test), so that the step back at the end of its fault ends it instead of being
         taken for a new one."""
         memory = dict(self._state.memory)
-        memory[node] = (float(t), float(bias))
+        memory[node] = (float(t), float(bias), float(bias))
         self._state = replace(self._state, memory=memory)
 
     def update(self, t: float, evidence: FrameEvidence, n_nodes: int | None = None) -> DetectorOutput:
@@ -1669,7 +1672,7 @@ def _advance(
         if node in stepped_back:
             memory.pop(node, None)
         else:
-            memory[node] = (t, alarms[node].bias)
+            memory[node] = (t, alarms[node].bias, alarms[node].step)
         del alarms[node]
         restart.add(node)
 
@@ -1762,11 +1765,17 @@ def _advance(
             # step back that ends it may cross the threshold, and must end it, not open a new one.
             if abs(step[0]) > cfg.weak_step:
                 faint = weak.get(node)
+                twice = _step_seen_twice(faint, t, *step, steps[node].factor, cfg)
+                if twice is not None:
+                    assert faint is not None
+                    del weak[node]
+                    candidates.append((abs(twice), node, 0.5 * (faint[1] + step[1])))
+                    continue
                 if faint is not None and _cancels(step[1], faint[1], step[1]):
                     del weak[node]  # the step back already: the unseen fault has ended
                     ended.append(node)
                 elif faint is None or faint[1] * step[1] < 0 or abs(step[1]) > abs(faint[1]):
-                    weak[node] = (t, step[1])
+                    weak[node] = (t, step[1], step[0], steps[node].factor)
                     deferred.add(node)  # its histories restart after it, once the next frame has seen it
             continue
         candidates.append((abs(step[0]), node, step[1]))
@@ -1781,8 +1790,10 @@ def _advance(
                 continue
             size = alone.size
         last = memory.get(node)
-        if last is not None and _cancels(size, last[1], last[1]):
-            del memory[node]  # the step back of a fault whose alarm was released already
+        if last is not None and (_cancels(size, last[1], last[1]) or _cancels(size, last[2], last[2])):
+            # the step back of a fault whose alarm was released already (its tracked bias may have grown
+            # past the fault, as a step back that releases it may take back its onset step instead)
+            del memory[node]
             ended.append(node)
             continue
         faint = weak.get(node)
@@ -1809,7 +1820,7 @@ def _advance(
         if len(alarms) >= limit:
             break
         alarms[node] = _Alarm(size, t, size)
-        memory[node] = (t, size)
+        memory[node] = (t, size, size)
         new.append(node)
     # A common bias is a node fault only in a frame where no node is in the middle of a step: a step's
     # first frames bend the fit of everyone until it is alarmed and settled.
@@ -1855,7 +1866,7 @@ def _advance(
             bias = _common_bias(window, node, lv.bias, noise, tolerance, static, cfg.level_share, marked)
             if bias is not None:
                 alarms[node] = _Alarm(bias, t, bias, support=cfg.confirm, level=True)
-                memory[node] = (t, bias)
+                memory[node] = (t, bias, bias)
                 new.append(node)
                 level_alarms.add(node)
             else:
@@ -1916,6 +1927,32 @@ def _advance(
         released=tuple(released),
     )
     return new_state, output
+
+
+def _step_seen_twice(
+    faint: tuple[float, float, float, float] | None,
+    t: float,
+    z: float,
+    size: float,
+    factor: float,
+    cfg: EvidenceConfig,
+) -> float | None:
+    """The joint z of a node's shared step short of the threshold, ``z`` (null-scaled) and ``size`` at
+    ``t``, and its last one ``faint`` (:attr:`_State.weak`) when that was the same step, seen a frame
+    earlier (within :attr:`EvidenceConfig.step_lag_s`, of the same sign and to within half of its size);
+    None otherwise, or when the joint z is within the threshold.
+
+    The two frames test the same step with new measurements against about the same prediction: their
+    innovations share the prediction's error, a share ``(factor - 1) / factor`` of their variance, and the
+    joint z is ``(z1 + z2) / sqrt(2 (1 + rho))``. A 0.3 m step at 7 cm of noise is seen at z 5.6-5.7, short
+    of the threshold of 6, in each of its two frames; jointly it is at about 7."""
+    if faint is None or t - faint[0] > cfg.step_lag_s + 1e-9 or faint[1] * size <= 0.0:
+        return None
+    if abs(size - faint[1]) > 0.5 * abs(faint[1]):
+        return None
+    rho = max(0.0, (factor - 1.0) / factor, (faint[3] - 1.0) / faint[3])
+    joint = (z + faint[2]) / math.sqrt(2.0 * (1.0 + rho))
+    return joint if abs(joint) > cfg.step_threshold else None
 
 
 def _cancels(step: float, earlier: float, of: float) -> bool:
