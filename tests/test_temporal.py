@@ -640,6 +640,25 @@ def test_the_end_of_a_fault_released_on_its_cusum_should_not_open_one():
     assert numbers.false_exclusions == 0
 
 
+@pytest.mark.slow
+def test_a_fault_from_the_first_frame_should_be_alarmed_on_its_exact_refits():
+    # node 7 +1 m from the first frame, no step ever: its exact refits read z 5-10 at about +1 m frame by
+    # frame (beyond the threshold of 7 in half of them), none within noise since its first frame; their
+    # median alarms it 0.6 s in (it went unexcluded for all 40 s before)
+    numbers = run_repetition("plain/N8/+1m/start/moving/nlos-gamma/off0", 0)
+    assert numbers.onset_latencies[0] <= 8.0
+    assert numbers.right_observable > 0.4 * numbers.observable_frames > 100
+
+
+@pytest.mark.slow
+def test_a_robot_blocked_from_the_first_frame_should_not_be_taken_for_a_fault_from_it():
+    # node 5's links are in NLOS together from the first frame at about +0.3 m each: its exact refits stand
+    # at +0.3 m (z 5-10) as a fault's would, a bias NLOS alone gives a blocked robot; it was excluded 2.7 s
+    numbers = run_repetition("firmware/N8/+3m/mid/moving/nlos-blocked/off0", 0)
+    assert numbers.nominal_frames > 150
+    assert numbers.false_exclusions == 0
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_pooled_offset_should_not_take_up_a_bias_present_from_the_first_frame(seed):
     # 8 nodes, no common offset, node 1 reading 1 m long from the first frame: the frames that estimate

@@ -1386,6 +1386,9 @@ class _State:
     ends: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     """Per node: time and size of its last step judged the end of a fault never alarmed
     (:func:`_onset_after_all`)."""
+    unbiased: frozenset[str] = frozenset()
+    """Nodes a level test of which (linearised or exact) has been within noise (:data:`UNBIASED_Z`) since
+    the detector first saw them: the others may have been biased from their first frame."""
     marks: Mapping[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
     """Links in NLOS, seen by a step of their own: time and size of the step (:func:`_marked_links`)."""
     level_tests: Mapping[str, tuple[tuple[float, int, int, float, float], ...]] = field(default_factory=dict)
@@ -1721,6 +1724,9 @@ def _advance(
             continue
         scaled = z_exact * evidence.sigma / fit_sigma / level_null[windows[0]]
         exact[node] = _Level(math.copysign(scaled, bias), bias, windows[0])
+    unbiased = state.unbiased | {
+        node for found in (node_levels, exact) for node, lv in found.items() if abs(lv.z) <= UNBIASED_Z
+    }
     # Each node's recent tests of either kind, with the sign of those beyond the threshold (0: within).
     tests: dict[str, tuple[tuple[float, int, int, float, float], ...]] = {}
     for node in set(state.level_tests) | set(node_levels) | set(exact):
@@ -1737,14 +1743,26 @@ def _advance(
     def persistent(node: str) -> bool:
         """Whether one kind of a node's recent tests is beyond the threshold, with one sign, in at least
         :attr:`EvidenceConfig.level_share` of them, and in at least
-        :attr:`EvidenceConfig.level_persistence`."""
+        :attr:`EvidenceConfig.level_persistence`; or, for a node that may have been biased from its first
+        frame (none of its tests ever within noise), its exact refits' median z beyond
+        :data:`EXACT_MEDIAN` of the threshold."""
         for kind in (0, 1):
             signs = [e[2] for e in tests.get(node, ()) if e[1] == kind]
             for sign in (-1, 1):
                 hits = signs.count(sign)
                 if hits >= cfg.level_persistence and hits >= cfg.level_share * len(signs):
                     return True
-        return False
+        exact_tests = [e for e in tests.get(node, ()) if e[1] == 1]
+        if node in unbiased or len(exact_tests) < cfg.level_persistence:
+            return False
+        side = max(sum(e[3] > 0 for e in exact_tests), sum(e[3] < 0 for e in exact_tests))
+        z_median = float(np.median([e[4] for e in exact_tests]))
+        bias_median = float(np.median([e[3] for e in exact_tests]))
+        return (
+            side >= cfg.level_share * len(exact_tests)
+            and z_median > EXACT_MEDIAN * cfg.level_threshold
+            and (bias_median < 0.0 or bias_median > BLOCKED_NLOS_M)
+        )
 
     # Onsets.
     seen = set(evidence.nodes) | set(evidence.alarmed) | {k for pair in evidence.ranges for k in pair}
@@ -1917,6 +1935,7 @@ def _advance(
         marks=marks,
         weak=weak,
         ends=ends,
+        unbiased=unbiased,
     )
     output = DetectorOutput(
         alarmed=tuple(alarms),
@@ -1977,6 +1996,25 @@ def _onset_after_all(
     median = float(np.median(since))
     return median * end[1] > 0.0 and abs(median) >= 0.5 * abs(end[1])
 
+
+EXACT_MEDIAN = 0.75
+"""A node's recent exact refits (:attr:`FrameEvidence.hypotheses`, at least
+:attr:`EvidenceConfig.level_persistence`, their biases on one side in :attr:`EvidenceConfig.level_share` of
+them) whose median z is beyond this share of :attr:`EvidenceConfig.level_threshold` make it a level
+candidate as well, while none of its tests has been within noise since its first frame
+(:attr:`_State.unbiased`): a fault present from the first frame makes no step, and its exact refits
+straddle the threshold (a +1 m fault: z 5-10 frame by frame, median 6.5, at about its bias each time).
+Once a node has been seen unbiased, a fault must show itself by a step or by the threshold itself: NLOS
+that comes and goes holds exact refits of an honest robot about as high for a while."""
+
+BLOCKED_NLOS_M = 0.5
+"""Largest common bias, metres, that NLOS on all of a robot's links at once gives it (a robot behind an
+obstacle: 0.2-0.5 m each, with little spread in a narrow gamma model). A positive bias of that size from the
+first frame is as likely such a robot as a fault, and :data:`EXACT_MEDIAN` does not take it for one: a
+robot blocked from the first frame at +0.3 m was excluded 2.7 s."""
+
+UNBIASED_Z = 1.0
+"""|z| of a linearised level or an exact refit within which a node counts as seen unbiased."""
 
 UNSEEN_LEVEL_RATIO = 0.4
 """A step whose opposite a node's persistent level tests saw (at least
