@@ -1387,8 +1387,9 @@ class _State:
     """Per node: time and size of its last step judged the end of a fault never alarmed
     (:func:`_onset_after_all`)."""
     unbiased: frozenset[str] = frozenset()
-    """Nodes a level test of which (linearised or exact) has been within noise (:data:`UNBIASED_Z`) since
-    the detector first saw them: the others may have been biased from their first frame."""
+    """Nodes an exact refit of which has been within noise (:data:`UNBIASED_Z`) since the detector first saw
+    them: the others may have been biased from their first frame (a linearised level says too little: the
+    position of a node at the edge takes up most of its bias)."""
     marks: Mapping[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
     """Links in NLOS, seen by a step of their own: time and size of the step (:func:`_marked_links`)."""
     level_tests: Mapping[str, tuple[tuple[float, int, int, float, float], ...]] = field(default_factory=dict)
@@ -1724,9 +1725,7 @@ def _advance(
             continue
         scaled = z_exact * evidence.sigma / fit_sigma / level_null[windows[0]]
         exact[node] = _Level(math.copysign(scaled, bias), bias, windows[0])
-    unbiased = state.unbiased | {
-        node for found in (node_levels, exact) for node, lv in found.items() if abs(lv.z) <= UNBIASED_Z
-    }
+    unbiased = state.unbiased | {node for node, lv in exact.items() if abs(lv.z) <= UNBIASED_Z}
     # Each node's recent tests of either kind, with the sign of those beyond the threshold (0: within).
     tests: dict[str, tuple[tuple[float, int, int, float, float], ...]] = {}
     for node in set(state.level_tests) | set(node_levels) | set(exact):
@@ -2014,7 +2013,7 @@ first frame is as likely such a robot as a fault, and :data:`EXACT_MEDIAN` does 
 robot blocked from the first frame at +0.3 m was excluded 2.7 s."""
 
 UNBIASED_Z = 1.0
-"""|z| of a linearised level or an exact refit within which a node counts as seen unbiased."""
+"""|z| of an exact refit within which a node counts as seen unbiased."""
 
 UNSEEN_LEVEL_RATIO = 0.4
 """A step whose opposite a node's persistent level tests saw (at least
