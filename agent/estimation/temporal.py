@@ -134,7 +134,8 @@ class EvidenceConfig:
     """CUSUM level of the LLR of "bias 0" against the tracked bias at which an alarmed node is released."""
     confirm: float = 3.0
     """Frames that clearly favour the tracked bias over none (an LLR beyond :data:`CLEAR_LLR` from the
-    alarmed node's placements), less those that clearly favour none, that confirm a step alarm."""
+    alarmed node's placements), less those that clearly favour none, that confirm a step alarm; as many
+    net frames the other way (of information at least :data:`REFUTE_INFORMATION`) refute and release it."""
     confirm_s: float = 3.0
     """A step alarm that geometry has not confirmed within this time is released (seconds): where a node can
     trade its bias for position, a step alone cannot say whether it started a fault or ended one the
@@ -553,6 +554,12 @@ def _before(frames: Sequence[FrameEvidence], t: float) -> FrameEvidence | None:
 CLEAR_LLR = 2.0
 """A frame's LLR between the tracked bias and none that counts for or against an alarm's confirmation."""
 
+REFUTE_INFORMATION = 0.1
+"""Least information on an alarmed node's bias (:attr:`AlarmedEvidence.information`) of a frame that counts
+against an unconfirmed step alarm: with less, the node's placements with the tracked bias and with none
+differ by how far the node moves, not by what its links say (a +3 m fault whose node kept 0.01-0.02 favoured
+none by an LLR of 10)."""
+
 SIGMA_FRAMES = 256
 """Recent frames whose fit noise is pooled (median) into the noise of the level and release tests."""
 
@@ -714,6 +721,8 @@ class _Step:
     """Innovations it is over."""
     median: float
     """Median innovation, metres."""
+    factor: float = 1.0
+    """Mean variance of its innovations in units of the noise variance (:attr:`_Innovations.factor`)."""
 
 
 def _node_steps(
@@ -746,7 +755,7 @@ def _node_steps(
         kept = values[cut : count - cut]
         size = float(kept.sum()) / len(kept)
         z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(len(kept)))
-        out[node] = _Step(z, size, spread, spread * unit, count, median)
+        out[node] = _Step(z, size, spread, spread * unit, count, median, factor)
     return out
 
 
@@ -1361,7 +1370,8 @@ class _Alarm:
     cusum: float = 0.0
     """Release CUSUM."""
     support: float = 0.0
-    """Evidence for the tracked bias against none so far (summed LLR, :attr:`EvidenceConfig.confirm`)."""
+    """Frames that clearly favoured the tracked bias, less those that clearly favoured none
+    (:attr:`EvidenceConfig.confirm`): confirmed at ``confirm``, refuted at ``-confirm``."""
     level: bool = False
     """Alarmed by its level (the bias one common bias explained over a window), not by a step."""
 
@@ -1394,12 +1404,16 @@ class _State:
     """Per node: the recent frames in which its level was beyond the threshold, oldest first."""
     previous: tuple[FrameEvidence, ...] = ()
     """The last few frames, oldest first (their fits place nodes before a step that reaches a frame)."""
-    weak: Mapping[str, tuple[float, float]] = field(default_factory=dict)
-    """Per node: time and size of its last shared step short of the threshold
-    (:attr:`EvidenceConfig.weak_step`)."""
+    weak: Mapping[str, tuple[float, float, float, float]] = field(default_factory=dict)
+    """Per node: time, size, null-scaled z and innovation variance factor of its last shared step short of
+    the threshold (:attr:`EvidenceConfig.weak_step`)."""
     ends: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     """Per node: time and size of its last step judged the end of a fault never alarmed
     (:func:`_onset_after_all`)."""
+    unbiased: frozenset[str] = frozenset()
+    """Nodes an exact refit of which has been within noise (:data:`UNBIASED_Z`) since the detector first saw
+    them: the others may have been biased from their first frame (a linearised level says too little: the
+    position of a node at the edge takes up most of its bias)."""
     marks: Mapping[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
     """Links in NLOS, seen by a step of their own: time and size of the step (:func:`_marked_links`)."""
     level_tests: Mapping[str, tuple[tuple[float, int, int, float, float], ...]] = field(default_factory=dict)
@@ -1408,8 +1422,9 @@ class _State:
     z its null-scaled statistic, in absolute value."""
     alarms: Mapping[str, _Alarm] = field(default_factory=dict)
     settling: Mapping[str, _Settling] = field(default_factory=dict)
-    memory: Mapping[str, tuple[float, float]] = field(default_factory=dict)
-    """Per node: time and bias of its last fault (alarmed, or judged outside the detector)."""
+    memory: Mapping[str, tuple[float, float, float]] = field(default_factory=dict)
+    """Per node: time, bias and onset step of its last fault (alarmed, or judged outside the detector; the
+    step is the bias where none was seen)."""
     innovations: np.ndarray = field(default_factory=lambda: _EMPTY)
     """Recent innovations of fresh measurements, in noise units of their prediction (for the noise)."""
     step_z: np.ndarray = field(default_factory=lambda: _EMPTY)
@@ -1520,7 +1535,7 @@ class EvidenceDetector:
         plain one-frame test), so that the step back at the end of its fault ends it instead of being
         taken for a new one."""
         memory = dict(self._state.memory)
-        memory[node] = (float(t), float(bias))
+        memory[node] = (float(t), float(bias), float(bias))
         self._state = replace(self._state, memory=memory)
 
     def update(self, t: float, evidence: FrameEvidence, n_nodes: int | None = None) -> DetectorOutput:
@@ -1654,12 +1669,13 @@ def _advance(
         support = alarm.support
         if support < cfg.confirm:  # once confirmed, confirmed for good
             # frames that clearly favour the tracked bias (or none) count, one each
-            support = min(cfg.confirm, support + (llr < -CLEAR_LLR) - (llr > CLEAR_LLR))
-        if support < cfg.confirm and t - alarm.since > cfg.confirm_s:
-            released.append(node)  # a step that geometry never confirmed
+            refutes = llr > CLEAR_LLR and ev.information >= REFUTE_INFORMATION
+            support = min(cfg.confirm, support + (llr < -CLEAR_LLR) - refutes)
+        if support < cfg.confirm and (t - alarm.since > cfg.confirm_s or support <= -cfg.confirm):
+            released.append(node)  # a step that geometry never confirmed, or refuted
             continue
         if ev.information < cfg.min_release_information:
-            alarms[node] = replace(alarm, support=max(0.0, support))
+            alarms[node] = replace(alarm, support=support)
             continue
         cusum = max(0.0, alarm.cusum + min(llr, cap))
         if cusum > cfg.release:
@@ -1677,14 +1693,14 @@ def _advance(
             and (abs(ev.bias) > abs(bias) or (not alarm.level and abs(ev.bias) >= 0.5 * abs(bias)))
         ):
             bias += cfg.bias_tracking * (ev.bias - bias)
-        alarms[node] = replace(alarm, bias=bias, cusum=cusum, support=max(0.0, support))
+        alarms[node] = replace(alarm, bias=bias, cusum=cusum, support=support)
     for node in released:
         # A step back ends the fault; a release on the CUSUM keeps the fault in memory, so that its step
         # back, when it comes, ends it instead of opening a new one.
         if node in stepped_back:
             memory.pop(node, None)
         else:
-            memory[node] = (t, alarms[node].bias)
+            memory[node] = (t, alarms[node].bias, alarms[node].step)
         del alarms[node]
         restart.add(node)
 
@@ -1733,6 +1749,7 @@ def _advance(
             continue
         scaled = z_exact * evidence.sigma / fit_sigma / level_null[windows[0]]
         exact[node] = _Level(math.copysign(scaled, bias), bias, windows[0])
+    unbiased = state.unbiased | {node for node, lv in exact.items() if abs(lv.z) <= UNBIASED_Z}
     # Each node's recent tests of either kind, with the sign of those beyond the threshold (0: within).
     tests: dict[str, tuple[tuple[float, int, int, float, float], ...]] = {}
     for node in set(state.level_tests) | set(node_levels) | set(exact):
@@ -1749,14 +1766,26 @@ def _advance(
     def persistent(node: str) -> bool:
         """Whether one kind of a node's recent tests is beyond the threshold, with one sign, in at least
         :attr:`EvidenceConfig.level_share` of them, and in at least
-        :attr:`EvidenceConfig.level_persistence`."""
+        :attr:`EvidenceConfig.level_persistence`; or, for a node that may have been biased from its first
+        frame (none of its tests ever within noise), its exact refits' median z beyond
+        :data:`EXACT_MEDIAN` of the threshold."""
         for kind in (0, 1):
             signs = [e[2] for e in tests.get(node, ()) if e[1] == kind]
             for sign in (-1, 1):
                 hits = signs.count(sign)
                 if hits >= cfg.level_persistence and hits >= cfg.level_share * len(signs):
                     return True
-        return False
+        exact_tests = [e for e in tests.get(node, ()) if e[1] == 1]
+        if node in unbiased or len(exact_tests) < cfg.level_persistence:
+            return False
+        side = max(sum(e[3] > 0 for e in exact_tests), sum(e[3] < 0 for e in exact_tests))
+        z_median = float(np.median([e[4] for e in exact_tests]))
+        bias_median = float(np.median([e[3] for e in exact_tests]))
+        return (
+            side >= cfg.level_share * len(exact_tests)
+            and z_median > EXACT_MEDIAN * cfg.level_threshold
+            and (bias_median < 0.0 or bias_median > BLOCKED_NLOS_M)
+        )
 
     # Onsets.
     seen = set(evidence.nodes) | set(evidence.alarmed) | {k for pair in evidence.ranges for k in pair}
@@ -1777,11 +1806,17 @@ def _advance(
             # step back that ends it may cross the threshold, and must end it, not open a new one.
             if abs(step[0]) > cfg.weak_step:
                 faint = weak.get(node)
+                twice = _step_seen_twice(faint, t, *step, steps[node].factor, cfg)
+                if twice is not None:
+                    assert faint is not None
+                    del weak[node]
+                    candidates.append((abs(twice), node, 0.5 * (faint[1] + step[1])))
+                    continue
                 if faint is not None and _cancels(step[1], faint[1], step[1]):
                     del weak[node]  # the step back already: the unseen fault has ended
                     ended.append(node)
                 elif faint is None or faint[1] * step[1] < 0 or abs(step[1]) > abs(faint[1]):
-                    weak[node] = (t, step[1])
+                    weak[node] = (t, step[1], step[0], steps[node].factor)
                     deferred.add(node)  # its histories restart after it, once the next frame has seen it
             continue
         candidates.append((abs(step[0]), node, step[1]))
@@ -1796,8 +1831,10 @@ def _advance(
                 continue
             size = alone.size
         last = memory.get(node)
-        if last is not None and _cancels(size, last[1], last[1]):
-            del memory[node]  # the step back of a fault whose alarm was released already
+        if last is not None and (_cancels(size, last[1], last[1]) or _cancels(size, last[2], last[2])):
+            # the step back of a fault whose alarm was released already (its tracked bias may have grown
+            # past the fault, as a step back that releases it may take back its onset step instead)
+            del memory[node]
             ended.append(node)
             continue
         faint = weak.get(node)
@@ -1824,7 +1861,7 @@ def _advance(
         if len(alarms) >= limit:
             break
         alarms[node] = _Alarm(size, t, size)
-        memory[node] = (t, size)
+        memory[node] = (t, size, size)
         new.append(node)
     # A common bias is a node fault only in a frame where no node is in the middle of a step: a step's
     # first frames bend the fit of everyone until it is alarmed and settled.
@@ -1870,7 +1907,7 @@ def _advance(
             bias = _common_bias(window, node, lv.bias, noise, tolerance, static, cfg.level_share, marked)
             if bias is not None:
                 alarms[node] = _Alarm(bias, t, bias, support=cfg.confirm, level=True)
-                memory[node] = (t, bias)
+                memory[node] = (t, bias, bias)
                 new.append(node)
                 level_alarms.add(node)
             else:
@@ -1921,6 +1958,7 @@ def _advance(
         marks=marks,
         weak=weak,
         ends=ends,
+        unbiased=unbiased,
     )
     output = DetectorOutput(
         alarmed=tuple(alarms),
@@ -1931,6 +1969,32 @@ def _advance(
         released=tuple(released),
     )
     return new_state, output
+
+
+def _step_seen_twice(
+    faint: tuple[float, float, float, float] | None,
+    t: float,
+    z: float,
+    size: float,
+    factor: float,
+    cfg: EvidenceConfig,
+) -> float | None:
+    """The joint z of a node's shared step short of the threshold, ``z`` (null-scaled) and ``size`` at
+    ``t``, and its last one ``faint`` (:attr:`_State.weak`) when that was the same step, seen a frame
+    earlier (within :attr:`EvidenceConfig.step_lag_s`, of the same sign and to within half of its size);
+    None otherwise, or when the joint z is within the threshold.
+
+    The two frames test the same step with new measurements against about the same prediction: their
+    innovations share the prediction's error, a share ``(factor - 1) / factor`` of their variance, and the
+    joint z is ``(z1 + z2) / sqrt(2 (1 + rho))``. A 0.3 m step at 7 cm of noise is seen at z 5.6-5.7, short
+    of the threshold of 6, in each of its two frames; jointly it is at about 7."""
+    if faint is None or t - faint[0] > cfg.step_lag_s + 1e-9 or faint[1] * size <= 0.0:
+        return None
+    if abs(size - faint[1]) > 0.5 * abs(faint[1]):
+        return None
+    rho = max(0.0, (factor - 1.0) / factor, (faint[3] - 1.0) / faint[3])
+    joint = (z + faint[2]) / math.sqrt(2.0 * (1.0 + rho))
+    return joint if abs(joint) > cfg.step_threshold else None
 
 
 def _cancels(step: float, earlier: float, of: float) -> bool:
@@ -1955,6 +2019,25 @@ def _onset_after_all(
     median = float(np.median(since))
     return median * end[1] > 0.0 and abs(median) >= 0.5 * abs(end[1])
 
+
+EXACT_MEDIAN = 0.75
+"""A node's recent exact refits (:attr:`FrameEvidence.hypotheses`, at least
+:attr:`EvidenceConfig.level_persistence`, their biases on one side in :attr:`EvidenceConfig.level_share` of
+them) whose median z is beyond this share of :attr:`EvidenceConfig.level_threshold` make it a level
+candidate as well, while none of its tests has been within noise since its first frame
+(:attr:`_State.unbiased`): a fault present from the first frame makes no step, and its exact refits
+straddle the threshold (a +1 m fault: z 5-10 frame by frame, median 6.5, at about its bias each time).
+Once a node has been seen unbiased, a fault must show itself by a step or by the threshold itself: NLOS
+that comes and goes holds exact refits of an honest robot about as high for a while."""
+
+BLOCKED_NLOS_M = 0.5
+"""Largest common bias, metres, that NLOS on all of a robot's links at once gives it (a robot behind an
+obstacle: 0.2-0.5 m each, with little spread in a narrow gamma model). A positive bias of that size from the
+first frame is as likely such a robot as a fault, and :data:`EXACT_MEDIAN` does not take it for one: a
+robot blocked from the first frame at +0.3 m was excluded 2.7 s."""
+
+UNBIASED_Z = 1.0
+"""|z| of an exact refit within which a node counts as seen unbiased."""
 
 UNSEEN_LEVEL_RATIO = 0.4
 """A step whose opposite a node's persistent level tests saw (at least
