@@ -12,15 +12,17 @@ fitted to those older than :attr:`EvidenceConfig.step_lag_s` (a history the line
 inside it, is not used). A trimmed mean of a node's innovations over its standard error is the node's step
 statistic; their spread around it, against noise and against the step itself, tells one shared step (a node
 fault) from many links changing by different amounts (a robot driving behind an obstacle). Geometry cannot
-hide a step, which is why steps catch faults no single frame shows.
+hide a step, which is why steps catch faults no single frame shows. A shared step short of the threshold is
+tested once more in the next frame, jointly with it (:func:`_step_seen_twice`).
 
 Levels. For faults that make no step (present from the first frame, or growing slowly), every fitted node's
 common bias is tested on the frame fit's residuals over windows of :attr:`EvidenceConfig.level_windows`
 frames (positions free per frame, its most deviant links left out of the fit), and on the frame's exact
 node-bias refits (:attr:`FrameEvidence.hypotheses`). A node whose tests stay beyond
-:attr:`EvidenceConfig.level_threshold` is alarmed when, frame by frame, one common bias explains its links
-better than NLOS on some of them does (:func:`_common_bias`: robust placements against the others fitted
-without it).
+:attr:`EvidenceConfig.level_threshold` (or, while none of its exact refits has been within noise since its
+first frame, whose exact refits' median is beyond :data:`EXACT_MEDIAN` of it) is alarmed when, frame by
+frame, one common bias explains its links better than NLOS on some of them does (:func:`_common_bias`:
+robust placements against the others fitted without it).
 
 Noise, measured rather than assumed. Every statistic is scaled by what the data show: the innovation noise is
 the robust spread of all links' recent innovations (so both directions of a pair averaged or not, stale or
@@ -31,14 +33,14 @@ account instead of turning it into alarms.
 
 Release, and ends that end faults. An alarmed node leaves the fit and is placed robustly against the others
 with a free bias, with its tracked bias and with bias 0: their likelihood ratio confirms a step alarm
-(:attr:`EvidenceConfig.confirm`; one geometry never confirms is released after
-:attr:`EvidenceConfig.confirm_s`) and feeds a CUSUM that releases it (:attr:`EvidenceConfig.release`). A
-step back (beyond :attr:`EvidenceConfig.weak_step`) that cancels at least half of the tracked bias, or of the
-step that started the fault, releases it at once. A step never opens a fault when it cancels the node's last
-fault (within :attr:`EvidenceConfig.step_memory_s`), or a shared step short of the threshold that started one
-unseen, or the bias its recent level tests saw, or takes the node back to no bias in the others' geometry:
-the end of a fault is not a new one. After a step the node's link histories restart, so that a step never sits
-inside them.
+(:attr:`EvidenceConfig.confirm`; one geometry refutes as clearly is released, and so is one it never
+confirms after :attr:`EvidenceConfig.confirm_s`) and feeds a CUSUM that releases it
+(:attr:`EvidenceConfig.release`). A step back (beyond :attr:`EvidenceConfig.weak_step`) that cancels at
+least half of the tracked bias, or of the step that started the fault, releases it at once. A step never
+opens a fault when it cancels the node's last fault (within :attr:`EvidenceConfig.step_memory_s`), or a
+shared step short of the threshold that started one unseen, or the bias its recent level tests saw, or
+takes the node back to no bias in the others' geometry: the end of a fault is not a new one. After a step
+the node's link histories restart, so that a step never sits inside them.
 
 Links apart from nodes: every link of the fit keeps its own windowed likelihood ratio for a link bias,
 ``(sum r_l)^2 / (2 sigma^2 sum P_ll)``; links above :attr:`EvidenceConfig.link_threshold` are reported.
@@ -1767,7 +1769,7 @@ def _advance(
         """Whether one kind of a node's recent tests is beyond the threshold, with one sign, in at least
         :attr:`EvidenceConfig.level_share` of them, and in at least
         :attr:`EvidenceConfig.level_persistence`; or, for a node that may have been biased from its first
-        frame (none of its tests ever within noise), its exact refits' median z beyond
+        frame (none of its exact refits ever within noise), its exact refits' median z beyond
         :data:`EXACT_MEDIAN` of the threshold."""
         for kind in (0, 1):
             signs = [e[2] for e in tests.get(node, ()) if e[1] == kind]
@@ -2024,7 +2026,7 @@ EXACT_MEDIAN = 0.75
 """A node's recent exact refits (:attr:`FrameEvidence.hypotheses`, at least
 :attr:`EvidenceConfig.level_persistence`, their biases on one side in :attr:`EvidenceConfig.level_share` of
 them) whose median z is beyond this share of :attr:`EvidenceConfig.level_threshold` make it a level
-candidate as well, while none of its tests has been within noise since its first frame
+candidate as well, while none of its exact refits has been within noise since its first frame
 (:attr:`_State.unbiased`): a fault present from the first frame makes no step, and its exact refits
 straddle the threshold (a +1 m fault: z 5-10 frame by frame, median 6.5, at about its bias each time).
 Once a node has been seen unbiased, a fault must show itself by a step or by the threshold itself: NLOS
