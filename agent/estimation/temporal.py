@@ -490,7 +490,7 @@ def _gauss_newton_place(measured, anchors, x, free_bias):
 def _place_with_bias(row, pos, nodes, offset, start, bias_ref, sigma) -> AlarmedEvidence | None:
     """Place one node against fixed others with a free bias, and with the bias fixed at 0 and at
     ``bias_ref``; None with fewer than 4 ranges."""
-    peers = np.array([k for k in nodes if np.isfinite(row[k])])
+    peers = nodes[np.isfinite(row[nodes])]
     if len(peers) < 4:
         return None
     measured = row[peers] - offset
@@ -514,7 +514,7 @@ def _place_with_bias(row, pos, nodes, offset, start, bias_ref, sigma) -> Alarmed
     _, r_fixed = _tukey_place_rows(
         measured, anchors, np.array([[*p, b] for b in tried for p in (start, x[:2])]), sigma
     )
-    costs = [_tukey_cost(row, sigma) for row in r_fixed]
+    costs = _tukey_costs(r_fixed, sigma).tolist()
     fixed = {b: min(costs[2 * i], costs[2 * i + 1]) for i, b in enumerate(tried)}
     release = (fixed[float(bias_ref)] - fixed[0.0]) / sigma**2
     d_vec = x[:2] - anchors[inlier]
@@ -527,11 +527,12 @@ def _place_with_bias(row, pos, nodes, offset, start, bias_ref, sigma) -> Alarmed
     return AlarmedEvidence(float(x[2]), max(info, 0.0), x[:2].copy(), float(release))
 
 
-def _tukey_cost(r: np.ndarray, sigma: float) -> float:
-    """Tukey's biweight loss of residuals ``r``, ``sum rho(r)`` (``rho(r) ~ r^2 / 2`` for small ``r``)."""
+def _tukey_costs(r: np.ndarray, sigma: float) -> np.ndarray:
+    """Tukey's biweight loss of each row of residuals ``r`` (B, m), ``sum rho(r)`` (``rho(r) ~ r^2 / 2`` for
+    small ``r``)."""
     c = TUKEY_C * sigma
     u = np.minimum((r / c) ** 2, 1.0)
-    return float(np.sum(c * c / 6.0 * (1.0 - (1.0 - u) ** 3)))
+    return np.sum(c * c / 6.0 * (1.0 - (1.0 - u) ** 3), axis=-1)
 
 
 # --------------------------------------------------------------------------------- noise and null scales
@@ -956,6 +957,8 @@ def _tukey_place(
     x = np.array(start, dtype=float)
     size = 3 if free_bias else 2
     scale = TUKEY_C * sigma
+    # Augmented Jacobian [d/dx, d/dy, (d/dbias), residual]: one product gives J^T W J and J^T W r.
+    aug = np.ones((len(measured), size + 1))
     for iteration in range(30):
         d_vec = x[:2] - anchors
         d = np.maximum(np.sqrt(np.einsum("mi,mi->m", d_vec, d_vec)), 1e-9)
@@ -963,20 +966,43 @@ def _tukey_place(
         robust = iteration >= 5  # (before: unit weights, which change no product)
         if robust:
             u = r / scale
-            w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+            w = np.maximum(1.0 - u * u, 0.0) ** 2  # (1 - u^2)^2 inside |u| < 1, else 0
         if (np.count_nonzero(w) if robust else len(r)) <= size:
             break
-        jac = d_vec / d[:, None]
-        if free_bias:
-            jac = np.column_stack([jac, np.ones(len(d))])
-        normal = jac.T @ (w[:, None] * jac if robust else jac)
-        normal.flat[:: size + 1] += 1e-9 * (normal.trace() + 1.0)
-        step = np.linalg.solve(normal, jac.T @ (w * r if robust else r))
+        np.divide(d_vec, d[:, None], out=aug[:, :2])
+        aug[:, size] = r
+        jac = aug[:, :size]
+        product = ((w[:, None] * jac if robust else jac).T @ aug).tolist()  # (size, size + 1)
+        step = _solve_regularised(product)
         x[:size] += step
-        if robust and np.abs(step).max() < 1e-6:
+        if robust and max(abs(v) for v in step) < 1e-6:
             break
     d = np.maximum(np.linalg.norm(x[:2] - anchors, axis=1), 1e-9)
     return x, measured - d - x[2]
+
+
+def _solve_regularised(product: list[list[float]]) -> list[float]:
+    """The solution of ``(N + 1e-9 (tr N + 1) I) s = b`` for the augmented rows ``[N | b]`` of a symmetric
+    positive semi-definite 2x2 or 3x3 ``N`` (the regularised matrix is positive definite), by cofactors."""
+    if len(product) == 2:
+        (a, b, u), (c, d, v) = product
+        eps = 1e-9 * (a + d + 1.0)
+        a += eps
+        d += eps
+        det = a * d - b * c
+        return [(d * u - b * v) / det, (a * v - c * u) / det]
+    (a, b, c, u), (d, e, f, v), (g, h, i, w) = product
+    eps = 1e-9 * (a + e + i + 1.0)
+    a += eps
+    e += eps
+    i += eps
+    c0, c1, c2 = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * c0 + b * c1 + c * c2
+    return [
+        (u * c0 + v * (c * h - b * i) + w * (b * f - c * e)) / det,
+        (u * c1 + v * (a * i - c * g) + w * (c * d - a * f)) / det,
+        (u * c2 + v * (b * g - a * h) + w * (a * e - b * d)) / det,
+    ]
 
 
 def _tukey_place_rows(
@@ -987,39 +1013,43 @@ def _tukey_place_rows(
     residuals (B, m)."""
     x = np.array(starts, dtype=float)
     scale = TUKEY_C * sigma
-    moving = np.ones(len(x), bool)
-    diagonal = np.arange(2)
+    moving = [True] * len(x)
+    # Augmented Jacobian [d/dx, d/dy, residual]: one product gives J^T W J and J^T W r. Every start is
+    # computed on every iteration (the batch is small); only those still moving take their step, each
+    # row's 2x2 system solved on its own.
+    aug = np.empty((len(x), len(measured), 3))
     for iteration in range(30):
-        rows = np.flatnonzero(moving)
-        if not len(rows):
-            break
-        xs = x[rows]
-        d_vec = xs[:, None, :2] - anchors[None]
+        d_vec = x[:, None, :2] - anchors[None]
         d = np.maximum(np.sqrt(np.einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
-        r = measured[None] - d - xs[:, 2:3]
+        r = measured[None] - d - x[:, 2:3]
         robust = iteration >= 5  # (before: unit weights, which change no product)
         if robust:
             u = r / scale
-            w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
-            enough = np.count_nonzero(w, axis=1) > 2
-        else:
-            enough = np.full(len(rows), r.shape[1] > 2)
-        if not enough.all():
-            moving[rows[~enough]] = False
-            rows, d_vec, d, r = rows[enough], d_vec[enough], d[enough], r[enough]
-            if robust:
-                w = w[enough]
-            if not len(rows):
-                break
-        jac = d_vec / d[..., None]
-        jac_t = jac.transpose(0, 2, 1)
-        normal = np.matmul(jac_t, w[..., None] * jac if robust else jac)
-        normal[:, diagonal, diagonal] += 1e-9 * (normal.trace(axis1=1, axis2=2) + 1.0)[:, None]
-        rhs = np.matmul(jac_t, (w * r if robust else r)[..., None])
-        step = np.linalg.solve(normal, rhs)[..., 0]
-        x[rows, :2] += step
-        if robust:
-            moving[rows[np.abs(step).max(axis=1) < 1e-6]] = False
+            uu = u * u
+            w = np.maximum(1.0 - uu, 0.0) ** 2  # (1 - u^2)^2 inside |u| < 1, else 0
+            counts = (uu < 1.0).sum(axis=1).tolist()  # the nonzero weights
+            moving = [live and count > 2 for live, count in zip(moving, counts, strict=True)]
+        elif len(measured) <= 2:
+            break
+        if not any(moving):
+            break
+        np.divide(d_vec, d[..., None], out=aug[..., :2])
+        aug[..., 2] = r
+        left = (aug[..., :2] * w[..., None] if robust else aug[..., :2]).transpose(0, 2, 1)
+        product = np.matmul(left, aug).reshape(-1, 6).tolist()  # (B, 2, 3): J^T W J | J^T W r
+        steps = []
+        for k, (n00, n01, rhs0, n10, n11, rhs1) in enumerate(product):
+            if not moving[k]:
+                steps.append((0.0, 0.0))
+                continue
+            eps = 1e-9 * (n00 + n11 + 1.0)
+            a, b = n00 + eps, n11 + eps
+            det = a * b - n01 * n10  # > 0: regularised, and n00 n11 >= n01^2
+            s0, s1 = (b * rhs0 - n01 * rhs1) / det, (a * rhs1 - n10 * rhs0) / det
+            steps.append((s0, s1))
+            if robust and max(abs(s0), abs(s1)) < 1e-6:
+                moving[k] = False
+        x[:, :2] += steps
     d = np.maximum(np.linalg.norm(x[:, None, :2] - anchors[None], axis=-1), 1e-9)
     return x, measured[None] - d - x[:, 2:3]
 
