@@ -405,7 +405,7 @@ def frame_evidence(
     u, s, _ = np.linalg.svd(jac, full_matrices=False)
     rank = int(np.sum(s > 1e-8 * max(s[0], 1e-12)))
     basis = u[:, :rank]
-    proj = np.eye(m) - basis @ basis.T
+    # the residual projection I - U U^T is needed only in the nodes' blocks and on its diagonal
     resid = result.residuals
     node_ev: dict[str, NodeEvidence] = {}
     batch: dict = {"rows": []}
@@ -422,7 +422,9 @@ def frame_evidence(
     blocks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for group in by_count.values():
         mine = np.array([members[k] for k in group])
-        group_resid, group_proj = resid[mine], proj[mine[:, :, None], mine[:, None, :]]
+        near = basis[mine]  # (G, c, rank)
+        group_resid = resid[mine]
+        group_proj = np.eye(mine.shape[1]) - np.matmul(near, near.transpose(0, 2, 1))
         for g, k in enumerate(group):
             blocks[k] = (group_resid[g], group_proj[g])
     for k in nodes:
@@ -435,7 +437,9 @@ def frame_evidence(
         batch["rows"].append((peers, node_resid, node_proj))
     link_ev = {
         keys[a][b]: (r, pp)
-        for (a, b), r, pp in zip(pair_list, resid.tolist(), np.diagonal(proj).tolist(), strict=True)
+        for (a, b), r, pp in zip(
+            pair_list, resid.tolist(), (1.0 - np.einsum("qi,qi->q", basis, basis)).tolist(), strict=True
+        )
     }
     alarmed_ev: dict[str, AlarmedEvidence] = {}
     fitted_offset = result.offset
