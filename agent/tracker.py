@@ -26,7 +26,7 @@ import numpy as np
 
 from agent.estimation import AUTO, Estimate, EstimatorConfig, RangeTable, estimate
 from agent.estimation.pipeline import check_distances
-from agent.estimation.refine import _upper_pairs
+from agent.estimation.refine import upper_pairs
 from agent.estimation.temporal import EvidenceConfig, EvidenceDetector, FrameEvidence, frame_evidence
 from protocol.logs import FrameRecord, natural_key
 from protocol.types import RangeMeasurement
@@ -130,7 +130,7 @@ class OffsetPool:
             return
         sub = np.asarray(dist, dtype=float)[np.ix_(nodes, nodes)]
         pos = result.positions[nodes]
-        iu, ju = _upper_pairs(len(nodes))
+        iu, ju = upper_pairs(len(nodes))
         measured = np.where(np.isfinite(sub[iu, ju]), sub[iu, ju], sub[ju, iu])
         ok = np.isfinite(measured)
         if ok.sum() < 6:

@@ -69,7 +69,7 @@ class Fit:
 
 
 @lru_cache(maxsize=64)
-def _upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+def upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Row and column indices i < j of an n x n matrix, read-only and shared between calls."""
     iu, ju = np.triu_indices(n, 1)
     iu.setflags(write=False)
@@ -80,7 +80,7 @@ def _upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
 def links_of(dist: np.ndarray, nodes: np.ndarray | None = None, drop: set[tuple[int, int]] | None = None):
     """(M, 2) pairs i < j with a finite range, both ends in ``nodes`` (all when None), minus ``drop``."""
     n = dist.shape[0]
-    iu, ju = _upper_pairs(n)
+    iu, ju = upper_pairs(n)
     ok = np.isfinite(dist[iu, ju])
     if nodes is not None:
         member = np.zeros(n, bool)

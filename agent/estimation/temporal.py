@@ -70,7 +70,7 @@ import numpy as np
 from .detect import median as _median
 from .errors import EstimationError
 from .pipeline import check_distances
-from .refine import Loss, _upper_pairs, fit
+from .refine import Loss, fit, upper_pairs
 
 __all__ = [
     "AlarmedEvidence",
@@ -304,7 +304,7 @@ def _latest_map(
     n = len(ids)
     if values.shape != (n, n) or times.shape != (n, n):
         raise EstimationError(f"frame_evidence: latest {values.shape}, {times.shape} for {n} ids")
-    iu, ju = _upper_pairs(n)
+    iu, ju = upper_pairs(n)
     ok = np.isfinite(values[iu, ju]) & np.isfinite(times[iu, ju])
     keys = _pair_keys(ids)
     a_ok, b_ok = iu[ok], ju[ok]
@@ -365,7 +365,7 @@ def frame_evidence(
     bias_start = dict(bias_start or {})
     placed = np.isfinite(positions).all(1)
     nodes = [k for k in range(n) if placed[k] and ids[k] not in alarmed]
-    iu, ju = _upper_pairs(n)
+    iu, ju = upper_pairs(n)
     ok = np.isfinite(dist[iu, ju])
     keys = _pair_keys(ids)
     ranges = {
