@@ -1042,14 +1042,11 @@ def _tukey_place_rows(
         left = (aug[..., :2] * w[..., None] if robust else aug[..., :2]).transpose(0, 2, 1)
         product = np.matmul(left, aug).reshape(-1, 6).tolist()  # (B, 2, 3): J^T W J | J^T W r
         steps = []
-        for k, (n00, n01, rhs0, n10, n11, rhs1) in enumerate(product):
+        for k, flat in enumerate(product):
             if not moving[k]:
                 steps.append((0.0, 0.0))
                 continue
-            eps = 1e-9 * (n00 + n11 + 1.0)
-            a, b = n00 + eps, n11 + eps
-            det = a * b - n01 * n10  # > 0: regularised, and n00 n11 >= n01^2
-            s0, s1 = (b * rhs0 - n01 * rhs1) / det, (a * rhs1 - n10 * rhs0) / det
+            s0, s1 = _solve_regularised([flat[:3], flat[3:]])
             steps.append((s0, s1))
             if robust and max(abs(s0), abs(s1)) < 1e-6:
                 moving[k] = False
