@@ -214,6 +214,18 @@ def test_a_common_bias_on_all_links_should_be_told_from_nlos_on_some_of_them():
     assert _common_bias(_window(0.0, {1: 0.3, 3: 0.8, 6: 0.45}), "0", 0.3, SIGMA, 2, 0.0, 0.9) is None
 
 
+def test_a_common_bias_that_nlos_cannot_give_should_need_fewer_of_the_frames():
+    # 8 of 10 frames with the bias on every link, 2 with NLOS on three of its links as well (more than the
+    # two a node fault may have): short of the 0.9 asked of a bias that a robot blocked on all its links
+    # could show, enough for a negative one or one beyond 0.5 m
+    for bias, found in ((-0.6, True), (1.0, True), (0.3, False)):
+        frames = _window(bias, {}, frames=8) + _window(bias, {1: 1.0, 3: 1.2, 5: 0.9}, frames=2, seed=1)
+        got = _common_bias(frames, "0", bias, SIGMA, 2, 0.0, 0.9)
+        assert (got is not None) == found, bias
+        # with the bias in every frame, each is one
+        assert _common_bias(_window(bias, {}, frames=10), "0", bias, SIGMA, 2, 0.0, 0.9) is not None
+
+
 def test_nlos_on_many_of_a_big_swarms_links_should_make_no_common_bias():
     # 15 peers, 7 of them in NLOS at about the narrow gamma model's 0.33 m: with NLOS allowed on two links
     # only, a common bias of +0.15 m explains this node better than NLOS does

@@ -1258,7 +1258,16 @@ def _common_bias(
     # (a bias that only fits less badly than no bias, with the node placed far off, is no explanation).
     fits = node_fault <= 2.0 * present.sum(1) + 4.0
     wins = (node_fault + FRAME_MARGIN < links_only) & fits
+    # A bias that NLOS on the node's links cannot give (negative, or beyond what a blocked robot reads)
+    # needs fewer frames: the ones that count for NLOS are where geometry hides the bias.
+    if bias < 0.0 or bias > BLOCKED_NLOS_M:
+        share = min(share, UNLIKE_NLOS_SHARE)
     return bias if np.mean(wins) >= share else None
+
+
+UNLIKE_NLOS_SHARE = 0.8
+"""Least share of a level candidate's frames that must count for a node fault (:func:`_common_bias`) when
+its common bias is one NLOS does not give: negative, or beyond :data:`BLOCKED_NLOS_M`."""
 
 
 NLOS_LINK_SHARE = 0.3
