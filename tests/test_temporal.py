@@ -663,6 +663,17 @@ def test_a_fault_from_the_first_frame_should_be_alarmed_on_its_exact_refits():
 
 
 @pytest.mark.slow
+def test_a_fault_that_ramps_in_should_be_alarmed_on_its_exact_refits():
+    # node 5's bias grows at 0.1 m/s to +1 m, 10-20 s on: no step, and its exact refits had been within noise
+    # before the ramp, which kept it out of the exact-median rule for the rest of the run (0 of 144 frames)
+    numbers = run_repetition("firmware/N8/+1m@0.1m/s/mid/moving/nlos-gamma/off0/fault10-20s", 1)
+    assert numbers.onset_latencies[0] <= 10.0
+    assert numbers.observable_frames > 100
+    assert numbers.right_observable > 0.25 * numbers.observable_frames
+    assert numbers.false_exclusions == 0
+
+
+@pytest.mark.slow
 def test_a_robot_blocked_from_the_first_frame_should_not_be_taken_for_a_fault_from_it():
     # node 5's links are in NLOS together from the first frame at about +0.3 m each: its exact refits stand
     # at +0.3 m (z 5-10) as a fault's would, a bias NLOS alone gives a blocked robot; it was excluded 2.7 s

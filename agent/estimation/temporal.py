@@ -19,10 +19,10 @@ Levels. For faults that make no step (present from the first frame, or growing s
 common bias is tested on the frame fit's residuals over windows of :attr:`EvidenceConfig.level_windows`
 frames (positions free per frame, its most deviant links left out of the fit), and on the frame's exact
 node-bias refits (:attr:`FrameEvidence.hypotheses`). A node whose tests stay beyond
-:attr:`EvidenceConfig.level_threshold` (or, while none of its exact refits has been within noise since its
-first frame, whose exact refits' median is beyond :data:`EXACT_MEDIAN` of it) is alarmed when, frame by
-frame, one common bias explains its links better than NLOS on some of them does (:func:`_common_bias`:
-robust placements against the others fitted without it).
+:attr:`EvidenceConfig.level_threshold` (or, while none of its exact refits has been within noise for
+:data:`UNBIASED_MEMORY_S`, whose exact refits' median is beyond :data:`EXACT_MEDIAN` of it) is alarmed
+when, frame by frame, one common bias explains its links better than NLOS on some of them does
+(:func:`_common_bias`: robust placements against the others fitted without it).
 
 Noise, measured rather than assumed. Every statistic is scaled by what the data show: the innovation noise is
 the robust spread of all links' recent innovations (so both directions of a pair averaged or not, stale or
@@ -1452,10 +1452,11 @@ class _State:
     ends: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     """Per node: time and size of its last step judged the end of a fault never alarmed
     (:func:`_onset_after_all`)."""
-    unbiased: frozenset[str] = frozenset()
-    """Nodes an exact refit of which has been within noise (:data:`UNBIASED_Z`) since the detector first saw
-    them: the others may have been biased from their first frame (a linearised level says too little: the
-    position of a node at the edge takes up most of its bias)."""
+    unbiased: Mapping[str, float] = field(default_factory=dict)
+    """Per node: the last time an exact refit of it was within noise (:data:`UNBIASED_Z`). A node not seen
+    so within :data:`UNBIASED_MEMORY_S` may be biased without a step: from its first frame, or by a fault
+    that grew in (a linearised level says too little: the position of a node at the edge takes up most of
+    its bias)."""
     marks: Mapping[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
     """Links in NLOS, seen by a step of their own: time and size of the step (:func:`_marked_links`)."""
     level_tests: Mapping[str, tuple[tuple[float, int, int, float, float], ...]] = field(default_factory=dict)
@@ -1791,7 +1792,7 @@ def _advance(
             continue
         scaled = z_exact * evidence.sigma / fit_sigma / level_null[windows[0]]
         exact[node] = _Level(math.copysign(scaled, bias), bias, windows[0])
-    unbiased = state.unbiased | {node for node, lv in exact.items() if abs(lv.z) <= UNBIASED_Z}
+    unbiased = {**state.unbiased, **{node: t for node, lv in exact.items() if abs(lv.z) <= UNBIASED_Z}}
     # Each node's recent tests of either kind, with the sign of those beyond the threshold (0: within).
     tests: dict[str, tuple[tuple[float, int, int, float, float], ...]] = {}
     for node in set(state.level_tests) | set(node_levels) | set(exact):
@@ -1808,8 +1809,8 @@ def _advance(
     def persistent(node: str) -> bool:
         """Whether one kind of a node's recent tests is beyond the threshold, with one sign, in at least
         :attr:`EvidenceConfig.level_share` of them, and in at least
-        :attr:`EvidenceConfig.level_persistence`; or, for a node that may have been biased from its first
-        frame (none of its exact refits ever within noise), its exact refits' median z beyond
+        :attr:`EvidenceConfig.level_persistence`; or, for a node that may be biased without a step (none
+        of its exact refits within noise for :data:`UNBIASED_MEMORY_S`), its exact refits' median z beyond
         :data:`EXACT_MEDIAN` of the threshold."""
         for kind in (0, 1):
             signs = [e[2] for e in tests.get(node, ()) if e[1] == kind]
@@ -1818,7 +1819,7 @@ def _advance(
                 if hits >= cfg.level_persistence and hits >= cfg.level_share * len(signs):
                     return True
         exact_tests = [e for e in tests.get(node, ()) if e[1] == 1]
-        if node in unbiased or len(exact_tests) < cfg.level_persistence:
+        if t - unbiased.get(node, -math.inf) <= UNBIASED_MEMORY_S or len(exact_tests) < cfg.level_persistence:
             return False
         side = max(sum(e[3] > 0 for e in exact_tests), sum(e[3] < 0 for e in exact_tests))
         z_median = float(np.median([e[4] for e in exact_tests]))
@@ -2066,10 +2067,10 @@ EXACT_MEDIAN = 0.75
 """A node's recent exact refits (:attr:`FrameEvidence.hypotheses`, at least
 :attr:`EvidenceConfig.level_persistence`, their biases on one side in :attr:`EvidenceConfig.level_share` of
 them) whose median z is beyond this share of :attr:`EvidenceConfig.level_threshold` make it a level
-candidate as well, while none of its exact refits has been within noise since its first frame
-(:attr:`_State.unbiased`): a fault present from the first frame makes no step, and its exact refits
-straddle the threshold (a +1 m fault: z 5-10 frame by frame, median 6.5, at about its bias each time).
-Once a node has been seen unbiased, a fault must show itself by a step or by the threshold itself: NLOS
+candidate as well, while none of its exact refits has been within noise for :data:`UNBIASED_MEMORY_S`
+(:attr:`_State.unbiased`): a fault present from the first frame, or one that ramps in, makes no step, and
+its exact refits straddle the threshold (a +1 m fault: z 5-10 frame by frame, median 6.5, at about its bias
+each time). A node seen unbiased more recently must show a fault by a step or by the threshold itself: NLOS
 that comes and goes holds exact refits of an honest robot about as high for a while."""
 
 BLOCKED_NLOS_M = 0.5
@@ -2080,6 +2081,12 @@ robot blocked from the first frame at +0.3 m was excluded 2.7 s."""
 
 UNBIASED_Z = 1.0
 """|z| of an exact refit within which a node counts as seen unbiased."""
+
+UNBIASED_MEMORY_S = 5.0
+"""How long a node seen unbiased (:data:`UNBIASED_Z`) stays out of the :data:`EXACT_MEDIAN` rule (s): NLOS
+episodes last 1-5 s. Remembered for good, it kept ramps and faults from the first frame whose refits once
+came within noise out of the rule for good (`firmware` +1 m at 0.1 m/s: 31 to 50 % right on observable
+frames); remembered 2.5 s, honest robots in NLOS were excluded (up to 1.4 % of nominal frames)."""
 
 UNSEEN_LEVEL_RATIO = 0.4
 """A step whose opposite a node's persistent level tests saw (at least
