@@ -674,6 +674,16 @@ def test_a_fault_that_ramps_in_should_be_alarmed_on_its_exact_refits():
 
 
 @pytest.mark.slow
+def test_a_link_whose_nlos_just_ended_should_stay_out_of_a_level_candidates_window():
+    # NLOS robot 5: link 1-5 marked in NLOS by its own step (+0.49 m) steps back at 27.4 s; the frames
+    # before still hold its NLOS reading, and with it in, one common bias (+0.22 m) explained node 5's links
+    # in 0.94 of them: it was excluded 0.6 s
+    numbers = run_repetition("plain/N8/-0.1m/mid/moving/nlos-gamma/off0", 0)
+    assert numbers.nominal_frames > 150
+    assert numbers.false_exclusions == 0
+
+
+@pytest.mark.slow
 def test_a_robot_blocked_from_the_first_frame_should_not_be_taken_for_a_fault_from_it():
     # node 5's links are in NLOS together from the first frame at about +0.3 m each: its exact refits stand
     # at +0.3 m (z 5-10) as a fault's would, a bias NLOS alone gives a blocked robot; it was excluded 2.7 s

@@ -1459,6 +1459,9 @@ class _State:
     its bias)."""
     marks: Mapping[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
     """Links in NLOS, seen by a step of their own: time and size of the step (:func:`_marked_links`)."""
+    cleared: Mapping[tuple[str, str], float] = field(default_factory=dict)
+    """Links whose NLOS mark a step back ended, with its time, for :attr:`EvidenceConfig.level_span_s`:
+    a level candidate's recent frames still hold their NLOS readings."""
     level_tests: Mapping[str, tuple[tuple[float, int, int, float, float], ...]] = field(default_factory=dict)
     """Per node: its recent level tests, ``(time, kind, sign, bias, z)``: kind 0 the linearised level, 1 the
     exact refit; sign that of a level beyond the threshold, 0 within it; bias the test's estimate, metres;
@@ -1670,6 +1673,14 @@ def _advance(
     )
 
     marks = _marked_links(state.marks, links, innov, steps, noise, t, cfg)
+    cleared = {
+        **{key: c for key, c in state.cleared.items() if t - c <= cfg.level_span_s and key not in marks},
+        **{
+            key: t
+            for key, mark in state.marks.items()
+            if key not in marks and t - mark[0] <= cfg.nlos_memory_s
+        },
+    }
 
     def step_of(node: str, onset: bool = True) -> tuple[float, float] | None:
         """Null-scaled z and size of a node's shared step, None without one (a step back that releases
@@ -1752,9 +1763,11 @@ def _advance(
     longest = windows[-1]
     trim = cfg.level_trim
 
-    def peers_of(node: str) -> frozenset[str]:
-        """The other ends of a node's marked links."""
-        return frozenset(b if a == node else a for a, b in marks if node in (a, b))
+    def peers_of(node: str, recent: bool = False) -> frozenset[str]:
+        """The other ends of a node's marked links (with ``recent``, also of those cleared within
+        :attr:`EvidenceConfig.level_span_s`)."""
+        keys = (*marks, *cleared) if recent else marks
+        return frozenset(b if a == node else a for a, b in keys if node in (a, b))
 
     # While a node settles, the snapshot still mixes ranges from before its change (a pair's ranges are
     # kept for a while): the fit is in transition, and levels start again after it.
@@ -1946,7 +1959,7 @@ def _advance(
             degree_now = sum(1 for other in evidence.positions if other != node)
             tolerance = max(0, min(cfg.level_trim, degree_now - 4))
             static = _static_error(state.link_tracks, fit_sigma, node)
-            marked = peers_of(node)
+            marked = peers_of(node, recent=True)
             bias = _common_bias(window, node, lv.bias, noise, tolerance, static, cfg.level_share, marked)
             if bias is not None:
                 alarms[node] = _Alarm(bias, t, bias, support=cfg.confirm, level=True)
@@ -1999,6 +2012,7 @@ def _advance(
         link_tracks=link_tracks,
         previous=(*state.previous[-(PREVIOUS_FRAMES - 1) :], evidence),
         marks=marks,
+        cleared=cleared,
         weak=weak,
         ends=ends,
         unbiased=unbiased,
