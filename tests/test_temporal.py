@@ -684,6 +684,15 @@ def test_a_link_whose_nlos_just_ended_should_stay_out_of_a_level_candidates_wind
 
 
 @pytest.mark.slow
+def test_a_fault_from_the_first_frame_should_gather_its_window_from_the_exact_median_bar():
+    # +0.6 m from the first frame: the exact refits straddle the threshold of 7, and only the frames beyond
+    # it entered the node's window for a common bias: 87 frames to the alarm
+    numbers = run_repetition("firmware/N8/+0.6m/start/moving/nlos-gamma/off0", 1)
+    assert numbers.onset_latencies[0] <= 10.0
+    assert numbers.right_observable >= 0.95 * numbers.observable_frames > 300
+
+
+@pytest.mark.slow
 def test_a_robot_blocked_from_the_first_frame_should_not_be_taken_for_a_fault_from_it():
     # node 5's links are in NLOS together from the first frame at about +0.3 m each: its exact refits stand
     # at +0.3 m (z 5-10) as a fault's would, a bias NLOS alone gives a blocked robot; it was excluded 2.7 s

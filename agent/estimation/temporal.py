@@ -1819,6 +1819,11 @@ def _advance(
         if kept:
             tests[node] = kept
 
+    def stepless(node: str) -> bool:
+        """Whether a node may be biased without a step: none of its exact refits within noise for
+        :data:`UNBIASED_MEMORY_S`."""
+        return t - unbiased.get(node, -math.inf) > UNBIASED_MEMORY_S
+
     def persistent(node: str) -> bool:
         """Whether one kind of a node's recent tests is beyond the threshold, with one sign, in at least
         :attr:`EvidenceConfig.level_share` of them, and in at least
@@ -1832,7 +1837,7 @@ def _advance(
                 if hits >= cfg.level_persistence and hits >= cfg.level_share * len(signs):
                     return True
         exact_tests = [e for e in tests.get(node, ()) if e[1] == 1]
-        if t - unbiased.get(node, -math.inf) <= UNBIASED_MEMORY_S or len(exact_tests) < cfg.level_persistence:
+        if not stepless(node) or len(exact_tests) < cfg.level_persistence:
             return False
         side = max(sum(e[3] > 0 for e in exact_tests), sum(e[3] < 0 for e in exact_tests))
         z_median = float(np.median([e[4] for e in exact_tests]))
@@ -1936,11 +1941,16 @@ def _advance(
     level_alarms: set[str] = set()
     ranked = []
     for node in evidence.nodes:
-        found = [lv for lv in (node_levels.get(node), exact.get(node)) if lv is not None]
-        best = max(found, key=lambda lv: abs(lv.z), default=None)
-        if best is None or abs(best.z) <= cfg.level_threshold or node in alarms or node in frozen:
+        if node in alarms or node in frozen:
             continue
-        ranked.append((abs(best.z), node, best))
+        # the exact refit of a node that may be biased without a step counts from the share of the
+        # threshold its median is held to
+        exact_bar = (EXACT_MEDIAN if stepless(node) else 1.0) * cfg.level_threshold
+        bars = ((node_levels.get(node), cfg.level_threshold), (exact.get(node), exact_bar))
+        found = [lv for lv, bar in bars if lv is not None and abs(lv.z) > bar]
+        best = max(found, key=lambda lv: abs(lv.z), default=None)
+        if best is not None:
+            ranked.append((abs(best.z), node, best))
     for node, frames in state.apart.items():
         recent = frames and t - frames[-1].evidence_t <= cfg.level_span_s
         if node in evidence.nodes and node not in alarms and recent:
