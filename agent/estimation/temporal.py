@@ -2108,9 +2108,10 @@ UNBIASED_Z = 1.0
 
 UNBIASED_MEMORY_S = 5.0
 """How long a node seen unbiased (:data:`UNBIASED_Z`) stays out of the :data:`EXACT_MEDIAN` rule (s): NLOS
-episodes last 1-5 s. Remembered for good, it kept ramps and faults from the first frame whose refits once
-came within noise out of the rule for good (`firmware` +1 m at 0.1 m/s: 31 to 50 % right on observable
-frames); remembered 2.5 s, honest robots in NLOS were excluded (up to 1.4 % of nominal frames)."""
+episodes last 1-5 s. Remembered for good, a node whose refits had once come within noise (a fault that
+ramps in, or one from the first frame that geometry hid for a while) never came under the rule (`firmware`
++1 m at 0.1 m/s: 31 % right on observable frames, 50 % with 5 s); remembered 2.5 s, honest robots in NLOS
+were excluded (up to 1.4 % of nominal frames)."""
 
 UNSEEN_LEVEL_RATIO = 0.4
 """A step whose opposite a node's persistent level tests saw (at least
