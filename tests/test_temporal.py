@@ -664,8 +664,8 @@ def test_a_fault_from_the_first_frame_should_be_alarmed_on_its_exact_refits():
 
 @pytest.mark.slow
 def test_a_fault_that_ramps_in_should_be_alarmed_on_its_exact_refits():
-    # node 5's bias grows at 0.1 m/s to +1 m, 10-20 s on: no step, and its exact refits had been within noise
-    # before the ramp, which kept it out of the exact-median rule for the rest of the run (0 of 144 frames)
+    # node 4's bias grows at 0.1 m/s to +1 m from 7.9 s to 23.1 s: no step, and its exact refits had been
+    # within noise before the ramp, which kept it out of the exact-median rule for good (0 of 144 frames)
     numbers = run_repetition("firmware/N8/+1m@0.1m/s/mid/moving/nlos-gamma/off0/fault10-20s", 1)
     assert numbers.onset_latencies[0] <= 10.0
     assert numbers.observable_frames > 100
@@ -685,8 +685,8 @@ def test_a_link_whose_nlos_just_ended_should_stay_out_of_a_level_candidates_wind
 
 @pytest.mark.slow
 def test_a_fault_from_the_first_frame_should_gather_its_window_from_the_exact_median_bar():
-    # +0.6 m from the first frame: the exact refits straddle the threshold of 7, and only the frames beyond
-    # it entered the node's window for a common bias: 87 frames to the alarm
+    # node 4 +0.6 m from the first frame: its exact refits straddle the threshold of 7, and only the frames
+    # beyond it entered its window for a common bias: 87 frames to the alarm
     numbers = run_repetition("firmware/N8/+0.6m/start/moving/nlos-gamma/off0", 1)
     assert numbers.onset_latencies[0] <= 10.0
     assert numbers.right_observable >= 0.95 * numbers.observable_frames > 300
