@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .layouts import Alignment, Layouts, align_layouts
-from .refine import _DENSE_MAX_SIZE, Fit, _unit_vectors, link_sums, normal_equations
+from .refine import _DENSE_MAX_SIZE, Fit, _unit_vectors, link_sums, normal_equations, solve
 
 
 @dataclass(frozen=True)
@@ -138,7 +138,7 @@ def node_bias_test(result: Fit, sigma: float, estimated_offset: bool) -> BiasTes
     h = normal[:k0, :k0].copy()
     h.flat[:: k0 + 1] += 1e-9 * h.trace() / k0 + 1e-12
     cross = normal[:k0, k0:]
-    explained = np.einsum("ij,ij->j", cross, np.linalg.solve(h, cross))
+    explained = np.einsum("ij,ij->j", cross, solve(h, cross))
     own = normal[k0:, k0:].diagonal()
     info = own - explained
     score = grad[k0:]

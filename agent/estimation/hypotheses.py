@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .refine import _DENSE_MAX_SIZE, Fit, link_sums, links_of
+from .refine import _DENSE_MAX_SIZE, Fit, link_sums, links_of, solve
 
 BIAS_GRID_M = np.linspace(-3.0, 3.0, 31)
 """Range biases tried when placing one node with a bias of its own (metres)."""
@@ -114,7 +114,7 @@ def place_with_bias(
         flat = product.reshape(-1, 12)
         trace = flat[:, 0] + flat[:, 5] + flat[:, 10]
         flat[:, _DIAGONAL_3X4] += (1e-9 * trace + 1e-12)[:, None]
-        step = np.linalg.solve(product[..., :3], product[..., 3:])[..., 0]
+        step = solve(product[..., :3], product[..., 3:])[..., 0]
         norm = np.sqrt(np.einsum("bi,bi->b", step, step))
         # a poorly conditioned node trades bias for distance freely: bound the step
         step *= np.minimum(1.0, MAX_PLACEMENT_STEP_M / np.maximum(norm, 1e-300))[:, None]
@@ -303,7 +303,7 @@ def fit_batch(
         normal, grad = normal_equations(unit, resid, active)
         reg = 1e-9 * normal.trace(axis1=1, axis2=2) / sizes[active] + 1e-12
         normal[:, diagonal, diagonal] += reg[:, None]
-        step = np.linalg.solve(normal, grad[..., None])[..., 0]
+        step = solve(normal, grad[..., None])[..., 0]
         # Step halving on the cost, each fit on its own (six tries, as in the one-fit code).
         base = theta[active]
         trial = base + step

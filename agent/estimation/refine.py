@@ -19,6 +19,7 @@ from enum import Enum, unique
 from functools import lru_cache
 
 import numpy as np
+from numpy.linalg import LinAlgError, _umath_linalg
 from scipy.linalg import lapack
 from scipy.optimize import least_squares
 
@@ -75,6 +76,18 @@ def upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     iu.setflags(write=False)
     ju.setflags(write=False)
     return iu, ju
+
+
+def _raise_singular(error: str, flag: int) -> None:
+    raise LinAlgError("Singular matrix")
+
+
+def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`numpy.linalg.solve` of float64 stacks ``a`` (..., M, M) and ``b`` (..., M, K), bit for bit: the
+    same LAPACK routine, raising :class:`numpy.linalg.LinAlgError` on a singular matrix, without the argument
+    checks and conversions of the public function (a frame solves many small systems)."""
+    with np.errstate(call=_raise_singular, invalid="call", over="ignore", divide="ignore", under="ignore"):
+        return _umath_linalg.solve(a, b, signature="dd->d")
 
 
 def links_of(dist: np.ndarray, nodes: np.ndarray | None = None, drop: set[tuple[int, int]] | None = None):

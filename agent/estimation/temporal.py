@@ -70,7 +70,7 @@ import numpy as np
 from .detect import median as _median
 from .errors import EstimationError
 from .pipeline import check_distances
-from .refine import Loss, fit, upper_pairs
+from .refine import Loss, fit, solve, upper_pairs
 
 __all__ = [
     "AlarmedEvidence",
@@ -479,7 +479,7 @@ def _gauss_newton_place(measured, anchors, x, free_bias):
         r = measured[None] - d - x[:, 2:3]
         normal = np.matmul(jac.transpose(0, 2, 1), jac)
         normal[:, diagonal, diagonal] += 1e-12 * (np.trace(normal, axis1=1, axis2=2) + 1.0)[:, None]
-        step = np.linalg.solve(normal, np.einsum("bmp,bm->bp", jac, r)[..., None])[..., 0]
+        step = solve(normal, np.einsum("bmp,bm->bp", jac, r)[..., None])[..., 0]
         step[~moving] = 0.0
         x[:, :size] += step
         moving &= np.max(np.abs(step), axis=1) >= 1e-6
@@ -884,7 +884,7 @@ def _level_frame(ev: NodeEvidence, trim: int, marked: frozenset[str] = frozenset
     p_dd = p[drop[:, None], drop]
     p_kd = p[kept[:, None], drop]
     try:
-        gain = np.linalg.solve(p_dd + 1e-12 * np.eye(k), p_kd.T).T  # P_KD P_DD^-1
+        gain = solve(p_dd + 1e-12 * np.eye(k), p_kd.T).T  # P_KD P_DD^-1
     except np.linalg.LinAlgError:
         gain = np.zeros((len(kept), k))
     residuals = np.zeros(m)
@@ -922,7 +922,7 @@ def _level_frames(
         p_dd = p[block, drop[:, :, None], drop[:, None, :]]
         p_kd = p[block, kept[:, :, None], drop[:, None, :]]
         try:
-            gain = np.linalg.solve(p_dd + 1e-12 * np.eye(k), p_kd.transpose(0, 2, 1)).transpose(0, 2, 1)
+            gain = solve(p_dd + 1e-12 * np.eye(k), p_kd.transpose(0, 2, 1)).transpose(0, 2, 1)
         except np.linalg.LinAlgError:
             continue
         residuals = np.zeros((b, m))
@@ -1131,7 +1131,7 @@ def _place_frames(
         jac = d_vec / dd[..., None]
         normal_eq = np.einsum("wmi,wm,wmj->wij", jac, wt, jac)
         normal_eq[:, [0, 1], [0, 1]] += 1e-9 * (np.trace(normal_eq, axis1=1, axis2=2) + 1.0)[:, None]
-        step = np.linalg.solve(normal_eq, np.einsum("wmi,wm->wi", jac, wt * r)[..., None])[..., 0]
+        step = solve(normal_eq, np.einsum("wmi,wm->wi", jac, wt * r)[..., None])[..., 0]
         x += step
     dd = np.maximum(np.linalg.norm(x[:, None, :] - anchors, axis=-1), 1e-9)
     return np.where(mask, radius - dd, np.nan), x
