@@ -937,10 +937,10 @@ def _level_frames(
     return out
 
 
-def _level_sums(frames: Sequence[_LevelFrame], window: int) -> tuple[float, float]:
-    """``(sum 1^T r, sum 1^T P 1)`` over the kept links of the newest ``window`` frames."""
-    part = frames[-window:]
-    return sum(f.score for f in part), sum(f.info for f in part)
+def _level_sums(scores: tuple[float, ...], infos: tuple[float, ...], window: int) -> tuple[float, float]:
+    """``(sum 1^T r, sum 1^T P 1)`` over the kept links of the newest ``window`` frames, from each frame's
+    :attr:`_LevelFrame.score` and :attr:`_LevelFrame.info` (oldest first)."""
+    return sum(scores[-window:]), sum(infos[-window:])
 
 
 TUKEY_C = 4.685
@@ -1441,7 +1441,9 @@ class _State:
 
     last_t: float | None = None
     links: _Links = field(default_factory=_Links)
-    levels: Mapping[str, tuple[_LevelFrame, ...]] = field(default_factory=dict)
+    levels: Mapping[str, tuple[tuple[float, ...], tuple[float, ...]]] = field(default_factory=dict)
+    """Per node: :attr:`_LevelFrame.score` and :attr:`_LevelFrame.info` of its recent frames, oldest first
+    (what its windowed level tests sum)."""
     apart: Mapping[str, tuple[_Apart, ...]] = field(default_factory=dict)
     """Per node: the recent frames in which its level was beyond the threshold, oldest first."""
     previous: tuple[FrameEvidence, ...] = ()
@@ -1460,9 +1462,9 @@ class _State:
     marks: Mapping[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
     """Links in NLOS, seen by a step of their own: time and size of the step (:func:`_marked_links`)."""
     level_tests: Mapping[str, tuple[tuple[float, int, int, float, float], ...]] = field(default_factory=dict)
-    """Per node: its recent level tests, ``(time, kind, sign, bias, z)``: kind 0 the linearised level, 1 the
-    exact refit; sign that of a level beyond the threshold, 0 within it; bias the test's estimate, metres;
-    z its null-scaled statistic, in absolute value."""
+    """Per node: its recent level tests, oldest first, ``(time, kind, sign, bias, z)``: kind 0 the linearised
+    level, 1 the exact refit; sign that of a level beyond the threshold, 0 within it; bias the test's
+    estimate, metres; z its null-scaled statistic, in absolute value."""
     alarms: Mapping[str, _Alarm] = field(default_factory=dict)
     settling: Mapping[str, _Settling] = field(default_factory=dict)
     memory: Mapping[str, tuple[float, float, float]] = field(default_factory=dict)
@@ -1759,21 +1761,24 @@ def _advance(
     # While a node settles, the snapshot still mixes ranges from before its change (a pair's ranges are
     # kept for a while): the fit is in transition, and levels start again after it.
     past_levels = {} if settling else state.levels
-    levels = {
-        node: (*past_levels.get(node, ())[-(longest - 1) :], _level_frame(ev, trim, peers_of(node)))
-        if longest > 1
-        else (_level_frame(ev, trim, peers_of(node)),)
-        for node, ev in evidence.nodes.items()
-    }
+    levels: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {}
+    for node, ev in evidence.nodes.items():
+        frame = _level_frame(ev, trim, peers_of(node))
+        if longest > 1:
+            scores, infos = past_levels.get(node, ((), ()))
+            keep = -(longest - 1)
+            levels[node] = ((*scores[keep:], frame.score), (*infos[keep:], frame.info))
+        else:
+            levels[node] = ((frame.score,), (frame.info,))
     level_null = {w: _null_scale(state.level_z.get(w, _EMPTY)) for w in windows}
     level_values: dict[int, list[float]] = {w: [] for w in windows}
     node_levels: dict[str, _Level] = {}
-    for node, frames in levels.items():
+    for node, (scores, infos) in levels.items():
         best: _Level | None = None
         for w in windows:
-            if w > len(frames):
+            if w > len(scores):
                 break
-            score, info = _level_sums(frames, w)
+            score, info = _level_sums(scores, infos, w)
             if info <= 1e-9:
                 continue
             z = score / (fit_sigma * math.sqrt(info))
@@ -1796,7 +1801,12 @@ def _advance(
     # Each node's recent tests of either kind, with the sign of those beyond the threshold (0: within).
     tests: dict[str, tuple[tuple[float, int, int, float, float], ...]] = {}
     for node in set(state.level_tests) | set(node_levels) | set(exact):
-        kept = tuple(e for e in state.level_tests.get(node, ()) if t - e[0] <= cfg.level_span_s)
+        kept = state.level_tests.get(node, ())
+        # (oldest first: the tests older than the span are a prefix)
+        first = 0
+        while first < len(kept) and t - kept[first][0] > cfg.level_span_s:
+            first += 1
+        kept = kept[first:]
         for kind, found in ((0, node_levels.get(node)), (1, exact.get(node))):
             if found is not None:
                 beyond = abs(found.z) > cfg.level_threshold
