@@ -2289,7 +2289,6 @@ def _link_llr_exceeds(
         return hit
     r_sums = np.cumsum(values[:, ::-1], axis=1)
     p_sums = np.cumsum(info[:, ::-1], axis=1)
-    for w in windows:
-        r = r_sums[:, w - 1]
-        hit |= r * r / np.maximum(p_sums[:, w - 1], 1e-9) / scale > threshold
-    return hit
+    columns = np.array(windows) - 1
+    r = r_sums[:, columns]
+    return (r * r / np.maximum(p_sums[:, columns], 1e-9) / scale > threshold).any(axis=1)
