@@ -21,8 +21,9 @@ MAX_PLACEMENT_STEP_M = 1.0
 PLACEMENT_ITERATIONS = 20
 """Gauss-Newton iterations at most when placing one node with a bias."""
 _GRID_COLUMN = BIAS_GRID_M[:, None]
-_DIAGONAL_3X4 = np.array([0, 5, 10])
-"""Flat indices of the diagonal of the 3 x 3 normal matrix in a row-major (3, 4) augmented system."""
+_DIAGONAL_3X4 = slice(0, 11, 5)
+"""Flat indices 0, 5 and 10: the diagonal of the 3 x 3 normal matrix in a row-major (3, 4) augmented
+system."""
 MAX_BATCH_PARAMETERS = 72
 """Largest parameter count (2 per node, plus offset and bias) solved as one dense batch; larger frames are
 tested one hypothesis at a time, where the sparse normal-equation assembly of :func:`fit` is cheaper."""
@@ -289,7 +290,6 @@ def fit_batch(
             return np.einsum("km,km->k", resid, resid)
         return np.einsum("km,km,km->k", resid, resid, weights[which])
 
-    diagonal = np.arange(size)
     everyone = np.arange(k_count)
     pred, unit = predict(theta, everyone)
     resid = measured - pred
@@ -302,7 +302,7 @@ def fit_batch(
         iterations[active] = it
         normal, grad = normal_equations(unit, resid, active)
         reg = 1e-9 * normal.trace(axis1=1, axis2=2) / sizes[active] + 1e-12
-        normal[:, diagonal, diagonal] += reg[:, None]
+        normal.reshape(len(active), size * size)[:, :: size + 1] += reg[:, None]  # its diagonal (a new array)
         step = solve(normal, grad[..., None])[..., 0]
         # Step halving on the cost, each fit on its own (six tries, as in the one-fit code).
         base = theta[active]

@@ -468,7 +468,6 @@ def _gauss_newton_place(measured, anchors, x, free_bias):
     """
     x = np.array(x, dtype=float)
     size = 3 if free_bias else 2
-    diagonal = np.arange(size)
     moving = np.ones(len(x), bool)
     for _ in range(25):
         d_vec = x[:, None, :2] - anchors[None]
@@ -478,7 +477,9 @@ def _gauss_newton_place(measured, anchors, x, free_bias):
             jac = np.concatenate([jac, np.ones((*d.shape, 1))], axis=-1)
         r = measured[None] - d - x[:, 2:3]
         normal = np.matmul(jac.transpose(0, 2, 1), jac)
-        normal[:, diagonal, diagonal] += 1e-12 * (np.trace(normal, axis1=1, axis2=2) + 1.0)[:, None]
+        normal.reshape(len(x), size * size)[:, :: size + 1] += (
+            1e-12 * (np.trace(normal, axis1=1, axis2=2) + 1.0)[:, None]
+        )
         step = solve(normal, np.einsum("bmp,bm->bp", jac, r)[..., None])[..., 0]
         step[~moving] = 0.0
         x[:, :size] += step
