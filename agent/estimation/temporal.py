@@ -63,7 +63,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from itertools import accumulate, chain
+from itertools import accumulate
 
 import numpy as np
 
@@ -1437,6 +1437,21 @@ class _Settling:
 
 
 @dataclass(frozen=True)
+class _LinkTracks:
+    """Per link of the recent fits, the frame times, residuals and projection diagonals of its last frames
+    (at most ``H``) as (L, H) arrays, newest last, NaN before its first one; a value. A link whose newest
+    frame is more than :attr:`EvidenceConfig.max_gap_s` old has no track (its row is empty)."""
+
+    keys: tuple[tuple[str, str], ...] = ()
+    index: Mapping[tuple[str, str], int] = field(default_factory=dict)
+    t: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))
+    r: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))
+    p: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))
+    length: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    """(L,) frames in each track (0: none)."""
+
+
+@dataclass(frozen=True)
 class _State:
     """Everything a detector keeps between frames (a value: updates build a new one)."""
 
@@ -1479,9 +1494,7 @@ class _State:
     """Recent level statistics per window length (for their empirical null)."""
     sigmas: np.ndarray = field(default_factory=lambda: _EMPTY)
     """Recent frames' fit noise (metres)."""
-    link_tracks: Mapping[tuple[str, str], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]] = (
-        field(default_factory=dict)
-    )
+    link_tracks: _LinkTracks = field(default_factory=lambda: _LinkTracks())
     """Per link of the fit: frame times, residuals and projection diagonals of its recent frames."""
 
 
@@ -1623,7 +1636,7 @@ def _advance(
     """The detector's next state and output (pure)."""
     depth = cfg.step_history + 8
     if state.last_t is not None and t - state.last_t > cfg.max_gap_s:
-        state = replace(state, links=_Links(), levels={}, link_tracks={}, settling={})
+        state = replace(state, links=_Links(), levels={}, link_tracks=_LinkTracks(), settling={})
         state = replace(state, alarms={k: replace(a, cusum=0.0) for k, a in state.alarms.items()})
     alarms = dict(state.alarms)
     settling = dict(state.settling)
@@ -2173,25 +2186,19 @@ def _cancels_level(
     return exact[1] >= UNSEEN_EXACT_Z or (level is not None and level[1] >= UNSEEN_EXACT_Z)
 
 
-def _static_error(
-    tracks: Mapping[tuple[str, str], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]],
-    sigma: float,
-    apart: str,
-) -> float:
+def _static_error(tracks: _LinkTracks, sigma: float, apart: str) -> float:
     """The links' static error (metres): the robust spread of their mean residuals over their recent frames,
     less what white noise of ``sigma`` leaves in such a mean (0 where links hold no error of their own);
     the links of node ``apart`` (the one judged) left out."""
-    means = [
-        sum(values) / len(values)
-        for key, (_, values, _) in tracks.items()
-        if len(values) >= 8 and apart not in key
+    counts = tracks.length.tolist()
+    long = [
+        (row, counts[row]) for row, key in enumerate(tracks.keys) if counts[row] >= 8 and apart not in key
     ]
+    means = [sum(tracks.r[row, -count:].tolist()) / count for row, count in long]
     if len(means) < 6:
         return 0.0
     spread = 1.4826 * float(np.median(np.abs(np.array(means))))
-    length = min(
-        len(values) for key, (_, values, _) in tracks.items() if len(values) >= 8 and apart not in key
-    )
+    length = min(count for _, count in long)
     return math.sqrt(max(0.0, spread**2 - sigma**2 / length))
 
 
@@ -2241,50 +2248,61 @@ def _link_llr(values: Sequence[float], info: Sequence[float], windows: Sequence[
 
 
 def _step_links(
-    tracks: Mapping[tuple[str, str], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]],
-    t: float,
-    evidence: FrameEvidence,
-    cfg: EvidenceConfig,
-) -> tuple[dict, tuple[tuple[str, str], ...]]:
+    tracks: _LinkTracks, t: float, evidence: FrameEvidence, cfg: EvidenceConfig
+) -> tuple[_LinkTracks, tuple[tuple[str, str], ...]]:
     """The link tracks after this frame, and the links whose windowed evidence exceeds the threshold."""
     longest = cfg.link_windows[-1]
-    state = {}
-    for key, track in tracks.items():
-        if key not in evidence.links and track[0] and t - track[0][-1] <= cfg.max_gap_s:
-            state[key] = track
-    scale = 2.0 * evidence.sigma**2
-    by_length: dict[int, list[tuple[str, str]]] = {}
-    for key, (r, p) in evidence.links.items():
-        times, values, info = tracks.get(key, ((), (), ()))
-        if times and t - times[-1] > cfg.max_gap_s:
-            times, values, info = (), (), ()
-        track = ((*times, t)[-longest:], (*values, r)[-longest:], (*info, p)[-longest:])
-        state[key] = track
-        by_length.setdefault(len(track[1]), []).append(key)
-    reported = []
-    for length, keys in by_length.items():
-        exceeds = _link_llr_exceeds(
-            _track_rows([state[key][1] for key in keys], length),
-            _track_rows([state[key][2] for key in keys], length),
-            [w for w in cfg.link_windows if w <= length],
-            scale,
-            cfg.link_threshold,
+    keys, index, length = tracks.keys, tracks.index, tracks.length
+    times, resid, info = tracks.t, tracks.r, tracks.p
+    if times.shape[1] != longest:  # (tracks of another depth: a detector of another configuration)
+        keys, index, length = (), {}, np.zeros(0, int)
+        times, resid, info = (np.zeros((0, longest)) for _ in range(3))
+    links = evidence.links
+    added = [key for key in links if key not in index]
+    if added:
+        index = dict(index)
+        for key in added:
+            index[key] = len(index)
+        keys = keys + tuple(added)
+        times, resid, info = (
+            np.vstack([a, np.full((len(added), longest), np.nan)]) for a in (times, resid, info)
         )
-        reported.extend(key for key, hit in zip(keys, exceeds.tolist(), strict=True) if hit)
-    return state, tuple(sorted(reported))
-
-
-def _track_rows(tracks: Sequence[tuple[float, ...]], length: int) -> np.ndarray:
-    """``np.array(tracks)`` for L tracks of ``length`` values each, (L, length), without its overhead."""
-    return np.fromiter(chain.from_iterable(tracks), float, len(tracks) * length).reshape(len(tracks), length)
+        length = np.concatenate([length, np.zeros(len(added), int)])
+    else:
+        times, resid, info = times.copy(), resid.copy(), info.copy()
+        length = length.copy()
+    # tracks whose newest frame is older than the gap end (a link of this frame starts a new one)
+    stale = np.flatnonzero(t - times[:, -1] > cfg.max_gap_s)
+    if len(stale):
+        for a in (times, resid, info):
+            a[stale] = np.nan
+        length[stale] = 0
+    if not links:
+        return _LinkTracks(keys, index, times, resid, info, length), ()
+    count = len(links)
+    rows = np.fromiter((index[key] for key in links), int, count)
+    for a, new in (
+        (times, np.full(count, t)),
+        (resid, np.fromiter((v[0] for v in links.values()), float, count)),
+        (info, np.fromiter((v[1] for v in links.values()), float, count)),
+    ):
+        a[rows, :-1] = a[rows, 1:]
+        a[rows, -1] = new
+    length[rows] = np.minimum(length[rows] + 1, longest)
+    # (a window longer than a track sums a NaN, which exceeds nothing)
+    exceeds = _link_llr_exceeds(
+        resid[rows], info[rows], cfg.link_windows, 2.0 * evidence.sigma**2, cfg.link_threshold
+    )
+    reported = tuple(sorted(key for key, hit in zip(links, exceeds.tolist(), strict=True) if hit))
+    return _LinkTracks(keys, index, times, resid, info, length), reported
 
 
 def _link_llr_exceeds(
     values: np.ndarray, info: np.ndarray, windows: Sequence[int], scale: float, threshold: float
 ) -> np.ndarray:
-    """Per row of ``values`` and ``info`` (L, H), the tracks of L links of one length: whether
-    :func:`_link_llr` exceeds ``threshold`` (the same sums, from the newest frame back, for every link
-    at once)."""
+    """Per row of ``values`` and ``info`` (L, H), the tracks of L links, newest last (NaN before a track's
+    first frame): whether :func:`_link_llr` exceeds ``threshold`` (the same sums, from the newest frame
+    back, for every link at once)."""
     hit = np.zeros(len(values), bool)
     if not len(values) or not windows:
         return hit
