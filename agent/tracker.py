@@ -93,13 +93,18 @@ class OffsetPool:
     def __init__(self) -> None:
         self._values: deque[float] = deque(maxlen=OFFSET_FRAMES)
         self._configs: dict[tuple[int, float], EstimatorConfig] = {}
+        self._value: tuple[float | None] | None = None
+        """The pooled offset as of the last frame added (None: not derived since)."""
 
     @property
     def value(self) -> float | None:
         """The pooled offset (metres), None while too few frames estimated one."""
-        if len(self._values) < OFFSET_MIN_FRAMES:
-            return None
-        return round(statistics.median(self._values) / OFFSET_GRID_M) * OFFSET_GRID_M + 0.0
+        if self._value is None:
+            pooled = None
+            if len(self._values) >= OFFSET_MIN_FRAMES:
+                pooled = round(statistics.median(self._values) / OFFSET_GRID_M) * OFFSET_GRID_M + 0.0
+            self._value = (pooled,)
+        return self._value[0]
 
     def config(self, base: EstimatorConfig) -> EstimatorConfig:
         """``base`` with the pooled offset fixed when ``base`` estimates it and the pool holds one."""
@@ -120,6 +125,7 @@ class OffsetPool:
         its placed, non-excluded nodes (its own estimate, or the fixed one plus the mean residual)."""
         if result.node_offset is not None and np.isfinite(result.node_offset):
             self._values.append(float(result.node_offset))
+            self._value = None
             return
         if not np.isfinite(result.offset):
             return
@@ -137,6 +143,7 @@ class OffsetPool:
             return
         fitted = np.linalg.norm(pos[iu[ok]] - pos[ju[ok]], axis=1)
         self._values.append(_trimmed_mean(measured[ok] - fitted))
+        self._value = None
 
 
 def _trimmed_mean(values: np.ndarray, cut: float = 0.2) -> float:
