@@ -743,36 +743,45 @@ def _node_steps(
         a, b = keys[row]
         per_node.setdefault(a, []).append(i)
         per_node.setdefault(b, []).append(i)
-    out = {}
+    # the nodes with a quorum, by link count: each count's nodes as one (nodes, count) batch, row by row the
+    # same sorts and sums as one node's
+    by_count: dict[int, list[str]] = {}
     for node, members in per_node.items():
         count = len(members)
-        if count < max(4, math.ceil(config.step_quorum * degree.get(node, count))):
-            continue
-        index = np.array(members)
+        if count >= max(4, math.ceil(config.step_quorum * degree.get(node, count))):
+            by_count.setdefault(count, []).append(node)
+    found: dict[str, _Step] = {}
+    for count, group in by_count.items():
+        index = np.array([per_node[node] for node in group])
         values = innov.innovation[index]
-        values.sort()
-        factor = float(innov.factor[index].sum()) / count  # (the mean, without its overhead)
-        median = _sorted_median(values)
-        unit = noise * math.sqrt(factor)
-        deviations = np.abs(values - median)
-        deviations.sort()
-        spread = 1.4826 * _sorted_median(deviations) / unit
+        values.sort(axis=1)
+        factors = (innov.factor[index].sum(axis=1) / count).tolist()  # (the mean, without its overhead)
+        medians = _sorted_medians(values)
+        deviations = np.abs(values - np.array(medians)[:, None])
+        deviations.sort(axis=1)
+        spreads = _sorted_medians(deviations)
         # A trimmed mean (a fifth of the links off each end: NLOS switching on one or two of them, or
         # another node's step on one) is nearly as efficient as the mean and as robust as the median.
         cut = count // 5
-        kept = values[cut : count - cut]
-        size = float(kept.sum()) / len(kept)
-        z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(len(kept)))
-        out[node] = _Step(z, size, spread, spread * unit, count, median, factor)
-    return out
+        kept = count - 2 * cut
+        sizes = (values[:, cut : count - cut].sum(axis=1) / kept).tolist()
+        for node, factor, median, deviation, size in zip(
+            group, factors, medians, spreads, sizes, strict=True
+        ):
+            unit = noise * math.sqrt(factor)
+            spread = 1.4826 * deviation / unit
+            z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(kept))
+            found[node] = _Step(z, size, spread, spread * unit, count, median, factor)
+    return {node: found[node] for node in per_node if node in found}
 
 
-def _sorted_median(values: np.ndarray) -> float:
-    """The median of sorted ``values`` (the middle one, or the mean of the middle two: what
-    :func:`numpy.median` computes, without its overhead on a few values)."""
-    count = len(values)
-    half = count // 2
-    return float(values[half]) if count % 2 else float((values[half - 1] + values[half]) / 2.0)
+def _sorted_medians(values: np.ndarray) -> list[float]:
+    """The median of each row of ``values`` (B, m), sorted along its rows (the middle one, or the mean of
+    the middle two: what :func:`numpy.median` computes, without its overhead on a few values)."""
+    half = values.shape[1] // 2
+    if values.shape[1] % 2:
+        return values[:, half].tolist()
+    return ((values[:, half - 1] + values[:, half]) / 2.0).tolist()
 
 
 def _steps_without(
