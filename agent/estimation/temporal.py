@@ -905,17 +905,24 @@ def _level_frame(ev: NodeEvidence, trim: int, marked: frozenset[str] = frozenset
 
 
 def _level_frames(
-    rows: Sequence[tuple[tuple[str, ...], np.ndarray, np.ndarray]], trim: int
+    rows: Sequence[tuple[tuple[str, ...], np.ndarray, np.ndarray]],
+    trim: int,
+    marked: Sequence[frozenset[str]] | None = None,
 ) -> list[_LevelFrame | None]:
-    """:func:`_level_frame` without marked links for each of ``rows`` (peers, residuals, projection): the
-    nodes with as many links as one batch (per row the same sort, solve and products, bit for bit); None
-    where a node is left to itself (alone with its link count, nothing to leave out, a singular block)."""
-    groups: dict[int, list[int]] = {}
+    """:func:`_level_frame` for each of ``rows`` (peers, residuals, projection), with the links to its
+    ``marked`` peers (default none): the nodes with as many links and as many left out as one batch (per
+    row the same sort, solve and products, bit for bit); None where a node is left to itself (alone with
+    its link count, nothing to leave out, a singular block)."""
+    firsts = [
+        [i for i, peer in enumerate(row[0]) if peer in found] if found else []
+        for row, found in zip(rows, marked if marked is not None else [frozenset()] * len(rows), strict=True)
+    ]
+    groups: dict[tuple[int, int], list[int]] = {}
     for i, (_, residuals, _) in enumerate(rows):
-        groups.setdefault(len(residuals), []).append(i)
+        m = len(residuals)
+        groups.setdefault((m, max(0, min(max(trim, len(firsts[i])), m - 4))), []).append(i)
     out: list[_LevelFrame | None] = [None] * len(rows)
-    for m, members in groups.items():
-        k = max(0, min(trim, m - 4))
+    for (m, k), members in groups.items():
         if not k or len(members) < 2:
             continue
         r = np.stack([rows[i][1] for i in members])
@@ -923,7 +930,15 @@ def _level_frames(
         b = len(members)
         spread = np.sqrt(np.maximum(np.diagonal(p, axis1=1, axis2=2), 1e-12))
         order = np.argsort(-np.abs(r) / spread, axis=1)
-        drop = order[:, :k]
+        if any(firsts[i] for i in members):  # the marked links first, then the largest of the others
+            drop = np.array(
+                [
+                    (firsts[i] + [j for j in ranked if j not in firsts[i]])[:k]
+                    for i, ranked in zip(members, order.tolist(), strict=True)
+                ]
+            )
+        else:
+            drop = order[:, :k]
         line = np.arange(b)[:, None]
         keep = np.ones((b, m), bool)
         keep[line, drop] = False
@@ -1784,9 +1799,21 @@ def _advance(
     # While a node settles, the snapshot still mixes ranges from before its change (a pair's ranges are
     # kept for a while): the fit is in transition, and levels start again after it.
     past_levels = {} if settling else state.levels
+    marked_peers = {node: peers_of(node) for node in evidence.nodes}
+    # the nodes with marked links as one batch of their own (the others share the frame's)
+    with_marks = [node for node, found in marked_peers.items() if found]
+    marked_frames: dict[str, _LevelFrame | None] = {}
+    if len(with_marks) > 1:
+        level_rows = [
+            (ev.peers, ev.residuals, ev.projection) for ev in (evidence.nodes[node] for node in with_marks)
+        ]
+        done = _level_frames(level_rows, trim, [marked_peers[node] for node in with_marks])
+        marked_frames = dict(zip(with_marks, done, strict=True))
     levels: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {}
     for node, ev in evidence.nodes.items():
-        frame = _level_frame(ev, trim, peers_of(node))
+        frame = marked_frames.get(node)
+        if frame is None:
+            frame = _level_frame(ev, trim, marked_peers[node])
         if longest > 1:
             scores, infos = past_levels.get(node, ((), ()))
             keep = -(longest - 1)
