@@ -389,15 +389,13 @@ def frame_evidence(
     if len(pairs) == 0:
         return empty
     pos = result.positions
-    local = np.zeros(n, int)
-    local[nodes] = np.arange(len(nodes))
+    layout = _evidence_layout(ids, np.ascontiguousarray(pairs, dtype=np.int64).tobytes(), tuple(nodes))
     diff = pos[pairs[:, 0]] - pos[pairs[:, 1]]
     unit = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-9)[:, None]
     m = len(pairs)
     jac = np.zeros((m, 2 * len(nodes) + int(estimate_offset)))
     rows = np.arange(m)
-    for side, sign in ((0, 1.0), (1, -1.0)):
-        cols = 2 * local[pairs[:, side]]
+    for cols, sign in zip(layout.columns, (1.0, -1.0), strict=True):
         jac[rows, cols] = sign * unit[:, 0]
         jac[rows, cols + 1] = sign * unit[:, 1]
     if estimate_offset:
@@ -409,38 +407,20 @@ def frame_evidence(
     resid = result.residuals
     node_ev: dict[str, NodeEvidence] = {}
     batch: dict = {"rows": []}
-    pair_list = pairs.tolist()
-    members: dict[int, list[int]] = {}
-    for q, (a, b) in enumerate(pair_list):
-        members.setdefault(a, []).append(q)
-        members.setdefault(b, []).append(q)
     # each node's residuals and projection block, one fancy index for all the nodes with as many links
-    by_count: dict[int, list[int]] = {}
-    for k in nodes:
-        if k in members:
-            by_count.setdefault(len(members[k]), []).append(k)
     blocks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for group in by_count.values():
-        mine = np.array([members[k] for k in group])
+    for group, mine in layout.groups:
         near = basis[mine]  # (G, c, rank)
         group_resid = resid[mine]
         group_proj = np.eye(mine.shape[1]) - np.matmul(near, near.transpose(0, 2, 1))
         for g, k in enumerate(group):
             blocks[k] = (group_resid[g], group_proj[g])
-    for k in nodes:
-        found = members.get(k)
-        if not found:
-            continue
-        peers = tuple(ids[b if a == k else a] for a, b in (pair_list[q] for q in found))
+    for k, peers in layout.peers:
         node_resid, node_proj = blocks[k]
         node_ev[ids[k]] = NodeEvidence(peers, node_resid, node_proj, (batch, len(batch["rows"])))
         batch["rows"].append((peers, node_resid, node_proj))
-    link_ev = {
-        keys[a][b]: (r, pp)
-        for (a, b), r, pp in zip(
-            pair_list, resid.tolist(), (1.0 - np.einsum("qi,qi->q", basis, basis)).tolist(), strict=True
-        )
-    }
+    projection_diagonal = (1.0 - np.einsum("qi,qi->q", basis, basis)).tolist()
+    link_ev = dict(zip(layout.link_keys, zip(resid.tolist(), projection_diagonal, strict=True), strict=True))
     alarmed_ev: dict[str, AlarmedEvidence] = {}
     fitted_offset = result.offset
     for node in sorted(alarmed):
@@ -457,6 +437,50 @@ def frame_evidence(
     return FrameEvidence(
         node_ev, link_ev, alarmed_ev, float(sigma), ranges, newest, fitted, tested, float(fitted_offset)
     )
+
+
+@dataclass(frozen=True)
+class _EvidenceLayout:
+    """What a frame's evidence derives from the links and nodes of its fit alone (:func:`_evidence_layout`;
+    read-only arrays)."""
+
+    columns: tuple[np.ndarray, np.ndarray]
+    """(M,) each link's first Jacobian column at its first node, and at its second."""
+    groups: tuple[tuple[tuple[int, ...], np.ndarray], ...]
+    """The nodes with as many links, each group with its nodes' links (G, c), in link order."""
+    peers: tuple[tuple[int, tuple[str, ...]], ...]
+    """Each node with links, in node order, and the other end of each of its links."""
+    link_keys: tuple[tuple[str, str], ...]
+    """(M,) each link's ordered id pair."""
+
+
+@lru_cache(maxsize=16)
+def _evidence_layout(ids: tuple[str, ...], pairs: bytes, nodes: tuple[int, ...]) -> _EvidenceLayout:
+    """The :class:`_EvidenceLayout` of a fit of ``nodes`` over the links ``pairs`` ((M, 2) int64 bytes) of
+    ``ids`` (the same links and nodes frame after frame: computed once)."""
+    links = np.frombuffer(pairs, dtype=np.int64).reshape(-1, 2)
+    local = np.zeros(len(ids), int)
+    local[list(nodes)] = np.arange(len(nodes))
+    columns = (2 * local[links[:, 0]], 2 * local[links[:, 1]])
+    pair_list = links.tolist()
+    members: dict[int, list[int]] = {}
+    for q, (a, b) in enumerate(pair_list):
+        members.setdefault(a, []).append(q)
+        members.setdefault(b, []).append(q)
+    by_count: dict[int, list[int]] = {}
+    for k in nodes:
+        if k in members:
+            by_count.setdefault(len(members[k]), []).append(k)
+    groups = tuple((tuple(group), np.array([members[k] for k in group])) for group in by_count.values())
+    for array in (*columns, *(mine for _, mine in groups)):
+        array.setflags(write=False)
+    peers = tuple(
+        (k, tuple(ids[b if a == k else a] for a, b in (pair_list[q] for q in members[k])))
+        for k in nodes
+        if members.get(k)
+    )
+    keys = _pair_keys(ids)
+    return _EvidenceLayout(columns, groups, peers, tuple(keys[a][b] for a, b in pair_list))
 
 
 def _gauss_newton_place(measured, anchors, x, free_bias):
