@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .layouts import Alignment, Layouts, align_layouts
-from .refine import _DENSE_MAX_SIZE, Fit, _unit_vectors, link_sums, normal_equations, solve
+from .refine import _DENSE_MAX_SIZE, Fit, _unit_vectors, einsum, link_sums, normal_equations, solve
 
 
 @dataclass(frozen=True)
@@ -73,16 +73,16 @@ def _dispersion_without(aligned: np.ndarray, bases: np.ndarray, n: int) -> np.nd
     count = okf.sum(0)
     centre = np.where(ok[..., None], aligned, 0.0).sum(0) / np.maximum(count, 1)[:, None]
     pts = np.where(ok[..., None], aligned - centre, 0.0)
-    sq = np.einsum("bnk,bnk->bn", pts, pts)
+    sq = einsum("bnk,bnk->bn", pts, pts)
     member = np.zeros((n, b))
     member[bases[:, 0], np.arange(b)] = 1.0
     member[bases[:, 1], np.arange(b)] = 1.0
     # Row 0: every layout; row 1 + i: every layout minus those with node i in the base.
     counts = np.vstack([count, count - member @ okf])
-    s1 = np.concatenate([pts.sum(0)[None], pts.sum(0)[None] - np.einsum("ib,bnk->ink", member, pts)])
+    s1 = np.concatenate([pts.sum(0)[None], pts.sum(0)[None] - einsum("ib,bnk->ink", member, pts)])
     s2 = np.vstack([sq.sum(0), sq.sum(0) - member @ sq])
     safe = np.maximum(counts, 1)
-    var = np.maximum(s2 - np.einsum("ink,ink->in", s1, s1) / safe, 0.0) / safe
+    var = np.maximum(s2 - einsum("ink,ink->in", s1, s1) / safe, 0.0) / safe
     per_node = np.where(counts > 1.5, np.sqrt(var), 0.0)
     layouts_kept = np.concatenate([[b], b - member.sum(1)])
     return np.where(layouts_kept >= 2, per_node.sum(1), 0.0)
@@ -138,7 +138,7 @@ def node_bias_test(result: Fit, sigma: float, estimated_offset: bool) -> BiasTes
     h = normal[:k0, :k0].copy()
     h.flat[:: k0 + 1] += 1e-9 * h.trace() / k0 + 1e-12
     cross = normal[:k0, k0:]
-    explained = np.einsum("ij,ij->j", cross, solve(h, cross))
+    explained = einsum("ij,ij->j", cross, solve(h, cross))
     own = normal[k0:, k0:].diagonal()
     info = own - explained
     score = grad[k0:]

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .refine import _DENSE_MAX_SIZE, Fit, link_sums, links_of, solve
+from .refine import _DENSE_MAX_SIZE, Fit, einsum, link_sums, links_of, solve
 
 BIAS_GRID_M = np.linspace(-3.0, 3.0, 31)
 """Range biases tried when placing one node with a bias of its own (metres)."""
@@ -80,13 +80,13 @@ def place_with_bias(
     radii2 = np.maximum(shifted, 0.0) ** 2
     wd = w.copy()
     wd[each, first] = 0.0
-    squares = np.einsum("ni,ni->n", anchors, anchors)
+    squares = einsum("ni,ni->n", anchors, anchors)
     lhs = 2.0 * (anchors - anchors[first][:, None, :])  # (S, N, 2)
     rhs = (radii2[each, :, first][..., None] - radii2) + (squares - squares[first][:, None])[:, None, :]
     weighted = lhs * wd[..., None]
     cand = _least_squares_2d(np.matmul(weighted.transpose(0, 2, 1), lhs), np.matmul(rhs, weighted))
     diff = cand[:, :, None, :] - anchors  # (S, G, N, 2)
-    resid = shifted - np.sqrt(np.einsum("sgni,sgni->sgn", diff, diff))
+    resid = shifted - np.sqrt(einsum("sgni,sgni->sgn", diff, diff))
     best = np.argmin(np.sum(w[:, None, :] * resid**2, axis=2), axis=1)  # (S,)
     grid_pos, grid_bias = cand[each, best], BIAS_GRID_M[best]
 
@@ -108,7 +108,7 @@ def place_with_bias(
         if not moving.any():
             break
         diff = x[:, None, :2] - anchors  # (B, N, 2)
-        d = np.sqrt(np.einsum("bni,bni->bn", diff, diff))
+        d = np.sqrt(einsum("bni,bni->bn", diff, diff))
         np.divide(diff, np.maximum(d, 1e-9)[..., None], out=aug[..., :2])
         aug[..., 3] = rb - d - x[:, 2:3]
         product = np.matmul((aug[..., :3] * wb).transpose(0, 2, 1), aug)  # (B, 3, 4)
@@ -116,7 +116,7 @@ def place_with_bias(
         trace = flat[:, 0] + flat[:, 5] + flat[:, 10]
         flat[:, _DIAGONAL_3X4] += (1e-9 * trace + 1e-12)[:, None]
         step = solve(product[..., :3], product[..., 3:])[..., 0]
-        norm = np.sqrt(np.einsum("bi,bi->b", step, step))
+        norm = np.sqrt(einsum("bi,bi->b", step, step))
         # a poorly conditioned node trades bias for distance freely: bound the step
         step *= np.minimum(1.0, MAX_PLACEMENT_STEP_M / np.maximum(norm, 1e-300))[:, None]
         x = np.where(moving[:, None], x + step, x)
@@ -125,7 +125,7 @@ def place_with_bias(
     ok = live & np.isfinite(x).all(-1) & (np.abs(x[..., 2]) <= 2 * BIAS_GRID_M[-1])
     xo = np.where(ok[..., None], x, 0.0)
     diff = xo[..., None, :2] - anchors  # (S, 2, N, 2)
-    span = np.sqrt(np.einsum("sjni,sjni->sjn", diff, diff))
+    span = np.sqrt(einsum("sjni,sjni->sjn", diff, diff))
     cost = np.sum(w[:, None, :] * (rows[:, None, :] - span - xo[..., 2:3]) ** 2, axis=-1)
     cost = np.where(ok, cost, np.inf)
     pick = np.argmin(cost, axis=1)  # ties keep the grid start, as the first of the two
@@ -180,7 +180,7 @@ def _scattered_normal_equations(pi, pj, n_pos, size, touches, estimate_offset, w
         e = extra[active]
         we = sums.assemble(weights[active], unit, resid, e, normal, grad)
         normal[:, n2:, n2:] = np.matmul(we.transpose(0, 2, 1), e)
-        grad[:, n2:] = np.einsum("kme,km->ke", we, resid)
+        grad[:, n2:] = einsum("kme,km->ke", we, resid)
         return normal, grad
 
     return assemble
@@ -268,7 +268,7 @@ def fit_batch(
             ja = jac if count == k_count else jac[active]  # the unit columns are rewritten each time
             ja.reshape(count, m * size)[:, jac_index] = (unit[:, :, None, :] * _LINK_SIGNS).reshape(count, -1)
             weighted = ja * weights[active][..., None] if dropping else ja
-            return np.matmul(weighted.transpose(0, 2, 1), ja), np.einsum("kmp,km->kp", weighted, resid)
+            return np.matmul(weighted.transpose(0, 2, 1), ja), einsum("kmp,km->kp", weighted, resid)
 
     else:
         normal_equations = _scattered_normal_equations(pi, pj, n_pos, size, touches, estimate_offset, weights)
@@ -278,7 +278,7 @@ def fit_batch(
     def predict(params, which):
         ends = params[:, :n_pos].reshape(len(which), -1, 2).take(ends_flat, axis=1)
         diff = ends[:, :m] - ends[:, m:]
-        d = np.sqrt(np.einsum("kmi,kmi->km", diff, diff))
+        d = np.sqrt(einsum("kmi,kmi->km", diff, diff))
         diff /= np.where(d > 1e-12, d, 1.0)[..., None]
         pred = d + params[:, -1:] * (touches if len(which) == k_count else touches.take(which, axis=0))
         if estimate_offset:
@@ -287,8 +287,8 @@ def fit_batch(
 
     def cost(resid, which):
         if not dropping:
-            return np.einsum("km,km->k", resid, resid)
-        return np.einsum("km,km,km->k", resid, resid, weights[which])
+            return einsum("km,km->k", resid, resid)
+        return einsum("km,km,km->k", resid, resid, weights[which])
 
     everyone = np.arange(k_count)
     pred, unit = predict(theta, everyone)

@@ -26,6 +26,11 @@ from scipy.optimize import least_squares
 from .errors import EstimationError
 from .geometry import range_jacobian
 
+try:  # numpy.einsum is this call when not asked to optimise (as everywhere here), after its dispatch
+    from numpy._core.multiarray import c_einsum as einsum
+except ImportError:  # pragma: no cover
+    einsum = np.einsum
+
 
 @unique
 class Loss(Enum):
@@ -137,7 +142,7 @@ def _unit_vectors(pos, pairs):
     """Lengths (M,) and unit vectors (M, 2) from ``pos[j]`` to ``pos[i]`` for the (M, 2) ``pairs`` (i, j)."""
     diff = pos.take(pairs[:, 0], axis=0)
     diff -= pos.take(pairs[:, 1], axis=0)
-    dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+    dist = np.sqrt(einsum("ij,ij->i", diff, diff))
     diff /= np.where(dist > 1e-12, dist, 1.0)[:, None]
     return dist, diff
 
@@ -387,7 +392,7 @@ def fit(
         pos = params[:n_pos].reshape(-1, 2)
         ends = pos.take(pair_ends, axis=0)
         diff = ends[:m] - ends[m:]
-        d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        d = np.sqrt(einsum("ij,ij->i", diff, diff))
         diff /= np.where(d > 1e-12, d, 1.0)[:, None]
         if offset_only:
             return d + params[n_pos], pos, diff

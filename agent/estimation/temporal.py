@@ -70,7 +70,7 @@ import numpy as np
 from .detect import median as _median
 from .errors import EstimationError
 from .pipeline import check_distances
-from .refine import Loss, fit, solve, upper_pairs
+from .refine import Loss, einsum, fit, solve, upper_pairs
 
 __all__ = [
     "AlarmedEvidence",
@@ -419,7 +419,7 @@ def frame_evidence(
         node_resid, node_proj = blocks[k]
         node_ev[ids[k]] = NodeEvidence(peers, node_resid, node_proj, (batch, len(batch["rows"])))
         batch["rows"].append((peers, node_resid, node_proj))
-    projection_diagonal = (1.0 - np.einsum("qi,qi->q", basis, basis)).tolist()
+    projection_diagonal = (1.0 - einsum("qi,qi->q", basis, basis)).tolist()
     link_ev = dict(zip(layout.link_keys, zip(resid.tolist(), projection_diagonal, strict=True), strict=True))
     alarmed_ev: dict[str, AlarmedEvidence] = {}
     fitted_offset = result.offset
@@ -495,7 +495,7 @@ def _gauss_newton_place(measured, anchors, x, free_bias):
     moving = np.ones(len(x), bool)
     for _ in range(25):
         d_vec = x[:, None, :2] - anchors[None]
-        d = np.maximum(np.sqrt(np.einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
+        d = np.maximum(np.sqrt(einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
         jac = d_vec / d[..., None]
         if free_bias:
             jac = np.concatenate([jac, np.ones((*d.shape, 1))], axis=-1)
@@ -504,14 +504,14 @@ def _gauss_newton_place(measured, anchors, x, free_bias):
         normal.reshape(len(x), size * size)[:, :: size + 1] += (
             1e-12 * (np.trace(normal, axis1=1, axis2=2) + 1.0)[:, None]
         )
-        step = solve(normal, np.einsum("bmp,bm->bp", jac, r)[..., None])[..., 0]
+        step = solve(normal, einsum("bmp,bm->bp", jac, r)[..., None])[..., 0]
         step[~moving] = 0.0
         x[:, :size] += step
         moving &= np.max(np.abs(step), axis=1) >= 1e-6
         if not moving.any():
             break
     d_vec = x[:, None, :2] - anchors[None]
-    d = np.maximum(np.sqrt(np.einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
+    d = np.maximum(np.sqrt(einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
     cost = np.sum((measured[None] - d - x[:, 2:3]) ** 2, axis=1)
     return cost, x, d_vec / d[..., None]
 
@@ -1014,7 +1014,7 @@ def _tukey_place(
     aug = np.ones((len(measured), size + 1))
     for iteration in range(30):
         d_vec = x[:2] - anchors
-        d = np.maximum(np.sqrt(np.einsum("mi,mi->m", d_vec, d_vec)), 1e-9)
+        d = np.maximum(np.sqrt(einsum("mi,mi->m", d_vec, d_vec)), 1e-9)
         r = measured - d - x[2]
         robust = iteration >= 5  # (before: unit weights, which change no product)
         if robust:
@@ -1073,7 +1073,7 @@ def _tukey_place_rows(
     aug = np.empty((len(x), len(measured), 3))
     for iteration in range(30):
         d_vec = x[:, None, :2] - anchors[None]
-        d = np.maximum(np.sqrt(np.einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
+        d = np.maximum(np.sqrt(einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
         r = measured[None] - d - x[:, 2:3]
         robust = iteration >= 5  # (before: unit weights, which change no product)
         if robust:
@@ -1174,13 +1174,13 @@ def _place_frames(
             closer = mask & (np.abs(radius - dd) <= 2.5 * sigma)
             used = np.where(closer.sum(1, keepdims=True) >= 3, closer, used)
         d_vec = x[:, None, :] - anchors
-        dd = np.maximum(np.sqrt(np.einsum("wmi,wmi->wm", d_vec, d_vec)), 1e-9)
+        dd = np.maximum(np.sqrt(einsum("wmi,wmi->wm", d_vec, d_vec)), 1e-9)
         r = radius - dd
         wt = used.astype(float)
         jac = d_vec / dd[..., None]
-        normal_eq = np.einsum("wmi,wm,wmj->wij", jac, wt, jac)
+        normal_eq = einsum("wmi,wm,wmj->wij", jac, wt, jac)
         normal_eq[:, [0, 1], [0, 1]] += 1e-9 * (np.trace(normal_eq, axis1=1, axis2=2) + 1.0)[:, None]
-        step = solve(normal_eq, np.einsum("wmi,wm->wi", jac, wt * r)[..., None])[..., 0]
+        step = solve(normal_eq, einsum("wmi,wm->wi", jac, wt * r)[..., None])[..., 0]
         x += step
     dd = np.maximum(np.linalg.norm(x[:, None, :] - anchors, axis=-1), 1e-9)
     return np.where(mask, radius - dd, np.nan), x
