@@ -60,10 +60,11 @@ computation through the frame's memo (:attr:`FrameEvidence.memo`).
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from itertools import accumulate
+from itertools import accumulate, chain
 
 import numpy as np
 
@@ -641,14 +642,11 @@ class _Links:
         A link's measurement is new when it is later than the link's newest (with no
         :attr:`FrameEvidence.latest`, when the frame's range differs from the newest, stamped ``t_frame``).
         """
-        if evidence.latest:
-            items = [(key, tv[0], tv[1]) for key, tv in evidence.latest.items()]
-        else:
-            items = [(key, t_frame, value) for key, value in evidence.ranges.items()]
+        items = evidence.latest or evidence.ranges
         keys, index, t, v = self.keys, self.index, self.t, self.v
         if t.shape[1] != depth:
             keys, index, t, v = (), {}, np.zeros((0, depth)), np.zeros((0, depth))
-        added = [key for key, _, _ in items if key not in index]
+        added = [key for key in items if key not in index]
         if added:
             index = dict(index)
             for key in added:
@@ -658,9 +656,15 @@ class _Links:
             v = np.vstack([v, np.full((len(added), depth), np.nan)])
         if not items:
             return _Links(keys, index, t, v), np.zeros(0, int), np.zeros(0, bool)
-        rows = np.fromiter((index[key] for key, _, _ in items), int, len(items))
-        tn = np.fromiter((x for _, x, _ in items), float, len(items))
-        vn = np.fromiter((x for _, _, x in items), float, len(items))
+        count = len(items)
+        rows = np.fromiter(map(index.__getitem__, items), int, count)
+        if evidence.latest:
+            tv = np.fromiter(chain.from_iterable(evidence.latest.values()), float, 2 * count).reshape(
+                count, 2
+            )
+            tn, vn = tv[:, 0], tv[:, 1]
+        else:
+            tn, vn = np.full(count, t_frame), np.fromiter(evidence.ranges.values(), float, count)
         last_t, last_v = t[rows, -1], v[rows, -1]
         # NaN (empty) counts as older
         new = ~(tn <= last_t) if evidence.latest else ~(vn == last_v)
@@ -1714,10 +1718,7 @@ def _advance(
                 if s is not None and node in alarms:
                     cutoff[i] = min(cutoff[i], s.change - cfg.step_lag_s)
     innov = _innovations(links, rows, cutoff, t, cfg, noise)
-    degree: dict[str, int] = {}
-    for a, b in evidence.latest or evidence.ranges:
-        degree[a] = degree.get(a, 0) + 1
-        degree[b] = degree.get(b, 0) + 1
+    degree = Counter(chain.from_iterable(evidence.latest or evidence.ranges))  # each node's links
     steps = _node_steps(links, innov, degree, noise, cfg)
     fresh_rows = set(rows[new_rows].tolist())
     pool = [
@@ -2318,7 +2319,9 @@ def _step_links(
         keys, index, length = (), {}, np.zeros(0, int)
         times, resid, info = (np.zeros((0, longest)) for _ in range(3))
     links = evidence.links
-    added = [key for key in links if key not in index]
+    order = tuple(links)
+    same = order == keys  # (the usual frame: the links of the last ones, in their order)
+    added = [] if same else [key for key in order if key not in index]
     if added:
         index = dict(index)
         for key in added:
@@ -2340,12 +2343,9 @@ def _step_links(
     if not links:
         return _LinkTracks(keys, index, times, resid, info, length), ()
     count = len(links)
-    rows = np.fromiter((index[key] for key in links), int, count)
-    for a, new in (
-        (times, np.full(count, t)),
-        (resid, np.fromiter((v[0] for v in links.values()), float, count)),
-        (info, np.fromiter((v[1] for v in links.values()), float, count)),
-    ):
+    rows = slice(None) if same else np.fromiter(map(index.__getitem__, order), int, count)
+    values = np.fromiter(chain.from_iterable(links.values()), float, 2 * count).reshape(count, 2)
+    for a, new in ((times, np.full(count, t)), (resid, values[:, 0]), (info, values[:, 1])):
         a[rows, :-1] = a[rows, 1:]
         a[rows, -1] = new
     length[rows] = np.minimum(length[rows] + 1, longest)
@@ -2353,7 +2353,7 @@ def _step_links(
     exceeds = _link_llr_exceeds(
         resid[rows], info[rows], cfg.link_windows, 2.0 * evidence.sigma**2, cfg.link_threshold
     )
-    reported = tuple(sorted(key for key, hit in zip(links, exceeds.tolist(), strict=True) if hit))
+    reported = tuple(sorted(order[i] for i in np.flatnonzero(exceeds).tolist()))
     return _LinkTracks(keys, index, times, resid, info, length), reported
 
 
