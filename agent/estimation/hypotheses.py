@@ -312,9 +312,9 @@ def fit_batch(
         cost_t = cost(resid_t, active)
         accepted = cost_t <= current[active] * (1 + 1e-12)
         for _ in range(5):
-            retry = np.nonzero(~accepted)[0]
-            if not len(retry):
+            if accepted.all():
                 break
+            retry = np.nonzero(~accepted)[0]
             step[retry] *= 0.5
             trial[retry] = base[retry] + step[retry]
             p_r, u_r = predict(trial[retry], active[retry])
@@ -323,11 +323,20 @@ def fit_batch(
             cost_t[retry] = cost(resid_t[retry], active[retry])
             accepted[retry] = cost_t[retry] <= current[active[retry]] * (1 + 1e-12)
         # The accepted fits move on; the others stop here (no step lowered their cost).
-        keep = np.nonzero(accepted)[0]
-        moved = active[keep]
-        theta[moved] = trial[keep]
-        current[moved] = cost_t[keep]
-        still = keep[np.abs(step[keep]).max(axis=1) >= tolerance]
+        if accepted.all():  # (the usual iteration: every fit takes its step)
+            theta[active] = trial
+            current[active] = cost_t
+            going = np.abs(step).max(axis=1) >= tolerance
+            if going.all():
+                unit, resid = unit_t, resid_t
+                continue
+            still = np.nonzero(going)[0]
+        else:
+            keep = np.nonzero(accepted)[0]
+            moved = active[keep]
+            theta[moved] = trial[keep]
+            current[moved] = cost_t[keep]
+            still = keep[np.abs(step[keep]).max(axis=1) >= tolerance]
         active = active[still]
         unit, resid = unit_t[still], resid_t[still]
 
