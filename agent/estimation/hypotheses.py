@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .refine import _DENSE_MAX_SIZE, Fit, einsum, link_sums, links_of, solve
+from .refine import _DENSE_MAX_SIZE, Fit, einsum, finite_values, link_sums, links_of, solve
 
 BIAS_GRID_M = np.linspace(-3.0, 3.0, 31)
 """Range biases tried when placing one node with a bias of its own (metres)."""
@@ -251,7 +251,7 @@ def fit_batch(
     theta = np.zeros((k_count, size))
     theta[:, :n_pos] = starts[:, nodes].reshape(k_count, n_pos)
     if bias_init is not None:
-        theta[:, -1] = np.nan_to_num(np.asarray(bias_init, dtype=float), nan=0.0)
+        theta[:, -1] = finite_values(np.asarray(bias_init, dtype=float))
     theta[biased < 0, -1] = 0.0
 
     if size <= _DENSE_MAX_SIZE:

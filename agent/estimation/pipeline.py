@@ -30,7 +30,7 @@ from .detect import dispersion_scores, node_bias_test, realign_without, robust_s
 from .errors import EstimationError
 from .hypotheses import batch_fits, fit_batch, place_with_bias
 from .layouts import align_layouts, build_layouts
-from .refine import Fit, Loss, Solver, fit
+from .refine import Fit, Loss, Solver, finite_values, fit
 
 
 @unique
@@ -431,7 +431,7 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
     flagged: set[tuple[int, int]] = set()
     limit = min(_default_max_exclusions(n, config) + len(excluded), max(0, len(active) - 5))
     for _ in range(limit + 1):
-        z = np.abs(np.nan_to_num(unit_z(result) / sigma))
+        z = np.abs(finite_values(unit_z(result) / sigma))
         z[excluded] = 0.0
         dof = len(result.pairs) - (2 * len(result_nodes(result)) - 3) - int(auto)
         suspicious = dof > 0 and result.rss / sigma**2 > rss_threshold(dof, config.false_alarm)
@@ -591,7 +591,7 @@ def _frame_sigma(
     hide the fault itself)."""
     sigma = robust_sigma(result.residuals, params)
     unit_z = unit_z if unit_z is not None else _UnitBiasTest(estimated_offset)
-    z = np.abs(np.nan_to_num(unit_z(result) / sigma))
+    z = np.abs(finite_values(unit_z(result) / sigma))
     if not len(z) or z.max() <= 0.0:
         return sigma
     top = int(np.argmax(z))

@@ -83,6 +83,15 @@ def upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     return iu, ju
 
 
+_LARGEST = float(np.finfo(float).max)
+
+
+def finite_values(values: np.ndarray) -> np.ndarray:
+    """:func:`numpy.nan_to_num` of a float64 array, bit for bit (NaN to 0, infinities to the largest finite
+    values of their sign), without its overhead."""
+    return np.where(np.isnan(values), 0.0, np.minimum(np.maximum(values, -_LARGEST), _LARGEST))
+
+
 def _raise_singular(error: str, flag: int) -> None:
     raise LinAlgError("Singular matrix")
 
@@ -93,6 +102,15 @@ def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     checks and conversions of the public function (a frame solves many small systems)."""
     with np.errstate(call=_raise_singular, invalid="call", over="ignore", divide="ignore", under="ignore"):
         return _umath_linalg.solve(a, b, signature="dd->d")
+
+
+@lru_cache(maxsize=64)
+def _upper_pair_rows(n: int) -> np.ndarray:
+    """(n (n - 1) / 2, 2) the pairs i < j of :func:`upper_pairs` as rows, read-only and shared."""
+    iu, ju = upper_pairs(n)
+    rows = np.stack([iu, ju], axis=1)
+    rows.setflags(write=False)
+    return rows
 
 
 def links_of(dist: np.ndarray, nodes: np.ndarray | None = None, drop: set[tuple[int, int]] | None = None):
@@ -109,7 +127,7 @@ def links_of(dist: np.ndarray, nodes: np.ndarray | None = None, drop: set[tuple[
         inside = ((dropped >= 0) & (dropped < n)).all(1)
         codes = dropped[inside, 0] * n + dropped[inside, 1]
         ok &= ~np.isin(iu * n + ju, codes)
-    return np.stack([iu[ok], ju[ok]], axis=1)
+    return _upper_pair_rows(n)[ok]
 
 
 def robust_weights(z: np.ndarray, loss: Loss) -> np.ndarray:
