@@ -87,7 +87,7 @@ def place_with_bias(
     cand = _least_squares_2d(np.matmul(weighted.transpose(0, 2, 1), lhs), np.matmul(rhs, weighted))
     diff = cand[:, :, None, :] - anchors  # (S, G, N, 2)
     resid = shifted - np.sqrt(einsum("sgni,sgni->sgn", diff, diff))
-    best = np.argmin(np.sum(w[:, None, :] * resid**2, axis=2), axis=1)  # (S,)
+    best = np.argmin((w[:, None, :] * resid**2).sum(axis=2), axis=1)  # (S,)
     grid_pos, grid_bias = cand[each, best], BIAS_GRID_M[best]
 
     # Gauss-Newton over (x, y, bias) from two starts per node: the grid's best and the guess.
@@ -126,7 +126,7 @@ def place_with_bias(
     xo = np.where(ok[..., None], x, 0.0)
     diff = xo[..., None, :2] - anchors  # (S, 2, N, 2)
     span = np.sqrt(einsum("sjni,sjni->sjn", diff, diff))
-    cost = np.sum(w[:, None, :] * (rows[:, None, :] - span - xo[..., 2:3]) ** 2, axis=-1)
+    cost = (w[:, None, :] * (rows[:, None, :] - span - xo[..., 2:3]) ** 2).sum(axis=-1)
     cost = np.where(ok, cost, np.inf)
     pick = np.argmin(cost, axis=1)  # ties keep the grid start, as the first of the two
     chosen = x[each, pick]

@@ -325,7 +325,7 @@ class NormalAssembler:
         if self.dense:
             jac = self.jac
             ux, uy = unit[:, 0], unit[:, 1]
-            jac.flat[self.jac_index] = np.concatenate([ux, uy, -ux, -uy])
+            jac.reshape(-1)[self.jac_index] = np.concatenate([ux, uy, -ux, -uy])  # (jac is contiguous)
             weighted = jac.T if weights is None else jac.T * weights
             return weighted @ jac, weighted @ resid
         if weights is None:
@@ -461,8 +461,8 @@ def _robust_cost(z, loss):
         return float(np.dot(z, z))
     if loss is Loss.HUBER:
         az = np.abs(z)
-        return float(np.sum(np.where(az <= 1, z * z, 2 * az - 1)))
-    return float(np.sum(np.log1p(z * z)))
+        return float(np.where(az <= 1, z * z, 2 * az - 1).sum())
+    return float(np.log1p(z * z).sum())
 
 
 def _solve_normal(normal: np.ndarray, grad: np.ndarray) -> np.ndarray:
@@ -490,7 +490,7 @@ def _gauss_newton(predict, assemble, theta, measured, scale, loss, max_iteration
     it = 0
     for it in range(1, max_iterations + 1):  # noqa: B007
         normal, grad = assemble(unit, None if linear else weights, resid)
-        normal.flat[:: size + 1] += 1e-9 * normal.trace() / size + 1e-12
+        normal.reshape(-1)[:: size + 1] += 1e-9 * normal.trace() / size + 1e-12  # (a new contiguous array)
         step = _solve_normal(normal, grad)
         for _ in range(6):
             trial = theta + step
