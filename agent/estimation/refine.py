@@ -314,9 +314,7 @@ class NormalAssembler:
         if self.dense:
             self.jac = np.zeros((m, size))
             self.jac[:, self.n2 :] = extra
-            rows = np.arange(m) * size
-            i2, j2 = 2 * pairs[:, 0], 2 * pairs[:, 1]
-            self.jac_index = np.concatenate([rows + i2, rows + i2 + 1, rows + j2, rows + j2 + 1])
+            self.jac_index = _jacobian_index(np.ascontiguousarray(pairs, dtype=np.int64).tobytes(), size)
             return
         self.link_sums = link_sums(pairs, n_nodes, extra.shape[1])
 
@@ -338,6 +336,18 @@ class NormalAssembler:
             normal[n2:, n2:] = we.T @ extra
             grad[n2:] = we.T @ resid
         return normal, grad
+
+
+@lru_cache(maxsize=16)
+def _jacobian_index(pairs: bytes, size: int) -> np.ndarray:
+    """Flat indices into a dense (M, size) Jacobian of each link's x and y entries at its first node, then at
+    its second, for the (M, 2) int64 ``pairs`` (read-only; the links of a frame's fits are the same)."""
+    links = np.frombuffer(pairs, dtype=np.int64).reshape(-1, 2)
+    rows = np.arange(len(links)) * size
+    i2, j2 = 2 * links[:, 0], 2 * links[:, 1]
+    index = np.concatenate([rows + i2, rows + i2 + 1, rows + j2, rows + j2 + 1])
+    index.setflags(write=False)
+    return index
 
 
 def normal_equations(pos, pairs, unit, extra, weights, resid):
