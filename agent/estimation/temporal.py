@@ -722,8 +722,12 @@ def _innovations(
     ok = tested & (count >= config.step_min_history)
     if not ok.any():
         return _Innovations(np.zeros(0, int), _EMPTY, _EMPTY)
-    t_all, v_all, use, count = t_all[ok], v_all[ok], use[ok], count[ok].astype(float)
-    t_new, v_new = t_new[ok], v_new[ok]
+    every = bool(ok.all())  # (the usual frame: every link tested)
+    if every:
+        count = count.astype(float)
+    else:
+        t_all, v_all, use, count = t_all[ok], v_all[ok], use[ok], count[ok].astype(float)
+        t_new, v_new = t_new[ok], v_new[ok]
     dt = np.where(use, t_all - t_new[:, None], 0.0)
     values = np.where(use, v_all, 0.0)
     t_mean = dt.sum(1) / count
@@ -738,7 +742,7 @@ def _innovations(
     predicted = v_mean - slope * t_mean
     factor = 1.0 + 1.0 / count + np.where(flat, 0.0, t_mean**2 / np.where(flat, 1.0, s_tt))
     good = misfit <= config.step_consistency * noise
-    return _Innovations(rows[ok][good], (v_new - predicted)[good], factor[good])
+    return _Innovations((rows if every else rows[ok])[good], (v_new - predicted)[good], factor[good])
 
 
 @dataclass(frozen=True)
