@@ -295,6 +295,16 @@ def _pair_keys(ids: tuple[str, ...]) -> tuple[tuple[tuple[str, str], ...], ...]:
     return tuple(tuple(_pair_key(a, b) for b in ids) for a in ids)
 
 
+@lru_cache(maxsize=64)
+def _upper_keys(ids: tuple[str, ...], ok: bytes) -> tuple[tuple[str, str], ...]:
+    """The :func:`_pair_key` of each pair i < j of ``ids`` (in :func:`upper_pairs` order) where the (P,)
+    boolean mask ``ok`` (its bytes) holds (the same pairs frame after frame: computed once)."""
+    keys = _pair_keys(ids)
+    iu, ju = upper_pairs(len(ids))
+    mask = np.frombuffer(ok, dtype=bool)
+    return tuple(keys[a][b] for a, b in zip(iu[mask].tolist(), ju[mask].tolist(), strict=True))
+
+
 def _latest_map(
     ids: tuple[str, ...], latest: tuple[np.ndarray, np.ndarray] | None
 ) -> dict[tuple[str, str], tuple[float, float]]:
@@ -307,14 +317,9 @@ def _latest_map(
         raise EstimationError(f"frame_evidence: latest {values.shape}, {times.shape} for {n} ids")
     iu, ju = upper_pairs(n)
     ok = np.isfinite(values[iu, ju]) & np.isfinite(times[iu, ju])
-    keys = _pair_keys(ids)
     a_ok, b_ok = iu[ok], ju[ok]
-    return {
-        keys[a][b]: (t, v)
-        for a, b, t, v in zip(
-            a_ok.tolist(), b_ok.tolist(), times[a_ok, b_ok].tolist(), values[a_ok, b_ok].tolist(), strict=True
-        )
-    }
+    pairs = zip(times[a_ok, b_ok].tolist(), values[a_ok, b_ok].tolist(), strict=True)
+    return dict(zip(_upper_keys(ids, ok.tobytes()), pairs, strict=True))
 
 
 def frame_evidence(
@@ -368,11 +373,7 @@ def frame_evidence(
     nodes = [k for k in range(n) if placed[k] and ids[k] not in alarmed]
     iu, ju = upper_pairs(n)
     ok = np.isfinite(dist[iu, ju])
-    keys = _pair_keys(ids)
-    ranges = {
-        keys[a][b]: value
-        for a, b, value in zip(iu[ok].tolist(), ju[ok].tolist(), dist[iu[ok], ju[ok]].tolist(), strict=True)
-    }
+    ranges = dict(zip(_upper_keys(ids, ok.tobytes()), dist[iu[ok], ju[ok]].tolist(), strict=True))
     newest = _latest_map(ids, latest)
     tested = dict(hypotheses or {})
     empty = FrameEvidence({}, {}, {}, float(sigma), ranges, newest, hypotheses=tested)
