@@ -2285,13 +2285,18 @@ def _marked_links(
     links that step with it)."""
     out = {key: mark for key, mark in marks.items() if t - mark[0] <= cfg.nlos_memory_s}
     shared = {node for node, s in steps.items() if abs(s.z) > cfg.weak_step and _shared(s, cfg)}
-    for row, value, factor in zip(
-        innov.rows.tolist(), innov.innovation.tolist(), innov.factor.tolist(), strict=True
-    ):
+    # (only a link whose z is beyond the step either way can change its mark)
+    z_all = innov.innovation / (noise * np.sqrt(innov.factor))
+    beyond = np.flatnonzero(np.abs(z_all) > cfg.link_step).tolist()
+    rows, values, z_beyond = (
+        innov.rows[beyond].tolist(),
+        innov.innovation[beyond].tolist(),
+        z_all[beyond].tolist(),
+    )
+    for row, value, z in zip(rows, values, z_beyond, strict=True):
         key = links.keys[row]
         if key[0] in shared or key[1] in shared:
             continue
-        z = value / (noise * math.sqrt(factor))
         mark = out.get(key)
         if z > cfg.link_step and mark is None:
             out[key] = (t, value)
