@@ -1725,12 +1725,9 @@ def _advance(
     innov = _innovations(links, rows, cutoff, t, cfg, noise)
     degree = Counter(chain.from_iterable(evidence.latest or evidence.ranges))  # each node's links
     steps = _node_steps(links, innov, degree, noise, cfg)
-    fresh_rows = set(rows[new_rows].tolist())
-    pool = [
-        x / math.sqrt(f)
-        for r, x, f in zip(innov.rows.tolist(), innov.innovation.tolist(), innov.factor.tolist(), strict=True)
-        if r in fresh_rows
-    ]
+    fresh = np.zeros(len(links.keys), bool)  # the link rows with a new measurement
+    fresh[rows[new_rows]] = True
+    pool = (innov.innovation / np.sqrt(innov.factor))[fresh[innov.rows]]
     innovations = _push(state.innovations, pool, cfg.null_samples)
     step_null = _null_scale(state.step_z)
     step_z = _push(
