@@ -119,7 +119,7 @@ def place_with_bias(
         norm = np.sqrt(einsum("bi,bi->b", step, step))
         # a poorly conditioned node trades bias for distance freely: bound the step
         step *= np.minimum(1.0, MAX_PLACEMENT_STEP_M / np.maximum(norm, 1e-300))[:, None]
-        x = np.where(moving[:, None], x + step, x)
+        x = x + step if moving.all() else np.where(moving[:, None], x + step, x)
         moving &= np.abs(step).max(axis=1) >= 1e-6
     x = x.reshape(-1, 2, 3)
     ok = live & np.isfinite(x).all(-1) & (np.abs(x[..., 2]) <= 2 * BIAS_GRID_M[-1])

@@ -234,7 +234,8 @@ def _placeable(dist: np.ndarray, nodes: list[int]) -> list[int]:
     """The nodes that keep at least :data:`MIN_LINKS` ranges among themselves (pruned repeatedly)."""
     keep = list(nodes)
     while keep:
-        sub = np.isfinite(dist[np.ix_(keep, keep)])
+        every = len(keep) == len(dist) and keep == list(range(len(dist)))  # (the usual frame: no sub-matrix)
+        sub = np.isfinite(dist if every else dist[np.ix_(keep, keep)])
         degree = sub.sum(1) - 1
         need = min(MIN_LINKS, len(keep) - 1)  # a triangle has no mirror ambiguity to resolve
         if (degree >= need).all():
