@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum, unique
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 from numpy.linalg import LinAlgError, _umath_linalg
@@ -68,9 +68,9 @@ class Fit:
     iterations: int
     """Solver iterations used."""
 
-    @property
+    @cached_property
     def rss(self) -> float:
-        """Plain sum of squared residuals."""
+        """Plain sum of squared residuals (computed once: a fit's residuals are not changed)."""
         return float((self.residuals**2).sum())
 
 
