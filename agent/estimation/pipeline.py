@@ -657,7 +657,7 @@ def rss_threshold(dof: int, false_alarm: float) -> float:
 
 def result_nodes(result: Fit) -> list[int]:
     """Indices of the nodes a fit placed."""
-    return np.nonzero(np.isfinite(result.positions).all(1))[0].tolist()
+    return list(result.fitted)
 
 
 def _dropped_link_bias(dist, result: Fit, links) -> float:

@@ -69,6 +69,11 @@ class Fit:
     """Solver iterations used."""
 
     @cached_property
+    def fitted(self) -> tuple[int, ...]:
+        """Indices of the nodes the fit placed (computed once: a fit's positions are not changed)."""
+        return tuple(np.flatnonzero(np.isfinite(self.positions).all(1)).tolist())
+
+    @cached_property
     def rss(self) -> float:
         """Plain sum of squared residuals (computed once: a fit's residuals are not changed)."""
         return float((self.residuals**2).sum())
