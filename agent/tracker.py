@@ -134,14 +134,18 @@ class OffsetPool:
         nodes = np.flatnonzero(keep)
         if len(nodes) < 4:
             return
-        sub = np.asarray(dist, dtype=float)[np.ix_(nodes, nodes)]
+        sub = np.asarray(dist, dtype=float)
+        if len(nodes) < len(sub):
+            sub = sub[np.ix_(nodes, nodes)]
         pos = result.positions[nodes]
         iu, ju = upper_pairs(len(nodes))
-        measured = np.where(np.isfinite(sub[iu, ju]), sub[iu, ju], sub[ju, iu])
+        upper = sub[iu, ju]
+        measured = np.where(np.isfinite(upper), upper, sub[ju, iu])
         ok = np.isfinite(measured)
         if ok.sum() < 6:
             return
-        fitted = np.linalg.norm(pos[iu[ok]] - pos[ju[ok]], axis=1)
+        apart = pos[iu[ok]] - pos[ju[ok]]
+        fitted = np.sqrt(np.add.reduce(apart * apart, axis=1))  # (numpy.linalg.norm along the rows)
         self._values.append(_trimmed_mean(measured[ok] - fitted))
         self._value = None
 

@@ -393,7 +393,8 @@ def frame_evidence(
     pos = result.positions
     layout = _evidence_layout(ids, np.ascontiguousarray(pairs, dtype=np.int64).tobytes(), tuple(nodes))
     diff = pos[pairs[:, 0]] - pos[pairs[:, 1]]
-    unit = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-9)[:, None]
+    length = np.sqrt(np.add.reduce(diff * diff, axis=1))  # (numpy.linalg.norm along the rows)
+    unit = diff / np.maximum(length, 1e-9)[:, None]
     m = len(pairs)
     jac = np.zeros((m, 2 * len(nodes) + int(estimate_offset)))
     rows = np.arange(m)
