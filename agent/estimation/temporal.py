@@ -60,7 +60,7 @@ computation through the frame's memo (:attr:`FrameEvidence.memo`).
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
@@ -771,12 +771,12 @@ def _node_steps(
     links: _Links, innov: _Innovations, degree: Mapping[str, int], noise: float, config: EvidenceConfig
 ) -> dict[str, _Step]:
     """Per node with a quorum of tested links: its step statistic."""
-    per_node: dict[str, list[int]] = {}
+    per_node: defaultdict[str, list[int]] = defaultdict(list)
     keys = links.keys
     for i, row in enumerate(innov.rows.tolist()):
         a, b = keys[row]
-        per_node.setdefault(a, []).append(i)
-        per_node.setdefault(b, []).append(i)
+        per_node[a].append(i)
+        per_node[b].append(i)
     # the nodes with a quorum, by link count: each count's nodes as one (nodes, count) batch, row by row the
     # same sorts and sums as one node's
     by_count: dict[int, list[str]] = {}
