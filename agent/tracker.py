@@ -93,13 +93,18 @@ class OffsetPool:
     def __init__(self) -> None:
         self._values: deque[float] = deque(maxlen=OFFSET_FRAMES)
         self._configs: dict[tuple[int, float], EstimatorConfig] = {}
+        self._value: tuple[float | None] | None = None
+        """The pooled offset as of the last frame added (None: not derived since)."""
 
     @property
     def value(self) -> float | None:
         """The pooled offset (metres), None while too few frames estimated one."""
-        if len(self._values) < OFFSET_MIN_FRAMES:
-            return None
-        return round(statistics.median(self._values) / OFFSET_GRID_M) * OFFSET_GRID_M + 0.0
+        if self._value is None:
+            pooled = None
+            if len(self._values) >= OFFSET_MIN_FRAMES:
+                pooled = round(statistics.median(self._values) / OFFSET_GRID_M) * OFFSET_GRID_M + 0.0
+            self._value = (pooled,)
+        return self._value[0]
 
     def config(self, base: EstimatorConfig) -> EstimatorConfig:
         """``base`` with the pooled offset fixed when ``base`` estimates it and the pool holds one."""
@@ -120,6 +125,7 @@ class OffsetPool:
         its placed, non-excluded nodes (its own estimate, or the fixed one plus the mean residual)."""
         if result.node_offset is not None and np.isfinite(result.node_offset):
             self._values.append(float(result.node_offset))
+            self._value = None
             return
         if not np.isfinite(result.offset):
             return
@@ -128,15 +134,20 @@ class OffsetPool:
         nodes = np.flatnonzero(keep)
         if len(nodes) < 4:
             return
-        sub = np.asarray(dist, dtype=float)[np.ix_(nodes, nodes)]
+        sub = np.asarray(dist, dtype=float)
+        if len(nodes) < len(sub):
+            sub = sub[np.ix_(nodes, nodes)]
         pos = result.positions[nodes]
         iu, ju = upper_pairs(len(nodes))
-        measured = np.where(np.isfinite(sub[iu, ju]), sub[iu, ju], sub[ju, iu])
+        upper = sub[iu, ju]
+        measured = np.where(np.isfinite(upper), upper, sub[ju, iu])
         ok = np.isfinite(measured)
         if ok.sum() < 6:
             return
-        fitted = np.linalg.norm(pos[iu[ok]] - pos[ju[ok]], axis=1)
+        apart = pos[iu[ok]] - pos[ju[ok]]
+        fitted = np.sqrt(np.add.reduce(apart * apart, axis=1))  # (numpy.linalg.norm along the rows)
         self._values.append(_trimmed_mean(measured[ok] - fitted))
+        self._value = None
 
 
 def _trimmed_mean(values: np.ndarray, cut: float = 0.2) -> float:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .refine import _DENSE_MAX_SIZE, Fit, link_sums, links_of
+from .refine import _DENSE_MAX_SIZE, Fit, einsum, finite_values, link_sums, links_of, solve
 
 BIAS_GRID_M = np.linspace(-3.0, 3.0, 31)
 """Range biases tried when placing one node with a bias of its own (metres)."""
@@ -21,8 +21,9 @@ MAX_PLACEMENT_STEP_M = 1.0
 PLACEMENT_ITERATIONS = 20
 """Gauss-Newton iterations at most when placing one node with a bias."""
 _GRID_COLUMN = BIAS_GRID_M[:, None]
-_DIAGONAL_3X4 = np.array([0, 5, 10])
-"""Flat indices of the diagonal of the 3 x 3 normal matrix in a row-major (3, 4) augmented system."""
+_DIAGONAL_3X4 = slice(0, 11, 5)
+"""Flat indices 0, 5 and 10: the diagonal of the 3 x 3 normal matrix in a row-major (3, 4) augmented
+system."""
 MAX_BATCH_PARAMETERS = 72
 """Largest parameter count (2 per node, plus offset and bias) solved as one dense batch; larger frames are
 tested one hypothesis at a time, where the sparse normal-equation assembly of :func:`fit` is cheaper."""
@@ -79,14 +80,14 @@ def place_with_bias(
     radii2 = np.maximum(shifted, 0.0) ** 2
     wd = w.copy()
     wd[each, first] = 0.0
-    squares = np.einsum("ni,ni->n", anchors, anchors)
+    squares = einsum("ni,ni->n", anchors, anchors)
     lhs = 2.0 * (anchors - anchors[first][:, None, :])  # (S, N, 2)
     rhs = (radii2[each, :, first][..., None] - radii2) + (squares - squares[first][:, None])[:, None, :]
     weighted = lhs * wd[..., None]
     cand = _least_squares_2d(np.matmul(weighted.transpose(0, 2, 1), lhs), np.matmul(rhs, weighted))
     diff = cand[:, :, None, :] - anchors  # (S, G, N, 2)
-    resid = shifted - np.sqrt(np.einsum("sgni,sgni->sgn", diff, diff))
-    best = np.argmin(np.sum(w[:, None, :] * resid**2, axis=2), axis=1)  # (S,)
+    resid = shifted - np.sqrt(einsum("sgni,sgni->sgn", diff, diff))
+    best = np.argmin((w[:, None, :] * resid**2).sum(axis=2), axis=1)  # (S,)
     grid_pos, grid_bias = cand[each, best], BIAS_GRID_M[best]
 
     # Gauss-Newton over (x, y, bias) from two starts per node: the grid's best and the guess.
@@ -107,25 +108,25 @@ def place_with_bias(
         if not moving.any():
             break
         diff = x[:, None, :2] - anchors  # (B, N, 2)
-        d = np.sqrt(np.einsum("bni,bni->bn", diff, diff))
+        d = np.sqrt(einsum("bni,bni->bn", diff, diff))
         np.divide(diff, np.maximum(d, 1e-9)[..., None], out=aug[..., :2])
         aug[..., 3] = rb - d - x[:, 2:3]
         product = np.matmul((aug[..., :3] * wb).transpose(0, 2, 1), aug)  # (B, 3, 4)
         flat = product.reshape(-1, 12)
         trace = flat[:, 0] + flat[:, 5] + flat[:, 10]
         flat[:, _DIAGONAL_3X4] += (1e-9 * trace + 1e-12)[:, None]
-        step = np.linalg.solve(product[..., :3], product[..., 3:])[..., 0]
-        norm = np.sqrt(np.einsum("bi,bi->b", step, step))
+        step = solve(product[..., :3], product[..., 3:])[..., 0]
+        norm = np.sqrt(einsum("bi,bi->b", step, step))
         # a poorly conditioned node trades bias for distance freely: bound the step
         step *= np.minimum(1.0, MAX_PLACEMENT_STEP_M / np.maximum(norm, 1e-300))[:, None]
-        x = np.where(moving[:, None], x + step, x)
+        x = x + step if moving.all() else np.where(moving[:, None], x + step, x)
         moving &= np.abs(step).max(axis=1) >= 1e-6
     x = x.reshape(-1, 2, 3)
     ok = live & np.isfinite(x).all(-1) & (np.abs(x[..., 2]) <= 2 * BIAS_GRID_M[-1])
     xo = np.where(ok[..., None], x, 0.0)
     diff = xo[..., None, :2] - anchors  # (S, 2, N, 2)
-    span = np.sqrt(np.einsum("sjni,sjni->sjn", diff, diff))
-    cost = np.sum(w[:, None, :] * (rows[:, None, :] - span - xo[..., 2:3]) ** 2, axis=-1)
+    span = np.sqrt(einsum("sjni,sjni->sjn", diff, diff))
+    cost = (w[:, None, :] * (rows[:, None, :] - span - xo[..., 2:3]) ** 2).sum(axis=-1)
     cost = np.where(ok, cost, np.inf)
     pick = np.argmin(cost, axis=1)  # ties keep the grid start, as the first of the two
     chosen = x[each, pick]
@@ -179,7 +180,7 @@ def _scattered_normal_equations(pi, pj, n_pos, size, touches, estimate_offset, w
         e = extra[active]
         we = sums.assemble(weights[active], unit, resid, e, normal, grad)
         normal[:, n2:, n2:] = np.matmul(we.transpose(0, 2, 1), e)
-        grad[:, n2:] = np.einsum("kme,km->ke", we, resid)
+        grad[:, n2:] = einsum("kme,km->ke", we, resid)
         return normal, grad
 
     return assemble
@@ -250,7 +251,7 @@ def fit_batch(
     theta = np.zeros((k_count, size))
     theta[:, :n_pos] = starts[:, nodes].reshape(k_count, n_pos)
     if bias_init is not None:
-        theta[:, -1] = np.nan_to_num(np.asarray(bias_init, dtype=float), nan=0.0)
+        theta[:, -1] = finite_values(np.asarray(bias_init, dtype=float))
     theta[biased < 0, -1] = 0.0
 
     if size <= _DENSE_MAX_SIZE:
@@ -267,7 +268,7 @@ def fit_batch(
             ja = jac if count == k_count else jac[active]  # the unit columns are rewritten each time
             ja.reshape(count, m * size)[:, jac_index] = (unit[:, :, None, :] * _LINK_SIGNS).reshape(count, -1)
             weighted = ja * weights[active][..., None] if dropping else ja
-            return np.matmul(weighted.transpose(0, 2, 1), ja), np.einsum("kmp,km->kp", weighted, resid)
+            return np.matmul(weighted.transpose(0, 2, 1), ja), einsum("kmp,km->kp", weighted, resid)
 
     else:
         normal_equations = _scattered_normal_equations(pi, pj, n_pos, size, touches, estimate_offset, weights)
@@ -277,7 +278,7 @@ def fit_batch(
     def predict(params, which):
         ends = params[:, :n_pos].reshape(len(which), -1, 2).take(ends_flat, axis=1)
         diff = ends[:, :m] - ends[:, m:]
-        d = np.sqrt(np.einsum("kmi,kmi->km", diff, diff))
+        d = np.sqrt(einsum("kmi,kmi->km", diff, diff))
         diff /= np.where(d > 1e-12, d, 1.0)[..., None]
         pred = d + params[:, -1:] * (touches if len(which) == k_count else touches.take(which, axis=0))
         if estimate_offset:
@@ -286,10 +287,9 @@ def fit_batch(
 
     def cost(resid, which):
         if not dropping:
-            return np.einsum("km,km->k", resid, resid)
-        return np.einsum("km,km,km->k", resid, resid, weights[which])
+            return einsum("km,km->k", resid, resid)
+        return einsum("km,km,km->k", resid, resid, weights[which])
 
-    diagonal = np.arange(size)
     everyone = np.arange(k_count)
     pred, unit = predict(theta, everyone)
     resid = measured - pred
@@ -302,8 +302,8 @@ def fit_batch(
         iterations[active] = it
         normal, grad = normal_equations(unit, resid, active)
         reg = 1e-9 * normal.trace(axis1=1, axis2=2) / sizes[active] + 1e-12
-        normal[:, diagonal, diagonal] += reg[:, None]
-        step = np.linalg.solve(normal, grad[..., None])[..., 0]
+        normal.reshape(len(active), size * size)[:, :: size + 1] += reg[:, None]  # its diagonal (a new array)
+        step = solve(normal, grad[..., None])[..., 0]
         # Step halving on the cost, each fit on its own (six tries, as in the one-fit code).
         base = theta[active]
         trial = base + step
@@ -312,9 +312,9 @@ def fit_batch(
         cost_t = cost(resid_t, active)
         accepted = cost_t <= current[active] * (1 + 1e-12)
         for _ in range(5):
-            retry = np.nonzero(~accepted)[0]
-            if not len(retry):
+            if accepted.all():
                 break
+            retry = np.nonzero(~accepted)[0]
             step[retry] *= 0.5
             trial[retry] = base[retry] + step[retry]
             p_r, u_r = predict(trial[retry], active[retry])
@@ -323,11 +323,20 @@ def fit_batch(
             cost_t[retry] = cost(resid_t[retry], active[retry])
             accepted[retry] = cost_t[retry] <= current[active[retry]] * (1 + 1e-12)
         # The accepted fits move on; the others stop here (no step lowered their cost).
-        keep = np.nonzero(accepted)[0]
-        moved = active[keep]
-        theta[moved] = trial[keep]
-        current[moved] = cost_t[keep]
-        still = keep[np.abs(step[keep]).max(axis=1) >= tolerance]
+        if accepted.all():  # (the usual iteration: every fit takes its step)
+            theta[active] = trial
+            current[active] = cost_t
+            going = np.abs(step).max(axis=1) >= tolerance
+            if going.all():
+                unit, resid = unit_t, resid_t
+                continue
+            still = np.nonzero(going)[0]
+        else:
+            keep = np.nonzero(accepted)[0]
+            moved = active[keep]
+            theta[moved] = trial[keep]
+            current[moved] = cost_t[keep]
+            still = keep[np.abs(step[keep]).max(axis=1) >= tolerance]
         active = active[still]
         unit, resid = unit_t[still], resid_t[still]
 

@@ -30,7 +30,7 @@ from .detect import dispersion_scores, node_bias_test, realign_without, robust_s
 from .errors import EstimationError
 from .hypotheses import batch_fits, fit_batch, place_with_bias
 from .layouts import align_layouts, build_layouts
-from .refine import Fit, Loss, Solver, fit
+from .refine import Fit, Loss, Solver, finite_values, fit
 
 
 @unique
@@ -234,7 +234,8 @@ def _placeable(dist: np.ndarray, nodes: list[int]) -> list[int]:
     """The nodes that keep at least :data:`MIN_LINKS` ranges among themselves (pruned repeatedly)."""
     keep = list(nodes)
     while keep:
-        sub = np.isfinite(dist[np.ix_(keep, keep)])
+        every = len(keep) == len(dist) and keep == list(range(len(dist)))  # (the usual frame: no sub-matrix)
+        sub = np.isfinite(dist if every else dist[np.ix_(keep, keep)])
         degree = sub.sum(1) - 1
         need = min(MIN_LINKS, len(keep) - 1)  # a triangle has no mirror ambiguity to resolve
         if (degree >= need).all():
@@ -431,7 +432,7 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
     flagged: set[tuple[int, int]] = set()
     limit = min(_default_max_exclusions(n, config) + len(excluded), max(0, len(active) - 5))
     for _ in range(limit + 1):
-        z = np.abs(np.nan_to_num(unit_z(result) / sigma))
+        z = np.abs(finite_values(unit_z(result) / sigma))
         z[excluded] = 0.0
         dof = len(result.pairs) - (2 * len(result_nodes(result)) - 3) - int(auto)
         suspicious = dof > 0 and result.rss / sigma**2 > rss_threshold(dof, config.false_alarm)
@@ -591,7 +592,7 @@ def _frame_sigma(
     hide the fault itself)."""
     sigma = robust_sigma(result.residuals, params)
     unit_z = unit_z if unit_z is not None else _UnitBiasTest(estimated_offset)
-    z = np.abs(np.nan_to_num(unit_z(result) / sigma))
+    z = np.abs(finite_values(unit_z(result) / sigma))
     if not len(z) or z.max() <= 0.0:
         return sigma
     top = int(np.argmax(z))
@@ -656,7 +657,7 @@ def rss_threshold(dof: int, false_alarm: float) -> float:
 
 def result_nodes(result: Fit) -> list[int]:
     """Indices of the nodes a fit placed."""
-    return np.nonzero(np.isfinite(result.positions).all(1))[0].tolist()
+    return list(result.fitted)
 
 
 def _dropped_link_bias(dist, result: Fit, links) -> float:

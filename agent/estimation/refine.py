@@ -16,14 +16,20 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum, unique
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
+from numpy.linalg import LinAlgError, _umath_linalg
 from scipy.linalg import lapack
 from scipy.optimize import least_squares
 
 from .errors import EstimationError
 from .geometry import range_jacobian
+
+try:  # numpy.einsum is this call when not asked to optimise (as everywhere here), after its dispatch
+    from numpy._core.multiarray import c_einsum as einsum
+except ImportError:  # pragma: no cover
+    einsum = np.einsum
 
 
 @unique
@@ -62,9 +68,14 @@ class Fit:
     iterations: int
     """Solver iterations used."""
 
-    @property
+    @cached_property
+    def fitted(self) -> tuple[int, ...]:
+        """Indices of the nodes the fit placed (computed once: a fit's positions are not changed)."""
+        return tuple(np.flatnonzero(np.isfinite(self.positions).all(1)).tolist())
+
+    @cached_property
     def rss(self) -> float:
-        """Plain sum of squared residuals."""
+        """Plain sum of squared residuals (computed once: a fit's residuals are not changed)."""
         return float((self.residuals**2).sum())
 
 
@@ -75,6 +86,36 @@ def upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     iu.setflags(write=False)
     ju.setflags(write=False)
     return iu, ju
+
+
+_LARGEST = float(np.finfo(float).max)
+
+
+def finite_values(values: np.ndarray) -> np.ndarray:
+    """:func:`numpy.nan_to_num` of a float64 array, bit for bit (NaN to 0, infinities to the largest finite
+    values of their sign), without its overhead."""
+    return np.where(np.isnan(values), 0.0, np.minimum(np.maximum(values, -_LARGEST), _LARGEST))
+
+
+def _raise_singular(error: str, flag: int) -> None:
+    raise LinAlgError("Singular matrix")
+
+
+def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`numpy.linalg.solve` of float64 stacks ``a`` (..., M, M) and ``b`` (..., M, K), bit for bit: the
+    same LAPACK routine, raising :class:`numpy.linalg.LinAlgError` on a singular matrix, without the argument
+    checks and conversions of the public function (a frame solves many small systems)."""
+    with np.errstate(call=_raise_singular, invalid="call", over="ignore", divide="ignore", under="ignore"):
+        return _umath_linalg.solve(a, b, signature="dd->d")
+
+
+@lru_cache(maxsize=64)
+def _upper_pair_rows(n: int) -> np.ndarray:
+    """(n (n - 1) / 2, 2) the pairs i < j of :func:`upper_pairs` as rows, read-only and shared."""
+    iu, ju = upper_pairs(n)
+    rows = np.stack([iu, ju], axis=1)
+    rows.setflags(write=False)
+    return rows
 
 
 def links_of(dist: np.ndarray, nodes: np.ndarray | None = None, drop: set[tuple[int, int]] | None = None):
@@ -91,7 +132,7 @@ def links_of(dist: np.ndarray, nodes: np.ndarray | None = None, drop: set[tuple[
         inside = ((dropped >= 0) & (dropped < n)).all(1)
         codes = dropped[inside, 0] * n + dropped[inside, 1]
         ok &= ~np.isin(iu * n + ju, codes)
-    return np.stack([iu[ok], ju[ok]], axis=1)
+    return _upper_pair_rows(n)[ok]
 
 
 def robust_weights(z: np.ndarray, loss: Loss) -> np.ndarray:
@@ -124,7 +165,7 @@ def _unit_vectors(pos, pairs):
     """Lengths (M,) and unit vectors (M, 2) from ``pos[j]`` to ``pos[i]`` for the (M, 2) ``pairs`` (i, j)."""
     diff = pos.take(pairs[:, 0], axis=0)
     diff -= pos.take(pairs[:, 1], axis=0)
-    dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+    dist = np.sqrt(einsum("ij,ij->i", diff, diff))
     diff /= np.where(dist > 1e-12, dist, 1.0)[:, None]
     return dist, diff
 
@@ -278,9 +319,7 @@ class NormalAssembler:
         if self.dense:
             self.jac = np.zeros((m, size))
             self.jac[:, self.n2 :] = extra
-            rows = np.arange(m) * size
-            i2, j2 = 2 * pairs[:, 0], 2 * pairs[:, 1]
-            self.jac_index = np.concatenate([rows + i2, rows + i2 + 1, rows + j2, rows + j2 + 1])
+            self.jac_index = _jacobian_index(np.ascontiguousarray(pairs, dtype=np.int64).tobytes(), size)
             return
         self.link_sums = link_sums(pairs, n_nodes, extra.shape[1])
 
@@ -289,7 +328,7 @@ class NormalAssembler:
         if self.dense:
             jac = self.jac
             ux, uy = unit[:, 0], unit[:, 1]
-            jac.flat[self.jac_index] = np.concatenate([ux, uy, -ux, -uy])
+            jac.reshape(-1)[self.jac_index] = np.concatenate([ux, uy, -ux, -uy])  # (jac is contiguous)
             weighted = jac.T if weights is None else jac.T * weights
             return weighted @ jac, weighted @ resid
         if weights is None:
@@ -302,6 +341,18 @@ class NormalAssembler:
             normal[n2:, n2:] = we.T @ extra
             grad[n2:] = we.T @ resid
         return normal, grad
+
+
+@lru_cache(maxsize=16)
+def _jacobian_index(pairs: bytes, size: int) -> np.ndarray:
+    """Flat indices into a dense (M, size) Jacobian of each link's x and y entries at its first node, then at
+    its second, for the (M, 2) int64 ``pairs`` (read-only; the links of a frame's fits are the same)."""
+    links = np.frombuffer(pairs, dtype=np.int64).reshape(-1, 2)
+    rows = np.arange(len(links)) * size
+    i2, j2 = 2 * links[:, 0], 2 * links[:, 1]
+    index = np.concatenate([rows + i2, rows + i2 + 1, rows + j2, rows + j2 + 1])
+    index.setflags(write=False)
+    return index
 
 
 def normal_equations(pos, pairs, unit, extra, weights, resid):
@@ -374,7 +425,7 @@ def fit(
         pos = params[:n_pos].reshape(-1, 2)
         ends = pos.take(pair_ends, axis=0)
         diff = ends[:m] - ends[m:]
-        d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        d = np.sqrt(einsum("ij,ij->i", diff, diff))
         diff /= np.where(d > 1e-12, d, 1.0)[:, None]
         if offset_only:
             return d + params[n_pos], pos, diff
@@ -425,8 +476,8 @@ def _robust_cost(z, loss):
         return float(np.dot(z, z))
     if loss is Loss.HUBER:
         az = np.abs(z)
-        return float(np.sum(np.where(az <= 1, z * z, 2 * az - 1)))
-    return float(np.sum(np.log1p(z * z)))
+        return float(np.where(az <= 1, z * z, 2 * az - 1).sum())
+    return float(np.log1p(z * z).sum())
 
 
 def _solve_normal(normal: np.ndarray, grad: np.ndarray) -> np.ndarray:
@@ -454,7 +505,7 @@ def _gauss_newton(predict, assemble, theta, measured, scale, loss, max_iteration
     it = 0
     for it in range(1, max_iterations + 1):  # noqa: B007
         normal, grad = assemble(unit, None if linear else weights, resid)
-        normal.flat[:: size + 1] += 1e-9 * normal.trace() / size + 1e-12
+        normal.reshape(-1)[:: size + 1] += 1e-9 * normal.trace() / size + 1e-12  # (a new contiguous array)
         step = _solve_normal(normal, grad)
         for _ in range(6):
             trial = theta + step

@@ -60,6 +60,7 @@ computation through the frame's memo (:attr:`FrameEvidence.memo`).
 from __future__ import annotations
 
 import math
+from collections import Counter, defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
@@ -70,7 +71,7 @@ import numpy as np
 from .detect import median as _median
 from .errors import EstimationError
 from .pipeline import check_distances
-from .refine import Loss, fit, upper_pairs
+from .refine import Loss, einsum, fit, solve, upper_pairs
 
 __all__ = [
     "AlarmedEvidence",
@@ -294,6 +295,16 @@ def _pair_keys(ids: tuple[str, ...]) -> tuple[tuple[tuple[str, str], ...], ...]:
     return tuple(tuple(_pair_key(a, b) for b in ids) for a in ids)
 
 
+@lru_cache(maxsize=64)
+def _upper_keys(ids: tuple[str, ...], ok: bytes) -> tuple[tuple[str, str], ...]:
+    """The :func:`_pair_key` of each pair i < j of ``ids`` (in :func:`upper_pairs` order) where the (P,)
+    boolean mask ``ok`` (its bytes) holds (the same pairs frame after frame: computed once)."""
+    keys = _pair_keys(ids)
+    iu, ju = upper_pairs(len(ids))
+    mask = np.frombuffer(ok, dtype=bool)
+    return tuple(keys[a][b] for a, b in zip(iu[mask].tolist(), ju[mask].tolist(), strict=True))
+
+
 def _latest_map(
     ids: tuple[str, ...], latest: tuple[np.ndarray, np.ndarray] | None
 ) -> dict[tuple[str, str], tuple[float, float]]:
@@ -306,14 +317,9 @@ def _latest_map(
         raise EstimationError(f"frame_evidence: latest {values.shape}, {times.shape} for {n} ids")
     iu, ju = upper_pairs(n)
     ok = np.isfinite(values[iu, ju]) & np.isfinite(times[iu, ju])
-    keys = _pair_keys(ids)
     a_ok, b_ok = iu[ok], ju[ok]
-    return {
-        keys[a][b]: (t, v)
-        for a, b, t, v in zip(
-            a_ok.tolist(), b_ok.tolist(), times[a_ok, b_ok].tolist(), values[a_ok, b_ok].tolist(), strict=True
-        )
-    }
+    pairs = zip(times[a_ok, b_ok].tolist(), values[a_ok, b_ok].tolist(), strict=True)
+    return dict(zip(_upper_keys(ids, ok.tobytes()), pairs, strict=True))
 
 
 def frame_evidence(
@@ -367,11 +373,7 @@ def frame_evidence(
     nodes = [k for k in range(n) if placed[k] and ids[k] not in alarmed]
     iu, ju = upper_pairs(n)
     ok = np.isfinite(dist[iu, ju])
-    keys = _pair_keys(ids)
-    ranges = {
-        keys[a][b]: value
-        for a, b, value in zip(iu[ok].tolist(), ju[ok].tolist(), dist[iu[ok], ju[ok]].tolist(), strict=True)
-    }
+    ranges = dict(zip(_upper_keys(ids, ok.tobytes()), dist[iu[ok], ju[ok]].tolist(), strict=True))
     newest = _latest_map(ids, latest)
     tested = dict(hypotheses or {})
     empty = FrameEvidence({}, {}, {}, float(sigma), ranges, newest, hypotheses=tested)
@@ -389,15 +391,14 @@ def frame_evidence(
     if len(pairs) == 0:
         return empty
     pos = result.positions
-    local = np.zeros(n, int)
-    local[nodes] = np.arange(len(nodes))
+    layout = _evidence_layout(ids, np.ascontiguousarray(pairs, dtype=np.int64).tobytes(), tuple(nodes))
     diff = pos[pairs[:, 0]] - pos[pairs[:, 1]]
-    unit = diff / np.maximum(np.linalg.norm(diff, axis=1), 1e-9)[:, None]
+    length = np.sqrt(np.add.reduce(diff * diff, axis=1))  # (numpy.linalg.norm along the rows)
+    unit = diff / np.maximum(length, 1e-9)[:, None]
     m = len(pairs)
     jac = np.zeros((m, 2 * len(nodes) + int(estimate_offset)))
     rows = np.arange(m)
-    for side, sign in ((0, 1.0), (1, -1.0)):
-        cols = 2 * local[pairs[:, side]]
+    for cols, sign in zip(layout.columns, (1.0, -1.0), strict=True):
         jac[rows, cols] = sign * unit[:, 0]
         jac[rows, cols + 1] = sign * unit[:, 1]
     if estimate_offset:
@@ -409,38 +410,20 @@ def frame_evidence(
     resid = result.residuals
     node_ev: dict[str, NodeEvidence] = {}
     batch: dict = {"rows": []}
-    pair_list = pairs.tolist()
-    members: dict[int, list[int]] = {}
-    for q, (a, b) in enumerate(pair_list):
-        members.setdefault(a, []).append(q)
-        members.setdefault(b, []).append(q)
     # each node's residuals and projection block, one fancy index for all the nodes with as many links
-    by_count: dict[int, list[int]] = {}
-    for k in nodes:
-        if k in members:
-            by_count.setdefault(len(members[k]), []).append(k)
     blocks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for group in by_count.values():
-        mine = np.array([members[k] for k in group])
+    for group, mine in layout.groups:
         near = basis[mine]  # (G, c, rank)
         group_resid = resid[mine]
         group_proj = np.eye(mine.shape[1]) - np.matmul(near, near.transpose(0, 2, 1))
         for g, k in enumerate(group):
             blocks[k] = (group_resid[g], group_proj[g])
-    for k in nodes:
-        found = members.get(k)
-        if not found:
-            continue
-        peers = tuple(ids[b if a == k else a] for a, b in (pair_list[q] for q in found))
+    for k, peers in layout.peers:
         node_resid, node_proj = blocks[k]
         node_ev[ids[k]] = NodeEvidence(peers, node_resid, node_proj, (batch, len(batch["rows"])))
         batch["rows"].append((peers, node_resid, node_proj))
-    link_ev = {
-        keys[a][b]: (r, pp)
-        for (a, b), r, pp in zip(
-            pair_list, resid.tolist(), (1.0 - np.einsum("qi,qi->q", basis, basis)).tolist(), strict=True
-        )
-    }
+    projection_diagonal = (1.0 - einsum("qi,qi->q", basis, basis)).tolist()
+    link_ev = dict(zip(layout.link_keys, zip(resid.tolist(), projection_diagonal, strict=True), strict=True))
     alarmed_ev: dict[str, AlarmedEvidence] = {}
     fitted_offset = result.offset
     for node in sorted(alarmed):
@@ -459,6 +442,50 @@ def frame_evidence(
     )
 
 
+@dataclass(frozen=True)
+class _EvidenceLayout:
+    """What a frame's evidence derives from the links and nodes of its fit alone (:func:`_evidence_layout`;
+    read-only arrays)."""
+
+    columns: tuple[np.ndarray, np.ndarray]
+    """(M,) each link's first Jacobian column at its first node, and at its second."""
+    groups: tuple[tuple[tuple[int, ...], np.ndarray], ...]
+    """The nodes with as many links, each group with its nodes' links (G, c), in link order."""
+    peers: tuple[tuple[int, tuple[str, ...]], ...]
+    """Each node with links, in node order, and the other end of each of its links."""
+    link_keys: tuple[tuple[str, str], ...]
+    """(M,) each link's ordered id pair."""
+
+
+@lru_cache(maxsize=16)
+def _evidence_layout(ids: tuple[str, ...], pairs: bytes, nodes: tuple[int, ...]) -> _EvidenceLayout:
+    """The :class:`_EvidenceLayout` of a fit of ``nodes`` over the links ``pairs`` ((M, 2) int64 bytes) of
+    ``ids`` (the same links and nodes frame after frame: computed once)."""
+    links = np.frombuffer(pairs, dtype=np.int64).reshape(-1, 2)
+    local = np.zeros(len(ids), int)
+    local[list(nodes)] = np.arange(len(nodes))
+    columns = (2 * local[links[:, 0]], 2 * local[links[:, 1]])
+    pair_list = links.tolist()
+    members: dict[int, list[int]] = {}
+    for q, (a, b) in enumerate(pair_list):
+        members.setdefault(a, []).append(q)
+        members.setdefault(b, []).append(q)
+    by_count: dict[int, list[int]] = {}
+    for k in nodes:
+        if k in members:
+            by_count.setdefault(len(members[k]), []).append(k)
+    groups = tuple((tuple(group), np.array([members[k] for k in group])) for group in by_count.values())
+    for array in (*columns, *(mine for _, mine in groups)):
+        array.setflags(write=False)
+    peers = tuple(
+        (k, tuple(ids[b if a == k else a] for a, b in (pair_list[q] for q in members[k])))
+        for k in nodes
+        if members.get(k)
+    )
+    keys = _pair_keys(ids)
+    return _EvidenceLayout(columns, groups, peers, tuple(keys[a][b] for a, b in pair_list))
+
+
 def _gauss_newton_place(measured, anchors, x, free_bias):
     """Gauss-Newton over the position (and the bias when ``free_bias``) of one node from each of B starts
     ``x`` = (B, 3) rows (x, y, b), each start stopping on its own.
@@ -468,25 +495,26 @@ def _gauss_newton_place(measured, anchors, x, free_bias):
     """
     x = np.array(x, dtype=float)
     size = 3 if free_bias else 2
-    diagonal = np.arange(size)
     moving = np.ones(len(x), bool)
     for _ in range(25):
         d_vec = x[:, None, :2] - anchors[None]
-        d = np.maximum(np.sqrt(np.einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
+        d = np.maximum(np.sqrt(einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
         jac = d_vec / d[..., None]
         if free_bias:
             jac = np.concatenate([jac, np.ones((*d.shape, 1))], axis=-1)
         r = measured[None] - d - x[:, 2:3]
         normal = np.matmul(jac.transpose(0, 2, 1), jac)
-        normal[:, diagonal, diagonal] += 1e-12 * (np.trace(normal, axis1=1, axis2=2) + 1.0)[:, None]
-        step = np.linalg.solve(normal, np.einsum("bmp,bm->bp", jac, r)[..., None])[..., 0]
+        normal.reshape(len(x), size * size)[:, :: size + 1] += (
+            1e-12 * (np.trace(normal, axis1=1, axis2=2) + 1.0)[:, None]
+        )
+        step = solve(normal, einsum("bmp,bm->bp", jac, r)[..., None])[..., 0]
         step[~moving] = 0.0
         x[:, :size] += step
         moving &= np.max(np.abs(step), axis=1) >= 1e-6
         if not moving.any():
             break
     d_vec = x[:, None, :2] - anchors[None]
-    d = np.maximum(np.sqrt(np.einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
+    d = np.maximum(np.sqrt(einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
     cost = np.sum((measured[None] - d - x[:, 2:3]) ** 2, axis=1)
     return cost, x, d_vec / d[..., None]
 
@@ -616,14 +644,11 @@ class _Links:
         A link's measurement is new when it is later than the link's newest (with no
         :attr:`FrameEvidence.latest`, when the frame's range differs from the newest, stamped ``t_frame``).
         """
-        if evidence.latest:
-            items = [(key, tv[0], tv[1]) for key, tv in evidence.latest.items()]
-        else:
-            items = [(key, t_frame, value) for key, value in evidence.ranges.items()]
+        items = evidence.latest or evidence.ranges
         keys, index, t, v = self.keys, self.index, self.t, self.v
         if t.shape[1] != depth:
             keys, index, t, v = (), {}, np.zeros((0, depth)), np.zeros((0, depth))
-        added = [key for key, _, _ in items if key not in index]
+        added = [key for key in items if key not in index]
         if added:
             index = dict(index)
             for key in added:
@@ -633,9 +658,15 @@ class _Links:
             v = np.vstack([v, np.full((len(added), depth), np.nan)])
         if not items:
             return _Links(keys, index, t, v), np.zeros(0, int), np.zeros(0, bool)
-        rows = np.fromiter((index[key] for key, _, _ in items), int, len(items))
-        tn = np.fromiter((x for _, x, _ in items), float, len(items))
-        vn = np.fromiter((x for _, _, x in items), float, len(items))
+        count = len(items)
+        rows = np.fromiter(map(index.__getitem__, items), int, count)
+        if evidence.latest:
+            tv = np.fromiter(chain.from_iterable(evidence.latest.values()), float, 2 * count).reshape(
+                count, 2
+            )
+            tn, vn = tv[:, 0], tv[:, 1]
+        else:
+            tn, vn = np.full(count, t_frame), np.fromiter(evidence.ranges.values(), float, count)
         last_t, last_v = t[rows, -1], v[rows, -1]
         # NaN (empty) counts as older
         new = ~(tn <= last_t) if evidence.latest else ~(vn == last_v)
@@ -693,8 +724,12 @@ def _innovations(
     ok = tested & (count >= config.step_min_history)
     if not ok.any():
         return _Innovations(np.zeros(0, int), _EMPTY, _EMPTY)
-    t_all, v_all, use, count = t_all[ok], v_all[ok], use[ok], count[ok].astype(float)
-    t_new, v_new = t_new[ok], v_new[ok]
+    every = bool(ok.all())  # (the usual frame: every link tested)
+    if every:
+        count = count.astype(float)
+    else:
+        t_all, v_all, use, count = t_all[ok], v_all[ok], use[ok], count[ok].astype(float)
+        t_new, v_new = t_new[ok], v_new[ok]
     dt = np.where(use, t_all - t_new[:, None], 0.0)
     values = np.where(use, v_all, 0.0)
     t_mean = dt.sum(1) / count
@@ -709,7 +744,7 @@ def _innovations(
     predicted = v_mean - slope * t_mean
     factor = 1.0 + 1.0 / count + np.where(flat, 0.0, t_mean**2 / np.where(flat, 1.0, s_tt))
     good = misfit <= config.step_consistency * noise
-    return _Innovations(rows[ok][good], (v_new - predicted)[good], factor[good])
+    return _Innovations((rows if every else rows[ok])[good], (v_new - predicted)[good], factor[good])
 
 
 @dataclass(frozen=True)
@@ -736,42 +771,51 @@ def _node_steps(
     links: _Links, innov: _Innovations, degree: Mapping[str, int], noise: float, config: EvidenceConfig
 ) -> dict[str, _Step]:
     """Per node with a quorum of tested links: its step statistic."""
-    per_node: dict[str, list[int]] = {}
+    per_node: defaultdict[str, list[int]] = defaultdict(list)
     keys = links.keys
     for i, row in enumerate(innov.rows.tolist()):
         a, b = keys[row]
-        per_node.setdefault(a, []).append(i)
-        per_node.setdefault(b, []).append(i)
-    out = {}
+        per_node[a].append(i)
+        per_node[b].append(i)
+    # the nodes with a quorum, by link count: each count's nodes as one (nodes, count) batch, row by row the
+    # same sorts and sums as one node's
+    by_count: dict[int, list[str]] = {}
     for node, members in per_node.items():
         count = len(members)
-        if count < max(4, math.ceil(config.step_quorum * degree.get(node, count))):
-            continue
-        index = np.array(members)
+        if count >= max(4, math.ceil(config.step_quorum * degree.get(node, count))):
+            by_count.setdefault(count, []).append(node)
+    found: dict[str, _Step] = {}
+    for count, group in by_count.items():
+        index = np.array([per_node[node] for node in group])
         values = innov.innovation[index]
-        values.sort()
-        factor = float(innov.factor[index].sum()) / count  # (the mean, without its overhead)
-        median = _sorted_median(values)
-        unit = noise * math.sqrt(factor)
-        deviations = np.abs(values - median)
-        deviations.sort()
-        spread = 1.4826 * _sorted_median(deviations) / unit
+        values.sort(axis=1)
+        factors = (innov.factor[index].sum(axis=1) / count).tolist()  # (the mean, without its overhead)
+        medians = _sorted_medians(values)
+        deviations = np.abs(values - np.array(medians)[:, None])
+        deviations.sort(axis=1)
+        spreads = _sorted_medians(deviations)
         # A trimmed mean (a fifth of the links off each end: NLOS switching on one or two of them, or
         # another node's step on one) is nearly as efficient as the mean and as robust as the median.
         cut = count // 5
-        kept = values[cut : count - cut]
-        size = float(kept.sum()) / len(kept)
-        z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(len(kept)))
-        out[node] = _Step(z, size, spread, spread * unit, count, median, factor)
-    return out
+        kept = count - 2 * cut
+        sizes = (values[:, cut : count - cut].sum(axis=1) / kept).tolist()
+        for node, factor, median, deviation, size in zip(
+            group, factors, medians, spreads, sizes, strict=True
+        ):
+            unit = noise * math.sqrt(factor)
+            spread = 1.4826 * deviation / unit
+            z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(kept))
+            found[node] = _Step(z, size, spread, spread * unit, count, median, factor)
+    return {node: found[node] for node in per_node if node in found}
 
 
-def _sorted_median(values: np.ndarray) -> float:
-    """The median of sorted ``values`` (the middle one, or the mean of the middle two: what
-    :func:`numpy.median` computes, without its overhead on a few values)."""
-    count = len(values)
-    half = count // 2
-    return float(values[half]) if count % 2 else float((values[half - 1] + values[half]) / 2.0)
+def _sorted_medians(values: np.ndarray) -> list[float]:
+    """The median of each row of ``values`` (B, m), sorted along its rows (the middle one, or the mean of
+    the middle two: what :func:`numpy.median` computes, without its overhead on a few values)."""
+    half = values.shape[1] // 2
+    if values.shape[1] % 2:
+        return values[:, half].tolist()
+    return ((values[:, half - 1] + values[:, half]) / 2.0).tolist()
 
 
 def _steps_without(
@@ -884,7 +928,7 @@ def _level_frame(ev: NodeEvidence, trim: int, marked: frozenset[str] = frozenset
     p_dd = p[drop[:, None], drop]
     p_kd = p[kept[:, None], drop]
     try:
-        gain = np.linalg.solve(p_dd + 1e-12 * np.eye(k), p_kd.T).T  # P_KD P_DD^-1
+        gain = solve(p_dd + 1e-12 * np.eye(k), p_kd.T).T  # P_KD P_DD^-1
     except np.linalg.LinAlgError:
         gain = np.zeros((len(kept), k))
     residuals = np.zeros(m)
@@ -895,17 +939,24 @@ def _level_frame(ev: NodeEvidence, trim: int, marked: frozenset[str] = frozenset
 
 
 def _level_frames(
-    rows: Sequence[tuple[tuple[str, ...], np.ndarray, np.ndarray]], trim: int
+    rows: Sequence[tuple[tuple[str, ...], np.ndarray, np.ndarray]],
+    trim: int,
+    marked: Sequence[frozenset[str]] | None = None,
 ) -> list[_LevelFrame | None]:
-    """:func:`_level_frame` without marked links for each of ``rows`` (peers, residuals, projection): the
-    nodes with as many links as one batch (per row the same sort, solve and products, bit for bit); None
-    where a node is left to itself (alone with its link count, nothing to leave out, a singular block)."""
-    groups: dict[int, list[int]] = {}
+    """:func:`_level_frame` for each of ``rows`` (peers, residuals, projection), with the links to its
+    ``marked`` peers (default none): the nodes with as many links and as many left out as one batch (per
+    row the same sort, solve and products, bit for bit); None where a node is left to itself (alone with
+    its link count, nothing to leave out, a singular block)."""
+    firsts = [
+        [i for i, peer in enumerate(row[0]) if peer in found] if found else []
+        for row, found in zip(rows, marked if marked is not None else [frozenset()] * len(rows), strict=True)
+    ]
+    groups: dict[tuple[int, int], list[int]] = {}
     for i, (_, residuals, _) in enumerate(rows):
-        groups.setdefault(len(residuals), []).append(i)
+        m = len(residuals)
+        groups.setdefault((m, max(0, min(max(trim, len(firsts[i])), m - 4))), []).append(i)
     out: list[_LevelFrame | None] = [None] * len(rows)
-    for m, members in groups.items():
-        k = max(0, min(trim, m - 4))
+    for (m, k), members in groups.items():
         if not k or len(members) < 2:
             continue
         r = np.stack([rows[i][1] for i in members])
@@ -913,7 +964,15 @@ def _level_frames(
         b = len(members)
         spread = np.sqrt(np.maximum(np.diagonal(p, axis1=1, axis2=2), 1e-12))
         order = np.argsort(-np.abs(r) / spread, axis=1)
-        drop = order[:, :k]
+        if any(firsts[i] for i in members):  # the marked links first, then the largest of the others
+            drop = np.array(
+                [
+                    (firsts[i] + [j for j in ranked if j not in firsts[i]])[:k]
+                    for i, ranked in zip(members, order.tolist(), strict=True)
+                ]
+            )
+        else:
+            drop = order[:, :k]
         line = np.arange(b)[:, None]
         keep = np.ones((b, m), bool)
         keep[line, drop] = False
@@ -922,7 +981,7 @@ def _level_frames(
         p_dd = p[block, drop[:, :, None], drop[:, None, :]]
         p_kd = p[block, kept[:, :, None], drop[:, None, :]]
         try:
-            gain = np.linalg.solve(p_dd + 1e-12 * np.eye(k), p_kd.transpose(0, 2, 1)).transpose(0, 2, 1)
+            gain = solve(p_dd + 1e-12 * np.eye(k), p_kd.transpose(0, 2, 1)).transpose(0, 2, 1)
         except np.linalg.LinAlgError:
             continue
         residuals = np.zeros((b, m))
@@ -937,10 +996,10 @@ def _level_frames(
     return out
 
 
-def _level_sums(frames: Sequence[_LevelFrame], window: int) -> tuple[float, float]:
-    """``(sum 1^T r, sum 1^T P 1)`` over the kept links of the newest ``window`` frames."""
-    part = frames[-window:]
-    return sum(f.score for f in part), sum(f.info for f in part)
+def _level_sums(scores: tuple[float, ...], infos: tuple[float, ...], window: int) -> tuple[float, float]:
+    """``(sum 1^T r, sum 1^T P 1)`` over the kept links of the newest ``window`` frames, from each frame's
+    :attr:`_LevelFrame.score` and :attr:`_LevelFrame.info` (oldest first)."""
+    return sum(scores[-window:]), sum(infos[-window:])
 
 
 TUKEY_C = 4.685
@@ -965,7 +1024,7 @@ def _tukey_place(
     aug = np.ones((len(measured), size + 1))
     for iteration in range(30):
         d_vec = x[:2] - anchors
-        d = np.maximum(np.sqrt(np.einsum("mi,mi->m", d_vec, d_vec)), 1e-9)
+        d = np.maximum(np.sqrt(einsum("mi,mi->m", d_vec, d_vec)), 1e-9)
         r = measured - d - x[2]
         robust = iteration >= 5  # (before: unit weights, which change no product)
         if robust:
@@ -1024,7 +1083,7 @@ def _tukey_place_rows(
     aug = np.empty((len(x), len(measured), 3))
     for iteration in range(30):
         d_vec = x[:, None, :2] - anchors[None]
-        d = np.maximum(np.sqrt(np.einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
+        d = np.maximum(np.sqrt(einsum("bmi,bmi->bm", d_vec, d_vec)), 1e-9)
         r = measured[None] - d - x[:, 2:3]
         robust = iteration >= 5  # (before: unit weights, which change no product)
         if robust:
@@ -1125,13 +1184,13 @@ def _place_frames(
             closer = mask & (np.abs(radius - dd) <= 2.5 * sigma)
             used = np.where(closer.sum(1, keepdims=True) >= 3, closer, used)
         d_vec = x[:, None, :] - anchors
-        dd = np.maximum(np.sqrt(np.einsum("wmi,wmi->wm", d_vec, d_vec)), 1e-9)
+        dd = np.maximum(np.sqrt(einsum("wmi,wmi->wm", d_vec, d_vec)), 1e-9)
         r = radius - dd
         wt = used.astype(float)
         jac = d_vec / dd[..., None]
-        normal_eq = np.einsum("wmi,wm,wmj->wij", jac, wt, jac)
+        normal_eq = einsum("wmi,wm,wmj->wij", jac, wt, jac)
         normal_eq[:, [0, 1], [0, 1]] += 1e-9 * (np.trace(normal_eq, axis1=1, axis2=2) + 1.0)[:, None]
-        step = np.linalg.solve(normal_eq, np.einsum("wmi,wm->wi", jac, wt * r)[..., None])[..., 0]
+        step = solve(normal_eq, einsum("wmi,wm->wi", jac, wt * r)[..., None])[..., 0]
         x += step
     dd = np.maximum(np.linalg.norm(x[:, None, :] - anchors, axis=-1), 1e-9)
     return np.where(mask, radius - dd, np.nan), x
@@ -1436,12 +1495,29 @@ class _Settling:
 
 
 @dataclass(frozen=True)
+class _LinkTracks:
+    """Per link of the recent fits, the frame times, residuals and projection diagonals of its last frames
+    (at most ``H``) as (L, H) arrays, newest last, NaN before its first one; a value. A link whose newest
+    frame is more than :attr:`EvidenceConfig.max_gap_s` old has no track (its row is empty)."""
+
+    keys: tuple[tuple[str, str], ...] = ()
+    index: Mapping[tuple[str, str], int] = field(default_factory=dict)
+    t: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))
+    r: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))
+    p: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))
+    length: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    """(L,) frames in each track (0: none)."""
+
+
+@dataclass(frozen=True)
 class _State:
     """Everything a detector keeps between frames (a value: updates build a new one)."""
 
     last_t: float | None = None
     links: _Links = field(default_factory=_Links)
-    levels: Mapping[str, tuple[_LevelFrame, ...]] = field(default_factory=dict)
+    levels: Mapping[str, tuple[tuple[float, ...], tuple[float, ...]]] = field(default_factory=dict)
+    """Per node: :attr:`_LevelFrame.score` and :attr:`_LevelFrame.info` of its recent frames, oldest first
+    (what its windowed level tests sum)."""
     apart: Mapping[str, tuple[_Apart, ...]] = field(default_factory=dict)
     """Per node: the recent frames in which its level was beyond the threshold, oldest first."""
     previous: tuple[FrameEvidence, ...] = ()
@@ -1463,9 +1539,9 @@ class _State:
     """Links whose NLOS mark a step back ended, with its time, for :attr:`EvidenceConfig.level_span_s`:
     a level candidate's recent frames still hold their NLOS readings."""
     level_tests: Mapping[str, tuple[tuple[float, int, int, float, float], ...]] = field(default_factory=dict)
-    """Per node: its recent level tests, ``(time, kind, sign, bias, z)``: kind 0 the linearised level, 1 the
-    exact refit; sign that of a level beyond the threshold, 0 within it; bias the test's estimate, metres;
-    z its null-scaled statistic, in absolute value."""
+    """Per node: its recent level tests, oldest first, ``(time, kind, sign, bias, z)``: kind 0 the linearised
+    level, 1 the exact refit; sign that of a level beyond the threshold, 0 within it; bias the test's
+    estimate, metres; z its null-scaled statistic, in absolute value."""
     alarms: Mapping[str, _Alarm] = field(default_factory=dict)
     settling: Mapping[str, _Settling] = field(default_factory=dict)
     memory: Mapping[str, tuple[float, float, float]] = field(default_factory=dict)
@@ -1479,9 +1555,7 @@ class _State:
     """Recent level statistics per window length (for their empirical null)."""
     sigmas: np.ndarray = field(default_factory=lambda: _EMPTY)
     """Recent frames' fit noise (metres)."""
-    link_tracks: Mapping[tuple[str, str], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]] = (
-        field(default_factory=dict)
-    )
+    link_tracks: _LinkTracks = field(default_factory=lambda: _LinkTracks())
     """Per link of the fit: frame times, residuals and projection diagonals of its recent frames."""
 
 
@@ -1623,7 +1697,7 @@ def _advance(
     """The detector's next state and output (pure)."""
     depth = cfg.step_history + 8
     if state.last_t is not None and t - state.last_t > cfg.max_gap_s:
-        state = replace(state, links=_Links(), levels={}, link_tracks={}, settling={})
+        state = replace(state, links=_Links(), levels={}, link_tracks=_LinkTracks(), settling={})
         state = replace(state, alarms={k: replace(a, cusum=0.0) for k, a in state.alarms.items()})
     alarms = dict(state.alarms)
     settling = dict(state.settling)
@@ -1653,17 +1727,11 @@ def _advance(
                 if s is not None and node in alarms:
                     cutoff[i] = min(cutoff[i], s.change - cfg.step_lag_s)
     innov = _innovations(links, rows, cutoff, t, cfg, noise)
-    degree: dict[str, int] = {}
-    for a, b in evidence.latest or evidence.ranges:
-        degree[a] = degree.get(a, 0) + 1
-        degree[b] = degree.get(b, 0) + 1
+    degree = Counter(chain.from_iterable(evidence.latest or evidence.ranges))  # each node's links
     steps = _node_steps(links, innov, degree, noise, cfg)
-    fresh_rows = set(rows[new_rows].tolist())
-    pool = [
-        x / math.sqrt(f)
-        for r, x, f in zip(innov.rows.tolist(), innov.innovation.tolist(), innov.factor.tolist(), strict=True)
-        if r in fresh_rows
-    ]
+    fresh = np.zeros(len(links.keys), bool)  # the link rows with a new measurement
+    fresh[rows[new_rows]] = True
+    pool = (innov.innovation / np.sqrt(innov.factor))[fresh[innov.rows]]
     innovations = _push(state.innovations, pool, cfg.null_samples)
     step_null = _null_scale(state.step_z)
     step_z = _push(
@@ -1772,21 +1840,36 @@ def _advance(
     # While a node settles, the snapshot still mixes ranges from before its change (a pair's ranges are
     # kept for a while): the fit is in transition, and levels start again after it.
     past_levels = {} if settling else state.levels
-    levels = {
-        node: (*past_levels.get(node, ())[-(longest - 1) :], _level_frame(ev, trim, peers_of(node)))
-        if longest > 1
-        else (_level_frame(ev, trim, peers_of(node)),)
-        for node, ev in evidence.nodes.items()
-    }
+    marked_peers = {node: peers_of(node) for node in evidence.nodes}
+    # the nodes with marked links as one batch of their own (the others share the frame's)
+    with_marks = [node for node, found in marked_peers.items() if found]
+    marked_frames: dict[str, _LevelFrame | None] = {}
+    if len(with_marks) > 1:
+        level_rows = [
+            (ev.peers, ev.residuals, ev.projection) for ev in (evidence.nodes[node] for node in with_marks)
+        ]
+        done = _level_frames(level_rows, trim, [marked_peers[node] for node in with_marks])
+        marked_frames = dict(zip(with_marks, done, strict=True))
+    levels: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {}
+    for node, ev in evidence.nodes.items():
+        frame = marked_frames.get(node)
+        if frame is None:
+            frame = _level_frame(ev, trim, marked_peers[node])
+        if longest > 1:
+            scores, infos = past_levels.get(node, ((), ()))
+            keep = -(longest - 1)
+            levels[node] = ((*scores[keep:], frame.score), (*infos[keep:], frame.info))
+        else:
+            levels[node] = ((frame.score,), (frame.info,))
     level_null = {w: _null_scale(state.level_z.get(w, _EMPTY)) for w in windows}
     level_values: dict[int, list[float]] = {w: [] for w in windows}
     node_levels: dict[str, _Level] = {}
-    for node, frames in levels.items():
+    for node, (scores, infos) in levels.items():
         best: _Level | None = None
         for w in windows:
-            if w > len(frames):
+            if w > len(scores):
                 break
-            score, info = _level_sums(frames, w)
+            score, info = _level_sums(scores, infos, w)
             if info <= 1e-9:
                 continue
             z = score / (fit_sigma * math.sqrt(info))
@@ -1809,7 +1892,12 @@ def _advance(
     # Each node's recent tests of either kind, with the sign of those beyond the threshold (0: within).
     tests: dict[str, tuple[tuple[float, int, int, float, float], ...]] = {}
     for node in set(state.level_tests) | set(node_levels) | set(exact):
-        kept = tuple(e for e in state.level_tests.get(node, ()) if t - e[0] <= cfg.level_span_s)
+        kept = state.level_tests.get(node, ())
+        # (oldest first: the tests older than the span are a prefix)
+        first = 0
+        while first < len(kept) and t - kept[first][0] > cfg.level_span_s:
+            first += 1
+        kept = kept[first:]
         for kind, found in ((0, node_levels.get(node)), (1, exact.get(node))):
             if found is not None:
                 beyond = abs(found.z) > cfg.level_threshold
@@ -2187,25 +2275,19 @@ def _cancels_level(
     return exact[1] >= UNSEEN_EXACT_Z or (level is not None and level[1] >= UNSEEN_EXACT_Z)
 
 
-def _static_error(
-    tracks: Mapping[tuple[str, str], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]],
-    sigma: float,
-    apart: str,
-) -> float:
+def _static_error(tracks: _LinkTracks, sigma: float, apart: str) -> float:
     """The links' static error (metres): the robust spread of their mean residuals over their recent frames,
     less what white noise of ``sigma`` leaves in such a mean (0 where links hold no error of their own);
     the links of node ``apart`` (the one judged) left out."""
-    means = [
-        sum(values) / len(values)
-        for key, (_, values, _) in tracks.items()
-        if len(values) >= 8 and apart not in key
+    counts = tracks.length.tolist()
+    long = [
+        (row, counts[row]) for row, key in enumerate(tracks.keys) if counts[row] >= 8 and apart not in key
     ]
+    means = [sum(tracks.r[row, -count:].tolist()) / count for row, count in long]
     if len(means) < 6:
         return 0.0
     spread = 1.4826 * float(np.median(np.abs(np.array(means))))
-    length = min(
-        len(values) for key, (_, values, _) in tracks.items() if len(values) >= 8 and apart not in key
-    )
+    length = min(count for _, count in long)
     return math.sqrt(max(0.0, spread**2 - sigma**2 / length))
 
 
@@ -2226,13 +2308,18 @@ def _marked_links(
     links that step with it)."""
     out = {key: mark for key, mark in marks.items() if t - mark[0] <= cfg.nlos_memory_s}
     shared = {node for node, s in steps.items() if abs(s.z) > cfg.weak_step and _shared(s, cfg)}
-    for row, value, factor in zip(
-        innov.rows.tolist(), innov.innovation.tolist(), innov.factor.tolist(), strict=True
-    ):
+    # (only a link whose z is beyond the step either way can change its mark)
+    z_all = innov.innovation / (noise * np.sqrt(innov.factor))
+    beyond = np.flatnonzero(np.abs(z_all) > cfg.link_step).tolist()
+    rows, values, z_beyond = (
+        innov.rows[beyond].tolist(),
+        innov.innovation[beyond].tolist(),
+        z_all[beyond].tolist(),
+    )
+    for row, value, z in zip(rows, values, z_beyond, strict=True):
         key = links.keys[row]
         if key[0] in shared or key[1] in shared:
             continue
-        z = value / (noise * math.sqrt(factor))
         mark = out.get(key)
         if z > cfg.link_step and mark is None:
             out[key] = (t, value)
@@ -2255,56 +2342,65 @@ def _link_llr(values: Sequence[float], info: Sequence[float], windows: Sequence[
 
 
 def _step_links(
-    tracks: Mapping[tuple[str, str], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]],
-    t: float,
-    evidence: FrameEvidence,
-    cfg: EvidenceConfig,
-) -> tuple[dict, tuple[tuple[str, str], ...]]:
+    tracks: _LinkTracks, t: float, evidence: FrameEvidence, cfg: EvidenceConfig
+) -> tuple[_LinkTracks, tuple[tuple[str, str], ...]]:
     """The link tracks after this frame, and the links whose windowed evidence exceeds the threshold."""
     longest = cfg.link_windows[-1]
-    state = {}
-    for key, track in tracks.items():
-        if key not in evidence.links and track[0] and t - track[0][-1] <= cfg.max_gap_s:
-            state[key] = track
-    scale = 2.0 * evidence.sigma**2
-    by_length: dict[int, list[tuple[str, str]]] = {}
-    for key, (r, p) in evidence.links.items():
-        times, values, info = tracks.get(key, ((), (), ()))
-        if times and t - times[-1] > cfg.max_gap_s:
-            times, values, info = (), (), ()
-        track = ((*times, t)[-longest:], (*values, r)[-longest:], (*info, p)[-longest:])
-        state[key] = track
-        by_length.setdefault(len(track[1]), []).append(key)
-    reported = []
-    for length, keys in by_length.items():
-        exceeds = _link_llr_exceeds(
-            _track_rows([state[key][1] for key in keys], length),
-            _track_rows([state[key][2] for key in keys], length),
-            [w for w in cfg.link_windows if w <= length],
-            scale,
-            cfg.link_threshold,
+    keys, index, length = tracks.keys, tracks.index, tracks.length
+    times, resid, info = tracks.t, tracks.r, tracks.p
+    if times.shape[1] != longest:  # (tracks of another depth: a detector of another configuration)
+        keys, index, length = (), {}, np.zeros(0, int)
+        times, resid, info = (np.zeros((0, longest)) for _ in range(3))
+    links = evidence.links
+    order = tuple(links)
+    same = order == keys  # (the usual frame: the links of the last ones, in their order)
+    added = [] if same else [key for key in order if key not in index]
+    if added:
+        index = dict(index)
+        for key in added:
+            index[key] = len(index)
+        keys = keys + tuple(added)
+        times, resid, info = (
+            np.vstack([a, np.full((len(added), longest), np.nan)]) for a in (times, resid, info)
         )
-        reported.extend(key for key, hit in zip(keys, exceeds.tolist(), strict=True) if hit)
-    return state, tuple(sorted(reported))
-
-
-def _track_rows(tracks: Sequence[tuple[float, ...]], length: int) -> np.ndarray:
-    """``np.array(tracks)`` for L tracks of ``length`` values each, (L, length), without its overhead."""
-    return np.fromiter(chain.from_iterable(tracks), float, len(tracks) * length).reshape(len(tracks), length)
+        length = np.concatenate([length, np.zeros(len(added), int)])
+    else:
+        times, resid, info = times.copy(), resid.copy(), info.copy()
+        length = length.copy()
+    # tracks whose newest frame is older than the gap end (a link of this frame starts a new one)
+    stale = np.flatnonzero(t - times[:, -1] > cfg.max_gap_s)
+    if len(stale):
+        for a in (times, resid, info):
+            a[stale] = np.nan
+        length[stale] = 0
+    if not links:
+        return _LinkTracks(keys, index, times, resid, info, length), ()
+    count = len(links)
+    rows = slice(None) if same else np.fromiter(map(index.__getitem__, order), int, count)
+    values = np.fromiter(chain.from_iterable(links.values()), float, 2 * count).reshape(count, 2)
+    for a, new in ((times, np.full(count, t)), (resid, values[:, 0]), (info, values[:, 1])):
+        a[rows, :-1] = a[rows, 1:]
+        a[rows, -1] = new
+    length[rows] = np.minimum(length[rows] + 1, longest)
+    # (a window longer than a track sums a NaN, which exceeds nothing)
+    exceeds = _link_llr_exceeds(
+        resid[rows], info[rows], cfg.link_windows, 2.0 * evidence.sigma**2, cfg.link_threshold
+    )
+    reported = tuple(sorted(order[i] for i in np.flatnonzero(exceeds).tolist()))
+    return _LinkTracks(keys, index, times, resid, info, length), reported
 
 
 def _link_llr_exceeds(
     values: np.ndarray, info: np.ndarray, windows: Sequence[int], scale: float, threshold: float
 ) -> np.ndarray:
-    """Per row of ``values`` and ``info`` (L, H), the tracks of L links of one length: whether
-    :func:`_link_llr` exceeds ``threshold`` (the same sums, from the newest frame back, for every link
-    at once)."""
+    """Per row of ``values`` and ``info`` (L, H), the tracks of L links, newest last (NaN before a track's
+    first frame): whether :func:`_link_llr` exceeds ``threshold`` (the same sums, from the newest frame
+    back, for every link at once)."""
     hit = np.zeros(len(values), bool)
     if not len(values) or not windows:
         return hit
     r_sums = np.cumsum(values[:, ::-1], axis=1)
     p_sums = np.cumsum(info[:, ::-1], axis=1)
-    for w in windows:
-        r = r_sums[:, w - 1]
-        hit |= r * r / np.maximum(p_sums[:, w - 1], 1e-9) / scale > threshold
-    return hit
+    columns = np.array(windows) - 1
+    r = r_sums[:, columns]
+    return (r * r / np.maximum(p_sums[:, columns], 1e-9) / scale > threshold).any(axis=1)
