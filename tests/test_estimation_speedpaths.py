@@ -342,3 +342,16 @@ def test_bias_placement_should_handle_collinear_anchors():
     # collinear anchors cannot tell the node from its mirror image; the distance to the line is right
     assert abs(placed[0, 1]) == pytest.approx(4.0, abs=1e-4)
     assert bias[0] == pytest.approx(0.5, abs=1e-4)
+
+
+def test_the_kernels_without_numpys_wrappers_should_give_its_bits():
+    rng = np.random.default_rng(11)
+    a = rng.normal(size=(50, 3, 3)) + 3.0 * np.eye(3)
+    b = rng.normal(size=(50, 3, 1))
+    assert np.array_equal(refine.solve(a, b), np.linalg.solve(a, b))
+    x = rng.normal(size=(6, 4, 2))
+    assert np.array_equal(refine.einsum("wmi,wmi->wm", x, x), np.einsum("wmi,wmi->wm", x, x))
+    values = np.array([np.nan, np.inf, -np.inf, 1.5, -0.0])
+    assert np.array_equal(refine.finite_values(values), np.nan_to_num(values))
+    with pytest.raises(np.linalg.LinAlgError):
+        refine.solve(np.zeros((1, 2, 2)), np.ones((1, 2, 1)))

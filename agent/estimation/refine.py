@@ -19,7 +19,7 @@ from enum import Enum, unique
 from functools import cached_property, lru_cache
 
 import numpy as np
-from numpy.linalg import LinAlgError, _umath_linalg
+from numpy.linalg import LinAlgError
 from scipy.linalg import lapack
 from scipy.optimize import least_squares
 
@@ -30,6 +30,10 @@ try:  # numpy.einsum is this call when not asked to optimise (as everywhere here
     from numpy._core.multiarray import c_einsum as einsum
 except ImportError:  # pragma: no cover
     einsum = np.einsum
+try:  # numpy.linalg.solve's kernel
+    from numpy.linalg import _umath_linalg
+except ImportError:  # pragma: no cover
+    _umath_linalg = None
 
 
 @unique
@@ -105,6 +109,8 @@ def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """:func:`numpy.linalg.solve` of float64 stacks ``a`` (..., M, M) and ``b`` (..., M, K), bit for bit: the
     same LAPACK routine, raising :class:`numpy.linalg.LinAlgError` on a singular matrix, without the argument
     checks and conversions of the public function (a frame solves many small systems)."""
+    if _umath_linalg is None:  # pragma: no cover
+        return np.linalg.solve(a, b)
     with np.errstate(call=_raise_singular, invalid="call", over="ignore", divide="ignore", under="ignore"):
         return _umath_linalg.solve(a, b, signature="dd->d")
 
