@@ -64,7 +64,7 @@ from collections import Counter, defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from itertools import accumulate, chain
+from itertools import chain
 
 import numpy as np
 
@@ -1497,8 +1497,9 @@ class _Settling:
 @dataclass(frozen=True)
 class _LinkTracks:
     """Per link of the recent fits, the frame times, residuals and projection diagonals of its last frames
-    (at most ``H``) as (L, H) arrays, newest last, NaN before its first one; a value. A link whose newest
-    frame is more than :attr:`EvidenceConfig.max_gap_s` old has no track (its row is empty)."""
+    (at most ``H``) as (L, H) arrays, newest last, NaN before its first one (a value: updates build a new
+    one). A link whose newest frame is more than :attr:`EvidenceConfig.max_gap_s` old has no track (its row
+    is empty)."""
 
     keys: tuple[tuple[str, str], ...] = ()
     index: Mapping[tuple[str, str], int] = field(default_factory=dict)
@@ -2328,19 +2329,6 @@ def _marked_links(
     return out
 
 
-def _link_llr(values: Sequence[float], info: Sequence[float], windows: Sequence[int], scale: float) -> float:
-    """The strongest windowed LLR of a bias on one link: ``(sum r)^2 / max(sum p, 1e-9) / scale`` over the
-    window lengths that fit, the sums running from the newest frame back."""
-    r_sums = list(accumulate(reversed(values)))
-    p_sums = list(accumulate(reversed(info)))
-    llr = 0.0
-    for w in windows:
-        if w > len(r_sums):
-            break
-        llr = max(llr, r_sums[w - 1] ** 2 / max(p_sums[w - 1], 1e-9) / scale)
-    return llr
-
-
 def _step_links(
     tracks: _LinkTracks, t: float, evidence: FrameEvidence, cfg: EvidenceConfig
 ) -> tuple[_LinkTracks, tuple[tuple[str, str], ...]]:
@@ -2394,8 +2382,9 @@ def _link_llr_exceeds(
     values: np.ndarray, info: np.ndarray, windows: Sequence[int], scale: float, threshold: float
 ) -> np.ndarray:
     """Per row of ``values`` and ``info`` (L, H), the tracks of L links, newest last (NaN before a track's
-    first frame): whether :func:`_link_llr` exceeds ``threshold`` (the same sums, from the newest frame
-    back, for every link at once)."""
+    first frame): whether the strongest windowed LLR of a bias on the link, ``(sum r)^2 / max(sum p, 1e-9)
+    / scale`` over the ``windows`` (lengths in frames, the sums running from the newest frame back),
+    exceeds ``threshold``."""
     hit = np.zeros(len(values), bool)
     if not len(values) or not windows:
         return hit
