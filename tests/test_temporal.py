@@ -643,16 +643,6 @@ def test_a_small_onset_seen_in_two_frames_should_alarm_at_once():
 
 
 @pytest.mark.slow
-def test_the_end_of_a_fault_released_on_its_cusum_should_not_open_one():
-    # node 7 +0.3 m from 6.4 s to 14.4 s with exponential NLOS: its tracked bias grew to 1.04 m and the
-    # CUSUM released it at 7.9 s; the fault's end (-0.27 m) takes back its onset step (+0.35 m), not that
-    # bias, and must end the fault instead of opening a new one (held 3 s)
-    numbers = run_repetition("plain/N8/+0.3m/mid/moving/nlos-exp/off0", 0)
-    assert numbers.nominal_frames > 150
-    assert numbers.false_exclusions == 0
-
-
-@pytest.mark.slow
 def test_a_fault_from_the_first_frame_should_be_alarmed_on_its_exact_refits():
     # node 7 +1 m from the first frame, no step ever: its exact refits read z 5-10 at about +1 m frame by
     # frame (beyond the threshold of 7 in half of them), none within noise since its first frame; their
@@ -674,16 +664,6 @@ def test_a_fault_that_ramps_in_should_be_alarmed_on_its_exact_refits():
 
 
 @pytest.mark.slow
-def test_a_link_whose_nlos_just_ended_should_stay_out_of_a_level_candidates_window():
-    # NLOS robot 5: link 1-5 marked in NLOS by its own step (+0.49 m) steps back at 27.4 s; the frames
-    # before still hold its NLOS reading, and with it in, one common bias (+0.22 m) explained node 5's links
-    # in 0.94 of them: it was excluded 0.6 s
-    numbers = run_repetition("plain/N8/-0.1m/mid/moving/nlos-gamma/off0", 0)
-    assert numbers.nominal_frames > 150
-    assert numbers.false_exclusions == 0
-
-
-@pytest.mark.slow
 def test_a_fault_from_the_first_frame_should_gather_its_window_from_the_exact_median_bar():
     # node 4 +0.6 m from the first frame: its exact refits straddle the threshold of 7, and only the frames
     # beyond it entered its window for a common bias: 87 frames to the alarm
@@ -693,10 +673,27 @@ def test_a_fault_from_the_first_frame_should_gather_its_window_from_the_exact_me
 
 
 @pytest.mark.slow
-def test_a_robot_blocked_from_the_first_frame_should_not_be_taken_for_a_fault_from_it():
-    # node 5's links are in NLOS together from the first frame at about +0.3 m each: its exact refits stand
-    # at +0.3 m (z 5-10) as a fault's would, a bias NLOS alone gives a blocked robot; it was excluded 2.7 s
-    numbers = run_repetition("firmware/N8/+3m/mid/moving/nlos-blocked/off0", 0)
+@pytest.mark.parametrize(
+    ("cell", "repetition"),
+    [
+        # node 7 +0.3 m from 6.4 s to 14.4 s with exponential NLOS: its tracked bias grew to 1.04 m and the
+        # CUSUM released it at 7.9 s; the fault's end (-0.27 m) takes back its onset step (+0.35 m), not
+        # that bias, and must end the fault instead of opening a new one (held 3 s)
+        pytest.param("plain/N8/+0.3m/mid/moving/nlos-exp/off0", 0, id="end-of-a-fault-released-on-its-cusum"),
+        # NLOS robot 5: link 1-5 marked in NLOS by its own step (+0.49 m) steps back at 27.4 s; the frames
+        # before still hold its NLOS reading, and with it in, one common bias (+0.22 m) explained node 5's
+        # links in 0.94 of them: it was excluded 0.6 s
+        pytest.param("plain/N8/-0.1m/mid/moving/nlos-gamma/off0", 0, id="link-whose-nlos-just-ended"),
+        # node 5's links are in NLOS together from the first frame at about +0.3 m each: its exact refits
+        # stand at +0.3 m (z 5-10) as a fault's would, a bias NLOS alone gives a blocked robot; it was
+        # excluded 2.7 s
+        pytest.param(
+            "firmware/N8/+3m/mid/moving/nlos-blocked/off0", 0, id="robot-blocked-from-the-first-frame"
+        ),
+    ],
+)
+def test_no_honest_robot_should_be_excluded_where_an_end_or_nlos_reads_like_an_onset(cell, repetition):
+    numbers = run_repetition(cell, repetition)
     assert numbers.nominal_frames > 150
     assert numbers.false_exclusions == 0
 
