@@ -207,6 +207,8 @@ class Cell:
     """Common offset added to every range, metres (uncalibrated antenna delays)."""
     dropout: float = 0.0
     """Probability that a measurement is lost."""
+    faulty: int = 1
+    """Nodes faulty together in each fault episode (each with its own fault of the cell's size)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.simulator, Simulator):
@@ -233,6 +235,13 @@ class Cell:
             )
         if not 0.0 <= self.dropout < 1.0:
             raise StressError(f"Cell.dropout must be in [0, 1), got {self.dropout!r}")
+        if isinstance(self.faulty, bool) or not isinstance(self.faulty, int) or self.faulty < 1:
+            raise StressError(f"Cell.faulty must be a positive integer, got {self.faulty!r}")
+        if self.faulty > max(1, (self.n_nodes - 1) // 3):
+            raise StressError(
+                f"Cell.faulty: {self.faulty} faulty nodes of {self.n_nodes} are beyond what a swarm can "
+                f"isolate (floor((N - 1) / 3) = {(self.n_nodes - 1) // 3})"
+            )
         object.__setattr__(self, "fault_s", tuple(float(v) for v in self.fault_s))
         object.__setattr__(self, "gap_s", tuple(float(v) for v in self.gap_s))
 
@@ -252,6 +261,8 @@ class Cell:
             size = f"{'+' if self.sign > 0 else '-'}{_num(self.fault_m)}m"
             if self.ramp_m_s is not None:
                 size += f"@{_num(self.ramp_m_s)}m/s"
+            if self.faulty > 1:
+                size = f"{self.faulty}x{size}"
             parts += [size, self.onset.value]
             where = self.mobility.value
             if self.placement is not Placement.ANY:
@@ -297,6 +308,7 @@ class Cell:
             candidates=STATIC_NODES if self.mobility is Mobility.STATIC else None,
             exclude=tuple(exclude),
             starts_faulty=self.onset is Onset.START,
+            n_faulty=self.faulty,
             placement=self.placement,
         )
 
@@ -323,6 +335,9 @@ DROPOUTS = (0.1, 0.3)
 """Dropout probabilities."""
 SWARM_SIZES = (6, 16, 32)
 """Swarm sizes besides the base 8."""
+TWO_FAULTS = ((0.3, 1), (0.6, 1), (1.0, 1), (3.0, 1), (1.0, -1))
+"""Sizes and signs of the cells with two nodes faulty together, in swarms of 10 (and at 1 m, with the
+exponential and blocked NLOS models and from the first frame)."""
 
 
 def matrix(quick: bool = False) -> tuple[Cell, ...]:
@@ -378,6 +393,10 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
         cells += [replace(base, offset_m=o) for o in OFFSETS_M]
         cells += [replace(base, dropout=d) for d in DROPOUTS]
         cells += [replace(base, n_nodes=n) for n in SWARM_SIZES]
+        two = replace(base, n_nodes=10, faulty=2)
+        cells += [replace(two, fault_m=size, sign=sign) for size, sign in TWO_FAULTS]
+        cells += [replace(two, nlos=NlosCase.EXP), replace(two, nlos=NlosCase.BLOCKED)]
+        cells.append(replace(two, onset=Onset.START))
         cells += [replace(base, nlos=NlosCase.EXP, nlos_mean_m=m) for m in (0.2, 0.5)]
         nominal = replace(base, fault_m=None)
         cells += [replace(nominal, nlos=nlos) for nlos in NlosCase]

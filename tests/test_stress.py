@@ -30,12 +30,14 @@ from sim_harness.stress import (
     StressError,
     margin,
     matrix,
+    nlos_nodes,
     onset_latencies,
     pool,
     run_repetition,
     run_seed,
     run_stress,
     select_cells,
+    simulate_cell,
     worst_first,
 )
 from sim_harness.world import hull_depth
@@ -201,10 +203,25 @@ def test_cell_names_should_be_readable_and_tell_every_axis_apart() -> None:
         replace(BASE, nlos_on_faulty=True),
         replace(BASE, offset_m=0.2),
         replace(BASE, dropout=0.1),
+        replace(BASE, n_nodes=10, faulty=2),
         replace(BASE, fault_m=None),
     ]
     names = [BASE.name] + [v.name for v in variants]
     assert len(set(names)) == len(names)
+    assert replace(BASE, n_nodes=10, faulty=2).name == "firmware/N10/2x+1m/mid/moving/nlos-gamma/off0"
+
+
+def test_two_faults_should_come_together_and_need_a_swarm_that_can_isolate_them() -> None:
+    cell = replace(BASE, simulator=Simulator.PLAIN, n_nodes=10, faulty=2, fault_m=0.6)
+    result = simulate_cell(cell, 3, 20.0)
+    counts = {len(nodes) for _, nodes in result.label_rows()}
+    assert counts == {0, 2}
+    assert not any(nodes & set(nlos_nodes(10)) for _, nodes in result.label_rows())
+    for bad in (0, True, 1.5):
+        with pytest.raises(StressError, match=r"Cell\.faulty must be a positive integer"):
+            replace(BASE, faulty=bad)
+    with pytest.raises(StressError, match=r"floor\(\(N - 1\) / 3\) = 2"):
+        replace(BASE, faulty=3)
 
 
 def test_matrix_should_hold_a_nominal_cell_for_every_nlos_model_and_n_on_both_simulators() -> None:
