@@ -690,6 +690,12 @@ def test_a_fault_from_the_first_frame_should_gather_its_window_from_the_exact_me
         pytest.param(
             "firmware/N8/+3m/mid/moving/nlos-blocked/off0", 0, id="robot-blocked-from-the-first-frame"
         ),
+        # nodes 8 and 9 +0.3 m together from 15.7 s to 22.6 s: link 8-9 steps by both faults, so neither
+        # node's links step evenly; node 9 was alarmed, node 8 never, and its end (-0.27 m) opened a fault
+        # of its own (held 1.5 s)
+        pytest.param(
+            "firmware/N10/2x+0.3m/mid/moving/nlos-gamma/off0", 0, id="two-nodes-that-step-together"
+        ),
     ],
 )
 def test_no_honest_robot_should_be_excluded_where_an_end_or_nlos_reads_like_an_onset(cell, repetition):

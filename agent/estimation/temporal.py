@@ -1947,9 +1947,18 @@ def _advance(
     ends = {k: v for k, v in state.ends.items() if t - v[0] <= cfg.step_memory_s}
     ended: list[str] = []
     deferred: set[str] = set()
+    # Steps beyond the threshold that are not one step of all the node's links: judged below without the
+    # links to nodes stepping in the same frame, if any (two nodes that step together step their shared
+    # link by both steps, and each one's step looks uneven with it).
+    tangled: list[tuple[float, str, float]] = []
     for node in steps:
         step = step_of(node)
-        if step is None or node in alarms or node in released or node in frozen:
+        if node in alarms or node in released or node in frozen:
+            continue
+        if step is None:
+            raw = steps[node]
+            if abs(raw.z / step_null) > cfg.step_threshold:
+                tangled.append((abs(raw.z / step_null), node, raw.size))
             continue
         if abs(step[0]) <= cfg.step_threshold:
             # A shared step short of the threshold is remembered: if a fault starts with it unseen, the
@@ -1970,8 +1979,11 @@ def _advance(
                     deferred.add(node)  # its histories restart after it, once the next frame has seen it
             continue
         candidates.append((abs(step[0]), node, step[1]))
-    for _, node, size in sorted(candidates, reverse=True):
+    uneven = {node for _, node, _ in tangled}
+    for _, node, size in [*sorted(candidates, reverse=True), *sorted(tangled, reverse=True)]:
         stepping = (set(new) | set(frozen) | stepped_back | set(ended)) - {node}
+        if not stepping and node in uneven:
+            continue
         if stepping:
             # Its step without its links to nodes stepping themselves (alarmed in this frame, settling after
             # their alarm, stepping back out of one, or ending one never alarmed): two nodes stepping at
