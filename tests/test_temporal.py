@@ -696,6 +696,12 @@ def test_a_fault_from_the_first_frame_should_gather_its_window_from_the_exact_me
         pytest.param(
             "firmware/N10/2x+0.3m/mid/moving/nlos-gamma/off0", 0, id="two-nodes-that-step-together"
         ),
+        # nodes 7 and 9 +0.3 m together from 6.7 s to 13.0 s; node 9 alarmed, node 7's level tests saw it
+        # at +0.3 m (z 6.5-8.8), but node 9's release at 13.0 s restarted every node's levels, and node 7's
+        # end a frame later had nothing to be judged an end by: it was excluded 1.1 s
+        pytest.param(
+            "plain/N10/2x+0.3m/mid/moving/nlos-gamma/off0", 0, id="end-just-after-another-nodes-release"
+        ),
     ],
 )
 def test_no_honest_robot_should_be_excluded_where_an_end_or_nlos_reads_like_an_onset(cell, repetition):

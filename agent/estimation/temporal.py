@@ -1543,6 +1543,12 @@ class _State:
     """Per node: its recent level tests, oldest first, ``(time, kind, sign, bias, z)``: kind 0 the linearised
     level, 1 the exact refit; sign that of a level beyond the threshold, 0 within it; bias the test's
     estimate, metres; z its null-scaled statistic, in absolute value."""
+    wiped_tests: Mapping[str, tuple[tuple[float, int, int, float, float], ...]] = field(default_factory=dict)
+    """Per node: its level tests from before the last restart of every node's levels (an alarm or a
+    release: the fits change), for :attr:`EvidenceConfig.level_span_s`. They judge only whether a step ends
+    a bias (:func:`_cancels_level`), never an alarm: a node whose fault was never alarmed, whose level tests
+    saw it, must still have its end taken for an end when another node's alarm or release has just restarted
+    the levels (two faults that start together and end together)."""
     alarms: Mapping[str, _Alarm] = field(default_factory=dict)
     settling: Mapping[str, _Settling] = field(default_factory=dict)
     memory: Mapping[str, tuple[float, float, float]] = field(default_factory=dict)
@@ -1907,6 +1913,11 @@ def _advance(
                 )
         if kept:
             tests[node] = kept
+    wiped = {
+        node: recent
+        for node, old in state.wiped_tests.items()
+        if (recent := tuple(e for e in old if t - e[0] <= cfg.level_span_s))
+    }
 
     def stepless(node: str) -> bool:
         """Whether a node may be biased without a step: none of its exact refits within noise for
@@ -2010,7 +2021,7 @@ def _advance(
             del ends[node]  # the step back of a fault whose onset was taken for the end of another
             ended.append(node)
             continue
-        if _cancels_level(before_now, size, cfg):
+        if _cancels_level((*wiped.get(node, ()), *before_now), size, cfg):
             ended.append(node)  # the end of a fault that grew unseen, or whose level was still persisting
             ends[node] = (t, size)
             continue
@@ -2098,6 +2109,7 @@ def _advance(
     if new or released:
         # The alarmed nodes' ranges were in the others' fits (or now join them): their windows restart.
         levels = {}
+        wiped = {**wiped, **{node: (*wiped.get(node, ()), *kept) for node, kept in tests.items()}}
     scores: dict[str, float] = {}
     for node in set(steps) | set(node_levels):
         step = steps.get(node)
@@ -2113,6 +2125,7 @@ def _advance(
         levels=levels,
         apart=apart if levels else {},
         level_tests=tests if levels else {},
+        wiped_tests=wiped,
         alarms=alarms,
         settling=settling,
         memory=memory,
