@@ -209,6 +209,12 @@ class Cell:
     """Probability that a measurement is lost."""
     faulty: int = 1
     """Nodes faulty together in each fault episode (each with its own fault of the cell's size)."""
+    noise_m: float | None = None
+    """``PLAIN`` only: standard deviation of the line-of-sight range noise, metres; None: the simulator's
+    (:attr:`sim_harness.plain_sim.PlainConfig.sigma_m`, 0.07 m)."""
+    heavy_tails: bool = False
+    """``PLAIN`` only: Student's t range noise (:attr:`sim_harness.plain_sim.Noise.STUDENT_T`) instead of
+    normal noise, of the same standard deviation."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.simulator, Simulator):
@@ -237,6 +243,10 @@ class Cell:
             raise StressError(f"Cell.dropout must be in [0, 1), got {self.dropout!r}")
         if isinstance(self.faulty, bool) or not isinstance(self.faulty, int) or self.faulty < 1:
             raise StressError(f"Cell.faulty must be a positive integer, got {self.faulty!r}")
+        if self.noise_m is not None and not (math.isfinite(self.noise_m) and self.noise_m > 0):
+            raise StressError(f"Cell.noise_m must be positive metres or None, got {self.noise_m!r}")
+        if self.simulator is not Simulator.PLAIN and (self.noise_m is not None or self.heavy_tails):
+            raise StressError("Cell.noise_m and Cell.heavy_tails apply to the plain simulator only")
         if self.faulty > max(1, (self.n_nodes - 1) // 3):
             raise StressError(
                 f"Cell.faulty: {self.faulty} faulty nodes of {self.n_nodes} are beyond what a swarm can "
@@ -253,7 +263,7 @@ class Cell:
     @property
     def name(self) -> str:
         """A readable unique name: ``simulator/N/fault/onset/mobility[-placement]/nlos/offset`` and, where
-        they differ from the base, ``drop``, ``fault`` and ``gap`` lengths."""
+        they differ from the base, ``drop``, ``noise``, ``t-noise``, ``fault`` and ``gap`` lengths."""
         parts = [self.simulator.value, f"N{self.n_nodes}"]
         if self.fault_m is None:
             parts.append("nominal")
@@ -276,6 +286,10 @@ class Cell:
         parts += [nlos, f"off{_num(self.offset_m)}"]
         if self.dropout:
             parts.append(f"drop{_num(self.dropout)}")
+        if self.noise_m is not None:
+            parts.append(f"noise{_num(self.noise_m)}")
+        if self.heavy_tails:
+            parts.append("t-noise")
         if not self.nominal and self.onset is Onset.MID:
             if self.fault_s != BASE_FAULT_S:
                 parts.append(f"fault{_num(self.fault_s[0])}-{_num(self.fault_s[1])}s")
@@ -335,6 +349,17 @@ DROPOUTS = (0.1, 0.3)
 """Dropout probabilities."""
 SWARM_SIZES = (6, 16, 32)
 """Swarm sizes besides the base 8."""
+NOISES_M = (0.03, 0.15)
+"""Range noise of the plain simulator's noise cells besides its 0.07 m, metres (a well-calibrated module in
+line of sight reads within a few centimetres; a poor one, or a fast-moving robot, within decimetres)."""
+NOISE_CELLS: tuple[dict[str, Any], ...] = (
+    {"fault_m": None},
+    {},
+    {"fault_m": None, "nlos": NlosCase.EXP},
+    {"fault_m": None, "nlos": NlosCase.BLOCKED},
+    {"fault_m": 0.3},
+)
+"""The conditions (beside the base) of each noise level; the first two also with Student's t noise."""
 TWO_FAULTS = ((0.3, 1), (0.6, 1), (1.0, 1), (3.0, 1), (1.0, -1))
 """Sizes and signs of the cells with two nodes faulty together, in swarms of 10 (and at 1 m, with the
 exponential and blocked NLOS models and from the first frame)."""
@@ -397,6 +422,10 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
         cells += [replace(two, fault_m=size, sign=sign) for size, sign in TWO_FAULTS]
         cells += [replace(two, nlos=NlosCase.EXP), replace(two, nlos=NlosCase.BLOCKED)]
         cells.append(replace(two, onset=Onset.START))
+        if sim is Simulator.PLAIN:
+            for noise in NOISES_M:
+                cells += [replace(base, noise_m=noise, **axes) for axes in NOISE_CELLS]
+            cells += [replace(base, heavy_tails=True, **axes) for axes in NOISE_CELLS[:2]]
         cells += [replace(base, nlos=NlosCase.EXP, nlos_mean_m=m) for m in (0.2, 0.5)]
         nominal = replace(base, fault_m=None)
         cells += [replace(nominal, nlos=nlos) for nlos in NlosCase]
@@ -473,7 +502,7 @@ def firmware_scenario(cell: Cell, duration_s: float) -> Scenario:
 
 def plain_config(cell: Cell, duration_s: float) -> Any:
     """The :class:`sim_harness.plain_sim.PlainConfig` of a plain cell."""
-    from sim_harness.plain_sim import PlainConfig, PlainNlos
+    from sim_harness.plain_sim import Noise, PlainConfig, PlainNlos
 
     marked = nlos_nodes(cell.n_nodes)
     nlos = {
@@ -491,6 +520,8 @@ def plain_config(cell: Cell, duration_s: float) -> Any:
         static_nodes=STATIC_NODES,
         range_offset_m=cell.offset_m,
         dropout_probability=cell.dropout,
+        **({} if cell.noise_m is None else {"sigma_m": cell.noise_m}),
+        noise=Noise.STUDENT_T if cell.heavy_tails else Noise.GAUSSIAN,
         nlos=nlos,
         nlos_nodes=marked,
         nlos_on_faulty=cell.nlos_on_faulty and cell.nlos is not NlosCase.NONE,

@@ -204,11 +204,29 @@ def test_cell_names_should_be_readable_and_tell_every_axis_apart() -> None:
         replace(BASE, offset_m=0.2),
         replace(BASE, dropout=0.1),
         replace(BASE, n_nodes=10, faulty=2),
+        replace(BASE, simulator=Simulator.PLAIN, noise_m=0.03),
+        replace(BASE, simulator=Simulator.PLAIN, heavy_tails=True),
         replace(BASE, fault_m=None),
     ]
     names = [BASE.name] + [v.name for v in variants]
     assert len(set(names)) == len(names)
     assert replace(BASE, n_nodes=10, faulty=2).name == "firmware/N10/2x+1m/mid/moving/nlos-gamma/off0"
+
+
+def test_noise_cells_should_set_the_plain_simulators_noise_and_refuse_the_firmware_one() -> None:
+    from sim_harness.plain_sim import Noise
+    from sim_harness.stress import plain_config
+
+    cell = replace(BASE, simulator=Simulator.PLAIN, noise_m=0.03, heavy_tails=True)
+    assert cell.name == "plain/N8/+1m/mid/moving/nlos-gamma/off0/noise0.03/t-noise"
+    config = plain_config(cell, 10.0)
+    assert config.sigma_m == 0.03 and config.noise is Noise.STUDENT_T
+    default = plain_config(replace(BASE, simulator=Simulator.PLAIN), 10.0)
+    assert default.sigma_m == 0.07 and default.noise is Noise.GAUSSIAN
+    with pytest.raises(StressError, match="plain simulator only"):
+        replace(BASE, noise_m=0.03)
+    with pytest.raises(StressError, match="noise_m must be positive"):
+        replace(BASE, simulator=Simulator.PLAIN, noise_m=0.0)
 
 
 def test_two_faults_should_come_together_and_need_a_swarm_that_can_isolate_them() -> None:
