@@ -370,8 +370,10 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
 
     Full: for each simulator, size x sign x onset (6 x 2 x 2), size x NLOS model (6 x 4 besides gamma,
     the last one with NLOS on the faulty node's links too), ramps, short and long episodes and gaps, the
-    faulty node static or on the hull or inside it, offsets, dropouts, swarm sizes, NLOS means, and the
-    nominal cells (each NLOS model, each N, offsets, dropouts). Quick: ten cells per simulator.
+    faulty node static or on the hull or inside it, offsets, dropouts, swarm sizes, NLOS means, two nodes
+    faulty together in a swarm of 10 (:data:`TWO_FAULTS`), on the plain simulator range noise of other
+    levels and Student's t noise (:data:`NOISES_M`, :data:`NOISE_CELLS`), and the nominal cells (each NLOS
+    model, each N, offsets, dropouts). Quick: ten cells per simulator.
     """
     cells: list[Cell] = []
     for sim in Simulator:
