@@ -93,18 +93,18 @@ class OffsetPool:
     def __init__(self) -> None:
         self._values: deque[float] = deque(maxlen=OFFSET_FRAMES)
         self._configs: dict[tuple[int, float], EstimatorConfig] = {}
-        self._value: tuple[float | None] | None = None
-        """The pooled offset as of the last frame added (None: not derived since)."""
+        self._value: float | None = None
 
     @property
     def value(self) -> float | None:
         """The pooled offset (metres), None while too few frames estimated one."""
-        if self._value is None:
-            pooled = None
-            if len(self._values) >= OFFSET_MIN_FRAMES:
-                pooled = round(statistics.median(self._values) / OFFSET_GRID_M) * OFFSET_GRID_M + 0.0
-            self._value = (pooled,)
-        return self._value[0]
+        return self._value
+
+    def _pool(self, value: float) -> None:
+        """Add one frame's offset and derive the pooled one (rounded to :data:`OFFSET_GRID_M`)."""
+        self._values.append(value)
+        if len(self._values) >= OFFSET_MIN_FRAMES:
+            self._value = round(statistics.median(self._values) / OFFSET_GRID_M) * OFFSET_GRID_M + 0.0
 
     def config(self, base: EstimatorConfig) -> EstimatorConfig:
         """``base`` with the pooled offset fixed when ``base`` estimates it and the pool holds one."""
@@ -124,8 +124,7 @@ class OffsetPool:
         (:attr:`Estimate.node_offset`), else the trimmed mean of ``d - |p_i - p_j|`` over the links between
         its placed, non-excluded nodes (its own estimate, or the fixed one plus the mean residual)."""
         if result.node_offset is not None and np.isfinite(result.node_offset):
-            self._values.append(float(result.node_offset))
-            self._value = None
+            self._pool(float(result.node_offset))
             return
         if not np.isfinite(result.offset):
             return
@@ -146,8 +145,7 @@ class OffsetPool:
             return
         apart = pos[iu[ok]] - pos[ju[ok]]
         fitted = np.sqrt(np.add.reduce(apart * apart, axis=1))  # (numpy.linalg.norm along the rows)
-        self._values.append(_trimmed_mean(measured[ok] - fitted))
-        self._value = None
+        self._pool(_trimmed_mean(measured[ok] - fitted))
 
 
 def _trimmed_mean(values: np.ndarray, cut: float = 0.2) -> float:
