@@ -54,6 +54,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.estimation.temporal import max_alarms
 from firmware.radio import NlosBias, NlosModel, RadioConfig
 from protocol import logs
 from sim_harness.scenarios import NLOS_RADIO, BiasSign, FaultPlan, Placement, Scenario
@@ -247,10 +248,10 @@ class Cell:
             raise StressError(f"Cell.noise_m must be positive metres or None, got {self.noise_m!r}")
         if self.simulator is not Simulator.PLAIN and (self.noise_m is not None or self.heavy_tails):
             raise StressError("Cell.noise_m and Cell.heavy_tails apply to the plain simulator only")
-        if self.faulty > max(1, (self.n_nodes - 1) // 3):
+        if self.faulty > max(1, max_alarms(self.n_nodes)):
             raise StressError(
                 f"Cell.faulty: {self.faulty} faulty nodes of {self.n_nodes} are beyond what a swarm can "
-                f"isolate (floor((N - 1) / 3) = {(self.n_nodes - 1) // 3})"
+                f"isolate (agent.estimation.temporal.max_alarms: {max_alarms(self.n_nodes)})"
             )
         object.__setattr__(self, "fault_s", tuple(float(v) for v in self.fault_s))
         object.__setattr__(self, "gap_s", tuple(float(v) for v in self.gap_s))

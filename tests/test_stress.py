@@ -238,7 +238,7 @@ def test_two_faults_should_come_together_and_need_a_swarm_that_can_isolate_them(
     for bad in (0, True, 1.5):
         with pytest.raises(StressError, match=r"Cell\.faulty must be a positive integer"):
             replace(BASE, faulty=bad)
-    with pytest.raises(StressError, match=r"floor\(\(N - 1\) / 3\) = 2"):
+    with pytest.raises(StressError, match=r"max_alarms: 2\)"):
         replace(BASE, faulty=3)
 
 
