@@ -21,6 +21,7 @@ from agent.estimation.temporal import (
     _Innovations,
     _Links,
     _marked_links,
+    _moved,
     _onset_after_all,
     _place_frames,
     _shared,
@@ -517,6 +518,39 @@ def test_a_link_stepping_with_its_node_should_not_be_marked_as_nlos(node_z, mark
     assert all(key == ("8", "1") for key in marks)
 
 
+@pytest.mark.parametrize(
+    ("node_at", "motion", "noise", "moved"),
+    [
+        # node 8 at the edge, its peers all to its west, slowing down: its ranges change by the projection
+        # of one displacement, nearly but not quite the same on every link, and by more than noise spreads
+        # one step of all of them
+        ((12.0, 0.5), True, 0.01, True),
+        # the same change of motion where noise is larger: one step of all the links, as noise spreads it,
+        # is a step of the node whatever else fits it (a true fault at the edge would otherwise never alarm)
+        ((12.0, 0.5), True, 0.05, False),
+        # the same node, every link stepping by the same -0.17 m: one bias explains it as well, for one
+        # parameter less
+        ((12.0, 0.5), False, 0.01, False),
+        # node 8 amid its peers, a uniform step: no displacement moves all its ranges one way
+        ((0.5, 0.3), False, 0.01, False),
+    ],
+)
+def test_a_change_of_motion_should_explain_a_step_only_where_it_fits_better(node_at, motion, noise, moved):
+    rng = np.random.default_rng(3)
+    west = [(-3, -2), (-2, 2), (3, -1), (2, 3), (0, -4), (-4, 0), (1, 2)]
+    peers = {str(k): np.array(p) for k, p in enumerate(west, 1)}
+    positions = {**peers, "8": np.array(node_at)}
+    keys = tuple(("8", k) for k in peers)
+    links = _Links(keys, {key: i for i, key in enumerate(keys)})
+    units = np.array([(positions["8"] - p) / np.linalg.norm(positions["8"] - p) for p in peers.values()])
+    step = units @ np.array([-0.17, 0.12]) if motion else np.full(len(keys), -0.17)
+    values = step + 0.005 * rng.standard_normal(len(keys))
+    innov = _Innovations(np.arange(len(keys)), values, np.ones(len(keys)))
+    assert _moved(links, innov, "8", positions, noise, set()) is moved
+    # without the links to four of its peers, too few are left to tell
+    assert not _moved(links, innov, "8", positions, noise, {"1", "2", "5", "6"})
+
+
 @pytest.mark.slow
 def test_the_end_of_a_ramp_that_grew_unseen_should_open_no_fault():
     # drifting faults grow over 5 s and end at once; seed 1's four ends were each taken for a new fault of
@@ -693,15 +727,17 @@ def test_a_fault_from_the_first_frame_should_gather_its_window_from_the_exact_me
         # nodes 8 and 9 +0.3 m together from 15.7 s to 22.6 s: link 8-9 steps by both faults, so neither
         # node's links step evenly; node 9 was alarmed, node 8 never, and its end (-0.27 m) opened a fault
         # of its own (held 1.5 s)
-        pytest.param(
-            "firmware/N10/2x+0.3m/mid/moving/nlos-gamma/off0", 0, id="two-nodes-that-step-together"
-        ),
+        pytest.param("firmware/N10/2x+0.3m/mid/moving/nlos-gamma/off0", 0, id="two-nodes-that-step-together"),
         # nodes 7 and 9 +0.3 m together from 6.7 s to 13.0 s; node 9 alarmed, node 7's level tests saw it
         # at +0.3 m (z 6.5-8.8), but node 9's release at 13.0 s restarted every node's levels, and node 7's
         # end a frame later had nothing to be judged an end by: it was excluded 1.1 s
         pytest.param(
             "plain/N10/2x+0.3m/mid/moving/nlos-gamma/off0", 0, id="end-just-after-another-nodes-release"
         ),
+        # the blocked robot 5 goes into NLOS on most of its links at 2.9 s, unevenly (+0.1 to +0.5 m), read
+        # as one shared step of +0.30 m whose direction geometry cannot tell; a change of the robot's own
+        # motion explains its links' innovations better: it was excluded 2.2 s
+        pytest.param("firmware/N8/+0.1m/mid/moving/nlos-blocked/off0", 1, id="blocked-robot-read-as-a-step"),
     ],
 )
 def test_no_honest_robot_should_be_excluded_where_an_end_or_nlos_reads_like_an_onset(cell, repetition):

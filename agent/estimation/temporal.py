@@ -70,7 +70,7 @@ import numpy as np
 
 from .detect import median as _median
 from .errors import EstimationError
-from .pipeline import check_distances
+from .pipeline import check_distances, rss_threshold
 from .refine import Loss, einsum, fit, solve, upper_pairs
 
 __all__ = [
@@ -1376,6 +1376,67 @@ def _outliers(
     return fewest
 
 
+def _moved(
+    links: _Links,
+    innov: _Innovations,
+    node: str,
+    positions: Mapping[str, np.ndarray],
+    noise: float,
+    others: set[str],
+) -> bool:
+    """Whether a change of ``node``'s own motion explains its links' innovations (without its links to
+    ``others``) better than one step of all of them does, parameters counted: their squared standardised
+    residuals about ``u . w`` (``u`` the unit vector from each peer to the node, ``w`` one free
+    displacement, two parameters) are below those about their mean (one parameter) by more than
+    :data:`MOTION_MARGIN`; and those about their mean spread beyond noise
+    (:data:`MOTION_SPREAD_FALSE_ALARM`), or one step explains them whatever else does.
+
+    A robot that starts, stops or turns moves every range by the projection of its displacement on the
+    link: at the edge of the swarm, where its peers all lie on one side, nearly the same amount on every
+    link, which is what a bias that starts looks like. Inside the swarm the projections differ in sign, and
+    only a bias moves every link one way."""
+    keys = links.keys
+    own = node in positions
+    x, u, scale = [], [], []
+    rows = zip(innov.rows.tolist(), innov.innovation.tolist(), innov.factor.tolist(), strict=True)
+    for row, value, factor in rows:
+        a, b = keys[row]
+        peer = b if a == node else a if b == node else None
+        if peer is None or peer in others or peer not in positions or not own:
+            continue
+        d = np.asarray(positions[node], float) - np.asarray(positions[peer], float)
+        length = math.hypot(d[0], d[1])
+        if length < 1e-6:
+            continue
+        x.append(value)
+        u.append(d / length)
+        scale.append(noise * math.sqrt(factor))
+    if len(x) < 4:
+        return False
+    w = 1.0 / np.array(scale)
+    xw = np.array(x) * w
+    uw = np.array(u) * w[:, None]
+    mean = float(xw @ w / (w @ w))
+    step_rss = float(np.sum((xw - mean * w) ** 2))
+    shift, *_ = np.linalg.lstsq(uw, xw, rcond=None)
+    motion_rss = float(np.sum((xw - uw @ shift) ** 2))
+    if step_rss <= rss_threshold(len(x) - 1, MOTION_SPREAD_FALSE_ALARM):
+        return False  # one step of all the links, as noise spreads it
+    return motion_rss + MOTION_MARGIN < step_rss
+
+
+MOTION_MARGIN = 2.0
+"""By how much (squared standardised residuals) a change of a node's own motion must explain its links'
+innovations better than one step of all of them (:func:`_moved`) for the step not to alarm it alone where
+geometry cannot tell its direction: the price of its second parameter."""
+
+MOTION_SPREAD_FALSE_ALARM = 0.01
+"""Share of one step of all a node's links that noise spreads beyond the chi-square quantile that
+:func:`_moved` asks of a step's links before it weighs a change of motion against it: a step whose links
+noise alone spreads is a step of the node, whatever else fits it (at the edge of the swarm, where a
+displacement's second parameter fits noise, a true fault would otherwise never alarm)."""
+
+
 def _step_direction(
     previous: FrameEvidence | None,
     links: _Links,
@@ -2030,6 +2091,14 @@ def _advance(
         if direction < 0:
             ended.append(node)  # back to no bias: a fault ending that was never alarmed
             ends[node] = (t, size)
+            continue
+        if direction == 0 and _moved(links, innov, node, evidence.positions, noise, stepping):
+            # Geometry cannot tell, and a change of the node's own motion explains its links' innovations
+            # better than one bias does: no fault on the step alone. It is remembered as a fault judged
+            # outside the alarms is (its end, if it was a fault, ends it, in steps over two frames as
+            # well), and the level tests judge the rest.
+            memory[node] = (t, size, size)
+            deferred.add(node)
             continue
         if len(alarms) >= limit:
             break
