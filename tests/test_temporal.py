@@ -22,6 +22,7 @@ from agent.estimation.temporal import (
     _Links,
     _marked_links,
     _moved,
+    _node_steps,
     _onset_after_all,
     _place_frames,
     _shared,
@@ -502,6 +503,25 @@ def test_a_step_back_should_end_a_fault_whose_onset_was_taken_for_an_end(end, si
     assert _onset_after_all(end, size, tests) is ends
 
 
+@pytest.mark.parametrize(
+    ("innovations", "size"),
+    [
+        # a robot behind an obstacle (the blocked robot of `firmware` N = 10, two faults, run 1, at 16.2 s):
+        # seven links a little long, two by a metre; the step of its links is the seven's (a fifth trimmed
+        # off each end leaves one of the two in, and took it for a step of +0.23 m)
+        ([0.087, 1.33, 0.12, 0.099, 0.174, 0.19, 0.859, 0.081, -0.039], 0.125),
+        # a node fault of 0.5 m with one link in NLOS as well: the step is the fault
+        ([0.5, 0.43, 0.55, 1.4, 0.52, 0.47, 0.5, 0.58, 0.45], 0.51),
+    ],
+)
+def test_a_step_should_be_that_of_the_links_that_step_together(innovations, size):
+    keys = tuple(("5", str(k)) for k in range(6, len(innovations) + 6))
+    links = _Links(keys, {key: i for i, key in enumerate(keys)})
+    innov = _Innovations(np.arange(len(keys)), np.array(innovations), np.full(len(keys), 1.48))
+    step = _node_steps(links, innov, {"5": len(keys)}, 0.074, EvidenceConfig())["5"]
+    assert step.size == pytest.approx(size, abs=0.01)
+
+
 @pytest.mark.parametrize(("node_z", "marked"), [(5.7, False), (2.0, True)])
 def test_a_link_stepping_with_its_node_should_not_be_marked_as_nlos(node_z, marked):
     # node 8's 0.3 m onset at 5.7 standard errors, short of the onset threshold (6): its link to node 3
@@ -738,6 +758,10 @@ def test_a_fault_from_the_first_frame_should_gather_its_window_from_the_exact_me
         # as one shared step of +0.30 m whose direction geometry cannot tell; a change of the robot's own
         # motion explains its links' innovations better: it was excluded 2.2 s
         pytest.param("firmware/N8/+0.1m/mid/moving/nlos-blocked/off0", 1, id="blocked-robot-read-as-a-step"),
+        # the blocked robot 5 of a swarm with two faulty nodes: at 16.2 s seven of its links read a little
+        # long and two by about a metre; a fifth trimmed off each end of its nine links left one of the two
+        # in its step, +0.23 m (z 6.1, against +0.13 m without it): it was excluded 1.2 s
+        pytest.param("firmware/N10/2x+1m/mid/moving/nlos-blocked/off0", 1, id="blocked-robot-one-link-far"),
     ],
 )
 def test_no_honest_robot_should_be_excluded_where_an_end_or_nlos_reads_like_an_onset(cell, repetition):

@@ -795,16 +795,22 @@ def _node_steps(
         deviations.sort(axis=1)
         spreads = _sorted_medians(deviations)
         # A trimmed mean (a fifth of the links off each end: NLOS switching on one or two of them, or
-        # another node's step on one) is nearly as efficient as the mean and as robust as the median.
+        # another node's step on one) is nearly as efficient as the mean and as robust as the median. Of
+        # its middle links, those farther from the median than noise reaches (:data:`STEP_OUTLIER`) are
+        # left out as well: a robot that goes behind an obstacle steps a few links by a little and one or
+        # two by much, which a fifth trimmed off each end of a few links does not take off.
         cut = count // 5
-        kept = count - 2 * cut
-        sizes = (values[:, cut : count - cut].sum(axis=1) / kept).tolist()
-        for node, factor, median, deviation, size in zip(
-            group, factors, medians, spreads, sizes, strict=True
+        units = noise * np.sqrt(factors)
+        middle = values[:, cut : count - cut]
+        near = np.abs(middle - np.array(medians)[:, None]) <= STEP_OUTLIER * units[:, None]
+        kept = np.maximum(near.sum(axis=1), 1)
+        sizes = ((middle * near).sum(axis=1) / kept).tolist()
+        for node, factor, median, deviation, size, used in zip(
+            group, factors, medians, spreads, sizes, kept.tolist(), strict=True
         ):
             unit = noise * math.sqrt(factor)
             spread = 1.4826 * deviation / unit
-            z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(kept))
+            z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(used))
             found[node] = _Step(z, size, spread, spread * unit, count, median, factor)
     return {node: found[node] for node in per_node if node in found}
 
@@ -855,6 +861,11 @@ def _shared(step: _Step, cfg: EvidenceConfig, onset: bool = True) -> bool:
 RELATIVE_SPREAD_FLOOR = 1.2
 """Spread of a step's links in noise units below which :attr:`EvidenceConfig.step_relative_spread` is not
 applied (noise alone spreads them that much)."""
+
+
+STEP_OUTLIER = 4.0
+"""Noise units from the median of a node's link innovations beyond which a link is not part of its step
+(:func:`_node_steps`)."""
 
 
 TRIMMED_MEAN_SPREAD = 1.1
