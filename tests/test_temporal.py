@@ -228,6 +228,18 @@ def test_a_common_bias_that_nlos_cannot_give_should_need_fewer_of_the_frames():
         assert _common_bias(_window(bias, {}, frames=10), "0", bias, SIGMA, 2, 0.0, 0.9) is not None
 
 
+@pytest.mark.parametrize(("bias", "found"), [(-0.8, True), (0.8, False)])
+def test_a_node_of_four_usable_links_should_have_a_common_bias_only_if_it_is_negative(bias, found):
+    # A negative bias makes a node's short links negative, and refused: it keeps only its long ones (here
+    # 4 of 7, the other three left out). Four links with a positive bias are a node whose others are in
+    # NLOS, and one bias on the rest is no better explanation than NLOS on two of them.
+    gone = frozenset({"1", "2", "3"})
+    got = _common_bias(_window(bias, {}), "0", 0.5 * bias, SIGMA, 2, 0.0, 0.9, gone)
+    assert (got is not None) is found
+    if found:
+        assert got == pytest.approx(bias, abs=0.05)
+
+
 def test_nlos_on_many_of_a_big_swarms_links_should_make_no_common_bias():
     # 15 peers, 7 of them in NLOS at about the narrow gamma model's 0.33 m: with NLOS allowed on two links
     # only, a common bias of +0.15 m explains this node better than NLOS does

@@ -1310,19 +1310,27 @@ def _common_bias(
     count = mask.sum(0)
     links = count > 0
     m = int(np.count_nonzero(links))
-    if m < 5:
+    if m < 4:
         return None
     bias = float(guess)
     for _ in range(3):
         r, _ = _place_frames(measured, anchors, mask, bias, sigma, start)
         bias += float(np.median(np.nanmean(r[:, links], axis=0)))
+    if m < 5 and bias >= 0.0:
+        # (4 links are enough only for a negative bias: it makes the node's short links negative, and
+        # refused, which leaves it only its long ones; a node of 4 usable links otherwise has its others in
+        # NLOS, and one bias on the rest is no better explanation than NLOS on two of them)
+        return None
     scale = math.sqrt(sigma**2 + floor**2)
     r_b, _ = _place_frames(measured, anchors, mask, bias, sigma, start)
     r_0, _ = _place_frames(measured, anchors, mask, 0.0, sigma, start)
     z_b, z_0 = r_b[:, links] / scale, r_0[:, links] / scale
     present = mask[:, links]
-    node_fault = _frame_costs(z_b, present, tolerance, short=True)
-    most = np.maximum(tolerance, np.rint(NLOS_LINK_SHARE * present.sum(1)).astype(int))
+    # (NLOS links, in a frame of few links, only as many as leave the node's position and its bias a link
+    # to be judged by)
+    tolerance_now = np.clip(present.sum(1) - 4, 0, tolerance)
+    node_fault = _frame_costs(z_b, present, tolerance_now, short=True)
+    most = np.maximum(tolerance_now, np.rint(NLOS_LINK_SHARE * present.sum(1)).astype(int))
     links_only = _frame_costs(z_0, present, most, short=True)
     # ... and the common bias fits in itself: its frames' costs no more than about twice what noise leaves
     # (a bias that only fits less badly than no bias, with the node placed far off, is no explanation).
