@@ -9,11 +9,13 @@ size on *all* links of the node at once, while NLOS comes and goes link by link,
 amount. Each link keeps its last :attr:`EvidenceConfig.step_history` measurements (one per measurement,
 stamped with its own time: :attr:`FrameEvidence.latest`); its newest measurement is compared with a line
 fitted to those older than :attr:`EvidenceConfig.step_lag_s` (a history the line does not fit, with a step
-inside it, is not used). A trimmed mean of a node's innovations over its standard error is the node's step
-statistic; their spread around it, against noise and against the step itself, tells one shared step (a node
-fault) from many links changing by different amounts (a robot driving behind an obstacle). Geometry cannot
-hide a step, which is why steps catch faults no single frame shows. A shared step short of the threshold is
-tested once more in the next frame, jointly with it (:func:`_step_seen_twice`).
+inside it, is not used). A trimmed mean of a node's innovations (links far from their median left out) over
+its standard error is the node's step statistic; their spread around it, against noise and against the step
+itself, tells one shared step (a node fault) from many links changing by different amounts (a robot driving
+behind an obstacle). Geometry cannot hide a step, which is why steps catch faults no single frame shows. A
+shared step short of the threshold is tested once more in the next frame, jointly with it
+(:func:`_step_seen_twice`). A step whose direction geometry cannot tell, whose links spread beyond noise, and
+which a change of the node's own motion explains better, alarms no one on its own (:func:`_moved`).
 
 Levels. For faults that make no step (present from the first frame, or growing slowly), every fitted node's
 common bias is tested on the frame fit's residuals over windows of :attr:`EvidenceConfig.level_windows`
@@ -1437,10 +1439,10 @@ def _moved(
     uw = np.array(u) * w[:, None]
     mean = float(xw @ w / (w @ w))
     step_rss = float(np.sum((xw - mean * w) ** 2))
-    shift, *_ = np.linalg.lstsq(uw, xw, rcond=None)
-    motion_rss = float(np.sum((xw - uw @ shift) ** 2))
     if step_rss <= rss_threshold(len(x) - 1, MOTION_SPREAD_FALSE_ALARM):
         return False  # one step of all the links, as noise spreads it
+    shift, *_ = np.linalg.lstsq(uw, xw, rcond=None)
+    motion_rss = float(np.sum((xw - uw @ shift) ** 2))
     return motion_rss + MOTION_MARGIN < step_rss
 
 
