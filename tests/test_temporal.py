@@ -774,6 +774,14 @@ def test_a_fault_from_the_first_frame_should_gather_its_window_from_the_exact_me
         # long and two by about a metre; a fifth trimmed off each end of its nine links left one of the two
         # in its step, +0.23 m (z 6.1, against +0.13 m without it): it was excluded 1.2 s
         pytest.param("firmware/N10/2x+1m/mid/moving/nlos-blocked/off0", 1, id="blocked-robot-one-link-far"),
+        # node 5 in NLOS on five of its seven links (+0.13 to +0.83 m) at 0.03 m of noise: its honest
+        # neighbour 4 at the edge, its own links clean, reads +0.5 to +0.8 m in its exact refits against the
+        # positions node 5 bent, and one common bias explained its window: excluded 13 s. Placed against the
+        # others fitted without node 5 as well (the other strongest candidate, whose links are no one bias),
+        # it shows none
+        pytest.param(
+            "plain/N8/nominal/nlos-exp/off0/noise0.03", 1, id="beside-a-robot-in-nlos-on-most-links"
+        ),
     ],
 )
 def test_no_honest_robot_should_be_excluded_where_an_end_or_nlos_reads_like_an_onset(cell, repetition):

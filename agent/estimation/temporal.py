@@ -1256,10 +1256,12 @@ class _Apart:
     """The frame's time."""
 
 
-def _fit_without(evidence: FrameEvidence, node: str, t: float = 0.0) -> _Apart:
+def _fit_without(evidence: FrameEvidence, node: str, t: float = 0.0, also: Iterable[str] = ()) -> _Apart:
     """The others' positions of the frame fitted again without ``node`` (a faulty node in the fit bends
-    everyone's positions; its own placement is judged against positions it did not bend)."""
-    others = [k for k in evidence.positions if k != node]
+    everyone's positions; its own placement is judged against positions it did not bend), and without the
+    nodes ``also``."""
+    left_out = {node, *also}
+    others = [k for k in evidence.positions if k not in left_out]
     index = {k: i for i, k in enumerate(others)}
     n = len(others)
     dist = np.full((n, n), np.nan)
@@ -2157,6 +2159,39 @@ def _advance(
         recent = frames and t - frames[-1].evidence_t <= cfg.level_span_s
         if node in evidence.nodes and node not in alarms and recent:
             apart[node] = frames
+
+    def level_args(node: str) -> tuple[int, float]:
+        """The NLOS links a level candidate's common bias may leave in disagreement, and its links' static
+        error."""
+        degree_now = sum(1 for other in evidence.positions if other != node)
+        return max(0, min(cfg.level_trim, degree_now - 4)), _static_error(state.link_tracks, fit_sigma, node)
+
+    def bent_by_rival(node: str, bias: float, window: tuple[_Apart, ...], marked: frozenset[str]) -> bool:
+        """Whether the common bias of ``node`` is one that the strongest other level candidate makes: that
+        candidate's own links are not one bias (a robot in NLOS on most of its links, which bends everyone's
+        positions, and beside which an honest node's refits read a bias), and the node's window, placed
+        against the others fitted without it as well, shows none, with links enough left to tell."""
+        rival = next((other for _, other, _ in sorted(ranked, reverse=True) if other != node), None)
+        if rival is None:
+            return False
+        theirs = tuple(f for f in apart.get(rival, ()) if t - f.evidence_t <= cfg.level_span_s)
+        if len(theirs) < cfg.level_persistence:
+            return False
+        rival_level = next(lv for _, other, lv in ranked if other == rival)
+        tolerance, static = level_args(rival)
+        own = _common_bias(
+            theirs, rival, rival_level.bias, noise, tolerance, static, cfg.level_share, peers_of(rival, True)
+        )
+        if own is not None:
+            return False  # a node fault of its own, maybe: two faults do not refute each other
+        alone = tuple(_fit_without(f.evidence, node, f.evidence_t, (rival,)) for f in window)
+        shared = marked | {rival}
+        rows = _window_rows(alone, node, shared)
+        if rows is None or np.count_nonzero(rows[2].any(0)) < (4 if bias < 0.0 else 5):
+            return False  # too few links without it to tell
+        tolerance, static = level_args(node)
+        return _common_bias(alone, node, bias, noise, tolerance, static, cfg.level_share, shared) is None
+
     if quiet and len(alarms) < limit:
         undecided = False
         for _, node, lv in sorted(ranked, reverse=True):
@@ -2168,11 +2203,11 @@ def _advance(
             window = tuple(f for f in apart[node] if t - f.evidence_t <= cfg.level_span_s)
             if len(window) < cfg.level_persistence or not persistent(node):
                 continue
-            degree_now = sum(1 for other in evidence.positions if other != node)
-            tolerance = max(0, min(cfg.level_trim, degree_now - 4))
-            static = _static_error(state.link_tracks, fit_sigma, node)
+            tolerance, static = level_args(node)
             marked = peers_of(node, recent=True)
             bias = _common_bias(window, node, lv.bias, noise, tolerance, static, cfg.level_share, marked)
+            if bias is not None and bent_by_rival(node, bias, window, marked):
+                bias = None
             if bias is not None:
                 alarms[node] = _Alarm(bias, t, bias, support=cfg.confirm, level=True)
                 memory[node] = (t, bias, bias)
