@@ -20,6 +20,7 @@ from agent.estimation.temporal import (
     _frame_costs,
     _Innovations,
     _Links,
+    _long_links,
     _marked_links,
     _moved,
     _node_steps,
@@ -238,6 +239,15 @@ def test_a_node_of_four_usable_links_should_have_a_common_bias_only_if_it_is_neg
     assert (got is not None) is found
     if found:
         assert got == pytest.approx(bias, abs=0.05)
+
+
+def test_a_robot_in_nlos_on_most_of_its_links_should_read_long_on_more_than_a_fault_may_leave():
+    # the rival a level alarm is checked against: NLOS on four of seven links, against one link long (a
+    # node whose link to a faulty neighbour reads its bias)
+    assert _long_links(_window(0.0, {1: 0.6, 3: 0.8, 5: 0.7, 6: 0.5}), "0", SIGMA, 0.0) >= 3
+    assert _long_links(_window(0.0, {2: 0.6}), "0", SIGMA, 0.0) <= 1
+    # links already marked as in NLOS are not counted again
+    assert _long_links(_window(0.0, {1: 0.6, 3: 0.8}), "0", SIGMA, 0.0, frozenset({"1", "3"})) == 0
 
 
 def test_nlos_on_many_of_a_big_swarms_links_should_make_no_common_bias():

@@ -1361,6 +1361,21 @@ FRAME_MARGIN = 2.0
 better than NLOS alone, for the frame to count for a node fault (:func:`_common_bias`)."""
 
 
+def _long_links(
+    frames: Sequence[_Apart], node: str, sigma: float, floor: float, marked: frozenset[str] = frozenset()
+) -> float:
+    """Median over ``frames`` of the number of ``node``'s links reading long beyond 2 noise units (with the
+    static error ``floor``) where it is placed robustly with no bias: more than a few in most frames, a robot
+    in NLOS on most of its links; a node bent by another's fault reads long on its link to it."""
+    rows = _window_rows(frames, node, marked)
+    if rows is None:
+        return 0.0
+    measured, anchors, mask, start = rows
+    r, _ = _place_frames(measured, anchors, mask, 0.0, sigma, start)
+    z = np.where(mask, r, 0.0) / math.sqrt(sigma**2 + floor**2)
+    return float(np.median((z > 2.0).sum(axis=1)))
+
+
 def _frame_costs(
     z: np.ndarray, present: np.ndarray, most_nlos: int | np.ndarray, short: bool = False
 ) -> np.ndarray:
@@ -2168,22 +2183,20 @@ def _advance(
 
     def bent_by_rival(node: str, bias: float, window: tuple[_Apart, ...], marked: frozenset[str]) -> bool:
         """Whether the common bias of ``node`` is one that the strongest other level candidate makes: that
-        candidate's own links are not one bias (a robot in NLOS on most of its links, which bends everyone's
-        positions, and beside which an honest node's refits read a bias), and the node's window, placed
-        against the others fitted without it as well, shows none, with links enough left to tell."""
+        candidate has more links marked as in NLOS or reading long than a node fault may have (a robot in NLOS
+        on most of its links, which bends everyone's positions, and beside which an honest node's refits
+        read a bias), and the node's window, placed against the others fitted without it as well, shows
+        none, with links enough left to tell."""
         rival = next((other for _, other, _ in sorted(ranked, reverse=True) if other != node), None)
         if rival is None:
             return False
         theirs = tuple(f for f in apart.get(rival, ()) if t - f.evidence_t <= cfg.level_span_s)
         if len(theirs) < cfg.level_persistence:
             return False
-        rival_level = next(lv for _, other, lv in ranked if other == rival)
         tolerance, static = level_args(rival)
-        own = _common_bias(
-            theirs, rival, rival_level.bias, noise, tolerance, static, cfg.level_share, peers_of(rival, True)
-        )
-        if own is not None:
-            return False  # a node fault of its own, maybe: two faults do not refute each other
+        in_nlos = peers_of(rival, True)
+        if len(in_nlos) + _long_links(theirs, rival, noise, static, in_nlos) <= tolerance:
+            return False  # no more links in NLOS than a node fault may have (or another's fault bends)
         alone = tuple(_fit_without(f.evidence, node, f.evidence_t, (rival,)) for f in window)
         shared = marked | {rival}
         rows = _window_rows(alone, node, shared)
