@@ -24,7 +24,9 @@ node-bias refits (:attr:`FrameEvidence.hypotheses`). A node whose tests stay bey
 :attr:`EvidenceConfig.level_threshold` (or, while none of its exact refits has been within noise for
 :data:`UNBIASED_MEMORY_S`, whose exact refits' median is beyond :data:`EXACT_MEDIAN` of it) is alarmed
 when, frame by frame, one common bias explains its links better than NLOS on some of them does
-(:func:`_common_bias`: robust placements against the others fitted without it).
+(:func:`_common_bias`: robust placements against the others fitted without it), and still does against the
+others fitted without the strongest other candidate where that one is in NLOS on most of its links
+(:func:`_long_links`: such a robot bends everyone's positions).
 
 Noise, measured rather than assumed. Every statistic is scaled by what the data show: the innovation noise is
 the robust spread of all links' recent innovations (so both directions of a pair averaged or not, stale or
@@ -2185,8 +2187,8 @@ def _advance(
         """Whether the common bias of ``node`` is one that the strongest other level candidate makes: that
         candidate has more links marked as in NLOS or reading long than a node fault may have (a robot in NLOS
         on most of its links, which bends everyone's positions, and beside which an honest node's refits
-        read a bias), and the node's window, placed against the others fitted without it as well, shows
-        none, with links enough left to tell."""
+        read a bias), and the node's window, placed against the others fitted without the rival as well,
+        shows none, with links enough left to tell."""
         rival = next((other for _, other, _ in sorted(ranked, reverse=True) if other != node), None)
         if rival is None:
             return False
@@ -2194,7 +2196,7 @@ def _advance(
         if len(theirs) < cfg.level_persistence:
             return False
         tolerance, static = level_args(rival)
-        in_nlos = peers_of(rival, True)
+        in_nlos = peers_of(rival, recent=True)
         if len(in_nlos) + _long_links(theirs, rival, noise, static, in_nlos) <= tolerance:
             return False  # no more links in NLOS than a node fault may have (or another's fault bends)
         alone = tuple(_fit_without(f.evidence, node, f.evidence_t, (rival,)) for f in window)
