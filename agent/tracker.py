@@ -57,12 +57,13 @@ class FrameConfig:
     repair: bool = False
     """With ``evidence``: keep alarmed nodes in the fit with their ranges corrected by their tracked bias,
     instead of excluding them."""
-    quiet_gate: bool = False
+    quiet_gate: bool = True
     """With ``evidence``: a quiet frame (the detector quiet, :meth:`EvidenceDetector.quiet`) whose
     fault-free fit looks clean skips the exact probes of node biases when they could not reach the level
-    threshold (:attr:`~agent.estimation.EstimatorConfig.probe_threshold`). False (the default): probe in
-    every frame. Off by default: over the stress matrix it changed one cell (`plain` N = 8, +1 m, no NLOS)
-    from no false exclusion to 7.1 %, though the scenario replays exclude the same nodes with it."""
+    threshold (:attr:`~agent.estimation.EstimatorConfig.probe_threshold`). False: probe in every frame. Over
+    the stress matrix it changes one cell (`plain` N = 8, -0.6 m from the first frame: onset 22 to 2 frames,
+    right on observable frames 78 to 65 %), and the scenario replays exclude the same nodes with it and
+    without it."""
 
 
 OFFSET_FRAMES = 100
