@@ -809,10 +809,9 @@ def _node_steps(
         near = np.abs(middle - np.array(medians)[:, None]) <= STEP_OUTLIER * units[:, None]
         kept = np.maximum(near.sum(axis=1), 1)
         sizes = ((middle * near).sum(axis=1) / kept).tolist()
-        for node, factor, median, deviation, size, used in zip(
-            group, factors, medians, spreads, sizes, kept.tolist(), strict=True
+        for node, factor, unit, median, deviation, size, used in zip(
+            group, factors, units.tolist(), medians, spreads, sizes, kept.tolist(), strict=True
         ):
-            unit = noise * math.sqrt(factor)
             spread = 1.4826 * deviation / unit
             z = size / (TRIMMED_MEAN_SPREAD * unit / math.sqrt(used))
             found[node] = _Step(z, size, spread, spread * unit, count, median, factor)
@@ -1316,16 +1315,13 @@ def _common_bias(
     count = mask.sum(0)
     links = count > 0
     m = int(np.count_nonzero(links))
-    if m < 4:
+    if not _enough_links(m, -1.0):
         return None
     bias = float(guess)
     for _ in range(3):
         r, _ = _place_frames(measured, anchors, mask, bias, sigma, start)
         bias += float(np.median(np.nanmean(r[:, links], axis=0)))
-    if m < 5 and bias >= 0.0:
-        # (4 links are enough only for a negative bias: it makes the node's short links negative, and
-        # refused, which leaves it only its long ones; a node of 4 usable links otherwise has its others in
-        # NLOS, and one bias on the rest is no better explanation than NLOS on two of them)
+    if not _enough_links(m, bias):
         return None
     scale = math.sqrt(sigma**2 + floor**2)
     r_b, _ = _place_frames(measured, anchors, mask, bias, sigma, start)
@@ -1361,6 +1357,14 @@ at once (at least its tolerance): a robot in NLOS on a third of its links is com
 FRAME_MARGIN = 2.0
 """By how much (squared standardised residuals) one common bias must explain a frame of a node's links
 better than NLOS alone, for the frame to count for a node fault (:func:`_common_bias`)."""
+
+
+def _enough_links(m: int, bias: float) -> bool:
+    """Whether ``m`` links of a level candidate are enough to judge a common ``bias`` on
+    (:func:`_common_bias`): 5, or 4 for a negative bias, which makes the node's short links negative, and
+    refused, leaving it only its long ones (a node of 4 usable links otherwise has its others in NLOS, and
+    one bias on the rest is no better explanation than NLOS on two of them)."""
+    return m >= (4 if bias < 0.0 else 5)
 
 
 def _long_links(
@@ -1416,6 +1420,18 @@ def _outliers(
     return fewest
 
 
+def _peer_innovations(
+    links: _Links, innov: _Innovations, node: str
+) -> Iterable[tuple[str, int, float, float]]:
+    """``(peer, row, innovation, factor)`` of each of ``node``'s links among the innovations."""
+    keys = links.keys
+    rows = zip(innov.rows.tolist(), innov.innovation.tolist(), innov.factor.tolist(), strict=True)
+    for row, value, factor in rows:
+        a, b = keys[row]
+        if node in (a, b):
+            yield (b if a == node else a), row, value, factor
+
+
 def _moved(
     links: _Links,
     innov: _Innovations,
@@ -1435,16 +1451,14 @@ def _moved(
     link: at the edge of the swarm, where its peers all lie on one side, nearly the same amount on every
     link, which is what a bias that starts looks like. Inside the swarm the projections differ in sign, and
     only a bias moves every link one way."""
-    keys = links.keys
-    own = node in positions
+    if node not in positions:
+        return False
+    here = np.asarray(positions[node], float)
     x, u, scale = [], [], []
-    rows = zip(innov.rows.tolist(), innov.innovation.tolist(), innov.factor.tolist(), strict=True)
-    for row, value, factor in rows:
-        a, b = keys[row]
-        peer = b if a == node else a if b == node else None
-        if peer is None or peer in others or peer not in positions or not own:
+    for peer, _, value, factor in _peer_innovations(links, innov, node):
+        if peer in others or peer not in positions:
             continue
-        d = np.asarray(positions[node], float) - np.asarray(positions[peer], float)
+        d = here - np.asarray(positions[peer], float)
         length = math.hypot(d[0], d[1])
         if length < 1e-6:
             continue
@@ -1495,11 +1509,8 @@ def _step_direction(
     if previous is None or node not in previous.positions:
         return 0
     measured, anchors = [], []
-    for row, value in zip(innov.rows.tolist(), innov.innovation.tolist(), strict=True):
-        a, b = links.keys[row]
-        if node not in (a, b):
-            continue
-        other = previous.positions.get(b if a == node else a)
+    for peer, row, value, _ in _peer_innovations(links, innov, node):
+        other = previous.positions.get(peer)
         if other is None:
             continue
         newest = float(links.v[row, -1])
@@ -2183,33 +2194,41 @@ def _advance(
         degree_now = sum(1 for other in evidence.positions if other != node)
         return max(0, min(cfg.level_trim, degree_now - 4)), _static_error(state.link_tracks, fit_sigma, node)
 
-    def bent_by_rival(node: str, bias: float, window: tuple[_Apart, ...], marked: frozenset[str]) -> bool:
+    def bent_by_rival(
+        node: str,
+        bias: float,
+        window: tuple[_Apart, ...],
+        marked: frozenset[str],
+        tolerance: int,
+        static: float,
+    ) -> bool:
         """Whether the common bias of ``node`` is one that the strongest other level candidate makes: that
         candidate has more links marked as in NLOS or reading long than a node fault may have (a robot in NLOS
         on most of its links, which bends everyone's positions, and beside which an honest node's refits
         read a bias), and the node's window, placed against the others fitted without the rival as well,
-        shows none, with links enough left to tell."""
-        rival = next((other for _, other, _ in sorted(ranked, reverse=True) if other != node), None)
+        shows none, with links enough left to tell (``tolerance`` and ``static``: the node's,
+        ``level_args``)."""
+        rival = next((other for _, other, _ in candidates_in_order if other != node), None)
         if rival is None:
             return False
         theirs = tuple(f for f in apart.get(rival, ()) if t - f.evidence_t <= cfg.level_span_s)
         if len(theirs) < cfg.level_persistence:
             return False
-        tolerance, static = level_args(rival)
+        rival_tolerance, rival_static = level_args(rival)
         in_nlos = peers_of(rival, recent=True)
-        if len(in_nlos) + _long_links(theirs, rival, noise, static, in_nlos) <= tolerance:
+        if len(in_nlos) + _long_links(theirs, rival, noise, rival_static, in_nlos) <= rival_tolerance:
             return False  # no more links in NLOS than a node fault may have (or another's fault bends)
         alone = tuple(_fit_without(f.evidence, node, f.evidence_t, (rival,)) for f in window)
         shared = marked | {rival}
         rows = _window_rows(alone, node, shared)
-        if rows is None or np.count_nonzero(rows[2].any(0)) < (4 if bias < 0.0 else 5):
+        if rows is None or not _enough_links(int(np.count_nonzero(rows[2].any(0))), bias):
             return False  # too few links without it to tell
-        tolerance, static = level_args(node)
         return _common_bias(alone, node, bias, noise, tolerance, static, cfg.level_share, shared) is None
 
+    candidates_in_order = sorted(ranked, reverse=True)
     if quiet and len(alarms) < limit:
         undecided = False
-        for _, node, lv in sorted(ranked, reverse=True):
+        for _, node, lv in candidates_in_order:
             kept = apart.get(node, ())[-(longest - 1) :] if longest > 1 else ()
             apart[node] = (*kept, _fit_without(evidence, node, t))
             if len(level_alarms) or len(alarms) >= limit or undecided:
@@ -2221,7 +2240,7 @@ def _advance(
             tolerance, static = level_args(node)
             marked = peers_of(node, recent=True)
             bias = _common_bias(window, node, lv.bias, noise, tolerance, static, cfg.level_share, marked)
-            if bias is not None and bent_by_rival(node, bias, window, marked):
+            if bias is not None and bent_by_rival(node, bias, window, marked, tolerance, static):
                 bias = None
             if bias is not None:
                 alarms[node] = _Alarm(bias, t, bias, support=cfg.confirm, level=True)
