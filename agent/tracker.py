@@ -234,6 +234,7 @@ def evidence_arguments(
         "estimate_offset": call.estimate_offset,
         "latest": call.latest,
         "hypotheses": hypotheses,
+        "fault_free": result.fault_free,
     }
     return positional, keywords
 

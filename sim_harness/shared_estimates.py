@@ -11,6 +11,7 @@ from collections.abc import Callable
 import numpy as np
 
 from agent.estimation import Estimate, EstimatorConfig, estimate
+from agent.estimation.refine import Fit
 from agent.estimation.temporal import FrameEvidence, frame_evidence
 
 
@@ -85,9 +86,7 @@ class SharedEstimates:
     ) -> tuple:
         """The memo key of a :meth:`frame_evidence` call: its exact inputs."""
         newest = (
-            None
-            if latest is None
-            else tuple(np.ascontiguousarray(a, dtype=float).tobytes() for a in latest)
+            None if latest is None else tuple(np.ascontiguousarray(a, dtype=float).tobytes() for a in latest)
         )
         return (
             "evidence",
@@ -142,9 +141,11 @@ class SharedEstimates:
         estimate_offset: bool = False,
         latest: tuple[np.ndarray, np.ndarray] | None = None,
         hypotheses: dict[str, tuple[float, float]] | None = None,
+        fault_free: Fit | None = None,
     ) -> FrameEvidence:
         """:func:`agent.estimation.temporal.frame_evidence` memoised on its exact inputs (agents with the
-        same frame and the same alarms share it; each agent's detector keeps its own state)."""
+        same frame and the same alarms share it; each agent's detector keeps its own state). ``fault_free``
+        is not part of the key: it is the fit of the estimate whose ``positions`` are."""
         key = self.evidence_key(
             dist, ids, positions, offset, sigma, alarmed, bias_start, estimate_offset, latest, hypotheses
         )
@@ -161,5 +162,6 @@ class SharedEstimates:
                 estimate_offset=estimate_offset,
                 latest=latest,
                 hypotheses=hypotheses,
+                fault_free=fault_free,
             ),
         )

@@ -12,13 +12,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from agent.estimation import Estimate, EstimationError
+from agent.estimation import Estimate, EstimationError, EstimatorConfig, Method, estimate
 from agent.estimation.pipeline import check_distances
+from agent.estimation.refine import Loss, fit
 from agent.estimation.temporal import (
     MEMO_SIZE,
     EvidenceConfig,
     EvidenceDetector,
     FrameEvidence,
+    _range_basis,
     frame_evidence,
 )
 from agent.tracker import (
@@ -245,3 +247,106 @@ def test_agents_whose_frames_differ_by_a_rigid_motion_should_share_the_next_fram
         if k == 1:
             moved = replace(second, positions=second.positions @ turn.T + shift)
             agents[1]._starts.keep(moved)
+
+
+def _range_jacobian(xy: np.ndarray, links: np.ndarray, offset: bool) -> np.ndarray:
+    diff = xy[links[:, 0]] - xy[links[:, 1]]
+    unit = diff / np.linalg.norm(diff, axis=1)[:, None]
+    rows = np.arange(len(links))
+    jac = np.zeros((len(links), 2 * len(xy) + int(offset)))
+    for end, sign in ((0, 1.0), (1, -1.0)):
+        jac[rows, 2 * links[:, end]] = sign * unit[:, 0]
+        jac[rows, 2 * links[:, end] + 1] = sign * unit[:, 1]
+    if offset:
+        jac[:, -1] = 1.0
+    return jac
+
+
+def _svd_projection(jac: np.ndarray) -> np.ndarray:
+    u, s, _ = np.linalg.svd(jac, full_matrices=False)
+    u = u[:, : int(np.sum(s > 1e-8 * s[0]))]
+    return u @ u.T
+
+
+@pytest.mark.parametrize("n", [4, 8, 16, 32])
+@pytest.mark.parametrize("offset", [False, True])
+def test_the_range_basis_should_project_as_the_svd_of_the_jacobian_does(n, offset):
+    rng = np.random.default_rng(n)
+    xy = rng.uniform(0.0, 10.0, (n, 2))
+    links = np.array(np.triu_indices(n, 1)).T
+    links = links[rng.random(len(links)) < 0.8] if n > 4 else links  # some ranges missing
+    jac = _range_jacobian(xy, links, offset)
+    basis = _range_basis(jac, xy)
+    assert basis.shape[1] == jac.shape[1]  # the closed-form gauge, not the SVD
+    assert np.abs(basis @ basis.T - _svd_projection(jac)).max() < 1e-9
+
+
+def test_the_range_basis_should_fall_back_to_the_svd_where_geometry_leaves_more_freedom():
+    # node 4 has a single link: it can swing about node 0, a fourth null direction of the Jacobian
+    xy = np.array([[0.0, 0.0], [4.0, 0.0], [1.0, 3.0], [3.0, 4.0], [-2.0, 1.0]])
+    links = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3], [0, 4]])
+    jac = _range_jacobian(xy, links, True)
+    basis = _range_basis(jac, xy)
+    assert basis.shape[1] == np.linalg.matrix_rank(jac) < jac.shape[1] - 3
+    assert np.abs(basis @ basis.T - _svd_projection(jac)).max() < 1e-9
+
+
+def _frame(seed: int, n: int = 8):
+    rng = np.random.default_rng(seed)
+    ids = tuple(str(k) for k in range(1, n + 1))
+    pos = rng.uniform(0.0, 8.0, (n, 2))
+    true = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    noise = np.triu(rng.normal(0.0, 0.07, true.shape), 1)
+    return ids, pos, check_distances(true + noise + noise.T, ids)
+
+
+def _same_evidence(a: FrameEvidence, b: FrameEvidence, tolerance: float) -> None:
+    assert a.nodes.keys() == b.nodes.keys() and a.links.keys() == b.links.keys()
+    for node, ev in a.nodes.items():
+        assert np.abs(ev.residuals - b.nodes[node].residuals).max() <= tolerance
+        assert np.abs(ev.projection - b.nodes[node].projection).max() <= max(tolerance, 1e-9)
+
+
+def test_frame_evidence_should_take_the_estimators_fault_free_fit_as_its_own():
+    ids, pos, dist = _frame(5)
+    start = pos + np.random.default_rng(6).normal(0.0, 0.05, pos.shape)
+    own = fit(dist, start, loss=Loss.LINEAR, offset=None)
+    fresh = frame_evidence(dist, ids, start, 0.0, 0.07, estimate_offset=True)
+    reused = frame_evidence(dist, ids, start, 0.0, 0.07, estimate_offset=True, fault_free=own)
+    _same_evidence(fresh, reused, 1e-5)
+    # the fit is taken as it is: its positions are the evidence's
+    assert all(np.array_equal(reused.positions[ids[k]], own.positions[k]) for k in range(len(ids)))
+
+
+@pytest.mark.parametrize("case", ["other nodes", "biased", "other offset", "poorer"])
+def test_frame_evidence_should_fit_again_where_the_fit_handed_over_is_not_of_its_problem(case):
+    ids, pos, dist = _frame(7)
+    rest = np.array([0, 1, 3, 4, 5, 6, 7])  # the evidence leaves node 3 out
+    handed = {
+        "other nodes": lambda: fit(dist, pos, loss=Loss.LINEAR, offset=0.0),
+        "biased": lambda: fit(dist, pos, nodes=rest, offset=0.0, bias_nodes=(1,)),
+        "other offset": lambda: fit(dist, pos, nodes=rest, offset=0.2),
+        # stopped far from the minimum: the positions the evidence starts from explain the ranges better
+        "poorer": lambda: fit(
+            dist, pos + np.random.default_rng(8).normal(0.0, 0.5, pos.shape), nodes=rest, max_iterations=1
+        ),
+    }[case]()
+    alone = frame_evidence(dist, ids, pos, 0.0, 0.07, alarmed=("3",))
+    again = frame_evidence(dist, ids, pos, 0.0, 0.07, alarmed=("3",), fault_free=handed)
+    _same_evidence(alone, again, 0.0)
+    assert again.positions.keys() == alone.positions.keys()
+    assert all(np.array_equal(again.positions[k], alone.positions[k]) for k in alone.positions)
+
+
+def test_an_estimate_should_carry_its_first_fault_free_fit():
+    ids, pos, dist = _frame(9)
+    dist[2, :] += 1.0
+    dist[:, 2] += 1.0
+    dist[2, 2] = 0.0
+    config = EstimatorConfig(range_offset="auto")
+    result = estimate(dist, ids, config, init=pos, exclude=("5",))
+    first = result.fault_free
+    assert first is not None and not first.biases
+    assert np.isnan(first.positions[4]).all() and np.isfinite(np.delete(first.positions, 4, 0)).all()
+    assert first.rss == fit(dist, pos, nodes=np.array([0, 1, 2, 3, 5, 6, 7]), offset=None).rss
+    assert estimate(dist, ids, replace(config, method=Method.MLAT)).fault_free is None

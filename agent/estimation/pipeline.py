@@ -135,6 +135,10 @@ class Estimate:
     with the bias of the node whose exact test explains the most, when that test is beyond the frame's node
     threshold; None otherwise. The fault-free fit lends the offset part of any one node's bias (a quarter
     of it in a swarm of 8, where a node holds a quarter of the links); this one does not."""
+    fault_free: Fit | None = field(default=None, repr=False, compare=False)
+    """``mlat+refine`` and ``glrt``: the frame's first fault-free fit (linear loss, every link, the nodes
+    not excluded beforehand), which the frame's evidence over frames reuses
+    (:func:`agent.estimation.temporal.frame_evidence`); None otherwise."""
 
     def position_map(self) -> dict[str, tuple[float, float]]:
         """Placed nodes only, as plain tuples."""
@@ -421,7 +425,7 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
     remaining = [k for k in active if k not in excluded]
     if len(remaining) < 3:
         return _trivial(dist, ids, config, 0.0 if auto else float(config.range_offset))
-    result = fault_free(remaining)
+    result = first = fault_free(remaining)
     params = 2 * len(remaining) - 3 + int(auto)
     unit_z = _UnitBiasTest(auto)
     sigma = config.sigma if config.sigma is not None else _frame_sigma(result, params, auto, unit_z)
@@ -534,6 +538,7 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
         method=config.method,
         hypotheses=hypotheses,
         node_offset=node_offset,
+        fault_free=first,
     )
 
 

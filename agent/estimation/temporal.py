@@ -71,11 +71,12 @@ from functools import lru_cache
 from itertools import chain
 
 import numpy as np
+from scipy.linalg import lapack
 
 from .detect import median as _median
 from .errors import EstimationError
 from .pipeline import check_distances, rss_threshold
-from .refine import Loss, einsum, fit, solve, upper_pairs
+from .refine import Fit, Loss, einsum, fit, solve, upper_pairs
 
 __all__ = [
     "AlarmedEvidence",
@@ -337,6 +338,7 @@ def frame_evidence(
     estimate_offset: bool = False,
     latest: tuple[np.ndarray, np.ndarray] | None = None,
     hypotheses: Mapping[str, tuple[float, float]] | None = None,
+    fault_free: Fit | None = None,
 ) -> FrameEvidence:
     """One frame's evidence.
 
@@ -355,6 +357,10 @@ def frame_evidence(
         latest: ``(ranges, times)`` (N, N) of the newest single measurement of each pair
             (:meth:`agent.estimation.RangeTable.latest`), NaN where none; what step detection compares.
         hypotheses: the frame's exact node-bias tests, node -> (z, bias) (:attr:`FrameEvidence.hypotheses`).
+        fault_free: a fit of ``dist`` with linear loss, every link, no node bias and the offset as here (free
+            with ``estimate_offset``, else ``offset``), such as the estimator's
+            (:attr:`agent.estimation.Estimate.fault_free`): where it fitted exactly the nodes the evidence
+            fits, it is the evidence's fit (the same problem, solved once).
 
     Raises:
         EstimationError: shapes do not match, sigma is not positive, or the ranges are unusable (negative or
@@ -383,14 +389,17 @@ def frame_evidence(
     empty = FrameEvidence({}, {}, {}, float(sigma), ranges, newest, hypotheses=tested)
     if len(nodes) < 4:
         return empty
-    result = fit(
-        dist,
-        positions,
-        nodes=np.array(nodes),
-        loss=Loss.LINEAR,
-        offset=None if estimate_offset else float(offset),
-        max_iterations=10,
-    )
+    if _fits_nodes(fault_free, nodes, None if estimate_offset else float(offset), dist, positions, offset):
+        result = fault_free
+    else:
+        result = fit(
+            dist,
+            positions,
+            nodes=np.array(nodes),
+            loss=Loss.LINEAR,
+            offset=None if estimate_offset else float(offset),
+            max_iterations=10,
+        )
     pairs = result.pairs
     if len(pairs) == 0:
         return empty
@@ -407,9 +416,7 @@ def frame_evidence(
         jac[rows, cols + 1] = sign * unit[:, 1]
     if estimate_offset:
         jac[:, -1] = 1.0
-    u, s, _ = np.linalg.svd(jac, full_matrices=False)
-    rank = int(np.sum(s > 1e-8 * max(s[0], 1e-12)))
-    basis = u[:, :rank]
+    basis = _range_basis(jac, pos[nodes])
     # the residual projection I - U U^T is needed only in the nodes' blocks and on its diagonal
     resid = result.residuals
     node_ev: dict[str, NodeEvidence] = {}
@@ -444,6 +451,66 @@ def frame_evidence(
     return FrameEvidence(
         node_ev, link_ev, alarmed_ev, float(sigma), ranges, newest, fitted, tested, float(fitted_offset)
     )
+
+
+GAUGE_PIVOT = 1e-12
+"""Smallest squared pivot, relative to the largest, of the Cholesky factor that :func:`_range_basis` takes
+for full rank."""
+
+
+def _range_basis(jac: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(M, r) ``B`` with ``B B^T`` the projection onto the column space of ``jac`` (M, c), the Jacobian of
+    ranges over the positions ``xy`` (n, 2) of a fit (columns ``2k, 2k + 1`` per node, any further ones for
+    offsets).
+
+    Ranges do not change when the whole layout moves or turns, so those three directions ``Z`` span the
+    Jacobian's null space, in closed form and orthonormal. ``J^T J + a Z Z^T`` is then positive definite
+    and ``J (J^T J + a Z Z^T)^-1 J^T`` is the projection: ``B = J L^-T`` from its Cholesky factor ``L``.
+    Where the geometry leaves more freedom than that (a factor pivot below :data:`GAUGE_PIVOT` of the
+    largest), ``B`` is an SVD's left singular vectors above ``1e-8`` of the largest singular value.
+    """
+    c = jac.shape[1]
+    n = len(xy)
+    if n >= 2 and c >= 2 * n:
+        centred = xy - xy.mean(axis=0)
+        gauge = np.zeros((c, 3))
+        gauge[0 : 2 * n : 2, 0] = gauge[1 : 2 * n : 2, 1] = 1.0 / math.sqrt(n)
+        gauge[0 : 2 * n : 2, 2] = -centred[:, 1]
+        gauge[1 : 2 * n : 2, 2] = centred[:, 0]
+        turn = math.sqrt(float(np.add.reduce(centred.ravel() ** 2)))
+        if turn > 0.0:
+            gauge[:, 2] /= turn
+            normal = jac.T @ jac
+            normal += (normal.trace() / c) * (gauge @ gauge.T)
+            factor, info = lapack.dpotrf(normal, lower=True, clean=True, overwrite_a=True)
+            pivots = np.diagonal(factor) ** 2 if info == 0 else None
+            if pivots is not None and pivots.min() > GAUGE_PIVOT * pivots.max():
+                return lapack.dtrtrs(factor, jac.T, lower=True)[0].T
+    u, s, _ = np.linalg.svd(jac, full_matrices=False)
+    rank = int(np.sum(s > 1e-8 * max(s[0], 1e-12)))
+    return u[:, :rank]
+
+
+def _fits_nodes(
+    result: Fit | None,
+    nodes: list[int],
+    known: float | None,
+    dist: np.ndarray,
+    positions: np.ndarray,
+    offset: float,
+) -> bool:
+    """Whether ``result`` is a fault-free fit of exactly ``nodes`` (no node bias; with the ``known`` offset
+    unless it is None) that explains ``dist`` at least as well as ``positions`` with ``offset`` do, where a
+    fit of its own would start (else ``result`` sits in a poorer minimum than that start leads to)."""
+    if result is None or result.biases or (known is not None and result.offset != known):
+        return False
+    placed = np.flatnonzero(np.isfinite(result.positions).all(1))
+    if len(placed) != len(nodes) or placed.tolist() != nodes:
+        return False
+    a, b = result.pairs[:, 0], result.pairs[:, 1]
+    diff = positions[a] - positions[b]
+    start = dist[a, b] - offset - np.sqrt(np.add.reduce(diff * diff, axis=1))
+    return result.rss <= float(start @ start)
 
 
 @dataclass(frozen=True)
