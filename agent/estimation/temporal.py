@@ -360,7 +360,8 @@ def frame_evidence(
         fault_free: a fit of ``dist`` with linear loss, every link, no node bias and the offset as here (free
             with ``estimate_offset``, else ``offset``), such as the estimator's
             (:attr:`agent.estimation.Estimate.fault_free`): where it fitted exactly the nodes the evidence
-            fits, it is the evidence's fit (the same problem, solved once).
+            fits and explains the ranges at least as well as ``positions`` do, it is the evidence's fit (the
+            same problem, solved once); else the evidence fits from ``positions``.
 
     Raises:
         EstimationError: shapes do not match, sigma is not positive, or the ranges are unusable (negative or
