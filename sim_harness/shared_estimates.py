@@ -83,8 +83,10 @@ class SharedEstimates:
         estimate_offset: bool = False,
         latest: tuple[np.ndarray, np.ndarray] | None = None,
         hypotheses: dict[str, tuple[float, float]] | None = None,
+        fault_free: Fit | None = None,
     ) -> tuple:
-        """The memo key of a :meth:`frame_evidence` call: its exact inputs."""
+        """The memo key of a :meth:`frame_evidence` call: its exact inputs, but for ``fault_free`` (the fit of
+        the estimate whose ``positions`` are, which they stand for)."""
         newest = (
             None if latest is None else tuple(np.ascontiguousarray(a, dtype=float).tobytes() for a in latest)
         )
@@ -144,8 +146,7 @@ class SharedEstimates:
         fault_free: Fit | None = None,
     ) -> FrameEvidence:
         """:func:`agent.estimation.temporal.frame_evidence` memoised on its exact inputs (agents with the
-        same frame and the same alarms share it; each agent's detector keeps its own state). ``fault_free``
-        is not part of the key: it is the fit of the estimate whose ``positions`` are."""
+        same frame and the same alarms share it; each agent's detector keeps its own state)."""
         key = self.evidence_key(
             dist, ids, positions, offset, sigma, alarmed, bias_start, estimate_offset, latest, hypotheses
         )
