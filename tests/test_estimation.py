@@ -501,3 +501,16 @@ def test_report_columns_should_be_built_once_per_measurement_tuple_and_sender():
     assert other is not first and other.src == "2" and not other.clean
     copy = ReportColumns.of("1", tuple(list(batch)))  # an equal tuple, another object
     assert copy is not first and copy.peers == first.peers
+
+
+@pytest.mark.parametrize("false_alarm", [1e-6, 1e-3, 1e-2, 0.05])
+def test_the_tests_quantiles_should_be_those_of_the_chi_square_and_normal_distributions(false_alarm):
+    from scipy.stats import chi2, norm
+
+    from agent.estimation.pipeline import node_threshold, rss_floor, rss_threshold
+
+    for dof in (1, 2, 5, 17, 25, 118, 493, 2013):
+        assert rss_threshold(dof, false_alarm) == float(chi2.isf(false_alarm, dof))
+        assert rss_floor(dof, false_alarm) == float(chi2.ppf(false_alarm, dof))
+    for n in (1, 4, 8, 32):
+        assert node_threshold(n, false_alarm) == float(norm.isf(false_alarm / (2 * n)))

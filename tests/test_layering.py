@@ -31,6 +31,18 @@ def test_the_robots_agent_should_load_no_module_of_the_harness() -> None:
     assert [m for m in loaded if m == "sim_harness" or m.startswith("sim_harness.")] == []
 
 
+def test_the_robots_agent_should_load_neither_scipys_statistics_nor_its_optimisers() -> None:
+    """Two of scipy's slowest imports (about a second of a robot agent's start): the estimator's quantiles
+    come from ``scipy.special``, and ``scipy.optimize`` only with ``Solver.SCIPY``."""
+    loaded = _loaded_after(
+        "import agent.node, agent.agent_cli, agent.replay, agent.estimation, agent.tracker\n"
+        "from agent.estimation.pipeline import node_threshold, rss_floor, rss_threshold\n"
+        "node_threshold(8, 1e-3), rss_floor(20, 1e-2), rss_threshold(20, 1e-2)\n"
+    )
+    assert "agent.estimation.pipeline" in loaded and "scipy.special" in loaded
+    assert [m for m in loaded if m.startswith(("scipy.stats", "scipy.optimize"))] == []
+
+
 def test_help_should_load_no_numerical_library_zenoh_or_plotting() -> None:
     loaded = _loaded_after(
         "from agent.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"

@@ -24,7 +24,7 @@ from enum import Enum, unique
 from functools import lru_cache
 
 import numpy as np
-from scipy.stats import chi2, norm
+from scipy.special import chdtri, gammaincinv, ndtri
 
 from .detect import dispersion_scores, node_bias_test, realign_without, robust_sigma
 from .errors import EstimationError
@@ -339,7 +339,7 @@ def _estimate_gd(dist, ids, config, offset) -> Estimate:
 @lru_cache(maxsize=256)
 def node_threshold(n: int, false_alarm: float) -> float:
     """Two-sided z threshold of the node-bias test with a Bonferroni correction over ``n`` nodes."""
-    return float(norm.isf(false_alarm / (2 * max(n, 1))))
+    return float(-ndtri(false_alarm / (2 * max(n, 1))))  # the normal's upper quantile
 
 
 def _start_positions(dist, config, init):
@@ -651,13 +651,13 @@ def probes_could_reach(rss: float, dof: int, z: float) -> bool:
 @lru_cache(maxsize=1024)
 def rss_floor(dof: int, false_alarm: float) -> float:
     """Chi-square quantile that a fault-free fit's residual sum of squares (in sigma^2) falls below rarely."""
-    return float(chi2.ppf(false_alarm, dof))
+    return float(2.0 * gammaincinv(dof / 2, false_alarm))  # the chi-square's lower quantile
 
 
 @lru_cache(maxsize=1024)
 def rss_threshold(dof: int, false_alarm: float) -> float:
     """Chi-square quantile that a fault-free frame's residual sum of squares (in sigma^2) exceeds rarely."""
-    return float(chi2.isf(false_alarm, dof))
+    return float(chdtri(dof, false_alarm))  # the chi-square's upper quantile
 
 
 def result_nodes(result: Fit) -> list[int]:

@@ -21,7 +21,6 @@ from functools import cached_property, lru_cache
 import numpy as np
 from numpy.linalg import LinAlgError
 from scipy.linalg import lapack
-from scipy.optimize import least_squares
 
 from .errors import EstimationError
 from .geometry import range_jacobian
@@ -439,6 +438,7 @@ def fit(
 
     iterations = 0
     if solver is Solver.SCIPY:
+        from scipy.optimize import least_squares  # (imported when asked for: it is slow to import)
 
         def jacobian(params):
             return np.hstack([range_jacobian(params[:n_pos].reshape(-1, 2), lp)[1], extra])
