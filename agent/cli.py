@@ -179,7 +179,7 @@ def _progress(total_label: str, enabled: bool):
 
 
 def run_replay(args: argparse.Namespace) -> int:
-    from agent.replay import ReplaySummary, replay
+    from agent.replay import ReplaySummary, median_pair_interval, replay
     from protocol.logs import FrameWriter, LogError, read_ranges
 
     source = Path(args.input) if args.input else bundled_path(BUNDLED_LOG, "test1")
@@ -187,13 +187,20 @@ def run_replay(args: argparse.Namespace) -> int:
         rlog = read_ranges(source, topic_pattern=args.topic) if args.topic else read_ranges(source)
     except LogError as exc:
         raise CliError(str(exc)) from exc
-    summary = ReplaySummary(str(source), nodes=rlog.ids, bad_rows=dict(rlog.bad))
+    config = frame_config(args)
+    summary = ReplaySummary(
+        str(source),
+        nodes=rlog.ids,
+        bad_rows=dict(rlog.bad),
+        max_age_s=config.max_age_s,
+        pair_interval_s=median_pair_interval(rlog.measurements),
+    )
     update, close = _progress("replay", not args.quiet and sys.stderr.isatty())
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
         with FrameWriter(out) as writer:
-            for record in replay(rlog, frame_config(args), progress=update):
+            for record in replay(rlog, config, progress=update):
                 writer.write(record)
                 summary.add(record)
     finally:

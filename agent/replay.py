@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
-from collections import Counter
-from collections.abc import Callable, Iterator
+import math
+from collections import Counter, defaultdict
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from protocol.logs import BadRow, FrameRecord, RangeLog
+from protocol.types import RangeMeasurement
 
 from .tracker import FrameConfig, FrameEstimator, to_record
 
@@ -27,6 +31,10 @@ class ReplaySummary:
     """Node-frames in which a node could not be placed."""
     offset: float | None = None
     """Range offset of the last frame."""
+    max_age_s: float | None = None
+    """How long a pair's range was used (:attr:`FrameConfig.max_age_s`)."""
+    pair_interval_s: float | None = None
+    """The log's median time between two ranges of one pair (:func:`median_pair_interval`)."""
 
     def add(self, record: FrameRecord) -> None:
         """Count one frame."""
@@ -48,11 +56,37 @@ class ReplaySummary:
         if self.links:
             top = ", ".join(f"{a}-{b}: {c}" for (a, b), c in self.links.most_common(5))
             lines.append(f"anomalous links (top 5): {top}")
-        lines.append(f"unplaced node-frames: {self.unplaced}")
+        slots = self.frames * len(self.nodes)
+        share = self.unplaced / slots if slots else 0.0
+        lines.append(f"unplaced node-frames: {self.unplaced}" + (f" ({100 * share:.0f} %)" if slots else ""))
+        interval, age = self.pair_interval_s, self.max_age_s
+        if share > UNPLACED_HINT and interval is not None and age is not None and interval > age:
+            lines.append(
+                f"  a pair's range is used for {age:g} s (--max-age) and this log ranges a pair every "
+                f"{interval:.2g} s (median): --max-age {math.ceil(2 * interval)} keeps most pairs in a frame "
+                "(ranges that old lag robots that move)"
+            )
         if self.offset is not None:
             lines.append(f"range offset: {self.offset:+.3f} m")
         lines.append(f"bad rows: {format_bad_rows(self.bad_rows) if self.bad_rows else 'none'}")
         return "\n".join(lines)
+
+
+UNPLACED_HINT = 0.2
+"""Share of unplaced node-frames above which :meth:`ReplaySummary.format` says that the log ranges its
+pairs more rarely than ranges are used for."""
+
+
+def median_pair_interval(measurements: Sequence[RangeMeasurement]) -> float | None:
+    """Median seconds between consecutive ranges of one pair (either direction), over the pairs measured
+    more than once; None if none was."""
+    times: dict[frozenset[str], list[float]] = defaultdict(list)
+    for m in measurements:
+        times[frozenset((m.src, m.dst))].append(m.t)
+    gaps = [np.diff(np.sort(np.array(ts))) for ts in times.values() if len(ts) > 1]
+    if not gaps:
+        return None
+    return float(np.median(np.concatenate(gaps)))
 
 
 def replay(

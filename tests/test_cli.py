@@ -161,3 +161,38 @@ def test_bench_swarm_table_should_cover_every_configuration_and_show_both_latenc
         "8", "shared", "on", "1", "proc", "0", "off", "10", "1.50", "20.0", "0.5", "9.90", "0.0", "0.40",
         "20", "2/3", "4", "0.41", "1/1", "2", "11.0", "900", "77.0",
     ]  # fmt: skip
+
+
+def _sparse_log(path, every_s: float) -> None:
+    """Five static nodes, each pair ranged once every ``every_s`` seconds, the pairs in turn."""
+    points = {"a": (0, 0), "b": (4, 0), "c": (4, 3), "d": (0, 3), "e": (2, 1.5)}
+    pairs = [(p, q) for i, p in enumerate(points) for q in list(points)[i + 1 :]]
+    rows = ["t,src,dst,range_m"]
+    for k in range(60):
+        for j, (p, q) in enumerate(pairs):
+            d = float(np.hypot(*np.subtract(points[p], points[q])))
+            rows.append(f"{(k + j / len(pairs)) * every_s:.3f},{p},{q},{d:.4f}")
+    path.write_text("\n".join(rows) + "\n")
+
+
+def test_replay_should_say_when_the_log_ranges_its_pairs_too_rarely_for_its_max_age(tmp_path, capsys):
+    log = tmp_path / "ranges.csv"
+    _sparse_log(log, 2.0)  # each pair every 2 s; ranges are used for 0.5 s by default
+    assert main(["replay", str(log), "--out", str(tmp_path / "f.jsonl"), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    unplaced = int(printed.split("unplaced node-frames: ")[1].split(" (")[1].split(" %")[0])
+    assert unplaced > 20
+    assert "ranges a pair every 2 s (median): --max-age 4 keeps" in printed
+    assert main(["replay", str(log), "--out", str(tmp_path / "g.jsonl"), "--quiet", "--max-age", "4"]) == 0
+    printed = capsys.readouterr().out
+    assert "ranges a pair every" not in printed  # (most pairs now in every frame: nothing to say)
+
+
+def test_the_median_pair_interval_should_count_both_directions_of_a_pair():
+    from agent.replay import median_pair_interval
+    from protocol.types import RangeMeasurement
+
+    rows = [RangeMeasurement(t, "1", "2", 3.0) for t in (0.0, 2.0, 4.0)]
+    rows += [RangeMeasurement(1.0, "2", "1", 3.0), RangeMeasurement(0.5, "1", "3", 2.0)]
+    assert median_pair_interval(rows) == 1.0  # 1-2 at 0, 1, 2, 4 s; 1-3 once
+    assert median_pair_interval(rows[-1:]) is None
