@@ -179,7 +179,7 @@ def _progress(total_label: str, enabled: bool):
 
 
 def run_replay(args: argparse.Namespace) -> int:
-    from agent.replay import ReplaySummary, median_pair_interval, replay
+    from agent.replay import UNPLACED_HINT, ReplaySummary, median_pair_interval, replay
     from protocol.logs import FrameWriter, LogError, read_ranges
 
     source = Path(args.input) if args.input else bundled_path(BUNDLED_LOG, "test1")
@@ -188,13 +188,7 @@ def run_replay(args: argparse.Namespace) -> int:
     except LogError as exc:
         raise CliError(str(exc)) from exc
     config = frame_config(args)
-    summary = ReplaySummary(
-        str(source),
-        nodes=rlog.ids,
-        bad_rows=dict(rlog.bad),
-        max_age_s=config.max_age_s,
-        pair_interval_s=median_pair_interval(rlog.measurements),
-    )
+    summary = ReplaySummary(str(source), nodes=rlog.ids, bad_rows=dict(rlog.bad), max_age_s=config.max_age_s)
     update, close = _progress("replay", not args.quiet and sys.stderr.isatty())
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -205,6 +199,8 @@ def run_replay(args: argparse.Namespace) -> int:
                 summary.add(record)
     finally:
         close()
+    if summary.unplaced_share > UNPLACED_HINT:
+        summary.pair_interval_s = median_pair_interval(rlog.measurements)
     print(summary.format())
     print(f"wrote {summary.frames} frames to {out}")
     return 0

@@ -34,7 +34,8 @@ class ReplaySummary:
     max_age_s: float | None = None
     """How long a pair's range was used (:attr:`FrameConfig.max_age_s`)."""
     pair_interval_s: float | None = None
-    """The log's median time between two ranges of one pair (:func:`median_pair_interval`)."""
+    """The log's median time between two ranges of one pair (:func:`median_pair_interval`), where it
+    matters: with more than :data:`UNPLACED_HINT` of the node-frames unplaced."""
 
     def add(self, record: FrameRecord) -> None:
         """Count one frame."""
@@ -43,6 +44,12 @@ class ReplaySummary:
         self.links.update(tuple(link) for link in record.links)
         self.unplaced += sum(1 for node in self.nodes if node not in record.positions)
         self.offset = record.offset
+
+    @property
+    def unplaced_share(self) -> float:
+        """Unplaced node-frames, as a share of all (0 before any frame)."""
+        slots = self.frames * len(self.nodes)
+        return self.unplaced / slots if slots else 0.0
 
     def format(self) -> str:
         """A readable summary."""
@@ -56,9 +63,10 @@ class ReplaySummary:
         if self.links:
             top = ", ".join(f"{a}-{b}: {c}" for (a, b), c in self.links.most_common(5))
             lines.append(f"anomalous links (top 5): {top}")
-        slots = self.frames * len(self.nodes)
-        share = self.unplaced / slots if slots else 0.0
-        lines.append(f"unplaced node-frames: {self.unplaced}" + (f" ({100 * share:.0f} %)" if slots else ""))
+        share = self.unplaced_share
+        lines.append(
+            f"unplaced node-frames: {self.unplaced}" + (f" ({100 * share:.0f} %)" if self.frames else "")
+        )
         interval, age = self.pair_interval_s, self.max_age_s
         if share > UNPLACED_HINT and interval is not None and age is not None and interval > age:
             lines.append(
