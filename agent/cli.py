@@ -179,7 +179,7 @@ def _progress(total_label: str, enabled: bool):
 
 
 def run_replay(args: argparse.Namespace) -> int:
-    from agent.replay import UNPLACED_HINT, ReplaySummary, median_pair_interval, replay
+    from agent.replay import ReplaySummary, replay
     from protocol.logs import FrameWriter, LogError, read_ranges
 
     source = Path(args.input) if args.input else bundled_path(BUNDLED_LOG, "test1")
@@ -199,8 +199,7 @@ def run_replay(args: argparse.Namespace) -> int:
                 summary.add(record)
     finally:
         close()
-    if summary.unplaced_share > UNPLACED_HINT:
-        summary.pair_interval_s = median_pair_interval(rlog.measurements)
+    summary.look_at_rate(rlog.measurements)
     print(summary.format())
     print(f"wrote {summary.frames} frames to {out}")
     return 0

@@ -35,7 +35,7 @@ class ReplaySummary:
     """How long a pair's range was used (:attr:`FrameConfig.max_age_s`)."""
     pair_interval_s: float | None = None
     """The log's median time between two ranges of one pair (:func:`median_pair_interval`), where it
-    matters: with more than :data:`UNPLACED_HINT` of the node-frames unplaced."""
+    matters (:meth:`look_at_rate`)."""
 
     def add(self, record: FrameRecord) -> None:
         """Count one frame."""
@@ -44,6 +44,12 @@ class ReplaySummary:
         self.links.update(tuple(link) for link in record.links)
         self.unplaced += sum(1 for node in self.nodes if node not in record.positions)
         self.offset = record.offset
+
+    def look_at_rate(self, measurements: Sequence[RangeMeasurement]) -> None:
+        """Take the log's median pair interval (:attr:`pair_interval_s`) when most node-frames stayed
+        unplaced, for :meth:`format` to say whether ``--max-age`` is why (a pass over the log: only then)."""
+        if self.unplaced_share > UNPLACED_HINT:
+            self.pair_interval_s = median_pair_interval(measurements)
 
     @property
     def unplaced_share(self) -> float:
@@ -68,7 +74,7 @@ class ReplaySummary:
             f"unplaced node-frames: {self.unplaced}" + (f" ({100 * share:.0f} %)" if self.frames else "")
         )
         interval, age = self.pair_interval_s, self.max_age_s
-        if share > UNPLACED_HINT and interval is not None and age is not None and interval > age:
+        if interval is not None and age is not None and interval > age:
             lines.append(
                 f"  a pair's range is used for {age:g} s (--max-age) and this log ranges a pair every "
                 f"{interval:.2g} s (median): --max-age {math.ceil(2 * interval)} keeps most pairs in a frame "

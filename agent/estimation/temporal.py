@@ -390,16 +390,12 @@ def frame_evidence(
     empty = FrameEvidence({}, {}, {}, float(sigma), ranges, newest, hypotheses=tested)
     if len(nodes) < 4:
         return empty
-    if _fits_nodes(fault_free, nodes, None if estimate_offset else float(offset), dist, positions, offset):
+    known = None if estimate_offset else float(offset)
+    if _fits_nodes(fault_free, nodes, known, dist, positions, offset):
         result = fault_free
     else:
         result = fit(
-            dist,
-            positions,
-            nodes=np.array(nodes),
-            loss=Loss.LINEAR,
-            offset=None if estimate_offset else float(offset),
-            max_iterations=10,
+            dist, positions, nodes=np.array(nodes), loss=Loss.LINEAR, offset=known, max_iterations=10
         )
     pairs = result.pairs
     if len(pairs) == 0:
