@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from agent.cli import default_frame_config
+from agent.cli import bundled_path, default_frame_config
 from agent.estimation import EstimationError
 from agent.estimation.temporal import (
     AlarmedEvidence,
@@ -31,8 +31,10 @@ from agent.estimation.temporal import (
     _step_seen_twice,
     max_alarms,
 )
+from agent.replay import replay
 from agent.tracker import FrameConfig, FrameEstimator
 from firmware.faults import ReplyTimingFault
+from protocol.logs import RangeLog, read_range_log
 from sim_harness.evidence_study import frame_config, replay_result, sweep_scenario
 from sim_harness.scenarios import NLOS_NODE, FaultPlan, Placement, get_scenario
 from sim_harness.simulate import simulate
@@ -746,6 +748,24 @@ def test_a_fault_from_the_first_frame_should_gather_its_window_from_the_exact_me
     numbers = run_repetition("firmware/N8/+0.6m/start/moving/nlos-gamma/off0", 1)
     assert numbers.onset_latencies[0] <= 10.0
     assert numbers.right_observable >= 0.95 * numbers.observable_frames > 300
+
+
+@pytest.mark.slow
+def test_a_real_node_reading_long_from_the_first_frame_should_be_excluded_once_no_blocked_period_explains_it():
+    # The bundled real log with node 4 (inside the swarm, its bias observable at about 7 sigma) reading
+    # +0.4 m on every link from the first frame: its exact refits read +0.3-0.4 m at z 7-9, never within
+    # noise, a bias a robot blocked on all its links could read, and it was excluded in 32 % of frames.
+    # Past the longest blocked period (BLOCKED_MEMORY_S) it is a node fault.
+    log = read_range_log(bundled_path("tiers-uwb-relloc-case4", "ranges.csv"))
+    biased = tuple(
+        replace(m, range_m=m.range_m + 0.4) if "4" in (m.src, m.dst) else m for m in log.measurements
+    )
+    frames = list(replay(RangeLog(biased, source="test"), default_frame_config()))
+    start = frames[0].t
+    late = [f for f in frames if f.t - start > 8.0]
+    assert len(late) > 250
+    assert all("4" in f.excluded for f in late)
+    assert not any(set(f.excluded) - {"4"} for f in frames)
 
 
 @pytest.mark.slow

@@ -22,7 +22,9 @@ common bias is tested on the frame fit's residuals over windows of :attr:`Eviden
 frames (positions free per frame, its most deviant links left out of the fit), and on the frame's exact
 node-bias refits (:attr:`FrameEvidence.hypotheses`). A node whose tests stay beyond
 :attr:`EvidenceConfig.level_threshold` (or, while none of its exact refits has been within noise for
-:data:`UNBIASED_MEMORY_S`, whose exact refits' median is beyond :data:`EXACT_MEDIAN` of it) is alarmed
+:data:`UNBIASED_MEMORY_S`, whose exact refits' median is beyond :data:`EXACT_MEDIAN` of it; for a positive
+bias a blocked robot could read, only once they have read beyond noise for longer than a blocked period,
+:data:`BLOCKED_MEMORY_S`) is alarmed
 when, frame by frame, one common bias explains its links better than NLOS on some of them does
 (:func:`_common_bias`: robust placements against the others fitted without it), and still does against the
 others fitted without the strongest other candidate where that one is in NLOS on most of its links
@@ -1710,6 +1712,10 @@ class _State:
     so within :data:`UNBIASED_MEMORY_S` may be biased without a step: from its first frame, or by a fault
     that grew in (a linearised level says too little: the position of a node at the edge takes up most of
     its bias)."""
+    biased_run: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    """Per node: the first and the last time of its current run of exact refits beyond noise
+    (:data:`UNBIASED_Z`), none further apart than :attr:`EvidenceConfig.level_span_s` (a bias a blocked
+    robot could have must have been seen for :data:`BLOCKED_MEMORY_S`, not merely never seen unbiased)."""
     marks: Mapping[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
     """Links in NLOS, seen by a step of their own: time and size of the step (:func:`_marked_links`)."""
     cleared: Mapping[tuple[str, str], float] = field(default_factory=dict)
@@ -2072,6 +2078,11 @@ def _advance(
         scaled = z_exact * evidence.sigma / fit_sigma / level_null[windows[0]]
         exact[node] = _Level(math.copysign(scaled, bias), bias, windows[0])
     unbiased = {**state.unbiased, **{node: t for node, lv in exact.items() if abs(lv.z) <= UNBIASED_Z}}
+    biased_run = {k: run for k, run in state.biased_run.items() if t - run[1] <= cfg.level_span_s}
+    for node, lv in exact.items():
+        run = biased_run.pop(node, None)
+        if abs(lv.z) > UNBIASED_Z:
+            biased_run[node] = (t if run is None else run[0], t)
     # Each node's recent tests of either kind, with the sign of those beyond the threshold (0: within).
     tests: dict[str, tuple[tuple[float, int, int, float, float], ...]] = {}
     for node in set(state.level_tests) | set(node_levels) | set(exact):
@@ -2118,11 +2129,12 @@ def _advance(
         side = max(sum(e[3] > 0 for e in exact_tests), sum(e[3] < 0 for e in exact_tests))
         z_median = float(np.median([e[4] for e in exact_tests]))
         bias_median = float(np.median([e[3] for e in exact_tests]))
-        return (
-            side >= cfg.level_share * len(exact_tests)
-            and z_median > EXACT_MEDIAN * cfg.level_threshold
-            and (bias_median < 0.0 or bias_median > BLOCKED_NLOS_M)
-        )
+        if bias_median >= 0.0 and bias_median <= BLOCKED_NLOS_M:
+            # as much as a blocked robot reads: only once it has lasted longer than a blocked period does
+            run = biased_run.get(node)
+            if run is None or t - run[0] <= BLOCKED_MEMORY_S:
+                return False
+        return side >= cfg.level_share * len(exact_tests) and z_median > EXACT_MEDIAN * cfg.level_threshold
 
     # Onsets.
     seen = set(evidence.nodes) | set(evidence.alarmed) | {k for pair in evidence.ranges for k in pair}
@@ -2363,6 +2375,7 @@ def _advance(
         weak=weak,
         ends=ends,
         unbiased=unbiased,
+        biased_run=biased_run,
     )
     output = DetectorOutput(
         alarmed=tuple(alarms),
@@ -2437,8 +2450,15 @@ that comes and goes holds exact refits of an honest robot about as high for a wh
 BLOCKED_NLOS_M = 0.5
 """Largest common bias, metres, that NLOS on all of a robot's links at once gives it (a robot behind an
 obstacle: 0.2-0.5 m each, with little spread in a narrow gamma model). A positive bias of that size from the
-first frame is as likely such a robot as a fault, and :data:`EXACT_MEDIAN` does not take it for one: a
-robot blocked from the first frame at +0.3 m was excluded 2.7 s."""
+first frame is as likely such a robot as a fault, and :data:`EXACT_MEDIAN` takes it for one only once it
+has lasted longer than a blocked period (:data:`BLOCKED_MEMORY_S`): a robot blocked from the first frame at
++0.3 m was excluded 2.7 s."""
+
+BLOCKED_MEMORY_S = 6.0
+"""How long a node's exact refits must have read beyond noise (:data:`UNBIASED_Z`) without a break
+(:attr:`_State.biased_run`) for a positive bias of at most :data:`BLOCKED_NLOS_M` to make it a level
+candidate by the :data:`EXACT_MEDIAN` rule (s). A robot behind an obstacle is blocked for a few seconds
+(1-5 s in the simulators' models) and then seen unbiased again; a node fault stays."""
 
 UNBIASED_Z = 1.0
 """|z| of an exact refit within which a node counts as seen unbiased."""
