@@ -751,7 +751,7 @@ def test_a_fault_from_the_first_frame_should_gather_its_window_from_the_exact_me
 
 
 @pytest.mark.slow
-def test_a_real_node_reading_long_from_the_first_frame_should_be_excluded_once_no_blocked_period_explains_it():
+def test_a_real_node_reading_long_from_the_first_frame_should_be_excluded_past_a_blocked_period():
     # The bundled real log with node 4 (inside the swarm, its bias observable at about 7 sigma) reading
     # +0.4 m on every link from the first frame: its exact refits read +0.3-0.4 m at z 7-9, never within
     # noise, a bias a robot blocked on all its links could read, and it was excluded in 32 % of frames.
