@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gc
+import weakref
 from dataclasses import replace
 
 import numpy as np
@@ -89,6 +91,25 @@ def test_step_on_all_links_of_a_node_should_alarm_it_at_once_and_release_it_afte
     release = next(k for k in range(70, 100) if "3" not in alarms[k])
     assert release <= 71
     assert not any(alarms[release:]) and not any(alarms[:30])
+
+
+def test_detectors_handed_the_same_frames_should_compute_each_once_and_let_past_states_go():
+    # Agents of one process share their frame evidence: the second detector in the same state takes the
+    # first one's result from the frame's memo. Each state keeps its last frames' evidence; held strongly
+    # by those frames' memos, every state since the first stayed alive (an agent grew 1.6 MB a second).
+    first, second = EvidenceDetector(), EvidenceDetector()
+    rng = np.random.default_rng(0)
+    early = None
+    for k in range(60):
+        evidence = _range_evidence(k * PERIOD, {"3": 0.5} if k >= 30 else {}, rng)
+        out = first.update(k * PERIOD, evidence)
+        assert second.update(k * PERIOD, evidence) is out
+        assert second._state is first._state
+        if k == 1:
+            early = weakref.ref(first._state)
+    assert "3" in out.alarmed
+    gc.collect()
+    assert early is not None and early() is None
 
 
 def test_tracked_bias_should_grow_to_the_full_step_while_the_alarm_settles():

@@ -66,6 +66,7 @@ computation through the frame's memo (:attr:`FrameEvidence.memo`).
 from __future__ import annotations
 
 import math
+import weakref
 from collections import Counter, defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -1866,12 +1867,14 @@ class EvidenceDetector:
             raise EstimationError(f"EvidenceDetector.update: time went back from {state.last_t} to {t}")
         key = ("detector", id(state), float(t), n_nodes, self.config)
         found = evidence.memo.get(key)
-        if found is not None and found[0] is state:
-            self._state = found[1]
+        if found is not None and found[0]() is state and (shared := found[1]()) is not None:
+            self._state = shared
             self._strongest = max(found[2].scores.values(), default=0.0)
             return found[2]
         new_state, output = _advance(state, float(t), evidence, n_nodes, self.config)
-        _remember(evidence.memo, key, (state, new_state, output))
+        # (the states by weak reference: a state keeps its last frames' evidence, whose memo would keep the
+        # states before it, and every state since the first would stay alive)
+        _remember(evidence.memo, key, (weakref.ref(state), weakref.ref(new_state), output))
         self._state = new_state
         self._strongest = max(output.scores.values(), default=0.0)
         return output
