@@ -43,7 +43,7 @@ import sys
 import time
 import uuid
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from agent.query import query_states
@@ -113,6 +113,9 @@ class ProcessBenchRow:
     """Processor time of an agent process per frame it ran, ms (median over agents): what a frame costs
     whole (taking in reports, estimating, voting), less sensitive to other work on the machine than the
     frame rate kept; at 10 Hz, N agents need ``N * cpu_ms_per_frame / 100`` cores."""
+    rss_growth_mb_min: float = float("nan")
+    """Growth of an agent process's resident memory over the measurement, MB a minute (median over agents):
+    a process that keeps what it no longer needs grows steadily."""
 
 
 def sample_numbers(
@@ -198,6 +201,8 @@ class AgentRun:
     """Each process's CPU over the measurement, in cores."""
     rss_mb: dict[str, float]
     """Each process's resident memory at the end, MB."""
+    rss_start_mb: dict[str, float] = field(default_factory=dict)
+    """Each process's resident memory when the measurement began, MB."""
 
 
 def run_agents(
@@ -251,7 +256,7 @@ def run_agents(
                 if set(states) == set(agents):
                     break
         start = time.time()
-        cpu0 = {node: _cpu_and_rss(p.pid)[0] for node, p in procs.items()}
+        usage0 = {node: _cpu_and_rss(p.pid) for node, p in procs.items()}
         counters0 = {node: dict(s.counters) for node, s in states.items()}
         while time.time() - start < duration_s:
             for s in query_states(session, keys, timeout_s=1.0).states:
@@ -282,8 +287,9 @@ def run_agents(
         missed={a: c.get("frames.missed", 0) for a, c in grown.items()},
         frame_ms={a: dict(final[a].frame_ms) for a in final},
         counters=grown,
-        cpu={a: (usage[a][0] - cpu0[a]) / elapsed for a in agents},
+        cpu={a: (usage[a][0] - usage0[a][0]) / elapsed for a in agents},
         rss_mb={a: usage[a][1] for a in agents},
+        rss_start_mb={a: usage0[a][1] for a in agents},
     )
 
 
@@ -429,6 +435,10 @@ def process_row(scenario_name, source, n, run: AgentRun, windows, w_start: float
         cpu_ms_per_frame=statistics.median(
             1e3 * run.cpu[a] * run.elapsed / max(run.frames.get(a, 0), 1) for a in run.agents
         ),
+        rss_growth_mb_min=statistics.median(
+            60.0 * (run.rss_mb[a] - run.rss_start_mb.get(a, math.nan)) / max(run.elapsed, 1e-9)
+            for a in run.agents
+        ),
     )
 
 
@@ -438,7 +448,7 @@ def format_rows(rows: Sequence[ProcessBenchRow]) -> str:
         f"{'scenario':<11} {'source':<6} {'N':>3} {'s':>5} {'samples':>7} "
         f"{'honest excl. (verdict/ballot) %':>31} {'agreed':>7} {'frames':>7} {'missed %':>8} "
         f"{'frame ms (med/p99)':>18} {'cores/agent':>11} {'cores total':>11} {'CPU ms/frame':>12} "
-        f"{'RSS MB':>7}"
+        f"{'RSS MB':>7} {'MB/min':>7}"
     )
     lines = [head, "-" * len(head)]
     for r in rows:
@@ -446,7 +456,8 @@ def format_rows(rows: Sequence[ProcessBenchRow]) -> str:
             f"{r.scenario:<11} {r.source:<6} {r.agents:>3} {r.seconds:>5.0f} {r.samples:>7} "
             f"{r.honest_verdict_pct:>15.2f} / {r.honest_ballot_pct:<13.2f} {r.agreed:>3}/{r.faults:<3} "
             f"{r.frames:>7.0f} {r.missed_pct:>8.2f} {r.frame_ms:>8.2f} / {r.frame_p99_ms:<7.1f} "
-            f"{r.cpu_cores:>11.3f} {r.cpu_total:>11.3f} {r.cpu_ms_per_frame:>12.1f} {r.rss_mb:>7.0f}"
+            f"{r.cpu_cores:>11.3f} {r.cpu_total:>11.3f} {r.cpu_ms_per_frame:>12.1f} {r.rss_mb:>7.0f} "
+            f"{r.rss_growth_mb_min:>7.2f}"
         )
     return "\n".join(lines)
 
@@ -481,6 +492,7 @@ def main(args: argparse.Namespace) -> int:
         "once beforehand and played by every process from one wall-clock origin (--source "
         "replay:FILE?at=T&own=1), so no process simulates the world; cores/agent: median CPU of one agent "
         "process; cores total: all of them together; CPU ms/frame: an agent process's processor time per "
-        "frame it ran (median); RSS: median resident memory of one agent process"
+        "frame it ran (median); RSS: median resident memory of one agent process at the end; MB/min: its "
+        "growth over the measurement (median)"
     )
     return 0

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -137,4 +139,5 @@ def test_agent_processes_fed_by_one_replayed_log_run_frames_and_report_their_cos
     assert row.source == "replay" and row.agents == 4
     assert row.samples > 0 and row.frames > 0
     assert row.cpu_total > 0 and row.cpu_ms_per_frame > 0 and row.rss_mb > 0
+    assert math.isfinite(row.rss_growth_mb_min)
     assert row.faults == 0  # nominal: every exclusion would be an honest one
