@@ -361,6 +361,25 @@ NOISE_CELLS: tuple[dict[str, Any], ...] = (
     {"fault_m": 0.3},
 )
 """The conditions (beside the base) of each noise level; the first two also with Student's t noise."""
+BIG_SWARM_CELLS: dict[int, tuple[dict[str, Any], ...]] = {
+    16: (
+        {"nlos": NlosCase.EXP},
+        {"nlos": NlosCase.BLOCKED},
+        {"onset": Onset.START},
+        {"fault_m": 0.3},
+        {"sign": -1},
+        {"fault_m": None, "nlos": NlosCase.EXP},
+        {"fault_m": None, "nlos": NlosCase.BLOCKED},
+    ),
+    32: (
+        {"onset": Onset.START},
+        {"fault_m": None, "nlos": NlosCase.EXP},
+        {"fault_m": None, "nlos": NlosCase.BLOCKED},
+    ),
+}
+"""The conditions (beside the base) of the bigger swarms: NLOS models, an onset not seen, a small fault and
+a negative one, and their nominal cells (a bigger swarm has as large a share of NLOS robots,
+:func:`nlos_nodes`)."""
 TWO_FAULTS = ((0.3, 1), (0.6, 1), (1.0, 1), (3.0, 1), (1.0, -1))
 """Sizes and signs of the cells with two nodes faulty together, in swarms of 10 (and at 1 m, with the
 exponential and blocked NLOS models and from the first frame)."""
@@ -372,7 +391,8 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
     Full: for each simulator, size x sign x onset (6 x 2 x 2), size x NLOS model (6 x 4 besides gamma,
     the last one with NLOS on the faulty node's links too), ramps, short and long episodes and gaps, the
     faulty node static or on the hull or inside it, offsets, dropouts, swarm sizes, NLOS means, two nodes
-    faulty together in a swarm of 10 (:data:`TWO_FAULTS`), on the plain simulator range noise of other
+    faulty together in a swarm of 10 (:data:`TWO_FAULTS`), bigger swarms under other conditions
+    (:data:`BIG_SWARM_CELLS`), on the plain simulator range noise of other
     levels and Student's t noise (:data:`NOISES_M`, :data:`NOISE_CELLS`), and the nominal cells (each NLOS
     model, each N, offsets, dropouts). Quick: ten cells per simulator.
     """
@@ -421,6 +441,8 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
         cells += [replace(base, offset_m=o) for o in OFFSETS_M]
         cells += [replace(base, dropout=d) for d in DROPOUTS]
         cells += [replace(base, n_nodes=n) for n in SWARM_SIZES]
+        for n, conditions in BIG_SWARM_CELLS.items():
+            cells += [replace(base, n_nodes=n, **axes) for axes in conditions]
         two = replace(base, n_nodes=10, faulty=2)
         cells += [replace(two, fault_m=size, sign=sign) for size, sign in TWO_FAULTS]
         cells += [replace(two, nlos=NlosCase.EXP), replace(two, nlos=NlosCase.BLOCKED)]

@@ -248,6 +248,9 @@ def test_matrix_should_hold_a_nominal_cell_for_every_nlos_model_and_n_on_both_si
         nominal = [c for c in cells if c.simulator is sim and c.nominal]
         assert {c.nlos for c in nominal if c.n_nodes == 8} == set(NlosCase)
         assert {c.n_nodes for c in nominal} == {6, 8, 16, 32}
+        models = (NlosCase.GAMMA, NlosCase.EXP, NlosCase.BLOCKED)
+        assert {(n, m) for n in (16, 32) for m in models} <= {(c.n_nodes, c.nlos) for c in nominal}
+        assert {c.n_nodes for c in cells if c.simulator is sim and c.onset is Onset.START} >= {8, 16, 32}
         sizes = {
             (c.fault_m, c.sign, c.onset) for c in cells if c.simulator is sim and c.nlos is NlosCase.GAMMA
         }
