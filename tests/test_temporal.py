@@ -833,6 +833,12 @@ def test_a_real_node_reading_long_from_the_first_frame_should_be_excluded_past_a
         pytest.param(
             "plain/N8/nominal/nlos-exp/off0/noise0.03", 1, id="beside-a-robot-in-nlos-on-most-links"
         ),
+        # robot 13 of a swarm of 16, blocked from the first frame: 5-7 of its 13 unmarked links read
+        # +0.3 to +0.55 m; with NLOS allowed on 4 of them, one common bias of +0.23 m explained its window
+        # better in 0.9 of the frames: it was excluded 3.1 s
+        pytest.param(
+            "firmware/N16/+1m/mid/moving/nlos-blocked/off0", 1, id="big-swarm-robot-blocked-on-half-its-links"
+        ),
     ],
 )
 def test_no_honest_robot_should_be_excluded_where_an_end_or_nlos_reads_like_an_onset(cell, repetition):

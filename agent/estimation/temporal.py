@@ -1366,7 +1366,8 @@ def _common_bias(
     short instead (against a neighbour whose position its own NLOS links bent away, :func:`_frame_costs`):
 
     - no node bias, and NLOS on up to :data:`NLOS_LINK_SHARE` of the frame's links (at least
-      ``tolerance``);
+      ``tolerance``; where ``b`` is a bias NLOS gives a blocked robot, :data:`BLOCKED_LINK_SHARE` of them
+      leaving :data:`BLOCKED_CLEAR_LINKS`);
     - the common bias, and NLOS on at most ``tolerance`` links.
 
     A frame counts for a node fault when the second costs :data:`FRAME_MARGIN` less; the node is faulty
@@ -1399,15 +1400,21 @@ def _common_bias(
     # to be judged by)
     tolerance_now = np.clip(present.sum(1) - 4, 0, tolerance)
     node_fault = _frame_costs(z_b, present, tolerance_now, short=True)
-    most = np.maximum(tolerance_now, np.rint(NLOS_LINK_SHARE * present.sum(1)).astype(int))
+    # A bias that NLOS on the node's links cannot give (negative, or beyond what a blocked robot reads)
+    # needs fewer frames: the ones that count for NLOS are where geometry hides the bias. One it can give
+    # may be NLOS on most of a blocked robot's links.
+    unlike = bias < 0.0 or bias > BLOCKED_NLOS_M
+    count = present.sum(1)
+    most = np.maximum(tolerance_now, np.rint(NLOS_LINK_SHARE * count).astype(int))
+    if not unlike:
+        blocked = np.minimum(np.rint(BLOCKED_LINK_SHARE * count).astype(int), count - BLOCKED_CLEAR_LINKS)
+        most = np.maximum(most, blocked)
     links_only = _frame_costs(z_0, present, most, short=True)
     # ... and the common bias fits in itself: its frames' costs no more than about twice what noise leaves
     # (a bias that only fits less badly than no bias, with the node placed far off, is no explanation).
     fits = node_fault <= 2.0 * present.sum(1) + 4.0
     wins = (node_fault + FRAME_MARGIN < links_only) & fits
-    # A bias that NLOS on the node's links cannot give (negative, or beyond what a blocked robot reads)
-    # needs fewer frames: the ones that count for NLOS are where geometry hides the bias.
-    if bias < 0.0 or bias > BLOCKED_NLOS_M:
+    if unlike:
         share = min(share, UNLIKE_NLOS_SHARE)
     return bias if np.mean(wins) >= share else None
 
@@ -1420,6 +1427,20 @@ its common bias is one NLOS does not give: negative, or beyond :data:`BLOCKED_NL
 NLOS_LINK_SHARE = 0.3
 """Share of a node's links that the explanation by NLOS alone in :func:`_common_bias` may take as in NLOS
 at once (at least its tolerance): a robot in NLOS on a third of its links is common in a big swarm."""
+
+BLOCKED_LINK_SHARE = 0.5
+"""Share of a node's links that the explanation by NLOS alone in :func:`_common_bias` may take as in NLOS
+at once when the common bias is one NLOS gives a blocked robot (0 to :data:`BLOCKED_NLOS_M`), leaving at
+least :data:`BLOCKED_CLEAR_LINKS`: a robot behind an obstacle reads long on most of its links, each by its
+own amount (in a swarm of 16, one blocked from the first frame, seven of its thirteen unmarked links in
+NLOS, was alarmed on a common bias of +0.23 m with NLOS allowed on four). A bias NLOS cannot give keeps
+:data:`NLOS_LINK_SHARE`: NLOS on half the links of a node that geometry lets move explains a -3 m fault
+as well."""
+
+BLOCKED_CLEAR_LINKS = 5
+"""Fewest links the explanation by NLOS on a blocked robot's links leaves in line of sight: the position's
+two coordinates and three to judge it by (with fewer, NLOS on four of seven links explains a +0.3 m fault
+on all seven as well as the fault does). In a swarm of 8 it allows no more than :data:`NLOS_LINK_SHARE`."""
 
 FRAME_MARGIN = 2.0
 """By how much (squared standardised residuals) one common bias must explain a frame of a node's links
