@@ -1,7 +1,8 @@
 """``uwb-swarm bench soak``: a signed swarm of 8 agents for 30 minutes, watched for leaks and missed frames.
 
 A benchmark script, not a test: the paper-like scenario (faults come and go, so agents exclude and re-admit
-nodes all along) with ``--sizes`` agents (default 8) in this process at 10 Hz, every message signed and
+nodes all along) with ``--sizes`` agents (default 8) in this process at 10 Hz, at the agents' own frame
+configuration (evidence over frames on), every message signed and
 verified against a roster made for the run, the agents sharing one Zenoh session and their identical
 frames (as ``bench swarm``'s ``shared`` rows), for ``--frames`` frame periods (default 18000: 30 minutes).
 
@@ -26,8 +27,7 @@ import time
 import uuid
 from dataclasses import dataclass, replace
 
-from agent.estimation import EstimatorConfig
-from agent.tracker import FrameConfig
+from agent.cli import default_frame_config
 from protocol.signing import Roster, RosterEntry, SigningKey
 from sim_harness.scenarios import get_scenario
 from sim_harness.swarm import Swarm, swarm_agent_config
@@ -100,9 +100,9 @@ async def soak(n: int, frames: int, seed: int = 0, on_sample=None) -> tuple[list
         node: SigningKey.from_seed(hashlib.sha256(f"soak/{seed}/{node}".encode()).digest()) for node in ids
     }
     roster = Roster.of(RosterEntry(node, (key.public_raw,)) for node, key in keys.items())
-    config = swarm_agent_config(
-        frame=FrameConfig(period_s=1.0 / rate, estimator=EstimatorConfig(sigma=scenario.sigma))
-    )
+    # the agents' own frame configuration (evidence over frames on): the detector's state is what a long
+    # run accumulates
+    config = swarm_agent_config(frame=replace(default_frame_config(), period_s=1.0 / rate))
     samples: list[SoakSample] = []
     async with Swarm(
         scenario,
