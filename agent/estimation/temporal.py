@@ -1398,13 +1398,13 @@ def _common_bias(
     present = mask[:, links]
     # (NLOS links, in a frame of few links, only as many as leave the node's position and its bias a link
     # to be judged by)
-    tolerance_now = np.clip(present.sum(1) - 4, 0, tolerance)
+    count = present.sum(1)
+    tolerance_now = np.clip(count - 4, 0, tolerance)
     node_fault = _frame_costs(z_b, present, tolerance_now, short=True)
     # A bias that NLOS on the node's links cannot give (negative, or beyond what a blocked robot reads)
     # needs fewer frames: the ones that count for NLOS are where geometry hides the bias. One it can give
     # may be NLOS on most of a blocked robot's links.
     unlike = bias < 0.0 or bias > BLOCKED_NLOS_M
-    count = present.sum(1)
     most = np.maximum(tolerance_now, np.rint(NLOS_LINK_SHARE * count).astype(int))
     if not unlike:
         blocked = np.minimum(np.rint(BLOCKED_LINK_SHARE * count).astype(int), count - BLOCKED_CLEAR_LINKS)
@@ -1412,7 +1412,7 @@ def _common_bias(
     links_only = _frame_costs(z_0, present, most, short=True)
     # ... and the common bias fits in itself: its frames' costs no more than about twice what noise leaves
     # (a bias that only fits less badly than no bias, with the node placed far off, is no explanation).
-    fits = node_fault <= 2.0 * present.sum(1) + 4.0
+    fits = node_fault <= 2.0 * count + 4.0
     wins = (node_fault + FRAME_MARGIN < links_only) & fits
     if unlike:
         share = min(share, UNLIKE_NLOS_SHARE)
@@ -2154,7 +2154,7 @@ def _advance(
         z_median = float(np.median([e[4] for e in exact_tests]))
         bias_median = float(np.median([e[3] for e in exact_tests]))
         if bias_median >= 0.0 and bias_median <= BLOCKED_NLOS_M:
-            # as much as a blocked robot reads: only once it has lasted longer than a blocked period does
+            # a bias a blocked robot reads: a candidate only once it has lasted longer than a blocked period
             run = biased_run.get(node)
             if run is None or t - run[0] <= BLOCKED_MEMORY_S:
                 return False
