@@ -43,7 +43,7 @@ import sys
 import time
 import uuid
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from agent.query import query_states
@@ -201,7 +201,7 @@ class AgentRun:
     """Each process's CPU over the measurement, in cores."""
     rss_mb: dict[str, float]
     """Each process's resident memory at the end, MB."""
-    rss_start_mb: dict[str, float] = field(default_factory=dict)
+    rss_start_mb: dict[str, float]
     """Each process's resident memory when the measurement began, MB."""
 
 
@@ -436,7 +436,7 @@ def process_row(scenario_name, source, n, run: AgentRun, windows, w_start: float
             1e3 * run.cpu[a] * run.elapsed / max(run.frames.get(a, 0), 1) for a in run.agents
         ),
         rss_growth_mb_min=statistics.median(
-            60.0 * (run.rss_mb[a] - run.rss_start_mb.get(a, math.nan)) / max(run.elapsed, 1e-9)
+            60.0 * (run.rss_mb[a] - run.rss_start_mb[a]) / max(run.elapsed, 1e-9)
             for a in run.agents
         ),
     )
