@@ -16,6 +16,11 @@ that a detector tuned on one is judged on data it was not tuned to:
   :attr:`PlainConfig.acceleration_sd_m_s2`) capped at :attr:`PlainConfig.max_speed`; robots bounce off the
   walls (mirror reflection) and off each other (equal-mass elastic bounce at
   :attr:`PlainConfig.min_separation_m`), instead of driving to waypoints.
+- **Static link errors** (:attr:`PlainConfig.link_error_m`): each link has an error of its own, drawn
+  once per run, constant (:attr:`PlainConfig.link_error_tau_s` None) or varying as a Gauss-Markov process
+  of that correlation time: multipath and antenna patterns make real links read consistently off by a
+  link-specific amount (0.13 m from link to link on the bundled TIERS recording, against 0.03 m of noise
+  from one range to the next), which averaging over time does not remove.
 - **Range limit**: with :attr:`PlainConfig.max_range_m`, pairs farther apart than that measure nothing.
 - **NLOS** (:class:`PlainNlos`): none; per-link episodes of uniform length (line of sight
   :attr:`PlainConfig.los_dwell_s`, NLOS :attr:`PlainConfig.nlos_dwell_s`), a new bias per episode; or
@@ -106,6 +111,7 @@ class PlainNlos(Enum):
 
 
 _STREAM_MOTION, _STREAM_TIMING, _STREAM_NOISE, _STREAM_NLOS, _STREAM_FAULTS = 101, 102, 103, 104, 105
+_STREAM_LINKS = 106
 """Random streams of a run, derived from its seed."""
 
 
@@ -163,6 +169,12 @@ class PlainConfig:
     """Distribution of the range error."""
     t_dof: float = 4.0
     """``STUDENT_T``: degrees of freedom (> 2, so that the standard deviation exists)."""
+    link_error_m: float = 0.0
+    """Standard deviation of each link's own error, metres: drawn once per link (see
+    :attr:`link_error_tau_s`) and added to every range of that link, on top of the noise."""
+    link_error_tau_s: float | None = None
+    """Correlation time of the link errors, seconds (a Gauss-Markov process per link); None: each link's
+    error is constant over the run."""
     max_range_m: float | None = None
     """Pairs farther apart than this measure nothing, metres; None: no limit."""
     range_offset_m: float = 0.0
@@ -234,6 +246,11 @@ class PlainConfig:
             raise PlainConfigError(f"{owner}.t_dof must be > 2, got {self.t_dof!r}")
         if self.max_range_m is not None and not (math.isfinite(self.max_range_m) and self.max_range_m > 0):
             raise PlainConfigError(f"{owner}.max_range_m must be positive or None, got {self.max_range_m!r}")
+        if not (math.isfinite(self.link_error_m) and self.link_error_m >= 0):
+            raise PlainConfigError(f"{owner}.link_error_m must be finite and >= 0, got {self.link_error_m!r}")
+        tau = self.link_error_tau_s
+        if tau is not None and not (math.isfinite(tau) and tau > 0):
+            raise PlainConfigError(f"{owner}.link_error_tau_s must be positive or None, got {tau!r}")
         if not math.isfinite(self.range_offset_m):
             raise PlainConfigError(f"{owner}.range_offset_m must be finite, got {self.range_offset_m!r}")
         if not 0.0 <= self.dropout_probability <= 1.0:
@@ -270,8 +287,9 @@ class PlainConfig:
 
     @property
     def sigma(self) -> float:
-        """Line-of-sight range noise in metres (as :attr:`sim_harness.scenarios.Scenario.sigma`)."""
-        return self.sigma_m
+        """Line-of-sight range error in metres (as :attr:`sim_harness.scenarios.Scenario.sigma`): the
+        noise and the link errors together, ``sqrt(sigma_m^2 + link_error_m^2)``."""
+        return math.hypot(self.sigma_m, self.link_error_m)
 
 
 # -- motion ----------------------------------------------------------------------------------------------
@@ -428,6 +446,27 @@ def _nlos_episodes(
     return episodes
 
 
+# -- link errors -----------------------------------------------------------------------------------------
+
+
+def _link_errors(config: PlainConfig, n_pairs: int, times: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(T, P) error of every link at the uniform grid ``times``: constant per link, or a Gauss-Markov
+    process of correlation time ``link_error_tau_s`` started in its stationary state."""
+    sd = config.link_error_m
+    if sd == 0.0:
+        return np.zeros((times.size, n_pairs))
+    start = rng.normal(0.0, sd, n_pairs)
+    if config.link_error_tau_s is None or times.size < 2:
+        return np.broadcast_to(start, (times.size, n_pairs))
+    keep = math.exp(-(times[1] - times[0]) / config.link_error_tau_s)
+    shocks = rng.normal(0.0, sd * math.sqrt(1.0 - keep * keep), (times.size, n_pairs))
+    out = np.empty((times.size, n_pairs))
+    out[0] = start
+    for k in range(1, times.size):
+        out[k] = keep * out[k - 1] + shocks[k]
+    return out
+
+
 # -- the run ---------------------------------------------------------------------------------------------
 
 
@@ -458,8 +497,8 @@ class PlainResult:
 
     @property
     def sigma(self) -> float:
-        """Line-of-sight range noise in metres."""
-        return self.config.sigma_m
+        """Line-of-sight range error in metres (:attr:`PlainConfig.sigma`)."""
+        return self.config.sigma
 
     def truth_rows(self) -> list[tuple[float, str, float, float]]:
         """``(t, node, x, y)`` for every node at every truth sample."""
@@ -569,6 +608,9 @@ def simulate(config: PlainConfig, seed: int) -> PlainResult:
     for p, ep in episodes.items():
         sel = by_pair[bounds[p] : bounds[p + 1]]
         nlos[sel] = ep.bias_at(times[sel])
+    link_error = _link_errors(config, iu.size, truth_times, _stream(seed, _STREAM_LINKS))
+    step = np.clip(np.rint(times * config.truth_rate_hz).astype(np.int64), 0, truth_times.size - 1)
+    noise = noise + link_error[step, pair]
     ranges = distance + noise + config.range_offset_m + nlos + node_bias[rows, i] + node_bias[rows, j]
     ranges = np.maximum(ranges, 0.0)
 
@@ -597,7 +639,7 @@ def simulate(config: PlainConfig, seed: int) -> PlainResult:
         if config.max_range_m is not None:
             ranges_g[pairwise_distances(grid_pos[g]) > config.max_range_m] = np.nan
         try:
-            value = fault_observability(grid_pos[g], ranges_g, config.sigma_m)
+            value = fault_observability(grid_pos[g], ranges_g, config.sigma)
         except EstimationError:
             continue
         if math.isfinite(value):
@@ -693,7 +735,7 @@ def write_run(result: PlainResult, out_dir: str | Path) -> RunFiles:
         "scenario": c.name,
         "description": c.description,
         "seed": result.seed,
-        "sigma": c.sigma_m,
+        "sigma": c.sigma,
         "n_nodes": c.n_nodes,
         "ids": list(result.ids),
         "static_nodes": list(c.static_nodes),

@@ -216,6 +216,11 @@ class Cell:
     heavy_tails: bool = False
     """``PLAIN`` only: Student's t range noise (:attr:`sim_harness.plain_sim.Noise.STUDENT_T`) instead of
     normal noise, of the same standard deviation."""
+    link_error_m: float = 0.0
+    """``PLAIN`` only: standard deviation of each link's own error, metres
+    (:attr:`sim_harness.plain_sim.PlainConfig.link_error_m`)."""
+    link_error_tau_s: float | None = None
+    """``PLAIN`` only: correlation time of the link errors, seconds; None: constant over the run."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.simulator, Simulator):
@@ -246,8 +251,16 @@ class Cell:
             raise StressError(f"Cell.faulty must be a positive integer, got {self.faulty!r}")
         if self.noise_m is not None and not (math.isfinite(self.noise_m) and self.noise_m > 0):
             raise StressError(f"Cell.noise_m must be positive metres or None, got {self.noise_m!r}")
-        if self.simulator is not Simulator.PLAIN and (self.noise_m is not None or self.heavy_tails):
-            raise StressError("Cell.noise_m and Cell.heavy_tails apply to the plain simulator only")
+        if not (math.isfinite(self.link_error_m) and self.link_error_m >= 0):
+            raise StressError(f"Cell.link_error_m must be finite metres >= 0, got {self.link_error_m!r}")
+        tau = self.link_error_tau_s
+        if tau is not None and not (math.isfinite(tau) and tau > 0 and self.link_error_m > 0):
+            raise StressError(f"Cell.link_error_tau_s must be positive, with link errors, or None, got {tau!r}")
+        plain_only = self.noise_m is not None or self.heavy_tails or self.link_error_m > 0
+        if self.simulator is not Simulator.PLAIN and plain_only:
+            raise StressError(
+                "Cell.noise_m, Cell.heavy_tails and Cell.link_error_m apply to the plain simulator only"
+            )
         if self.faulty > max(1, max_alarms(self.n_nodes)):
             raise StressError(
                 f"Cell.faulty: {self.faulty} faulty nodes of {self.n_nodes} are beyond what a swarm can "
@@ -291,6 +304,11 @@ class Cell:
             parts.append(f"noise{_num(self.noise_m)}")
         if self.heavy_tails:
             parts.append("t-noise")
+        if self.link_error_m:
+            link = f"link{_num(self.link_error_m)}"
+            if self.link_error_tau_s is not None:
+                link += f"~{_num(self.link_error_tau_s)}s"
+            parts.append(link)
         if not self.nominal and self.onset is Onset.MID:
             if self.fault_s != BASE_FAULT_S:
                 parts.append(f"fault{_num(self.fault_s[0])}-{_num(self.fault_s[1])}s")
@@ -361,6 +379,26 @@ NOISE_CELLS: tuple[dict[str, Any], ...] = (
     {"fault_m": 0.3},
 )
 """The conditions (beside the base) of each noise level; the first two also with Student's t noise."""
+LINK_ERROR_CELLS: tuple[dict[str, Any], ...] = (
+    {"fault_m": None},
+    {"fault_m": None, "nlos": NlosCase.NONE},
+    {"fault_m": None, "n_nodes": 16},
+    {},
+    {"fault_m": 0.3},
+    {"sign": -1},
+    {"fault_m": 0.4, "onset": Onset.START},
+    {"fault_m": 1.0, "onset": Onset.START},
+)
+"""The plain simulator's cells with link errors (:data:`LINK_ERROR_M` each, constant, at
+:data:`LINK_ERROR_NOISE_M` of noise), as the bundled TIERS recording reads; the first, second and fourth
+also with link errors that vary (correlation time :data:`LINK_ERROR_TAU_S`) at the simulator's noise."""
+LINK_ERROR_M = 0.1
+"""Standard deviation of the link errors of :data:`LINK_ERROR_CELLS`, metres (TIERS test1: 0.13 m from
+link to link, less a common offset)."""
+LINK_ERROR_NOISE_M = 0.03
+"""Range noise of the constant-link-error cells, metres (TIERS test1: 0.027 m at the median link)."""
+LINK_ERROR_TAU_S = 5.0
+"""Correlation time of the varying link errors, seconds: a moving robot's multipath changes as it goes."""
 BIG_SWARM_CELLS: dict[int, tuple[dict[str, Any], ...]] = {
     16: (
         {"nlos": NlosCase.EXP},
@@ -393,7 +431,8 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
     faulty node static or on the hull or inside it, offsets, dropouts, swarm sizes, NLOS means, two nodes
     faulty together in a swarm of 10 (:data:`TWO_FAULTS`), bigger swarms under other conditions
     (:data:`BIG_SWARM_CELLS`), on the plain simulator range noise of other
-    levels and Student's t noise (:data:`NOISES_M`, :data:`NOISE_CELLS`), and the nominal cells (each NLOS
+    levels and Student's t noise (:data:`NOISES_M`, :data:`NOISE_CELLS`) and links with errors of their own
+    (:data:`LINK_ERROR_CELLS`), and the nominal cells (each NLOS
     model, each N, offsets, dropouts). Quick: ten cells per simulator.
     """
     cells: list[Cell] = []
@@ -451,6 +490,10 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
             for noise in NOISES_M:
                 cells += [replace(base, noise_m=noise, **axes) for axes in NOISE_CELLS]
             cells += [replace(base, heavy_tails=True, **axes) for axes in NOISE_CELLS[:2]]
+            linked = replace(base, noise_m=LINK_ERROR_NOISE_M, link_error_m=LINK_ERROR_M)
+            cells += [replace(linked, **axes) for axes in LINK_ERROR_CELLS]
+            varying = replace(base, link_error_m=LINK_ERROR_M, link_error_tau_s=LINK_ERROR_TAU_S)
+            cells += [replace(varying, **LINK_ERROR_CELLS[k]) for k in (0, 1, 3)]
         cells += [replace(base, nlos=NlosCase.EXP, nlos_mean_m=m) for m in (0.2, 0.5)]
         nominal = replace(base, fault_m=None)
         cells += [replace(nominal, nlos=nlos) for nlos in NlosCase]
@@ -547,6 +590,8 @@ def plain_config(cell: Cell, duration_s: float) -> Any:
         dropout_probability=cell.dropout,
         **({} if cell.noise_m is None else {"sigma_m": cell.noise_m}),
         noise=Noise.STUDENT_T if cell.heavy_tails else Noise.GAUSSIAN,
+        link_error_m=cell.link_error_m,
+        link_error_tau_s=cell.link_error_tau_s,
         nlos=nlos,
         nlos_nodes=marked,
         nlos_on_faulty=cell.nlos_on_faulty and cell.nlos is not NlosCase.NONE,
