@@ -449,7 +449,9 @@ def _nlos_episodes(
 # -- link errors -----------------------------------------------------------------------------------------
 
 
-def _link_errors(config: PlainConfig, n_pairs: int, times: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def _link_errors(
+    config: PlainConfig, n_pairs: int, times: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
     """(T, P) error of every link at the uniform grid ``times``: constant per link, or a Gauss-Markov
     process of correlation time ``link_error_tau_s`` started in its stationary state."""
     sd = config.link_error_m

@@ -255,7 +255,9 @@ class Cell:
             raise StressError(f"Cell.link_error_m must be finite metres >= 0, got {self.link_error_m!r}")
         tau = self.link_error_tau_s
         if tau is not None and not (math.isfinite(tau) and tau > 0 and self.link_error_m > 0):
-            raise StressError(f"Cell.link_error_tau_s must be positive, with link errors, or None, got {tau!r}")
+            raise StressError(
+                f"Cell.link_error_tau_s must be positive, with link errors, or None, got {tau!r}"
+            )
         plain_only = self.noise_m is not None or self.heavy_tails or self.link_error_m > 0
         if self.simulator is not Simulator.PLAIN and plain_only:
             raise StressError(

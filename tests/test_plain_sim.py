@@ -102,6 +102,33 @@ def test_noise_should_have_the_configured_deviation_and_student_t_heavier_tails(
         assert kurtosis > 4.0
 
 
+@pytest.mark.parametrize("tau", [None, 2.0])
+def test_links_should_have_errors_of_their_own_constant_or_correlated_in_time(tau) -> None:
+    config = PlainConfig(duration_s=60.0, sigma_m=0.02, link_error_m=0.1, link_error_tau_s=tau)
+    result = simulate(config, 7)
+    err = _errors(result)
+    pairs = [m.pair for m in result.measurements]
+    by_pair: dict[tuple[str, str], list[float]] = {}
+    for pair, e in zip(pairs, err.tolist(), strict=True):
+        by_pair.setdefault(pair, []).append(e)
+    means = np.array([np.mean(v) for v in by_pair.values()])
+    spread = np.median([np.std(v) for v in by_pair.values()])
+    assert result.sigma == pytest.approx(np.hypot(0.02, 0.1))
+    assert err.std() == pytest.approx(result.sigma, rel=0.2)
+    if tau is None:
+        # each link reads off by an amount of its own: 0.1 m from link to link, constant along a link
+        assert means.std() == pytest.approx(0.1, rel=0.35)
+        assert spread == pytest.approx(0.02, rel=0.15)
+    else:
+        # a Gauss-Markov error of 2 s wanders along each link over a minute, and averages out
+        assert spread > 0.07
+        assert means.std() < 0.05
+    with pytest.raises(PlainConfigError, match="link_error_tau_s"):
+        PlainConfig(link_error_m=0.1, link_error_tau_s=0.0)
+    with pytest.raises(PlainConfigError, match="link_error_m"):
+        PlainConfig(link_error_m=-0.1)
+
+
 def test_motion_should_stay_in_the_arena_under_the_speed_cap_with_static_robots_still() -> None:
     config = PlainConfig(duration_s=30.0, max_speed=0.4, acceleration_sd_m_s2=2.0)
     result = simulate(config, 7)

@@ -227,6 +227,14 @@ def test_noise_cells_should_set_the_plain_simulators_noise_and_refuse_the_firmwa
         replace(BASE, noise_m=0.03)
     with pytest.raises(StressError, match="noise_m must be positive"):
         replace(BASE, simulator=Simulator.PLAIN, noise_m=0.0)
+    linked = replace(cell, heavy_tails=False, link_error_m=0.1, link_error_tau_s=5.0)
+    assert linked.name == "plain/N8/+1m/mid/moving/nlos-gamma/off0/noise0.03/link0.1~5s"
+    config = plain_config(linked, 10.0)
+    assert (config.link_error_m, config.link_error_tau_s) == (0.1, 5.0)
+    with pytest.raises(StressError, match="plain simulator only"):
+        replace(BASE, link_error_m=0.1)
+    with pytest.raises(StressError, match="link_error_tau_s"):
+        replace(linked, link_error_m=0.0)
 
 
 def test_two_faults_should_come_together_and_need_a_swarm_that_can_isolate_them() -> None:
@@ -255,6 +263,11 @@ def test_matrix_should_hold_a_nominal_cell_for_every_nlos_model_and_n_on_both_si
             (c.fault_m, c.sign, c.onset) for c in cells if c.simulator is sim and c.nlos is NlosCase.GAMMA
         }
         assert {(s, g, o) for s in (0.1, 0.3, 0.6, 1.0, 2.0, 3.0) for g in (1, -1) for o in Onset} <= sizes
+    linked = [c for c in cells if c.link_error_m]
+    assert linked and all(c.simulator is Simulator.PLAIN for c in linked)
+    assert {c.link_error_tau_s for c in linked} == {None, 5.0}
+    assert any(c.nominal and c.nlos is NlosCase.NONE for c in linked)
+    assert any(c.onset is Onset.START and c.fault_m == 0.4 for c in linked)
     assert len({c.name for c in cells}) == len(cells)
     assert 12 <= len(matrix(quick=True)) <= 30
 
