@@ -17,10 +17,12 @@ from agent.estimation.temporal import (
     EvidenceDetector,
     FrameEvidence,
     _Apart,
+    _bent,
     _cancels_level,
     _common_bias,
     _frame_costs,
     _Innovations,
+    _innovations,
     _Links,
     _long_links,
     _marked_links,
@@ -616,6 +618,57 @@ def test_a_change_of_motion_should_explain_a_step_only_where_it_fits_better(node
     assert not _moved(links, innov, "8", positions, noise, {"1", "2", "5", "6"})
 
 
+def _histories(ranges_at, times):
+    """Link histories of node 8 to seven peers, measured at ``times``: ``ranges_at(t)`` (7,) each."""
+    keys = tuple(("8", str(k)) for k in range(1, 8))
+    t = np.tile(np.asarray(times, float), (len(keys), 1))
+    v = np.array([ranges_at(x) for x in times]).T
+    return _Links(keys, {key: i for i, key in enumerate(keys)}, t, v)
+
+
+@pytest.mark.parametrize(
+    ("course", "began", "bent"),
+    [
+        # node 8 at the edge, all its peers on one side, bounces off the wall 0.6 s before the frame: the
+        # line fitted across the bounce predicts every range too long, a shared step of the node's, but the
+        # last measurements before the cutoff are on the new course and predict the newest ranges well
+        ("bounce", None, True),
+        # a bias of +0.15 m on the newest ranges of a node driving straight: a step against any history
+        ("step", None, False),
+        # the same bias from 1.72 s, first seen short of the threshold in the frame at 1.85 s (the frame
+        # before it at 1.75 s): this frame's last measurements before its cutoff read it already, and only
+        # those up to the frame before the step began show it to be a step
+        ("early-step", 1.75, False),
+        ("early-step", None, True),
+    ],
+)
+def test_a_bend_before_a_step_should_tell_a_turn_from_a_bias(course, began, bent):
+    rng = np.random.default_rng(5)
+    noise = 0.03
+    start = rng.uniform(3.0, 6.0, 7)
+
+    onset = {"step": 2.0, "early-step": 1.72}.get(course, np.inf)
+
+    def ranges_at(t):
+        if course == "bounce":
+            along = 0.25 * t if t <= 1.45 else 0.25 * 1.45 - 0.25 * (t - 1.45)
+        else:
+            along = 0.25 * t + (0.15 if t >= onset else 0.0)
+        return start + along + noise * rng.standard_normal(7)
+
+    links = _histories(ranges_at, np.round(np.arange(0.0, 2.001, 0.1), 3))
+    cfg = EvidenceConfig()
+    t = 2.05
+    rows = np.arange(7)
+    innov = _innovations(links, rows, np.full(7, t - cfg.step_lag_s), t, cfg, noise)
+    size = float(np.median(innov.innovation))
+    assert len(innov.rows) >= 6
+    assert size > 0.05 if course != "bounce" else size < -0.05  # a step of the node's, as its history sees it
+    assert _bent(links, "8", size, t, t if began is None else began, cfg, noise, set()) is bent
+    # without its links to four of its peers, too few are left to tell
+    assert not _bent(links, "8", size, t, t, cfg, noise, {"1", "2", "3", "4"})
+
+
 @pytest.mark.slow
 def test_the_end_of_a_ramp_that_grew_unseen_should_open_no_fault():
     # drifting faults grow over 5 s and end at once; seed 1's four ends were each taken for a new fault of
@@ -839,6 +892,17 @@ def test_a_real_node_reading_long_from_the_first_frame_should_be_excluded_past_a
         pytest.param(
             "firmware/N16/+1m/mid/moving/nlos-blocked/off0", 1, id="big-swarm-robot-blocked-on-half-its-links"
         ),
+        # at 0.03 m of noise, robot 8 at the swarm's edge bounces off the wall at 20.45 s: the lines fitted
+        # across the bounce predict all its ranges too long, a shared step of -0.14 m at 21.0 s that
+        # geometry cannot tell from a bias, and that its last measurements before the step, on the new
+        # course, do not show: it was excluded 3.1 s
+        pytest.param(
+            "plain/N8/nominal/nlos-none/off0/noise0.03/link0.1",
+            0,
+            id="robot-bouncing-off-a-wall-in-low-noise",
+        ),
+        # the same with a fault elsewhere: robot 6, turning at the edge, was excluded 2.1 s
+        pytest.param("plain/N8/+1m/mid/moving/nlos-gamma/off0/noise0.03", 0, id="robot-turning-in-low-noise"),
     ],
 )
 def test_no_honest_robot_should_be_excluded_where_an_end_or_nlos_reads_like_an_onset(cell, repetition):
