@@ -627,26 +627,23 @@ def _histories(ranges_at, times):
 
 
 @pytest.mark.parametrize(
-    ("course", "began", "bent"),
+    ("course", "bent"),
     [
-        # node 8 at the edge, all its peers on one side, bounces off the wall 0.6 s before the frame: the
-        # line fitted across the bounce predicts every range too long, a shared step of the node's, but the
-        # last measurements before the cutoff are on the new course and predict the newest ranges well
-        ("bounce", None, True),
-        # a bias of +0.15 m on the newest ranges of a node driving straight: a step against any history
-        ("step", None, False),
-        # the same bias from 1.72 s, first seen short of the threshold in the frame at 1.85 s (the frame
-        # before it at 1.75 s): this frame's last measurements before its cutoff read it already, and only
-        # those up to the frame before the step began show it to be a step
-        ("early-step", 1.75, False),
-        ("early-step", None, True),
+        # node 8 at the edge, all its peers on one side, bounces off the wall 0.55 s before its newest
+        # ranges: the lines fitted across the bounce predict every range too long, a shared step of the
+        # node's; its histories changed slope at one time, and did not jump
+        ("bounce", True),
+        # a bias of +0.15 m on the newest ranges of a node driving straight: with one measurement after it,
+        # a jump fits as well as a change of slope, and the step stands
+        ("step", False),
+        # the same bias from 1.72 s, three measurements of each link after it: a jump of every range
+        ("early-step", False),
     ],
 )
-def test_a_bend_before_a_step_should_tell_a_turn_from_a_bias(course, began, bent):
+def test_a_bend_of_a_nodes_link_histories_should_tell_a_turn_from_a_bias(course, bent):
     rng = np.random.default_rng(5)
     noise = 0.03
     start = rng.uniform(3.0, 6.0, 7)
-
     onset = {"step": 2.0, "early-step": 1.72}.get(course, np.inf)
 
     def ranges_at(t):
@@ -659,14 +656,13 @@ def test_a_bend_before_a_step_should_tell_a_turn_from_a_bias(course, began, bent
     links = _histories(ranges_at, np.round(np.arange(0.0, 2.001, 0.1), 3))
     cfg = EvidenceConfig()
     t = 2.05
-    rows = np.arange(7)
-    innov = _innovations(links, rows, np.full(7, t - cfg.step_lag_s), t, cfg, noise)
+    innov = _innovations(links, np.arange(7), np.full(7, t - cfg.step_lag_s), t, cfg, noise)
     size = float(np.median(innov.innovation))
     assert len(innov.rows) >= 6
     assert size > 0.05 if course != "bounce" else size < -0.05  # a step of the node's, as its history sees it
-    assert _bent(links, "8", size, t, t if began is None else began, cfg, noise, set()) is bent
+    assert _bent(links, "8", t, noise, set()) is bent
     # without its links to four of its peers, too few are left to tell
-    assert not _bent(links, "8", size, t, t, cfg, noise, {"1", "2", "3", "4"})
+    assert not _bent(links, "8", t, noise, {"1", "2", "3", "4"})
 
 
 @pytest.mark.slow

@@ -1567,47 +1567,54 @@ def _moved(
     return motion_rss + MOTION_MARGIN < step_rss
 
 
-def _bent(
-    links: _Links,
-    node: str,
-    size: float,
-    t: float,
-    began: float,
-    cfg: EvidenceConfig,
-    noise: float,
-    others: set[str],
-) -> bool:
-    """Whether a node's step of ``size`` in the frame at ``t`` is a bend of its links' histories before the
-    step rather than a step: predicted from only their last few measurements (:data:`BEND_HISTORY`) up to
-    the frame's cutoff, or up to ``began`` (the last frame before the step was first seen) if earlier (a
-    step first seen short of the threshold has measurements of its own before this frame's cutoff), its
-    links (without those to ``others``) read less than half of the step, at the median, in its direction.
+def _bent(links: _Links, node: str, t: float, noise: float, others: set[str]) -> bool:
+    """Whether a node's links' histories over the last :data:`BEND_WINDOW_S` (without its links to
+    ``others``) bent at one time rather than jumped: a line of each link's own that changes slope at a time
+    common to all of them (a hinge) fits them better, by :data:`BEND_MARGIN` squared noise units, than one
+    that jumps at a common time (as many parameters).
 
-    A robot that turns, or bounces off a wall, bends the history of every one of its ranges; the line
-    fitted across the bend predicts the next range off by an amount that grows with the time since the
-    turn, on every link the same way where the robot's peers all lie on one side. A bias that starts after
-    the cutoff shows as much against the recent measurements as against the whole history."""
-    rows = np.array(
-        [row for row in links.rows_of(node).tolist() if not (set(links.keys[row]) - {node}) & others],
-        dtype=int,
-    )
+    A robot that turns, or bounces off a wall, bends the history of every one of its ranges; a line fitted
+    across the bend predicts the next range off by an amount that grows with the time since the turn, on
+    every link the same way where the robot's peers all lie on one side, which reads as a shared step. A
+    bias that starts is a jump of every range at one time, with the ranges' rates unchanged. With one
+    measurement after the change the two fit equally well, and the step stands."""
+    rows = [row for row in links.rows_of(node).tolist() if not (set(links.keys[row]) - {node}) & others]
     if len(rows) < 4:
         return False
-    cutoff = np.full(len(rows), min(began, t - cfg.step_lag_s))
-    for history in BEND_HISTORY:
-        recent = replace(cfg, step_history=history, step_min_history=min(cfg.step_min_history, history))
-        innov = _innovations(links, rows, cutoff, t, recent, noise)
-        if len(innov.rows) < 4:
-            continue
-        if float(np.median(innov.innovation)) * math.copysign(1.0, size) < 0.5 * abs(size):
-            return True
-    return False
+    times = links.t[rows] - t
+    values = links.v[rows]
+    use = np.isfinite(times) & (times >= -BEND_WINDOW_S)
+    if int(use.sum(axis=1).min()) < 6:
+        return False
+    times = np.where(use, times, 0.0)
+    values = np.where(use, values, 0.0)
+    weight = use.astype(float)
+    # the times of change tried: midway between consecutive measurements of any of the links (every split
+    # of the measurements a jump can make)
+    pooled = np.unique(times[use])
+    change = 0.5 * (pooled[1:] + pooled[:-1])  # (K,)
+    after = times[None] - change[:, None, None]  # (K, L, P)
+    ones = np.broadcast_to(weight, after.shape)
+    line = np.broadcast_to(times, after.shape)
+    best = []
+    for extra in ((after > 0).astype(float), np.maximum(after, 0.0)):  # a jump, a change of slope
+        basis = np.stack([ones, line * weight, extra * weight], axis=-1)  # (K, L, P, 3)
+        normal = einsum("klpi,klpj->klij", basis, basis)
+        normal += 1e-9 * (np.trace(normal, axis1=-2, axis2=-1) + 1.0)[..., None, None] * np.eye(3)
+        rhs = einsum("klpi,lp->kli", basis, values * weight)
+        coef = solve(normal, rhs[..., None])[..., 0]
+        resid = (values * weight)[None] - einsum("klpi,kli->klp", basis, coef)
+        best.append(float((resid * resid).sum(axis=(1, 2)).min()))
+    jump, hinge = best
+    return hinge + BEND_MARGIN * noise * noise < jump
 
 
-BEND_HISTORY = (4, 6)
-"""How many of a link's last measurements before the cutoff :func:`_bent` predicts its newest range from:
-a robot's turn 0.4-1 s before a step alarm leaves the last 4-6 measurements (at 5-15 Hz) on the new
-course."""
+BEND_WINDOW_S = 1.2
+"""How far back :func:`_bent` looks into a node's link histories, seconds."""
+
+BEND_MARGIN = 2.0
+"""By how much (squared noise units, summed over the node's links) a change of slope must fit a node's
+link histories better than a jump for :func:`_bent` to take its step for a bend."""
 
 
 MOTION_MARGIN = 2.0
@@ -1769,10 +1776,6 @@ class _State:
     weak: Mapping[str, tuple[float, float, float, float]] = field(default_factory=dict)
     """Per node: time, size, null-scaled z and innovation variance factor of its last shared step short of
     the threshold (:attr:`EvidenceConfig.weak_step`)."""
-    step_starts: Mapping[str, tuple[float, int]] = field(default_factory=dict)
-    """Per node: the time of the last frame before its current run of frames whose step (shared or not) is
-    beyond :attr:`EvidenceConfig.weak_step` with one sign, and that sign (:func:`_bent` judges a step
-    against the links' histories from before it began)."""
     ends: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     """Per node: time and size of its last step judged the end of a fault never alarmed
     (:func:`_onset_after_all`)."""
@@ -1999,15 +2002,6 @@ def _advance(
         [s.z for node, s in steps.items() if node not in alarms and node not in frozen],
         cfg.null_samples,
     )
-
-    step_starts: dict[str, tuple[float, int]] = {}
-    for node, s in steps.items():
-        z = s.z / step_null
-        if abs(z) > cfg.weak_step:
-            sign = int(math.copysign(1, z))
-            began = state.step_starts.get(node)
-            before = t if state.last_t is None else state.last_t
-            step_starts[node] = began if began is not None and began[1] == sign else (before, sign)
 
     marks = _marked_links(state.marks, links, innov, steps, noise, t, cfg)
     cleared = {
@@ -2301,7 +2295,7 @@ def _advance(
             continue
         if direction == 0 and (
             _moved(links, innov, node, evidence.positions, noise, stepping)
-            or _bent(links, node, size, t, step_starts.get(node, (t, 0))[0], cfg, noise, stepping)
+            or _bent(links, node, t, noise, stepping)
         ):
             # Geometry cannot tell, and a change of the node's own motion explains its links' innovations
             # better than one bias does, or bent its links' histories before the step: no fault on the step
@@ -2456,7 +2450,6 @@ def _advance(
         marks=marks,
         cleared=cleared,
         weak=weak,
-        step_starts=step_starts,
         ends=ends,
         unbiased=unbiased,
         biased_run=biased_run,
