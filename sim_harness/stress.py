@@ -221,6 +221,9 @@ class Cell:
     (:attr:`sim_harness.plain_sim.PlainConfig.link_error_m`)."""
     link_error_tau_s: float | None = None
     """``PLAIN`` only: correlation time of the link errors, seconds; None: constant over the run."""
+    speed_m_s: float | None = None
+    """Top speed of the moving robots, m/s; None: the simulator's (0.3 m/s). On the plain simulator the
+    random walk's acceleration grows with it (:data:`FAST_ACCELERATION_S`)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.simulator, Simulator):
@@ -258,6 +261,8 @@ class Cell:
             raise StressError(
                 f"Cell.link_error_tau_s must be positive, with link errors, or None, got {tau!r}"
             )
+        if self.speed_m_s is not None and not (math.isfinite(self.speed_m_s) and self.speed_m_s > 0):
+            raise StressError(f"Cell.speed_m_s must be a positive speed or None, got {self.speed_m_s!r}")
         plain_only = self.noise_m is not None or self.heavy_tails or self.link_error_m > 0
         if self.simulator is not Simulator.PLAIN and plain_only:
             raise StressError(
@@ -300,6 +305,8 @@ class Cell:
         if self.nlos_on_faulty and not self.nominal:
             nlos += "+faulty"
         parts += [nlos, f"off{_num(self.offset_m)}"]
+        if self.speed_m_s is not None:
+            parts.append(f"speed{_num(self.speed_m_s)}")
         if self.dropout:
             parts.append(f"drop{_num(self.dropout)}")
         if self.noise_m is not None:
@@ -394,6 +401,22 @@ LINK_ERROR_CELLS: tuple[dict[str, Any], ...] = (
 """The plain simulator's cells with link errors (:data:`LINK_ERROR_M` each, constant, at
 :data:`LINK_ERROR_NOISE_M` of noise), as the bundled TIERS recording reads; the first, second and fourth
 also with link errors that vary (correlation time :data:`LINK_ERROR_TAU_S`) at the simulator's noise."""
+SPEED_CELLS: tuple[dict[str, Any], ...] = (
+    {"fault_m": None},
+    {"fault_m": None, "nlos": NlosCase.NONE},
+    {},
+    {"fault_m": 0.3},
+    {"sign": -1},
+    {"onset": Onset.START},
+)
+"""The conditions of each simulator with robots as fast as :data:`FAST_SPEED_M_S`."""
+FAST_SPEED_M_S = 1.0
+"""Top speed of the fast robots' cells, m/s (a wheeled research robot or a drone indoors; the base is a
+TurtleBot's 0.3 m/s). A robot that turns or bounces at this speed changes its ranges' rates by up to
+2 m/s."""
+FAST_ACCELERATION_S = 2.0
+"""On the plain simulator, the random walk's acceleration (standard deviation, m/s^2) per m/s of top
+speed, at least the simulator's own: the fast robots reach their top speed in about half a second."""
 LINK_ERROR_M = 0.1
 """Standard deviation of the link errors of :data:`LINK_ERROR_CELLS`, metres (TIERS test1: 0.13 m from
 link to link, less a common offset)."""
@@ -432,10 +455,10 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
     the last one with NLOS on the faulty node's links too), ramps, short and long episodes and gaps, the
     faulty node static or on the hull or inside it, offsets, dropouts, swarm sizes, NLOS means, two nodes
     faulty together in a swarm of 10 (:data:`TWO_FAULTS`), bigger swarms under other conditions
-    (:data:`BIG_SWARM_CELLS`), on the plain simulator range noise of other
-    levels and Student's t noise (:data:`NOISES_M`, :data:`NOISE_CELLS`) and links with errors of their own
-    (:data:`LINK_ERROR_CELLS`), and the nominal cells (each NLOS
-    model, each N, offsets, dropouts). Quick: ten cells per simulator.
+    (:data:`BIG_SWARM_CELLS`), on the plain simulator range noise of other levels and Student's t noise
+    (:data:`NOISES_M`, :data:`NOISE_CELLS`) and links with errors of their own (:data:`LINK_ERROR_CELLS`),
+    robots faster than the base (:data:`SPEED_CELLS`), and the nominal cells (each NLOS model, each N,
+    offsets, dropouts). Quick: ten cells per simulator.
     """
     cells: list[Cell] = []
     for sim in Simulator:
@@ -497,6 +520,7 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
             varying = replace(base, link_error_m=LINK_ERROR_M, link_error_tau_s=LINK_ERROR_TAU_S)
             cells += [replace(varying, **LINK_ERROR_CELLS[k]) for k in (0, 1, 3)]
         cells += [replace(base, nlos=NlosCase.EXP, nlos_mean_m=m) for m in (0.2, 0.5)]
+        cells += [replace(base, speed_m_s=FAST_SPEED_M_S, **axes) for axes in SPEED_CELLS]
         nominal = replace(base, fault_m=None)
         cells += [replace(nominal, nlos=nlos) for nlos in NlosCase]
         cells += [replace(nominal, n_nodes=n) for n in SWARM_SIZES]
@@ -567,6 +591,7 @@ def firmware_scenario(cell: Cell, duration_s: float) -> Scenario:
         fault_plan=cell.fault_plan(duration_s, marked),
         static_nodes=STATIC_NODES,
         nlos_on_faulty=cell.nlos_on_faulty and cell.nlos is not NlosCase.NONE,
+        **({} if cell.speed_m_s is None else {"max_speed": cell.speed_m_s}),
     )
 
 
@@ -594,6 +619,7 @@ def plain_config(cell: Cell, duration_s: float) -> Any:
         noise=Noise.STUDENT_T if cell.heavy_tails else Noise.GAUSSIAN,
         link_error_m=cell.link_error_m,
         link_error_tau_s=cell.link_error_tau_s,
+        **({} if cell.speed_m_s is None else _fast_motion(cell.speed_m_s)),
         nlos=nlos,
         nlos_nodes=marked,
         nlos_on_faulty=cell.nlos_on_faulty and cell.nlos is not NlosCase.NONE,
@@ -605,6 +631,13 @@ def plain_config(cell: Cell, duration_s: float) -> Any:
         nlos_blocked_share=BLOCKED_SHARE,
         fault_plan=cell.fault_plan(duration_s, marked),
     )
+
+
+def _fast_motion(speed: float) -> dict[str, float]:
+    from sim_harness.plain_sim import PlainConfig
+
+    acceleration = max(PlainConfig.acceleration_sd_m_s2, FAST_ACCELERATION_S * speed)
+    return {"max_speed": speed, "acceleration_sd_m_s2": acceleration}
 
 
 def simulate_cell(cell: Cell, seed: int, duration_s: float) -> Any:

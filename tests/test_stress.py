@@ -237,6 +237,20 @@ def test_noise_cells_should_set_the_plain_simulators_noise_and_refuse_the_firmwa
         replace(linked, link_error_m=0.0)
 
 
+def test_fast_cells_should_drive_both_simulators_robots_at_their_speed() -> None:
+    from sim_harness.stress import firmware_scenario, plain_config
+
+    fast = replace(BASE, speed_m_s=1.0)
+    assert fast.name == "firmware/N8/+1m/mid/moving/nlos-gamma/off0/speed1"
+    assert firmware_scenario(fast, 10.0).max_speed == 1.0
+    config = plain_config(replace(fast, simulator=Simulator.PLAIN), 10.0)
+    assert (config.max_speed, config.acceleration_sd_m_s2) == (1.0, 2.0)
+    assert plain_config(replace(BASE, simulator=Simulator.PLAIN), 10.0).max_speed == 0.3
+    assert {c.simulator for c in matrix() if c.speed_m_s == 1.0} == set(Simulator)
+    with pytest.raises(StressError, match="speed_m_s"):
+        replace(BASE, speed_m_s=0.0)
+
+
 def test_two_faults_should_come_together_and_need_a_swarm_that_can_isolate_them() -> None:
     cell = replace(BASE, simulator=Simulator.PLAIN, n_nodes=10, faulty=2, fault_m=0.6)
     result = simulate_cell(cell, 3, 20.0)
