@@ -890,8 +890,8 @@ def test_a_real_node_reading_long_from_the_first_frame_should_be_excluded_past_a
         ),
         # at 0.03 m of noise, robot 8 at the swarm's edge bounces off the wall at 20.45 s: the lines fitted
         # across the bounce predict all its ranges too long, a shared step of -0.14 m at 21.0 s that
-        # geometry cannot tell from a bias, and that its last measurements before the step, on the new
-        # course, do not show: it was excluded 3.1 s
+        # geometry cannot tell from a bias; its link histories changed slope at the bounce, and did not
+        # jump: it was excluded 3.1 s
         pytest.param(
             "plain/N8/nominal/nlos-none/off0/noise0.03/link0.1",
             0,
