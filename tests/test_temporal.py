@@ -661,6 +661,11 @@ def test_a_bend_of_a_nodes_link_histories_should_tell_a_turn_from_a_bias(course,
     assert len(innov.rows) >= 6
     assert size > 0.05 if course != "bounce" else size < -0.05  # a step of the node's, as its history sees it
     assert _bent(links, "8", t, noise, set()) is bent
+    # a link whose history restarted 0.35 s ago (4 measurements) is left out; the others still tell
+    short_t, short_v = links.t.copy(), links.v.copy()
+    short_t[6, :-4] = np.nan
+    short_v[6, :-4] = np.nan
+    assert _bent(replace(links, t=short_t, v=short_v), "8", t, noise, set()) is bent
     # without its links to four of its peers, too few are left to tell
     assert not _bent(links, "8", t, noise, {"1", "2", "3", "4"})
 
@@ -897,6 +902,13 @@ def test_a_real_node_reading_long_from_the_first_frame_should_be_excluded_past_a
             0,
             id="robot-bouncing-off-a-wall-in-low-noise",
         ),
+        # at 1 m/s robot 3 bounces off a wall: its ranges' rates change by up to 2 m/s, a shared step of
+        # -0.52 m two frames later, and placed near where it was a frame before (0.15 m) it reads as a
+        # bias; its link histories changed slope and did not jump: it was excluded 1.0 s
+        pytest.param("plain/N8/nominal/nlos-none/off0/speed1", 0, id="fast-robot-bouncing-off-a-wall"),
+        # the same robot turning beside the NLOS robot, whose link to it had restarted its history (4
+        # measurements): the others' histories bent, and it was excluded 1.7 s
+        pytest.param("plain/N8/nominal/nlos-gamma/off0/speed1", 1, id="fast-robot-turning-beside-nlos"),
         # the same with a fault elsewhere: robot 6, turning at the edge, was excluded 2.1 s
         pytest.param("plain/N8/+1m/mid/moving/nlos-gamma/off0/noise0.03", 0, id="robot-turning-in-low-noise"),
     ],

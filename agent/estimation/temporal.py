@@ -1579,13 +1579,13 @@ def _bent(links: _Links, node: str, t: float, noise: float, others: set[str]) ->
     bias that starts is a jump of every range at one time, with the ranges' rates unchanged. With one
     measurement after the change the two fit equally well, and the step stands."""
     rows = [row for row in links.rows_of(node).tolist() if not (set(links.keys[row]) - {node}) & others]
-    if len(rows) < 4:
-        return False
     times = links.t[rows] - t
-    values = links.v[rows]
     use = np.isfinite(times) & (times >= -BEND_WINDOW_S)
-    if int(use.sum(axis=1).min()) < 6:
+    # (the links with histories long enough to show either: a link whose history restarted has too few)
+    enough = use.sum(axis=1) >= BEND_MIN_HISTORY
+    if np.count_nonzero(enough) < 4:
         return False
+    times, use, values = times[enough], use[enough], links.v[rows][enough]
     times = np.where(use, times, 0.0)
     values = np.where(use, values, 0.0)
     weight = use.astype(float)
@@ -1611,6 +1611,10 @@ def _bent(links: _Links, node: str, t: float, noise: float, others: set[str]) ->
 
 BEND_WINDOW_S = 1.2
 """How far back :func:`_bent` looks into a node's link histories, seconds."""
+
+BEND_MIN_HISTORY = 6
+"""Fewest measurements of a link in :data:`BEND_WINDOW_S` for :func:`_bent` to fit it (it needs 4 such
+links)."""
 
 BEND_MARGIN = 2.0
 """By how much (squared noise units, summed over the node's links) a change of slope must fit a node's
@@ -2293,14 +2297,15 @@ def _advance(
             ended.append(node)  # back to no bias: a fault ending that was never alarmed
             ends[node] = (t, size)
             continue
-        if direction == 0 and (
-            _moved(links, innov, node, evidence.positions, noise, stepping)
-            or _bent(links, node, t, noise, stepping)
+        if _bent(links, node, t, noise, stepping) or (
+            direction == 0 and _moved(links, innov, node, evidence.positions, noise, stepping)
         ):
-            # Geometry cannot tell, and a change of the node's own motion explains its links' innovations
-            # better than one bias does, or bent its links' histories before the step: no fault on the step
-            # alone. It is remembered as a fault judged outside the alarms is (its end, if it was a fault,
-            # ends it, in steps over two frames as well), and the level tests judge the rest.
+            # The node's link histories bent rather than jumped (it turned: a placement near its position
+            # of a frame before may still favour a bias, as a fast robot moves farther than it allows), or
+            # geometry cannot tell and a change of the node's own motion explains its links' innovations
+            # better than one bias does: no fault on the step alone. It is remembered as a fault judged
+            # outside the alarms is (its end, if it was a fault, ends it, in steps over two frames as well),
+            # and the level tests judge the rest.
             memory[node] = (t, size, size)
             deferred.add(node)
             continue
