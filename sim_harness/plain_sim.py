@@ -16,7 +16,7 @@ that a detector tuned on one is judged on data it was not tuned to:
   :attr:`PlainConfig.acceleration_sd_m_s2`) capped at :attr:`PlainConfig.max_speed`; robots bounce off the
   walls (mirror reflection) and off each other (equal-mass elastic bounce at
   :attr:`PlainConfig.min_separation_m`), instead of driving to waypoints.
-- **Static link errors** (:attr:`PlainConfig.link_error_m`): each link has an error of its own, drawn
+- **Link errors** (:attr:`PlainConfig.link_error_m`): each link has an error of its own, drawn
   once per run, constant (:attr:`PlainConfig.link_error_tau_s` None) or varying as a Gauss-Markov process
   of that correlation time: multipath and antenna patterns make real links read consistently off by a
   link-specific amount (0.13 m from link to link on the bundled TIERS recording, against 0.03 m of noise
@@ -111,8 +111,9 @@ class PlainNlos(Enum):
 
 
 _STREAM_MOTION, _STREAM_TIMING, _STREAM_NOISE, _STREAM_NLOS, _STREAM_FAULTS = 101, 102, 103, 104, 105
-_STREAM_LINKS = 106
 """Random streams of a run, derived from its seed."""
+_STREAM_LINKS = 106
+"""The link errors' stream (a stream of its own: a run without them draws everything else as before)."""
 
 
 def _stream(seed: int, stream: int) -> np.random.Generator:
@@ -611,8 +612,8 @@ def simulate(config: PlainConfig, seed: int) -> PlainResult:
         sel = by_pair[bounds[p] : bounds[p + 1]]
         nlos[sel] = ep.bias_at(times[sel])
     link_error = _link_errors(config, iu.size, truth_times, _stream(seed, _STREAM_LINKS))
-    step = np.clip(np.rint(times * config.truth_rate_hz).astype(np.int64), 0, truth_times.size - 1)
-    noise = noise + link_error[step, pair]
+    nearest = np.clip(np.rint(times * config.truth_rate_hz).astype(np.int64), 0, truth_times.size - 1)
+    noise = noise + link_error[nearest, pair]
     ranges = distance + noise + config.range_offset_m + nlos + node_bias[rows, i] + node_bias[rows, j]
     ranges = np.maximum(ranges, 0.0)
 
