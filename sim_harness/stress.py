@@ -223,7 +223,7 @@ class Cell:
     """``PLAIN`` only: correlation time of the link errors, seconds; None: constant over the run."""
     speed_m_s: float | None = None
     """Top speed of the moving robots, m/s; None: the simulator's (0.3 m/s). On the plain simulator the
-    random walk's acceleration grows with it (:data:`FAST_ACCELERATION_S`)."""
+    random walk's acceleration grows with it (:data:`FAST_ACCELERATION_PER_SPEED`)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.simulator, Simulator):
@@ -414,9 +414,9 @@ FAST_SPEED_M_S = 1.0
 """Top speed of the fast robots' cells, m/s (a wheeled research robot or a drone indoors; the base is a
 TurtleBot's 0.3 m/s). A robot that turns or bounces at this speed changes its ranges' rates by up to
 2 m/s."""
-FAST_ACCELERATION_S = 2.0
-"""On the plain simulator, the random walk's acceleration (standard deviation, m/s^2) per m/s of top
-speed, at least the simulator's own: the fast robots reach their top speed in about half a second."""
+FAST_ACCELERATION_PER_SPEED = 2.0
+"""On the plain simulator, the random walk's acceleration (standard deviation, m/s^2) per m/s of top speed
+(1/s), at least the simulator's own: the fast robots reach their top speed in about half a second."""
 LINK_ERROR_M = 0.1
 """Standard deviation of the link errors of :data:`LINK_ERROR_CELLS`, metres (TIERS test1: 0.13 m from
 link to link, less a common offset)."""
@@ -636,7 +636,7 @@ def plain_config(cell: Cell, duration_s: float) -> Any:
 def _fast_motion(speed: float) -> dict[str, float]:
     from sim_harness.plain_sim import PlainConfig
 
-    acceleration = max(PlainConfig.acceleration_sd_m_s2, FAST_ACCELERATION_S * speed)
+    acceleration = max(PlainConfig.acceleration_sd_m_s2, FAST_ACCELERATION_PER_SPEED * speed)
     return {"max_speed": speed, "acceleration_sd_m_s2": acceleration}
 
 
