@@ -221,6 +221,9 @@ class Cell:
     (:attr:`sim_harness.plain_sim.PlainConfig.link_error_m`)."""
     link_error_tau_s: float | None = None
     """``PLAIN`` only: correlation time of the link errors, seconds; None: constant over the run."""
+    pair_rate_hz: tuple[float, float] | None = None
+    """``PLAIN`` only: each pair ranges at a rate uniform in (low, high), Hz; None: the simulator's (5-15
+    Hz)."""
     speed_m_s: float | None = None
     """Top speed of the moving robots, m/s; None: the simulator's (0.3 m/s). On the plain simulator the
     random walk's acceleration grows with it (:data:`FAST_ACCELERATION_PER_SPEED`)."""
@@ -263,10 +266,21 @@ class Cell:
             )
         if self.speed_m_s is not None and not (math.isfinite(self.speed_m_s) and self.speed_m_s > 0):
             raise StressError(f"Cell.speed_m_s must be a positive speed or None, got {self.speed_m_s!r}")
-        plain_only = self.noise_m is not None or self.heavy_tails or self.link_error_m > 0
+        if self.pair_rate_hz is not None:
+            rates = tuple(float(v) for v in self.pair_rate_hz)
+            if len(rates) != 2 or not (math.isfinite(rates[1]) and 0 < rates[0] <= rates[1]):
+                raise StressError(f"Cell.pair_rate_hz must be (low, high) > 0 Hz or None, got {rates!r}")
+            object.__setattr__(self, "pair_rate_hz", rates)
+        plain_only = (
+            self.noise_m is not None
+            or self.heavy_tails
+            or self.link_error_m > 0
+            or self.pair_rate_hz is not None
+        )
         if self.simulator is not Simulator.PLAIN and plain_only:
             raise StressError(
-                "Cell.noise_m, Cell.heavy_tails and Cell.link_error_m apply to the plain simulator only"
+                "Cell.noise_m, Cell.heavy_tails, Cell.link_error_m and Cell.pair_rate_hz apply to the plain "
+                "simulator only"
             )
         if self.faulty > max(1, max_alarms(self.n_nodes)):
             raise StressError(
@@ -313,6 +327,8 @@ class Cell:
             parts.append(f"noise{_num(self.noise_m)}")
         if self.heavy_tails:
             parts.append("t-noise")
+        if self.pair_rate_hz is not None:
+            parts.append(f"rate{_num(self.pair_rate_hz[0])}-{_num(self.pair_rate_hz[1])}Hz")
         if self.link_error_m:
             link = f"link{_num(self.link_error_m)}"
             if self.link_error_tau_s is not None:
@@ -417,6 +433,18 @@ TurtleBot's 0.3 m/s). A robot that turns or bounces at this speed changes its ra
 FAST_ACCELERATION_PER_SPEED = 2.0
 """On the plain simulator, the random walk's acceleration (standard deviation, m/s^2) per m/s of top speed
 (1/s), at least the simulator's own: the fast robots reach their top speed in about half a second."""
+SLOW_RANGING_HZ = (2.0, 5.0)
+"""Pair rates of the plain simulator's slow-ranging cells, Hz (a bigger swarm's schedule, or modules
+ranging for other tags too, gives each pair a few ranges a second)."""
+SLOW_RANGING_CELLS: tuple[dict[str, Any], ...] = (
+    {"fault_m": None},
+    {"fault_m": None, "nlos": NlosCase.EXP},
+    {"fault_m": None, "nlos": NlosCase.BLOCKED},
+    {},
+    {"fault_m": 0.3},
+    {"onset": Onset.START},
+)
+"""The conditions of the plain simulator's cells with pairs ranging at :data:`SLOW_RANGING_HZ`."""
 LINK_ERROR_M = 0.1
 """Standard deviation of the link errors of :data:`LINK_ERROR_CELLS`, metres (TIERS test1: 0.13 m from
 link to link, less a common offset)."""
@@ -456,9 +484,10 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
     faulty node static or on the hull or inside it, offsets, dropouts, swarm sizes, NLOS means, two nodes
     faulty together in a swarm of 10 (:data:`TWO_FAULTS`), bigger swarms under other conditions
     (:data:`BIG_SWARM_CELLS`), on the plain simulator range noise of other levels and Student's t noise
-    (:data:`NOISES_M`, :data:`NOISE_CELLS`) and links with errors of their own (:data:`LINK_ERROR_CELLS`),
-    robots faster than the base (:data:`SPEED_CELLS`), and the nominal cells (each NLOS model, each N,
-    offsets, dropouts). Quick: ten cells per simulator.
+    (:data:`NOISES_M`, :data:`NOISE_CELLS`), links with errors of their own (:data:`LINK_ERROR_CELLS`) and
+    pairs ranging a few times a second (:data:`SLOW_RANGING_CELLS`), robots faster than the base
+    (:data:`SPEED_CELLS`), and the nominal cells (each NLOS model, each N, offsets, dropouts). Quick: ten
+    cells per simulator.
     """
     cells: list[Cell] = []
     for sim in Simulator:
@@ -519,6 +548,7 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
             cells += [replace(linked, **axes) for axes in LINK_ERROR_CELLS]
             varying = replace(base, link_error_m=LINK_ERROR_M, link_error_tau_s=LINK_ERROR_TAU_S)
             cells += [replace(varying, **LINK_ERROR_CELLS[k]) for k in (0, 1, 3)]
+            cells += [replace(base, pair_rate_hz=SLOW_RANGING_HZ, **axes) for axes in SLOW_RANGING_CELLS]
         cells += [replace(base, nlos=NlosCase.EXP, nlos_mean_m=m) for m in (0.2, 0.5)]
         cells += [replace(base, speed_m_s=FAST_SPEED_M_S, **axes) for axes in SPEED_CELLS]
         nominal = replace(base, fault_m=None)
@@ -619,6 +649,7 @@ def plain_config(cell: Cell, duration_s: float) -> Any:
         noise=Noise.STUDENT_T if cell.heavy_tails else Noise.GAUSSIAN,
         link_error_m=cell.link_error_m,
         link_error_tau_s=cell.link_error_tau_s,
+        **({} if cell.pair_rate_hz is None else {"pair_rate_hz": cell.pair_rate_hz}),
         **({} if cell.speed_m_s is None else _fast_motion(cell.speed_m_s)),
         nlos=nlos,
         nlos_nodes=marked,

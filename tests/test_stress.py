@@ -235,6 +235,14 @@ def test_noise_cells_should_set_the_plain_simulators_noise_and_refuse_the_firmwa
         replace(BASE, link_error_m=0.1)
     with pytest.raises(StressError, match="link_error_tau_s"):
         replace(linked, link_error_m=0.0)
+    slow = replace(BASE, simulator=Simulator.PLAIN, pair_rate_hz=(2, 5))
+    assert slow.name == "plain/N8/+1m/mid/moving/nlos-gamma/off0/rate2-5Hz"
+    assert plain_config(slow, 10.0).pair_rate_hz == (2.0, 5.0)
+    assert any(c.pair_rate_hz for c in matrix())
+    with pytest.raises(StressError, match="plain simulator only"):
+        replace(BASE, pair_rate_hz=(2.0, 5.0))
+    with pytest.raises(StressError, match="pair_rate_hz"):
+        replace(slow, pair_rate_hz=(5.0, 2.0))
 
 
 def test_fast_cells_should_drive_both_simulators_robots_at_their_speed() -> None:
