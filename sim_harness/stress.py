@@ -630,6 +630,10 @@ def plain_config(cell: Cell, duration_s: float) -> Any:
     from sim_harness.plain_sim import Noise, PlainConfig, PlainNlos
 
     marked = nlos_nodes(cell.n_nodes)
+    motion: dict[str, float] = {}
+    if cell.speed_m_s is not None:
+        acceleration = max(PlainConfig.acceleration_sd_m_s2, FAST_ACCELERATION_PER_SPEED * cell.speed_m_s)
+        motion = {"max_speed": cell.speed_m_s, "acceleration_sd_m_s2": acceleration}
     nlos = {
         NlosCase.NONE: PlainNlos.NONE,
         NlosCase.GAMMA: PlainNlos.EPISODES,
@@ -650,7 +654,7 @@ def plain_config(cell: Cell, duration_s: float) -> Any:
         link_error_m=cell.link_error_m,
         link_error_tau_s=cell.link_error_tau_s,
         **({} if cell.pair_rate_hz is None else {"pair_rate_hz": cell.pair_rate_hz}),
-        **({} if cell.speed_m_s is None else _fast_motion(cell.speed_m_s)),
+        **motion,
         nlos=nlos,
         nlos_nodes=marked,
         nlos_on_faulty=cell.nlos_on_faulty and cell.nlos is not NlosCase.NONE,
@@ -662,13 +666,6 @@ def plain_config(cell: Cell, duration_s: float) -> Any:
         nlos_blocked_share=BLOCKED_SHARE,
         fault_plan=cell.fault_plan(duration_s, marked),
     )
-
-
-def _fast_motion(speed: float) -> dict[str, float]:
-    from sim_harness.plain_sim import PlainConfig
-
-    acceleration = max(PlainConfig.acceleration_sd_m_s2, FAST_ACCELERATION_PER_SPEED * speed)
-    return {"max_speed": speed, "acceleration_sd_m_s2": acceleration}
 
 
 def simulate_cell(cell: Cell, seed: int, duration_s: float) -> Any:

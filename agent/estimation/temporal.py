@@ -1586,6 +1586,7 @@ def _bent(links: _Links, node: str, t: float, noise: float, others: set[str]) ->
     if np.count_nonzero(enough) < 4:
         return False
     times, use, values = times[enough], use[enough], links.v[rows][enough]
+    # (absent measurements at time 0 and value 0, and out of every basis function)
     times = np.where(use, times, 0.0)
     values = np.where(use, values, 0.0)
     weight = use.astype(float)
@@ -1598,12 +1599,12 @@ def _bent(links: _Links, node: str, t: float, noise: float, others: set[str]) ->
     line = np.broadcast_to(times, after.shape)
     best = []
     for extra in ((after > 0).astype(float), np.maximum(after, 0.0)):  # a jump, a change of slope
-        basis = np.stack([ones, line * weight, extra * weight], axis=-1)  # (K, L, P, 3)
+        basis = np.stack([ones, line, extra * weight], axis=-1)  # (K, L, P, 3)
         normal = einsum("klpi,klpj->klij", basis, basis)
         normal += 1e-9 * (np.trace(normal, axis1=-2, axis2=-1) + 1.0)[..., None, None] * np.eye(3)
-        rhs = einsum("klpi,lp->kli", basis, values * weight)
+        rhs = einsum("klpi,lp->kli", basis, values)
         coef = solve(normal, rhs[..., None])[..., 0]
-        resid = (values * weight)[None] - einsum("klpi,kli->klp", basis, coef)
+        resid = values[None] - einsum("klpi,kli->klp", basis, coef)
         best.append(float((resid * resid).sum(axis=(1, 2)).min()))
     jump, hinge = best
     return hinge + BEND_MARGIN * noise * noise < jump
