@@ -30,6 +30,7 @@ from agent.estimation.temporal import (
     _node_steps,
     _onset_after_all,
     _place_frames,
+    _refuted,
     _shared,
     _Step,
     _step_seen_twice,
@@ -522,6 +523,38 @@ def test_a_step_should_end_a_bias_the_recent_level_tests_saw(tests, size, ends):
     assert _cancels_level(tests, size, EvidenceConfig()) is ends
 
 
+FAINT = (10.0, -0.17, -4.5, 1.5)
+"""A step of -0.17 m at 10 s, short of the threshold (:attr:`_State.weak`)."""
+
+
+def _tests(kind: int, bias: float, z: float, count: int = 6, t0: float = 10.5) -> tuple:
+    return tuple((t0 + 0.1 * k, kind, 0, bias + 0.005 * (k % 2), z) for k in range(count))
+
+
+@pytest.mark.parametrize(
+    ("tests", "refuted"),
+    [
+        # both kinds of test at about no bias, to within 0.04 m: the step started no fault
+        (_tests(0, -0.01, 0.3) + _tests(1, 0.02, 0.5), True),
+        # ... nor with one kind alone
+        (_tests(1, 0.02, 0.5), True),
+        # linearised levels at -0.09 m (a position took up part of the bias), exact refits at -0.22 m:
+        # a fault the exact refits saw
+        (_tests(0, -0.09, 2.5) + _tests(1, -0.22, 2.0, count=2), False),
+        # at about no bias but uncertain by 0.2 m (a node at the edge): nothing refuted
+        (_tests(0, 0.02, 0.1) + _tests(1, 0.01, 0.05), False),
+        # at half the step on its side: a fault's bias
+        (_tests(1, -0.09, 4.0), False),
+        # fewer tests than the persistence asks for
+        (_tests(1, 0.0, 0.2, count=4), False),
+        # tests from before the step say nothing of it
+        (_tests(1, 0.0, 0.2, t0=8.5), False),
+    ],
+)
+def test_a_step_short_of_the_threshold_should_be_refuted_by_levels_without_its_bias(tests, refuted):
+    assert _refuted(FAINT, tests, EvidenceConfig()) is refuted
+
+
 def _levels_since(t0: float, biases: list[float]) -> tuple[tuple[float, int, int, float, float], ...]:
     """Linearised level tests within the threshold, one per frame from ``t0`` on, with these biases."""
     return tuple((t0 + PERIOD * (k + 1), 0, 0, b, 1.5) for k, b in enumerate(biases))
@@ -782,6 +815,18 @@ def test_a_step_alarm_that_the_frames_refute_should_be_released_before_confirm_s
     numbers = run_repetition("plain/N8/+1m@0.05m/s/mid/moving/nlos-gamma/off0/fault10-20s", 1)
     assert numbers.nominal_frames > 100
     assert numbers.false_exclusions <= 14
+
+
+@pytest.mark.slow
+def test_a_fault_of_the_opposite_sign_to_an_honest_nodes_faint_step_should_alarm():
+    # at 0.03 m of noise, node 7 turns at 4.7 s: a shared step of -0.17 m, short of the threshold, is
+    # remembered as a fault's possible start. Its +0.3 m faults from 7.1 s and 17.1 s (z 10) cancel it to
+    # within half of themselves, and were taken for its end: never alarmed. Its levels in between read no
+    # bias, to within 0.04 m: both are now alarmed in their first frame
+    numbers = run_repetition("plain/N8/+0.3m/mid/moving/nlos-gamma/off0/noise0.03", 0)
+    assert numbers.onset_latencies == (1.0, 1.0, 1.0)
+    assert numbers.right_observable == numbers.observable_frames > 150
+    assert numbers.false_exclusions == 0
 
 
 @pytest.mark.slow

@@ -2277,13 +2277,14 @@ def _advance(
             del memory[node]
             ended.append(node)
             continue
-        faint = weak.get(node)
-        if faint is not None and _cancels(size, faint[1], size):
-            del weak[node]  # the step back of a fault whose start was short of the threshold
-            ended.append(node)
-            continue
         # (the tests before this frame: this frame's already see the step)
         before_now = tuple(e for e in tests.get(node, ()) if e[0] < t)
+        faint = weak.get(node)
+        if faint is not None and _cancels(size, faint[1], size):
+            del weak[node]
+            if not _refuted(faint, before_now, cfg):
+                ended.append(node)  # the step back of a fault whose start was short of the threshold
+                continue
         if _onset_after_all(ends.get(node), size, before_now):
             del ends[node]  # the step back of a fault whose onset was taken for the end of another
             ended.append(node)
@@ -2501,6 +2502,39 @@ def _cancels(step: float, earlier: float, of: float) -> bool:
     """Whether ``step`` takes back ``earlier`` (a step, or a bias) to within half of ``of`` (one of the two:
     the one whose size the cancelling is judged against), metres."""
     return abs(step + earlier) <= 0.5 * abs(of)
+
+
+def _refuted(
+    faint: tuple[float, float, float, float],
+    tests: Sequence[tuple[float, int, int, float, float]],
+    cfg: EvidenceConfig,
+) -> bool:
+    """Whether a node's recent level tests (``(time, kind, sign, bias, z)``, :attr:`_State.level_tests`,
+    those after the step ``faint`` of :attr:`_State.weak`) say that the step started no fault: at least
+    :attr:`EvidenceConfig.level_persistence` tests of one kind, their median bias short of half of the
+    step and farther from it than :data:`REFUTE_Z` of their median standard error, and the median of no
+    kind reaching half of the step on its side. An honest node's turn or a link's NLOS steps a node short
+    of the threshold; a fault of the opposite sign that starts within :attr:`EvidenceConfig.step_memory_s`
+    must not be taken for its end. Where geometry hides the bias (a node at the edge that moved out with
+    it), the tests are too uncertain to refute it, and the linearised levels, which its position absorbs,
+    are held to the exact refits, which it does not."""
+    refuted = False
+    for kind in (0, 1):
+        found = [e for e in tests if e[1] == kind and e[0] > faint[0]]
+        if not found:
+            continue
+        bias = float(np.median([e[3] for e in found]))
+        if bias * faint[1] > 0.0 and abs(bias) >= 0.5 * abs(faint[1]):
+            return False
+        if len(found) >= cfg.level_persistence:
+            error = float(np.median([abs(e[3]) / e[4] if e[4] > 0.0 else math.inf for e in found]))
+            refuted = refuted or abs(bias - faint[1]) > REFUTE_Z * error
+    return refuted
+
+
+REFUTE_Z = 3.0
+"""Standard errors by which a node's recent level tests must stand off a step short of the threshold to
+refute it as a fault's start (:func:`_refuted`)."""
 
 
 def _onset_after_all(
