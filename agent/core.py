@@ -256,6 +256,7 @@ class VerdictReached:
 Action = PublishRanges | PublishBallot | FrameDone | VerdictReached
 """Anything :meth:`AgentCore.tick` or :meth:`AgentCore.on_own_measurements` hands back."""
 
+
 class Estimator(Protocol):
     """What the core estimates its frames with: :func:`agent.tracker.estimate_frame` by default.
 
