@@ -820,9 +820,10 @@ def test_a_step_alarm_that_the_frames_refute_should_be_released_before_confirm_s
 @pytest.mark.slow
 def test_a_fault_of_the_opposite_sign_to_an_honest_nodes_faint_step_should_alarm():
     # at 0.03 m of noise, node 7 turns at 4.7 s: a shared step of -0.17 m, short of the threshold, is
-    # remembered as a fault's possible start. Its +0.3 m faults from 7.1 s and 17.1 s (z 10) cancel it to
-    # within half of themselves, and were taken for its end: never alarmed. Its levels in between read no
-    # bias, to within 0.04 m: both are now alarmed in their first frame
+    # remembered as a fault's possible start. Its +0.3 m fault from 7.1 s (z 10) cancelled it to within
+    # half of itself and was taken for its end; that fault's end at 13 s was then judged the end of another
+    # never alarmed, and the recurrence at 17.1 s the step back of that one: neither fault was alarmed. Its
+    # levels after the turn read no bias, to within 0.04 m: both are now alarmed in their first frame
     numbers = run_repetition("plain/N8/+0.3m/mid/moving/nlos-gamma/off0/noise0.03", 0)
     assert numbers.onset_latencies == (1.0, 1.0, 1.0)
     assert numbers.right_observable == numbers.observable_frames > 150
