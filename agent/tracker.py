@@ -225,8 +225,10 @@ def evidence_arguments(
     }
     positional = (dist, ids, result.positions, result.offset, sigma)
     scores = result.scores.tolist()
+    noise = result.hypothesis_noise
     hypotheses = {
-        node: (float(scores[ids.index(node)]), bias) for node, bias in sorted(result.hypotheses.items())
+        node: (float(scores[ids.index(node)]), bias, noise.get(node, math.nan))
+        for node, bias in sorted(result.hypotheses.items())
     }
     keywords = {
         "alarmed": alarmed,

@@ -205,6 +205,26 @@ def test_offset_fitted_with_a_biased_node_should_not_take_up_its_bias():
     assert estimate(clean, ids_for(8), config).node_offset is None  # no node beyond the threshold
 
 
+def test_a_refit_with_a_nodes_bias_should_report_the_noise_it_leaves():
+    # a biased node's own refit explains its frame: it leaves the ranges' noise. Where one link of other
+    # nodes reads 1.5 m long (NLOS), every node's refit leaves a noise well beyond it
+    rng = np.random.default_rng(15)
+    truth = random_layout(rng, 8)
+    config = EstimatorConfig(sigma=SIGMA, max_exclusions=0, score_hypotheses=True, range_offset=0.0)
+    faulty = biased(noisy(pairwise_distances(truth), rng), 0, 1.0)
+    np.fill_diagonal(faulty, 0.0)
+    result = estimate(faulty, ids_for(8), config)
+    assert set(result.hypothesis_noise) == set(result.hypotheses) and "1" in result.hypotheses
+    assert result.hypothesis_noise["1"] < 1.5 * SIGMA
+    nlos = noisy(pairwise_distances(truth), rng)
+    nlos[5, 6] += 1.5
+    nlos[6, 5] = nlos[5, 6]
+    np.fill_diagonal(nlos, 0.0)
+    result = estimate(nlos, ids_for(8), config)
+    others = {node: noise for node, noise in result.hypothesis_noise.items() if node not in ("6", "7")}
+    assert others and min(others.values()) > 1.5 * SIGMA
+
+
 def test_numpy_and_scipy_solvers_should_agree():
     rng = np.random.default_rng(16)
     truth = random_layout(rng, 10)

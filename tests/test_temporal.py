@@ -831,6 +831,19 @@ def test_a_fault_of_the_opposite_sign_to_an_honest_nodes_faint_step_should_alarm
 
 
 @pytest.mark.slow
+def test_an_honest_node_should_not_be_alarmed_on_a_refit_that_takes_up_another_links_nlos():
+    # node 4 at fault (excluded) and the NLOS robot 5's link to 8 reading about 1.5 m long: the frame's
+    # least-squares fit spreads it over every link (robust noise 0.25 m against 0.07 m pooled). Node 3,
+    # honest and placed to within 0.03 m, refits with a bias of -2.4 to -3.0 m and moves 3 m: that takes
+    # up some of the spread, z 8-9 in units of the pooled noise, and it was level-alarmed on -1.7 m for
+    # 2 s. The refit leaves 0.35 m of noise: its z is now in that unit
+    numbers = run_repetition("plain/N8/+0.6m/mid/moving/nlos-exp/off0", 1)
+    assert numbers.fault_frames > 150
+    assert numbers.wrong == 0
+    assert numbers.right_observable == numbers.observable_frames > 80
+
+
+@pytest.mark.slow
 def test_a_small_onset_seen_in_two_frames_should_alarm_at_once():
     # node 8 +0.3 m from 4.61 s: its step reads z 5.74 and 5.60 in its two frames, short of the onset
     # threshold in each; jointly beyond it, the node is excluded from the second frame on (a level alarm

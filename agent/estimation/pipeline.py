@@ -130,6 +130,9 @@ class Estimate:
     hypotheses: dict[str, float] = field(default_factory=dict)
     """With :attr:`EstimatorConfig.score_hypotheses`: the fitted bias of every node whose exact node-bias
     test was computed (its exact z is in :attr:`scores`), in metres."""
+    hypothesis_noise: dict[str, float] = field(default_factory=dict)
+    """For each node of :attr:`hypotheses`: the robust noise of the ranges its refit with its own bias
+    leaves (metres). Where that alternative explains the frame, it is about the frame's noise."""
     node_offset: float | None = None
     """With an estimated offset and :attr:`EstimatorConfig.score_hypotheses`: the offset fitted jointly
     with the bias of the node whose exact test explains the most, when that test is beyond the frame's node
@@ -432,6 +435,7 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
     threshold = node_threshold(len(active), config.false_alarm)
     scores = np.zeros(n)
     hypotheses: dict[str, float] = {}
+    hypothesis_noise: dict[str, float] = {}
     node_offset: float | None = None
     flagged: set[tuple[int, int]] = set()
     limit = min(_default_max_exclusions(n, config) + len(excluded), max(0, len(active) - 5))
@@ -458,18 +462,19 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
                 # node at the edge that moved out to hide a bias it has had from the start leaves the
                 # frame looking clean).
                 ranking = z if loose else _probes(dist, result_nodes(result), excluded, n)
-                best, best_fit, tested_z, tested = _best_node_hypothesis(
+                best, best_fit, tested_z, tested, noises = _best_node_hypothesis(
                     ranking, result, fault_free_bias, sigma, config.candidates if loose else PROBES
                 )
                 if auto and best is not None and tested_z[best] > threshold:
                     node_offset = float(best_fit.offset)
                 z = np.where(_members(n, tested), tested_z, z)
                 hypotheses = {ids[k]: bias for k, bias in tested.items()}
+                hypothesis_noise = {ids[k]: noise for k, noise in noises.items()}
             scores = np.where(_members(n, excluded), scores, z)
             break
         # The linearised test ranks the candidates; exact refits with each candidate's own bias decide,
         # since a node at the edge can hide its bias from the linearisation by moving outward.
-        worst, node_fit, z, _ = _best_node_hypothesis(z, result, fault_free_bias, sigma, config.candidates)
+        worst, node_fit, z, _, _ = _best_node_hypothesis(z, result, fault_free_bias, sigma, config.candidates)
         scores = np.where(_members(n, excluded), scores, z)
         if worst is None or z[worst] <= threshold:
             break
@@ -537,6 +542,7 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
         biases=biases,
         method=config.method,
         hypotheses=hypotheses,
+        hypothesis_noise=hypothesis_noise,
         node_offset=node_offset,
         fault_free=first,
     )
@@ -611,25 +617,29 @@ def _best_node_hypothesis(z, result, fault_free_bias, sigma, candidates):
     """Exact likelihood-ratio test of the ``candidates`` nodes ranked highest by the linearised test.
 
     Returns the node whose own bias explains the most, its fit, ``z`` with the exact signed-root
-    likelihood ratios filled in for the candidates, and each candidate's fitted bias.
+    likelihood ratios filled in for the candidates, each candidate's fitted bias, and the robust noise
+    of the ranges each candidate's refit leaves.
     """
     z = z.copy()
     ranked = [int(k) for k in np.argsort(-z)[:candidates] if z[k] > 0]
     if not ranked:
-        return None, None, z, {}
+        return None, None, z, {}, {}
     trials = fault_free_bias(result_nodes(result), np.array(ranked), result.positions, result.offset)
     best = (None, None)
     biases: dict[int, float] = {}
+    noises: dict[int, float] = {}
     params = 2 * len(result_nodes(result)) - 3 + 1
     for k, trial in zip(ranked, trials, strict=True):
         # the noise as the alternative leaves it, when lower: a node bias that the fault-free fit spread
         # over every link (through the common offset, say) inflates the fault-free residuals
-        scale = min(sigma, robust_sigma(trial.residuals, params))
+        left = robust_sigma(trial.residuals, params)
+        scale = min(sigma, left)
         z[k] = float(np.sqrt(max(result.rss - trial.rss, 0.0)) / scale)
         biases[k] = float(trial.biases.get(k, 0.0))
+        noises[k] = float(left)
         if best[1] is None or trial.rss < best[1].rss:
             best = (k, trial)
-    return best[0], best[1], z, biases
+    return best[0], best[1], z, biases, noises
 
 
 def probes_could_reach(rss: float, dof: int, z: float) -> bool:

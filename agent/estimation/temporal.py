@@ -277,9 +277,10 @@ class FrameEvidence:
     by ordered id pair; empty when not given, and the detector then takes :attr:`ranges` at the frame time."""
     positions: dict[str, np.ndarray] = field(default_factory=dict)
     """(2,) fitted position of every node of the fit, by node id."""
-    hypotheses: dict[str, tuple[float, float]] = field(default_factory=dict)
+    hypotheses: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     """Per node tested by the frame's exact node-bias test (:attr:`agent.estimation.Estimate.hypotheses`):
-    its z (in units of :attr:`sigma`) and fitted bias in metres."""
+    its z (in units of :attr:`sigma`), fitted bias in metres, and the robust noise its refit leaves in
+    metres (:attr:`agent.estimation.Estimate.hypothesis_noise`; NaN where unknown)."""
     offset: float = 0.0
     """Common range offset of the fit, metres."""
     memo: dict[tuple, object] = field(default_factory=dict, init=False, compare=False, repr=False)
@@ -340,7 +341,7 @@ def frame_evidence(
     bias_start: Mapping[str, float] | None = None,
     estimate_offset: bool = False,
     latest: tuple[np.ndarray, np.ndarray] | None = None,
-    hypotheses: Mapping[str, tuple[float, float]] | None = None,
+    hypotheses: Mapping[str, tuple[float, float, float]] | None = None,
     fault_free: Fit | None = None,
 ) -> FrameEvidence:
     """One frame's evidence.
@@ -359,7 +360,8 @@ def frame_evidence(
             removes the offset direction).
         latest: ``(ranges, times)`` (N, N) of the newest single measurement of each pair
             (:meth:`agent.estimation.RangeTable.latest`), NaN where none; what step detection compares.
-        hypotheses: the frame's exact node-bias tests, node -> (z, bias) (:attr:`FrameEvidence.hypotheses`).
+        hypotheses: the frame's exact node-bias tests, node -> (z, bias, noise left)
+            (:attr:`FrameEvidence.hypotheses`).
         fault_free: a fit of ``dist`` with linear loss, every link, no node bias and the offset as here (free
             with ``estimate_offset``, else ``offset``), such as the estimator's
             (:attr:`agent.estimation.Estimate.fault_free`): where it fitted exactly the nodes the evidence
@@ -2151,10 +2153,13 @@ def _advance(
     # The frame's exact node-bias tests (refits with the node's own bias: a node at the edge that moved out
     # to hide its bias leaves the linearised level near zero, not the refit).
     exact: dict[str, _Level] = {}
-    for node, (z_exact, bias) in evidence.hypotheses.items():
+    for node, (z_exact, bias, left) in evidence.hypotheses.items():
         if node not in evidence.nodes or not math.isfinite(z_exact) or bias == 0.0:
             continue
-        scaled = z_exact * evidence.sigma / fit_sigma / level_null[windows[0]]
+        # in units of the pooled noise, or of what the alternative leaves where that is well beyond it (a
+        # bias that only moves the node to take up part of another link's NLOS explains no frame)
+        unit = max(fit_sigma, left / DIRTY_REFIT) if math.isfinite(left) else fit_sigma
+        scaled = z_exact * evidence.sigma / unit / level_null[windows[0]]
         exact[node] = _Level(math.copysign(scaled, bias), bias, windows[0])
     unbiased = {**state.unbiased, **{node: t for node, lv in exact.items() if abs(lv.z) <= UNBIASED_Z}}
     biased_run = {k: run for k, run in state.biased_run.items() if t - run[1] <= cfg.level_span_s}
@@ -2552,6 +2557,11 @@ def _onset_after_all(
         return False
     median = float(np.median(since))
     return median * end[1] > 0.0 and abs(median) >= 0.5 * abs(end[1])
+
+
+DIRTY_REFIT = 1.5
+"""Times the pooled noise beyond which the noise that a node's exact refit with its own bias leaves
+(:attr:`agent.estimation.Estimate.hypothesis_noise`) sets the unit of that refit's z."""
 
 
 EXACT_MEDIAN = 0.75
