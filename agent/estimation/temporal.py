@@ -20,7 +20,8 @@ which a change of the node's own motion explains better, alarms no one on its ow
 Levels. For faults that make no step (present from the first frame, or growing slowly), every fitted node's
 common bias is tested on the frame fit's residuals over windows of :attr:`EvidenceConfig.level_windows`
 frames (positions free per frame, its most deviant links left out of the fit), and on the frame's exact
-node-bias refits (:attr:`FrameEvidence.hypotheses`). A node whose tests stay beyond
+node-bias refits (:attr:`FrameEvidence.hypotheses`; a refit's z in units of the pooled noise, or of the
+noise the refit leaves where that is well beyond it, :data:`DIRTY_REFIT`). A node whose tests stay beyond
 :attr:`EvidenceConfig.level_threshold` (or, while none of its exact refits has been within noise for
 :data:`UNBIASED_MEMORY_S`, whose exact refits' median is beyond :data:`EXACT_MEDIAN` of it; for a positive
 bias a blocked robot could read, only once they have read beyond noise for longer than a blocked period,
@@ -44,7 +45,8 @@ confirms after :attr:`EvidenceConfig.confirm_s`) and feeds a CUSUM that releases
 (:attr:`EvidenceConfig.release`). A step back (beyond :attr:`EvidenceConfig.weak_step`) that cancels at
 least half of the tracked bias, or of the step that started the fault, releases it at once. A step never
 opens a fault when it cancels the node's last fault (within :attr:`EvidenceConfig.step_memory_s`), or a
-shared step short of the threshold that started one unseen, or the bias its recent level tests saw, or
+shared step short of the threshold that started one unseen (unless the node's level tests since refute
+it, :func:`_refuted`), or the bias its recent level tests saw, or
 takes the node back to no bias in the others' geometry: the end of a fault is not a new one. After a step
 the node's link histories restart, so that a step never sits inside them.
 
