@@ -70,7 +70,7 @@ from __future__ import annotations
 import math
 import weakref
 from collections import Counter, defaultdict
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from itertools import chain
@@ -765,9 +765,10 @@ class _Links:
         v[old] = np.nan
         return _Links(self.keys, self.index, t, v)
 
-    def rows_of(self, node: str) -> np.ndarray:
-        """Rows of the links of ``node``."""
-        return np.array([k for k, key in enumerate(self.keys) if node in key], dtype=int)
+    def rows_of(self, node: str, without: Collection[str] = ()) -> np.ndarray:
+        """Rows of the links of ``node``, less its links to the nodes ``without``."""
+        ends = [(k, b if a == node else a) for k, (a, b) in enumerate(self.keys) if node in (a, b)]
+        return np.array([k for k, other in ends if other not in without], dtype=int)
 
 
 @dataclass(frozen=True)
@@ -910,7 +911,8 @@ def _steps_without(
     """``node``'s step statistic (:func:`_node_steps`) without its links to ``others``."""
     keys = links.keys
     mine = [i for i, row in enumerate(innov.rows.tolist()) if node in keys[row]]
-    kept = np.array([i for i in mine if not (set(keys[innov.rows[i]]) - {node}) & others], dtype=int)
+    apart = set(links.rows_of(node, others).tolist())
+    kept = np.array([i for i in mine if int(innov.rows[i]) in apart], dtype=int)
     subset = _Innovations(innov.rows[kept], innov.innovation[kept], innov.factor[kept])
     fewer = {node: degree.get(node, len(mine)) - (len(mine) - len(kept))}
     return _node_steps(links, subset, fewer, noise, config).get(node)
@@ -1582,7 +1584,7 @@ def _bent(links: _Links, node: str, t: float, noise: float, others: set[str]) ->
     every link the same way where the robot's peers all lie on one side, which reads as a shared step. A
     bias that starts is a jump of every range at one time, with the ranges' rates unchanged. With one
     measurement after the change the two fit equally well, and the step stands."""
-    rows = [row for row in links.rows_of(node).tolist() if not (set(links.keys[row]) - {node}) & others]
+    rows = links.rows_of(node, others)
     times = links.t[rows] - t
     use = np.isfinite(times) & (times >= -BEND_WINDOW_S)
     # (the links with histories long enough to show either: a link whose history restarted has too few)
