@@ -302,6 +302,9 @@ class FrameEstimator:
         self._starts = WarmStarts()
         self.detector = EvidenceDetector(config.evidence) if config.evidence is not None else None
         self._derived: tuple[EstimatorConfig, EstimatorConfig, EstimatorConfig] | None = None
+        self._following: dict[tuple[int, tuple[str, ...]], tuple[EstimatorConfig, EstimatorConfig]] = {}
+        """The frame configurations with the nodes the detector follows (:attr:`EvidenceDetector.followed`),
+        each with the configuration it derives from, by that one's identity and the nodes."""
         self.offsets = OffsetPool()
         """The pooled common offset (:class:`OffsetPool`) when the estimator's is ``auto``."""
 
@@ -356,8 +359,10 @@ class FrameEstimator:
     def _evidence_estimator_config(self) -> EstimatorConfig:
         """The estimator configuration of a frame with evidence: the per-frame exclusions switched off (or
         left to the strong one-frame test); on a quiet frame (:attr:`FrameConfig.quiet_gate`) without
-        the probes of a clean-looking frame that cannot reach the level threshold. Derived once per
-        configuration: the same objects every frame compare at once in a shared estimator's memo key."""
+        the probes of a clean-looking frame that cannot reach the level threshold; with the nodes the
+        detector follows refitted whatever the frame looks like (:attr:`EvidenceDetector.followed`). Derived
+        once per configuration and set of followed nodes: the same objects every frame compare at once in
+        a shared estimator's memo key."""
         base = self._estimator_config()
         if self._derived is None or self._derived[0] is not base:
             strong = self.config.strong_false_alarm
@@ -372,7 +377,17 @@ class FrameEstimator:
             self._derived = (base, derived, gated)
         detector = self.detector
         quiet = detector is not None and self.config.quiet_gate and detector.quiet()
-        return self._derived[2] if quiet else self._derived[1]
+        chosen = self._derived[2] if quiet else self._derived[1]
+        followed = detector.followed if detector is not None else ()
+        if not followed:
+            return chosen
+        key = (id(chosen), followed)
+        found = self._following.get(key)
+        if found is None or found[0] is not chosen:
+            if len(self._following) > 64:
+                self._following.clear()
+            found = self._following[key] = (chosen, replace(chosen, follow=followed))
+        return found[1]
 
     def prepare(
         self,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -223,6 +224,26 @@ def test_a_refit_with_a_nodes_bias_should_report_the_noise_it_leaves():
     result = estimate(nlos, ids_for(8), config)
     others = {node: noise for node, noise in result.hypothesis_noise.items() if node not in ("6", "7")}
     assert others and min(others.values()) > 1.5 * SIGMA
+
+
+def test_a_followed_node_should_be_refitted_in_a_frame_that_probes_no_node():
+    # a clean frame whose fault-free fit cannot put a probe beyond the probe threshold probes no node;
+    # a followed node is still refitted with its own bias, and only it
+    rng = np.random.default_rng(15)
+    truth = random_layout(rng, 8)
+    dist = noisy(pairwise_distances(truth), rng)
+    np.fill_diagonal(dist, 0.0)
+    gated = EstimatorConfig(
+        sigma=SIGMA, max_exclusions=0, score_hypotheses=True, range_offset=0.0, probe_threshold=1e3
+    )
+    assert estimate(dist, ids_for(8), gated).hypotheses == {}
+    followed = estimate(dist, ids_for(8), replace(gated, follow=("3",)))
+    assert set(followed.hypotheses) == set(followed.hypothesis_noise) == {"3"}
+    # a followed node that is excluded or unknown to the frame is not refitted
+    assert estimate(dist, ids_for(8), replace(gated, follow=("3", "9")), exclude=("3",)).hypotheses == {}
+    # in a frame that probes, the followed node joins the probed ones
+    probing = estimate(dist, ids_for(8), replace(gated, probe_threshold=None, follow=("3",)))
+    assert "3" in probing.hypotheses and len(probing.hypotheses) == 3
 
 
 def test_numpy_and_scipy_solvers_should_agree():

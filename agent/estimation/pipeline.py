@@ -103,6 +103,11 @@ class EstimatorConfig:
     level threshold of evidence over frames), below which their result makes no decision; a frame probes
     no node (:data:`PROBES`) when its fault-free fit cannot put one beyond it
     (:func:`probes_could_reach`). None: every clean-looking frame probes."""
+    follow: tuple[str, ...] = ()
+    """With :attr:`score_hypotheses`: nodes tested with an exact refit in every frame that excludes no
+    (further) node, however clean it looks (the nodes evidence over frames suspects: a node biased from the
+    first frame, at the edge, reads a z of 4-10 frame by frame, and a test every few frames is too few to
+    persist)."""
 
 
 @dataclass(frozen=True)
@@ -456,14 +461,23 @@ def _estimate_refine(dist, ids, config, init, forced=()) -> Estimate:
             probe = config.probe_threshold is None or probes_could_reach(
                 result.rss / sigma**2, dof, config.probe_threshold
             )
-            if config.score_hypotheses and (loose or probe):
+            followed = _followed(config.follow, ids, result_nodes(result), excluded)
+            if config.score_hypotheses and (loose or probe or followed):
                 # No exclusion allowed, but a detector over frames judges the exact tests' scores: those
                 # of the candidates when the frame looks anomalous, else of a few nodes probed in turn (a
                 # node at the edge that moved out to hide a bias it has had from the start leaves the
-                # frame looking clean).
-                ranking = z if loose else _probes(dist, result_nodes(result), excluded, n)
+                # frame looking clean), and of the nodes it follows.
+                if loose:
+                    ranking, count = z.copy(), config.candidates
+                elif probe:
+                    ranking, count = _probes(dist, result_nodes(result), excluded, n), PROBES
+                else:
+                    ranking, count = np.zeros(n), 0
+                if followed:
+                    ranking[followed] = ranking.max(initial=0.0) + 1.0
+                    count += len(followed)
                 best, best_fit, tested_z, tested, noises = _best_node_hypothesis(
-                    ranking, result, fault_free_bias, sigma, config.candidates if loose else PROBES
+                    ranking, result, fault_free_bias, sigma, count
                 )
                 if auto and best is not None and tested_z[best] > threshold:
                     node_offset = float(best_fit.offset)
@@ -557,6 +571,15 @@ def _members(n: int, nodes) -> np.ndarray:
 
 PROBES = 2
 """Nodes a clean-looking frame tests exactly, with :attr:`EstimatorConfig.score_hypotheses`."""
+
+
+def _followed(follow: Sequence[str], ids: Sequence[str], fitted: list[int], excluded: list[int]) -> list[int]:
+    """The indices of the :attr:`EstimatorConfig.follow` nodes that the fit placed and that are not
+    excluded."""
+    if not follow:
+        return []
+    placed = set(fitted) - set(excluded)
+    return [k for k in (ids.index(node) for node in follow if node in ids) if k in placed]
 
 
 def _probes(dist: np.ndarray, nodes: list[int], excluded: list[int], n: int) -> np.ndarray:

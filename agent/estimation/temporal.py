@@ -21,7 +21,9 @@ Levels. For faults that make no step (present from the first frame, or growing s
 common bias is tested on the frame fit's residuals over windows of :attr:`EvidenceConfig.level_windows`
 frames (positions free per frame, its most deviant links left out of the fit), and on the frame's exact
 node-bias refits (:attr:`FrameEvidence.hypotheses`; a refit's z in units of the pooled noise, or of the
-noise the refit leaves where that is well beyond it, :data:`DIRTY_REFIT`). A node whose tests stay beyond
+noise the refit leaves where that is well beyond it, :data:`DIRTY_REFIT`; a node whose refit explains its
+frame before any refit saw it within noise is refitted every frame, :attr:`EvidenceDetector.followed`). A
+node whose tests stay beyond
 :attr:`EvidenceConfig.level_threshold` (or, while none of its exact refits has been within noise for
 :data:`UNBIASED_MEMORY_S`, whose exact refits' median is beyond :data:`EXACT_MEDIAN` of it; for a positive
 bias a blocked robot could read, only once they have read beyond noise for longer than a blocked period,
@@ -77,6 +79,8 @@ from itertools import chain
 
 import numpy as np
 from scipy.linalg import lapack
+
+from protocol.types import natural_key
 
 from .detect import median as _median
 from .errors import EstimationError
@@ -294,8 +298,6 @@ class FrameEvidence:
 
 
 def _pair_key(a: str, b: str) -> tuple[str, str]:
-    from protocol.types import natural_key
-
     return (a, b) if natural_key(a) <= natural_key(b) else (b, a)
 
 
@@ -1799,6 +1801,11 @@ class _State:
     """Per node: the first and the last time of its current run of exact refits beyond noise
     (:data:`UNBIASED_Z`), none further apart than :attr:`EvidenceConfig.level_span_s` (a bias a blocked
     robot could have must have been seen for :data:`BLOCKED_MEMORY_S`, not merely never seen unbiased)."""
+    explaining: Mapping[str, float] = field(default_factory=dict)
+    """Per node: the last time, within :attr:`EvidenceConfig.level_span_s`, that an exact refit of it read
+    beyond :data:`FOLLOW_SHARE` of the level threshold and left no more noise than the pooled noise (its bias
+    explains its frame) while no refit of it had yet been within noise (:attr:`unbiased`); the nodes not
+    alarmed are :attr:`EvidenceDetector.followed`."""
     marks: Mapping[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
     """Links in NLOS, seen by a step of their own: time and size of the step (:func:`_marked_links`)."""
     cleared: Mapping[tuple[str, str], float] = field(default_factory=dict)
@@ -1911,6 +1918,22 @@ class EvidenceDetector:
     def alarmed(self) -> tuple[str, ...]:
         """Currently alarmed nodes, in the order they were alarmed."""
         return tuple(self._state.alarms)
+
+    @property
+    def followed(self) -> tuple[str, ...]:
+        """Nodes whose exact refit the next frame should compute however clean it looks
+        (:attr:`agent.estimation.EstimatorConfig.follow`), in id order: those not alarmed with an exact
+        refit within :attr:`EvidenceConfig.level_span_s` beyond :data:`FOLLOW_SHARE` of the level threshold
+        that left no more noise than the pooled noise, none of whose refits had been within noise before it
+        (:attr:`_State.explaining`: a fault present from the first frame).
+
+        Such a fault makes no step, and the fault-free fit spreads it over every link: the frame's noise
+        reads high (0.15-0.26 m for a +3 m node at the edge, whose refit leaves 0.06-0.14 m), the frame
+        looks clean, and the node is refitted only when probed (two nodes a frame) or when its frame looks
+        anomalous; with a z of 4-10 frame by frame, too few of its refits fall within the span to persist.
+        Followed, it is refitted every frame."""
+        state = self._state
+        return tuple(sorted((node for node in state.explaining if node not in state.alarms), key=natural_key))
 
     def bias(self, node: str) -> float | None:
         """Tracked bias of an alarmed node (metres), None when it is not alarmed."""
@@ -2166,6 +2189,15 @@ def _advance(
         scaled = z_exact * evidence.sigma / unit / level_null[windows[0]]
         exact[node] = _Level(math.copysign(scaled, bias), bias, windows[0])
     unbiased = {**state.unbiased, **{node: t for node, lv in exact.items() if abs(lv.z) <= UNBIASED_Z}}
+    follow_bar = FOLLOW_SHARE * cfg.level_threshold
+    explaining = {
+        **{node: since for node, since in state.explaining.items() if t - since <= cfg.level_span_s},
+        **{
+            node: t
+            for node, lv in exact.items()
+            if abs(lv.z) > follow_bar and evidence.hypotheses[node][2] <= fit_sigma and node not in unbiased
+        },
+    }
     biased_run = {k: run for k, run in state.biased_run.items() if t - run[1] <= cfg.level_span_s}
     for node, lv in exact.items():
         run = biased_run.pop(node, None)
@@ -2469,6 +2501,7 @@ def _advance(
         ends=ends,
         unbiased=unbiased,
         biased_run=biased_run,
+        explaining=explaining,
     )
     output = DetectorOutput(
         alarmed=tuple(alarms),
@@ -2590,6 +2623,10 @@ BLOCKED_MEMORY_S = 6.0
 (:attr:`_State.biased_run`) for a positive bias of at most :data:`BLOCKED_NLOS_M` to make it a level
 candidate by the :data:`EXACT_MEDIAN` rule (s). A robot behind an obstacle is blocked for a few seconds
 (1-5 s in the simulators' models) and then seen unbiased again; a node fault stays."""
+
+FOLLOW_SHARE = 0.5
+"""Share of :attr:`EvidenceConfig.level_threshold` beyond which one exact refit of a node has it followed
+(:attr:`EvidenceDetector.followed`)."""
 
 UNBIASED_Z = 1.0
 """|z| of an exact refit within which a node counts as seen unbiased."""
