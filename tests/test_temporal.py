@@ -776,6 +776,13 @@ def test_a_step_back_should_end_a_fault_whose_tracked_bias_grew_past_it():
         ("plain/N16/nominal/nlos-gamma/off0", 1),
         # a fault's onset taken for the end of a bias the levels had shown, and its end for a new fault
         ("plain/N8/+0.6m/mid/moving/nlos-exp+faulty/off0", 1),
+        # the NLOS robot 5 from the first frame: its refits ran to -1.4 to -2.4 m, leaving little noise, at a
+        # median z of 4.5 (upper quartile 5.3); followed, a median rule alone at 0.6 of the threshold
+        # excluded it from 1.6 s to 13.2 s
+        ("firmware/N8/-3m/mid/moving/nlos-gamma/off0", 1),
+        # an honest node 4 beside the NLOS robot at 0.03 m of noise, its refits at +0.5-1 m with z 7-20 but
+        # leaving 1.5 times the pooled noise: followed on those refits, it was excluded 2 s
+        ("plain/N8/nominal/nlos-exp/off0/noise0.03", 1),
     ],
 )
 def test_stress_cells_that_once_excluded_an_honest_node_should_stay_within_the_budget(cell, repetition):
@@ -900,12 +907,13 @@ def test_a_fault_that_ramps_in_should_be_alarmed_on_its_exact_refits():
 @pytest.mark.slow
 def test_a_fault_from_the_first_frame_should_gather_its_window_from_the_exact_median_bar():
     # node 4 +0.6 m from the first frame: its exact refits straddle the threshold of 7, and only the frames
-    # beyond it entered its window for a common bias: 87 frames to the alarm. Refitted only in the frames
-    # that looked anomalous, the larger of its z, it was alarmed after 10; followed (refitted every frame,
-    # a median z of about 5 against the rule's 5.25) after 59
+    # beyond it entered its window for a common bias: 87 frames to the alarm. Followed (refitted every
+    # frame), its refits read a median z of about 5, short of the median rule's 5.25 that the refits of the
+    # frames that looked anomalous had passed, and it took 59 frames; a followed node's median is held to
+    # 0.6 of the threshold, with its upper quartile beyond it
     numbers = run_repetition("firmware/N8/+0.6m/start/moving/nlos-gamma/off0", 1)
-    assert numbers.onset_latencies[0] <= 60.0
-    assert numbers.right_observable >= 0.8 * numbers.observable_frames > 300
+    assert numbers.onset_latencies[0] <= 10.0
+    assert numbers.right_observable >= 0.95 * numbers.observable_frames > 300
 
 
 @pytest.mark.slow

@@ -2254,7 +2254,15 @@ def _advance(
             run = biased_run.get(node)
             if run is None or t - run[0] <= BLOCKED_MEMORY_S:
                 return False
-        return side >= cfg.level_share * len(exact_tests) and z_median > EXACT_MEDIAN * cfg.level_threshold
+        if side < cfg.level_share * len(exact_tests):
+            return False
+        if z_median > EXACT_MEDIAN * cfg.level_threshold:
+            return True
+        if node not in explaining or len(exact_tests) < 2 * cfg.level_persistence:
+            return False
+        # refitted every frame (followed), the node's refits show its typical z and their spread
+        upper = float(np.percentile([e[4] for e in exact_tests], 75))
+        return z_median > FOLLOWED_MEDIAN * cfg.level_threshold and upper > cfg.level_threshold
 
     # Onsets.
     seen = set(evidence.nodes) | set(evidence.alarmed) | {k for pair in evidence.ranges for k in pair}
@@ -2627,6 +2635,12 @@ candidate by the :data:`EXACT_MEDIAN` rule (s). A robot behind an obstacle is bl
 FOLLOW_SHARE = 0.5
 """Share of :attr:`EvidenceConfig.level_threshold` beyond which one exact refit of a node has it followed
 (:attr:`EvidenceDetector.followed`)."""
+
+FOLLOWED_MEDIAN = 0.6
+"""A followed node (:attr:`EvidenceDetector.followed`) with at least twice
+:attr:`EvidenceConfig.level_persistence` exact refits within the span, their median beyond this share of
+:attr:`EvidenceConfig.level_threshold` and their upper quartile beyond the threshold, is a level candidate
+as well."""
 
 UNBIASED_Z = 1.0
 """|z| of an exact refit within which a node counts as seen unbiased."""
