@@ -2640,7 +2640,10 @@ FOLLOWED_MEDIAN = 0.6
 """A followed node (:attr:`EvidenceDetector.followed`) with at least twice
 :attr:`EvidenceConfig.level_persistence` exact refits within the span, their median beyond this share of
 :attr:`EvidenceConfig.level_threshold` and their upper quartile beyond the threshold, is a level candidate
-as well."""
+as well. Refitted every frame, a node shows its typical z, not the larger ones of the frames that looked
+anomalous, which the :data:`EXACT_MEDIAN` rule was set on (`firmware` +0.6 m from the first frame: a median
+of about 5 against 5.25). The upper quartile keeps out the NLOS robot whose refits wander at -1.4 to -2.4 m
+(median z 4.5, upper quartile 5.3), which the median alone at 0.6 excluded."""
 
 UNBIASED_Z = 1.0
 """|z| of an exact refit within which a node counts as seen unbiased."""
