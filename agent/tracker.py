@@ -302,9 +302,10 @@ class FrameEstimator:
         self._starts = WarmStarts()
         self.detector = EvidenceDetector(config.evidence) if config.evidence is not None else None
         self._derived: tuple[EstimatorConfig, EstimatorConfig, EstimatorConfig] | None = None
-        self._following: dict[tuple[int, tuple[str, ...]], tuple[EstimatorConfig, EstimatorConfig]] = {}
-        """The frame configurations with the nodes the detector follows (:attr:`EvidenceDetector.followed`),
-        each with the configuration it derives from, by that one's identity and the nodes."""
+        self._following: dict[tuple[bool, tuple[str, ...]], EstimatorConfig] = {}
+        """The derived configurations (:meth:`_evidence_estimator_config`) with the nodes the detector
+        follows (:attr:`EvidenceDetector.followed`), by quiet frame and nodes; emptied with the derived
+        ones."""
         self.offsets = OffsetPool()
         """The pooled common offset (:class:`OffsetPool`) when the estimator's is ``auto``."""
 
@@ -375,19 +376,19 @@ class FrameEstimator:
             if self.config.quiet_gate and evidence is not None:
                 gated = replace(derived, probe_threshold=evidence.level_threshold)
             self._derived = (base, derived, gated)
+            self._following.clear()
         detector = self.detector
         quiet = detector is not None and self.config.quiet_gate and detector.quiet()
         chosen = self._derived[2] if quiet else self._derived[1]
         followed = detector.followed if detector is not None else ()
         if not followed:
             return chosen
-        key = (id(chosen), followed)
-        found = self._following.get(key)
-        if found is None or found[0] is not chosen:
+        found = self._following.get((quiet, followed))
+        if found is None:
             if len(self._following) > 64:
                 self._following.clear()
-            found = self._following[key] = (chosen, replace(chosen, follow=followed))
-        return found[1]
+            found = self._following[quiet, followed] = replace(chosen, follow=followed)
+        return found
 
     def prepare(
         self,

@@ -2180,6 +2180,10 @@ def _advance(
     # The frame's exact node-bias tests (refits with the node's own bias: a node at the edge that moved out
     # to hide its bias leaves the linearised level near zero, not the refit).
     exact: dict[str, _Level] = {}
+    # the nodes followed (a refit beyond FOLLOW_SHARE of the threshold that leaves no more than the pooled
+    # noise, none of the node's refits within noise yet)
+    explaining = {node: since for node, since in state.explaining.items() if t - since <= cfg.level_span_s}
+    follow_bar = FOLLOW_SHARE * cfg.level_threshold
     for node, (z_exact, bias, left) in evidence.hypotheses.items():
         if node not in evidence.nodes or not math.isfinite(z_exact) or bias == 0.0:
             continue
@@ -2188,16 +2192,9 @@ def _advance(
         unit = max(fit_sigma, left / DIRTY_REFIT) if math.isfinite(left) else fit_sigma
         scaled = z_exact * evidence.sigma / unit / level_null[windows[0]]
         exact[node] = _Level(math.copysign(scaled, bias), bias, windows[0])
+        if abs(scaled) > follow_bar and left <= fit_sigma and node not in state.unbiased:
+            explaining[node] = t
     unbiased = {**state.unbiased, **{node: t for node, lv in exact.items() if abs(lv.z) <= UNBIASED_Z}}
-    follow_bar = FOLLOW_SHARE * cfg.level_threshold
-    explaining = {
-        **{node: since for node, since in state.explaining.items() if t - since <= cfg.level_span_s},
-        **{
-            node: t
-            for node, lv in exact.items()
-            if abs(lv.z) > follow_bar and evidence.hypotheses[node][2] <= fit_sigma and node not in unbiased
-        },
-    }
     biased_run = {k: run for k, run in state.biased_run.items() if t - run[1] <= cfg.level_span_s}
     for node, lv in exact.items():
         run = biased_run.pop(node, None)
