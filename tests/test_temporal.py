@@ -783,6 +783,10 @@ def test_a_step_back_should_end_a_fault_whose_tracked_bias_grew_past_it():
         # an honest node 4 beside the NLOS robot at 0.03 m of noise, its refits at +0.5-1 m with z 7-20 but
         # leaving 1.5 times the pooled noise: followed on those refits, it was excluded 2 s
         ("plain/N8/nominal/nlos-exp/off0/noise0.03", 1),
+        # robots at 1 m/s: node 3's +0.3 m fault ended in a step back of z 3.2, short of the threshold, with
+        # the frame's placements favouring no bias by an LLR of 6; the release CUSUM, capped per frame, held
+        # it 4 frames more
+        ("plain/N8/+0.3m/mid/moving/nlos-gamma/off0/speed1", 0),
     ],
 )
 def test_stress_cells_that_once_excluded_an_honest_node_should_stay_within_the_budget(cell, repetition):

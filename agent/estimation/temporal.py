@@ -45,7 +45,9 @@ with a free bias, with its tracked bias and with bias 0: their likelihood ratio 
 (:attr:`EvidenceConfig.confirm`; one geometry refutes as clearly is released, and so is one it never
 confirms after :attr:`EvidenceConfig.confirm_s`) and feeds a CUSUM that releases it
 (:attr:`EvidenceConfig.release`). A step back (beyond :attr:`EvidenceConfig.weak_step`) that cancels at
-least half of the tracked bias, or of the step that started the fault, releases it at once. A step never
+least half of the tracked bias, or of the step that started the fault, releases it at once, and so does
+one short of that, beyond :data:`BACKED_STEP_Z`, in a frame whose placements favour no bias clearly
+(:data:`BACKED_LLR`: a fast robot's line predictions spread its links' innovations). A step never
 opens a fault when it cancels the node's last fault (within :attr:`EvidenceConfig.step_memory_s`), or a
 shared step short of the threshold that started one unseen (unless the node's level tests since refute
 it, :func:`_refuted`), or the bias its recent level tests saw, or
@@ -2084,6 +2086,18 @@ def _advance(
             continue
         # the frame's release LLR is in units of its own noise estimate; the pooled one is steadier
         llr = ev.release_llr * (evidence.sigma / fit_sigma) ** 2
+        if (
+            step is not None
+            and step[0] * math.copysign(1.0, alarm.bias) < -BACKED_STEP_Z
+            and abs(step[1]) > 0.5 * onset
+            and ev.information >= cfg.min_release_information
+            and llr > BACKED_LLR
+        ):
+            # a step back short of the threshold that the frame's placements back (a fast robot's line
+            # predictions spread its links' innovations, and a small fault's end falls short of it)
+            released.append(node)
+            stepped_back.add(node)
+            continue
         cap = cfg.release_step_cap
         support = alarm.support
         if support < cfg.confirm:  # once confirmed, confirmed for good
@@ -2665,6 +2679,15 @@ UNSEEN_EXACT_Z = 3.0
 """The same for a node's recent exact refits, and for linearised levels whose step cancels the exact refits'
 bias instead of their own (a windowed level lags a bias that moves; on a node of little information the
 exact refits' z runs larger)."""
+
+BACKED_STEP_Z = 2.5
+"""Least null-scaled z of a step back, short of :attr:`EvidenceConfig.weak_step`, that releases an alarmed
+node in a frame whose release LLR (in units of the pooled noise) is beyond :data:`BACKED_LLR`, the step
+taking back half of the fault's onset or tracked bias."""
+
+BACKED_LLR = 4.0
+"""The frame's LLR of no bias against the tracked one that backs a step back of :data:`BACKED_STEP_Z`."""
+
 
 UNSEEN_LEVEL_TESTS = 3
 """Recent level tests beyond the threshold, of the sign opposite to a step, by which
