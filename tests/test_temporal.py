@@ -16,11 +16,13 @@ from agent.estimation.temporal import (
     EvidenceConfig,
     EvidenceDetector,
     FrameEvidence,
+    _Alarm,
     _Apart,
     _bent,
     _cancels_level,
     _common_bias,
     _frame_costs,
+    _grew,
     _Innovations,
     _innovations,
     _Links,
@@ -523,6 +525,28 @@ def test_a_step_should_end_a_bias_the_recent_level_tests_saw(tests, size, ends):
     assert _cancels_level(tests, size, EvidenceConfig()) is ends
 
 
+@pytest.mark.parametrize(
+    ("alarm", "placed", "bend"),
+    [
+        # a robot turning at the edge: its step grew from 0.15 to 0.34 m while it settled, and the frame's
+        # placement of it reads -0.04 m
+        (_Alarm(0.34, 2.2, 0.34, onset=0.145), -0.04, True),
+        # ... or +0.08 m, a quarter of it
+        (_Alarm(0.34, 2.2, 0.34, onset=0.145), 0.08, True),
+        # a fault's step a frame in mid-round saw a third of: the rest of it comes at the next round
+        (_Alarm(1.05, 7.7, 1.05, onset=0.35), 0.95, False),
+        # a fault's step that grew as a first frame's partial step does
+        (_Alarm(0.39, 4.7, 0.39, onset=0.30), 0.0, False),
+        # confirmed already, or a level alarm: no bend
+        (_Alarm(0.34, 2.2, 0.34, support=3.0, onset=0.145), -0.04, False),
+        (_Alarm(0.34, 2.2, 0.34, level=True), -0.04, False),
+    ],
+)
+def test_a_step_alarm_whose_step_keeps_growing_unseen_by_geometry_should_be_a_bend(alarm, placed, bend):
+    ev = AlarmedEvidence(bias=placed, information=0.4, position=np.zeros(2))
+    assert _grew(alarm, ev, EvidenceConfig()) is bend
+
+
 FAINT = (10.0, -0.17, -4.5, 1.5)
 """A step of -0.17 m at 10 s, short of the threshold (:attr:`_State.weak`)."""
 
@@ -793,6 +817,17 @@ def test_stress_cells_that_once_excluded_an_honest_node_should_stay_within_the_b
     numbers = run_repetition(cell, repetition)
     assert numbers.nominal_frames > 100
     assert numbers.false_exclusions <= 0.01 * numbers.nominal_frames
+
+
+@pytest.mark.slow
+def test_a_robot_turning_at_the_edge_of_a_swarm_of_16_should_be_released_as_its_step_keeps_growing():
+    # robot 5, at the edge with its peers on one side, turns 2 s into the run: its 14 links' line
+    # predictions err alike by +0.15-0.19 m, seen twice, and it is alarmed at 2.2 s. While it settles the
+    # step grows to +0.44 m (2.4 times) and the frames' placements read +0.03 to +0.2 m: it was excluded
+    # until the frames refuted it at 3.2 s (10 frames)
+    numbers = run_repetition("plain/N16/nominal/nlos-exp/off0", 1)
+    assert numbers.nominal_frames > 300
+    assert numbers.false_exclusions <= 6
 
 
 @pytest.mark.slow

@@ -47,7 +47,9 @@ confirms after :attr:`EvidenceConfig.confirm_s`) and feeds a CUSUM that releases
 (:attr:`EvidenceConfig.release`). A step back (beyond :attr:`EvidenceConfig.weak_step`) that cancels at
 least half of the tracked bias, or of the step that started the fault, releases it at once, and so does
 one short of that, beyond :data:`BACKED_STEP_Z`, in a frame whose placements favour no bias clearly
-(:data:`BACKED_LLR`: a fast robot's line predictions spread its links' innovations). A step never
+(:data:`BACKED_LLR`: a fast robot's line predictions spread its links' innovations). A step alarm not yet
+confirmed whose step keeps growing while it settles, with geometry not seeing it, is a robot's bend and is
+released (:func:`_grew`). A step never
 opens a fault when it cancels the node's last fault (within :attr:`EvidenceConfig.step_memory_s`), or a
 shared step short of the threshold that started one unseen (unless the node's level tests since refute
 it, :func:`_refuted`), or the bias its recent level tests saw, or
@@ -1740,6 +1742,8 @@ class _Alarm:
     (:attr:`EvidenceConfig.confirm`): confirmed at ``confirm``, refuted at ``-confirm``."""
     level: bool = False
     """Alarmed by its level (the bias one common bias explained over a window), not by a step."""
+    onset: float = 0.0
+    """A step alarm's step as the frame that alarmed it saw it, metres (0: a level alarm)."""
 
 
 @dataclass(frozen=True)
@@ -2067,7 +2071,9 @@ def _advance(
         step = step_of(node, onset=False)
         if node in frozen:
             if step is not None and abs(step[1]) > abs(alarm.bias) and step[1] * alarm.bias > 0:
-                alarms[node] = replace(alarm, bias=step[1], step=step[1])
+                alarms[node] = alarm = replace(alarm, bias=step[1], step=step[1])
+            if _grew(alarm, evidence.alarmed.get(node), cfg):
+                released.append(node)
             continue
         # A step back cancels the fault when it takes back half of the tracked bias, or half of the step that
         # started it: where geometry is weak the tracked bias can grow past the fault (a 1 m step tracked
@@ -2373,7 +2379,7 @@ def _advance(
             continue
         if len(alarms) >= limit:
             break
-        alarms[node] = _Alarm(size, t, size)
+        alarms[node] = _Alarm(size, t, size, onset=size)
         memory[node] = (t, size, size)
         new.append(node)
     # A common bias is a node fault only in a frame where no node is in the middle of a step: a step's
@@ -2679,6 +2685,25 @@ UNSEEN_EXACT_Z = 3.0
 """The same for a node's recent exact refits, and for linearised levels whose step cancels the exact refits'
 bias instead of their own (a windowed level lags a bias that moves; on a node of little information the
 exact refits' z runs larger)."""
+
+def _grew(alarm: _Alarm, ev: AlarmedEvidence | None, cfg: EvidenceConfig) -> bool:
+    """Whether a step alarm not yet confirmed is a bend instead: its step, still settling, has grown past
+    :data:`STEP_GROWTH` times what the frame that alarmed it saw, and the frame's placements of the node
+    read less than half of it. A fault's step is whole within a round (a frame taken in mid-round sees part
+    of it: 1.0-1.3 times, measured over the steps of 25 faults of 0.3-3 m); a robot that turns at the edge of
+    the swarm, its peers on one side, makes its links' line predictions err more and more alike frame after
+    frame (2.4 times in 0.6 s, in a swarm of 16), which geometry does not see."""
+    if alarm.level or alarm.onset == 0.0 or alarm.support >= cfg.confirm or ev is None:
+        return False
+    if abs(alarm.step) <= STEP_GROWTH * abs(alarm.onset):
+        return False
+    return ev.bias * alarm.bias <= 0.0 or abs(ev.bias) < 0.5 * abs(alarm.bias)
+
+
+STEP_GROWTH = 1.75
+"""How many times its first size a step alarm's step may grow to while it settles before :func:`_grew`
+takes it for a bend."""
+
 
 BACKED_STEP_Z = 2.5
 """Least null-scaled z of a step back, short of :attr:`EvidenceConfig.weak_step`, that releases an alarmed
