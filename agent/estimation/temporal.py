@@ -2689,10 +2689,10 @@ exact refits' z runs larger)."""
 def _grew(alarm: _Alarm, ev: AlarmedEvidence | None, cfg: EvidenceConfig) -> bool:
     """Whether a step alarm not yet confirmed is a bend instead: its step, still settling, has grown past
     :data:`STEP_GROWTH` times what the frame that alarmed it saw, and the frame's placements of the node
-    read less than half of it. A fault's step is whole within a round (a frame taken in mid-round sees part
-    of it: 1.0-1.3 times, measured over the steps of 25 faults of 0.3-3 m); a robot that turns at the edge of
-    the swarm, its peers on one side, makes its links' line predictions err more and more alike frame after
-    frame (2.4 times in 0.6 s, in a swarm of 16), which geometry does not see."""
+    read less than half of it. A fault's step is whole within a round (a frame taken in mid-round sees
+    part of it: 1.0-1.3 times over 49 step alarms of faults of -1 to +3 m in 9 stress cells); a robot that
+    turns at the edge of the swarm, its peers on one side, makes its links' line predictions err more and
+    more alike frame after frame (2.4 times in 0.6 s, in a swarm of 16), which geometry does not see."""
     if alarm.level or alarm.onset == 0.0 or alarm.support >= cfg.confirm or ev is None:
         return False
     if abs(alarm.step) <= STEP_GROWTH * abs(alarm.onset):
