@@ -17,7 +17,8 @@ from scipy.optimize import least_squares
 
 from agent.cli import default_frame_config
 from agent.estimation import EstimatorConfig, Method, estimate, pairwise_distances
-from agent.tracker import FrameEstimator
+from agent.estimation.temporal import EvidenceDetector, frame_evidence
+from agent.tracker import FrameEstimator, estimate_frame
 from protocol.types import RangeMeasurement
 
 
@@ -205,6 +206,74 @@ def stage_profile(frames, ids, config) -> tuple[dict[str, float], float]:
     return result, 1e3 * total / count
 
 
+WALL_STAGES = ("estimate", "frame evidence", "detector", "rest")
+"""The stages of a tracking frame that :func:`stage_wall_times` times by the wall clock."""
+
+
+class _TimedDetector(EvidenceDetector):
+    """The detector over frames, with the wall time of each update kept (:func:`stage_wall_times`)."""
+
+    def __init__(self, config, spent: list[float]) -> None:
+        super().__init__(config)
+        self._spent = spent
+
+    def update(self, t, evidence, n_nodes=None):
+        start = time.perf_counter()
+        try:
+            return super().update(t, evidence, n_nodes=n_nodes)
+        finally:
+            self._spent.append(time.perf_counter() - start)
+
+
+def stage_wall_times(frames, ids, config, skip: int = WARM_UP_FRAMES) -> tuple[dict[str, float], float]:
+    """Median milliseconds per frame of each of :data:`WALL_STAGES`, and of the whole frame, by the wall
+    clock and without a profiler, over the consecutive 10 Hz ``frames`` after the first ``skip``.
+
+    The tracker is the one replay and the agents run, its estimator, frame evidence and detector each
+    timed at the tracker's own injection points; ``rest`` is the frame less those three (range table,
+    warm starts, offset pool, the verdict of the frame's result). Each stage's median is over frames, so
+    the medians need not add up to the median frame.
+    """
+    spent: dict[str, list[float]] = {name: [] for name in WALL_STAGES[:3]}
+
+    def timed(stage, call):
+        def run(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return call(*args, **kwargs)
+            finally:
+                spent[stage].append(time.perf_counter() - start)
+
+        return run
+
+    tracker = FrameEstimator(
+        config,
+        estimator=timed("estimate", estimate_frame),
+        evidence=timed("frame evidence", frame_evidence),
+    )
+    if tracker.detector is not None:
+        tracker.detector = _TimedDetector(config.evidence, spent["detector"])
+    rows: list[dict[str, float]] = []
+    totals: list[float] = []
+    for k, dist in enumerate(frames):
+        t = 0.1 * (k + 1)
+        tracker.add(_measurements(dist, ids, t))
+        before = {name: len(v) for name, v in spent.items()}
+        start = time.perf_counter()
+        tracker.frame(t, ids)
+        total = time.perf_counter() - start
+        if k < skip:
+            continue
+        row = {name: sum(spent[name][before[name] :]) for name in spent}
+        row["rest"] = max(0.0, total - sum(row.values()))
+        rows.append(row)
+        totals.append(total)
+    if not rows:
+        raise ValueError(f"stage_wall_times: {len(frames)} frames leave none after the first {skip}")
+    medians = {name: 1e3 * float(np.median([row[name] for row in rows])) for name in WALL_STAGES}
+    return medians, 1e3 * float(np.median(totals))
+
+
 def _profile(sizes, count) -> int:
     config = default_frame_config()
     names = [*STAGES, "bookkeeping"]
@@ -225,6 +294,25 @@ def _profile(sizes, count) -> int:
         "link tests: refits without links; evidence: frame evidence and the detector over frames; "
         "bookkeeping: the rest of a frame (range table, warm starts, offset pool). cProfile inflates every "
         "figure; compare the stages with each other, not with the table of `bench estimation`"
+    )
+    timed = max(count, 100)
+    print()
+    print(
+        f"quiet frames by the wall clock, no profiler: median ms per frame over {timed} frames of the moving "
+        f"swarm without its fault, after the detector's first {WARM_UP_FRAMES}"
+    )
+    header = f"{'N':>4} " + " ".join(f"{name:>15}" for name in WALL_STAGES) + f" {'frame':>9}"
+    print(header)
+    print("-" * len(header))
+    for n in sizes:
+        ids = [str(k + 1) for k in range(n)]
+        frames = list(_moving_frames(n, WARM_UP_FRAMES + timed, seed=n, fault=(0, 0)))
+        medians, total = stage_wall_times(frames, ids, config)
+        print(f"{n:>4} " + " ".join(f"{medians[name]:15.2f}" for name in WALL_STAGES) + f" {total:9.2f}")
+    print(
+        "estimate: the frame's estimate (fits, node tests and probes); frame evidence: the evidence the "
+        "detector takes from it; detector: the detector's update; rest: the frame less those. Medians per "
+        "stage over frames, so they need not add up to the median frame"
     )
     return 0
 
