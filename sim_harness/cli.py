@@ -193,7 +193,8 @@ def add_bench(sub) -> None:
         "--profile",
         action="store_true",
         help="estimation: print where a tracking frame (evidence over frames on) spends its time, per stage "
-        "(fit, node tests, link tests, evidence, bookkeeping), instead of the timing table",
+        "(fit, node tests, link tests, evidence, bookkeeping) under cProfile, then quiet frames' stages by "
+        "the wall clock (estimate, frame evidence, detector, rest), instead of the timing table",
     )
     p.add_argument(
         "--source",
