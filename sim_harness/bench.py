@@ -276,45 +276,49 @@ def stage_wall_times(frames, ids, config, skip: int = WARM_UP_FRAMES) -> tuple[d
 
 def _profile(sizes, count) -> int:
     config = default_frame_config()
-    names = [*STAGES, "bookkeeping"]
-    print(
+    frames = max(count, 100)
+    _stage_table(
         f"where a tracking frame spends its time (evidence over frames on, replay's defaults), ms per frame "
-        f"under cProfile over {max(count, 100)} frames of a moving swarm"
-    )
-    header = f"{'N':>4} " + " ".join(f"{name:>12}" for name in names) + f" {'total':>9}"
-    print(header)
-    print("-" * len(header))
-    for n in sizes:
-        ids = [str(k + 1) for k in range(n)]
-        frames = list(_moving_frames(n, max(count, 100), seed=n))
-        stages, total = stage_profile(frames, ids, config)
-        print(f"{n:>4} " + " ".join(f"{stages[name]:12.2f}" for name in names) + f" {total:9.2f}")
-    print(
+        f"under cProfile over {frames} frames of a moving swarm",
+        [*STAGES, "bookkeeping"],
+        12,
+        "total",
+        sizes,
+        lambda n, ids: stage_profile(list(_moving_frames(n, frames, seed=n)), ids, config),
         "fit: start positions and fault-free fits; node tests: node-bias tests, exact refits and probes; "
         "link tests: refits without links; evidence: frame evidence and the detector over frames; "
         "bookkeeping: the rest of a frame (range table, warm starts, offset pool). cProfile inflates every "
-        "figure; compare the stages with each other, not with the table of `bench estimation`"
+        "figure; compare the stages with each other, not with the table of `bench estimation`",
     )
-    timed = max(count, 100)
     print()
-    print(
-        f"quiet frames by the wall clock, no profiler: median ms per frame over {timed} frames of the moving "
-        f"swarm without its fault, after the detector's first {WARM_UP_FRAMES}"
+    _stage_table(
+        f"quiet frames by the wall clock, no profiler: median ms per frame over {frames} frames of the "
+        f"moving swarm without its fault, after the detector's first {WARM_UP_FRAMES}",
+        list(WALL_STAGES),
+        15,
+        "frame",
+        sizes,
+        lambda n, ids: stage_wall_times(
+            list(_moving_frames(n, WARM_UP_FRAMES + frames, seed=n, fault=(0, 0))), ids, config
+        ),
+        "estimate: the frame's estimate (fits, node tests and probes); frame evidence: the evidence the "
+        "detector takes from it; detector: the detector's update; rest: the frame less those. Medians per "
+        "stage over frames, so they need not add up to the median frame",
     )
-    header = f"{'N':>4} " + " ".join(f"{name:>15}" for name in WALL_STAGES) + f" {'frame':>9}"
+    return 0
+
+
+def _stage_table(title, names, width, last, sizes, measure, legend) -> None:
+    """Print a table of stage times: a row per size ``n`` from ``measure(n, ids)`` (the stages' ms and the
+    frame's), the stages ``names`` in columns of ``width``, the frame's in a column headed ``last``."""
+    print(title)
+    header = f"{'N':>4} " + " ".join(f"{name:>{width}}" for name in names) + f" {last:>9}"
     print(header)
     print("-" * len(header))
     for n in sizes:
-        ids = [str(k + 1) for k in range(n)]
-        frames = list(_moving_frames(n, WARM_UP_FRAMES + timed, seed=n, fault=(0, 0)))
-        medians, total = stage_wall_times(frames, ids, config)
-        print(f"{n:>4} " + " ".join(f"{medians[name]:15.2f}" for name in WALL_STAGES) + f" {total:9.2f}")
-    print(
-        "estimate: the frame's estimate (fits, node tests and probes); frame evidence: the evidence the "
-        "detector takes from it; detector: the detector's update; rest: the frame less those. Medians per "
-        "stage over frames, so they need not add up to the median frame"
-    )
-    return 0
+        stages, total = measure(n, [str(k + 1) for k in range(n)])
+        print(f"{n:>4} " + " ".join(f"{stages[name]:{width}.2f}" for name in names) + f" {total:9.2f}")
+    print(legend)
 
 
 def _median_ms(fn, frames) -> float:
