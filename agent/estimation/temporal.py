@@ -42,19 +42,17 @@ account instead of turning it into alarms.
 
 Release, and ends that end faults. An alarmed node leaves the fit and is placed robustly against the others
 with a free bias, with its tracked bias and with bias 0: their likelihood ratio confirms a step alarm
-(:attr:`EvidenceConfig.confirm`; one geometry refutes as clearly is released, and so is one it never
-confirms after :attr:`EvidenceConfig.confirm_s`) and feeds a CUSUM that releases it
-(:attr:`EvidenceConfig.release`). A step back (beyond :attr:`EvidenceConfig.weak_step`) that cancels at
-least half of the tracked bias, or of the step that started the fault, releases it at once, and so does
-one short of that, beyond :data:`BACKED_STEP_Z`, in a frame whose placements favour no bias clearly
-(:data:`BACKED_LLR`: a fast robot's line predictions spread its links' innovations). A step alarm not yet
-confirmed whose step keeps growing while it settles, with geometry not seeing it, is a robot's bend and is
-released (:func:`_grew`). A step never
-opens a fault when it cancels the node's last fault (within :attr:`EvidenceConfig.step_memory_s`), or a
-shared step short of the threshold that started one unseen (unless the node's level tests since refute
-it, :func:`_refuted`), or the bias its recent level tests saw, or
-takes the node back to no bias in the others' geometry: the end of a fault is not a new one. After a step
-the node's link histories restart, so that a step never sits inside them.
+(:attr:`EvidenceConfig.confirm`; one geometry refutes as clearly is released, and so is one it never confirms
+after :attr:`EvidenceConfig.confirm_s`) and feeds a CUSUM that releases it (:attr:`EvidenceConfig.release`). A
+step back (beyond :attr:`EvidenceConfig.weak_step`) that cancels at least half of the tracked bias, or of the
+step that started the fault, releases it at once, and so does one short of that, beyond :data:`BACKED_STEP_Z`,
+in a frame whose placements favour no bias clearly (:data:`BACKED_LLR`: a fast robot's line predictions spread
+its links' innovations). A step alarm not yet confirmed whose step keeps growing while it settles, with
+geometry not seeing it, is a robot's bend and is released (:func:`_grew`). A step never opens a fault when it
+cancels the node's last fault (within :attr:`EvidenceConfig.step_memory_s`), or a shared step short of the
+threshold that started one unseen (unless the node's level tests since refute it, :func:`_refuted`), or the
+bias its recent level tests saw, or takes the node back to no bias in the others' geometry: the end of a fault
+is not a new one. After a step the node's link histories restart, so that a step never sits inside them.
 
 Links apart from nodes: every link of the fit keeps its own windowed likelihood ratio for a link bias,
 ``(sum r_l)^2 / (2 sigma^2 sum P_ll)``; links above :attr:`EvidenceConfig.link_threshold` are reported.
@@ -2685,6 +2683,7 @@ UNSEEN_EXACT_Z = 3.0
 """The same for a node's recent exact refits, and for linearised levels whose step cancels the exact refits'
 bias instead of their own (a windowed level lags a bias that moves; on a node of little information the
 exact refits' z runs larger)."""
+
 
 def _grew(alarm: _Alarm, ev: AlarmedEvidence | None, cfg: EvidenceConfig) -> bool:
     """Whether a step alarm not yet confirmed is a bend instead: its step, still settling, has grown past
