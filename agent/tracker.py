@@ -112,13 +112,7 @@ class OffsetPool:
         value = self.value
         if base.range_offset != AUTO or value is None:
             return base
-        key = (id(base), value)
-        found = self._configs.get(key)
-        if found is None:
-            if len(self._configs) > 64:
-                self._configs.clear()
-            found = self._configs[key] = replace(base, range_offset=value)
-        return found
+        return _derived(self._configs, (id(base), value), lambda: replace(base, range_offset=value))
 
     def add(self, result: Estimate, dist: np.ndarray) -> None:
         """Pool a frame's offset: the one fitted with the bias of a node the frame found biased
@@ -147,6 +141,21 @@ class OffsetPool:
         apart = pos[iu[ok]] - pos[ju[ok]]
         fitted = np.sqrt(np.add.reduce(apart * apart, axis=1))  # (numpy.linalg.norm along the rows)
         self._pool(_trimmed_mean(measured[ok] - fitted))
+
+
+DERIVED_KEPT = 64
+"""Derived estimator configurations a cache of :func:`_derived` holds before it starts again."""
+
+
+def _derived(cache: dict, key, make: Callable[[], EstimatorConfig]) -> EstimatorConfig:
+    """The configuration ``cache`` holds under ``key``, made by ``make`` the first time: the same object
+    for the same inputs every frame (a shared estimator's memo key compares it at once)."""
+    found = cache.get(key)
+    if found is None:
+        if len(cache) > DERIVED_KEPT:
+            cache.clear()
+        found = cache[key] = make()
+    return found
 
 
 def _trimmed_mean(values: np.ndarray, cut: float = 0.2) -> float:
@@ -383,12 +392,7 @@ class FrameEstimator:
         followed = detector.followed if detector is not None else ()
         if not followed:
             return chosen
-        found = self._following.get((quiet, followed))
-        if found is None:
-            if len(self._following) > 64:
-                self._following.clear()
-            found = self._following[quiet, followed] = replace(chosen, follow=followed)
-        return found
+        return _derived(self._following, (quiet, followed), lambda: replace(chosen, follow=followed))
 
     def prepare(
         self,

@@ -2077,11 +2077,11 @@ def _advance(
         # started it: where geometry is weak the tracked bias can grow past the fault (a 1 m step tracked
         # at 2.8 m on a node of a swarm of 6), and its end must still end it.
         onset = min(abs(alarm.bias), abs(alarm.step))
-        if (
-            step is not None
-            and step[0] * math.copysign(1.0, alarm.bias) < -cfg.weak_step
-            and abs(step[1]) > 0.5 * onset
-        ):
+        # (the null-scaled z of a step back that takes back half of that, 0 without one)
+        back = 0.0
+        if step is not None and abs(step[1]) > 0.5 * onset:
+            back = -step[0] * math.copysign(1.0, alarm.bias)
+        if back > cfg.weak_step:
             released.append(node)
             stepped_back.add(node)
             continue
@@ -2090,13 +2090,7 @@ def _advance(
             continue
         # the frame's release LLR is in units of its own noise estimate; the pooled one is steadier
         llr = ev.release_llr * (evidence.sigma / fit_sigma) ** 2
-        if (
-            step is not None
-            and step[0] * math.copysign(1.0, alarm.bias) < -BACKED_STEP_Z
-            and abs(step[1]) > 0.5 * onset
-            and ev.information >= cfg.min_release_information
-            and llr > BACKED_LLR
-        ):
+        if back > BACKED_STEP_Z and ev.information >= cfg.min_release_information and llr > BACKED_LLR:
             # a step back short of the threshold that the frame's placements back (a fast robot's line
             # predictions spread its links' innovations, and a small fault's end falls short of it)
             released.append(node)
@@ -2692,7 +2686,7 @@ def _grew(alarm: _Alarm, ev: AlarmedEvidence | None, cfg: EvidenceConfig) -> boo
     part of it: 1.0-1.3 times over 49 step alarms of faults of -1 to +3 m in 9 stress cells); a robot that
     turns at the edge of the swarm, its peers on one side, makes its links' line predictions err more and
     more alike frame after frame (2.4 times in 0.6 s, in a swarm of 16), which geometry does not see."""
-    if alarm.level or alarm.onset == 0.0 or alarm.support >= cfg.confirm or ev is None:
+    if alarm.onset == 0.0 or alarm.support >= cfg.confirm or ev is None:
         return False
     if abs(alarm.step) <= STEP_GROWTH * abs(alarm.onset):
         return False
