@@ -12,6 +12,7 @@ import pytest
 from agent.cli import bundled_path, default_frame_config
 from agent.estimation import EstimationError
 from agent.estimation.temporal import (
+    SEEN_TWICE_Z,
     AlarmedEvidence,
     EvidenceConfig,
     EvidenceDetector,
@@ -21,6 +22,7 @@ from agent.estimation.temporal import (
     _bent,
     _cancels_level,
     _common_bias,
+    _Faint,
     _frame_costs,
     _grew,
     _Innovations,
@@ -325,21 +327,52 @@ def test_a_large_step_back_spread_over_its_links_should_still_release():
     assert not _shared(replace(back, spread=13.0, spread_m=1.3), EvidenceConfig(), onset=False)
 
 
+def _measurements(*times: float) -> frozenset:
+    """Seven links' newest measurements, the k-th link's at ``times[k]`` (the last time for the rest)."""
+    links = [("1", str(k)) for k in range(2, 9)]
+    return frozenset((link, times[min(k, len(times) - 1)]) for k, link in enumerate(links))
+
+
 def test_a_step_short_of_the_threshold_seen_in_two_frames_should_reach_it_jointly():
     # a 0.3 m onset at 7 cm of noise: z 5.74 and 5.60 in its two frames, each short of 6; the innovations
     # share their prediction's error (variance factor 1.47: rho 0.32), jointly z 6.9
     cfg = EvidenceConfig()
-    first = (4.61, 0.304, 5.74, 1.47)
-    joint = _step_seen_twice(first, 4.71, 5.60, 0.302, 1.47, cfg)
+    first = _Faint(4.61, 0.304, 5.74, 1.47, _measurements(4.55))
+    now = _Faint(4.71, 0.302, 5.60, 1.47, _measurements(4.66))
+    joint = _step_seen_twice(first, now, cfg)
     assert joint == pytest.approx((5.74 + 5.60) / np.sqrt(2.0 * (1.0 + 0.47 / 1.47)))
-    assert joint > cfg.step_threshold
+    assert joint > SEEN_TWICE_Z
     # not the same step: a frame too late, the other sign, or a size that differs by more than half
-    assert _step_seen_twice(first, 4.91, 5.60, 0.302, 1.47, cfg) is None
-    assert _step_seen_twice(first, 4.71, -5.60, -0.302, 1.47, cfg) is None
-    assert _step_seen_twice(first, 4.71, 5.60, 0.14, 1.47, cfg) is None
-    assert _step_seen_twice(None, 4.71, 5.60, 0.302, 1.47, cfg) is None
-    # jointly still short of the threshold (z 4.98 and 4.46: 5.8)
-    assert _step_seen_twice((24.0, 0.268, 4.98, 1.44), 24.1, 4.46, 0.241, 1.43, cfg) is None
+    assert _step_seen_twice(first, replace(now, t=4.91), cfg) is None
+    assert _step_seen_twice(first, replace(now, z=-5.60, size=-0.302), cfg) is None
+    assert _step_seen_twice(first, replace(now, size=0.14), cfg) is None
+    assert _step_seen_twice(None, now, cfg) is None
+    # z 4.98 and 4.46 (0.27 and 0.24 m) on fresh measurements in both: jointly 5.8
+    second = _step_seen_twice(
+        _Faint(24.0, 0.268, 4.98, 1.44, _measurements(23.95)),
+        _Faint(24.1, 0.241, 4.46, 1.43, _measurements(24.05)),
+        cfg,
+    )
+    assert second == pytest.approx((4.98 + 4.46) / np.sqrt(2.0 * (1.0 + 0.44 / 1.44)))
+    assert cfg.step_threshold > second > SEEN_TWICE_Z
+
+
+def test_a_step_seen_twice_on_the_same_measurements_should_count_them_once():
+    # links ranged at 2-5 Hz: the second frame's innovations are mostly the first's again
+    cfg = EvidenceConfig()
+    first = _Faint(5.3, 0.30, 5.2, 1.45, _measurements(5.25))
+    all_again = _Faint(5.4, 0.30, 5.2, 1.45, _measurements(5.25))
+    assert _step_seen_twice(first, all_again, cfg) is None  # no more than one frame's z: 5.2
+    # two of seven measured again: the means share five of seven measurements
+    some_again = _Faint(5.4, 0.29, 5.0, 1.45, _measurements(5.35, 5.33, 5.25))
+    shared = 5 / 7
+    rho = shared + (1.0 - shared) * 0.45 / 1.45
+    assert _step_seen_twice(first, replace(some_again, z=6.0), cfg) == pytest.approx(
+        (5.2 + 6.0) / np.sqrt(2.0 * (1.0 + rho))
+    )
+    assert _step_seen_twice(first, some_again, cfg) is None  # (5.2 + 5.0) / 1.89 = 5.4
+    # the same z on fresh measurements reach it
+    assert _step_seen_twice(first, replace(some_again, measured=_measurements(5.35)), cfg) > SEEN_TWICE_Z
 
 
 def test_a_step_carried_by_two_links_should_not_be_a_shared_onset():
@@ -547,7 +580,7 @@ def test_a_step_alarm_whose_step_keeps_growing_unseen_by_geometry_should_be_a_be
     assert _grew(alarm, ev, EvidenceConfig()) is bend
 
 
-FAINT = (10.0, -0.17, -4.5, 1.5)
+FAINT = _Faint(10.0, -0.17, -4.5, 1.5, frozenset())
 """A step of -0.17 m at 10 s, short of the threshold (:attr:`_State.weak`)."""
 
 

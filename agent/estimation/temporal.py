@@ -14,8 +14,9 @@ its standard error is the node's step statistic; their spread around it, against
 itself, tells one shared step (a node fault) from many links changing by different amounts (a robot driving
 behind an obstacle). Geometry cannot hide a step, which is why steps catch faults no single frame shows. A
 shared step short of the threshold is tested once more in the next frame, jointly with it
-(:func:`_step_seen_twice`). A step whose direction geometry cannot tell, whose links spread beyond noise, and
-which a change of the node's own motion explains better, alarms no one on its own (:func:`_moved`).
+(:func:`_step_seen_twice`, the measurements the two frames share counted once). A step whose direction
+geometry cannot tell, whose links spread beyond noise, and which a change of the node's own motion explains
+better, alarms no one on its own (:func:`_moved`).
 
 Levels. For faults that make no step (present from the first frame, or growing slowly), every fitted node's
 common bias is tested on the frame fit's residuals over windows of :attr:`EvidenceConfig.level_windows`
@@ -1790,9 +1791,8 @@ class _State:
     """Per node: the recent frames in which its level was beyond the threshold, oldest first."""
     previous: tuple[FrameEvidence, ...] = ()
     """The last few frames, oldest first (their fits place nodes before a step that reaches a frame)."""
-    weak: Mapping[str, tuple[float, float, float, float]] = field(default_factory=dict)
-    """Per node: time, size, null-scaled z and innovation variance factor of its last shared step short of
-    the threshold (:attr:`EvidenceConfig.weak_step`)."""
+    weak: Mapping[str, _Faint] = field(default_factory=dict)
+    """Per node: its last shared step short of the threshold (:attr:`EvidenceConfig.weak_step`)."""
     ends: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     """Per node: time and size of its last step judged the end of a fault never alarmed
     (:func:`_onset_after_all`)."""
@@ -2279,7 +2279,7 @@ def _advance(
     limit = max_alarms(n) if cfg.max_alarms is None else min(cfg.max_alarms, max_alarms(n))
     new: list[str] = []
     candidates = []
-    weak = {k: v for k, v in state.weak.items() if t - v[0] <= cfg.step_memory_s}
+    weak = {k: v for k, v in state.weak.items() if t - v.t <= cfg.step_memory_s}
     ends = {k: v for k, v in state.ends.items() if t - v[0] <= cfg.step_memory_s}
     ended: list[str] = []
     deferred: set[str] = set()
@@ -2301,17 +2301,18 @@ def _advance(
             # step back that ends it may cross the threshold, and must end it, not open a new one.
             if abs(step[0]) > cfg.weak_step:
                 faint = weak.get(node)
-                twice = _step_seen_twice(faint, t, *step, steps[node].factor, cfg)
+                now = _Faint(t, step[1], step[0], steps[node].factor, _measured(links, innov, node))
+                twice = _step_seen_twice(faint, now, cfg)
                 if twice is not None:
                     assert faint is not None
                     del weak[node]
-                    candidates.append((abs(twice), node, 0.5 * (faint[1] + step[1])))
+                    candidates.append((abs(twice), node, 0.5 * (faint.size + step[1])))
                     continue
-                if faint is not None and _cancels(step[1], faint[1], step[1]):
+                if faint is not None and _cancels(step[1], faint.size, step[1]):
                     del weak[node]  # the step back already: the unseen fault has ended
                     ended.append(node)
-                elif faint is None or faint[1] * step[1] < 0 or abs(step[1]) > abs(faint[1]):
-                    weak[node] = (t, step[1], step[0], steps[node].factor)
+                elif faint is None or faint.size * step[1] < 0 or abs(step[1]) > abs(faint.size):
+                    weak[node] = now
                     deferred.add(node)  # its histories restart after it, once the next frame has seen it
             continue
         candidates.append((abs(step[0]), node, step[1]))
@@ -2338,7 +2339,7 @@ def _advance(
         # (the tests before this frame: this frame's already see the step)
         before_now = tuple(e for e in tests.get(node, ()) if e[0] < t)
         faint = weak.get(node)
-        if faint is not None and _cancels(size, faint[1], size):
+        if faint is not None and _cancels(size, faint.size, size):
             del weak[node]
             if not _refuted(faint, before_now, cfg):
                 ended.append(node)  # the step back of a fault whose start was short of the threshold
@@ -2531,30 +2532,63 @@ def _advance(
     return new_state, output
 
 
-def _step_seen_twice(
-    faint: tuple[float, float, float, float] | None,
-    t: float,
-    z: float,
-    size: float,
-    factor: float,
-    cfg: EvidenceConfig,
-) -> float | None:
-    """The joint z of a node's shared step short of the threshold, ``z`` (null-scaled) and ``size`` at
-    ``t``, and its last one ``faint`` (:attr:`_State.weak`) when that was the same step, seen a frame
-    earlier (within :attr:`EvidenceConfig.step_lag_s`, of the same sign and to within half of its size);
-    None otherwise, or when the joint z is within the threshold.
+@dataclass(frozen=True)
+class _Faint:
+    """A node's shared step short of the threshold, in the frame that saw it (:attr:`_State.weak`)."""
 
-    The two frames test the same step with new measurements against about the same prediction: their
-    innovations share the prediction's error, a share ``(factor - 1) / factor`` of their variance, and the
-    joint z is ``(z1 + z2) / sqrt(2 (1 + rho))``. A 0.3 m step at 7 cm of noise is seen at z 5.6-5.7, short
-    of the threshold of 6, in each of its two frames; jointly it is at about 7."""
-    if faint is None or t - faint[0] > cfg.step_lag_s + 1e-9 or faint[1] * size <= 0.0:
+    t: float
+    """Frame time, seconds."""
+    size: float
+    """Step size, metres."""
+    z: float
+    """Null-scaled z."""
+    factor: float
+    """Mean variance of its innovations in units of the noise variance (:attr:`_Step.factor`)."""
+    measured: frozenset[tuple[tuple[str, str], float]]
+    """The measurements its innovations are of: (link, time of the newest measurement)."""
+
+
+def _measured(links: _Links, innov: _Innovations, node: str) -> frozenset[tuple[tuple[str, str], float]]:
+    """The measurements of ``node``'s innovations in a frame (:attr:`_Faint.measured`)."""
+    keys, newest = links.keys, links.t[innov.rows, -1].tolist()
+    return frozenset(
+        (keys[row], at) for row, at in zip(innov.rows.tolist(), newest, strict=True) if node in keys[row]
+    )
+
+
+def _step_seen_twice(faint: _Faint | None, now: _Faint, cfg: EvidenceConfig) -> float | None:
+    """The joint z of a node's shared step short of the threshold, ``now``, and its last one ``faint``
+    when that was the same step, seen a frame earlier (within :attr:`EvidenceConfig.step_lag_s`, of the
+    same sign and to within half of its size); None otherwise, or when the joint z is within
+    :data:`SEEN_TWICE_Z`.
+
+    The two frames test the same step against about the same prediction: their innovations share the
+    prediction's error, a share ``(factor - 1) / factor`` of their variance. A link not measured again
+    since the first frame brings the same innovation to both (a measurement stays fresh for
+    :attr:`EvidenceConfig.step_lag_s`, two frame periods): with ``c`` of the ``n1`` and ``n2`` measurements
+    shared, the two means correlate by ``s = c / sqrt(n1 n2)`` through them and by the prediction's share
+    through the rest, ``rho = s + (1 - s) rho_prediction``, and the joint z is
+    ``(z1 + z2) / sqrt(2 (1 + rho))``: no more than either frame's when every measurement is shared (links
+    ranged at 2-5 Hz). A 0.3 m step at 7 cm of noise is seen at z 4.2-5.8 in each of its two frames and
+    at 5.7-5.8 jointly."""
+    if faint is None or now.t - faint.t > cfg.step_lag_s + 1e-9 or faint.size * now.size <= 0.0:
         return None
-    if abs(size - faint[1]) > 0.5 * abs(faint[1]):
+    if abs(now.size - faint.size) > 0.5 * abs(faint.size):
         return None
-    rho = max(0.0, (factor - 1.0) / factor, (faint[3] - 1.0) / faint[3])
-    joint = (z + faint[2]) / math.sqrt(2.0 * (1.0 + rho))
-    return joint if abs(joint) > cfg.step_threshold else None
+    rho = max(0.0, (now.factor - 1.0) / now.factor, (faint.factor - 1.0) / faint.factor)
+    if now.measured and faint.measured:
+        shared = len(now.measured & faint.measured) / math.sqrt(len(now.measured) * len(faint.measured))
+        rho = shared + (1.0 - shared) * rho
+    joint = (now.z + faint.z) / math.sqrt(2.0 * (1.0 + rho))
+    return joint if abs(joint) > SEEN_TWICE_Z else None
+
+
+SEEN_TWICE_Z = 5.5
+"""Joint z of a step seen in two frames, each short of :attr:`EvidenceConfig.step_threshold`, that alarms
+the node (:func:`_step_seen_twice`). Below the threshold itself: under no fault a shared step beyond
+:attr:`EvidenceConfig.weak_step` is rare, and twice in a row, of one sign and size, rarer; over the whole
+stress matrix the joint test at 5.5 instead of 6 excluded no honest node in any more frames, and found 0.3 m
+onsets that each frame sees at z 4.2-5.8 (jointly 5.7-5.8) a frame or more sooner."""
 
 
 def _cancels(step: float, earlier: float, of: float) -> bool:
@@ -2564,7 +2598,7 @@ def _cancels(step: float, earlier: float, of: float) -> bool:
 
 
 def _refuted(
-    faint: tuple[float, float, float, float],
+    faint: _Faint,
     tests: Sequence[tuple[float, int, int, float, float]],
     cfg: EvidenceConfig,
 ) -> bool:
@@ -2579,15 +2613,15 @@ def _refuted(
     are held to the exact refits, which it does not."""
     refuted = False
     for kind in (0, 1):
-        found = [e for e in tests if e[1] == kind and e[0] > faint[0]]
+        found = [e for e in tests if e[1] == kind and e[0] > faint.t]
         if not found:
             continue
         bias = float(np.median([e[3] for e in found]))
-        if bias * faint[1] > 0.0 and abs(bias) >= 0.5 * abs(faint[1]):
+        if bias * faint.size > 0.0 and abs(bias) >= 0.5 * abs(faint.size):
             return False
         if len(found) >= cfg.level_persistence:
             error = float(np.median([abs(e[3]) / e[4] if e[4] > 0.0 else math.inf for e in found]))
-            refuted = refuted or abs(bias - faint[1]) > REFUTE_Z * error
+            refuted = refuted or abs(bias - faint.size) > REFUTE_Z * error
     return refuted
 
 
