@@ -375,6 +375,15 @@ def test_a_step_seen_twice_on_the_same_measurements_should_count_them_once():
     assert _step_seen_twice(first, replace(some_again, measured=_measurements(5.35)), cfg) > SEEN_TWICE_Z
 
 
+def test_a_small_onset_short_of_the_threshold_in_each_of_two_frames_should_be_alarmed_jointly():
+    # node 4 +0.3 m from 17.3 s to 24.6 s, NLOS on its own links as well: its onset reads short of the
+    # threshold in its two frames and jointly beyond 5.5; unseen, geometry hid the rest of the fault
+    numbers = run_repetition("plain/N8/+0.3m/mid/moving/nlos-exp+faulty/off0", 0)
+    assert numbers.onset_latencies[0] <= 3.0
+    assert numbers.right_observable >= 0.6 * numbers.observable_frames > 0
+    assert numbers.false_exclusions == 0 and numbers.wrong == 0
+
+
 def test_a_step_carried_by_two_links_should_not_be_a_shared_onset():
     # node 5's links: two NLOS episodes end together (-1.1 m and -2.0 m), the other five barely move; the
     # trimmed mean (-0.31 m) is carried by them and the median (-0.09 m) is not
