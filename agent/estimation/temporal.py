@@ -2588,7 +2588,8 @@ SEEN_TWICE_Z = 5.5
 the node (:func:`_step_seen_twice`). Below the threshold itself: under no fault a shared step beyond
 :attr:`EvidenceConfig.weak_step` is rare, and twice in a row, of one sign and size, rarer; over the whole
 stress matrix the joint test at 5.5 instead of 6 excluded no honest node in any more frames, and found 0.3 m
-onsets that each frame sees at z 4.2-5.8 (jointly 5.7-5.8) a frame or more sooner."""
+onsets that each frame sees at z 4.2-5.8 (jointly 5.7-5.8) where geometry hid them from the level tests
+(at 5.0 it excluded honest nodes in five more cells: docs/detector-history.md)."""
 
 
 def _cancels(step: float, earlier: float, of: float) -> bool:
