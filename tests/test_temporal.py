@@ -12,6 +12,8 @@ import pytest
 from agent.cli import bundled_path, default_frame_config
 from agent.estimation import EstimationError
 from agent.estimation.temporal import (
+    BLOCKED_NLOS_M,
+    BLOCKED_WINDOW,
     SEEN_TWICE_Z,
     AlarmedEvidence,
     EvidenceConfig,
@@ -27,6 +29,7 @@ from agent.estimation.temporal import (
     _grew,
     _Innovations,
     _innovations,
+    _least_window,
     _Links,
     _long_links,
     _marked_links,
@@ -373,6 +376,15 @@ def test_a_step_seen_twice_on_the_same_measurements_should_count_them_once():
     assert _step_seen_twice(first, some_again, cfg) is None  # (5.2 + 5.0) / 1.89 = 5.4
     # the same z on fresh measurements reach it
     assert _step_seen_twice(first, replace(some_again, measured=_measurements(5.35)), cfg) > SEEN_TWICE_Z
+
+
+def test_a_bias_a_blocked_robot_reads_should_need_a_longer_window():
+    cfg = EvidenceConfig()
+    assert _least_window(0.30, cfg) == BLOCKED_WINDOW * cfg.level_persistence
+    assert _least_window(BLOCKED_NLOS_M, cfg) == BLOCKED_WINDOW * cfg.level_persistence
+    # beyond what NLOS gives a blocked robot, or negative (NLOS only lengthens ranges): the usual window
+    for bias in (0.6, -0.3, 0.0):
+        assert _least_window(bias, cfg) == cfg.level_persistence
 
 
 def test_a_small_onset_short_of_the_threshold_in_each_of_two_frames_should_be_alarmed_jointly():
@@ -1083,6 +1095,12 @@ def test_a_real_node_reading_long_from_the_first_frame_should_be_excluded_past_a
         pytest.param("plain/N8/nominal/nlos-gamma/off0/speed1", 1, id="fast-robot-turning-beside-nlos"),
         # the same with a fault elsewhere: robot 6, turning at the edge, was excluded 2.1 s
         pytest.param("plain/N8/+1m/mid/moving/nlos-gamma/off0/noise0.03", 0, id="robot-turning-in-low-noise"),
+        # pairs ranged at 2-5 Hz: the blocked robot 5, 0.7 s into a blocked period, four of its seven links
+        # +0.32 to +0.35 m alike, was alarmed on a common bias of +0.30 m over a window of five frames
+        # just after the levels restarted, and excluded 1.5 s
+        pytest.param(
+            "plain/N8/nominal/nlos-blocked/off0/rate2-5Hz", 1, id="blocked-robot-over-a-short-window"
+        ),
     ],
 )
 def test_no_honest_robot_should_be_excluded_where_an_end_or_nlos_reads_like_an_onset(cell, repetition):

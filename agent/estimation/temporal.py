@@ -2454,7 +2454,7 @@ def _advance(
                 continue
             # its frames of the recent past only: a fault that grows keeps about one bias over them
             window = tuple(f for f in apart[node] if t - f.evidence_t <= cfg.level_span_s)
-            if len(window) < cfg.level_persistence or not persistent(node):
+            if len(window) < _least_window(lv.bias, cfg) or not persistent(node):
                 continue
             tolerance, static = level_args(node)
             marked = peers_of(node, recent=True)
@@ -2669,6 +2669,21 @@ obstacle: 0.2-0.5 m each, with little spread in a narrow gamma model). A positiv
 first frame is as likely such a robot as a fault, and :data:`EXACT_MEDIAN` takes it for one only once it
 has lasted longer than a blocked period (:data:`BLOCKED_MEMORY_S`): a robot blocked from the first frame at
 +0.3 m was excluded 2.7 s."""
+
+BLOCKED_WINDOW = 2
+"""Frames a level candidate's window needs for a common bias a blocked robot reads (positive, up to
+:data:`BLOCKED_NLOS_M`), in units of :attr:`EvidenceConfig.level_persistence` (:func:`_least_window`)."""
+
+
+def _least_window(bias: float, cfg: EvidenceConfig) -> int:
+    """Fewest frames of a level candidate's window that one common ``bias`` may alarm it on. A bias a
+    blocked robot reads needs :data:`BLOCKED_WINDOW` times :attr:`EvidenceConfig.level_persistence`: an
+    alarm or a release restarts every node's windows, and over the few frames after it, a blocked robot's
+    links can read alike (at 2-5 Hz, four of seven at +0.32 to +0.35 m: it was alarmed on +0.30 m over
+    five frames, and excluded 1.5 s)."""
+    blocked = 0.0 < bias <= BLOCKED_NLOS_M
+    return cfg.level_persistence * (BLOCKED_WINDOW if blocked else 1)
+
 
 BLOCKED_MEMORY_S = 6.0
 """How long a node's exact refits must have read beyond noise (:data:`UNBIASED_Z`) without a break
