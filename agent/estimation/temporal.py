@@ -30,7 +30,8 @@ node whose tests stay beyond
 bias a blocked robot could read, only once they have read beyond noise for longer than a blocked period,
 :data:`BLOCKED_MEMORY_S`) is alarmed
 when, frame by frame, one common bias explains its links better than NLOS on some of them does
-(:func:`_common_bias`: robust placements against the others fitted without it), and still does against the
+(:func:`_common_bias`: robust placements against the others fitted without it, over a window twice as long
+for a bias a blocked robot reads, :func:`_least_window`), and still does against the
 others fitted without the strongest other candidate where that one is in NLOS on most of its links
 (:func:`_long_links`: such a robot bends everyone's positions).
 
