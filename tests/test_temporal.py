@@ -1096,8 +1096,8 @@ def test_a_real_node_reading_long_from_the_first_frame_should_be_excluded_past_a
         # the same with a fault elsewhere: robot 6, turning at the edge, was excluded 2.1 s
         pytest.param("plain/N8/+1m/mid/moving/nlos-gamma/off0/noise0.03", 0, id="robot-turning-in-low-noise"),
         # pairs ranged at 2-5 Hz: the blocked robot 5, 0.7 s into a blocked period, four of its seven links
-        # +0.32 to +0.35 m alike, was alarmed on a common bias of +0.30 m over a window of five frames
-        # just after the levels restarted, and excluded 1.5 s
+        # +0.32 to +0.35 m alike, was alarmed on a common bias of +0.30 m over its first five frames as a
+        # level candidate, and excluded 1.5 s
         pytest.param(
             "plain/N8/nominal/nlos-blocked/off0/rate2-5Hz", 1, id="blocked-robot-over-a-short-window"
         ),

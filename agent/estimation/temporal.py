@@ -2678,10 +2678,9 @@ BLOCKED_WINDOW = 2
 
 def _least_window(bias: float, cfg: EvidenceConfig) -> int:
     """Fewest frames of a level candidate's window that one common ``bias`` may alarm it on. A bias a
-    blocked robot reads needs :data:`BLOCKED_WINDOW` times :attr:`EvidenceConfig.level_persistence`: an
-    alarm or a release restarts every node's windows, and over the few frames after it, a blocked robot's
-    links can read alike (at 2-5 Hz, four of seven at +0.32 to +0.35 m: it was alarmed on +0.30 m over
-    five frames, and excluded 1.5 s)."""
+    blocked robot reads needs :data:`BLOCKED_WINDOW` times :attr:`EvidenceConfig.level_persistence`: over
+    the first few frames a robot is a candidate, its blocked links can read alike (at 2-5 Hz, four of seven
+    at +0.32 to +0.35 m: it was alarmed on +0.30 m over its first five frames, and excluded 1.5 s)."""
     blocked = 0.0 < bias <= BLOCKED_NLOS_M
     return cfg.level_persistence * (BLOCKED_WINDOW if blocked else 1)
 
