@@ -206,6 +206,12 @@ class Cell:
     """The faulty node's links suffer the same NLOS too (for the whole run)."""
     offset_m: float = 0.0
     """Common offset added to every range, metres (uncalibrated antenna delays)."""
+    uncalibrated: bool = False
+    """``FIRMWARE`` only: every module corrects its timestamps with the DW1000's nominal antenna delay, not
+    its own (:attr:`firmware.radio.RadioConfig.antenna_delays_calibrated` False): ranges read about
+    :attr:`~firmware.radio.RadioConfig.uncalibrated_offset_m` long, and each node's links by its own
+    unit-to-unit spread more (:attr:`~firmware.radio.RadioConfig.antenna_delay_spread_ticks`, about 7 cm
+    a node), a node offset from the first frame that no fault label covers."""
     dropout: float = 0.0
     """Probability that a measurement is lost."""
     faulty: int = 1
@@ -277,6 +283,8 @@ class Cell:
             or self.link_error_m > 0
             or self.pair_rate_hz is not None
         )
+        if self.uncalibrated and self.simulator is not Simulator.FIRMWARE:
+            raise StressError("Cell.uncalibrated applies to the firmware simulator only")
         if self.simulator is not Simulator.PLAIN and plain_only:
             raise StressError(
                 "Cell.noise_m, Cell.heavy_tails, Cell.link_error_m and Cell.pair_rate_hz apply to the plain "
@@ -319,6 +327,8 @@ class Cell:
         if self.nlos_on_faulty and not self.nominal:
             nlos += "+faulty"
         parts += [nlos, f"off{_num(self.offset_m)}"]
+        if self.uncalibrated:
+            parts.append("uncal")
         if self.speed_m_s is not None:
             parts.append(f"speed{_num(self.speed_m_s)}")
         if self.dropout:
@@ -471,6 +481,16 @@ BIG_SWARM_CELLS: dict[int, tuple[dict[str, Any], ...]] = {
 """The conditions (beside the base) of the bigger swarms: NLOS models, an onset not seen, a small fault and
 a negative one, and their nominal cells (a bigger swarm has as large a share of NLOS robots,
 :func:`nlos_nodes`)."""
+UNCALIBRATED_CELLS: tuple[dict[str, Any], ...] = (
+    {"fault_m": None},
+    {"fault_m": None, "nlos": NlosCase.EXP},
+    {"fault_m": None, "n_nodes": 16},
+    {},
+    {"fault_m": 0.3},
+    {"onset": Onset.START},
+)
+"""The firmware simulator's cells with uncalibrated antenna delays (:attr:`Cell.uncalibrated`): modules
+used as they come, whose per-node offsets (TIERS test1: +0.12 to +0.27 m per node) are no fault."""
 TWO_FAULTS = ((0.3, 1), (0.6, 1), (1.0, 1), (3.0, 1), (1.0, -1))
 """Sizes and signs of the cells with two nodes faulty together, in swarms of 10 (and at 1 m, with the
 exponential and blocked NLOS models and from the first frame)."""
@@ -533,6 +553,8 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
                 cells.append(replace(base, fault_m=size, placement=placement))
         cells += [replace(base, offset_m=o) for o in OFFSETS_M]
         cells += [replace(base, dropout=d) for d in DROPOUTS]
+        if sim is Simulator.FIRMWARE:
+            cells += [replace(base, uncalibrated=True, **axes) for axes in UNCALIBRATED_CELLS]
         cells += [replace(base, n_nodes=n) for n in SWARM_SIZES]
         for n, conditions in BIG_SWARM_CELLS.items():
             cells += [replace(base, n_nodes=n, **axes) for axes in conditions]
@@ -611,7 +633,12 @@ def firmware_scenario(cell: Cell, duration_s: float) -> Scenario:
             nlos_blocked_share=BLOCKED_SHARE,
             nlos_nodes=frozenset(marked),
         )
-    radio = replace(radio, range_offset_m=cell.offset_m, dropout_probability=cell.dropout)
+    radio = replace(
+        radio,
+        range_offset_m=cell.offset_m,
+        dropout_probability=cell.dropout,
+        antenna_delays_calibrated=not cell.uncalibrated,
+    )
     return Scenario(
         name=cell.name,
         description=f"stress cell {cell.name}",

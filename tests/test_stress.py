@@ -259,6 +259,35 @@ def test_fast_cells_should_drive_both_simulators_robots_at_their_speed() -> None
         replace(BASE, speed_m_s=0.0)
 
 
+def test_uncalibrated_cells_should_leave_each_module_its_own_antenna_delay() -> None:
+    from sim_harness.stress import firmware_scenario, simulate_cell
+
+    cell = replace(BASE, fault_m=None, uncalibrated=True)
+    assert cell.name == "firmware/N8/nominal/nlos-gamma/off0/uncal"
+    radio = firmware_scenario(cell, 10.0).radio
+    assert not radio.antenna_delays_calibrated
+    assert firmware_scenario(BASE, 10.0).radio.antenna_delays_calibrated
+    assert {c.n_nodes for c in matrix() if c.uncalibrated and c.nominal} == {8, 16}
+    with pytest.raises(StressError, match="firmware simulator only"):
+        replace(BASE, simulator=Simulator.PLAIN, uncalibrated=True)
+    # the ranges read long by the nominal delay's shortfall, and each node's links by its own share more:
+    # a least-squares split of the links' median errors into one offset per node
+    result = simulate_cell(replace(cell, nlos=NlosCase.NONE), 3, 4.0)
+    index = {node: k for k, node in enumerate(result.ids)}
+    errors: dict[tuple[int, int], list[float]] = {}
+    for m in result.measurements:
+        k = min(int(np.searchsorted(result.round_times, m.t)), len(result.round_times) - 1)
+        a, b = index[m.src], index[m.dst]
+        true = float(np.linalg.norm(result.positions[k, a] - result.positions[k, b]))
+        errors.setdefault((min(a, b), max(a, b)), []).append(m.range_m - true)
+    rows = np.zeros((len(errors), len(index)))
+    for r, (a, b) in enumerate(errors):
+        rows[r, [a, b]] = 1.0
+    split = np.linalg.lstsq(rows, [float(np.median(e)) for e in errors.values()], rcond=None)[0]
+    assert 2 * split.mean() == pytest.approx(radio.uncalibrated_offset_m, abs=0.1)
+    assert 0.03 < split.std() < 0.12
+
+
 def test_two_faults_should_come_together_and_need_a_swarm_that_can_isolate_them() -> None:
     cell = replace(BASE, simulator=Simulator.PLAIN, n_nodes=10, faulty=2, fault_m=0.6)
     result = simulate_cell(cell, 3, 20.0)
