@@ -1101,6 +1101,12 @@ def test_a_real_node_reading_long_from_the_first_frame_should_be_excluded_past_a
         pytest.param(
             "plain/N8/nominal/nlos-blocked/off0/rate2-5Hz", 1, id="blocked-robot-over-a-short-window"
         ),
+        # 16 modules used with the nominal antenna delay: node 6's links read 0.14 m shorter than the swarm's
+        # common offset from the first frame (its unit's own delay, no fault); its 15 links showed it at
+        # z 6-7, and it was level-alarmed on -0.13 m 0.7 s in and excluded 28 s
+        pytest.param(
+            "firmware/N16/nominal/nlos-gamma/off0/uncal", 3, id="uncalibrated-antenna-delay-of-a-big-swarm"
+        ),
     ],
 )
 def test_no_honest_robot_should_be_excluded_where_an_end_or_nlos_reads_like_an_onset(cell, repetition):

@@ -2462,6 +2462,8 @@ def _advance(
             bias = _common_bias(window, node, lv.bias, noise, tolerance, static, cfg.level_share, marked)
             if bias is not None and bent_by_rival(node, bias, window, marked, tolerance, static):
                 bias = None
+            if bias is not None and abs(bias) <= UNCALIBRATED_NODE_M:
+                bias = None  # no step, and no more than an antenna delay left uncalibrated gives
             if bias is not None:
                 alarms[node] = _Alarm(bias, t, bias, support=cfg.confirm, level=True)
                 memory[node] = (t, bias, bias)
@@ -2674,6 +2676,15 @@ has lasted longer than a blocked period (:data:`BLOCKED_MEMORY_S`): a robot bloc
 BLOCKED_WINDOW = 2
 """Frames a level candidate's window needs for a common bias a blocked robot reads (positive, up to
 :data:`BLOCKED_NLOS_M`), in units of :attr:`EvidenceConfig.level_persistence` (:func:`_least_window`)."""
+
+UNCALIBRATED_NODE_M = 0.2
+"""Largest common bias, metres, that a module's own antenna delay gives a node's links where the modules
+are used as they come, corrected with the nominal delay rather than their own: each unit reads long or
+short of the swarm's common offset by its own amount from the first frame and never changes (TIERS test1:
++0.12 to +0.27 m per node; the firmware simulator's unit-to-unit spread, about 7 cm a node, gave -0.17 m
+to the most deviant node of 16, whose 15 links showed it at z 6-10). A level alarm sees no step, so a
+common bias up to this size alarms no one: a swarm of 16 uncalibrated modules excluded an honest node in
+34 % of its frames. A step of any size still alarms."""
 
 
 def _least_window(bias: float, cfg: EvidenceConfig) -> int:
