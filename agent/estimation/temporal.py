@@ -33,7 +33,8 @@ when, frame by frame, one common bias explains its links better than NLOS on som
 (:func:`_common_bias`: robust placements against the others fitted without it, over a window twice as long
 for a bias a blocked robot reads, :func:`_least_window`), and still does against the
 others fitted without the strongest other candidate where that one is in NLOS on most of its links
-(:func:`_long_links`: such a robot bends everyone's positions).
+(:func:`_long_links`: such a robot bends everyone's positions), and that bias is beyond what a module's own
+antenna delay gives where none was calibrated (:data:`UNCALIBRATED_NODE_M`).
 
 Noise, measured rather than assumed. Every statistic is scaled by what the data show: the innovation noise is
 the robust spread of all links' recent innovations (so both directions of a pair averaged or not, stale or
