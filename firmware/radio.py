@@ -150,6 +150,15 @@ class RadioConfig:
     nlos_blocked_share: tuple[float, float] = (0.6, 1.0)
     """``BLOCKED``: share of a robot's links one blocked period puts in NLOS, uniform (low, high) in
     [0, 1] (at least one link)."""
+    signal_level_bias: bool = False
+    """True: ranges carry the DW1000's bias by received signal level, uncorrected (Decawave APS011: a
+    stronger signal's leading edge is timestamped early, so short links read short and long ones a little
+    long; :data:`SIGNAL_LEVEL_BIAS_CM`), with the signal level falling off as in free space from
+    :attr:`signal_level_at_1m_dbm`. About -18 cm at 1 m, -6 cm at 4 m, +4 cm at 8 m: the bias of each
+    link moves as its robots do, and a robot near many others reads short on most of its links."""
+    signal_level_at_1m_dbm: float = -65.0
+    """Received signal level at 1 m, dBm, for :attr:`signal_level_bias` (the level DW1000 modules at their
+    default transmit power report at about a metre)."""
     range_offset_m: float = 0.0
     """A common offset added to every range, metres (0-0.4 m for modules whose antenna delays were never
     calibrated). Modelled as extra time of flight on every exchange, which is how an antenna delay the
@@ -212,6 +221,10 @@ class RadioConfig:
             object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
         if not math.isfinite(self.range_offset_m):
             raise RadioConfigError(f"RadioConfig.range_offset_m must be finite, got {self.range_offset_m}")
+        if not math.isfinite(self.signal_level_at_1m_dbm):
+            raise RadioConfigError(
+                f"RadioConfig.signal_level_at_1m_dbm must be finite, got {self.signal_level_at_1m_dbm}"
+            )
         if self.nlos_nodes is not None:
             if isinstance(self.nlos_nodes, str):
                 raise RadioConfigError(
@@ -248,6 +261,25 @@ class RadioConfig:
         """``EPISODES`` and ``BLOCKED``: long-run share of time in NLOS (mean dwell over mean cycle)."""
         nlos = sum(self.nlos_dwell_s) / 2.0
         return nlos / (nlos + sum(self.los_dwell_s) / 2.0)
+
+
+SIGNAL_LEVEL_BIAS_DBM = (-93.0, 2.0)
+"""Received signal level of :data:`SIGNAL_LEVEL_BIAS_CM`'s first entry and the step between entries, dBm."""
+SIGNAL_LEVEL_BIAS_CM = (
+    11.0, 10.6, 9.7, 8.4, 6.5, 3.6, 0.0, -3.1, -5.9, -8.4, -10.9, -12.7, -14.3, -16.3, -17.9, -18.7, -19.8,
+)  # fmt: skip
+"""The DW1000's range bias by received signal level, centimetres, channels 1-5 (500 MHz bandwidth) at 16
+MHz PRF, from -93 to -61 dBm (Decawave APS011, the table its range bias correction uses); held at its ends
+beyond them."""
+
+
+def signal_level_bias_m(distance_m: NDArray[np.float64], level_at_1m_dbm: float) -> NDArray[np.float64]:
+    """The range bias, metres, that the signal level of links ``distance_m`` long gives, the level falling
+    off as in free space (20 dB a decade) from ``level_at_1m_dbm`` (:data:`SIGNAL_LEVEL_BIAS_CM`)."""
+    level = level_at_1m_dbm - 20.0 * np.log10(np.maximum(np.asarray(distance_m, dtype=float), 0.1))
+    first, step = SIGNAL_LEVEL_BIAS_DBM
+    grid = first + step * np.arange(len(SIGNAL_LEVEL_BIAS_CM))
+    return np.interp(level, grid, np.asarray(SIGNAL_LEVEL_BIAS_CM)) / 100.0
 
 
 @dataclass
@@ -662,6 +694,8 @@ class SimulatedRadio:
         extra_m = self._update_nlos(times, pair)
         if cfg.range_offset_m:
             extra_m = extra_m + cfg.range_offset_m
+        if cfg.signal_level_bias:
+            extra_m = extra_m + signal_level_bias_m(distance, cfg.signal_level_at_1m_dbm)
         for p, lf in self._link_faults:
             sel = pair == p
             if sel.any():

@@ -212,6 +212,10 @@ class Cell:
     :attr:`~firmware.radio.RadioConfig.uncalibrated_offset_m` long, and each node's links by its own
     unit-to-unit spread more (:attr:`~firmware.radio.RadioConfig.antenna_delay_spread_ticks`, about 7 cm
     a node), a node offset from the first frame that no fault label covers."""
+    signal_level: bool = False
+    """``FIRMWARE`` only: ranges carry the DW1000's bias by received signal level, uncorrected
+    (:attr:`firmware.radio.RadioConfig.signal_level_bias`: short links read up to 0.2 m short, long ones
+    a little long)."""
     dropout: float = 0.0
     """Probability that a measurement is lost."""
     faulty: int = 1
@@ -283,8 +287,8 @@ class Cell:
             or self.link_error_m > 0
             or self.pair_rate_hz is not None
         )
-        if self.uncalibrated and self.simulator is not Simulator.FIRMWARE:
-            raise StressError("Cell.uncalibrated applies to the firmware simulator only")
+        if (self.uncalibrated or self.signal_level) and self.simulator is not Simulator.FIRMWARE:
+            raise StressError("Cell.uncalibrated and Cell.signal_level apply to the firmware simulator only")
         if self.simulator is not Simulator.PLAIN and plain_only:
             raise StressError(
                 "Cell.noise_m, Cell.heavy_tails, Cell.link_error_m and Cell.pair_rate_hz apply to the plain "
@@ -329,6 +333,8 @@ class Cell:
         parts += [nlos, f"off{_num(self.offset_m)}"]
         if self.uncalibrated:
             parts.append("uncal")
+        if self.signal_level:
+            parts.append("rsl")
         if self.speed_m_s is not None:
             parts.append(f"speed{_num(self.speed_m_s)}")
         if self.dropout:
@@ -491,6 +497,9 @@ UNCALIBRATED_CELLS: tuple[dict[str, Any], ...] = (
 )
 """The firmware simulator's cells with uncalibrated antenna delays (:attr:`Cell.uncalibrated`): modules
 used as they come, whose per-node offsets (TIERS test1: +0.12 to +0.27 m per node) are no fault."""
+SIGNAL_LEVEL_CELLS = UNCALIBRATED_CELLS
+"""The firmware simulator's cells with the signal-level range bias left uncorrected
+(:attr:`Cell.signal_level`): the same conditions as the uncalibrated ones."""
 TWO_FAULTS = ((0.3, 1), (0.6, 1), (1.0, 1), (3.0, 1), (1.0, -1))
 """Sizes and signs of the cells with two nodes faulty together, in swarms of 10 (and at 1 m, with the
 exponential and blocked NLOS models and from the first frame)."""
@@ -555,6 +564,7 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
         cells += [replace(base, dropout=d) for d in DROPOUTS]
         if sim is Simulator.FIRMWARE:
             cells += [replace(base, uncalibrated=True, **axes) for axes in UNCALIBRATED_CELLS]
+            cells += [replace(base, signal_level=True, **axes) for axes in SIGNAL_LEVEL_CELLS]
         cells += [replace(base, n_nodes=n) for n in SWARM_SIZES]
         for n, conditions in BIG_SWARM_CELLS.items():
             cells += [replace(base, n_nodes=n, **axes) for axes in conditions]
@@ -638,6 +648,7 @@ def firmware_scenario(cell: Cell, duration_s: float) -> Scenario:
         range_offset_m=cell.offset_m,
         dropout_probability=cell.dropout,
         antenna_delays_calibrated=not cell.uncalibrated,
+        signal_level_bias=cell.signal_level,
     )
     return Scenario(
         name=cell.name,

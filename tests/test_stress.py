@@ -132,6 +132,24 @@ def test_new_radio_fields_should_be_checked() -> None:
         RadioConfig(nlos_model="blocked")  # type: ignore[arg-type]
 
 
+def test_the_signal_level_bias_should_shorten_short_links_and_lengthen_long_ones() -> None:
+    from firmware.radio import SIGNAL_LEVEL_BIAS_CM, signal_level_bias_m
+
+    bias = signal_level_bias_m(np.array([0.05, 1.0, 3.55, 40.0]), -65.0)
+    # held at the table's ends; -65 dBm at 1 m and 3.55 m at -76 dBm, between -77 and -75 dBm's entries
+    assert bias[0] == pytest.approx(SIGNAL_LEVEL_BIAS_CM[-1] / 100)
+    assert bias[1] == pytest.approx(SIGNAL_LEVEL_BIAS_CM[14] / 100)
+    assert bias[2] == pytest.approx((SIGNAL_LEVEL_BIAS_CM[8] + SIGNAL_LEVEL_BIAS_CM[9]) / 200, abs=2e-3)
+    assert bias[3] == pytest.approx(SIGNAL_LEVEL_BIAS_CM[0] / 100)
+    with pytest.raises(RadioConfigError, match="signal_level_at_1m_dbm"):
+        RadioConfig(signal_level_at_1m_dbm=math.nan)
+    # the radio adds it to every exchange: a pair 1 m apart reads about 18 cm short
+    for level, expected in ((False, 0.0), (True, SIGNAL_LEVEL_BIAS_CM[14] / 100)):
+        radio = SimulatedRadio(("1", "2"), RadioConfig(range_noise_m=0.01, signal_level_bias=level), seed=2)
+        ranges = [m.range_m for k in range(20) if (m := radio.measure(0.1 * k, "1", "2", 1.0)) is not None]
+        assert np.median(ranges) - 1.0 == pytest.approx(expected, abs=0.01)
+
+
 def test_a_ramp_should_grow_at_its_rate_until_its_full_size() -> None:
     fault = ReplyTimingFault.ramping("3", 0.1, -1.0, start_s=2.0, end_s=30.0)
     assert fault.mode is ReplyTimingMode.DRIFTING and fault.ramp_rate_m_s == pytest.approx(0.1)
@@ -259,7 +277,7 @@ def test_fast_cells_should_drive_both_simulators_robots_at_their_speed() -> None
         replace(BASE, speed_m_s=0.0)
 
 
-def test_uncalibrated_cells_should_leave_each_module_its_own_antenna_delay() -> None:
+def test_uncalibrated_and_signal_level_cells_should_set_the_firmware_radio() -> None:
     from sim_harness.stress import firmware_scenario, simulate_cell
 
     cell = replace(BASE, fault_m=None, uncalibrated=True)
@@ -268,8 +286,12 @@ def test_uncalibrated_cells_should_leave_each_module_its_own_antenna_delay() -> 
     assert not radio.antenna_delays_calibrated
     assert firmware_scenario(BASE, 10.0).radio.antenna_delays_calibrated
     assert {c.n_nodes for c in matrix() if c.uncalibrated and c.nominal} == {8, 16}
-    with pytest.raises(StressError, match="firmware simulator only"):
-        replace(BASE, simulator=Simulator.PLAIN, uncalibrated=True)
+    for axis in ("uncalibrated", "signal_level"):
+        with pytest.raises(StressError, match="firmware simulator only"):
+            replace(BASE, simulator=Simulator.PLAIN, **{axis: True})
+    level = replace(BASE, signal_level=True)
+    assert level.name == "firmware/N8/+1m/mid/moving/nlos-gamma/off0/rsl"
+    assert firmware_scenario(level, 10.0).radio.signal_level_bias
     # the ranges read long by the nominal delay's shortfall, and each node's links by its own share more:
     # a least-squares split of the links' median errors into one offset per node
     result = simulate_cell(replace(cell, nlos=NlosCase.NONE), 3, 4.0)
