@@ -510,7 +510,9 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
 
     Full: for each simulator, size x sign x onset (6 x 2 x 2), size x NLOS model (6 x 4 besides gamma,
     the last one with NLOS on the faulty node's links too), ramps, short and long episodes and gaps, the
-    faulty node static or on the hull or inside it, offsets, dropouts, swarm sizes, NLOS means, two nodes
+    faulty node static or on the hull or inside it, offsets, dropouts, on the firmware simulator modules used
+    uncalibrated and the signal-level bias (:data:`UNCALIBRATED_CELLS`, :data:`SIGNAL_LEVEL_CELLS`), swarm
+    sizes, NLOS means, two nodes
     faulty together in a swarm of 10 (:data:`TWO_FAULTS`), bigger swarms under other conditions
     (:data:`BIG_SWARM_CELLS`), on the plain simulator range noise of other levels and Student's t noise
     (:data:`NOISES_M`, :data:`NOISE_CELLS`), links with errors of their own (:data:`LINK_ERROR_CELLS`) and
