@@ -2682,10 +2682,10 @@ UNCALIBRATED_NODE_M = 0.2
 """Largest common bias, metres, that a module's own antenna delay gives a node's links where the modules
 are used as they come, corrected with the nominal delay rather than their own: each unit reads long or
 short of the swarm's common offset by its own amount from the first frame and never changes (TIERS test1:
-+0.12 to +0.27 m per node; the firmware simulator's unit-to-unit spread, about 7 cm a node, gave -0.17 m
-to the most deviant node of 16, whose 15 links showed it at z 6-10). A level alarm sees no step, so a
-common bias up to this size alarms no one: a swarm of 16 uncalibrated modules excluded an honest node in
-34 % of its frames. A step of any size still alarms."""
++0.12 to +0.27 m per node; with the firmware simulator's unit-to-unit spread, about 7 cm a node, one of 16
+stood 0.14 m short of the others' mean, its exact refits reading -0.13 to -0.18 m at z 6-10). A level alarm
+sees no step, so a common bias up to this size alarms no one: a swarm of 16 uncalibrated modules excluded an
+honest node in 34 % of its frames over four runs, and 6.9 % at 0.15 m. A step of any size still alarms."""
 
 
 def _least_window(bias: float, cfg: EvidenceConfig) -> int:
