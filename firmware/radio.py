@@ -150,6 +150,11 @@ class RadioConfig:
     nlos_blocked_share: tuple[float, float] = (0.6, 1.0)
     """``BLOCKED``: share of a robot's links one blocked period puts in NLOS, uniform (low, high) in
     [0, 1] (at least one link)."""
+    range_noise_per_m: float = 0.0
+    """Range noise that grows with the link's length, standard deviation in metres per metre, on top of
+    :attr:`range_noise_m` (a weaker signal's leading edge is found less precisely: at 0.01, a 10 m link
+    gets 0.1 m more). Drawn from a stream of its own, so the other draws stay those of a radio without
+    it."""
     signal_level_bias: bool = False
     """True: ranges carry the DW1000's bias by received signal level, uncorrected (Decawave APS011: a
     stronger signal's leading edge is timestamped early, so short links read short and long ones a little
@@ -185,6 +190,7 @@ class RadioConfig:
                 raise RadioConfigError(f"RadioConfig.{name} must be at most 0.1 s, got {getattr(self, name)}")
         non_negative = {
             "range_noise_m": self.range_noise_m,
+            "range_noise_per_m": self.range_noise_per_m,
             "clock_drift_ppm": self.clock_drift_ppm,
             "antenna_delay_ticks": self.antenna_delay_ticks,
             "antenna_delay_spread_ticks": self.antenna_delay_spread_ticks,
@@ -388,6 +394,7 @@ class SimulatedRadio:
         )
         # The episode models draw from a stream of their own: the noise stays that of a radio without NLOS.
         self._nlos_rng = np.random.default_rng(np.random.SeedSequence([int(seed), 1]))
+        self._far_rng = np.random.default_rng(np.random.SeedSequence([int(seed), 2]))
         self._blocked = _BlockedState(
             nodes=np.flatnonzero(marked).astype(np.int64),
             on=np.zeros(n, dtype=bool),
@@ -696,6 +703,8 @@ class SimulatedRadio:
             extra_m = extra_m + cfg.range_offset_m
         if cfg.signal_level_bias:
             extra_m = extra_m + signal_level_bias_m(distance, cfg.signal_level_at_1m_dbm)
+        if cfg.range_noise_per_m:
+            extra_m = extra_m + self._far_rng.normal(0.0, cfg.range_noise_per_m * np.asarray(distance))
         for p, lf in self._link_faults:
             sel = pair == p
             if sel.any():

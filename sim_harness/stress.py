@@ -216,6 +216,9 @@ class Cell:
     """``FIRMWARE`` only: ranges carry the DW1000's bias by received signal level, uncorrected
     (:attr:`firmware.radio.RadioConfig.signal_level_bias`: short links read up to 0.2 m short, long ones
     a little long)."""
+    noise_per_m: float = 0.0
+    """``FIRMWARE`` only: range noise growing with the link's length, metres per metre
+    (:attr:`firmware.radio.RadioConfig.range_noise_per_m`)."""
     dropout: float = 0.0
     """Probability that a measurement is lost."""
     faulty: int = 1
@@ -287,8 +290,14 @@ class Cell:
             or self.link_error_m > 0
             or self.pair_rate_hz is not None
         )
-        if (self.uncalibrated or self.signal_level) and self.simulator is not Simulator.FIRMWARE:
-            raise StressError("Cell.uncalibrated and Cell.signal_level apply to the firmware simulator only")
+        if not (math.isfinite(self.noise_per_m) and self.noise_per_m >= 0):
+            raise StressError(f"Cell.noise_per_m must be finite and >= 0, got {self.noise_per_m!r}")
+        firmware_only = self.uncalibrated or self.signal_level or self.noise_per_m > 0
+        if firmware_only and self.simulator is not Simulator.FIRMWARE:
+            raise StressError(
+                "Cell.uncalibrated, Cell.signal_level and Cell.noise_per_m apply to the firmware simulator "
+                "only"
+            )
         if self.simulator is not Simulator.PLAIN and plain_only:
             raise StressError(
                 "Cell.noise_m, Cell.heavy_tails, Cell.link_error_m and Cell.pair_rate_hz apply to the plain "
@@ -335,6 +344,8 @@ class Cell:
             parts.append("uncal")
         if self.signal_level:
             parts.append("rsl")
+        if self.noise_per_m:
+            parts.append(f"far{_num(self.noise_per_m)}")
         if self.speed_m_s is not None:
             parts.append(f"speed{_num(self.speed_m_s)}")
         if self.dropout:
@@ -500,6 +511,19 @@ used as they come, whose per-node offsets (TIERS test1: +0.12 to +0.27 m per nod
 SIGNAL_LEVEL_CELLS = UNCALIBRATED_CELLS
 """The firmware simulator's cells with the signal-level range bias left uncorrected
 (:attr:`Cell.signal_level`): the same conditions as the uncalibrated ones."""
+FAR_NOISE_PER_M = 0.01
+"""Range noise growing with the link's length in the far-noise cells, metres per metre: 0.1 m more at 10 m
+(:attr:`Cell.noise_per_m`)."""
+FAR_NOISE_CELLS: tuple[dict[str, Any], ...] = (
+    {"fault_m": None},
+    {"fault_m": None, "nlos": NlosCase.BLOCKED},
+    {"fault_m": None, "n_nodes": 16},
+    {},
+    {"fault_m": 0.3},
+    {"onset": Onset.START},
+)
+"""The firmware simulator's cells with range noise growing with the link's length (:data:`FAR_NOISE_PER_M`):
+the base, its nominal cells (gamma and blocked NLOS, N = 16), a small fault and one from the first frame."""
 TWO_FAULTS = ((0.3, 1), (0.6, 1), (1.0, 1), (3.0, 1), (1.0, -1))
 """Sizes and signs of the cells with two nodes faulty together, in swarms of 10 (and at 1 m, with the
 exponential and blocked NLOS models and from the first frame)."""
@@ -511,7 +535,8 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
     Full: for each simulator, size x sign x onset (6 x 2 x 2), size x NLOS model (6 x 4 besides gamma,
     the last one with NLOS on the faulty node's links too), ramps, short and long episodes and gaps, the
     faulty node static or on the hull or inside it, offsets, dropouts, on the firmware simulator modules used
-    uncalibrated and the signal-level bias (:data:`UNCALIBRATED_CELLS`, :data:`SIGNAL_LEVEL_CELLS`), swarm
+    uncalibrated, the signal-level bias and noise growing with range (:data:`UNCALIBRATED_CELLS`,
+    :data:`SIGNAL_LEVEL_CELLS`, :data:`FAR_NOISE_CELLS`), swarm
     sizes, NLOS means, two nodes faulty together in a swarm of 10 (:data:`TWO_FAULTS`), bigger swarms under
     other conditions (:data:`BIG_SWARM_CELLS`), on the plain simulator range noise of other levels and
     Student's t noise (:data:`NOISES_M`, :data:`NOISE_CELLS`), links with errors of their own
@@ -566,6 +591,7 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
         if sim is Simulator.FIRMWARE:
             cells += [replace(base, uncalibrated=True, **axes) for axes in UNCALIBRATED_CELLS]
             cells += [replace(base, signal_level=True, **axes) for axes in SIGNAL_LEVEL_CELLS]
+            cells += [replace(base, noise_per_m=FAR_NOISE_PER_M, **axes) for axes in FAR_NOISE_CELLS]
         cells += [replace(base, n_nodes=n) for n in SWARM_SIZES]
         for n, conditions in BIG_SWARM_CELLS.items():
             cells += [replace(base, n_nodes=n, **axes) for axes in conditions]
@@ -650,6 +676,7 @@ def firmware_scenario(cell: Cell, duration_s: float) -> Scenario:
         dropout_probability=cell.dropout,
         antenna_delays_calibrated=not cell.uncalibrated,
         signal_level_bias=cell.signal_level,
+        range_noise_per_m=cell.noise_per_m,
     )
     return Scenario(
         name=cell.name,

@@ -150,6 +150,22 @@ def test_the_signal_level_bias_should_shorten_short_links_and_lengthen_long_ones
         assert np.median(ranges) - 1.0 == pytest.approx(expected, abs=0.01)
 
 
+def test_range_noise_per_metre_should_grow_with_the_link_and_leave_the_other_draws_alone() -> None:
+    with pytest.raises(RadioConfigError, match="range_noise_per_m"):
+        RadioConfig(range_noise_per_m=-0.01)
+
+    def ranges(per_m: float, distance: float) -> np.ndarray:
+        radio = SimulatedRadio(("1", "2"), RadioConfig(range_noise_per_m=per_m), seed=5)
+        measured = [radio.measure(0.1 * k, "1", "2", distance) for k in range(400)]
+        return np.array([m.range_m for m in measured if m is not None])
+
+    for distance in (1.0, 10.0):
+        plain, far = ranges(0.0, distance), ranges(0.02, distance)
+        assert plain.std() == pytest.approx(0.07, rel=0.15)
+        # the same timestamp noise in both: what differs is the growing part alone
+        assert (far - plain).std() == pytest.approx(0.02 * distance, rel=0.15)
+
+
 def test_a_ramp_should_grow_at_its_rate_until_its_full_size() -> None:
     fault = ReplyTimingFault.ramping("3", 0.1, -1.0, start_s=2.0, end_s=30.0)
     assert fault.mode is ReplyTimingMode.DRIFTING and fault.ramp_rate_m_s == pytest.approx(0.1)
@@ -277,7 +293,7 @@ def test_fast_cells_should_drive_both_simulators_robots_at_their_speed() -> None
         replace(BASE, speed_m_s=0.0)
 
 
-def test_uncalibrated_and_signal_level_cells_should_set_the_firmware_radio() -> None:
+def test_uncalibrated_signal_level_and_far_noise_cells_should_set_the_firmware_radio() -> None:
     from sim_harness.stress import firmware_scenario, simulate_cell
 
     cell = replace(BASE, fault_m=None, uncalibrated=True)
@@ -286,9 +302,14 @@ def test_uncalibrated_and_signal_level_cells_should_set_the_firmware_radio() -> 
     assert not radio.antenna_delays_calibrated
     assert firmware_scenario(BASE, 10.0).radio.antenna_delays_calibrated
     assert {c.n_nodes for c in matrix() if c.uncalibrated and c.nominal} == {8, 16}
-    for axis in ("uncalibrated", "signal_level"):
-        with pytest.raises(StressError, match="firmware simulator only"):
-            replace(BASE, simulator=Simulator.PLAIN, **{axis: True})
+    for axis, value in (("uncalibrated", True), ("signal_level", True), ("noise_per_m", 0.01)):
+        with pytest.raises(StressError, match="firmware simulator"):
+            replace(BASE, simulator=Simulator.PLAIN, **{axis: value})
+    with pytest.raises(StressError, match="noise_per_m"):
+        replace(BASE, noise_per_m=-0.01)
+    far = replace(BASE, noise_per_m=0.01)
+    assert far.name == "firmware/N8/+1m/mid/moving/nlos-gamma/off0/far0.01"
+    assert firmware_scenario(far, 10.0).radio.range_noise_per_m == 0.01
     level = replace(BASE, signal_level=True)
     assert level.name == "firmware/N8/+1m/mid/moving/nlos-gamma/off0/rsl"
     assert firmware_scenario(level, 10.0).radio.signal_level_bias
