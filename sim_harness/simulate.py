@@ -199,6 +199,19 @@ def _link_fault_biases(faults: Iterable[Fault], times: np.ndarray) -> dict[tuple
     return out
 
 
+def _round_sigma(scenario: Scenario, positions: np.ndarray) -> float:
+    """The range noise a round's observability is measured in, metres: the radio's line-of-sight noise, and
+    with noise growing with range (:attr:`firmware.radio.RadioConfig.range_noise_per_m`) its root mean
+    square over the round's pairs."""
+    sigma = scenario.sigma
+    per_m = scenario.radio.range_noise_per_m
+    if not per_m:
+        return sigma
+    iu, ju = np.triu_indices(len(positions), k=1)
+    squared = np.sum((positions[iu] - positions[ju]) ** 2, axis=1)
+    return math.sqrt(sigma**2 + per_m**2 * float(np.mean(squared)))
+
+
 def _noise_free_ranges(
     positions: np.ndarray,
     node_bias: np.ndarray,
@@ -265,7 +278,7 @@ def simulate(scenario: Scenario, seed: int, progress: Progress | None = None) ->
                 pos, node_bias[r], [(index[a], index[b], bias) for (a, b), bias in round_links], silent[r]
             )
             try:
-                value = fault_observability(pos, ranges, scenario.sigma)
+                value = fault_observability(pos, ranges, _round_sigma(scenario, pos))
             except EstimationError:
                 value = math.nan
             if math.isfinite(value):

@@ -310,6 +310,11 @@ def test_uncalibrated_signal_level_and_far_noise_cells_should_set_the_firmware_r
     far = replace(BASE, noise_per_m=0.01)
     assert far.name == "firmware/N8/+1m/mid/moving/nlos-gamma/off0/far0.01"
     assert firmware_scenario(far, 10.0).radio.range_noise_per_m == 0.01
+    # the same faults, in units of a round's noise: the line-of-sight noise and the growing part's RMS
+    near, grown = simulate_cell(BASE, 4, 12.0), simulate_cell(far, 4, 12.0)
+    assert [t for t, _ in near.observability] == [t for t, _ in grown.observability] != []
+    ratios = [g / n for (_, n), (_, g) in zip(near.observability, grown.observability, strict=True)]
+    assert all(0.5 < r < 0.97 for r in ratios)
     level = replace(BASE, signal_level=True)
     assert level.name == "firmware/N8/+1m/mid/moving/nlos-gamma/off0/rsl"
     assert firmware_scenario(level, 10.0).radio.signal_level_bias
