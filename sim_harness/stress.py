@@ -536,13 +536,12 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
     the last one with NLOS on the faulty node's links too), ramps, short and long episodes and gaps, the
     faulty node static or on the hull or inside it, offsets, dropouts, on the firmware simulator modules used
     uncalibrated, the signal-level bias and noise growing with range (:data:`UNCALIBRATED_CELLS`,
-    :data:`SIGNAL_LEVEL_CELLS`, :data:`FAR_NOISE_CELLS`), swarm
-    sizes, NLOS means, two nodes faulty together in a swarm of 10 (:data:`TWO_FAULTS`), bigger swarms under
-    other conditions (:data:`BIG_SWARM_CELLS`), on the plain simulator range noise of other levels and
-    Student's t noise (:data:`NOISES_M`, :data:`NOISE_CELLS`), links with errors of their own
-    (:data:`LINK_ERROR_CELLS`) and pairs ranging a few times a second (:data:`SLOW_RANGING_CELLS`), robots
-    faster than the base (:data:`SPEED_CELLS`), and the nominal cells (each NLOS model, each N, offsets,
-    dropouts). Quick: ten cells per simulator.
+    :data:`SIGNAL_LEVEL_CELLS`, :data:`FAR_NOISE_CELLS`), swarm sizes, NLOS means, two nodes faulty together
+    in a swarm of 10 (:data:`TWO_FAULTS`), bigger swarms under other conditions (:data:`BIG_SWARM_CELLS`),
+    on the plain simulator range noise of other levels and Student's t noise (:data:`NOISES_M`,
+    :data:`NOISE_CELLS`), links with errors of their own (:data:`LINK_ERROR_CELLS`) and pairs ranging a few
+    times a second (:data:`SLOW_RANGING_CELLS`), robots faster than the base (:data:`SPEED_CELLS`), and the
+    nominal cells (each NLOS model, each N, offsets, dropouts). Quick: ten cells per simulator.
     """
     cells: list[Cell] = []
     for sim in Simulator:
