@@ -2461,10 +2461,10 @@ def _advance(
             tolerance, static = level_args(node)
             marked = peers_of(node, recent=True)
             bias = _common_bias(window, node, lv.bias, noise, tolerance, static, cfg.level_share, marked)
-            if bias is not None and bent_by_rival(node, bias, window, marked, tolerance, static):
-                bias = None
             if bias is not None and abs(bias) <= UNCALIBRATED_NODE_M:
                 bias = None  # no step, and no more than an antenna delay left uncalibrated gives
+            if bias is not None and bent_by_rival(node, bias, window, marked, tolerance, static):
+                bias = None
             if bias is not None:
                 alarms[node] = _Alarm(bias, t, bias, support=cfg.confirm, level=True)
                 memory[node] = (t, bias, bias)
