@@ -409,6 +409,11 @@ class Scenario:
     nlos_on_faulty: bool = False
     """True: the links of every node with a reply-timing fault (fixed or from the plan) are eligible for
     NLOS as well, for the whole run, on top of ``radio.nlos_nodes`` (no effect when every link is)."""
+    antenna_heights: tuple[tuple[str, float], ...] = ()
+    """``(node, height)``: the antenna of each listed robot stands ``height`` metres above those of the
+    others (a module on a tripod or a mast beside ground robots). The radios range in 3-D, so each of its
+    links reads ``sqrt(d^2 + height^2) - d`` longer than the plane's distance ``d`` (more on short links);
+    the world and the ground truth stay in the plane. Unlisted robots are at height 0."""
 
     def __post_init__(self) -> None:
         owner = f"Scenario {self.name!r}"
@@ -431,6 +436,23 @@ class Scenario:
         object.__setattr__(self, "faults", tuple(self.faults))
         object.__setattr__(self, "static_nodes", tuple(self.static_nodes))
         ids = set(self.ids)
+        heights: list[tuple[str, float]] = []
+        for item in self.antenna_heights:
+            try:
+                node, height = item
+                height = float(height)
+            except (TypeError, ValueError):
+                raise ScenarioError(
+                    f"{owner}: antenna_heights must hold (node, metres) pairs, got {item!r}"
+                ) from None
+            if node not in ids or not math.isfinite(height):
+                raise ScenarioError(
+                    f"{owner}: antenna height {item!r} must name a node of the run and be finite"
+                )
+            heights.append((node, height))
+        if len({node for node, _ in heights}) != len(heights):
+            raise ScenarioError(f"{owner}: antenna_heights lists a node twice: {self.antenna_heights!r}")
+        object.__setattr__(self, "antenna_heights", tuple(heights))
         for fault in self.faults:
             if not isinstance(fault, ReplyTimingFault | LinkFault | SilentNode | GarbageOutput):
                 raise ScenarioError(f"{owner}: unknown fault {fault!r}")

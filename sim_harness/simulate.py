@@ -264,9 +264,16 @@ def simulate(scenario: Scenario, seed: int, progress: Progress | None = None) ->
     measurements: list[RangeMeasurement] = []
     links: list[LinkRecord] = []
     observability: list[tuple[float, float]] = []
+    # the radios range between the antennas: in 3-D where some stand higher than others
+    heights = dict(scenario.antenna_heights)
+    antennas = positions
+    if heights:
+        z = np.array([heights.get(node, 0.0) for node in ids])
+        column = np.broadcast_to(z[None, :, None], (n_rounds, len(ids), 1))
+        antennas = np.concatenate([positions, column], axis=2)
     for r, t in enumerate(times.tolist()):
         pos = positions[r]
-        measurements.extend(radio.ranging_round(t, {node: pos[k] for k, node in enumerate(ids)}))
+        measurements.extend(radio.ranging_round(t, {node: antennas[r, k] for k, node in enumerate(ids)}))
         for (a, b), bias in sorted(radio.nlos_bias_m().items(), key=lambda kv: _link_sort_key(kv[0])):
             a, b = _natural_pair(a, b)
             links.append(LinkRecord(t, a, b, LinkKind.NLOS, float(bias)))
@@ -479,6 +486,8 @@ def _meta(result: SimulationResult) -> dict[str, Any]:
         "faults": [_fault_json(f) for f in result.faults],
         "fault_links": [list(p) for p in result.fault_links()],
     }
+    if s.antenna_heights:
+        meta["antenna_heights"] = dict(s.antenna_heights)
     persistent = result.persistent_bad_links()
     if persistent:
         meta["bad_links"] = [list(p) for p in persistent]

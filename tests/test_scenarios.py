@@ -410,3 +410,27 @@ def test_custom_scenario_should_run_with_fixed_faults() -> None:
     assert result.sigma == 0.12
     assert result.scenario.fault_plan is None and result.faults == (fault,)
     assert FaultKind.NODE.value == "node"
+
+
+def test_a_raised_antenna_should_lengthen_its_links_by_what_the_height_adds_and_leave_the_others():
+    base = Scenario(name="heights", description="one tripod", duration_s=2.0)
+    level, raised = simulate(base, SEED), simulate(replace(base, antenna_heights=(("1", 1.5),)), SEED)
+    assert len(level.measurements) == len(raised.measurements)
+    rounds = np.floor(np.array([m.t for m in level.measurements]) * base.round_rate_hz + 1e-9).astype(int)
+    index = {node: k for k, node in enumerate(level.ids)}
+    for a, b, r in zip(level.measurements, raised.measurements, rounds.tolist(), strict=True):
+        assert (a.t, a.src, a.dst) == (b.t, b.src, b.dst)
+        if "1" in (a.src, a.dst):
+            d = float(np.linalg.norm(level.positions[r, index[a.src]] - level.positions[r, index[a.dst]]))
+            assert b.range_m - a.range_m == pytest.approx(np.hypot(d, 1.5) - d, abs=0.01)
+        else:
+            assert b.range_m == pytest.approx(a.range_m, abs=0.01)
+    assert raised.positions.shape == level.positions.shape  # the ground truth stays in the plane
+
+
+@pytest.mark.parametrize(
+    "heights", [(("9", 1.0),), (("1", float("nan")),), (("1", 1.0), ("1", 2.0)), (("1",),)]
+)
+def test_antenna_heights_should_name_nodes_of_the_run_once_with_finite_metres(heights):
+    with pytest.raises(ScenarioError, match="antenna"):
+        Scenario(name="heights", description="bad", antenna_heights=heights)
