@@ -219,6 +219,10 @@ class Cell:
     noise_per_m: float = 0.0
     """``FIRMWARE`` only: range noise growing with the link's length, metres per metre
     (:attr:`firmware.radio.RadioConfig.range_noise_per_m`)."""
+    raised_m: float = 0.0
+    """``FIRMWARE`` only: static node 1's antenna stands this much above the others' (a module on a tripod
+    beside ground robots, :attr:`sim_harness.scenarios.Scenario.antenna_heights`): its links read
+    ``sqrt(d^2 + h^2) - d`` long, from the first frame and with no fault label, more on short links."""
     dropout: float = 0.0
     """Probability that a measurement is lost."""
     faulty: int = 1
@@ -292,11 +296,13 @@ class Cell:
         )
         if not (math.isfinite(self.noise_per_m) and self.noise_per_m >= 0):
             raise StressError(f"Cell.noise_per_m must be finite and >= 0, got {self.noise_per_m!r}")
-        firmware_only = self.uncalibrated or self.signal_level or self.noise_per_m > 0
+        if not (math.isfinite(self.raised_m) and self.raised_m >= 0):
+            raise StressError(f"Cell.raised_m must be finite and >= 0, got {self.raised_m!r}")
+        firmware_only = self.uncalibrated or self.signal_level or self.noise_per_m > 0 or self.raised_m > 0
         if firmware_only and self.simulator is not Simulator.FIRMWARE:
             raise StressError(
-                "Cell.uncalibrated, Cell.signal_level and Cell.noise_per_m apply to the firmware simulator "
-                "only"
+                "Cell.uncalibrated, Cell.signal_level, Cell.noise_per_m and Cell.raised_m apply to the "
+                "firmware simulator only"
             )
         if self.simulator is not Simulator.PLAIN and plain_only:
             raise StressError(
@@ -346,6 +352,8 @@ class Cell:
             parts.append("rsl")
         if self.noise_per_m:
             parts.append(f"far{_num(self.noise_per_m)}")
+        if self.raised_m:
+            parts.append(f"raised{_num(self.raised_m)}")
         if self.speed_m_s is not None:
             parts.append(f"speed{_num(self.speed_m_s)}")
         if self.dropout:
@@ -524,6 +532,13 @@ FAR_NOISE_CELLS: tuple[dict[str, Any], ...] = (
 )
 """The firmware simulator's cells with range noise growing with the link's length (:data:`FAR_NOISE_PER_M`):
 the base, its nominal cells (gamma and blocked NLOS, N = 16), a small fault and one from the first frame."""
+RAISED_M = 1.5
+"""How far static node 1's antenna stands above the others' in the raised cells (:attr:`Cell.raised_m`):
+a tripod at a person's chest beside robots on the floor; its links read 0.14 m long at 8 m, 0.35 m at 3 m and
+0.62 m at 1.5 m."""
+RAISED_CELLS = UNCALIBRATED_CELLS
+"""The firmware simulator's cells with one antenna raised (:data:`RAISED_M`): the same conditions as the
+uncalibrated ones."""
 TWO_FAULTS = ((0.3, 1), (0.6, 1), (1.0, 1), (3.0, 1), (1.0, -1))
 """Sizes and signs of the cells with two nodes faulty together, in swarms of 10 (and at 1 m, with the
 exponential and blocked NLOS models and from the first frame)."""
@@ -535,8 +550,9 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
     Full: for each simulator, size x sign x onset (6 x 2 x 2), size x NLOS model (6 x 4 besides gamma,
     the last one with NLOS on the faulty node's links too), ramps, short and long episodes and gaps, the
     faulty node static or on the hull or inside it, offsets, dropouts, on the firmware simulator modules used
-    uncalibrated, the signal-level bias and noise growing with range (:data:`UNCALIBRATED_CELLS`,
-    :data:`SIGNAL_LEVEL_CELLS`, :data:`FAR_NOISE_CELLS`), swarm sizes, NLOS means, two nodes faulty together
+    uncalibrated, the signal-level bias, noise growing with range and one antenna raised
+    (:data:`UNCALIBRATED_CELLS`, :data:`SIGNAL_LEVEL_CELLS`, :data:`FAR_NOISE_CELLS`, :data:`RAISED_CELLS`),
+    swarm sizes, NLOS means, two nodes faulty together
     in a swarm of 10 (:data:`TWO_FAULTS`), bigger swarms under other conditions (:data:`BIG_SWARM_CELLS`),
     on the plain simulator range noise of other levels and Student's t noise (:data:`NOISES_M`,
     :data:`NOISE_CELLS`), links with errors of their own (:data:`LINK_ERROR_CELLS`) and pairs ranging a few
@@ -591,6 +607,7 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
             cells += [replace(base, uncalibrated=True, **axes) for axes in UNCALIBRATED_CELLS]
             cells += [replace(base, signal_level=True, **axes) for axes in SIGNAL_LEVEL_CELLS]
             cells += [replace(base, noise_per_m=FAR_NOISE_PER_M, **axes) for axes in FAR_NOISE_CELLS]
+            cells += [replace(base, raised_m=RAISED_M, **axes) for axes in RAISED_CELLS]
         cells += [replace(base, n_nodes=n) for n in SWARM_SIZES]
         for n, conditions in BIG_SWARM_CELLS.items():
             cells += [replace(base, n_nodes=n, **axes) for axes in conditions]
@@ -677,6 +694,7 @@ def firmware_scenario(cell: Cell, duration_s: float) -> Scenario:
         signal_level_bias=cell.signal_level,
         range_noise_per_m=cell.noise_per_m,
     )
+    raised = ((STATIC_NODES[0], cell.raised_m),) if cell.raised_m else ()
     return Scenario(
         name=cell.name,
         description=f"stress cell {cell.name}",
@@ -686,6 +704,7 @@ def firmware_scenario(cell: Cell, duration_s: float) -> Scenario:
         fault_plan=cell.fault_plan(duration_s, marked),
         static_nodes=STATIC_NODES,
         nlos_on_faulty=cell.nlos_on_faulty and cell.nlos is not NlosCase.NONE,
+        antenna_heights=raised,
         **({} if cell.speed_m_s is None else {"max_speed": cell.speed_m_s}),
     )
 

@@ -293,7 +293,7 @@ def test_fast_cells_should_drive_both_simulators_robots_at_their_speed() -> None
         replace(BASE, speed_m_s=0.0)
 
 
-def test_uncalibrated_signal_level_and_far_noise_cells_should_set_the_firmware_radio() -> None:
+def test_uncalibrated_signal_level_far_noise_and_raised_cells_should_set_the_firmware_radio() -> None:
     from sim_harness.stress import firmware_scenario, simulate_cell
 
     cell = replace(BASE, fault_m=None, uncalibrated=True)
@@ -302,11 +302,23 @@ def test_uncalibrated_signal_level_and_far_noise_cells_should_set_the_firmware_r
     assert not radio.antenna_delays_calibrated
     assert firmware_scenario(BASE, 10.0).radio.antenna_delays_calibrated
     assert {c.n_nodes for c in matrix() if c.uncalibrated and c.nominal} == {8, 16}
-    for axis, value in (("uncalibrated", True), ("signal_level", True), ("noise_per_m", 0.01)):
+    for axis, value in (
+        ("uncalibrated", True),
+        ("signal_level", True),
+        ("noise_per_m", 0.01),
+        ("raised_m", 1.5),
+    ):
         with pytest.raises(StressError, match="firmware simulator"):
             replace(BASE, simulator=Simulator.PLAIN, **{axis: value})
     with pytest.raises(StressError, match="noise_per_m"):
         replace(BASE, noise_per_m=-0.01)
+    with pytest.raises(StressError, match="raised_m"):
+        replace(BASE, raised_m=math.inf)
+    raised = replace(BASE, fault_m=None, raised_m=1.5)
+    assert raised.name == "firmware/N8/nominal/nlos-gamma/off0/raised1.5"
+    assert firmware_scenario(raised, 10.0).antenna_heights == (("1", 1.5),)  # a static node
+    assert firmware_scenario(BASE, 10.0).antenna_heights == ()
+    assert {c.n_nodes for c in matrix() if c.raised_m and c.nominal} == {8, 16}
     far = replace(BASE, noise_per_m=0.01)
     assert far.name == "firmware/N8/+1m/mid/moving/nlos-gamma/off0/far0.01"
     assert firmware_scenario(far, 10.0).radio.range_noise_per_m == 0.01
