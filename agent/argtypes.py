@@ -36,3 +36,32 @@ def _integer(value: str, minimum: int, what: str) -> int:
     if number < minimum:
         raise argparse.ArgumentTypeError(f"expected {what}, got {value!r}")
     return number
+
+
+class NodeHeights(tuple):
+    """``(node, metres)`` pairs that print as they are written on the command line (``1=1.5,2=0.8``, empty
+    for none), so that a configuration written back reads the same."""
+
+    __slots__ = ()
+
+    def __str__(self) -> str:
+        return ",".join(f"{node}={height!r}" for node, height in self)
+
+
+def node_heights(value: str) -> NodeHeights:
+    """``NODE=METRES[,NODE=METRES...]``: a height in metres per node id (antenna heights); empty for none."""
+    from protocol.types import is_valid_node_id
+
+    pairs: dict[str, float] = {}
+    for item in value.split(",") if value.strip() else ():
+        node, sep, metres = item.strip().partition("=")
+        try:
+            height = float(metres)
+        except ValueError:
+            height = math.nan
+        if not sep or not is_valid_node_id(node) or not math.isfinite(height):
+            raise argparse.ArgumentTypeError(f"expected NODE=METRES[,NODE=METRES...], got {item.strip()!r}")
+        if node in pairs:
+            raise argparse.ArgumentTypeError(f"node {node!r} is given twice")
+        pairs[node] = height
+    return NodeHeights(pairs.items())

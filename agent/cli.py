@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
-from agent.argtypes import positive_float
+from agent.argtypes import NodeHeights, node_heights, positive_float
 from agent.errors import AgentError
 from agent.threads import limit_blas_threads
 
@@ -97,6 +97,15 @@ def add_estimator_options(parser: argparse.ArgumentParser) -> None:
         f"positions (uncalibrated antenna delays read long on every pair); default {est.range_offset}",
     )
     group.add_argument(
+        "--antenna-heights",
+        type=node_heights,
+        default=NodeHeights(),
+        metavar="NODE=M,...",
+        help="antenna heights in metres of the modules that do not stand at the others' height (a tripod "
+        "beside ground robots), e.g. 1=1.5,2=1.5; every range is projected onto the plane before "
+        "estimation. Unlisted nodes are at 0 (default: all at one height)",
+    )
+    group.add_argument(
         "--loss",
         choices=[x.value for x in Loss],
         default=est.loss.value,
@@ -149,6 +158,7 @@ def frame_config(args: argparse.Namespace):
         estimator=estimator_config(args),
         evidence=EvidenceConfig() if args.evidence == "on" else None,
         repair=bool(args.repair),
+        antenna_heights=tuple(getattr(args, "antenna_heights", ())),
     )
 
 

@@ -411,7 +411,11 @@ class AgentCore:
             if evidence is not None
             else None
         )
-        self.table = self._tracker.table if self._tracker is not None else RangeTable()
+        self.table = (
+            self._tracker.table
+            if self._tracker is not None
+            else RangeTable(heights=dict(getattr(cfg.frame, "antenna_heights", ())))
+        )
         self._offsets = self._tracker.offsets if self._tracker is not None else OffsetPool()
         self._guard = SequenceGuard(
             restart_after_s=cfg.restart_after_s, forget_after_s=max(300.0, cfg.restart_after_s)

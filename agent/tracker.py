@@ -19,17 +19,17 @@ from __future__ import annotations
 import math
 import statistics
 from collections import deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from agent.estimation import AUTO, Estimate, EstimatorConfig, RangeTable, estimate
+from agent.estimation import AUTO, Estimate, EstimationError, EstimatorConfig, RangeTable, estimate
 from agent.estimation.pipeline import check_distances
 from agent.estimation.refine import upper_pairs
 from agent.estimation.temporal import EvidenceConfig, EvidenceDetector, FrameEvidence, frame_evidence
 from protocol.logs import FrameRecord, natural_key
-from protocol.types import RangeMeasurement
+from protocol.types import RangeMeasurement, is_valid_node_id
 
 MAX_COORDINATE_M = 1e4
 """Previous positions farther than this from the origin are not used to start a frame."""
@@ -64,6 +64,33 @@ class FrameConfig:
     the stress matrix it changes one cell (`plain` N = 8, -0.6 m from the first frame: onset 22 to 2 frames,
     right on observable frames 78 to 65 %), and the scenario replays exclude the same nodes with it and
     without it."""
+    antenna_heights: tuple[tuple[str, float], ...] = ()
+    """``(node, metres)``: known antenna heights, for modules that do not all stand at one height (a
+    tripod beside ground robots). Every range is projected onto the plane before estimation,
+    ``sqrt(r^2 - (h_a - h_b)^2)`` (:class:`~agent.estimation.RangeTable`); unlisted nodes are at 0. Without
+    it, a module 1.5 m above the others reads 0.14-0.6 m long on every link and is taken for a faulty node
+    (README). Given as a mapping or pairs; kept sorted by node."""
+
+    def __post_init__(self) -> None:
+        items = self.antenna_heights
+        if isinstance(items, Mapping):
+            items = tuple(items.items())
+        heights: dict[str, float] = {}
+        for item in items:
+            try:
+                node, height = item
+                height = float(height)
+            except (TypeError, ValueError):
+                raise EstimationError(
+                    f"FrameConfig.antenna_heights must hold (node, metres) pairs, got {item!r}"
+                ) from None
+            if not is_valid_node_id(node) or not math.isfinite(height) or node in heights:
+                raise EstimationError(
+                    f"FrameConfig.antenna_heights: {item!r} must name a valid node once, with a finite height"
+                )
+            heights[node] = height
+        ordered = tuple(sorted(heights.items(), key=lambda kv: natural_key(kv[0])))
+        object.__setattr__(self, "antenna_heights", ordered)
 
 
 OFFSET_FRAMES = 100
@@ -307,7 +334,7 @@ class FrameEstimator:
         self.config = config
         self._estimate = estimator if estimator is not None else estimate_frame
         self._evidence = evidence if evidence is not None else frame_evidence
-        self.table = RangeTable()
+        self.table = RangeTable(heights=dict(config.antenna_heights))
         self._starts = WarmStarts()
         self.detector = EvidenceDetector(config.evidence) if config.evidence is not None else None
         self._derived: tuple[EstimatorConfig, EstimatorConfig, EstimatorConfig] | None = None

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from agent.argtypes import positive_float
+from agent.argtypes import node_heights, positive_float
 from agent.cli import main
 from agent.config_file import (
     ConfigFileError,
@@ -49,6 +49,8 @@ def test_print_config_is_read_back_to_the_same_configuration(tmp_path, capsys):
         "--multicast",
         "--evidence",
         "off",
+        "--antenna-heights",
+        "1=1.5,tripod_2=0.8",
     )
     path = tmp_path / "robot.toml"
     path.write_text(first)
@@ -56,7 +58,15 @@ def test_print_config_is_read_back_to_the_same_configuration(tmp_path, capsys):
     values = tomllib.loads(first)
     assert values["id"] == "7" and values["zenoh"]["connect"] == ["tcp/10.1.2.3:7447"]
     assert values["estimation"]["range-offset"] == "auto" and values["estimation"]["sigma"] == 0.05
+    assert values["estimation"]["antenna-heights"] == "1=1.5,tripod_2=0.8"
     assert values["zenoh"]["multicast"] is True and "listen" not in values["zenoh"]  # unset: a comment
+
+
+@pytest.mark.parametrize("text", ["1", "1=", "1=high", "bad id=1", "1=1,1=2", "1=nan"])
+def test_antenna_heights_name_what_is_wrong(text):
+    with pytest.raises(argparse.ArgumentTypeError, match=r"NODE=METRES|twice"):
+        node_heights(text)
+    assert node_heights(" 3=0.5 , 4=-0.2") == (("3", 0.5), ("4", -0.2)) and str(node_heights("")) == ""
 
 
 def test_flags_override_the_file_and_the_file_overrides_the_defaults(tmp_path, capsys):

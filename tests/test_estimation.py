@@ -360,6 +360,29 @@ def test_range_table_should_combine_directions_and_drop_old_values():
     assert np.all(np.diag(dist) == 0)
 
 
+def test_range_table_should_project_ranges_between_antennas_at_different_heights_onto_the_plane():
+    table = RangeTable(heights={"a": 1.5, "c": 0.0})
+    table.extend(
+        [
+            RangeMeasurement(1.0, "a", "b", 2.5),  # 1.5 m of height: 2 m in the plane
+            RangeMeasurement(1.0, "c", "b", 3.0),  # both at 0
+            RangeMeasurement(1.0, "a", "c", 1.2),  # shorter than the height difference (noise)
+        ]
+    )
+    ids = ["a", "b", "c", "d"]
+    dist = table.snapshot(1.1, max_age=0.5, ids=ids)
+    ranges, _ = table.latest(1.1, max_age=0.5, ids=ids)
+    for matrix in (dist, ranges):
+        assert matrix[0, 1] == matrix[1, 0] == pytest.approx(2.0)
+        assert matrix[1, 2] == pytest.approx(3.0)
+        assert matrix[0, 2] == 0.0
+        assert np.isnan(matrix[3, :3]).all()
+    assert np.all(np.diag(dist) == 0) and np.isnan(np.diag(ranges)).all()
+    level = RangeTable()
+    level.extend([RangeMeasurement(1.0, "a", "b", 2.5)])
+    assert level.snapshot(1.1, 0.5, ["a", "b"])[0, 1] == pytest.approx(2.5)
+
+
 def test_excluded_nodes_should_not_move_the_others_and_get_a_bias():
     rng = np.random.default_rng(21)
     truth = random_layout(rng, 8)

@@ -8,14 +8,18 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections import Counter
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from agent.cli import default_frame_config, main
+from agent.estimation import EstimationError
+from agent.replay import replay
 from firmware.faults import ReplyTimingFault, ReplyTimingMode
 from firmware.radio import NlosBias, NlosModel, RadioConfig, RadioConfigError, SimulatedRadio
+from protocol.logs import RangeLog
 from sim_harness.scenarios import FaultPlan, Placement, Scenario, ScenarioError, build
 from sim_harness.score import score_run
 from sim_harness.stress import (
@@ -346,6 +350,21 @@ def test_uncalibrated_signal_level_far_noise_and_raised_cells_should_set_the_fir
     split = np.linalg.lstsq(rows, [float(np.median(e)) for e in errors.values()], rcond=None)[0]
     assert 2 * split.mean() == pytest.approx(radio.uncalibrated_offset_m, abs=0.1)
     assert 0.03 < split.std() < 0.12
+
+
+def test_known_antenna_heights_should_keep_a_raised_module_from_being_taken_for_a_fault() -> None:
+    cell = replace(BASE, fault_m=None, raised_m=1.5)
+    log = RangeLog(simulate_cell(cell, run_seed(cell, 2, 0), 20.0).measurements, source="raised")
+    level = default_frame_config()
+    assert level.antenna_heights == ()
+    excluded = Counter(node for frame in replay(log, level) for node in frame.excluded)
+    assert set(excluded) == {"1"} and excluded["1"] > 40  # its links read 0.14-0.6 m long
+    told = replace(level, antenna_heights={"1": 1.5})
+    assert told.antenna_heights == (("1", 1.5),)
+    assert not any(frame.excluded for frame in replay(log, told))
+    for bad in ({"1": math.nan}, (("no id!", 1.0),), (("1",),)):
+        with pytest.raises(EstimationError, match="antenna_heights"):
+            replace(level, antenna_heights=bad)
 
 
 def test_two_faults_should_come_together_and_need_a_swarm_that_can_isolate_them() -> None:

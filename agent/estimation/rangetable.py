@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 from array import array
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import ClassVar
 
 import numpy as np
@@ -98,7 +98,10 @@ class RangeTable:
     read or write, all at once: an agent records about as many reports per frame as there are nodes.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, heights: Mapping[str, float] | None = None) -> None:
+        self._heights = {node: float(h) for node, h in (heights or {}).items() if float(h) != 0.0}
+        """Antenna height of each node not at 0, metres: what :meth:`snapshot` and :meth:`latest` give is
+        projected onto the plane (:func:`project_to_plane`)."""
         self._index: dict[str, int] = {}
         self._free: list[int] = []
         self._cap = 0
@@ -362,7 +365,7 @@ class RangeTable:
         with np.errstate(invalid="ignore", divide="ignore"):
             dist = (value + value.T) / (count + count.T)
         np.fill_diagonal(dist, 0.0)
-        return dist
+        return project_to_plane(dist, self._height_column(ids)) if self._heights else dist
 
     def latest(self, now: float, max_age: float, ids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
         """The newest measurement of each pair of ``ids`` at ``now``, whichever node initiated it.
@@ -381,4 +384,18 @@ class RangeTable:
         times = np.where(forward, t, t.T)
         ranges = np.where(forward, r, r.T)
         held = np.isfinite(times)
-        return np.where(held, ranges, np.nan), np.where(held, times, np.nan)
+        ranges = np.where(held, ranges, np.nan)
+        if self._heights:
+            ranges = project_to_plane(ranges, self._height_column(ids))
+        return ranges, np.where(held, times, np.nan)
+
+    def _height_column(self, ids: Sequence[str]) -> np.ndarray:
+        return np.array([self._heights.get(node, 0.0) for node in ids])
+
+
+def project_to_plane(ranges: np.ndarray, heights: np.ndarray) -> np.ndarray:
+    """Ranges between antennas at ``heights`` (N,) metres, projected onto the plane: ``sqrt(r^2 - dh^2)``
+    for each pair (0 where the range is shorter than the height difference, as noise can make it), NaN
+    kept. A new (N, N) array."""
+    dh = heights[:, None] - heights[None, :]
+    return np.sqrt(np.maximum(ranges * ranges - dh * dh, 0.0))  # (the maximum keeps NaN)
