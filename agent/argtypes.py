@@ -50,18 +50,18 @@ class NodeHeights(tuple):
 
 def node_heights(value: str) -> NodeHeights:
     """``NODE=METRES[,NODE=METRES...]``: a height in metres per node id (antenna heights); empty for none."""
-    from protocol.types import is_valid_node_id
+    from protocol.types import node_heights as checked
 
-    pairs: dict[str, float] = {}
+    pairs = []
     for item in value.split(",") if value.strip() else ():
         node, sep, metres = item.strip().partition("=")
         try:
-            height = float(metres)
+            pairs.append((node, float(metres)))
         except ValueError:
-            height = math.nan
-        if not sep or not is_valid_node_id(node) or not math.isfinite(height):
+            sep = ""
+        if not sep:
             raise argparse.ArgumentTypeError(f"expected NODE=METRES[,NODE=METRES...], got {item.strip()!r}")
-        if node in pairs:
-            raise argparse.ArgumentTypeError(f"node {node!r} is given twice")
-        pairs[node] = height
-    return NodeHeights(pairs.items())
+    try:
+        return NodeHeights(checked(pairs))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected NODE=METRES[,NODE=METRES...]: {exc}") from None

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import statistics
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -29,7 +29,7 @@ from agent.estimation.pipeline import check_distances
 from agent.estimation.refine import upper_pairs
 from agent.estimation.temporal import EvidenceConfig, EvidenceDetector, FrameEvidence, frame_evidence
 from protocol.logs import FrameRecord, natural_key
-from protocol.types import RangeMeasurement, is_valid_node_id
+from protocol.types import RangeMeasurement, node_heights
 
 MAX_COORDINATE_M = 1e4
 """Previous positions farther than this from the origin are not used to start a frame."""
@@ -72,24 +72,11 @@ class FrameConfig:
     (README). Given as a mapping or pairs; kept sorted by node."""
 
     def __post_init__(self) -> None:
-        items = self.antenna_heights
-        if isinstance(items, Mapping):
-            items = tuple(items.items())
-        heights: dict[str, float] = {}
-        for item in items:
-            try:
-                node, height = item
-                height = float(height)
-            except (TypeError, ValueError):
-                raise EstimationError(
-                    f"FrameConfig.antenna_heights must hold (node, metres) pairs, got {item!r}"
-                ) from None
-            if not is_valid_node_id(node) or not math.isfinite(height) or node in heights:
-                raise EstimationError(
-                    f"FrameConfig.antenna_heights: {item!r} must name a valid node once, with a finite height"
-                )
-            heights[node] = height
-        ordered = tuple(sorted(heights.items(), key=lambda kv: natural_key(kv[0])))
+        try:
+            heights = node_heights(self.antenna_heights)
+        except ValueError as exc:
+            raise EstimationError(f"FrameConfig.antenna_heights: {exc}") from None
+        ordered = tuple(sorted(heights, key=lambda kv: natural_key(kv[0])))
         object.__setattr__(self, "antenna_heights", ordered)
 
 

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import functools
+import math
 import re
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 NODE_ID_PATTERN = re.compile(r"[A-Za-z0-9_.-]{1,32}")
@@ -33,6 +35,29 @@ def is_valid_node_id(value: object) -> bool:
         return True
     # str subclasses may redefine hashing and equality, so they are never looked up or remembered.
     return isinstance(value, str) and NODE_ID_PATTERN.fullmatch(value) is not None
+
+
+def node_heights(items: Mapping[str, float] | Iterable[tuple[str, float]]) -> tuple[tuple[str, float], ...]:
+    """``(node, metres)`` pairs (antenna heights) from a mapping or from pairs, in the order given: valid node
+    ids, each once, finite heights.
+
+    Raises:
+        ValueError: naming the first item that is not such a pair.
+    """
+    pairs = items.items() if isinstance(items, Mapping) else items
+    heights: dict[str, float] = {}
+    for item in pairs:
+        try:
+            node, value = item
+            height = float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"expected (node, metres) pairs, got {item!r}") from None
+        if not is_valid_node_id(node) or not math.isfinite(height):
+            raise ValueError(f"{item!r} must name a valid node id with a finite height in metres")
+        if node in heights:
+            raise ValueError(f"node {node!r} is given twice")
+        heights[node] = height
+    return tuple(heights.items())
 
 
 @dataclass(frozen=True, slots=True)

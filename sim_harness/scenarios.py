@@ -58,6 +58,7 @@ from firmware.faults import (
 )
 from firmware.radio import RadioConfig, SimulatedRadio
 from protocol.types import is_valid_node_id
+from protocol.types import node_heights as checked_heights
 from sim_harness.errors import HarnessError
 from sim_harness.world import World, WorldConfig, hull_depth
 
@@ -436,23 +437,14 @@ class Scenario:
         object.__setattr__(self, "faults", tuple(self.faults))
         object.__setattr__(self, "static_nodes", tuple(self.static_nodes))
         ids = set(self.ids)
-        heights: list[tuple[str, float]] = []
-        for item in self.antenna_heights:
-            try:
-                node, height = item
-                height = float(height)
-            except (TypeError, ValueError):
-                raise ScenarioError(
-                    f"{owner}: antenna_heights must hold (node, metres) pairs, got {item!r}"
-                ) from None
-            if node not in ids or not math.isfinite(height):
-                raise ScenarioError(
-                    f"{owner}: antenna height {item!r} must name a node of the run and be finite"
-                )
-            heights.append((node, height))
-        if len({node for node, _ in heights}) != len(heights):
-            raise ScenarioError(f"{owner}: antenna_heights lists a node twice: {self.antenna_heights!r}")
-        object.__setattr__(self, "antenna_heights", tuple(heights))
+        try:
+            heights = checked_heights(self.antenna_heights)
+        except ValueError as exc:
+            raise ScenarioError(f"{owner}: antenna_heights: {exc}") from None
+        outside = [node for node, _ in heights if node not in ids]
+        if outside:
+            raise ScenarioError(f"{owner}: antenna_heights names nodes outside the run: {outside}")
+        object.__setattr__(self, "antenna_heights", heights)
         for fault in self.faults:
             if not isinstance(fault, ReplyTimingFault | LinkFault | SilentNode | GarbageOutput):
                 raise ScenarioError(f"{owner}: unknown fault {fault!r}")
