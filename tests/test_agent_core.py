@@ -306,7 +306,14 @@ class Wire:
     """Cores connected by passing each published payload to every other core."""
 
     def __init__(
-        self, ids, faults: dict[str, float], seed: int = 0, drop: float = 0.0, config=CONFIG, prepare=False
+        self,
+        ids,
+        faults: dict[str, float],
+        seed: int = 0,
+        drop: float = 0.0,
+        config=CONFIG,
+        prepare=False,
+        heights: dict[str, float] | None = None,
     ):
         self.prepare = prepare
         """Run each tick as ``prepare`` then ``tick`` (as a shell with an estimate pool does)."""
@@ -321,6 +328,8 @@ class Wire:
         self.drop = drop
         self.frames: dict[str, list[FrameDone]] = {n: [] for n in ids}
         self.round = 0
+        self.heights = heights or {}
+        """Antenna height of each raised node, metres: its ranges are measured in 3-D."""
 
     def broadcast(self, sender: str, action, now: float) -> None:
         for node, core in self.cores.items():
@@ -341,7 +350,8 @@ class Wire:
                 if peer == node or ((node < peer) != (self.round % 2 == 0)):
                     continue
                 i, j = IDS.index(node), IDS.index(peer)
-                d = float(np.linalg.norm(POSITIONS[i] - POSITIONS[j]))
+                rise = self.heights.get(node, 0.0) - self.heights.get(peer, 0.0)
+                d = float(np.hypot(np.linalg.norm(POSITIONS[i] - POSITIONS[j]), rise))
                 d += self.faults.get(node, 0.0) + self.faults.get(peer, 0.0) + self.rng.normal(0, 0.07)
                 batch.append(RangeMeasurement(t - 0.05, node, peer, d))
             action = self.cores[node].on_own_measurements(batch, t)
@@ -393,6 +403,25 @@ def test_wired_cores_should_agree_on_a_biased_node_place_the_others_without_it_a
     state = decode(encode(wire.cores["2"].state(2.5)), AgentState)
     assert state.members == IDS and state.counters["verdict.readmitted"] == 1
     assert wire.shared.hits > wire.shared.misses  # honest cores share identical frames
+
+
+@pytest.mark.parametrize("evidence", [None, EvidenceConfig()], ids=["one frame", "evidence over frames"])
+def test_wired_cores_told_the_antenna_heights_should_place_a_raised_module_in_the_plane(evidence):
+    raised = {"1": 1.5}  # a corner node, 3.2-10.1 m from the others: its links read 0.11-0.33 m long
+    errors = {}
+    for told in (False, True):
+        frame = FrameConfig(
+            estimator=EstimatorConfig(sigma=0.07), evidence=evidence, antenna_heights=raised if told else ()
+        )
+        wire = Wire(IDS, faults={}, seed=3, config=AgentConfig(frame=frame), heights=raised)
+        wire.step(1.5)
+        record = wire.cores["1"].last_record
+        assert record is not None and "1" in record.positions
+        est = np.array([record.positions[n] for n in IDS])
+        errors[told] = float(np.sqrt(np.mean(aligned_errors(est, POSITIONS) ** 2)))
+        if told:
+            assert all(core.excluded == frozenset() for core in wire.cores.values())
+    assert errors[True] < 0.05 and errors[False] > 0.06  # (0.042 against 0.071 m RMS)
 
 
 def _frame_bits(done: FrameDone) -> tuple:
