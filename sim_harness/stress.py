@@ -506,14 +506,22 @@ BIG_SWARM_CELLS: dict[int, tuple[dict[str, Any], ...]] = {
 """The conditions (beside the base) of the bigger swarms: NLOS models, an onset not seen, a small fault and
 a negative one, and their nominal cells (a bigger swarm has as large a share of NLOS robots,
 :func:`nlos_nodes`)."""
-UNCALIBRATED_CELLS: tuple[dict[str, Any], ...] = (
-    {"fault_m": None},
-    {"fault_m": None, "nlos": NlosCase.EXP},
-    {"fault_m": None, "n_nodes": 16},
-    {},
-    {"fault_m": 0.3},
-    {"onset": Onset.START},
-)
+
+
+def _firmware_condition_cells(nominal_nlos: NlosCase) -> tuple[dict[str, Any], ...]:
+    """The cells of a firmware-only condition: nominal with gamma NLOS, with ``nominal_nlos`` and with
+    N = 16, the base, a small fault and one from the first frame."""
+    return (
+        {"fault_m": None},
+        {"fault_m": None, "nlos": nominal_nlos},
+        {"fault_m": None, "n_nodes": 16},
+        {},
+        {"fault_m": 0.3},
+        {"onset": Onset.START},
+    )
+
+
+UNCALIBRATED_CELLS = _firmware_condition_cells(NlosCase.EXP)
 """The firmware simulator's cells with uncalibrated antenna delays (:attr:`Cell.uncalibrated`): modules
 used as they come, whose per-node offsets (TIERS test1: +0.12 to +0.27 m per node) are no fault."""
 SIGNAL_LEVEL_CELLS = UNCALIBRATED_CELLS
@@ -522,14 +530,7 @@ SIGNAL_LEVEL_CELLS = UNCALIBRATED_CELLS
 FAR_NOISE_PER_M = 0.01
 """Range noise growing with the link's length in the far-noise cells, metres per metre: 0.1 m more at 10 m
 (:attr:`Cell.noise_per_m`)."""
-FAR_NOISE_CELLS: tuple[dict[str, Any], ...] = (
-    {"fault_m": None},
-    {"fault_m": None, "nlos": NlosCase.BLOCKED},
-    {"fault_m": None, "n_nodes": 16},
-    {},
-    {"fault_m": 0.3},
-    {"onset": Onset.START},
-)
+FAR_NOISE_CELLS = _firmware_condition_cells(NlosCase.BLOCKED)
 """The firmware simulator's cells with range noise growing with the link's length (:data:`FAR_NOISE_PER_M`):
 the base, its nominal cells (gamma and blocked NLOS, N = 16), a small fault and one from the first frame."""
 RAISED_M = 1.5

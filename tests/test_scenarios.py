@@ -425,7 +425,8 @@ def test_a_raised_antenna_should_lengthen_its_links_by_what_the_height_adds_and_
             assert b.range_m - a.range_m == pytest.approx(np.hypot(d, 1.5) - d, abs=0.01)
         else:
             assert b.range_m == pytest.approx(a.range_m, abs=0.01)
-    assert raised.positions.shape == level.positions.shape  # the ground truth stays in the plane
+    # the world and its ground truth stay in the plane
+    assert np.array_equal(raised.positions, level.positions) and raised.positions.shape[-1] == 2
 
 
 @pytest.mark.parametrize(
