@@ -1136,3 +1136,34 @@ def test_the_pooled_offset_should_not_take_up_a_bias_present_from_the_first_fram
         tracker.add(batch)
         tracker.frame(t, ids)
     assert tracker.offsets.value is not None and abs(tracker.offsets.value) < 0.03, tracker.offsets.value
+
+
+@pytest.mark.parametrize("seed", [1, 4])
+def test_a_fault_should_be_level_alarmed_while_honest_nodes_keep_stepping_by_less(seed):
+    # 12 static nodes; node 1's ranges ramp up to 1 m long over 2 s from frame 30 (no step to alarm it),
+    # while the other nodes read 0.12 m long in turn, 0.5 s each: in most frames some node steps or settles,
+    # as in a big swarm, where the bias not yet alarmed bends the others' steps too. Those steps are too
+    # small to have made node 1's common bias, and must not keep its level alarm off.
+    from protocol.types import RangeMeasurement
+
+    rng = np.random.default_rng(seed)
+    n = 12
+    ids = tuple(str(k) for k in range(1, n + 1))
+    pos = rng.uniform(0.0, 10.0, size=(n, 2))
+    tracker = FrameEstimator(default_frame_config())
+    excluded = []
+    for k in range(100):
+        t = PERIOD * (k + 1)
+        ramp = min(1.0, max(0.0, (k - 30) * 0.05))
+        stepping = 1 + ((k + 3) // 5) % (n - 1)
+        batch = []
+        for a in range(n):
+            for b in range(a + 1, n):
+                d = float(np.linalg.norm(pos[a] - pos[b])) + rng.normal(0.0, SIGMA)
+                d += ramp if 0 in (a, b) else 0.0
+                d += 0.12 if stepping in (a, b) else 0.0
+                batch.append(RangeMeasurement(t - 0.05, ids[a], ids[b], d))
+        tracker.add(batch)
+        excluded.append(set(tracker.frame(t, ids).excluded))
+    assert sum("1" in e for e in excluded[30:]) > 35  # of 70 (the version before: 0 and 29)
+    assert not any(e - {"1"} for e in excluded)

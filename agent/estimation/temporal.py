@@ -1762,6 +1762,9 @@ class _Settling:
     """When set, its link histories restart after ``change`` at the first frame from this time on (a step
     short of the threshold may be the first part of one that a frame taken in mid-round splits: the next
     frame still sees it whole against the histories from before it)."""
+    size: float = 0.0
+    """Size of the change, metres, in absolute value: the step, or the bias of the alarm released (an
+    alarmed node's own alarm says how far it has grown since)."""
 
 
 @dataclass(frozen=True)
@@ -2377,15 +2380,27 @@ def _advance(
         alarms[node] = _Alarm(size, t, size, onset=size)
         memory[node] = (t, size, size)
         new.append(node)
-    # A common bias is a node fault only in a frame where no node is in the middle of a step: a step's
-    # first frames bend the fit of everyone until it is alarmed and settled.
-    quiet = (
-        not new
-        and not ended
-        and not settling
-        and not released
-        and not any(abs(s.z / step_null) > 0.5 * cfg.step_threshold for s in steps.values())
-    )
+    # A common bias is a node fault only in a frame where no node is in the middle of a step that could
+    # have made it: a step's first frames bend the fit of everyone until it is alarmed and settled. They
+    # bend another node's common bias by less than the step (one of its links, and the positions the step
+    # pulls), so a step less than BEND_SHARE of a candidate's bias leaves it judged (in a swarm of 32
+    # nodes some node steps or settles in most frames, often bent by the very bias not yet alarmed).
+    half_step = 0.5 * cfg.step_threshold
+    stirring: dict[str, float] = {}
+    for node, size in (
+        *((node, abs(s.size)) for node, s in steps.items() if abs(s.z / step_null) > half_step),
+        *((node, abs(steps[node].size) if node in steps else math.inf) for node in ended),
+        *((node, s.size) for node, s in settling.items()),
+        *((node, abs(state.alarms[node].bias)) for node in released),
+        *((k, max(abs(a.bias), abs(a.step))) for k, a in alarms.items() if k in new or k in settling),
+    ):
+        stirring[node] = max(size, stirring.get(node, 0.0))
+
+    def quiet_for(node: str, bias: float) -> bool:
+        """Whether no change in this frame could have made a node's common bias (its own, or another
+        node's of more than BEND_SHARE of it)."""
+        return node not in stirring and all(size < BEND_SHARE * abs(bias) for size in stirring.values())
+
     # A node whose level is beyond the threshold keeps its frames, with the others fitted without it; once
     # its tests are persistently beyond the threshold, it is alarmed if one common bias explains its links
     # over those frames (on the newest single measurements, whose noise the innovations measure, not
@@ -2447,9 +2462,12 @@ def _advance(
         return _common_bias(alone, node, bias, noise, tolerance, static, cfg.level_share, shared) is None
 
     candidates_in_order = sorted(ranked, reverse=True)
-    if quiet and len(alarms) < limit:
+    if len(alarms) < limit:
         undecided = False
         for _, node, lv in candidates_in_order:
+            if not quiet_for(node, lv.bias):
+                undecided = True  # its bias, not judged in this frame, bends the weaker ones' as well
+                continue
             kept = apart.get(node, ())[-(longest - 1) :] if longest > 1 else ()
             apart[node] = (*kept, _fit_without(evidence, node, t))
             if len(level_alarms) or len(alarms) >= limit or undecided:
@@ -2476,18 +2494,19 @@ def _advance(
                 undecided = True
     for node in new:
         if node not in level_alarms:  # a level alarm makes no step to settle
-            settling[node] = _Settling(t, t + cfg.settle_s)
+            settling[node] = _Settling(t, t + cfg.settle_s, size=abs(alarms[node].step))
     restart.update(ended)
     for node in restart:
         links = links.restarted(links.rows_of(node), t)
         # its ranges in the snapshot are still mixed for a while: the levels wait
-        settling[node] = _Settling(t, t + cfg.settle_s, blocking=False)
+        settling[node] = _Settling(t, t + cfg.settle_s, blocking=False, size=stirring.get(node, 0.0))
     for node in deferred - restart - set(new):
         pending = settling.get(node)
         if pending is not None and pending.restart_after is not None:
             continue  # the restart already due keeps its time (the step is still in view)
         later = t + 0.75 * cfg.step_lag_s
-        settling[node] = _Settling(t, t + cfg.settle_s, blocking=False, restart_after=later)
+        size = abs(steps[node].size) if node in steps else 0.0
+        settling[node] = _Settling(t, t + cfg.settle_s, blocking=False, restart_after=later, size=size)
     if new or released:
         # The alarmed nodes' ranges were in the others' fits (or now join them): their windows restart.
         levels = {}
@@ -2702,6 +2721,11 @@ BLOCKED_MEMORY_S = 6.0
 (:attr:`_State.biased_run`) for a positive bias of at most :data:`BLOCKED_NLOS_M` to make it a level
 candidate by the :data:`EXACT_MEDIAN` rule (s). A robot behind an obstacle is blocked for a few seconds
 (1-5 s in the simulators' models) and then seen unbiased again; a node fault stays."""
+BEND_SHARE = 0.5
+"""A step, an end or a release of one node in a frame keeps another node's common bias from a level alarm
+only where it is at least this share of that bias (:func:`_advance`): the fit it bends moves the others by
+less than the step."""
+
 
 FOLLOW_SHARE = 0.5
 """Share of :attr:`EvidenceConfig.level_threshold` beyond which one exact refit of a node has it followed
