@@ -128,6 +128,16 @@ def test_tracked_bias_should_grow_to_the_full_step_while_the_alarm_settles():
     assert detector.bias("4") == pytest.approx(0.5, abs=0.05)
 
 
+def test_a_step_the_other_way_beyond_twice_the_bias_while_the_alarm_settles_should_be_tracked():
+    # Alarmed on -0.3 m; two frames later the node's links read +0.7 m against the frames before the alarm
+    # (a fault that changed sign, or a real fault just after a step alarmed on a bend): still faulty, with
+    # that bias, not an end
+    detector = EvidenceDetector()
+    alarms = _run(detector, lambda k: {"4": -0.3} if 25 <= k < 27 else ({"4": 0.7} if k >= 27 else {}), 45)
+    assert all(a == {"4"} for a in alarms[26:])
+    assert detector.bias("4") == pytest.approx(0.7, abs=0.05)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("size", [0.6, 1.0, 2.0, 3.0, -0.6, -1.0, -3.0])
 def test_the_end_of_a_fault_should_end_it_and_open_no_new_one(size):

@@ -2073,7 +2073,11 @@ def _advance(
     for node, alarm in list(alarms.items()):
         step = step_of(node, onset=False)
         if node in frozen:
-            if step is not None and abs(step[1]) > abs(alarm.bias) and step[1] * alarm.bias > 0:
+            # (its step against the histories from before the alarm: the bias it has now; a step of the
+            # other sign beyond twice the bias is a fault that changed sign, or a real one after a step
+            # alarmed on a bend, not an end)
+            grown = step is not None and abs(step[1]) > abs(alarm.bias) and step[1] * alarm.bias > 0
+            if grown or (step is not None and abs(step[1]) > FLIP_SHARE * abs(alarm.bias)):
                 alarms[node] = alarm = replace(alarm, bias=step[1], step=step[1])
             if _grew(alarm, evidence.alarmed.get(node), cfg):
                 released.append(node)
@@ -2721,6 +2725,10 @@ BLOCKED_MEMORY_S = 6.0
 (:attr:`_State.biased_run`) for a positive bias of at most :data:`BLOCKED_NLOS_M` to make it a level
 candidate by the :data:`EXACT_MEDIAN` rule (s). A robot behind an obstacle is blocked for a few seconds
 (1-5 s in the simulators' models) and then seen unbiased again; a node fault stays."""
+FLIP_SHARE = 2.0
+"""A node alarmed on a step, still settling, whose links step beyond this many times its tracked bias the
+other way is alarmed on that bias instead (:func:`_advance`)."""
+
 BEND_SHARE = 0.5
 """A step, an end or a release of one node in a frame keeps another node's common bias from a level alarm
 only where it is at least this share of that bias (:func:`_advance`): the fit it bends moves the others by
