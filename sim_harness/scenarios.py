@@ -407,6 +407,8 @@ class Scenario:
     """Robots that never move."""
     max_speed: float = 0.3
     """Top speed of the moving robots, m/s."""
+    dwell_s: float = 0.0
+    """The moving robots stop at each waypoint for up to this many seconds (:attr:`WorldConfig.dwell_s`)."""
     nlos_on_faulty: bool = False
     """True: the links of every node with a reply-timing fault (fixed or from the plan) are eligible for
     NLOS as well, for the whole run, on top of ``radio.nlos_nodes`` (no effect when every link is)."""
@@ -432,6 +434,8 @@ class Scenario:
             raise ScenarioError(f"{owner}: fault_plan must be a FaultPlan or None, got {self.fault_plan!r}")
         if not (isinstance(self.dirty_rows, int | float) and 0.0 <= self.dirty_rows < 1.0):
             raise ScenarioError(f"{owner}: dirty_rows must be in [0, 1), got {self.dirty_rows!r}")
+        if not (isinstance(self.dwell_s, int | float) and math.isfinite(self.dwell_s) and self.dwell_s >= 0):
+            raise ScenarioError(f"{owner}: dwell_s must be finite seconds >= 0, got {self.dwell_s!r}")
         if not isinstance(self.nlos_on_faulty, bool):
             raise ScenarioError(f"{owner}: nlos_on_faulty must be a bool, got {self.nlos_on_faulty!r}")
         object.__setattr__(self, "faults", tuple(self.faults))
@@ -514,6 +518,7 @@ def build(scenario: Scenario, seed: int) -> BuiltScenario:
         n_nodes=scenario.n_nodes,
         static_nodes=scenario.static_nodes,
         max_speed=scenario.max_speed,
+        dwell_s=float(scenario.dwell_s),
         horizon=max(3600.0, scenario.duration_s + 1.0),
     )
     world = World(world_config, seed=derive_seed(seed, SeedStream.WORLD))

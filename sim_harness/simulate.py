@@ -488,6 +488,8 @@ def _meta(result: SimulationResult) -> dict[str, Any]:
     }
     if s.antenna_heights:
         meta["antenna_heights"] = dict(s.antenna_heights)
+    if s.dwell_s:
+        meta["dwell_s"] = s.dwell_s
     persistent = result.persistent_bad_links()
     if persistent:
         meta["bad_links"] = [list(p) for p in persistent]

@@ -5,12 +5,14 @@ on a fine time grid (``WorldConfig.time_step``) and answers position queries at 
 interpolation between grid points. The grid is generated forward from ``t = 0`` in fixed chunks, only as far
 as queries reach, so the answer for a given time never depends on which times were asked before.
 
-Motion model (TurtleBot-like unicycle): each moving robot drives towards a random waypoint inside the arena
-at a cruise speed of its own, turning with a bounded yaw rate and changing speed with a bounded
-acceleration; it slows down while its heading is far from the waypoint direction and turns on the spot when
-the waypoint is behind it. A step that would leave the arena (minus ``margin``) or bring two robots closer
-than ``min_separation`` is not taken: the robot stops there, and after a near-collision it also picks a new
-waypoint. Speed never exceeds ``max_speed`` and the heading changes continuously.
+Motion model (TurtleBot-like unicycle): each moving robot drives towards a random waypoint inside the arena at
+a cruise speed of its own, turning with a bounded yaw rate and changing speed with a bounded acceleration; it
+slows down while its heading is far from the waypoint direction and turns on the spot when the waypoint is
+behind it. With ``dwell_s``, it stops at each waypoint it reaches (slowing down at the bounded acceleration)
+and waits there for a time of its own before it sets off again. A step that would leave the arena (minus
+``margin``) or bring two robots closer than ``min_separation`` is not taken: the robot stops there, and after
+a near-collision it also picks a new waypoint. Speed never exceeds ``max_speed`` and the heading changes
+continuously.
 """
 
 from __future__ import annotations
@@ -105,6 +107,9 @@ class WorldConfig:
     """Robot centres stay at least this far from the walls, in metres."""
     waypoint_tolerance: float = 0.25
     """A waypoint counts as reached within this distance in metres."""
+    dwell_s: float = 0.0
+    """Each moving robot stops at every waypoint it reaches and waits there for a time drawn uniformly from
+    ``[0, dwell_s]`` seconds (a robot at a task, or waiting for its planner); 0: it drives on at once."""
     time_step: float = 0.05
     """Spacing of the precomputed trajectory grid in seconds; positions in between are interpolated."""
     horizon: float = 3600.0
@@ -133,7 +138,7 @@ class WorldConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise WorldConfigError(f"WorldConfig.{name} must be a positive finite number, got {value!r}")
-        for name in ("min_separation", "margin"):
+        for name in ("min_separation", "margin", "dwell_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise WorldConfigError(
@@ -214,6 +219,7 @@ class World:
         self._speed = np.zeros(n)
         self._waypoint = self._draw_points(n)
         self._cruise = self._draw_cruise(n)
+        self._wait = np.zeros(n)  # seconds each robot still waits at the waypoint it reached
         self._max_steps = math.ceil(self._config.horizon / self._config.time_step) + 1
         self._grid = self._pos[None, :, :].copy()
 
@@ -352,6 +358,8 @@ class World:
         reached = moving & (dist < cfg.waypoint_tolerance)
         if reached.any():
             self._renew_waypoints(reached)
+            if cfg.dwell_s > 0:  # (no draw without it: the worlds without dwelling stay as they were)
+                self._wait[reached] = self._rng.uniform(0.0, cfg.dwell_s, int(reached.sum()))
             to_wp = self._waypoint - pos
 
         desired = np.arctan2(to_wp[:, 1], to_wp[:, 0])
@@ -360,6 +368,9 @@ class World:
         heading = np.where(moving, _wrap_angle(self._heading + turn), self._heading)
         remaining = _wrap_angle(desired - heading)
         commanded = self._cruise * np.clip(np.cos(remaining), 0.0, None)
+        waiting = self._wait > 0.0
+        commanded[waiting] = 0.0
+        self._wait[waiting] = np.maximum(self._wait[waiting] - dt, 0.0)
         dv = cfg.max_acceleration * dt
         speed = np.clip(commanded, self._speed - dv, self._speed + dv)
         speed = np.where(moving, np.clip(speed, 0.0, cfg.max_speed), 0.0)

@@ -169,6 +169,8 @@ def test_bad_queries_should_raise_clear_errors(world: World) -> None:
         ({"max_speed": -1.0}, "max_speed"),
         ({"margin": 5.0}, "margin"),
         ({"min_speed_fraction": 0.0}, "min_speed_fraction"),
+        ({"dwell_s": -1.0}, "dwell_s"),
+        ({"dwell_s": float("inf")}, "dwell_s"),
     ],
 )
 def test_invalid_configs_should_be_rejected(kwargs: dict, fragment: str) -> None:
@@ -180,3 +182,20 @@ def test_overcrowded_arena_should_be_rejected() -> None:
     cfg = WorldConfig(n_nodes=40, arena=Arena(2.0, 2.0), margin=0.1, min_separation=0.5)
     with pytest.raises(WorldConfigError, match="could not place"):
         World(cfg, seed=0)
+
+
+def test_robots_that_dwell_should_stand_longer_and_set_off_within_the_acceleration_bound() -> None:
+    # 300 s of six moving robots with stops of up to 3 s at each waypoint stand still in about 7-10 % of the
+    # time, against 4-5 % for robots that drive on (turning on the spot, avoiding each other); speeding up
+    # stays within the acceleration bound, from standing too
+    times = np.arange(0.0, 300.0, 0.05)
+    standing = []
+    for dwell in (3.0, 0.0):
+        config = WorldConfig(n_nodes=6, static_nodes=(), dwell_s=dwell)
+        path = World(config, seed=4).trajectory(times)
+        speed = np.linalg.norm(np.diff(path, axis=0), axis=2) / 0.05  # (T-1, N)
+        standing.append(float(np.mean(speed < 1e-9)))
+        # (a robot that avoids a collision stops at once)
+        assert np.all(np.diff(speed, axis=0) <= config.max_acceleration * 0.05 + 1e-6)
+    dwelling, driving = standing
+    assert dwelling > driving + 0.03
