@@ -223,6 +223,9 @@ class Cell:
     """``FIRMWARE`` only: static node 1's antenna stands this much above the others' (a module on a tripod
     beside ground robots, :attr:`sim_harness.scenarios.Scenario.antenna_heights`): its links read
     ``sqrt(d^2 + h^2) - d`` long, from the first frame and with no fault label, more on short links."""
+    dwell_s: float = 0.0
+    """``FIRMWARE`` only: the moving robots stop at each waypoint for up to this many seconds and set off
+    again from standing (:attr:`sim_harness.world.WorldConfig.dwell_s`); 0: they drive on at once."""
     dropout: float = 0.0
     """Probability that a measurement is lost."""
     faulty: int = 1
@@ -298,11 +301,14 @@ class Cell:
             raise StressError(f"Cell.noise_per_m must be finite and >= 0, got {self.noise_per_m!r}")
         if not (math.isfinite(self.raised_m) and self.raised_m >= 0):
             raise StressError(f"Cell.raised_m must be finite and >= 0, got {self.raised_m!r}")
+        if not (math.isfinite(self.dwell_s) and self.dwell_s >= 0):
+            raise StressError(f"Cell.dwell_s must be finite seconds >= 0, got {self.dwell_s!r}")
         firmware_only = self.uncalibrated or self.signal_level or self.noise_per_m > 0 or self.raised_m > 0
+        firmware_only = firmware_only or self.dwell_s > 0
         if firmware_only and self.simulator is not Simulator.FIRMWARE:
             raise StressError(
-                "Cell.uncalibrated, Cell.signal_level, Cell.noise_per_m and Cell.raised_m apply to the "
-                "firmware simulator only"
+                "Cell.uncalibrated, Cell.signal_level, Cell.noise_per_m, Cell.raised_m and Cell.dwell_s "
+                "apply to the firmware simulator only"
             )
         if self.simulator is not Simulator.PLAIN and plain_only:
             raise StressError(
@@ -354,6 +360,8 @@ class Cell:
             parts.append(f"far{_num(self.noise_per_m)}")
         if self.raised_m:
             parts.append(f"raised{_num(self.raised_m)}")
+        if self.dwell_s:
+            parts.append(f"dwell{_num(self.dwell_s)}")
         if self.speed_m_s is not None:
             parts.append(f"speed{_num(self.speed_m_s)}")
         if self.dropout:
@@ -540,6 +548,12 @@ a tripod at a person's chest beside robots on the floor; its links read 0.14 m l
 RAISED_CELLS = UNCALIBRATED_CELLS
 """The firmware simulator's cells with one antenna raised (:data:`RAISED_M`): the same conditions as the
 uncalibrated ones."""
+DWELL_S = 3.0
+"""Longest stop of a moving robot at each waypoint in the dwelling cells (:attr:`Cell.dwell_s`): robots that
+stop and go, each start from standing a change of all its ranges' rates at once."""
+DWELL_CELLS = (*_firmware_condition_cells(NlosCase.EXP), {"fault_m": None, "n_nodes": 32})
+"""The firmware simulator's cells with robots that stop and go (:data:`DWELL_S`): the uncalibrated cells'
+conditions, and nominal with 32 robots (in a big swarm some robot sets off in most seconds)."""
 TWO_FAULTS = ((0.3, 1), (0.6, 1), (1.0, 1), (3.0, 1), (1.0, -1))
 """Sizes and signs of the cells with two nodes faulty together, in swarms of 10 (and at 1 m, with the
 exponential and blocked NLOS models and from the first frame)."""
@@ -609,6 +623,7 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
             cells += [replace(base, signal_level=True, **axes) for axes in SIGNAL_LEVEL_CELLS]
             cells += [replace(base, noise_per_m=FAR_NOISE_PER_M, **axes) for axes in FAR_NOISE_CELLS]
             cells += [replace(base, raised_m=RAISED_M, **axes) for axes in RAISED_CELLS]
+            cells += [replace(base, dwell_s=DWELL_S, **axes) for axes in DWELL_CELLS]
         cells += [replace(base, n_nodes=n) for n in SWARM_SIZES]
         for n, conditions in BIG_SWARM_CELLS.items():
             cells += [replace(base, n_nodes=n, **axes) for axes in conditions]
@@ -706,6 +721,7 @@ def firmware_scenario(cell: Cell, duration_s: float) -> Scenario:
         static_nodes=STATIC_NODES,
         nlos_on_faulty=cell.nlos_on_faulty and cell.nlos is not NlosCase.NONE,
         antenna_heights=raised,
+        dwell_s=cell.dwell_s,
         **({} if cell.speed_m_s is None else {"max_speed": cell.speed_m_s}),
     )
 

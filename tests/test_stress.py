@@ -311,6 +311,7 @@ def test_uncalibrated_signal_level_far_noise_and_raised_cells_should_set_the_fir
         ("signal_level", True),
         ("noise_per_m", 0.01),
         ("raised_m", 1.5),
+        ("dwell_s", 3.0),
     ):
         with pytest.raises(StressError, match="firmware simulator"):
             replace(BASE, simulator=Simulator.PLAIN, **{axis: value})
@@ -323,6 +324,13 @@ def test_uncalibrated_signal_level_far_noise_and_raised_cells_should_set_the_fir
     assert firmware_scenario(raised, 10.0).antenna_heights == (("1", 1.5),)  # a static node
     assert firmware_scenario(BASE, 10.0).antenna_heights == ()
     assert {c.n_nodes for c in matrix() if c.raised_m and c.nominal} == {8, 16}
+    with pytest.raises(StressError, match="dwell_s"):
+        replace(BASE, dwell_s=-1.0)
+    dwelling = replace(BASE, fault_m=None, dwell_s=3.0)
+    assert dwelling.name == "firmware/N8/nominal/nlos-gamma/off0/dwell3"
+    assert firmware_scenario(dwelling, 10.0).dwell_s == 3.0
+    assert firmware_scenario(BASE, 10.0).dwell_s == 0.0
+    assert {c.n_nodes for c in matrix() if c.dwell_s and c.nominal} == {8, 16, 32}
     far = replace(BASE, noise_per_m=0.01)
     assert far.name == "firmware/N8/+1m/mid/moving/nlos-gamma/off0/far0.01"
     assert firmware_scenario(far, 10.0).radio.range_noise_per_m == 0.01
