@@ -158,7 +158,7 @@ def frame_config(args: argparse.Namespace):
         estimator=estimator_config(args),
         evidence=EvidenceConfig() if args.evidence == "on" else None,
         repair=bool(args.repair),
-        antenna_heights=tuple(getattr(args, "antenna_heights", ())),
+        antenna_heights=args.antenna_heights,
     )
 
 

@@ -414,7 +414,7 @@ class AgentCore:
         self.table = (
             self._tracker.table
             if self._tracker is not None
-            else RangeTable(heights=dict(getattr(cfg.frame, "antenna_heights", ())))
+            else RangeTable(heights=dict(cfg.frame.antenna_heights))
         )
         self._offsets = self._tracker.offsets if self._tracker is not None else OffsetPool()
         self._guard = SequenceGuard(

@@ -297,14 +297,13 @@ class Cell:
             or self.link_error_m > 0
             or self.pair_rate_hz is not None
         )
-        if not (math.isfinite(self.noise_per_m) and self.noise_per_m >= 0):
-            raise StressError(f"Cell.noise_per_m must be finite and >= 0, got {self.noise_per_m!r}")
-        if not (math.isfinite(self.raised_m) and self.raised_m >= 0):
-            raise StressError(f"Cell.raised_m must be finite and >= 0, got {self.raised_m!r}")
-        if not (math.isfinite(self.dwell_s) and self.dwell_s >= 0):
-            raise StressError(f"Cell.dwell_s must be finite seconds >= 0, got {self.dwell_s!r}")
-        firmware_only = self.uncalibrated or self.signal_level or self.noise_per_m > 0 or self.raised_m > 0
-        firmware_only = firmware_only or self.dwell_s > 0
+        for name in ("noise_per_m", "raised_m", "dwell_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise StressError(f"Cell.{name} must be finite and >= 0, got {value!r}")
+        firmware_only = any(
+            (self.uncalibrated, self.signal_level, self.noise_per_m, self.raised_m, self.dwell_s)
+        )
         if firmware_only and self.simulator is not Simulator.FIRMWARE:
             raise StressError(
                 "Cell.uncalibrated, Cell.signal_level, Cell.noise_per_m, Cell.raised_m and Cell.dwell_s "
@@ -565,8 +564,9 @@ def matrix(quick: bool = False) -> tuple[Cell, ...]:
     Full: for each simulator, size x sign x onset (6 x 2 x 2), size x NLOS model (6 x 4 besides gamma,
     the last one with NLOS on the faulty node's links too), ramps, short and long episodes and gaps, the
     faulty node static or on the hull or inside it, offsets, dropouts, on the firmware simulator modules used
-    uncalibrated, the signal-level bias, noise growing with range and one antenna raised
-    (:data:`UNCALIBRATED_CELLS`, :data:`SIGNAL_LEVEL_CELLS`, :data:`FAR_NOISE_CELLS`, :data:`RAISED_CELLS`),
+    uncalibrated, the signal-level bias, noise growing with range, one antenna raised and robots that stop
+    and go (:data:`UNCALIBRATED_CELLS`, :data:`SIGNAL_LEVEL_CELLS`, :data:`FAR_NOISE_CELLS`,
+    :data:`RAISED_CELLS`, :data:`DWELL_CELLS`),
     swarm sizes, NLOS means, two nodes faulty together
     in a swarm of 10 (:data:`TWO_FAULTS`), bigger swarms under other conditions (:data:`BIG_SWARM_CELLS`),
     on the plain simulator range noise of other levels and Student's t noise (:data:`NOISES_M`,
