@@ -1047,12 +1047,12 @@ class AgentCore:
         """A frame of :class:`agent.tracker.FrameEstimator` (on the snapshot ``dist`` of ``ids``) with its
         evidence accumulated over frames: the swarm's exclusions go in as ``exclude``; this agent names its
         detector's alarmed nodes (which it keeps tracking while they are excluded) and the nodes the frame
-        excluded on its own."""
+        excluded on its own (not the alarmed nodes it holds, :attr:`EvidenceDetector.held`)."""
         assert self._tracker is not None
         result = self._tracker.frame(now, ids, exclude=forced, dist=dist, latest=latest)
         scores = result.score_map()
         detector = self._tracker.detector
-        alarmed = (set(detector.alarmed) if detector is not None else set()) & set(ids)
+        alarmed = (set(detector.shown) if detector is not None else set()) & set(ids)
         named = {node: float(scores.get(node, 0.0)) for node in result.excluded if node not in forced}
         for node in alarmed:
             named[node] = float(scores.get(node, 0.0))

@@ -478,9 +478,12 @@ class FrameEstimator:
                 detector.remember(node, result.biases[node], now)
         out = detector.update(now, evidence, n_nodes=len(ids))
         # The nodes alarmed now are excluded from the next frame on; this frame reports what it used.
-        used = [node for node in alarmed if node not in out.released]
+        # (held alarms stay out of the fit but are not shown as excluded)
+        held = set(detector.held)
+        used = [node for node in alarmed if node not in out.released and node not in held]
         one_frame = [node for node in result.excluded if node not in alarmed and node not in outside]
-        excluded = tuple(dict.fromkeys([*used, *out.new, *outside, *one_frame]))
+        new = [node for node in out.new if node not in held]
+        excluded = tuple(dict.fromkeys([*used, *new, *outside, *one_frame]))
         biases = {node: b for node, b in result.biases.items() if node in excluded}
         for node in used:
             if self.config.repair or node not in biases:

@@ -1745,6 +1745,10 @@ class _Alarm:
     """Alarmed by its level (the bias one common bias explained over a window), not by a step."""
     onset: float = 0.0
     """A step alarm's step as the frame that alarmed it saw it, metres (0: a level alarm)."""
+    hidden: bool = False
+    """A step alarm whose bias geometry hid when it came (:func:`_hidden`), after level tests that leaned
+    the other way (:func:`_leaned_back`): the node is held out of the fits but not shown as excluded until
+    its placements confirm it (:attr:`EvidenceDetector.held`)."""
 
 
 @dataclass(frozen=True)
@@ -1925,8 +1929,27 @@ class EvidenceDetector:
 
     @property
     def alarmed(self) -> tuple[str, ...]:
-        """Currently alarmed nodes, in the order they were alarmed."""
+        """Currently alarmed nodes, in the order they were alarmed (the held ones too: every alarmed node is
+        left out of the fits and placed on its own)."""
         return tuple(self._state.alarms)
+
+    @property
+    def held(self) -> tuple[str, ...]:
+        """Alarmed nodes not to be shown as excluded yet: alarmed on a step whose bias geometry hid
+        (:data:`HIDDEN_STEP_SIGMA`) after level tests that leaned the other way (:data:`LEANED_Z`), and
+        not confirmed by their placements since. Such a step may as well end a fault that geometry never
+        showed as start one (the node's position had absorbed the bias, so the step away from it looks like
+        a step to one), and excluding a node whose bias barely bends anyone's position costs more than it
+        saves; its placements confirm it within frames once geometry shows the bias, and
+        :attr:`EvidenceConfig.confirm_s` releases it otherwise."""
+        confirm = self.config.confirm
+        return tuple(node for node, a in self._state.alarms.items() if a.hidden and a.support < confirm)
+
+    @property
+    def shown(self) -> tuple[str, ...]:
+        """Alarmed nodes to be shown as excluded: :attr:`alarmed` less :attr:`held`."""
+        held = self.held
+        return tuple(node for node in self._state.alarms if node not in held)
 
     @property
     def followed(self) -> tuple[str, ...]:
@@ -2381,7 +2404,10 @@ def _advance(
             continue
         if len(alarms) >= limit:
             break
-        alarms[node] = _Alarm(size, t, size, onset=size)
+        # a step that geometry cannot see, after levels that leaned the other way, may as well end a
+        # fault never shown as start one: held (out of the fits, not shown) until its placements confirm it
+        hidden = _hidden((before, evidence), node, size, fit_sigma) and _leaned_back(before_now, size, cfg)
+        alarms[node] = _Alarm(size, t, size, onset=size, hidden=hidden)
         memory[node] = (t, size, size)
         new.append(node)
     # A common bias is a node fault only in a frame where no node is in the middle of a step that could
@@ -2617,6 +2643,45 @@ the node (:func:`_step_seen_twice`). Below the threshold itself: under no fault 
 stress matrix the joint test at 5.5 instead of 6 excluded no honest node in any more frames, and found 0.3 m
 onsets that each frame sees at z 4.2-5.8 (jointly 5.7-5.8) where geometry hid them from the level tests
 (at 5.0 it excluded honest nodes in five more cells: docs/detector-history.md)."""
+
+
+HIDDEN_STEP_SIGMA = 2.5
+"""Observability, in noise units, below which a step's bias counts as hidden (:func:`_hidden`): half of what
+the scoring counts as observable (:data:`sim_harness.score.OBSERVABLE_SIGMA`)."""
+LEANED_Z = 1.0
+"""Least median z of a node's recent level tests of one kind, all on a step's other side, for the step to
+be taken as possibly the end of a fault they leaned to (:func:`_leaned_back`)."""
+
+
+def _hidden(frames: Iterable[FrameEvidence | None], node: str, size: float, sigma: float) -> bool:
+    """Whether a common bias ``size`` on a node's links is hidden by geometry in each of ``frames`` that
+    fitted it (the frame before its step, and the step's own): the residual it would leave in the fit of
+    every position, ``|size| sqrt(1^T P 1)``, is under :data:`HIDDEN_STEP_SIGMA` noise units ``sigma``
+    (the node's position, and the others', can take it up). Not hidden where no frame fitted it."""
+    infos = [float(f.nodes[node].projection.sum()) for f in frames if f is not None and node in f.nodes]
+    if not infos:
+        return False
+    return abs(size) * math.sqrt(max(0.0, max(infos))) < HIDDEN_STEP_SIGMA * sigma
+
+
+def _leaned_back(
+    tests: Sequence[tuple[float, int, int, float, float]], size: float, cfg: EvidenceConfig
+) -> bool:
+    """Whether a node's recent level tests (``(time, kind, sign, bias, z)``, :attr:`_State.level_tests`,
+    before the step) of one kind, at least :attr:`EvidenceConfig.level_persistence` of them, all stood on
+    the other side of a step of ``size`` metres, at a median z of at least :data:`LEANED_Z`, with the step
+    taking back their median bias to within half of the step. Short of what ends a fault
+    (:func:`_cancels_level`): honest nodes lean as much before a fault's onset, so such a step is still
+    alarmed; where geometry hides its bias as well (:func:`_hidden`), the alarm is held."""
+    for kind in (0, 1):
+        found = [e for e in tests if e[1] == kind]
+        if len(found) < cfg.level_persistence or any(e[3] * size >= 0 for e in found):
+            continue
+        if float(np.median([e[4] for e in found])) < LEANED_Z:
+            continue
+        if _cancels(size, float(np.median([e[3] for e in found])), size):
+            return True
+    return False
 
 
 def _cancels(step: float, earlier: float, of: float) -> bool:
