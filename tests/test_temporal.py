@@ -19,6 +19,7 @@ from agent.estimation.temporal import (
     EvidenceConfig,
     EvidenceDetector,
     FrameEvidence,
+    NodeEvidence,
     _Alarm,
     _Apart,
     _bent,
@@ -27,8 +28,10 @@ from agent.estimation.temporal import (
     _Faint,
     _frame_costs,
     _grew,
+    _hidden,
     _Innovations,
     _innovations,
+    _leaned_back,
     _least_window,
     _Links,
     _long_links,
@@ -39,6 +42,7 @@ from agent.estimation.temporal import (
     _place_frames,
     _refuted,
     _shared,
+    _State,
     _Step,
     _step_seen_twice,
     max_alarms,
@@ -1176,4 +1180,98 @@ def test_a_fault_should_be_level_alarmed_while_honest_nodes_keep_stepping_by_les
         tracker.add(batch)
         excluded.append(set(tracker.frame(t, ids).excluded))
     assert sum("1" in e for e in excluded[30:]) > 35  # of 70 (the version before: 0 and 29)
+    assert not any(e - {"1"} for e in excluded)
+
+
+def _frame_with_information(node: str, information: float, links: int = 7) -> FrameEvidence:
+    """A frame whose fit gives ``node``'s links a residual projection with ``1^T P 1 = information``."""
+    peers = tuple(str(k) for k in range(10, 10 + links))
+    projection = np.full((links, links), information / links**2)
+    return FrameEvidence({node: NodeEvidence(peers, np.zeros(links), projection)}, {}, {}, 0.05)
+
+
+@pytest.mark.parametrize(
+    ("informations", "hidden"),
+    [
+        # a node at the edge, its peers in a narrow cone: a 0.42 m bias leaves 0.6 noise units (in the
+        # frame before its step and in the step's own)
+        ((0.005, 0.004), True),
+        # one of the two frames sees it at 4.6 noise units: not hidden
+        ((0.005, 0.3), False),
+        ((0.3, None), False),
+        # no frame fitted the node: nothing says geometry hides it
+        ((None, None), False),
+    ],
+)
+def test_a_steps_bias_should_be_hidden_only_where_no_frame_sees_it(informations, hidden):
+    frames = [None if i is None else _frame_with_information("3", i) for i in informations]
+    assert _hidden(frames, "3", -0.42, 0.05) is hidden
+
+
+@pytest.mark.parametrize(
+    ("tests", "leaned"),
+    [
+        # linearised levels at +0.29 m (z 2) before a step of -0.47 m: it takes them back to within half
+        (_tests(0, 0.29, 2.0), True),
+        # ... or exact refits at +0.41 m
+        (_tests(1, 0.41, 1.5), True),
+        # levels at +0.2 m take back less than half of the step
+        (_tests(0, 0.2, 2.0), False),
+        # within noise (median z 0.6)
+        (_tests(0, 0.29, 0.6), False),
+        # on the step's own side
+        (_tests(0, -0.29, 2.0), False),
+        # one of them on the step's side
+        ((*_tests(0, 0.29, 2.0), (11.2, 0, 0, -0.1, 1.0)), False),
+        # fewer than the persistence asks for
+        (_tests(0, 0.29, 2.0, count=4), False),
+    ],
+)
+def test_a_step_should_have_leaned_back_only_after_levels_it_takes_back(tests, leaned):
+    assert _leaned_back(tests, -0.47, EvidenceConfig()) is leaned
+
+
+def test_a_held_alarm_should_be_alarmed_but_not_shown_until_confirmed():
+    detector = EvidenceDetector()
+    held = _Alarm(-0.47, 22.5, -0.47, onset=-0.47, hidden=True)
+    shown = _Alarm(0.8, 20.0, 0.8, onset=0.8)
+    detector._state = replace(_State(), alarms={"2": held, "5": shown})
+    assert detector.alarmed == ("2", "5")
+    assert detector.held == ("2",)
+    assert detector.shown == ("5",)
+    confirmed = replace(held, support=EvidenceConfig().confirm)
+    detector._state = replace(detector._state, alarms={"2": confirmed, "5": shown})
+    assert detector.held == ()
+    assert detector.shown == ("2", "5")
+
+
+def test_the_end_of_an_unseen_fault_at_the_edge_should_exclude_no_one():
+    # 8 nodes, node 1 at the edge with the others in a cone of +-0.6 rad, 4-9 m away and wandering 0.3 m;
+    # node 1 reads 0.45 m long from the first frame for 10 s, a bias its position takes up (never found).
+    # Its end steps all its links by -0.45 m with its levels leaning +0.3 m: geometry cannot tell an end
+    # from an onset, and the version before excluded it 3.1 s (until confirm_s).
+    from protocol.types import RangeMeasurement
+
+    rng = np.random.default_rng(1)
+    n = 8
+    ids = tuple(str(k) for k in range(1, n + 1))
+    angles, distances = rng.uniform(-0.6, 0.6, n - 1), rng.uniform(4.0, 9.0, n - 1)
+    pos = np.vstack([[0.0, 0.0], np.c_[distances * np.cos(angles), distances * np.sin(angles)]])
+    tracker = FrameEstimator(default_frame_config())
+    excluded, held = [], []
+    for k in range(200):
+        t = PERIOD * (k + 1)
+        wander = 0.3 * np.c_[np.sin(0.2 * t + np.arange(n - 1)), np.cos(0.15 * t + 2 * np.arange(n - 1))]
+        now = pos + np.vstack([[0.0, 0.0], wander])
+        batch = []
+        for a in range(n):
+            for b in range(a + 1, n):
+                d = float(np.linalg.norm(now[a] - now[b])) + rng.normal(0.0, SIGMA)
+                d += 0.45 if a == 0 and k < 100 else 0.0
+                batch.append(RangeMeasurement(t - 0.05, ids[a], ids[b], d))
+        tracker.add(batch)
+        excluded.append(set(tracker.frame(t, ids).excluded))
+        held.append(set(tracker.detector.held))
+    assert any("1" in h for h in held[100:])  # alarmed on the step, and held
+    assert not any(excluded[100:])
     assert not any(e - {"1"} for e in excluded)
