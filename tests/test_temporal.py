@@ -1248,8 +1248,8 @@ def test_a_held_alarm_should_be_alarmed_but_not_shown_until_confirmed():
 def test_the_end_of_an_unseen_fault_at_the_edge_should_exclude_no_one():
     # 8 nodes, node 1 at the edge with the others in a cone of +-0.6 rad, 4-9 m away and wandering 0.3 m;
     # node 1 reads 0.45 m long from the first frame for 10 s, a bias its position takes up (never found).
-    # Its end steps all its links by -0.45 m with its levels leaning +0.3 m: geometry cannot tell an end
-    # from an onset, and the version before excluded it 3.1 s (until confirm_s).
+    # Its end steps all its links by -0.45 m, its linearised levels having leaned +0.25 m (z 1.7-1.9):
+    # geometry cannot tell an end from an onset, and the version before excluded it 3.1 s (until confirm_s).
     from protocol.types import RangeMeasurement
 
     rng = np.random.default_rng(1)
