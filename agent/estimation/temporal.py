@@ -2674,14 +2674,21 @@ def _leaned_back(
     (:func:`_cancels_level`): honest nodes lean as much before a fault's onset, so such a step is still
     alarmed; where geometry hides its bias as well (:func:`_hidden`), the alarm is held."""
     for kind in (0, 1):
-        found = [e for e in tests if e[1] == kind]
-        if len(found) < cfg.level_persistence or any(e[3] * size >= 0 for e in found):
-            continue
-        if float(np.median([e[4] for e in found])) < LEANED_Z:
-            continue
-        if _cancels(size, float(np.median([e[3] for e in found])), size):
+        side = _other_side(tests, kind, cfg.level_persistence, size)
+        if side is not None and side[1] >= LEANED_Z and _cancels(size, float(np.median(side[0])), size):
             return True
     return False
+
+
+def _other_side(
+    tests: Sequence[tuple[float, int, int, float, float]], kind: int, least: int, size: float
+) -> tuple[list[float], float] | None:
+    """The biases and median z of a node's level tests of ``kind`` (``(time, kind, sign, bias, z)``), when
+    there are at least ``least`` of them, all on the other side of a step of ``size``; else None."""
+    found = [e for e in tests if e[1] == kind]
+    if len(found) < least or any(e[3] * size >= 0 for e in found):
+        return None
+    return [e[3] for e in found], float(np.median([e[4] for e in found]))
 
 
 def _cancels(step: float, earlier: float, of: float) -> bool:
@@ -2909,16 +2916,8 @@ def _cancels_level(
     # the edge that moved out with its bias keeps little information on it, but keeps it steadily; one of
     # little information whose estimates wander by a metre says nothing), the step cancelling their bias
     # (or, for steady linearised levels, that of the exact refits, all on that side as well)
-    def one_side(kind: int, least: int) -> tuple[list[float], float] | None:
-        """The biases and median z of the recent tests of ``kind``, when there are ``least`` of them, all on
-        the step's other side."""
-        found = [e for e in tests if e[1] == kind]
-        if len(found) < least or any(e[3] * size >= 0 for e in found):
-            return None
-        return [e[3] for e in found], float(np.median([e[4] for e in found]))
-
-    level = one_side(0, cfg.level_persistence)
-    exact = one_side(1, UNSEEN_LEVEL_TESTS)
+    level = _other_side(tests, 0, cfg.level_persistence, size)
+    exact = _other_side(tests, 1, UNSEEN_LEVEL_TESTS, size)
     if level is not None and level[1] >= UNSEEN_LEVEL_Z and cancels(level[0]):
         return True
     if exact is None or not cancels(exact[0]):
